@@ -1,0 +1,3 @@
+"""LiveMap core: trace format and frame sources, geometry, configuration (DESIGN.md, "Layout")."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,208 @@
+"""Axis conventions and the projection maths of the paper ("Object Projection"). The one owner of frames.
+
+Frames
+------
+* **World**: metres; x east, y north, z up (SUMO's network coordinates, with z up).
+* **Camera** (the paper's): X up, Y right, Z forward along the optical axis; right-handed. ``Z`` is the
+  RealSense depth convention: the distance along the optical axis, not the range along the ray.
+* **Pixel**: u to the right, v down, the centre of pixel column ``i`` at ``u = i`` (OpenCV's convention).
+  The principal point ``(cx, cy)`` comes from the intrinsics (the paper uses the image centre).
+
+    X = -d (v - cy) / fy,   Y = d (u - cx) / fx,   Z = d
+
+* **OpenGL eye** (renderer only): x right, y up, z backward, so ``x_gl = Y``, ``y_gl = X``, ``z_gl = -Z``.
+
+A camera-to-world matrix ``M`` maps homogeneous camera points to world points; its columns are the camera's
+up, right and forward axes and its position, in world coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+# Camera axes -> OpenGL eye axes (rows: gl x, y, z; columns: camera X, Y, Z).
+GL_FROM_CAMERA = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels; distortion-free (the synthetic camera and aligned RealSense colour)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def from_horizontal_fov(cls, width: int, height: int, hfov_deg: float) -> "Intrinsics":
+        """Square pixels and a centred principal point for a horizontal field of view."""
+        if not 0.0 < hfov_deg < 180.0:
+            raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
+        fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(fx=fx, fy=fx, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=int(width), height=int(height))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Intrinsics":
+        try:
+            intr = cls(
+                fx=float(data["fx"]), fy=float(data["fy"]), cx=float(data["cx"]), cy=float(data["cy"]),
+                width=int(data["width"]), height=int(data["height"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"intrinsics need numeric fx, fy, cx, cy, width, height: {exc}") from None
+        if not (intr.fx > 0 and intr.fy > 0 and intr.width > 0 and intr.height > 0):
+            raise ValueError(f"intrinsics must have positive focal lengths and size, got {data}")
+        return intr
+
+
+def pixel_to_camera(u, v, depth_m, intrinsics: Intrinsics) -> np.ndarray:
+    """Pixel coordinates and axial depth to camera-frame points, shape ``(..., 3)``."""
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    d = np.asarray(depth_m, dtype=np.float64)
+    x_up = -d * (v - intrinsics.cy) / intrinsics.fy
+    y_right = d * (u - intrinsics.cx) / intrinsics.fx
+    return np.stack(np.broadcast_arrays(x_up, y_right, d), axis=-1)
+
+
+def camera_to_pixel(p_cam, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points to ``(u, v, depth_m)``; points behind the camera get a depth <= 0."""
+    p = np.asarray(p_cam, dtype=np.float64)
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics.cx + intrinsics.fx * p[..., 1] / z
+        v = intrinsics.cy - intrinsics.fy * p[..., 0] / z
+    return u, v, z
+
+
+def camera_to_world(p, cam_to_world) -> np.ndarray:
+    """Camera-frame points ``(..., 3)`` to world points with a 4x4 camera-to-world matrix (paper eq. 4)."""
+    m = np.asarray(cam_to_world, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def world_to_camera(p_world, cam_to_world) -> np.ndarray:
+    m = np.asarray(cam_to_world, dtype=np.float64)
+    p = np.asarray(p_world, dtype=np.float64)
+    return (p - m[:3, 3]) @ m[:3, :3]  # the rotation is orthonormal: its inverse is its transpose
+
+
+def camera_pose(position_m, yaw_rad: float, pitch_rad: float = 0.0) -> np.ndarray:
+    """Camera-to-world matrix of a camera at ``position_m`` looking along heading ``yaw_rad``.
+
+    ``yaw_rad`` is measured from world +x (east) counter-clockwise; ``pitch_rad`` tilts the view up.
+    """
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    forward = np.array([cy * cp, sy * cp, sp])
+    right = np.array([sy, -cy, 0.0])
+    up = np.cross(right, forward)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2] = up, right, forward
+    m[:3, 3] = np.asarray(position_m, dtype=np.float64)
+    return m
+
+
+def gl_view_matrix(cam_to_world) -> np.ndarray:
+    """World -> OpenGL eye matrix for a camera-to-world matrix (row-major, for column vectors)."""
+    m = np.asarray(cam_to_world, dtype=np.float64)
+    view = np.eye(4)
+    rot_world_to_cam = m[:3, :3].T
+    view[:3, :3] = GL_FROM_CAMERA @ rot_world_to_cam
+    view[:3, 3] = -view[:3, :3] @ m[:3, 3]
+    return view
+
+
+def gl_projection_matrix(intrinsics: Intrinsics, near_m: float, far_m: float) -> np.ndarray:
+    """OpenGL projection that puts a camera point exactly on the pixel ``camera_to_pixel`` gives.
+
+    Window coordinates have pixel centres at ``i + 0.5`` and y up; the pixel convention above has centres
+    at ``i`` and v down, hence the half-pixel terms. Read-back rows must be flipped to get image rows.
+    """
+    w, h = intrinsics.width, intrinsics.height
+    p = np.zeros((4, 4))
+    p[0, 0] = 2.0 * intrinsics.fx / w
+    p[0, 2] = 1.0 - 2.0 * (intrinsics.cx + 0.5) / w
+    p[1, 1] = 2.0 * intrinsics.fy / h
+    p[1, 2] = 2.0 * (intrinsics.cy + 0.5) / h - 1.0
+    p[2, 2] = -(far_m + near_m) / (far_m - near_m)
+    p[2, 3] = -2.0 * far_m * near_m / (far_m - near_m)
+    p[3, 2] = -1.0
+    return p
+
+
+def robust_depth(
+    depth_m: np.ndarray,
+    box,
+    seed,
+    n_squares: int = 10,
+    square_px: int = 4,
+    spread: float = 0.25,
+) -> float:
+    """The paper's robust object depth: random small squares around the box centre, trimmed mean.
+
+    ``n_squares`` squares of ``square_px`` pixels (at most a quarter of the box's smaller side) are drawn with centres uniform within ``spread`` of the
+    box's half-size around its centre. Each square's depth is the mean of its valid (> 0) pixels; squares
+    without valid pixels are ignored. The square depths are sorted, the largest and the smallest dropped
+    (when at least three remain) and the rest averaged. Returns NaN when no pixel is valid.
+    ``seed`` (an int or a ``numpy.random.Generator``) makes the draw reproducible.
+    """
+    depth = np.asarray(depth_m)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-D image, got shape {depth.shape}")
+    height, width = depth.shape
+    u0, v0, u1, v1 = (float(x) for x in box)
+    if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 < u0 or v1 < v0:
+        return math.nan
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    cu, cv = (u0 + u1) / 2.0, (v0 + v1) / 2.0
+    half_u = max(spread * (u1 - u0) / 2.0, 1.0)
+    half_v = max(spread * (v1 - v0) / 2.0, 1.0)
+    centres_u = rng.uniform(cu - half_u, cu + half_u, n_squares)
+    centres_v = rng.uniform(cv - half_v, cv + half_v, n_squares)
+    # A square no wider than a quarter of the box, so small (far) objects are not averaged with what is
+    # behind them.
+    square_px = int(np.clip(round(min(u1 - u0 + 1, v1 - v0 + 1) / 4.0), 1, square_px))
+    half_sq = square_px / 2.0
+    square_depths = []
+    for su, sv in zip(centres_u, centres_v):
+        c0 = int(np.clip(round(su - half_sq), 0, width - 1))
+        r0 = int(np.clip(round(sv - half_sq), 0, height - 1))
+        patch = depth[r0:min(r0 + square_px, height), c0:min(c0 + square_px, width)]
+        valid = patch[np.isfinite(patch) & (patch > 0)]
+        if valid.size:
+            square_depths.append(float(valid.mean()))
+    if not square_depths:
+        return math.nan
+    square_depths.sort()
+    if len(square_depths) >= 3:
+        square_depths = square_depths[1:-1]
+    return float(np.mean(square_depths))
+
+
+def point_to_box_distance_m(point_m, center_m, size_m, yaw_rad: float) -> float:
+    """Distance from a world point to an upright box (0 inside); ``size_m`` is (length, width, height)."""
+    d = np.asarray(point_m, dtype=np.float64) - np.asarray(center_m, dtype=np.float64)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+    excess = np.maximum(np.abs(local) - np.asarray(size_m, dtype=np.float64) / 2.0, 0.0)
+    return float(np.linalg.norm(excess))
+
+
+def box_corners_m(center_m, size_m, yaw_rad: float) -> np.ndarray:
+    """The eight world corners of an upright box, shape (8, 3)."""
+    length, width, height = size_m
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    local = signs * np.array([length, width, height]) / 2.0
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return local @ rot.T + np.asarray(center_m, dtype=np.float64)

@@ -1,0 +1,188 @@
+"""The ``livemap`` command line. Each subcommand parses its arguments and calls one function elsewhere."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from livemap.config import ConfigError, GeneratorConfig, dump_config, load_config
+from livemap.trace import TraceError, write_json_atomic
+
+# Errors a user can cause and fix: reported as one line, exit status 2; anything else is a bug and
+# keeps its traceback.
+USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, TraceError, FileExistsError, FileNotFoundError,
+                                                NotADirectoryError)
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if path:
+        write_json_atomic(Path(path), data)
+
+
+# --------------------------------------------------------------------------------------------- trace
+
+
+def cmd_trace_generate(args: argparse.Namespace) -> int:
+    from tools.citygen.generate import generate_trace
+    from tools.citygen.mobility import MobilityError
+    from tools.citygen.network import NetworkError
+
+    flags = {"scenario": args.scenario, "vehicles": args.vehicles, "background_vehicles": args.background_vehicles,
+             "pedestrians": args.pedestrians, "seconds": args.seconds, "fps": args.fps, "seed": args.seed,
+             "sumo_net": args.sumo_net, "sumo_routes": args.sumo_routes}
+    values = {k: v for k, v in flags.items() if v is not None}
+    if args.depth_noise:
+        values["depth_noise.enabled"] = True
+    config = load_config(args.config, GeneratorConfig, args.set, values=values)
+    if args.print_config:
+        print(dump_config(config), end="")
+        return 0
+    if args.out is None:
+        raise ConfigError("--out DIR is required")
+    try:
+        stats = generate_trace(config, Path(args.out), overwrite=args.force, progress=not args.no_progress)
+    except (NetworkError, MobilityError) as exc:
+        raise ConfigError(str(exc)) from None
+    result = {"out": str(stats.out_dir), "steps": stats.steps, "frames": stats.frames,
+              "rendered_fps": round(stats.rendered_fps, 2), "overall_fps": round(stats.overall_fps, 2),
+              "wall_s": round(stats.wall_s, 2)}
+    print(f"wrote {stats.frames} frames ({stats.steps} steps) to {stats.out_dir} in {stats.wall_s:.1f} s: "
+          f"{stats.rendered_fps:.1f} rendered frames/s, {stats.overall_fps:.1f} frames/s overall")
+    _write_json(args.json, result)
+    return 0
+
+
+def cmd_trace_info(args: argparse.Namespace) -> int:
+    from tools.trace_info import format_summary, summarize_trace
+
+    summary = summarize_trace(args.trace, check_images=args.check_images)
+    print(format_summary(summary))
+    _write_json(args.json, summary)
+    return 0
+
+
+def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
+    from tools.geometry_check import check_projection
+
+    result = check_projection(args.trace, min_visible_fraction=args.min_visible, max_range_m=args.range_m,
+                              tolerance_m=args.tolerance_m)
+    print(f"{result['objects_checked']} mostly visible objects within {args.range_m:g} m: "
+          f"{100 * result['within_tolerance_fraction']:.1f}% lifted within {args.tolerance_m:g} m of their box "
+          f"(median error {result['error_m_median']} m, p95 {result['error_m_p95']} m, "
+          f"{result['invalid_depth']} without valid depth)")
+    for cls, row in result["per_class"].items():
+        print(f"  {cls:<14} {row['objects']:>6} {100 * row['within_tolerance_fraction']:6.1f}%")
+    _write_json(args.json, result)
+    return 0
+
+
+def cmd_trace_export_yolo(args: argparse.Namespace) -> int:
+    from tools.export import export_yolo
+
+    summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
+                          min_visible_fraction=args.min_visible, min_box_px=args.min_box_px, overwrite=args.force,
+                          progress=not args.no_progress)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_trace_export_crops(args: argparse.Namespace) -> int:
+    from tools.export import export_crops
+
+    summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
+                           min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
+                           progress=not args.no_progress)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="livemap", description="LiveMap: a real-time dynamic map from "
+                                     "connected vehicles' RGB-D cameras.")
+    top = parser.add_subparsers(dest="command", required=True)
+
+    trace = top.add_parser("trace", help="generate, inspect and export traces").add_subparsers(dest="trace_command",
+                                                                                               required=True)
+    gen = trace.add_parser("generate", help="render a synthetic city trace (SUMO mobility + moderngl)")
+    gen.add_argument("--config", help="YAML file with generator settings (livemap.config.GeneratorConfig)")
+    gen.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a configuration key, e.g. camera.height_m=1.6 (repeatable)")
+    gen.add_argument("--scenario", choices=("intersection", "highway", "grid"))
+    gen.add_argument("--vehicles", type=_positive_int, help="connected vehicles with cameras")
+    gen.add_argument("--background-vehicles", type=_positive_int)
+    gen.add_argument("--pedestrians", type=_positive_int)
+    gen.add_argument("--seconds", type=float)
+    gen.add_argument("--fps", type=float)
+    gen.add_argument("--seed", type=_positive_int)
+    gen.add_argument("--sumo-net", type=Path, help="your own SUMO .net.xml instead of a built-in scenario")
+    gen.add_argument("--sumo-routes", type=Path, help="your own SUMO .rou.xml (with --sumo-net)")
+    gen.add_argument("--depth-noise", action="store_true", help="add RealSense-like depth noise")
+    gen.add_argument("--out", help="trace folder to write")
+    gen.add_argument("--force", action="store_true", help="replace an existing trace folder")
+    gen.add_argument("--no-progress", action="store_true")
+    gen.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    gen.add_argument("--json", metavar="PATH", help="write the run's numbers as JSON")
+    gen.set_defaults(func=cmd_trace_generate)
+
+    info = trace.add_parser("info", help="summarise a trace")
+    info.add_argument("trace")
+    info.add_argument("--check-images", action="store_true", help="open every image (finds corrupt files)")
+    info.add_argument("--json", metavar="PATH")
+    info.set_defaults(func=cmd_trace_info)
+
+    check = trace.add_parser("check-geometry", help="lift box centres with the robust depth, compare to truth")
+    check.add_argument("trace")
+    check.add_argument("--min-visible", type=float, default=0.7)
+    check.add_argument("--range-m", type=float, default=50.0)
+    check.add_argument("--tolerance-m", type=float, default=0.5)
+    check.add_argument("--json", metavar="PATH")
+    check.set_defaults(func=cmd_trace_check_geometry)
+
+    yolo = trace.add_parser("export-yolo", help="write a YOLO-format detection dataset with data.yaml")
+    yolo.add_argument("trace")
+    yolo.add_argument("out")
+    yolo.add_argument("--val-fraction", type=float, default=0.2)
+    yolo.add_argument("--min-visible", type=float, default=0.3)
+    yolo.add_argument("--min-box-px", type=int, default=4)
+    yolo.add_argument("--force", action="store_true")
+    yolo.add_argument("--no-progress", action="store_true")
+    yolo.set_defaults(func=cmd_trace_export_yolo)
+
+    crops = trace.add_parser("export-crops", help="write object crops labelled with their identity")
+    crops.add_argument("trace")
+    crops.add_argument("out")
+    crops.add_argument("--min-visible", type=float, default=0.5)
+    crops.add_argument("--min-box-px", type=int, default=8)
+    crops.add_argument("--resize", type=int, default=None, metavar="PX", help="resize crops to PX x PX")
+    crops.add_argument("--force", action="store_true")
+    crops.add_argument("--no-progress", action="store_true")
+    crops.set_defaults(func=cmd_trace_export_crops)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        print(f"livemap: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("livemap: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
