@@ -151,8 +151,9 @@ def robust_depth(
     """The paper's robust object depth: random small squares around the box centre, trimmed mean.
 
     ``n_squares`` squares of ``square_px`` pixels (at most a quarter of the box's smaller side) are drawn with centres uniform within ``spread`` of the
-    box's half-size around its centre. Each square's depth is the mean of its valid (> 0) pixels; squares
-    without valid pixels are ignored. The square depths are sorted, the largest and the smallest dropped
+    box's half-size around its centre. Each square's depth is the lower median of its valid (> 0) pixels
+    (the paper averages; a median keeps single-pixel see-through gaps out); squares without valid pixels
+    are ignored. The square depths are sorted, the largest and the smallest dropped
     (when at least three remain) and the rest averaged. Returns NaN when no pixel is valid.
     ``seed`` (an int or a ``numpy.random.Generator``) makes the draw reproducible.
     """
@@ -180,7 +181,9 @@ def robust_depth(
         patch = depth[r0:min(r0 + square_px, height), c0:min(c0 + square_px, width)]
         valid = patch[np.isfinite(patch) & (patch > 0)]
         if valid.size:
-            square_depths.append(float(valid.mean()))
+            # The lower median rather than the mean: a one-pixel gap (between a walker's legs, through a
+            # bicycle) shows the background far behind, and the object is the nearer surface.
+            square_depths.append(float(np.partition(valid, (valid.size - 1) // 2)[(valid.size - 1) // 2]))
     if not square_depths:
         return math.nan
     square_depths.sort()

@@ -362,10 +362,12 @@ class RealSenseRecordingSource:
         device.set_status_changed_callback(on_status)
         started = []
         try:
+            device.pause()  # playback starts with the first sensor: hold it until all are started
             for sensor, profiles in to_open.values():
                 sensor.open(profiles)
                 started.append(sensor)
                 sensor.start(on_frame)
+            device.resume()
             yield from self._frames(self._pairs(self._arrivals(frames, ended)))
         finally:
             closing.set()

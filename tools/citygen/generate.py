@@ -55,6 +55,7 @@ def _model_matrix(center_m, yaw_rad: float) -> np.ndarray:
 def apply_depth_noise(depth_m: np.ndarray, noise: DepthNoiseConfig, rng: np.random.Generator) -> np.ndarray:
     """RealSense-like depth error: Gaussian with sigma growing with depth squared, invalid pixels, a range cap."""
     d = depth_m.astype(np.float32, copy=True)
+    d[d > noise.max_depth_m] = 0.0  # beyond the sensor's range there is no measurement at all
     valid = d > 0
     sigma = noise.sigma_per_m2 * d * d
     d[valid] += (rng.standard_normal(int(valid.sum())).astype(np.float32) * sigma[valid])
