@@ -140,6 +140,45 @@ def gl_projection_matrix(intrinsics: Intrinsics, near_m: float, far_m: float) ->
     return p
 
 
+def _robust_depth_layout(box, square_px: int, spread: float):
+    """Centre, sampling half-sizes and the (box-limited) square size of the robust depth sampler."""
+    u0, v0, u1, v1 = (float(x) for x in box)
+    cu, cv = (u0 + u1) / 2.0, (v0 + v1) / 2.0
+    half_u = max(spread * (u1 - u0) / 2.0, 1.0)
+    half_v = max(spread * (v1 - v0) / 2.0, 1.0)
+    # A square no wider than a quarter of the box, so small (far) objects are not averaged with what is
+    # behind them.
+    side = int(np.clip(round(min(u1 - u0 + 1, v1 - v0 + 1) / 4.0), 1, square_px))
+    return cu, cv, half_u, half_v, side
+
+
+def robust_depth_window(box, image_size: tuple[int, int], square_px: int = 4,
+                        spread: float = 0.25) -> tuple[int, int, int, int]:
+    """The pixels ``robust_depth`` can read for a box, whatever the seed: ``(c0, r0, c1, r1)``, end-exclusive.
+
+    A vehicle that ships only this depth patch (partition point 1) lets the edge compute exactly the depth
+    it would have computed from the whole image.
+    """
+    width, height = image_size
+    if not _valid_box(box):
+        return 0, 0, 0, 0
+    cu, cv, half_u, half_v, side = _robust_depth_layout(box, square_px, spread)
+    half_sq = side / 2.0
+    c_lo = int(np.clip(math.floor(cu - half_u - half_sq), 0, width - 1))
+    r_lo = int(np.clip(math.floor(cv - half_v - half_sq), 0, height - 1))
+    c_hi = min(int(np.clip(math.ceil(cu + half_u - half_sq), 0, width - 1)) + side, width)
+    r_hi = min(int(np.clip(math.ceil(cv + half_v - half_sq), 0, height - 1)) + side, height)
+    return c_lo, r_lo, c_hi, r_hi
+
+
+def _valid_box(box) -> bool:
+    try:
+        u0, v0, u1, v1 = (float(x) for x in box)
+    except (TypeError, ValueError):
+        return False
+    return all(math.isfinite(x) for x in (u0, v0, u1, v1)) and u1 >= u0 and v1 >= v0
+
+
 def robust_depth(
     depth_m: np.ndarray,
     box,
@@ -147,38 +186,42 @@ def robust_depth(
     n_squares: int = 10,
     square_px: int = 4,
     spread: float = 0.25,
+    origin_px: tuple[int, int] = (0, 0),
+    image_size: tuple[int, int] | None = None,
 ) -> float:
     """The paper's robust object depth: random small squares around the box centre, trimmed mean.
 
-    ``n_squares`` squares of ``square_px`` pixels (at most a quarter of the box's smaller side) are drawn with centres uniform within ``spread`` of the
-    box's half-size around its centre. Each square's depth is the lower median of its valid (> 0) pixels
-    (the paper averages; a median keeps single-pixel see-through gaps out); squares without valid pixels
-    are ignored. The square depths are sorted, the largest and the smallest dropped
-    (when at least three remain) and the rest averaged. Returns NaN when no pixel is valid.
-    ``seed`` (an int or a ``numpy.random.Generator``) makes the draw reproducible.
+    ``n_squares`` squares of ``square_px`` pixels (at most a quarter of the box's smaller side) are drawn
+    with centres uniform within ``spread`` of the box's half-size around its centre. Each square's depth is
+    the lower median of its valid (> 0) pixels (the paper averages; a median keeps single-pixel
+    see-through gaps out); squares without valid pixels are ignored. The square depths are sorted, the
+    largest and the smallest dropped (when at least three remain) and the rest averaged. Returns NaN when
+    no pixel is valid. ``seed`` (an int, a sequence of ints or a ``numpy.random.Generator``) makes the draw
+    reproducible.
+
+    ``depth_m`` may be a window of a larger image: ``origin_px`` is its top-left pixel (column, row) in
+    that image and ``image_size`` the image's (width, height); the result is the same as on the whole image
+    as long as the window covers ``robust_depth_window``.
     """
     depth = np.asarray(depth_m)
     if depth.ndim != 2:
         raise ValueError(f"depth must be a 2-D image, got shape {depth.shape}")
-    height, width = depth.shape
-    u0, v0, u1, v1 = (float(x) for x in box)
-    if not all(math.isfinite(x) for x in (u0, v0, u1, v1)) or u1 < u0 or v1 < v0:
+    oc, orow = origin_px
+    width, height = image_size if image_size is not None else (depth.shape[1] + oc, depth.shape[0] + orow)
+    if not _valid_box(box):
         return math.nan
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    cu, cv = (u0 + u1) / 2.0, (v0 + v1) / 2.0
-    half_u = max(spread * (u1 - u0) / 2.0, 1.0)
-    half_v = max(spread * (v1 - v0) / 2.0, 1.0)
+    cu, cv, half_u, half_v, side = _robust_depth_layout(box, square_px, spread)
     centres_u = rng.uniform(cu - half_u, cu + half_u, n_squares)
     centres_v = rng.uniform(cv - half_v, cv + half_v, n_squares)
-    # A square no wider than a quarter of the box, so small (far) objects are not averaged with what is
-    # behind them.
-    square_px = int(np.clip(round(min(u1 - u0 + 1, v1 - v0 + 1) / 4.0), 1, square_px))
-    half_sq = square_px / 2.0
+    half_sq = side / 2.0
     square_depths = []
     for su, sv in zip(centres_u, centres_v):
-        c0 = int(np.clip(round(su - half_sq), 0, width - 1))
-        r0 = int(np.clip(round(sv - half_sq), 0, height - 1))
-        patch = depth[r0:min(r0 + square_px, height), c0:min(c0 + square_px, width)]
+        c0 = int(np.clip(round(su - half_sq), 0, width - 1)) - oc
+        r0 = int(np.clip(round(sv - half_sq), 0, height - 1)) - orow
+        c1 = min(c0 + oc + side, width) - oc
+        r1 = min(r0 + orow + side, height) - orow
+        patch = depth[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)]
         valid = patch[np.isfinite(patch) & (patch > 0)]
         if valid.size:
             # The lower median rather than the mean: a one-pixel gap (between a walker's legs, through a

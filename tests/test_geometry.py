@@ -110,3 +110,20 @@ def test_intrinsics_validation():
         Intrinsics.from_dict({"fy": 1, "cx": 1, "cy": 1, "width": 2, "height": 2})
     with pytest.raises(ValueError, match="positive"):
         Intrinsics.from_dict({"fx": -1, "fy": 1, "cx": 1, "cy": 1, "width": 2, "height": 2})
+
+
+@settings(max_examples=150, deadline=None)
+@given(u0=st.floats(-20, 760), v0=st.floats(-20, 560), w=st.floats(0, 300), h=st.floats(0, 300),
+       seed=st.integers(0, 2**31 - 1))
+def test_robust_depth_on_its_window_equals_the_whole_image(u0, v0, w, h, seed):
+    """Partition point 1 ships only the depth window: the edge must get exactly the same depth."""
+    from livemap.geometry import robust_depth_window
+
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 60.0, (540, 741)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    box = (u0, v0, u0 + w, v0 + h)
+    c0, r0, c1, r1 = robust_depth_window(box, (741, 540))
+    whole = robust_depth(depth, box, seed=[seed, 3])
+    window = robust_depth(depth[r0:r1, c0:c1], box, seed=[seed, 3], origin_px=(c0, r0), image_size=(741, 540))
+    assert (math.isnan(whole) and math.isnan(window)) or whole == window

@@ -299,8 +299,8 @@ def stop_sign_mesh(mesh: Mesh, size, rng: np.random.Generator) -> None:
         for i in range(8):
             a, b = octagon[i], octagon[(i + 1) % 8]
             tris += [(x, 0.0, 0.0), (x, a[0], a[1]), (x, b[0], b[1])]
-        if x == 0.0:  # the white rim is a slab: front, back and edge
-            mesh.box((0.0, 0.0, 0.0), (thickness, width * 0.83, height * 0.83), (0.95, 0.95, 0.95))
+        if x == 0.0:  # the plate: bare metal at the back and edge, the white rim in front
+            mesh.box((0.0, 0.0, 0.0), (thickness, width * 0.83, height * 0.83), (0.62, 0.63, 0.65))
         mesh.add_triangles([(p[0] + thickness / 2.0 * (x == 0.0), p[1], p[2]) for p in tris], (1.0, 0.0, 0.0), color)
     for k in range(4):  # the letters, as white bars
         mesh.box((thickness / 2.0 + 0.003, (k - 1.5) * width * 0.17, 0.0), (0.004, width * 0.11, height * 0.22),

@@ -168,8 +168,8 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
         else:
             sign_z = float(rng.uniform(2.0, 2.3))
             pole((px, py), sign_z)
-            back = (px - math.cos(facing) * 0.07, py - math.sin(facing) * 0.07)
-            add_static("stop sign", (back[0], back[1], sign_z), (0.08, 0.76, 0.76), facing)
+            front = (px + math.cos(facing) * 0.07, py + math.sin(facing) * 0.07)  # the plate is before its pole
+            add_static("stop sign", (front[0], front[1], sign_z), (0.08, 0.76, 0.76), facing)
 
     # Fire hydrants and side-street stop signs along sidewalks, on the kerb side.
     for lane in sidewalk_lanes:
@@ -184,7 +184,7 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
                 sign_z = float(rng.uniform(2.0, 2.3))
                 pole(spot, sign_z)
                 facing = heading + math.pi
-                add_static("stop sign", (spot[0] - math.cos(facing) * 0.07, spot[1] - math.sin(facing) * 0.07,
+                add_static("stop sign", (spot[0] + math.cos(facing) * 0.07, spot[1] + math.sin(facing) * 0.07,
                                          sign_z), (0.08, 0.76, 0.76), facing)
             else:
                 add_static("fire hydrant", (spot[0], spot[1], 0.375), (0.4, 0.4, 0.75), heading)
