@@ -148,3 +148,25 @@ def dump_config(config: BaseModel) -> str:
     """The effective configuration as YAML (for ``--print-config``)."""
     return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
 
+
+
+class MatchingConfig(StrictModel):
+    """The paper's location-aware matching: D = feature term + w * geo distance^2 (eq. 5)."""
+
+    gate_m: float = Field(100.0, gt=0.0, le=1000.0, description="candidates within this of the prediction")
+    geo_weight_per_m2: float = Field(1.0, ge=0.0, le=1e3, description="w: cost per squared metre")
+    vae_weight: float = Field(0.05, ge=0.0, le=1e3, description="cost per unit squared latent distance")
+    orb_weight: float = Field(2.0, ge=0.0, le=1e3, description="cost per unit ORB distance (0..1)")
+    new_object_cost: float = Field(4.0, gt=0.0, le=1e6, description="above this a detection is a new object")
+
+
+class MapConfig(StrictModel):
+    """The edge's map: combination, expiry and what each object remembers."""
+
+    ttl_s: float = Field(1.0, gt=0.0, le=60.0, description="objects not seen for this long expire")
+    combine_window_s: float = Field(0.3, ge=0.0, le=10.0, description="views combined into one position")
+    trajectory_window_s: float = Field(1.0, gt=0.0, le=30.0, description="history the velocity is fitted to")
+    history_len: int = Field(10, ge=2, le=100)
+    max_features_per_object: int = Field(8, ge=1, le=64, description="bounded multi-view feature set")
+    index_slack_m: float = Field(5.0, gt=0.0, le=100.0, description="movement before the spatial index is rebuilt")
+    matching: MatchingConfig = MatchingConfig()

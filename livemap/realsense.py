@@ -37,6 +37,7 @@ What pyrealsense2 2.59.1 does (found by experiment)
 
 from __future__ import annotations
 
+import atexit
 import bisect
 import itertools
 import json
@@ -46,6 +47,7 @@ import queue
 import tempfile
 import threading
 import time
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Literal, Sequence, Union
@@ -343,57 +345,12 @@ class RealSenseRecordingSource:
 
     def __iter__(self) -> Iterator[Frame]:
         device = self._load()
-        to_open, _, _ = self._pick_profiles(device)
-        frames: queue.Queue = queue.Queue(maxsize=self.queue_size)
-        ended, closing = threading.Event(), threading.Event()
-
-        def on_frame(frame) -> None:  # on a sensor thread; blocking here holds the playback back
-            while not closing.is_set():
-                try:
-                    frames.put(frame, timeout=0.05)
-                    return
-                except queue.Full:
-                    pass
-
-        def on_status(status) -> None:
-            if status == rs.playback_status.stopped:
-                ended.set()
-
-        device.set_status_changed_callback(on_status)
-        started = []
+        playback = _Playback(device, self._pick_profiles(device)[0], self.queue_size)
         try:
-            device.pause()  # playback starts with the first sensor: hold it until all are started
-            for sensor, profiles in to_open.values():
-                sensor.open(profiles)
-                started.append(sensor)
-                sensor.start(on_frame)
-            device.resume()
-            yield from self._frames(self._pairs(self._arrivals(frames, ended)))
+            playback.start()
+            yield from self._frames(self._pairs(playback.arrivals(self.stall_timeout_s, self.path)))
         finally:
-            closing.set()
-            _drain(frames)
-            for sensor in started:
-                try:
-                    sensor.stop()
-                    sensor.close()
-                except RuntimeError:
-                    pass
-            _drain(frames)
-
-    def _arrivals(self, frames: queue.Queue, ended: threading.Event) -> Iterator["rs.frame"]:
-        """Frames in arrival order until the playback has stopped and the queue is empty."""
-        last_s = time.monotonic()
-        while True:
-            try:
-                frame = frames.get(timeout=0.05)
-            except queue.Empty:
-                if ended.is_set() and frames.empty():
-                    return
-                if time.monotonic() - last_s > self.stall_timeout_s:
-                    raise TraceError(f"{self.path}: playback stalled for {self.stall_timeout_s} s") from None
-                continue
-            last_s = time.monotonic()
-            yield frame
+            playback.stop()
 
     def _pairs(self, arrivals: Iterable["rs.frame"]) -> Iterator[tuple["rs.frame", "rs.frame"]]:
         """(depth, colour) pairs: each colour frame with the depth frame nearest in time.
@@ -459,6 +416,95 @@ class RealSenseRecordingSource:
 
     def _pose_at(self, t_s: float) -> np.ndarray:
         return self.poses.at(t_s, self.pose_tolerance_s)
+
+
+class _Playback:
+    """One pass over a recording: the chosen streams' frames, in file order, through a bounded queue.
+
+    Sensor callbacks block while the queue is full, which holds the non-real-time playback back. The playback
+    is paused while the sensors start (it begins with the first one and would drop the others' first frames)
+    and resumed on a helper thread: ``resume`` can wait for the reader thread, which may be blocked on a full
+    queue that only the consumer empties.
+    """
+
+    def __init__(self, device: "rs.playback", to_open: dict, queue_size: int):
+        self.device, self.to_open = device, to_open
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.ended, self.closing = threading.Event(), threading.Event()
+        self.started: list = []
+        self.resumer: threading.Thread | None = None
+
+    def _on_frame(self, frame) -> None:  # on a sensor thread
+        while not self.closing.is_set():
+            try:
+                self.queue.put(frame, timeout=0.05)
+                return
+            except queue.Full:
+                pass
+
+    def _on_status(self, status) -> None:  # "stopped" comes after the last frame callback has returned
+        if status == rs.playback_status.stopped:
+            self.ended.set()
+
+    def start(self) -> None:
+        _LIVE_PLAYBACKS.add(self)
+        self.device.set_status_changed_callback(self._on_status)
+        self.device.pause()
+        for sensor, profiles in self.to_open.values():
+            sensor.open(profiles)
+            self.started.append(sensor)
+            sensor.start(self._on_frame)
+        self.resumer = threading.Thread(target=self.device.resume, name="rs-playback-resume", daemon=True)
+        self.resumer.start()
+
+    def arrivals(self, stall_timeout_s: float, path: Path) -> Iterator["rs.frame"]:
+        """Frames in arrival order until the playback has stopped and the queue is empty."""
+        last_s = time.monotonic()
+        while True:
+            try:
+                frame = self.queue.get(timeout=0.05)
+            except queue.Empty:
+                if self.ended.is_set() and self.queue.empty():
+                    return
+                if time.monotonic() - last_s > stall_timeout_s:
+                    raise TraceError(f"{path}: playback stalled for {stall_timeout_s} s") from None
+                continue
+            last_s = time.monotonic()
+            yield frame
+
+    def stop(self) -> None:
+        """Stop the sensors (idempotent); safe while callbacks are blocked on the queue."""
+        self.closing.set()
+        _drain(self.queue)
+        if self.resumer is not None:
+            self.resumer.join(timeout=15.0)
+        while self.started:
+            sensor = self.started.pop()
+            try:
+                sensor.stop()
+                sensor.close()
+            except RuntimeError:
+                pass
+        _drain(self.queue)
+        if not self.ended.is_set():
+            # Stopped early: end the playback now, while Python runs; its "stopped" status callback firing
+            # during interpreter shutdown aborts the process ("FATAL: exception not rethrown").
+            try:
+                self.device.seek(self.device.get_duration())
+            except RuntimeError:
+                pass
+            self.ended.wait(timeout=2.0)
+        _LIVE_PLAYBACKS.discard(self)
+
+
+_LIVE_PLAYBACKS: "weakref.WeakSet[_Playback]" = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_live_playbacks() -> None:
+    """Stop playbacks left running (an unfinished loop): sensor threads alive at exit abort the interpreter."""
+    for playback in list(_LIVE_PLAYBACKS):
+        playback.stop()
 
 
 def _has_depth_sensor(device) -> bool:

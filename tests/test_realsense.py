@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -97,6 +99,16 @@ def test_replays_from_the_start_and_stops_early_cleanly(small):
     assert [f.index for f in first_two] == [0, 1]
     assert len(list(itertools.islice(source, 3))) == 3
     assert_same_frames(frames, list(source))
+
+
+@pytest.mark.parametrize("how", ["it.close()", "pass  # left open until exit"])
+def test_stopping_early_exits_cleanly(small, how):
+    """An unfinished playback once aborted the interpreter at exit ("FATAL: exception not rethrown")."""
+    code = (f"from livemap.realsense import RealSenseRecordingSource\n"
+            f"it = iter(RealSenseRecordingSource({str(small[0])!r}))\nnext(it)\n{how}\nprint('ok')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert (done.returncode, done.stdout.strip()) == (0, "ok"), done.stderr
 
 
 def test_align_true_reprojects_into_the_colour_image(small):
@@ -205,11 +217,15 @@ def test_pairs_each_colour_frame_with_the_nearest_depth_frame(small):
         return SimpleNamespace(get_timestamp=lambda: t_ms, get_profile=lambda: profile, name=f"{kind.name}{t_ms}")
 
     d, c = rs.stream.depth, rs.stream.color
+    # depth at 60 Hz, colour at 30 Hz, either may come first; colour 99 ms is 32 ms from any depth frame
     arrivals = [fake(d, 1.0), fake(c, 0.0), fake(d, 17.0), fake(c, 33.0), fake(d, 34.0), fake(d, 50.0),
-                fake(c, 66.0), fake(c, 99.0), fake(d, 67.0), fake(c, 400.0)]  # the last has no depth near it
+                fake(c, 66.0), fake(c, 99.0), fake(d, 67.0), fake(c, 400.0)]
     pairs = [(dep.name, col.name) for dep, col in source._pairs(arrivals)]
-    assert pairs == [("depth1.0", "color0.0"), ("depth34.0", "color33.0"), ("depth67.0", "color66.0"),
-                     ("depth67.0", "color99.0")]
+    assert source.max_pair_gap_s == pytest.approx(0.5 / 30)
+    assert pairs == [("depth1.0", "color0.0"), ("depth34.0", "color33.0"), ("depth67.0", "color66.0")]
+    source.max_pair_gap_s = 0.05
+    pairs = [(dep.name, col.name) for dep, col in source._pairs(arrivals)]
+    assert pairs[-1] == ("depth67.0", "color99.0") and len(pairs) == 4
     with pytest.raises(TraceError, match="no colour frame has a depth frame"):
         list(source._pairs([fake(c, 0.0), fake(d, 900.0)]))
 

@@ -1,0 +1,125 @@
+"""Arrays on the wire: a small msgpack header plus raw LZ4 buffers (DESIGN.md, "Wire").
+
+``encode_arrays(header, arrays)`` returns ZeroMQ-ready frames: ``[header, buffer, buffer, ...]``; the header
+lists each array's name, dtype, shape and codec. 16-bit arrays are byte-shuffled before LZ4 (the high and
+low bytes of noisy depth compress very differently; interleaved they barely compress at all).
+
+``decode_arrays(frames, limits)`` trusts nothing: it checks the header's types, the dtypes against a
+whitelist, shapes and sizes against limits before decompressing (LZ4 is told the exact output size, so a
+decompression bomb cannot grow past it), and raises ``CodecError`` with the reason. Nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import lz4.block
+import msgpack
+import numpy as np
+
+ALLOWED_DTYPES = frozenset({"uint8", "int32", "int64", "uint16", "float16", "float32", "float64", "bool"})
+CODEC_RAW, CODEC_LZ4, CODEC_LZ4_SHUFFLE = "raw", "lz4", "lz4s"
+
+
+class CodecError(ValueError):
+    """A malformed or oversized message; ``reason`` is a short counter key."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_header_bytes: int = 64 * 1024
+    max_arrays: int = 32
+    max_array_bytes: int = 16 * 1024 * 1024
+    max_total_bytes: int = 48 * 1024 * 1024
+    max_ndim: int = 4
+
+
+DEFAULT_LIMITS = Limits()
+
+
+def _shuffle(raw: bytes, itemsize: int) -> bytes:
+    return np.frombuffer(raw, np.uint8).reshape(-1, itemsize).T.tobytes()
+
+
+def _unshuffle(raw: bytes, itemsize: int) -> bytes:
+    return np.frombuffer(raw, np.uint8).reshape(itemsize, -1).T.tobytes()
+
+
+def encode_arrays(header: dict, arrays: dict[str, np.ndarray], compress: bool = True) -> list[bytes]:
+    """``header`` must be msgpack-able (no key ``arrays``); arrays keep their dtype and shape exactly."""
+    if "arrays" in header:
+        raise ValueError("the header key 'arrays' is reserved")
+    specs, buffers = [], []
+    for name, array in arrays.items():
+        a = np.ascontiguousarray(array)
+        if a.dtype.name not in ALLOWED_DTYPES:
+            raise ValueError(f"array {name!r} has dtype {a.dtype}, not one the wire allows")
+        raw = a.tobytes()
+        codec = CODEC_RAW
+        if compress and a.nbytes:
+            if a.dtype.itemsize == 2:
+                raw, codec = lz4.block.compress(_shuffle(raw, 2), store_size=False), CODEC_LZ4_SHUFFLE
+            else:
+                raw, codec = lz4.block.compress(raw, store_size=False), CODEC_LZ4
+        specs.append([name, a.dtype.name, list(a.shape), codec])
+        buffers.append(raw)
+    return [msgpack.packb({**header, "arrays": specs}, use_bin_type=True), *buffers]
+
+
+def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple[dict, dict[str, np.ndarray]]:
+    if not frames:
+        raise CodecError("empty", "no frames")
+    head = frames[0]
+    if len(head) > limits.max_header_bytes:
+        raise CodecError("oversized", f"header of {len(head)} bytes")
+    try:
+        header = msgpack.unpackb(head, raw=False, strict_map_key=True, max_bin_len=0, max_ext_len=0)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise CodecError("bad_header", f"not msgpack ({type(exc).__name__})") from None
+    if not isinstance(header, dict):
+        raise CodecError("bad_header", "header is not a map")
+    specs = header.pop("arrays", None)
+    if not isinstance(specs, list) or len(specs) > limits.max_arrays:
+        raise CodecError("bad_header", "missing or too many array specs")
+    if len(specs) != len(frames) - 1:
+        raise CodecError("truncated", f"{len(specs)} arrays announced, {len(frames) - 1} buffers received")
+    arrays: dict[str, np.ndarray] = {}
+    total = 0
+    for spec, buf in zip(specs, frames[1:]):
+        if not (isinstance(spec, list) and len(spec) == 4 and isinstance(spec[0], str) and isinstance(spec[1], str)
+                and isinstance(spec[2], list) and spec[3] in (CODEC_RAW, CODEC_LZ4, CODEC_LZ4_SHUFFLE)):
+            raise CodecError("bad_header", f"bad array spec {spec!r:.80}")
+        name, dtype_name, shape, codec = spec
+        if dtype_name not in ALLOWED_DTYPES:
+            raise CodecError("bad_dtype", f"array {name!r} has dtype {dtype_name!r}")
+        if name in arrays:
+            raise CodecError("bad_header", f"array {name!r} twice")
+        if len(shape) > limits.max_ndim or not all(isinstance(d, int) and 0 <= d <= 1 << 24 for d in shape):
+            raise CodecError("bad_shape", f"array {name!r} has shape {shape!r:.80}")
+        dtype = np.dtype(dtype_name)
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        total += nbytes
+        if nbytes > limits.max_array_bytes or total > limits.max_total_bytes:
+            raise CodecError("oversized", f"array {name!r} of {nbytes} bytes")
+        buf = bytes(buf)
+        if codec == CODEC_RAW:
+            raw = buf
+        else:
+            if nbytes == 0:
+                raise CodecError("bad_lz4", f"array {name!r}: compressed but empty")
+            try:
+                raw = lz4.block.decompress(buf, uncompressed_size=nbytes)
+            except Exception as exc:  # lz4 raises LZ4BlockError, ValueError
+                raise CodecError("bad_lz4", f"array {name!r}: {exc}") from None
+            if codec == CODEC_LZ4_SHUFFLE:
+                if dtype.itemsize != 2:
+                    raise CodecError("bad_header", f"array {name!r}: shuffle needs a 16-bit dtype")
+                raw = _unshuffle(raw, 2)
+        if len(raw) != nbytes:
+            raise CodecError("bad_size", f"array {name!r}: {len(raw)} bytes for shape {shape} {dtype_name}")
+        arrays[name] = np.frombuffer(raw, dtype).reshape(shape)
+    return header, arrays

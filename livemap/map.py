@@ -1,0 +1,482 @@
+"""The live map: objects, location-aware matching (paper eq. 5), confidence-weighted combination (eq. 6),
+expiry, versioned deltas, snapshots, and the vehicle-side replica.
+
+Hot state lives in arrays indexed by slot (``_ObjectStore``), so matching a frame against a map of tens of
+thousands of objects touches only the candidates: a k-d tree (scipy) over the positions at its last build,
+queried with a radius that covers how far any object can have moved since. The effective gate is the
+smaller of the paper's 100 m and the distance beyond which the geo term alone exceeds the new-object cost:
+a candidate further away could never be assigned, so leaving it out changes no result.
+
+Matching is a pure function of the store and the frame, so a vehicle's replica (built from the deltas)
+gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from livemap.config import MapConfig, MatchingConfig
+
+FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB = "none", "latent", "orb"
+FEATURE_KINDS = (FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB)
+MAX_SPEED_MPS = 60.0  # velocity estimates are clamped to this: it bounds how far a prediction can move
+_UNASSIGNABLE = 1e12
+
+
+@dataclass(frozen=True)
+class FrameObservations:
+    """What matching and combination need from one frame: the output of the stages before them."""
+
+    frame_id: str
+    vehicle_id: str
+    t_s: float
+    class_ids: np.ndarray  # (N,) int
+    positions_m: np.ndarray  # (N, 3) float32 world positions
+    confidences: np.ndarray  # (N,) float32
+    features: object = None  # (N, D) float32 latents (NaN rows: none), a list of ORB arrays, or None
+
+    def __len__(self) -> int:
+        return int(len(self.class_ids))
+
+
+@dataclass(frozen=True)
+class ObjectState:
+    """One object as deltas and snapshots carry it."""
+
+    id: int
+    cls: int
+    position_m: tuple[float, float, float]
+    velocity_mps: tuple[float, float, float]
+    confidence: float
+    first_seen_s: float
+    last_seen_s: float
+    vehicles: tuple[str, ...]
+    new_feature: np.ndarray | None = None  # the latent appended by this update (latent features only)
+
+
+@dataclass(frozen=True)
+class Delta:
+    version: int
+    t_s: float
+    frames: tuple[str, ...]
+    changed: tuple[ObjectState, ...]
+    removed: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    version: int
+    t_s: float
+    objects: tuple[ObjectState, ...]
+    features: dict[int, np.ndarray]  # object id -> (k, D) stored latents, oldest first
+
+
+@dataclass
+class MatchResult:
+    object_ids: list[int | None]  # per detection: the matched object, or None for a new one
+    candidates: int = 0
+
+
+class _ObjectStore:
+    """Struct-of-arrays object state shared by the map and its replicas."""
+
+    def __init__(self, config: MapConfig, feature_kind: str, latent_dim: int = 0):
+        if feature_kind not in FEATURE_KINDS:
+            raise ValueError(f"feature kind must be one of {FEATURE_KINDS}, got {feature_kind!r}")
+        self.config = config
+        self.feature_kind = feature_kind
+        self.latent_dim = latent_dim
+        self.capacity = 0
+        self.ids = np.zeros(0, np.int64)
+        self.cls = np.zeros(0, np.int32)
+        self.pos = np.zeros((0, 3))
+        self.vel = np.zeros((0, 3))
+        self.t_pos = np.zeros(0)
+        self.alive = np.zeros(0, bool)
+        self.bank = np.zeros((0, config.max_features_per_object, max(latent_dim, 1)), np.float32)
+        self.bank_count = np.zeros(0, np.int32)
+        self.bank_next = np.zeros(0, np.int32)
+        self.orb: list[list[np.ndarray]] = []
+        self.slot_of: dict[int, int] = {}
+        self._free: list[int] = []
+        self._tree: cKDTree | None = None
+        self._tree_slots = np.zeros(0, np.int64)
+        self._indexed_pos = np.zeros((0, 3))
+        self._unindexed: set[int] = set()
+        self._drift_m = 0.0
+
+    # -- slots -------------------------------------------------------------------------------------
+
+    def _grow(self) -> None:
+        new = max(64, self.capacity * 2)
+        extra = new - self.capacity
+        k, d = self.bank.shape[1], self.bank.shape[2]
+        self.ids = np.concatenate([self.ids, np.full(extra, -1, np.int64)])
+        self.cls = np.concatenate([self.cls, np.zeros(extra, np.int32)])
+        self.pos = np.concatenate([self.pos, np.zeros((extra, 3))])
+        self.vel = np.concatenate([self.vel, np.zeros((extra, 3))])
+        self.t_pos = np.concatenate([self.t_pos, np.zeros(extra)])
+        self.alive = np.concatenate([self.alive, np.zeros(extra, bool)])
+        self.bank = np.concatenate([self.bank, np.zeros((extra, k, d), np.float32)])
+        self.bank_count = np.concatenate([self.bank_count, np.zeros(extra, np.int32)])
+        self.bank_next = np.concatenate([self.bank_next, np.zeros(extra, np.int32)])
+        self._indexed_pos = np.concatenate([self._indexed_pos, np.zeros((extra, 3))])
+        self.orb.extend([] for _ in range(extra))
+        self._free.extend(range(new - 1, self.capacity - 1, -1))
+        self.capacity = new
+
+    def add(self, obj_id: int, cls: int, position, velocity, t_pos: float) -> int:
+        if not self._free:
+            self._grow()
+        slot = self._free.pop()
+        self.ids[slot], self.cls[slot] = obj_id, cls
+        self.pos[slot], self.vel[slot], self.t_pos[slot] = position, velocity, t_pos
+        self.alive[slot] = True
+        self.bank_count[slot] = self.bank_next[slot] = 0
+        self.orb[slot] = []
+        self.slot_of[obj_id] = slot
+        self._unindexed.add(slot)
+        return slot
+
+    def remove(self, obj_id: int) -> None:
+        slot = self.slot_of.pop(obj_id)
+        self.alive[slot] = False
+        self.ids[slot] = -1
+        self.orb[slot] = []
+        self._unindexed.discard(slot)
+        self._free.append(slot)
+
+    def move(self, slot: int, position, velocity, t_pos: float) -> None:
+        self.pos[slot], self.vel[slot], self.t_pos[slot] = position, velocity, t_pos
+        if slot not in self._unindexed:
+            self._drift_m = max(self._drift_m, float(np.linalg.norm(self.pos[slot] - self._indexed_pos[slot])))
+
+    def add_feature(self, slot: int, feature) -> np.ndarray | None:
+        """Append one view's feature to the object's bounded set; returns the latent stored, if any."""
+        if self.feature_kind == FEATURE_LATENT:
+            f = np.asarray(feature, np.float32)
+            if f.shape != (self.latent_dim,) or not np.all(np.isfinite(f)):
+                return None
+            k = self.bank.shape[1]
+            self.bank[slot, self.bank_next[slot]] = f
+            self.bank_next[slot] = (self.bank_next[slot] + 1) % k
+            self.bank_count[slot] = min(self.bank_count[slot] + 1, k)
+            return f
+        if self.feature_kind == FEATURE_ORB and feature is not None and len(feature):
+            views = self.orb[slot]
+            views.append(np.asarray(feature, np.uint8))
+            if len(views) > self.config.max_features_per_object:
+                views.pop(0)
+        return None
+
+    def latents(self, slot: int) -> np.ndarray:
+        """Stored latents of an object, oldest first."""
+        count, nxt, k = int(self.bank_count[slot]), int(self.bank_next[slot]), self.bank.shape[1]
+        order = [(nxt - count + i) % k for i in range(count)]
+        return self.bank[slot, order].copy()
+
+    # -- candidates --------------------------------------------------------------------------------
+
+    def _rebuild_index(self) -> None:
+        slots = np.flatnonzero(self.alive)
+        self._tree_slots = slots
+        self._tree = cKDTree(self.pos[slots]) if len(slots) else None
+        self._indexed_pos[slots] = self.pos[slots]
+        self._unindexed.clear()
+        self._drift_m = 0.0
+
+    def candidates(self, points_m: np.ndarray, t_s: float, radius_m: float, use_index: bool = True):
+        """Alive, unexpired slots whose predicted position at ``t_s`` lies within ``radius_m`` of any point;
+        sorted by object id (so the answer does not depend on slot layout). Returns (slots, predicted)."""
+        if not self.slot_of:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        min_seen = t_s - self.config.ttl_s
+        if use_index:
+            if self._drift_m > self.config.index_slack_m or len(self._unindexed) > 64 or self._tree is None:
+                self._rebuild_index()
+            alive = self._tree_slots
+            dt = np.maximum(t_s - self.t_pos[alive], 0.0)
+            reach = float(np.max(np.linalg.norm(self.vel[alive], axis=1) * dt)) if len(alive) else 0.0
+            found: set[int] = set()
+            if self._tree is not None:
+                for hits in self._tree.query_ball_point(points_m, radius_m + self._drift_m + reach):
+                    found.update(hits)
+            slots = self._tree_slots[sorted(found)] if found else np.zeros(0, np.int64)
+            if self._unindexed:
+                slots = np.concatenate([slots, np.fromiter(self._unindexed, np.int64)])
+            slots = slots[self.alive[slots]]
+        else:
+            slots = np.flatnonzero(self.alive)
+        slots = slots[self.t_pos[slots] >= min_seen]
+        if not len(slots):
+            return slots, np.zeros((0, 3))
+        pred = self.pos[slots] + self.vel[slots] * np.maximum(t_s - self.t_pos[slots], 0.0)[:, None]
+        d = np.linalg.norm(pred[None, :, :] - points_m[:, None, :], axis=2)
+        keep = (d <= radius_m).any(axis=0)
+        slots, pred = slots[keep], pred[keep]
+        order = np.argsort(self.ids[slots], kind="stable")
+        return slots[order], pred[order]
+
+
+def effective_gate_m(config: MatchingConfig) -> float:
+    """The paper's gate, or closer where the geo term alone already exceeds the new-object cost."""
+    if config.geo_weight_per_m2 > 0:
+        return min(config.gate_m, math.sqrt(config.new_object_cost / config.geo_weight_per_m2))
+    return config.gate_m
+
+
+def _feature_costs(store: _ObjectStore, obs: FrameObservations, slots: np.ndarray,
+                   config: MatchingConfig) -> np.ndarray:
+    n, m = len(obs), len(slots)
+    if store.feature_kind == FEATURE_NONE or obs.features is None or m == 0:
+        return np.zeros((n, m))
+    if store.feature_kind == FEATURE_LATENT:
+        from livemap.features import latent_sq_distances
+
+        bank = store.bank[slots]
+        mask = np.arange(bank.shape[1])[None, :] < store.bank_count[slots][:, None]
+        dist = latent_sq_distances(np.asarray(obs.features, np.float32), bank, mask)
+        dist = np.where(np.isfinite(dist), dist, 0.0)  # no stored or query feature: geo alone decides
+        return config.vae_weight * dist
+    from livemap.features import orb_distance
+
+    costs = np.zeros((n, m))
+    for i, desc in enumerate(obs.features):
+        if desc is None or not len(desc):
+            continue
+        for j, slot in enumerate(slots):
+            views = store.orb[slot]
+            if views:
+                costs[i, j] = config.orb_weight * min(orb_distance(desc, v) for v in views)
+    return costs
+
+
+def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingConfig,
+                use_index: bool = True) -> MatchResult:
+    """Assign a frame's detections to map objects: gate, predict, location-aware cost, Hungarian, threshold."""
+    n = len(obs)
+    if n == 0:
+        return MatchResult([])
+    gate = effective_gate_m(config)
+    points = np.asarray(obs.positions_m, np.float64)
+    slots, pred = store.candidates(points, obs.t_s, gate, use_index=use_index)
+    if not len(slots):
+        return MatchResult([None] * n, 0)
+    geo_sq = np.sum((points[:, None, :] - pred[None, :, :]) ** 2, axis=2)
+    cost = config.geo_weight_per_m2 * geo_sq + _feature_costs(store, obs, slots, config)
+    invalid = (geo_sq > gate * gate) | (np.asarray(obs.class_ids)[:, None] != store.cls[slots][None, :])
+    cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
+    rows, cols = linear_sum_assignment(cost)
+    result: list[int | None] = [None] * n
+    for r, c in zip(rows, cols):
+        if cost[r, c] <= config.new_object_cost:
+            result[r] = int(store.ids[slots[c]])
+    return MatchResult(result, int(len(slots)))
+
+
+@dataclass
+class _Provenance:
+    first_seen_s: float
+    last_seen_s: float
+    confidence: float
+    vehicles: dict[str, float] = field(default_factory=dict)  # vehicle -> last time it saw the object
+    views: dict[str, tuple[float, np.ndarray, float]] = field(default_factory=dict)  # vehicle -> (t, g, P)
+    history: list[tuple[float, np.ndarray]] = field(default_factory=list)
+
+
+class LiveMap:
+    """The edge's global map. ``apply(obs)`` matches and combines one frame and returns its delta."""
+
+    def __init__(self, config: MapConfig | None = None, feature_kind: str = FEATURE_NONE, latent_dim: int = 0):
+        self.config = config or MapConfig()
+        self.store = _ObjectStore(self.config, feature_kind, latent_dim)
+        self.version = 0
+        self.time_s = -math.inf
+        self._next_id = 1
+        self._prov: dict[int, _Provenance] = {}
+        self._expiry: list[tuple[float, int]] = []  # (last_seen_s, id), stale entries skipped lazily
+        self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0,
+                         "proposals_accepted": 0, "proposals_rematched": 0}
+
+    def __len__(self) -> int:
+        return len(self._prov)
+
+    def _expire(self, t_s: float) -> list[int]:
+        removed = []
+        limit = t_s - self.config.ttl_s
+        while self._expiry and self._expiry[0][0] < limit:
+            seen, obj_id = heapq.heappop(self._expiry)
+            prov = self._prov.get(obj_id)
+            if prov is not None and prov.last_seen_s == seen:
+                del self._prov[obj_id]
+                self.store.remove(obj_id)
+                removed.append(obj_id)
+        self.counters["objects_expired"] += len(removed)
+        return sorted(removed)
+
+    def match(self, obs: FrameObservations, use_index: bool = True) -> MatchResult:
+        return match_frame(self.store, obs, self.config.matching, use_index)
+
+    def apply(self, obs: FrameObservations, proposals: Sequence[int | None] | None = None,
+              proposals_version: int | None = None, use_index: bool = True) -> Delta:
+        """Match and combine one frame. ``proposals`` (a vehicle's own matching, partition point 4) are
+        used when they were made against this very map version, and re-matched otherwise."""
+        t_s = float(obs.t_s)
+        self.time_s = max(self.time_s, t_s)
+        removed = self._expire(t_s)
+        # Matching ignores expired objects whether or not they have been removed yet, so proposals made at
+        # this version are exactly what matching here would give.
+        if proposals is not None and proposals_version == self.version \
+                and len(proposals) == len(obs) and self._proposals_valid(obs, proposals):
+            assigned = list(proposals)
+            self.counters["proposals_accepted"] += 1
+        else:
+            if proposals is not None:
+                self.counters["proposals_rematched"] += 1
+            assigned = self.match(obs, use_index).object_ids
+        changed = [self._combine(obs, i, obj_id) for i, obj_id in enumerate(assigned)]
+        self.version += 1
+        self.counters["frames_applied"] += 1
+        return Delta(self.version, t_s, (obs.frame_id,), tuple(changed), tuple(removed))
+
+    def _proposals_valid(self, obs: FrameObservations, proposals: Sequence[int | None]) -> bool:
+        ids = [p for p in proposals if p is not None]
+        if len(ids) != len(set(ids)):
+            return False
+        for i, p in enumerate(proposals):
+            if p is not None and (p not in self._prov or int(self.store.cls[self.store.slot_of[p]])
+                                  != int(obs.class_ids[i])):
+                return False
+        return True
+
+    def _combine(self, obs: FrameObservations, i: int, obj_id: int | None) -> ObjectState:
+        """Confidence-weighted position over the recent views of each vehicle (paper eq. 6)."""
+        cfg = self.config
+        t_s, vehicle = float(obs.t_s), obs.vehicle_id
+        g = np.asarray(obs.positions_m[i], np.float64)
+        conf = float(obs.confidences[i])
+        cls = int(obs.class_ids[i])
+        feature = None
+        if obs.features is not None:
+            feature = obs.features[i]
+        if obj_id is None:
+            obj_id = self._next_id
+            self._next_id += 1
+            slot = self.store.add(obj_id, cls, g, np.zeros(3), t_s)
+            prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf)
+            self._prov[obj_id] = prov
+            self.counters["objects_created"] += 1
+            position, velocity = g, np.zeros(3)
+        else:
+            slot = self.store.slot_of[obj_id]
+            prov = self._prov[obj_id]
+            velocity = self.store.vel[slot]
+            prov.views = {v: view for v, view in prov.views.items() if view[0] >= t_s - cfg.combine_window_s}
+            position = None
+        prov.views[vehicle] = (t_s, g, conf)
+        if position is None:
+            weights = np.array([view[2] for view in prov.views.values()])
+            points = np.array([view[1] + velocity * (t_s - view[0]) for view in prov.views.values()])
+            position = (weights[:, None] * points).sum(axis=0) / max(weights.sum(), 1e-9)
+        prov.history.append((t_s, position))
+        prov.history = [h for h in prov.history[-cfg.history_len:] if h[0] >= t_s - cfg.trajectory_window_s]
+        velocity = _fit_velocity(prov.history)
+        self.store.move(slot, position, velocity, t_s)
+        prov.last_seen_s = t_s
+        prov.confidence = max(view[2] for view in prov.views.values())
+        prov.vehicles[vehicle] = t_s
+        heapq.heappush(self._expiry, (t_s, obj_id))
+        stored = self.store.add_feature(slot, feature)
+        return self._state(obj_id, new_feature=stored)
+
+    def _state(self, obj_id: int, new_feature: np.ndarray | None = None) -> ObjectState:
+        slot = self.store.slot_of[obj_id]
+        prov = self._prov[obj_id]
+        return ObjectState(obj_id, int(self.store.cls[slot]), tuple(float(x) for x in self.store.pos[slot]),
+                           tuple(float(x) for x in self.store.vel[slot]), prov.confidence, prov.first_seen_s,
+                           prov.last_seen_s, tuple(sorted(prov.vehicles)), new_feature)
+
+    def snapshot(self) -> Snapshot:
+        ids = sorted(self._prov)
+        features = {}
+        if self.store.feature_kind == FEATURE_LATENT:
+            features = {i: self.store.latents(self.store.slot_of[i]) for i in ids}
+        return Snapshot(self.version, self.time_s, tuple(self._state(i) for i in ids), features)
+
+    def objects(self) -> list[ObjectState]:
+        return [self._state(i) for i in sorted(self._prov)]
+
+
+def _fit_velocity(history: list[tuple[float, np.ndarray]]) -> np.ndarray:
+    """Least-squares constant velocity over the history (the matcher's trajectory model), clamped."""
+    if len(history) < 2:
+        return np.zeros(3)
+    t = np.array([h[0] for h in history])
+    p = np.array([h[1] for h in history])
+    dt = t - t.mean()
+    denom = float(np.sum(dt * dt))
+    if denom < 1e-6:
+        return np.zeros(3)
+    v = (dt[:, None] * (p - p.mean(axis=0))).sum(axis=0) / denom
+    speed = float(np.linalg.norm(v))
+    return v * (MAX_SPEED_MPS / speed) if speed > MAX_SPEED_MPS else v
+
+
+class LocalMapReplica:
+    """A vehicle's copy of the map, built from snapshots and deltas applied in order.
+
+    ``apply(delta)`` returns False (and changes nothing) on a gap: the caller asks for a snapshot.
+    ``match(obs)`` gives the edge's matching at the replica's version (partition point 4).
+    """
+
+    def __init__(self, config: MapConfig | None = None, feature_kind: str = FEATURE_NONE, latent_dim: int = 0):
+        self.config = config or MapConfig()
+        self.feature_kind, self.latent_dim = feature_kind, latent_dim
+        self.store = _ObjectStore(self.config, feature_kind, latent_dim)
+        self.version = 0
+        self.states: dict[int, ObjectState] = {}
+        self.gaps = 0
+
+    def load_snapshot(self, snapshot: Snapshot) -> None:
+        self.store = _ObjectStore(self.config, self.feature_kind, self.latent_dim)
+        self.states = {}
+        for state in snapshot.objects:
+            self._upsert(state)
+            for f in snapshot.features.get(state.id, ()):
+                self.store.add_feature(self.store.slot_of[state.id], f)
+        self.version = snapshot.version
+
+    def apply(self, delta: Delta) -> bool:
+        if delta.version <= self.version:
+            return True  # already applied (a duplicate or a delta older than the snapshot)
+        if delta.version != self.version + 1:
+            self.gaps += 1
+            return False
+        for obj_id in delta.removed:
+            if obj_id in self.states:
+                del self.states[obj_id]
+                self.store.remove(obj_id)
+        for state in delta.changed:
+            self._upsert(state)
+            if state.new_feature is not None:
+                self.store.add_feature(self.store.slot_of[state.id], state.new_feature)
+        self.version = delta.version
+        return True
+
+    def _upsert(self, state: ObjectState) -> None:
+        slot = self.store.slot_of.get(state.id)
+        if slot is None:
+            self.store.add(state.id, state.cls, state.position_m, state.velocity_mps, state.last_seen_s)
+        else:
+            self.store.move(slot, state.position_m, state.velocity_mps, state.last_seen_s)
+        self.states[state.id] = state
+
+    def match(self, obs: FrameObservations) -> MatchResult:
+        return match_frame(self.store, obs, self.config.matching)

@@ -1,0 +1,292 @@
+"""``livemap eval``: replay every vehicle of a trace, in time order, through the data plane at partition
+point ``y``, and score the map against ground truth at every time step.
+
+What is scored
+--------------
+* The ground-truth set at a step: objects visible to at least one connected vehicle (a box, visible
+  fraction >= ``min_visible_fraction``, box >= ``min_box_px`` on both sides, centre within ``range_m`` of the
+  camera): what the map could know.
+* Position error: the distance from a map object's position to the object's ground-truth *box* (0 inside
+  it). A camera sees an object's surface, not its centre; the centre distance is reported beside it.
+* The paper's criterion ("detected"): the object's identity is matched and its position error is under
+  ``match_radius_m`` (1 m). A map object's identity is the ground-truth object it was most often associated
+  with over the whole trace (the same global assignment IDF1 uses); ``detected_ratio`` is detected over
+  ground truth, summed over steps.
+* CLEAR-MOT and identity metrics from py-motmetrics (MOTA, MOTP in metres, IDF1, identity switches) on
+  world positions, with the objects the map updated at that step as hypotheses and ``match_radius_m`` as
+  the distance limit; per class the same with each class alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import heapq
+import math
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from livemap.classes import CLASS_NAMES
+from livemap.config import MapConfig, StrictModel
+from livemap.detection import OracleDetector
+from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, LiveMap, LocalMapReplica
+from livemap.pipeline import DataPlane, Extraction, Intermediate, onnx_detect, oracle_detect
+from livemap.trace import open_trace
+from pydantic import Field
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_DETECTOR = MODELS_DIR / "detector.onnx"
+SHIPPED_VAE = MODELS_DIR / "vae_encoder.onnx"
+
+
+class EvalConfig(StrictModel):
+    """What counts as visible, and as a correct position."""
+
+    min_visible_fraction: float = Field(0.3, ge=0.0, le=1.0)
+    min_box_px: float = Field(6.0, ge=0.0)
+    range_m: float = Field(50.0, gt=0.0)
+    match_radius_m: float = Field(1.0, gt=0.0)
+    map: MapConfig = MapConfig()
+
+
+def default_detector() -> str:
+    return str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle"
+
+
+def default_features() -> str:
+    return "vae" if SHIPPED_VAE.exists() else "none"
+
+
+def build_data_plane(trace, detector: str, features: str, vae_path: str | None, config: EvalConfig) -> DataPlane:
+    if detector == "oracle":
+        detect = oracle_detect(OracleDetector(min_visible_fraction=config.min_visible_fraction,
+                                              min_box_px=config.min_box_px, max_range_m=config.range_m), trace)
+    else:
+        from livemap.detection import OnnxDetector
+
+        detect = onnx_detect(OnnxDetector(detector))
+    if features == "vae":
+        from livemap.features import VaeEncoder
+
+        path = vae_path or str(SHIPPED_VAE)
+        extraction = Extraction.vae(VaeEncoder(path))
+    elif features == "orb":
+        from livemap.features import OrbExtractor
+
+        extraction = Extraction.orb(OrbExtractor())
+    elif features == "none":
+        extraction = Extraction.none()
+    else:
+        raise ValueError(f"unknown features {features!r}; expected vae, orb or none")
+    return DataPlane(detect, extraction)
+
+
+def _box_distances(gt_boxes: list, points: np.ndarray) -> np.ndarray:
+    """(G, H) distances from points to upright ground-truth boxes (0 inside)."""
+    out = np.zeros((len(gt_boxes), len(points)))
+    for g, (center, size, yaw) in enumerate(gt_boxes):
+        d = points - np.asarray(center)
+        c, s = math.cos(yaw), math.sin(yaw)
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
+        out[g] = np.linalg.norm(np.maximum(np.abs(local) - np.asarray(size) / 2.0, 0.0), axis=1)
+    return out
+
+
+@dataclass
+class _Step:
+    t_s: float
+    gt_ids: list[int]
+    gt_cls: list[str]
+    gt_boxes: list
+    gt_centres: np.ndarray
+    map_ids: list[int]
+    map_cls: list[int]
+    map_pos: np.ndarray
+    updated: np.ndarray  # bool per map object: updated at this step (the MOT hypotheses)
+
+
+def _frames_in_time_order(trace):
+    iters = [trace.frames(v) for v in trace.vehicles]
+    return heapq.merge(*iters, key=lambda f: (f.t_s, f.vehicle_id))
+
+
+def evaluate(trace_dir, detector: str | None = None, features: str | None = None, partition: int = 3,
+             vae_path: str | None = None, config: EvalConfig | None = None, export_tracks: str | None = None,
+             progress: bool = False) -> dict:
+    import motmetrics as mm
+    from tqdm import tqdm
+
+    config = config or EvalConfig()
+    detector = detector or default_detector()
+    features = features or default_features()
+    trace = open_trace(trace_dir)
+    plane = build_data_plane(trace, detector, features, vae_path, config)
+    kind = plane.extraction.kind
+    live = LiveMap(config.map, kind, plane.extraction.latent_dim)
+    replicas = {v: LocalMapReplica(config.map, kind, plane.extraction.latent_dim) for v in trace.vehicles}
+    steps_gt = {s["step"]: s for s in trace.steps()}
+    visible_by_step: dict[int, set[int]] = defaultdict(set)
+    step_of_time: dict[float, int] = {s["t_s"]: s["step"] for s in trace.steps()}
+    bytes_shipped = 0
+    bytes_raw = 0
+    rejected = Counter()
+    frames = 0
+    steps: list[_Step] = []
+    stage_s = Counter()
+    tracks = open(export_tracks, "w", newline="") if export_tracks else None
+    writer = csv.writer(tracks) if tracks else None
+    if writer:
+        writer.writerow(["t_s", "id", "cls", "x_m", "y_m", "z_m", "last_seen_s"])
+    started = time.perf_counter()
+
+    def close_step(t_s: float) -> None:
+        step = steps_gt[step_of_time[t_s]]
+        ids = sorted(visible_by_step.get(step["step"], ()))
+        objs = [step["objects"][i] for i in ids]
+        states = live.objects()
+        updated = np.array([abs(s.last_seen_s - t_s) < 1e-9 for s in states], bool)
+        steps.append(_Step(t_s, ids, [o.cls for o in objs], [(o.center_m, o.size_m, o.yaw_rad) for o in objs],
+                           np.array([o.center_m for o in objs]).reshape(-1, 3), [s.id for s in states],
+                           [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3),
+                           updated))
+        if writer:
+            for s in states:
+                writer.writerow([f"{t_s:.3f}", s.id, CLASS_NAMES[s.cls], f"{s.position_m[0]:.3f}",
+                                 f"{s.position_m[1]:.3f}", f"{s.position_m[2]:.3f}", f"{s.last_seen_s:.3f}"])
+
+    current_t = None
+    n_frames_total = sum(len(trace.frame_records(v)) for v in trace.vehicles)
+    for frame in tqdm(_frames_in_time_order(trace), total=n_frames_total, disable=not progress, desc="eval"):
+        if current_t is not None and frame.t_s != current_t:
+            close_step(current_t)
+        current_t = frame.t_s
+        cam = frame.cam_to_world[:3, 3]
+        for obj in frame.objects:
+            if obj.bbox is None or obj.visible_fraction < config.min_visible_fraction:
+                continue
+            u0, v0, u1, v1 = obj.bbox
+            if u1 - u0 + 1 < config.min_box_px or v1 - v0 + 1 < config.min_box_px:
+                continue
+            if np.linalg.norm(np.asarray(obj.center_m) - cam) <= config.range_m:
+                visible_by_step[step_of_time[frame.t_s]].add(obj.id)
+        t0 = time.perf_counter()
+        inter = plane.vehicle_stages(frame, partition, replicas[frame.vehicle_id])
+        t1 = time.perf_counter()
+        wire = inter.to_wire()
+        bytes_shipped += sum(len(b) for b in wire)
+        bytes_raw += inter.nbytes_raw()
+        received = Intermediate.from_wire(wire)
+        obs, proposals, version = plane.edge_stages(received)
+        t2 = time.perf_counter()
+        delta = live.apply(obs, proposals, version)
+        t3 = time.perf_counter()
+        for replica in replicas.values():
+            if not replica.apply(delta):
+                replica.load_snapshot(live.snapshot())
+        stage_s["vehicle"] += t1 - t0
+        stage_s["wire_and_edge_stages"] += t2 - t1
+        stage_s["match_and_combine"] += t3 - t2
+        frames += 1
+    if current_t is not None:
+        close_step(current_t)
+    if tracks:
+        tracks.close()
+
+    # Identity of each map object: the ground truth it was most often associated with (global, like IDF1).
+    votes: dict[int, Counter] = defaultdict(Counter)
+    for st in steps:
+        hyp = np.flatnonzero(st.updated)
+        if not len(st.gt_ids) or not len(hyp):
+            continue
+        dist = _box_distances(st.gt_boxes, st.map_pos[hyp])
+        cls_ok = np.array([[CLASS_NAMES[st.map_cls[h]] == c for h in hyp] for c in st.gt_cls])
+        cost = np.where((dist < config.match_radius_m) & cls_ok, dist, 1e9)
+        for g, h in zip(*linear_sum_assignment(cost)):
+            if cost[g, h] < 1e9:
+                votes[st.map_ids[hyp[h]]][st.gt_ids[g]] += 1
+    identity = {m: c.most_common(1)[0][0] for m, c in votes.items()}
+
+    detected = total_gt = 0
+    per_class_detected, per_class_total = Counter(), Counter()
+    errors_box, errors_centre = [], []
+    accumulators = {"all": mm.MOTAccumulator(auto_id=True)}
+    for cls in CLASS_NAMES:
+        accumulators[cls] = mm.MOTAccumulator(auto_id=True)
+    for st in steps:
+        total_gt += len(st.gt_ids)
+        for c in st.gt_cls:
+            per_class_total[c] += 1
+        by_identity: dict[int, list[int]] = defaultdict(list)
+        for k, m in enumerate(st.map_ids):
+            if m in identity:
+                by_identity[identity[m]].append(k)
+        for g, gid in enumerate(st.gt_ids):
+            ks = by_identity.get(gid)
+            if not ks:
+                continue
+            d = _box_distances([st.gt_boxes[g]], st.map_pos[ks])[0]
+            if d.min() < config.match_radius_m:
+                detected += 1
+                per_class_detected[st.gt_cls[g]] += 1
+                k = ks[int(np.argmin(d))]
+                errors_box.append(float(d.min()))
+                errors_centre.append(float(np.linalg.norm(st.map_pos[k] - st.gt_centres[g])))
+        hyp = np.flatnonzero(st.updated)
+        for name, acc in accumulators.items():
+            gsel = [g for g, c in enumerate(st.gt_cls) if name == "all" or c == name]
+            hsel = [h for h in hyp if name == "all" or CLASS_NAMES[st.map_cls[h]] == name]
+            if name != "all" and not gsel and not hsel:
+                continue
+            dist = _box_distances([st.gt_boxes[g] for g in gsel], st.map_pos[hsel]) if gsel and hsel else \
+                np.zeros((len(gsel), len(hsel)))
+            if name == "all" and gsel and hsel:
+                cls_ok = np.array([[CLASS_NAMES[st.map_cls[h]] == st.gt_cls[g] for h in hsel] for g in gsel])
+                dist = np.where(cls_ok, dist, np.nan)
+            dist = np.where(dist < config.match_radius_m, dist, np.nan)
+            acc.update([st.gt_ids[g] for g in gsel], [st.map_ids[h] for h in hsel], dist)
+
+    mh = mm.metrics.create()
+    names = [n for n, acc in accumulators.items() if len(acc.events)]
+    summary = mh.compute_many([accumulators[n] for n in names], names=names,
+                              metrics=["mota", "motp", "idf1", "num_switches", "num_objects"])
+
+    def row(name: str) -> dict:
+        r = summary.loc[name]
+        return {"mota": _num(r["mota"]), "motp_m": _num(r["motp"]), "idf1": _num(r["idf1"]),
+                "id_switches": int(r["num_switches"])}
+
+    per_class = {}
+    for cls in CLASS_NAMES:
+        if per_class_total[cls] or cls in names:
+            per_class[cls] = {"ground_truth": per_class_total[cls],
+                              "detected_ratio": _ratio(per_class_detected[cls], per_class_total[cls]),
+                              **(row(cls) if cls in names else {})}
+    wall_s = time.perf_counter() - started
+    return {
+        "trace": str(trace_dir), "detector": detector, "features": features, "partition": partition,
+        "frames": frames, "steps": len(steps), "ground_truth": total_gt, "detected": detected,
+        "detected_ratio": _ratio(detected, total_gt), **row("all"),
+        "rmse_m": _rmse(errors_box), "rmse_centre_m": _rmse(errors_centre),
+        "map_objects_created": live.counters["objects_created"], "per_class": per_class,
+        "counters": {**plane.counters, **live.counters, **{f"rejected_{k}": v for k, v in rejected.items()}},
+        "bytes_per_frame": round(bytes_shipped / max(frames, 1)), "raw_bytes_per_frame": round(bytes_raw / max(frames, 1)),
+        "seconds": {k: round(v, 3) for k, v in stage_s.items()} | {"wall": round(wall_s, 2)},
+        "config": config.model_dump(mode="json"),
+    }
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else round(x, 4)
+
+
+def _ratio(a: int, b: int) -> float | None:
+    return round(a / b, 4) if b else None
+
+
+def _rmse(errors: list[float]) -> float | None:
+    return round(float(np.sqrt(np.mean(np.square(errors)))), 4) if errors else None
