@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from livemap.classes import CLASS_INDEX, CLASS_NAMES
+from livemap.onnx_model import GPU_PROVIDERS, ModelError, metadata_normalisation, open_session
 from livemap.trace import Frame
 
 log = logging.getLogger("livemap.detection")
@@ -55,19 +56,10 @@ META_PREFIX = "livemap."
 META_KEYS: tuple[str, ...] = tuple(META_PREFIX + k for k in (
     "kind", "classes", "input_size", "normalisation", "anchors", "strides", "version"))
 DETECTOR_KIND = "detector"
-DEFAULT_PROVIDERS: tuple[str, ...] = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
-CPU_PROVIDER = "CPUExecutionProvider"
+DEFAULT_PROVIDERS = GPU_PROVIDERS
 LETTERBOX_PAD_VALUE = 114  # darknet / ultralytics grey
 MAX_NMS_CANDIDATES = 30000  # bound NMS time on a degenerate output (ultralytics' max_nms)
 MIN_ORACLE_CONFIDENCE = 0.05
-
-
-class ModelError(ValueError):
-    """A model file is missing, not ONNX, or not a LiveMap detector; the message names the file (and key)."""
-
-
-class ModelNotFoundError(ModelError, FileNotFoundError):
-    """The model file does not exist (catchable as either ``ModelError`` or ``FileNotFoundError``)."""
 
 
 # ---------------------------------------------------------------------------------------------- results
@@ -190,18 +182,7 @@ class DetectorMetadata:
         if any(s % stride for s in size for stride in strides):
             raise bad(key, f"{size} must be divisible by every stride {strides}")
 
-        key = META_PREFIX + "normalisation"
-        norm = parse(key)
-        try:
-            scale = float(norm["scale"])
-            mean = tuple(float(x) for x in norm["mean"])
-            std = tuple(float(x) for x in norm["std"])
-        except (KeyError, TypeError, ValueError):
-            raise bad(key, f'must be JSON {{"scale": s, "mean": [r, g, b], "std": [r, g, b]}}, '
-                           f"got {props[key]!r}") from None
-        if (len(mean) != 3 or len(std) != 3 or not all(math.isfinite(x) for x in (scale, *mean, *std))
-                or scale <= 0 or min(std) <= 0):
-            raise bad(key, f"needs a positive scale, three finite means and three positive stds, got {props[key]!r}")
+        scale, mean, std = metadata_normalisation(path, dict(props))
 
         key = META_PREFIX + "anchors"
         anchors = parse(key)
@@ -302,25 +283,8 @@ class OnnxDetector:
                                          "bad_images": 0}
         self.last_timings_ms: dict[str, float] = {"preprocess_ms": 0.0, "inference_ms": 0.0, "postprocess_ms": 0.0}
 
-        if not self.path.exists():
-            raise ModelNotFoundError(f"{self.path}: model file does not exist")
-        if not self.path.is_file():
-            raise ModelError(f"{self.path}: not a model file")
-        import onnxruntime as ort  # the vehicle and edge extras; the oracle works without it
-
-        available = set(ort.get_available_providers())
-        chosen = [p for p in self.providers_wanted if p in available]
-        if CPU_PROVIDER not in chosen:
-            chosen.append(CPU_PROVIDER)
-        options = ort.SessionOptions()
-        options.log_severity_level = 3  # errors only: our own line reports the providers
-        try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=chosen)
-        except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
-            raise ModelError(f"{self.path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
+        self.session, self.metadata_props = open_session(self.path, self.providers_wanted, log)
         self.providers = tuple(self.session.get_providers())
-
-        self.metadata_props: dict[str, str] = dict(self.session.get_modelmeta().custom_metadata_map)
         self.meta = DetectorMetadata.from_props(self.metadata_props, self.path)
         self._check_graph()
         self._class_map = np.array([CLASS_INDEX[c] for c in self.meta.classes], np.int32)
@@ -328,12 +292,6 @@ class OnnxDetector:
         self._sub = (np.array(self.meta.mean_rgb, np.float32) / np.array(self.meta.std_rgb, np.float32))
         self._anchors = [np.array(a, np.float32) for a in self.meta.anchors_px]
 
-        missing = [p for p in self.providers_wanted if p not in self.providers]
-        if missing:
-            log.warning("%s: wanted providers %s; %s unavailable; using %s", self.path.name,
-                        list(self.providers_wanted), missing, list(self.providers))
-        else:
-            log.info("%s: using providers %s", self.path.name, list(self.providers))
 
     def _check_graph(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()

@@ -30,7 +30,7 @@ coordinates) gives a 1x1 crop of zeros and is flagged empty; callers store NaN f
 
 from __future__ import annotations
 
-import json
+import logging
 import math
 import os
 from collections.abc import Sequence
@@ -40,6 +40,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from livemap.onnx_model import GPU_PROVIDERS, ModelError, metadata_json, metadata_normalisation, open_session
+
+_log = logging.getLogger("livemap.features")
 ORB_DESCRIPTOR_BYTES = 32  # ORB's rBRIEF descriptor: 256 bits
 ORB_DESCRIPTOR_BITS = 8 * ORB_DESCRIPTOR_BYTES
 
@@ -51,11 +54,7 @@ REQUIRED_METADATA_KEYS = (
     "livemap.version",
 )
 ENCODER_KIND = "vae_encoder"
-DEFAULT_PROVIDERS = ("CUDAExecutionProvider", "CPUExecutionProvider")
-
-
-class ModelError(ValueError):
-    """A model file is missing, not ONNX, or not a LiveMap encoder; the message names the file (and key)."""
+DEFAULT_PROVIDERS = GPU_PROVIDERS
 
 
 # --------------------------------------------------------------------------------------------- crops
@@ -148,31 +147,8 @@ def resize_crop(crop: np.ndarray, height_px: int, width_px: int) -> np.ndarray:
 # ------------------------------------------------------------------------------------- VAE encoder
 
 
-def _parse_json(path: Path, key: str, text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"{path}: metadata {key} is not valid JSON ({exc.msg}): {text!r}") from None
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _is_dynamic(dim: Any) -> bool:
     return not isinstance(dim, int) or dim < 0  # onnxruntime reports symbolic dims as str (or None)
-
-
-def _select_providers(requested: Sequence[Any] | None, available: Sequence[str]) -> list[Any]:
-    """The requested providers that this onnxruntime build has, always ending with the CPU fallback."""
-    chosen = []
-    for entry in DEFAULT_PROVIDERS if requested is None else requested:
-        name = entry[0] if isinstance(entry, (tuple, list)) else entry
-        if name in available:
-            chosen.append(tuple(entry) if isinstance(entry, list) else entry)
-    if not any((e[0] if isinstance(e, tuple) else e) == "CPUExecutionProvider" for e in chosen):
-        chosen.append("CPUExecutionProvider")
-    return chosen
 
 
 class VaeEncoder:
@@ -182,7 +158,7 @@ class VaeEncoder:
     refused at start rather than producing silently meaningless features:
 
     * ``livemap.kind``: ``"vae_encoder"``
-    * ``livemap.input_size``: JSON ``[height, width]`` in pixels (the paper: ``[50, 50]``)
+    * ``livemap.input_size``: JSON ``[width, height]`` in pixels, as for the detector (the paper: ``[50, 50]``)
     * ``livemap.latent_dim``: JSON int (the paper: 25)
     * ``livemap.normalisation``: JSON ``{"scale": s, "mean": [3], "std": [3]}``; the network sees
       ``(rgb * scale - mean) / std`` per channel, RGB order, NCHW
@@ -210,25 +186,16 @@ class VaeEncoder:
         batch_size: int = 64,
         session_options: Any = None,
     ) -> None:
-        import onnxruntime as ort  # the vehicle/edge extra; the rest of this module works without it
 
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.path = Path(path)
         self.batch_size = int(batch_size)
         self.counters: dict[str, int] = {"crops": 0, "batches": 0, "nonfinite_features": 0}
-        if not self.path.is_file():
-            raise ModelError(f"{self.path}: encoder model file does not exist")
-        try:
-            self._session = ort.InferenceSession(
-                str(self.path),
-                sess_options=session_options,
-                providers=_select_providers(providers, ort.get_available_providers()),
-            )
-        except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
-            raise ModelError(f"{self.path}: not a loadable ONNX model: {exc}") from None
+        self._session, props = open_session(self.path, DEFAULT_PROVIDERS if providers is None else providers,
+                                            _log, session_options)
         self.providers: list[str] = self._session.get_providers()
-        self._read_metadata(self._session.get_modelmeta().custom_metadata_map)
+        self._read_metadata(props)
         self._check_signature()
         self._run(np.zeros((1, 3, self.input_height_px, self.input_width_px), dtype=np.float32))
 
@@ -243,31 +210,24 @@ class VaeEncoder:
         if meta["livemap.kind"] != ENCODER_KIND:
             raise ModelError(f"{path}: metadata livemap.kind is {meta['livemap.kind']!r}, expected {ENCODER_KIND!r}")
 
-        size = _parse_json(path, "livemap.input_size", meta["livemap.input_size"])
+        size = metadata_json(path, meta, "livemap.input_size")
         if not (isinstance(size, list) and len(size) == 2
                 and all(isinstance(s, int) and not isinstance(s, bool) and 1 <= s <= 4096 for s in size)):
-            raise ModelError(f"{path}: metadata livemap.input_size must be JSON [height, width] of positive "
+            raise ModelError(f"{path}: metadata livemap.input_size must be JSON [width, height] of positive "
                              f"ints, got {size!r}")
-        self.input_height_px, self.input_width_px = size
+        self.input_width_px, self.input_height_px = size
 
-        latent = _parse_json(path, "livemap.latent_dim", meta["livemap.latent_dim"])
+        latent = metadata_json(path, meta, "livemap.latent_dim")
         if not (isinstance(latent, int) and not isinstance(latent, bool) and 1 <= latent <= 65536):
             raise ModelError(f"{path}: metadata livemap.latent_dim must be a positive JSON int, got {latent!r}")
         self.latent_dim: int = latent
 
-        norm = _parse_json(path, "livemap.normalisation", meta["livemap.normalisation"])
-        ok = (isinstance(norm, dict) and _is_number(norm.get("scale")) and norm["scale"] > 0
-              and all(isinstance(norm.get(k), list) and len(norm[k]) == 3 and all(map(_is_number, norm[k]))
-                      for k in ("mean", "std"))
-              and all(s > 0 for s in norm["std"]))
-        if not ok:
-            raise ModelError(f"{path}: metadata livemap.normalisation must be JSON "
-                             f'{{"scale": >0, "mean": [3 numbers], "std": [3 numbers > 0]}}, got {norm!r}')
-        self.normalisation: dict[str, Any] = norm
-        std = np.asarray(norm["std"], dtype=np.float64)
+        scale, mean, std_rgb = metadata_normalisation(path, meta)
+        self.normalisation: dict[str, Any] = {"scale": scale, "mean": list(mean), "std": list(std_rgb)}
+        std = np.asarray(std_rgb, dtype=np.float64)
         # (x * scale - mean) / std == x * gain + offset, per RGB channel, folded once.
-        self._gain = (norm["scale"] / std).astype(np.float32)
-        self._offset = (-np.asarray(norm["mean"], dtype=np.float64) / std).astype(np.float32)
+        self._gain = (scale / std).astype(np.float32)
+        self._offset = (-np.asarray(mean, dtype=np.float64) / std).astype(np.float32)
 
         version = meta["livemap.version"]
         if not version.strip():

@@ -30,7 +30,7 @@ import numpy as np
 from livemap.classes import CLASS_NAMES
 from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
 from livemap.detection import Detections
-from livemap.features import box_bounds_px, crop_boxes
+from livemap.features import crop_boxes
 from livemap.geometry import Intrinsics, camera_to_world, pixel_to_camera, robust_depth, robust_depth_window
 from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica
 from livemap.trace import Frame, depth_m_to_mm, depth_mm_to_m

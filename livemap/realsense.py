@@ -31,8 +31,14 @@ What pyrealsense2 2.59.1 does (found by experiment)
   only be switched off after ``pipeline.start`` has begun playing. The recording source therefore loads the
   file with ``rs.context().load_device``, calls ``set_real_time(False)`` before any sensor starts, takes frames
   through a bounded queue (the blocked sensor callbacks hold the non-real-time playback back, so a slow reader
-  loses nothing), and pairs every colour frame with the depth frame nearest in time. The playback reports
-  "stopped" only after the last frame callback has returned, which marks the end of the file.
+  loses nothing), and pairs every colour frame with the depth frame nearest in time.
+* Playback starts with the first sensor started, so another sensor's first frames can be lost (about one run
+  in three with 2 ms between the starts): the playback is paused while the sensors start, then resumed on a
+  helper thread, because ``resume`` can wait (10 s) on the reader thread while it is blocked on the full queue.
+* The playback reports "stopped" only after the last frame callback has returned, which marks the end of the
+  file. A playback stopped early is still "playing"; when it turns "stopped" at interpreter shutdown, its
+  Python status callback aborts the process ("FATAL: exception not rethrown"), so an early stop seeks to the
+  end first, and an ``atexit`` hook stops playbacks left running.
 """
 
 from __future__ import annotations
@@ -264,8 +270,8 @@ def _already_registered(depth: "rs.video_stream_profile", color: "rs.video_strea
 class RealSenseRecordingSource:
     """Plays a RealSense recording (``.db3``, or an older SDK's ``.bag``) back as ``Frame`` objects.
 
-    Every colour frame that has a depth frame within ``max_pair_gap_s`` (default: half a colour frame period)
-    becomes one ``Frame``; ``index`` counts the frames yielded. Poses come from ``poses_path`` (default
+    Every colour frame that has a depth frame within ``max_pair_gap_s`` (default: half the frame period of the
+    slower stream) becomes one ``Frame``; ``index`` counts the frames yielded. Poses come from ``poses_path`` (default
     ``default_poses_path(path)``): the nearest within ``pose_tolerance_s``, else ``PoseNotFoundError``, or the
     frame is skipped when ``on_missing_pose="skip"``. ``align``: ``True`` always aligns depth to colour,
     ``"auto"`` skips aligning an already registered recording, ``False`` never aligns.
@@ -291,10 +297,12 @@ class RealSenseRecordingSource:
         depth_profile, color_profile = self._pick_profiles(device)[1:]
         self.intrinsics = _intrinsics(color_profile)
         self.depth_intrinsics = _intrinsics(depth_profile)
-        self.depth_units_m = float(device.first_depth_sensor().get_depth_scale()) if _has_depth_sensor(device) \
-            else DEPTH_UNITS_M
+        depth_sensors = [s for s in device.query_sensors() if s.is_depth_sensor()]
+        self.depth_units_m = (float(depth_sensors[0].as_depth_sensor().get_depth_scale()) if depth_sensors
+                              else DEPTH_UNITS_M)  # informative: frames are converted with their own units
         self.fps = float(color_profile.fps())
-        self.max_pair_gap_s = float(max_pair_gap_s) if max_pair_gap_s is not None else 0.5 / max(self.fps, 1e-9)
+        slowest_fps = max(min(self.fps, float(depth_profile.fps())), 1e-9)
+        self.max_pair_gap_s = float(max_pair_gap_s) if max_pair_gap_s is not None else 0.5 / slowest_fps
         registered = _already_registered(depth_profile, color_profile)
         self.aligned = align is True or (align == "auto" and not registered)
         if not self.aligned and (self.depth_intrinsics.width, self.depth_intrinsics.height) != \
@@ -507,10 +515,6 @@ def _stop_live_playbacks() -> None:
         playback.stop()
 
 
-def _has_depth_sensor(device) -> bool:
-    return any(s.is_depth_sensor() for s in device.query_sensors())
-
-
 def _starts_with(path: Path, magic: bytes) -> bool:
     try:
         with open(path, "rb") as fh:
@@ -533,19 +537,20 @@ def _drain(q: queue.Queue) -> None:
 class RealSenseLiveSource:
     """Frames from a connected RealSense camera: colour (RGB8) and Z16 depth aligned to colour.
 
-    ``poses`` is either a callable ``pose_provider(t_s) -> 4x4`` or one fixed 4x4 camera-to-world matrix.
+    ``poses`` is either a callable ``pose_provider(t_s) -> 4x4`` or one fixed 4x4 camera-to-world matrix
+    (default: identity).
     Iterating starts the camera and yields frames until the loop ends or ``close()``; use as a context manager
     to stop the camera on exit. Raises ``RealSenseError`` when no (matching) camera is connected.
     """
 
-    def __init__(self, poses: PoseProvider | np.ndarray | Sequence = np.eye(4), width: int = 640,
+    def __init__(self, poses: PoseProvider | np.ndarray | Sequence | None = None, width: int = 640,
                  height: int = 480, fps: int = 30, vehicle_id: str = "rs0", serial: str | None = None,
                  timeout_ms: int = 5000):
         if callable(poses):
             self.pose_provider: PoseProvider = poses
         else:
-            fixed = _matrix4(poses, "RealSenseLiveSource(poses=...)")
-            self.pose_provider = lambda _t_s: fixed
+            fixed = _matrix4(np.eye(4) if poses is None else poses, "RealSenseLiveSource(poses=...)").copy()
+            self.pose_provider = lambda _t_s: fixed.copy()
         self.width, self.height, self.fps = int(width), int(height), int(fps)
         self.vehicle_id, self.serial, self.timeout_ms = vehicle_id, serial, int(timeout_ms)
         self._pipeline: rs.pipeline | None = None
@@ -683,8 +688,8 @@ def record_frames_to_file(path, frames: Iterable[Frame], poses_path=None, fps: i
                 for (sensor, profile), pixels, bpp in zip(sensors, (mm, rgb), (2, 3)):
                     sw = rs.software_video_frame()
                     sw.pixels, sw.bpp, sw.stride = pixels, bpp, intr.width * bpp
-                    sw.timestamp, sw.domain, sw.frame_number = timestamp_ms, rs.timestamp_domain.hardware_clock, number
-                    sw.profile = profile
+                    sw.timestamp, sw.frame_number, sw.profile = timestamp_ms, number, profile
+                    sw.domain = rs.timestamp_domain.hardware_clock
                     if sensor is depth_sensor:
                         sw.depth_units = DEPTH_UNITS_M
                     sensor.on_video_frame(sw)

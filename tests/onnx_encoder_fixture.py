@@ -52,7 +52,7 @@ def build_encoder(
     ``metadata`` overrides the defaults key by key (a value of None removes the key). ``model_*`` give the
     graph a shape that differs from what the metadata claims. ``input_size`` must be a multiple of 5.
     """
-    in_h, in_w = model_input_size or input_size
+    in_w, in_h = model_input_size or input_size  # [width, height], as the metadata
     out_dim = model_latent_dim or latent_dim
     if in_h % POOLED_PX or in_w % POOLED_PX:
         raise ValueError(f"input size must be a multiple of {POOLED_PX}, got {in_h}x{in_w}")

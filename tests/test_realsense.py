@@ -164,7 +164,8 @@ def write_custom_recording(path: Path, color_fmt=None, color_size=(64, 48), dept
                 colors.append(pixels)
             frame = rs.software_video_frame()
             frame.pixels, frame.bpp, frame.stride, frame.profile = pixels, bpp, w * bpp, profile
-            frame.timestamp, frame.domain, frame.frame_number = 1000.0 + 100.0 * k, rs.timestamp_domain.hardware_clock, k
+            frame.timestamp, frame.frame_number = 1000.0 + 100.0 * k, k
+            frame.domain = rs.timestamp_domain.hardware_clock
             if kind == rs.stream.depth:
                 frame.depth_units = 0.001
             sensor.on_video_frame(frame)

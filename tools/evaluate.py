@@ -33,7 +33,7 @@ from scipy.optimize import linear_sum_assignment
 from livemap.classes import CLASS_NAMES
 from livemap.config import MapConfig, StrictModel
 from livemap.detection import OracleDetector
-from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, LiveMap, LocalMapReplica
+from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, Extraction, Intermediate, onnx_detect, oracle_detect
 from livemap.trace import open_trace
 from pydantic import Field

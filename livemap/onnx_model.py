@@ -1,0 +1,95 @@
+"""Opening our self-describing ONNX models with onnxruntime: one place for the provider preference, the
+CPU fallback, its one log line, and the errors that name the file.
+
+A LiveMap model carries its own description in ``metadata_props`` (``livemap.kind``, ``livemap.version`` and
+kind-specific keys); the loaders in ``livemap.detection`` and ``livemap.features`` check them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+CPU_PROVIDER = "CPUExecutionProvider"
+GPU_PROVIDERS: tuple[str, ...] = ("TensorrtExecutionProvider", "CUDAExecutionProvider", CPU_PROVIDER)
+
+
+class ModelError(ValueError):
+    """A model file is missing, not ONNX, or not the LiveMap model expected; the message names the file."""
+
+
+class ModelNotFoundError(ModelError, FileNotFoundError):
+    """The model file does not exist (catchable as either ``ModelError`` or ``FileNotFoundError``)."""
+
+
+def _name(entry: Any) -> str:
+    return entry[0] if isinstance(entry, (tuple, list)) else entry
+
+
+def select_providers(wanted: Sequence[Any], available: Sequence[str]) -> list[Any]:
+    """The wanted providers (names, or ``(name, options)``) this onnxruntime build has, CPU always last."""
+    chosen = [tuple(e) if isinstance(e, list) else e for e in wanted if _name(e) in available]
+    if not any(_name(e) == CPU_PROVIDER for e in chosen):
+        chosen.append(CPU_PROVIDER)
+    return chosen
+
+
+def open_session(path, wanted: Sequence[Any], log: logging.Logger, session_options: Any = None):
+    """An ``InferenceSession`` on the first available of ``wanted``; returns ``(session, metadata)``.
+
+    Logs one line: info when every wanted provider is used, a warning naming the missing ones otherwise.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ModelNotFoundError(f"{path}: model file does not exist")
+    if not path.is_file():
+        raise ModelError(f"{path}: not a model file")
+    import onnxruntime as ort  # the vehicle and edge extras; nothing else in livemap needs it
+
+    options = session_options or ort.SessionOptions()
+    options.log_severity_level = 3  # errors only: our own line reports the providers
+    try:
+        session = ort.InferenceSession(str(path), sess_options=options,
+                                       providers=select_providers(wanted, ort.get_available_providers()))
+    except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
+        raise ModelError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
+    used = session.get_providers()
+    missing = [_name(p) for p in wanted if _name(p) not in used]
+    if missing:
+        log.warning("%s: wanted providers %s; %s unavailable; using %s", path.name, [_name(p) for p in wanted],
+                    missing, used)
+    else:
+        log.info("%s: using providers %s", path.name, used)
+    return session, dict(session.get_modelmeta().custom_metadata_map)
+
+
+def metadata_json(path, props: dict[str, str], key: str) -> Any:
+    """A required JSON metadata value, or a ``ModelError`` naming the file and the key."""
+    if key not in props:
+        raise ModelError(f"{path}: model metadata {key!r} is missing (not a LiveMap model, or a stale one)")
+    try:
+        return json.loads(props[key])
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"{path}: model metadata {key!r} is not valid JSON ({exc.msg}): {props[key]!r:.80}") from None
+
+
+def metadata_normalisation(path, props: dict[str, str], key: str = "livemap.normalisation"):
+    """``{"scale": s, "mean": [r, g, b], "std": [r, g, b]}``: the network sees ``(rgb * scale - mean) / std``.
+    Returns ``(scale, mean, std)`` or raises a ``ModelError`` naming the file and the key."""
+    norm = metadata_json(path, props, key)
+    try:
+        scale = float(norm["scale"])
+        mean = tuple(float(x) for x in norm["mean"])
+        std = tuple(float(x) for x in norm["std"])
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(f'{path}: model metadata {key!r} must be JSON {{"scale": s, "mean": [r, g, b], '
+                         f'"std": [r, g, b]}}, got {props[key]!r:.80}') from None
+    import math
+
+    if len(mean) != 3 or len(std) != 3 or not all(math.isfinite(x) for x in (scale, *mean, *std)) \
+            or scale <= 0 or min(std) <= 0:
+        raise ModelError(f"{path}: model metadata {key!r} needs a positive scale, three finite means and three "
+                         f"positive stds, got {props[key]!r:.80}")
+    return scale, mean, std
