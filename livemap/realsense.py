@@ -26,8 +26,8 @@ What pyrealsense2 2.59.1 does (found by experiment)
   (older SDKs' ``.bag``; the ROS 1 reader is still built in). So ``.bag`` files from older SDKs are accepted,
   but a ``.db3`` file renamed to ``.bag`` is not. No ``.bag`` file could be written here, so ``.bag`` playback
   is untested.
-* ``rs.pipeline`` with ``enable_device_from_file`` is unfit for lossless playback: its syncer dropped the first
-  two frames of a five-frame recording and paired colour frame n with depth frame n + 1, and real-time mode can
+* ``rs.pipeline`` with ``enable_device_from_file`` is unfit for lossless playback: it lost the first two frames
+  of a five-frame recording, its syncer paired colour frame n with depth frame n + 1, and real-time mode can
   only be switched off after ``pipeline.start`` has begun playing. The recording source therefore loads the
   file with ``rs.context().load_device``, calls ``set_real_time(False)`` before any sensor starts, takes frames
   through a bounded queue (the blocked sensor callbacks hold the non-real-time playback back, so a slow reader

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from livemap.classes import CLASS_INDEX, CLASS_NAMES
-from livemap.detection import (Detections, ModelError, ModelNotFoundError, OnnxDetector, OracleDetector, frame_rng,
-                               letterbox)
+from livemap.detection import Detections, OnnxDetector, OracleDetector, frame_rng, letterbox
+from livemap.onnx_model import ModelError, ModelNotFoundError
 from livemap.geometry import Intrinsics
 from livemap.trace import Frame, ObjectTruth
 from tests.onnx_fixtures import DROP, TINY_ANCHORS, Plant, detector_model, head_maps, write_model

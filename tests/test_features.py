@@ -11,8 +11,8 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
+from livemap.onnx_model import ModelError
 from livemap.features import (
-    ModelError,
     OrbExtractor,
     VaeEncoder,
     as_float16,
