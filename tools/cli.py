@@ -98,6 +98,27 @@ def cmd_trace_export_crops(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------- eval
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from livemap.onnx_model import ModelError
+    from tools.evaluate import EvalConfig, evaluate, format_result
+
+    config = load_config(args.config, EvalConfig, args.set)
+    if args.partition not in range(5):
+        raise ConfigError(f"--partition must be 0..4, got {args.partition}")
+    try:
+        result = evaluate(args.trace, detector=args.detector, features=args.features, partition=args.partition,
+                          vae_path=args.vae, config=config, export_tracks=args.export_tracks,
+                          progress=not args.no_progress)
+    except ModelError as exc:
+        raise ConfigError(str(exc)) from None
+    print(format_result(result))
+    _write_json(args.json, result)
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- parser
 
 
@@ -169,6 +190,20 @@ def build_parser() -> argparse.ArgumentParser:
     crops.add_argument("--force", action="store_true")
     crops.add_argument("--no-progress", action="store_true")
     crops.set_defaults(func=cmd_trace_export_crops)
+    ev = top.add_parser("eval", help="replay a trace through the data plane and score the map")
+    ev.add_argument("--trace", required=True, help="trace folder")
+    ev.add_argument("--detector", help="'oracle' or a detector .onnx (default: the shipped one, else oracle)")
+    ev.add_argument("--features", choices=("vae", "orb", "none"),
+                    help="matching features (default: vae when the encoder is shipped, else none)")
+    ev.add_argument("--vae", help="VAE encoder .onnx (default: the shipped one)")
+    ev.add_argument("--partition", type=int, default=3, help="partition point y, 0..4 (default 3)")
+    ev.add_argument("--config", help="YAML evaluation settings (tools.evaluate.EvalConfig, with map: ...)")
+    ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a setting, e.g. map.ttl_s=2 (repeatable)")
+    ev.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ev.add_argument("--export-tracks", metavar="PATH", help="CSV of every map object at every time step")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=cmd_eval)
     return parser
 
 

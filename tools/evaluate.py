@@ -290,3 +290,21 @@ def _ratio(a: int, b: int) -> float | None:
 
 def _rmse(errors: list[float]) -> float | None:
     return round(float(np.sqrt(np.mean(np.square(errors)))), 4) if errors else None
+
+
+def format_result(r: dict) -> str:
+    """A short table for the terminal."""
+    def f(x, spec=".3f"):
+        return "-" if x is None else format(x, spec)
+
+    lines = [f"{r['trace']}: {r['frames']} frames, {r['steps']} steps; detector {r['detector']}, features "
+             f"{r['features']}, partition y={r['partition']}",
+             f"detected ratio {f(r['detected_ratio'])} ({r['detected']}/{r['ground_truth']})  MOTA {f(r['mota'])}  "
+             f"MOTP {f(r['motp_m'])} m  IDF1 {f(r['idf1'])}  ID switches {r['id_switches']}  "
+             f"RMSE {f(r['rmse_m'])} m (to the box; {f(r['rmse_centre_m'])} m to its centre)",
+             f"{'class':<14} {'truth':>6} {'detected':>9} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5}"]
+    for cls, row in r["per_class"].items():
+        lines.append(f"{cls:<14} {row['ground_truth']:>6} {f(row['detected_ratio']):>9} {f(row.get('mota')):>7} "
+                     f"{f(row.get('idf1')):>7} {row.get('id_switches', 0):>5}")
+    lines.append(f"shipped {r['bytes_per_frame']} B/frame (raw {r['raw_bytes_per_frame']} B); counters {r['counters']}")
+    return "\n".join(lines)
