@@ -25,3 +25,18 @@ def class_index(name: str) -> int:
         return CLASS_INDEX[name]
     except KeyError:
         raise ValueError(f"unknown class {name!r}; expected one of {', '.join(CLASS_NAMES)}") from None
+
+# Typical (length, width) of each class in metres, for estimating an object's centre from the surface the
+# camera sees (livemap.geometry.centre_offset_m). The synthetic city's sizes vary around these.
+CLASS_FOOTPRINT_M: dict[str, tuple[float, float]] = {
+    "person": (0.3, 0.55),
+    "bicycle": (1.75, 0.65),
+    "car": (4.5, 1.8),
+    "motorcycle": (2.1, 0.8),
+    "bus": (12.0, 2.55),
+    "train": (20.0, 3.0),
+    "truck": (7.5, 2.4),
+    "traffic light": (0.35, 0.35),
+    "fire hydrant": (0.4, 0.4),
+    "stop sign": (0.08, 0.76),
+}

@@ -158,6 +158,28 @@ class MatchingConfig(StrictModel):
     vae_weight: float = Field(0.05, ge=0.0, le=1e3, description="cost per unit squared latent distance")
     orb_weight: float = Field(2.0, ge=0.0, le=1e3, description="cost per unit ORB distance (0..1)")
     new_object_cost: float = Field(4.0, gt=0.0, le=1e6, description="above this a detection is a new object")
+    # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
+    # is measured in units of this scale (1 m where not listed).
+    class_scale_m: dict[str, float] = Field(default_factory=lambda: {"truck": 1.5, "bus": 2.0, "train": 2.0})
+
+    @model_validator(mode="after")
+    def _known_classes(self) -> "MatchingConfig":
+        from livemap.classes import CLASS_NAMES
+
+        for cls, scale in self.class_scale_m.items():
+            if cls not in CLASS_NAMES:
+                raise ValueError(f"class_scale_m: unknown class {cls!r}")
+            if not 0.1 <= scale <= 50.0:
+                raise ValueError(f"class_scale_m.{cls}: must be in [0.1, 50] m, got {scale}")
+        return self
+
+    def scales_m(self) -> "np.ndarray":
+        """Geo scale per class index."""
+        import numpy as np
+
+        from livemap.classes import CLASS_NAMES
+
+        return np.array([self.class_scale_m.get(c, 1.0) for c in CLASS_NAMES])
 
 
 class MapConfig(StrictModel):

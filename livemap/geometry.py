@@ -252,3 +252,20 @@ def box_corners_m(center_m, size_m, yaw_rad: float) -> np.ndarray:
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return local @ rot.T + np.asarray(center_m, dtype=np.float64)
+
+
+def centre_offset_m(length_m: float, width_m: float, apparent_width_m: float) -> float:
+    """How far behind its visible surface an upright box's centre lies, along the viewing ray.
+
+    A box of footprint (length, width) seen at angle ``phi`` between its length and the ray shows an
+    apparent width ``L sin(phi) + W cos(phi)`` and a depth extent ``L cos(phi) + W sin(phi)``; the centre
+    is half the depth extent behind the near surface. ``phi`` is read off the measured apparent width
+    (where two angles fit, their offsets are averaged). A bus seen end-on is 6 m deep, side-on 1.3 m.
+    """
+    phi = np.linspace(0.0, math.pi / 2.0, 91)
+    shown = length_m * np.sin(phi) + width_m * np.cos(phi)
+    depth = length_m * np.cos(phi) + width_m * np.sin(phi)
+    sigma = 0.08 * max(length_m, width_m) + 1e-6
+    apparent = float(np.clip(apparent_width_m, shown.min(), shown.max()))
+    weights = np.exp(-0.5 * ((shown - apparent) / sigma) ** 2)
+    return float(np.sum(weights * depth) / np.sum(weights) / 2.0)

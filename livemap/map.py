@@ -93,6 +93,7 @@ class _ObjectStore:
         self.config = config
         self.feature_kind = feature_kind
         self.latent_dim = latent_dim
+        self.class_scales_m = config.matching.scales_m()
         self.capacity = 0
         self.ids = np.zeros(0, np.int64)
         self.cls = np.zeros(0, np.int32)
@@ -225,10 +226,10 @@ class _ObjectStore:
         return slots[order], pred[order]
 
 
-def effective_gate_m(config: MatchingConfig) -> float:
+def effective_gate_m(config: MatchingConfig, scale_m: float = 1.0) -> float:
     """The paper's gate, or closer where the geo term alone already exceeds the new-object cost."""
     if config.geo_weight_per_m2 > 0:
-        return min(config.gate_m, math.sqrt(config.new_object_cost / config.geo_weight_per_m2))
+        return min(config.gate_m, scale_m * math.sqrt(config.new_object_cost / config.geo_weight_per_m2))
     return config.gate_m
 
 
@@ -264,14 +265,16 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     n = len(obs)
     if n == 0:
         return MatchResult([])
-    gate = effective_gate_m(config)
+    class_ids = np.asarray(obs.class_ids)
+    scales = store.class_scales_m[class_ids]
+    gate = effective_gate_m(config, float(scales.max()))
     points = np.asarray(obs.positions_m, np.float64)
     slots, pred = store.candidates(points, obs.t_s, gate, use_index=use_index)
     if not len(slots):
         return MatchResult([None] * n, 0)
     geo_sq = np.sum((points[:, None, :] - pred[None, :, :]) ** 2, axis=2)
-    cost = config.geo_weight_per_m2 * geo_sq + _feature_costs(store, obs, slots, config)
-    invalid = (geo_sq > gate * gate) | (np.asarray(obs.class_ids)[:, None] != store.cls[slots][None, :])
+    cost = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2) + _feature_costs(store, obs, slots, config)
+    invalid = (geo_sq > config.gate_m ** 2) | (class_ids[:, None] != store.cls[slots][None, :])
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     rows, cols = linear_sum_assignment(cost)
     result: list[int | None] = [None] * n

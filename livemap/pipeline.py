@@ -27,11 +27,12 @@ from typing import Callable
 
 import numpy as np
 
-from livemap.classes import CLASS_NAMES
+from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES
 from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
 from livemap.detection import Detections
 from livemap.features import crop_boxes
-from livemap.geometry import Intrinsics, camera_to_world, pixel_to_camera, robust_depth, robust_depth_window
+from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, pixel_to_camera, robust_depth,
+                              robust_depth_window)
 from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica
 from livemap.trace import Frame, depth_m_to_mm, depth_mm_to_m
 
@@ -84,9 +85,12 @@ def depth_patches(depth_mm: np.ndarray, boxes_px: np.ndarray) -> tuple[np.ndarra
 
 
 def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.ndarray,
-            intrinsics: Intrinsics, cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World positions (float32) of the box centres at their robust depth; ``valid`` False where the depth
-    was invalid (such a detection makes no object)."""
+            intrinsics: Intrinsics, cam_to_world: np.ndarray,
+            class_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (float32) of the box centres at their robust depth (paper eqs. 3-4); ``valid`` False
+    where the depth was invalid (such a detection makes no object). With ``class_ids`` each point is moved
+    from the surface seen to the object's estimated centre (``centre_offset_m``), so that views of one
+    object from different sides agree."""
     n = len(boxes_px)
     positions = np.zeros((n, 3), np.float32)
     valid = np.zeros(n, bool)
@@ -101,7 +105,16 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
         if not np.isfinite(d):
             continue
         u, v = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
-        positions[i] = camera_to_world(pixel_to_camera(u, v, d, intrinsics), cam_to_world).astype(np.float32)
+        surface = camera_to_world(pixel_to_camera(u, v, d, intrinsics), cam_to_world)
+        if class_ids is not None:
+            # From the surface the camera sees to the object's centre, along the horizontal viewing ray.
+            length_m, width_m = CLASS_FOOTPRINT_M[CLASS_NAMES[int(class_ids[i])]]
+            ray = surface[:2] - cam_to_world[:2, 3]
+            norm = float(np.linalg.norm(ray))
+            if norm > 1e-6:
+                apparent_m = (box[2] - box[0] + 1.0) * d / intrinsics.fx
+                surface[:2] += ray / norm * centre_offset_m(length_m, width_m, apparent_m)
+        positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid
 
@@ -287,6 +300,7 @@ class DataPlane:
 
     detect: Callable[[Acquired], Detections]
     extraction: Extraction = field(default_factory=Extraction.none)
+    centre_from_class: bool = True  # project to the estimated object centre, not the surface seen
     counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "nonfinite_features": 0,
                                                      "empty_crops": 0})
 
@@ -322,7 +336,8 @@ class DataPlane:
             state["intrinsics"], state["cam_to_world"] = acq.intrinsics, acq.cam_to_world
         elif stage == 2:
             positions, valid = project(state["frame_id"], state["boxes"], state["patches"], state["rects"],
-                                       state["intrinsics"], state["cam_to_world"])
+                                       state["intrinsics"], state["cam_to_world"],
+                                       state["class_ids"] if self.centre_from_class else None)
             self.counters["invalid_depth"] += int((~valid).sum())
             state["invalid_depth"] = int((~valid).sum())
             for key in ("boxes", "class_ids", "confidences"):
