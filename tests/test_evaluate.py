@@ -1,0 +1,49 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tools.evaluate import evaluate
+
+
+def livemap(*args):
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_oracle_map_scores(small_trace, tmp_path):
+    result = evaluate(small_trace, detector="oracle", features="none", partition=3,
+                      export_tracks=str(tmp_path / "tracks.csv"))
+    assert result["frames"] == 16 and result["steps"] == 8 and result["ground_truth"] > 20
+    assert result["detected_ratio"] >= 0.8 and result["mota"] >= 0.6
+    assert 0.0 <= result["motp_m"] < 1.0 and result["rmse_m"] < 1.0
+    assert "person" in result["per_class"] and len(result["per_class"]) >= 3
+    rows = (tmp_path / "tracks.csv").read_text().splitlines()
+    assert rows[0] == "t_s,id,cls,x_m,y_m,z_m,last_seen_s" and len(rows) > 20
+
+
+def test_partitions_export_identical_tracks(small_trace, tmp_path):
+    exported = []
+    for y in range(5):
+        out = tmp_path / f"tracks{y}.csv"
+        result = livemap("eval", "--trace", str(small_trace), "--detector", "oracle", "--features", "orb",
+                         "--partition", str(y), "--export-tracks", str(out), "--json", str(tmp_path / f"{y}.json"),
+                         "--no-progress")
+        assert result.returncode == 0, result.stderr
+        assert "detected ratio" in result.stdout
+        exported.append(out.read_text())
+    assert all(text == exported[0] for text in exported[1:])
+    sizes = [json.loads((tmp_path / f"{y}.json").read_text())["bytes_per_frame"] for y in range(5)]
+    assert sizes[0] > 50 * sizes[3]  # raw images against features
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--trace", "/nonexistent/trace"], "/nonexistent/trace"),
+    (["--partition", "7"], "--partition must be 0..4"),
+    (["--set", "map.ttl_s=-1"], "map.ttl_s"),
+    (["--detector", "/nonexistent/model.onnx"], "/nonexistent/model.onnx: model file does not exist"),
+])
+def test_eval_bad_input(small_trace, args, message):
+    base = ["--trace", str(small_trace)] if args[0] != "--trace" else []
+    result = livemap("eval", *base, *args, "--no-progress")
+    assert result.returncode == 2 and message in result.stderr, result.stderr

@@ -1,0 +1,125 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from livemap.classes import CLASS_INDEX
+from livemap.config import MapConfig, MatchingConfig
+from livemap.map import FEATURE_LATENT, FrameObservations, LiveMap, LocalMapReplica
+
+CAR, PERSON = CLASS_INDEX["car"], CLASS_INDEX["person"]
+
+
+def obs(t, positions, classes=None, conf=None, vehicle="v0", features=None, frame=None):
+    positions = np.asarray(positions, np.float32).reshape(-1, 3)
+    n = len(positions)
+    classes = np.full(n, PERSON, np.int32) if classes is None else np.asarray(classes, np.int32)
+    conf = np.full(n, 0.9, np.float32) if conf is None else np.asarray(conf, np.float32)
+    return FrameObservations(frame or f"{vehicle}:{t}", vehicle, t, classes, positions, conf, features)
+
+
+def test_confidence_weighted_combination_of_two_views():
+    live = LiveMap()
+    live.apply(obs(0.0, [[10.0, 0.0, 1.0]], conf=[0.9], vehicle="a"))
+    delta = live.apply(obs(0.0, [[10.8, 0.4, 1.0]], conf=[0.3], vehicle="b"))
+    (state,) = delta.changed
+    expected = (0.9 * np.array([10.0, 0.0, 1.0]) + 0.3 * np.array([10.8, 0.4, 1.0])) / 1.2
+    assert np.allclose(state.position_m, expected, atol=1e-5)
+    assert state.vehicles == ("a", "b") and state.confidence == pytest.approx(0.9)
+    assert len(live) == 1
+
+
+def test_near_matches_far_and_other_class_do_not():
+    live = LiveMap()
+    first = live.apply(obs(0.0, [[0.0, 0.0, 1.0]]))
+    obj_id = first.changed[0].id
+    d = live.apply(obs(0.1, [[0.5, 0.0, 1.0], [9.0, 0.0, 1.0], [0.2, 0.1, 1.0]], classes=[PERSON, PERSON, CAR]))
+    ids = [s.id for s in d.changed]
+    assert ids[0] == obj_id and ids[1] != obj_id and ids[2] not in (obj_id, ids[1])
+    assert len(live) == 3
+
+
+def test_assignment_is_global_not_greedy():
+    live = LiveMap()
+    d0 = live.apply(obs(0.0, [[0.0, 0.0, 1.0], [1.6, 0.0, 1.0]]))
+    a, b = (s.id for s in d0.changed)
+    # Greedy nearest-first would give the first detection b (0.6 m) and leave the second unmatched.
+    d1 = live.apply(obs(0.2, [[1.0, 0.0, 1.0], [2.7, 0.0, 1.0]]))
+    assert [s.id for s in d1.changed] == [a, b]
+
+
+def test_trajectory_prediction_keeps_a_fast_object():
+    live = LiveMap()
+    speed = 12.0  # m/s, a car
+    for k in range(5):
+        d = live.apply(obs(k * 0.1, [[speed * k * 0.1, 0.0, 0.7]], classes=[CAR]))
+    car = d.changed[0].id
+    assert d.changed[0].velocity_mps[0] == pytest.approx(speed, rel=1e-3)
+    # Unseen for 0.5 s it has moved 6 m: only the prediction keeps its identity.
+    d = live.apply(obs(0.9, [[speed * 0.9, 0.0, 0.7]], classes=[CAR]))
+    assert d.changed[0].id == car and len(live) == 1
+
+
+def test_expiry_after_ttl_is_a_removal_in_the_delta():
+    live = LiveMap(MapConfig(ttl_s=0.5))
+    gone = live.apply(obs(0.0, [[0.0, 0.0, 1.0]])).changed[0].id
+    live.apply(obs(0.4, [[30.0, 0.0, 1.0]]))
+    d = live.apply(obs(0.6, []))
+    assert d.removed == (gone,) and len(live) == 1
+    assert live.counters["objects_expired"] == 1
+
+
+def test_versions_replica_gap_and_snapshot():
+    live = LiveMap()
+    replica = LocalMapReplica()
+    deltas = [live.apply(obs(k * 0.1, [[k * 0.3, 0.0, 1.0], [5.0, k * 0.2, 1.0]])) for k in range(6)]
+    assert [d.version for d in deltas] == list(range(1, 7))
+    assert all(replica.apply(d) for d in deltas[:3])
+    assert replica.apply(deltas[4]) is False and replica.gaps == 1 and replica.version == 3  # gap: unchanged
+    replica.load_snapshot(live.snapshot())
+    assert replica.version == 6 and replica.apply(deltas[5])  # an old delta is ignored
+    probe = obs(0.7, [[1.8, 0.0, 1.0], [5.0, 1.2, 1.0], [40.0, 0.0, 1.0]])
+    assert replica.match(probe).object_ids == live.match(probe).object_ids
+    assert {s.id: s.position_m for s in live.objects()} == {i: s.position_m for i, s in replica.states.items()}
+
+
+def test_proposals_used_only_at_the_same_version():
+    live = LiveMap()
+    live.apply(obs(0.0, [[0.0, 0.0, 1.0]]))
+    probe = obs(0.1, [[0.3, 0.0, 1.0]])
+    proposals = live.match(probe).object_ids
+    live.apply(probe, proposals, proposals_version=live.version)
+    assert live.counters["proposals_accepted"] == 1
+    stale = obs(0.2, [[0.6, 0.0, 1.0]])
+    live.apply(stale, [None], proposals_version=live.version - 1)  # stale: re-matched, not a new object
+    assert live.counters["proposals_rematched"] == 1 and len(live) == 1
+    bogus = obs(0.3, [[0.9, 0.0, 1.0]])
+    live.apply(bogus, [12345], proposals_version=live.version)  # an id that does not exist
+    assert live.counters["proposals_rematched"] == 2 and len(live) == 1
+
+
+def test_latent_features_separate_neighbours():
+    config = MapConfig(matching=MatchingConfig(vae_weight=1.0, new_object_cost=4.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=4)
+    red, blue = np.array([1, 0, 0, 0], np.float32), np.array([0, 0, 3, 0], np.float32)
+    d0 = live.apply(obs(0.0, [[0, 0, 1], [0.8, 0, 1]], features=np.stack([red, blue])))
+    a, b = (s.id for s in d0.changed)
+    # Positions swapped closer to the other: appearance decides.
+    d1 = live.apply(obs(0.1, [[0.75, 0, 1], [0.05, 0, 1]], features=np.stack([red, blue])))
+    assert [s.id for s in d1.changed] == [a, b]
+    assert d1.changed[0].new_feature is not None
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n_objects=st.integers(1, 400))
+def test_spatial_index_gives_the_brute_force_answer(seed, n_objects):
+    rng = np.random.default_rng(seed)
+    live = LiveMap(MapConfig(ttl_s=5.0))
+    for k in range(0, n_objects, 50):
+        m = min(50, n_objects - k)
+        live.apply(obs(k * 0.001, rng.uniform(-300, 300, (m, 3)) * [1, 1, 0] + [0, 0, 1],
+                       classes=rng.integers(0, 3, m)))
+    probe_pos = [s.position_m for s in live.objects()][:30]
+    probe = obs(0.5, np.asarray(probe_pos) + rng.normal(0, 0.8, (len(probe_pos), 3)),
+                classes=[s.cls for s in live.objects()][:30])
+    assert live.match(probe, use_index=True).object_ids == live.match(probe, use_index=False).object_ids

@@ -1,0 +1,178 @@
+"""The partitioned data plane: the same map whatever y, and bad input handled without a crash."""
+
+import heapq
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from livemap.detection import Detections, OracleDetector
+from livemap.features import OrbExtractor, VaeEncoder
+from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica
+from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect
+from livemap.trace import ObjectTruth, open_trace
+from tests.onnx_encoder_fixture import build_encoder
+
+
+def run(trace, plane_factory, y, frames):
+    plane = plane_factory()
+    kind, dim = plane.extraction.kind, plane.extraction.latent_dim
+    live = LiveMap(feature_kind=kind, latent_dim=dim)
+    replicas = {v: LocalMapReplica(feature_kind=kind, latent_dim=dim) for v in trace.vehicles}
+    tracks = []
+    for frame in frames:
+        inter = plane.vehicle_stages(frame, y, replicas[frame.vehicle_id])
+        obs, proposals, version = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+        delta = live.apply(obs, proposals, version)
+        for r in replicas.values():
+            assert r.apply(delta)
+        tracks.append([(s.id, s.cls, s.position_m, s.velocity_mps, s.vehicles) for s in live.objects()])
+    return tracks, plane.counters, live.counters
+
+
+@pytest.fixture(scope="module")
+def trace_frames(small_trace):
+    trace = open_trace(small_trace)
+    frames = list(heapq.merge(*[trace.frames(v) for v in trace.vehicles], key=lambda f: (f.t_s, f.vehicle_id)))
+    return trace, frames
+
+
+@pytest.fixture(scope="module")
+def encoder_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("models") / "encoder.onnx"
+    build_encoder(path)
+    return path
+
+
+@pytest.mark.parametrize("features", ["none", "orb", "vae"])
+def test_partition_invariance(trace_frames, encoder_path, features):
+    trace, frames = trace_frames
+
+    def plane():
+        extraction = {"none": Extraction.none(), "orb": Extraction.orb(OrbExtractor()),
+                      "vae": Extraction.vae(VaeEncoder(encoder_path))}[features]
+        return DataPlane(oracle_detect(OracleDetector(), trace), extraction)
+
+    results = {y: run(trace, plane, y, frames) for y in PARTITIONS}
+    reference = results[0][0]
+    assert sum(len(step) for step in reference) > 20  # a map worth comparing
+    for y in PARTITIONS[1:]:
+        assert results[y][0] == reference, f"y={y} built a different map"
+    assert results[4][2]["proposals_accepted"] == len(frames)
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(noise_px=st.floats(0.0, 3.0), miss=st.floats(0.0, 0.4), fp=st.floats(0.0, 2.0), seed=st.integers(0, 99),
+       y=st.sampled_from(PARTITIONS[1:]))
+def test_partition_invariance_with_noisy_detections(trace_frames, noise_px, miss, fp, seed, y):
+    trace, frames = trace_frames
+
+    def plane():
+        oracle = OracleDetector(box_noise_px=noise_px, miss_rate=miss, false_positive_rate=fp, seed=seed)
+        return DataPlane(oracle_detect(oracle, trace))
+
+    assert run(trace, plane, y, frames)[0] == run(trace, plane, 0, frames)[0]
+
+
+def _frame_with(frame, objects, depth_value=None):
+    depth = frame.depth_m if depth_value is None else np.full_like(frame.depth_m, depth_value)
+    return replace(frame, objects=tuple(objects), depth_m=depth)
+
+
+@pytest.mark.parametrize("y", PARTITIONS)
+def test_all_invalid_depth_makes_no_object(trace_frames, y):
+    trace, frames = trace_frames
+    frame = _frame_with(frames[0], frames[0].objects, depth_value=0.0)
+    detections = OracleDetector().detect_frame(frame)  # the edge (y = 0) detects the same
+    plane = DataPlane(lambda acq: detections)
+    n = len(detections)
+    assert n > 0
+    live = LiveMap()
+    obs, proposals, version = plane.edge_stages(plane.vehicle_stages(frame, y, LocalMapReplica()))
+    delta = live.apply(obs, proposals, version)
+    assert delta.changed == () and len(live) == 0 and plane.counters["invalid_depth"] == n
+
+
+@pytest.mark.parametrize("y", PARTITIONS)
+def test_no_detections_and_border_boxes(trace_frames, y):
+    trace, frames = trace_frames
+    frame = frames[0]
+    w, h = frame.intrinsics.width, frame.intrinsics.height
+    oracle = OracleDetector(max_range_m=1e9)
+    live = LiveMap(feature_kind="orb")
+    empty = _frame_with(frame, [])
+    plane = DataPlane(lambda acq: oracle.detect_frame(empty), Extraction.orb(OrbExtractor()))
+    d = live.apply(*plane.edge_stages(plane.vehicle_stages(empty, y, LocalMapReplica(feature_kind="orb"))))
+    assert d.changed == () and d.version == 1
+    border = [ObjectTruth(900001, "car", (5.0, 0.0, 0.7), (4.5, 1.8, 1.5), 0.0, (0, 0, 40, 30), 1.0),
+              ObjectTruth(900002, "person", (5.0, 0.0, 0.9), (0.3, 0.5, 1.7), 0.0, (w - 20, h - 60, w - 1, h - 1), 1.0)]
+    at_border = _frame_with(frame, border)
+    plane = DataPlane(lambda acq: oracle.detect_frame(at_border), Extraction.orb(OrbExtractor()))
+    d = live.apply(*plane.edge_stages(plane.vehicle_stages(at_border, y, LocalMapReplica(feature_kind="orb"))))
+    assert len(d.changed) + plane.counters["invalid_depth"] == 2 and len(d.changed) >= 1
+
+
+def test_nonfinite_features_make_no_object(trace_frames):
+    trace, frames = trace_frames
+
+    def nan_features(crops):
+        out = np.ones((len(crops), 4), np.float32)
+        out[::2] = np.nan
+        out[1::4, 0] = np.inf
+        return out
+
+    plane = DataPlane(oracle_detect(OracleDetector(), trace), Extraction(FEATURE_LATENT, nan_features, 4))
+    frame = max(frames, key=lambda f: len(OracleDetector().detect_frame(f)))
+    for y in (0, 3):
+        live = LiveMap(feature_kind=FEATURE_LATENT, latent_dim=4)
+        inter = plane.vehicle_stages(frame, y)
+        obs, _, _ = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+        delta = live.apply(obs)
+        n = len(OracleDetector().detect_frame(frame)) - plane.counters["invalid_depth"]
+        assert len(delta.changed) == n - ((n + 1) // 2 + len(range(1, n, 4)))
+    assert plane.counters["nonfinite_features"] > 0
+
+
+def _mutate(inter, header=None, drop=None, arrays=None):
+    h = {**inter.header, **(header or {})}
+    a = {k: v for k, v in inter.arrays.items() if k != drop}
+    a.update(arrays or {})
+    return Intermediate(h, a).to_wire()
+
+
+@pytest.mark.parametrize("y, change, reason", [
+    (3, {"header": {"y": 7}}, "bad_partition"),
+    (3, {"header": {"frame_id": 5}}, "bad_header"),
+    (3, {"header": {"t_s": float("nan")}}, "bad_header"),
+    (3, {"drop": "positions"}, "missing_array"),
+    (3, {"arrays": {"positions": np.zeros((2, 3), np.float64)}}, "bad_dtype"),
+    (3, {"arrays": {"positions": np.zeros((1, 3), np.float32)}}, "bad_shape"),
+    (3, {"arrays": {"class_ids": np.full(3, 99, np.int32)}}, "bad_value"),
+    (3, {"arrays": {"confidences": np.full(3, 2.0, np.float32)}}, "bad_value"),
+    (3, {"arrays": {"boxes": np.full((3, 4), np.nan, np.float32)}}, "bad_shape"),
+    (3, {"arrays": {"secret": np.zeros(1, np.uint8)}}, "unexpected_array"),
+    (1, {"arrays": {"depth_patches": np.zeros(3, np.uint16)}}, "bad_shape"),
+    (1, {"arrays": {"cam_to_world": np.full((4, 4), np.inf)}}, "bad_value"),
+    (0, {"arrays": {"depth_mm": np.zeros((10, 10), np.uint16)}}, "bad_shape"),
+    (0, {"arrays": {"intrinsics": np.array([0, 1, 1, 1, 741, 540], np.float64)}}, "bad_value"),
+])
+def test_malformed_intermediates_are_rejected(trace_frames, y, change, reason):
+    trace, frames = trace_frames
+    frame = max(frames, key=lambda f: len(OracleDetector().detect_frame(f)))
+    plane = DataPlane(lambda acq: Detections(np.array([[300, 450, 340, 500]] * 3, np.float32),
+                                             np.zeros(3, np.int32), np.full(3, 0.9, np.float32)))
+    inter = plane.vehicle_stages(frame, y)
+    with pytest.raises(PipelineError) as err:
+        Intermediate.from_wire(_mutate(inter, **change))
+    assert err.value.reason == reason
+
+
+def test_wire_limits_reject_truncated_and_random(trace_frames):
+    trace, frames = trace_frames
+    plane = DataPlane(oracle_detect(OracleDetector()))
+    wire = plane.vehicle_stages(frames[0], 1).to_wire()
+    for bad in (wire[:-1], [b"\x93\x01\x02"], [np.random.default_rng(0).bytes(200)] * 3):
+        with pytest.raises(PipelineError):
+            Intermediate.from_wire(bad)
