@@ -188,6 +188,7 @@ class MapConfig(StrictModel):
     ttl_s: float = Field(1.0, gt=0.0, le=60.0, description="objects not seen for this long expire")
     combine_window_s: float = Field(0.3, ge=0.0, le=10.0, description="views combined into one position")
     trajectory_window_s: float = Field(1.0, gt=0.0, le=30.0, description="history the velocity is fitted to")
+    trajectory_min_span_s: float = Field(0.15, ge=0.0, le=30.0, description="no velocity from a shorter history")
     history_len: int = Field(10, ge=2, le=100)
     max_features_per_object: int = Field(8, ge=1, le=64, description="bounded multi-view feature set")
     index_slack_m: float = Field(5.0, gt=0.0, le=100.0, description="movement before the spatial index is rebuilt")

@@ -14,6 +14,7 @@ gives exactly the edge's answer at the same map version; that is what makes part
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -99,6 +100,7 @@ class _ObjectStore:
         self.cls = np.zeros(0, np.int32)
         self.pos = np.zeros((0, 3))
         self.vel = np.zeros((0, 3))
+        self.speed = np.zeros(0)
         self.t_pos = np.zeros(0)
         self.alive = np.zeros(0, bool)
         self.bank = np.zeros((0, config.max_features_per_object, max(latent_dim, 1)), np.float32)
@@ -112,6 +114,7 @@ class _ObjectStore:
         self._indexed_pos = np.zeros((0, 3))
         self._unindexed: set[int] = set()
         self._drift_m = 0.0
+        self._max_speed = 0.0  # of any alive object since the last index build: bounds predictions
 
     # -- slots -------------------------------------------------------------------------------------
 
@@ -123,6 +126,7 @@ class _ObjectStore:
         self.cls = np.concatenate([self.cls, np.zeros(extra, np.int32)])
         self.pos = np.concatenate([self.pos, np.zeros((extra, 3))])
         self.vel = np.concatenate([self.vel, np.zeros((extra, 3))])
+        self.speed = np.concatenate([self.speed, np.zeros(extra)])
         self.t_pos = np.concatenate([self.t_pos, np.zeros(extra)])
         self.alive = np.concatenate([self.alive, np.zeros(extra, bool)])
         self.bank = np.concatenate([self.bank, np.zeros((extra, k, d), np.float32)])
@@ -139,6 +143,8 @@ class _ObjectStore:
         slot = self._free.pop()
         self.ids[slot], self.cls[slot] = obj_id, cls
         self.pos[slot], self.vel[slot], self.t_pos[slot] = position, velocity, t_pos
+        self.speed[slot] = math.sqrt(sum(float(v) ** 2 for v in velocity))
+        self._max_speed = max(self._max_speed, float(self.speed[slot]))
         self.alive[slot] = True
         self.bank_count[slot] = self.bank_next[slot] = 0
         self.orb[slot] = []
@@ -156,8 +162,15 @@ class _ObjectStore:
 
     def move(self, slot: int, position, velocity, t_pos: float) -> None:
         self.pos[slot], self.vel[slot], self.t_pos[slot] = position, velocity, t_pos
+        speed = math.sqrt(velocity[0] ** 2 + velocity[1] ** 2 + velocity[2] ** 2)
+        self.speed[slot] = speed
+        if speed > self._max_speed:
+            self._max_speed = speed
         if slot not in self._unindexed:
-            self._drift_m = max(self._drift_m, float(np.linalg.norm(self.pos[slot] - self._indexed_pos[slot])))
+            ix, iy, iz = self._indexed_pos[slot].tolist()
+            drift = math.sqrt((position[0] - ix) ** 2 + (position[1] - iy) ** 2 + (position[2] - iz) ** 2)
+            if drift > self._drift_m:
+                self._drift_m = drift
 
     def add_feature(self, slot: int, feature) -> np.ndarray | None:
         """Append one view's feature to the object's bounded set; returns the latent stored, if any."""
@@ -192,38 +205,41 @@ class _ObjectStore:
         self._indexed_pos[slots] = self.pos[slots]
         self._unindexed.clear()
         self._drift_m = 0.0
+        self._max_speed = float(self.speed[slots].max()) if len(slots) else 0.0
 
     def candidates(self, points_m: np.ndarray, t_s: float, radius_m: float, use_index: bool = True):
         """Alive, unexpired slots whose predicted position at ``t_s`` lies within ``radius_m`` of any point;
-        sorted by object id (so the answer does not depend on slot layout). Returns (slots, predicted)."""
+        sorted by object id (so the answer does not depend on slot layout).
+
+        Returns ``(slots, predicted, sq_dist)`` with the squared distances of every point to every slot.
+        The index query widens the radius by the drift since the last build and by the farthest a
+        prediction can move (the fastest object over the TTL), so it misses nothing brute force finds.
+        """
         if not self.slot_of:
-            return np.zeros(0, np.int64), np.zeros((0, 3))
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((len(points_m), 0))
         min_seen = t_s - self.config.ttl_s
         if use_index:
             if self._drift_m > self.config.index_slack_m or len(self._unindexed) > 64 or self._tree is None:
                 self._rebuild_index()
-            alive = self._tree_slots
-            dt = np.maximum(t_s - self.t_pos[alive], 0.0)
-            reach = float(np.max(np.linalg.norm(self.vel[alive], axis=1) * dt)) if len(alive) else 0.0
-            found: set[int] = set()
+            reach = self._max_speed * self.config.ttl_s
+            slots = np.zeros(0, np.int64)
             if self._tree is not None:
-                for hits in self._tree.query_ball_point(points_m, radius_m + self._drift_m + reach):
-                    found.update(hits)
-            slots = self._tree_slots[sorted(found)] if found else np.zeros(0, np.int64)
+                hits = self._tree.query_ball_point(points_m, radius_m + self._drift_m + reach)
+                found = np.fromiter(itertools.chain.from_iterable(hits), np.int64)
+                slots = self._tree_slots[np.unique(found)]
             if self._unindexed:
                 slots = np.concatenate([slots, np.fromiter(self._unindexed, np.int64)])
             slots = slots[self.alive[slots]]
         else:
             slots = np.flatnonzero(self.alive)
         slots = slots[self.t_pos[slots] >= min_seen]
-        if not len(slots):
-            return slots, np.zeros((0, 3))
         pred = self.pos[slots] + self.vel[slots] * np.maximum(t_s - self.t_pos[slots], 0.0)[:, None]
-        d = np.linalg.norm(pred[None, :, :] - points_m[:, None, :], axis=2)
-        keep = (d <= radius_m).any(axis=0)
-        slots, pred = slots[keep], pred[keep]
+        diff = pred[None, :, :] - points_m[:, None, :]
+        sq_dist = np.einsum("ijk,ijk->ij", diff, diff)
+        keep = (sq_dist <= radius_m * radius_m).any(axis=0)
+        slots, pred, sq_dist = slots[keep], pred[keep], sq_dist[:, keep]
         order = np.argsort(self.ids[slots], kind="stable")
-        return slots[order], pred[order]
+        return slots[order], pred[order], sq_dist[:, order]
 
 
 def effective_gate_m(config: MatchingConfig, scale_m: float = 1.0) -> float:
@@ -269,10 +285,9 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     scales = store.class_scales_m[class_ids]
     gate = effective_gate_m(config, float(scales.max()))
     points = np.asarray(obs.positions_m, np.float64)
-    slots, pred = store.candidates(points, obs.t_s, gate, use_index=use_index)
+    slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate, use_index=use_index)
     if not len(slots):
         return MatchResult([None] * n, 0)
-    geo_sq = np.sum((points[:, None, :] - pred[None, :, :]) ** 2, axis=2)
     cost = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2) + _feature_costs(store, obs, slots, config)
     invalid = (geo_sq > config.gate_m ** 2) | (class_ids[:, None] != store.cls[slots][None, :])
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
@@ -286,12 +301,16 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
 
 @dataclass
 class _Provenance:
+    """The edge's per-object state beyond the store: combination views, history, provenance."""
+
     first_seen_s: float
     last_seen_s: float
     confidence: float
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vehicles: dict[str, float] = field(default_factory=dict)  # vehicle -> last time it saw the object
-    views: dict[str, tuple[float, np.ndarray, float]] = field(default_factory=dict)  # vehicle -> (t, g, P)
-    history: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    views: dict[str, tuple[float, tuple, float]] = field(default_factory=dict)  # vehicle -> (t, g, P)
+    history: list[tuple[float, tuple]] = field(default_factory=list)
 
 
 class LiveMap:
@@ -360,38 +379,44 @@ class LiveMap:
         return True
 
     def _combine(self, obs: FrameObservations, i: int, obj_id: int | None) -> ObjectState:
-        """Confidence-weighted position over the recent views of each vehicle (paper eq. 6)."""
+        """Confidence-weighted position over the recent views of each vehicle (paper eq. 6), each view moved
+        to this frame's time along the object's velocity. Plain floats: per object this is a handful of
+        3-vectors, where numpy's per-call cost would dominate."""
         cfg = self.config
         t_s, vehicle = float(obs.t_s), obs.vehicle_id
-        g = np.asarray(obs.positions_m[i], np.float64)
+        gx, gy, gz = (float(x) for x in obs.positions_m[i])
         conf = float(obs.confidences[i])
-        cls = int(obs.class_ids[i])
-        feature = None
-        if obs.features is not None:
-            feature = obs.features[i]
+        feature = obs.features[i] if obs.features is not None else None
         if obj_id is None:
             obj_id = self._next_id
             self._next_id += 1
-            slot = self.store.add(obj_id, cls, g, np.zeros(3), t_s)
+            slot = self.store.add(obj_id, int(obs.class_ids[i]), (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
             prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf)
             self._prov[obj_id] = prov
             self.counters["objects_created"] += 1
-            position, velocity = g, np.zeros(3)
+            prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            position = (gx, gy, gz)
         else:
             slot = self.store.slot_of[obj_id]
             prov = self._prov[obj_id]
-            velocity = self.store.vel[slot]
-            prov.views = {v: view for v, view in prov.views.items() if view[0] >= t_s - cfg.combine_window_s}
-            position = None
-        prov.views[vehicle] = (t_s, g, conf)
-        if position is None:
-            weights = np.array([view[2] for view in prov.views.values()])
-            points = np.array([view[1] + velocity * (t_s - view[0]) for view in prov.views.values()])
-            position = (weights[:, None] * points).sum(axis=0) / max(weights.sum(), 1e-9)
+            vx, vy, vz = prov.velocity_mps
+            oldest = t_s - cfg.combine_window_s
+            prov.views = {v: view for v, view in prov.views.items() if view[0] >= oldest}
+            prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            sw = sx = sy = sz = 0.0
+            for tm, (px, py, pz), pm in prov.views.values():
+                dt = t_s - tm
+                sw += pm
+                sx += pm * (px + vx * dt)
+                sy += pm * (py + vy * dt)
+                sz += pm * (pz + vz * dt)
+            sw = max(sw, 1e-9)
+            position = (sx / sw, sy / sw, sz / sw)
         prov.history.append((t_s, position))
-        prov.history = [h for h in prov.history[-cfg.history_len:] if h[0] >= t_s - cfg.trajectory_window_s]
-        velocity = _fit_velocity(prov.history)
-        self.store.move(slot, position, velocity, t_s)
+        oldest = t_s - cfg.trajectory_window_s
+        prov.history = [h for h in prov.history[-cfg.history_len:] if h[0] >= oldest]
+        prov.position_m, prov.velocity_mps = position, _fit_velocity(prov.history, cfg.trajectory_min_span_s)
+        self.store.move(slot, position, prov.velocity_mps, t_s)
         prov.last_seen_s = t_s
         prov.confidence = max(view[2] for view in prov.views.values())
         prov.vehicles[vehicle] = t_s
@@ -400,11 +425,10 @@ class LiveMap:
         return self._state(obj_id, new_feature=stored)
 
     def _state(self, obj_id: int, new_feature: np.ndarray | None = None) -> ObjectState:
-        slot = self.store.slot_of[obj_id]
         prov = self._prov[obj_id]
-        return ObjectState(obj_id, int(self.store.cls[slot]), tuple(float(x) for x in self.store.pos[slot]),
-                           tuple(float(x) for x in self.store.vel[slot]), prov.confidence, prov.first_seen_s,
-                           prov.last_seen_s, tuple(sorted(prov.vehicles)), new_feature)
+        return ObjectState(obj_id, int(self.store.cls[self.store.slot_of[obj_id]]), prov.position_m,
+                           prov.velocity_mps, prov.confidence, prov.first_seen_s, prov.last_seen_s,
+                           tuple(sorted(prov.vehicles)), new_feature)
 
     def snapshot(self) -> Snapshot:
         ids = sorted(self._prov)
@@ -417,19 +441,36 @@ class LiveMap:
         return [self._state(i) for i in sorted(self._prov)]
 
 
-def _fit_velocity(history: list[tuple[float, np.ndarray]]) -> np.ndarray:
-    """Least-squares constant velocity over the history (the matcher's trajectory model), clamped."""
-    if len(history) < 2:
-        return np.zeros(3)
-    t = np.array([h[0] for h in history])
-    p = np.array([h[1] for h in history])
-    dt = t - t.mean()
-    denom = float(np.sum(dt * dt))
+def _fit_velocity(history: list[tuple[float, tuple[float, float, float]]],
+                  min_span_s: float) -> tuple[float, float, float]:
+    """Least-squares constant velocity over the history (the matcher's trajectory model), clamped. Zero
+    until the history spans ``min_span_s``: two views a few milliseconds apart turn position noise into
+    absurd speeds."""
+    n = len(history)
+    if n < 2 or history[-1][0] - history[0][0] < min_span_s:
+        return (0.0, 0.0, 0.0)
+    st = sx = sy = sz = 0.0
+    for t, (x, y, z) in history:
+        st += t
+        sx += x
+        sy += y
+        sz += z
+    t_mean, x_mean, y_mean, z_mean = st / n, sx / n, sy / n, sz / n
+    denom = vx = vy = vz = 0.0
+    for t, (x, y, z) in history:
+        dt = t - t_mean
+        denom += dt * dt
+        vx += dt * (x - x_mean)
+        vy += dt * (y - y_mean)
+        vz += dt * (z - z_mean)
     if denom < 1e-6:
-        return np.zeros(3)
-    v = (dt[:, None] * (p - p.mean(axis=0))).sum(axis=0) / denom
-    speed = float(np.linalg.norm(v))
-    return v * (MAX_SPEED_MPS / speed) if speed > MAX_SPEED_MPS else v
+        return (0.0, 0.0, 0.0)
+    vx, vy, vz = vx / denom, vy / denom, vz / denom
+    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if speed > MAX_SPEED_MPS:
+        scale = MAX_SPEED_MPS / speed
+        vx, vy, vz = vx * scale, vy * scale, vz * scale
+    return (vx, vy, vz)
 
 
 class LocalMapReplica:
