@@ -62,9 +62,11 @@ def encode_arrays(header: dict, arrays: dict[str, np.ndarray], compress: bool = 
         codec = CODEC_RAW
         if compress and a.nbytes:
             if a.dtype.itemsize == 2:
-                raw, codec = lz4.block.compress(_shuffle(raw, 2), store_size=False), CODEC_LZ4_SHUFFLE
+                packed, packed_codec = lz4.block.compress(_shuffle(raw, 2), store_size=False), CODEC_LZ4_SHUFFLE
             else:
-                raw, codec = lz4.block.compress(raw, store_size=False), CODEC_LZ4
+                packed, packed_codec = lz4.block.compress(raw, store_size=False), CODEC_LZ4
+            if len(packed) < len(raw):  # random bits (ORB descriptors) do not compress: send them as they are
+                raw, codec = packed, packed_codec
         specs.append([name, a.dtype.name, list(a.shape), codec])
         buffers.append(raw)
     return [msgpack.packb({**header, "arrays": specs}, use_bin_type=True), *buffers]
@@ -105,6 +107,8 @@ def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple
         total += nbytes
         if nbytes > limits.max_array_bytes or total > limits.max_total_bytes:
             raise CodecError("oversized", f"array {name!r} of {nbytes} bytes")
+        if codec == CODEC_LZ4_SHUFFLE and dtype.itemsize != 2:
+            raise CodecError("bad_header", f"array {name!r}: shuffle needs a 16-bit dtype")
         buf = bytes(buf)
         if codec == CODEC_RAW:
             raw = buf
@@ -116,8 +120,6 @@ def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple
             except Exception as exc:  # lz4 raises LZ4BlockError, ValueError
                 raise CodecError("bad_lz4", f"array {name!r}: {exc}") from None
             if codec == CODEC_LZ4_SHUFFLE:
-                if dtype.itemsize != 2:
-                    raise CodecError("bad_header", f"array {name!r}: shuffle needs a 16-bit dtype")
                 raw = _unshuffle(raw, 2)
         if len(raw) != nbytes:
             raise CodecError("bad_size", f"array {name!r}: {len(raw)} bytes for shape {shape} {dtype_name}")

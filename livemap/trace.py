@@ -67,10 +67,12 @@ class Frame:
 
 
 def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metric depth to 16-bit millimetres; invalid (<= 0, NaN) and out-of-range depth become 0."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    mm = np.rint(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0) / DEPTH_UNITS_M)
-    mm[(mm <= 0) | (mm > np.iinfo(np.uint16).max)] = 0
+    """Metric depth to 16-bit millimetres; invalid (<= 0, NaN) and out-of-range depth become 0.
+
+    float32 arithmetic is exact enough: a float32 depth read from millimetres comes back to the same
+    millimetre (its error is under 0.01 mm at 65 m)."""
+    mm = np.rint(np.asarray(depth_m, dtype=np.float32) * np.float32(1.0 / DEPTH_UNITS_M))
+    mm[~((mm > 0) & (mm <= np.iinfo(np.uint16).max))] = 0  # also NaN
     return mm.astype(np.uint16)
 
 
