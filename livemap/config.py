@@ -10,8 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, Sequence, TypeVar
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from livemap.classes import CLASS_NAMES
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -164,8 +167,6 @@ class MatchingConfig(StrictModel):
 
     @model_validator(mode="after")
     def _known_classes(self) -> "MatchingConfig":
-        from livemap.classes import CLASS_NAMES
-
         for cls, scale in self.class_scale_m.items():
             if cls not in CLASS_NAMES:
                 raise ValueError(f"class_scale_m: unknown class {cls!r}")
@@ -173,12 +174,8 @@ class MatchingConfig(StrictModel):
                 raise ValueError(f"class_scale_m.{cls}: must be in [0.1, 50] m, got {scale}")
         return self
 
-    def scales_m(self) -> "np.ndarray":
+    def scales_m(self) -> np.ndarray:
         """Geo scale per class index."""
-        import numpy as np
-
-        from livemap.classes import CLASS_NAMES
-
         return np.array([self.class_scale_m.get(c, 1.0) for c in CLASS_NAMES])
 
 

@@ -63,7 +63,7 @@ import numpy as np
 import pyrealsense2 as rs
 
 from livemap.geometry import Intrinsics
-from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m
+from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m, read_jsonl
 
 DEFAULT_POSE_TOLERANCE_S = 0.05
 POSES_SUFFIX = ".poses.jsonl"
@@ -104,7 +104,7 @@ class PoseTable:
         """Read a JSON-lines sidecar; errors name the file and line."""
         path = Path(path)
         times, matrices = [], []
-        for line_no, row in _read_jsonl_numbered(path):
+        for line_no, row in read_jsonl(path, "no poses sidecar"):
             where = f"{path}:{line_no}"
             try:
                 t_s = float(row["t_s"])
@@ -130,26 +130,6 @@ class PoseTable:
             raise PoseNotFoundError(f"{self.source}: no pose within {tolerance_s} s of t_s={t_s:.6f} "
                                     f"(nearest at {self.t_s[best]:.6f}, {gap_s:.6f} s away)")
         return self.cam_to_world[best].copy()
-
-
-def _read_jsonl_numbered(path: Path) -> Iterator[tuple[int, dict]]:
-    """The JSON objects of a JSON-lines file with their line numbers; blank lines are skipped."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise TraceError(f"{path}: missing (no poses sidecar)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TraceError(f"{path}: unreadable ({exc})") from None
-    for line_no, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise TraceError(f"{path}:{line_no}: not valid JSON ({exc.msg})") from None
-        if not isinstance(row, dict):
-            raise TraceError(f"{path}:{line_no}: expected a JSON object")
-        yield line_no, row
 
 
 def write_poses(path, t_s: Sequence[float], cam_to_world: Sequence[np.ndarray]) -> Path:

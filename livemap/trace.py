@@ -96,7 +96,9 @@ def _read_json(path: Path) -> dict:
     return data
 
 
-def _read_jsonl(path: Path) -> list[dict]:
+def read_jsonl(path: Path, what: str = "") -> list[tuple[int, dict]]:
+    """The JSON objects of a JSON-lines file with their line numbers (blank lines skipped); errors name
+    the file and the line. ``what`` says what the file is, for the message when it is missing."""
     rows = []
     try:
         with open(path, encoding="utf-8") as fh:
@@ -109,9 +111,9 @@ def _read_jsonl(path: Path) -> list[dict]:
                     raise TraceError(f"{path}:{line_no}: not valid JSON ({exc.msg})") from None
                 if not isinstance(row, dict):
                     raise TraceError(f"{path}:{line_no}: expected a JSON object")
-                rows.append(row)
+                rows.append((line_no, row))
     except FileNotFoundError:
-        raise TraceError(f"{path}: missing") from None
+        raise TraceError(f"{path}: missing{f' ({what})' if what else ''}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise TraceError(f"{path}: unreadable ({exc})") from None
     return rows
@@ -207,7 +209,7 @@ class Trace:
         if self._steps is None:
             path = self.path / OBJECTS_FILE
             steps = []
-            for line_no, row in enumerate(_read_jsonl(path), 1):
+            for line_no, row in read_jsonl(path):
                 where = f"{path}:{line_no}"
                 try:
                     step, t_s = int(row["step"]), float(row["t_s"])
@@ -220,7 +222,7 @@ class Trace:
 
     def frame_records(self, vehicle_id: str) -> list[dict]:
         self.intrinsics(vehicle_id)
-        return _read_jsonl(self.path / "vehicles" / vehicle_id / FRAMES_FILE)
+        return [row for _, row in read_jsonl(self.path / "vehicles" / vehicle_id / FRAMES_FILE)]
 
     def frames(self, vehicle_id: str, load_images: bool = True) -> Iterator[Frame]:
         intr = self.intrinsics(vehicle_id)
@@ -228,7 +230,7 @@ class Trace:
         steps = {s["step"]: s for s in self.steps()}
         empty_color = np.zeros((0, 0, 3), np.uint8)
         empty_depth = np.zeros((0, 0), np.float32)
-        for line_no, rec in enumerate(self.frame_records(vehicle_id), 1):
+        for line_no, rec in read_jsonl(vdir / FRAMES_FILE):
             where = f"{vdir / FRAMES_FILE}:{line_no}"
             try:
                 index, step, t_s = int(rec["index"]), int(rec["step"]), float(rec["t_s"])
