@@ -48,7 +48,7 @@ import numpy as np
 
 from livemap.classes import CLASS_INDEX, CLASS_NAMES
 from livemap.onnx_model import GPU_PROVIDERS, ModelError, metadata_normalisation, open_session
-from livemap.trace import Frame
+from livemap.trace import Frame, observable
 
 log = logging.getLogger("livemap.detection")
 
@@ -469,14 +469,9 @@ class OracleDetector:
         cam_pos = np.asarray(frame.cam_to_world, np.float64)[:3, 3]
         rows = []
         for obj in frame.objects:
-            if obj.bbox is None or obj.visible_fraction < self.min_visible_fraction:
+            if not observable(obj, cam_pos, self.min_visible_fraction, self.min_box_px, self.max_range_m):
                 continue
-            u0, v0, u1, v1 = obj.bbox
-            if u1 - u0 + 1 < self.min_box_px or v1 - v0 + 1 < self.min_box_px:
-                continue
-            if np.linalg.norm(np.asarray(obj.center_m, np.float64) - cam_pos) > self.max_range_m:
-                continue
-            rows.append(((u0, v0, u1, v1), CLASS_INDEX[obj.cls],
+            rows.append((obj.bbox, CLASS_INDEX[obj.cls],
                          min(max(obj.visible_fraction, MIN_ORACLE_CONFIDENCE), 1.0), obj.id))
         boxes = np.array([r[0] for r in rows], np.float64).reshape(-1, 4)
         classes = np.array([r[1] for r in rows], np.int32)

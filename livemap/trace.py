@@ -48,6 +48,19 @@ class ObjectTruth:
     visible_fraction: float = 0.0
 
 
+def observable(obj: ObjectTruth, camera_position_m, min_visible_fraction: float, min_box_px: float,
+               range_m: float) -> bool:
+    """Whether a camera at ``camera_position_m`` could be expected to detect ``obj``: a box at least
+    ``min_box_px`` on both sides, enough of it visible, its centre within ``range_m``. The oracle detector
+    and the evaluation share this one definition."""
+    if obj.bbox is None or obj.visible_fraction < min_visible_fraction:
+        return False
+    u0, v0, u1, v1 = obj.bbox
+    if u1 - u0 + 1 < min_box_px or v1 - v0 + 1 < min_box_px:
+        return False
+    return float(np.linalg.norm(np.asarray(obj.center_m, np.float64) - camera_position_m)) <= range_m
+
+
 @dataclass(frozen=True)
 class Frame:
     """One RGB-D frame of one vehicle, whatever its source."""

@@ -35,7 +35,7 @@ from livemap.config import MapConfig, StrictModel
 from livemap.detection import OracleDetector
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, Extraction, Intermediate, onnx_detect, oracle_detect
-from livemap.trace import open_trace
+from livemap.trace import observable, open_trace
 from pydantic import Field
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
@@ -166,12 +166,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
         current_t = frame.t_s
         cam = frame.cam_to_world[:3, 3]
         for obj in frame.objects:
-            if obj.bbox is None or obj.visible_fraction < config.min_visible_fraction:
-                continue
-            u0, v0, u1, v1 = obj.bbox
-            if u1 - u0 + 1 < config.min_box_px or v1 - v0 + 1 < config.min_box_px:
-                continue
-            if np.linalg.norm(np.asarray(obj.center_m) - cam) <= config.range_m:
+            if observable(obj, cam, config.min_visible_fraction, config.min_box_px, config.range_m):
                 visible_by_step[step_of_time[frame.t_s]].add(obj.id)
         t0 = time.perf_counter()
         inter = plane.vehicle_stages(frame, partition, replicas[frame.vehicle_id])
