@@ -40,6 +40,8 @@ test: setup
 
 bench: setup
 	$(PY) bench/bench_trace_generation.py
+	$(PY) bench/bench_stages.py
+	$(PY) bench/bench_matching.py
 
 clean:
 	rm -rf $(VENV) .cache out
