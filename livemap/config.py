@@ -190,3 +190,69 @@ class MapConfig(StrictModel):
     max_features_per_object: int = Field(8, ge=1, le=64, description="bounded multi-view feature set")
     index_slack_m: float = Field(5.0, gt=0.0, le=100.0, description="movement before the spatial index is rebuilt")
     matching: MatchingConfig = MatchingConfig()
+
+
+# ------------------------------------------------------------------------------------------- runtime
+
+
+class DataPlaneConfig(StrictModel):
+    """The stages' models; a vehicle and its edge must agree on ``features``."""
+
+    detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only) or a .onnx path")
+    features: Literal["vae", "orb", "none"] = "none"
+    vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae)")
+    oracle_trace: Path | None = Field(None, description="the trace an edge's oracle reads ground truth from (y=0)")
+    centre_from_class: bool = True
+
+
+class VehicleEndpoints(StrictModel):
+    upload: str = Field("tcp://127.0.0.1:5555", description="edge ROUTER: uploads, control, heartbeats")
+    deltas: str = Field("tcp://127.0.0.1:5556", description="edge PUB: map deltas")
+    snapshots: str = Field("tcp://127.0.0.1:5557", description="edge ROUTER: snapshots")
+
+
+class EdgeEndpoints(StrictModel):
+    upload: str = "tcp://*:5555"
+    deltas: str = "tcp://*:5556"
+    snapshots: str = "tcp://*:5557"
+    stats_http: str = Field("127.0.0.1:8088", description="host:port of GET /stats ('' to disable)")
+
+
+class VehicleConfig(StrictModel):
+    """``livemap-vehicle``: one connected vehicle."""
+
+    vehicle_id: str = Field(..., min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
+    source: str = Field(..., description="a trace folder, a .db3/.bag recording, or realsense[:SERIAL]")
+    source_vehicle: str | None = Field(None, description="which vehicle of a trace (default: vehicle_id)")
+    poses: Path | None = Field(None, description="pose sidecar of a recording (default: beside it)")
+    replay: Literal["realtime", "fast"] = "realtime"
+    partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
+    max_in_flight: int = Field(4, ge=1, le=256)
+    heartbeat_s: float = Field(1.0, gt=0.0, le=60.0)
+    edge_timeout_s: float = Field(3.0, gt=0.0, le=300.0, description="silence after which the edge is down")
+    max_frames: int | None = Field(None, ge=1)
+    records: Path | None = Field(None, description="JSON lines, one record per frame")
+    endpoints: VehicleEndpoints = VehicleEndpoints()
+    data_plane: DataPlaneConfig = DataPlaneConfig()
+    map: MapConfig = MapConfig()
+
+
+class StaticPolicy(StrictModel):
+    """What the edge answers a control request with until the control plane lands."""
+
+    x: int = Field(1, ge=0, le=1, description="scheduled (1) or not (0)")
+    y: int = Field(3, ge=0, le=4)
+
+
+class EdgeConfig(StrictModel):
+    """``livemap-edge``: the edge server."""
+
+    endpoints: EdgeEndpoints = EdgeEndpoints()
+    workers: int = Field(2, ge=1, le=64, description="parallel server queues for the stages vehicles did not run")
+    queue_size: int = Field(512, ge=1, le=100_000)
+    deadline_s: float = Field(1.0, gt=0.0, le=60.0, description="frames waiting longer are dropped")
+    max_message_bytes: int = Field(32 * 1024 * 1024, ge=1024, le=1 << 30)
+    vehicle_timeout_s: float = Field(10.0, gt=0.0)
+    policy: StaticPolicy = StaticPolicy()
+    data_plane: DataPlaneConfig = DataPlaneConfig()
+    map: MapConfig = MapConfig()

@@ -477,3 +477,27 @@ def _unpack_features(kind: str, arrays: dict[str, np.ndarray]):
             offset += int(c)
         return out
     return None
+
+
+def data_plane_from_config(config, trace=None) -> DataPlane:
+    """A ``DataPlane`` from a ``livemap.config.DataPlaneConfig``. The oracle detector reads ground truth:
+    from the frames themselves on a vehicle, from ``trace`` (or ``config.oracle_trace``) on an edge."""
+    from livemap.detection import OnnxDetector, OracleDetector
+    from livemap.features import OrbExtractor, VaeEncoder
+    from livemap.trace import open_trace
+
+    if config.detector == "oracle":
+        if trace is None and config.oracle_trace is not None:
+            trace = open_trace(config.oracle_trace)
+        detect = oracle_detect(OracleDetector(), trace)
+    else:
+        detect = onnx_detect(OnnxDetector(config.detector))
+    if config.features == "vae":
+        if config.vae is None:
+            raise ValueError("features: vae needs data_plane.vae, the encoder's .onnx path")
+        extraction = Extraction.vae(VaeEncoder(config.vae))
+    elif config.features == "orb":
+        extraction = Extraction.orb(OrbExtractor())
+    else:
+        extraction = Extraction.none()
+    return DataPlane(detect, extraction, centre_from_class=config.centre_from_class)

@@ -31,10 +31,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from livemap.classes import CLASS_NAMES
-from livemap.config import MapConfig, StrictModel
+from livemap.config import DataPlaneConfig, MapConfig, StrictModel
 from livemap.detection import OracleDetector
 from livemap.map import LiveMap, LocalMapReplica
-from livemap.pipeline import DataPlane, Extraction, Intermediate, onnx_detect, oracle_detect
+from livemap.pipeline import DataPlane, Intermediate, data_plane_from_config, oracle_detect
 from livemap.trace import observable, open_trace
 from pydantic import Field
 
@@ -62,27 +62,14 @@ def default_features() -> str:
 
 
 def build_data_plane(trace, detector: str, features: str, vae_path: str | None, config: EvalConfig) -> DataPlane:
+    """The data plane to evaluate; the oracle uses the evaluation's own visibility rule."""
+    if features == "vae" and vae_path is None:
+        vae_path = str(SHIPPED_VAE)
+    plane = data_plane_from_config(DataPlaneConfig(detector=detector, features=features, vae=vae_path), trace)
     if detector == "oracle":
-        detect = oracle_detect(OracleDetector(min_visible_fraction=config.min_visible_fraction,
-                                              min_box_px=config.min_box_px, max_range_m=config.range_m), trace)
-    else:
-        from livemap.detection import OnnxDetector
-
-        detect = onnx_detect(OnnxDetector(detector))
-    if features == "vae":
-        from livemap.features import VaeEncoder
-
-        path = vae_path or str(SHIPPED_VAE)
-        extraction = Extraction.vae(VaeEncoder(path))
-    elif features == "orb":
-        from livemap.features import OrbExtractor
-
-        extraction = Extraction.orb(OrbExtractor())
-    elif features == "none":
-        extraction = Extraction.none()
-    else:
-        raise ValueError(f"unknown features {features!r}; expected vae, orb or none")
-    return DataPlane(detect, extraction)
+        plane.detect = oracle_detect(OracleDetector(min_visible_fraction=config.min_visible_fraction,
+                                                    min_box_px=config.min_box_px, max_range_m=config.range_m), trace)
+    return plane
 
 
 def _box_distances(gt_boxes: list, points: np.ndarray) -> np.ndarray:

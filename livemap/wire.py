@@ -1,0 +1,193 @@
+"""The LiveMap wire protocol over ZeroMQ (DESIGN.md, "Wire").
+
+Every message is ``[PROTOCOL, type, header, buffer...]``: a protocol/version frame, a one-byte message
+type, a msgpack header and raw (LZ4) array buffers (``livemap.codec``). Sockets:
+
+* vehicle DEALER -> edge ROUTER (``upload`` endpoint): ``UPLOAD`` (an intermediate), ``CONTROL_REQUEST``,
+  ``HEARTBEAT``; the edge answers on the same connection with ``RESULT`` (a frame's fate: applied or
+  dropped with a reason), ``CONTROL_RESPONSE`` and ``HEARTBEAT``.
+* edge PUB -> vehicle SUB (``deltas`` endpoint): ``DELTA``.
+* vehicle DEALER -> edge ROUTER (``snapshots`` endpoint): ``SNAPSHOT_REQUEST`` -> ``SNAPSHOT``.
+
+Input from the network is untrusted: ``decode`` checks the protocol, the type, the header's fields and the
+arrays' dtypes and shapes, and raises ``WireError`` with a short ``reason`` (the counter key). Nothing is
+unpickled; sizes are capped before anything is decompressed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
+from livemap.map import Delta, ObjectState, Snapshot
+from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
+
+PROTOCOL = b"LMAP/1"
+MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # also set as ZMQ_MAXMSGSIZE on receiving sockets
+
+UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
+TYPE_NAMES = {UPLOAD: "upload", RESULT: "result", CONTROL_REQUEST: "control_request",
+              CONTROL_RESPONSE: "control_response", HEARTBEAT: "heartbeat", DELTA: "delta",
+              SNAPSHOT_REQUEST: "snapshot_request", SNAPSHOT: "snapshot"}
+
+
+class WireError(ValueError):
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass
+class Message:
+    type: int
+    header: dict
+    arrays: dict[str, np.ndarray]
+
+
+def encode(msg_type: int, header: dict, arrays: dict[str, np.ndarray] | None = None,
+           compress: bool = True) -> list[bytes]:
+    return [PROTOCOL, bytes([msg_type]), *encode_arrays(header, arrays or {}, compress=compress)]
+
+
+def decode(frames: list, limits: Limits = DEFAULT_LIMITS) -> Message:
+    """Check and decode one message (without a ROUTER's identity frame)."""
+    frames = [bytes(f) for f in frames]
+    if len(frames) < 3:
+        raise WireError("truncated", f"{len(frames)} frames")
+    if frames[0] != PROTOCOL:
+        raise WireError("bad_protocol", f"protocol frame {frames[0][:16]!r}")
+    if len(frames[1]) != 1 or frames[1][0] not in TYPE_NAMES:
+        raise WireError("bad_type", f"message type {frames[1][:4]!r}")
+    try:
+        header, arrays = decode_arrays(frames[2:], limits)
+    except CodecError as exc:
+        raise WireError(exc.reason, str(exc)) from None
+    return Message(frames[1][0], header, arrays)
+
+
+def _require(header: dict, key: str, kind, reason: str = "bad_header"):
+    value = header.get(key)
+    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+        raise WireError(reason, f"header field {key!r} missing or not {kind}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------- uploads
+
+
+def encode_upload(inter: Intermediate, seq: int) -> list[bytes]:
+    return encode(UPLOAD, {**inter.header, "seq": int(seq)}, inter.arrays)
+
+
+def decode_upload(msg: Message) -> tuple[Intermediate, int]:
+    header = dict(msg.header)
+    seq = _require(header, "seq", int)
+    header.pop("seq")
+    inter = Intermediate(header, msg.arrays)
+    try:
+        validate_intermediate(inter)
+    except PipelineError as exc:
+        raise WireError(exc.reason, str(exc)) from None
+    return inter, seq
+
+
+# ---------------------------------------------------------------------------------------- deltas
+
+
+def _states_to_arrays(states, latent_dim: int, features: dict[int, np.ndarray] | None = None):
+    n = len(states)
+    arrays = {
+        "ids": np.array([s.id for s in states], np.int64),
+        "cls": np.array([s.cls for s in states], np.int32),
+        "pos": np.array([s.position_m for s in states], np.float64).reshape(n, 3),
+        "vel": np.array([s.velocity_mps for s in states], np.float64).reshape(n, 3),
+        "conf": np.array([s.confidence for s in states], np.float32),
+        "seen": np.array([(s.first_seen_s, s.last_seen_s) for s in states], np.float64).reshape(n, 2),
+    }
+    rows, feats = [], []
+    if features is None:  # a delta: each state's newly stored latent
+        for i, s in enumerate(states):
+            if s.new_feature is not None:
+                rows.append(i)
+                feats.append(np.asarray(s.new_feature, np.float32))
+    else:  # a snapshot: every stored latent, oldest first
+        for i, s in enumerate(states):
+            for f in features.get(s.id, ()):
+                rows.append(i)
+                feats.append(np.asarray(f, np.float32))
+    if latent_dim:
+        arrays["feat_rows"] = np.array(rows, np.int32)
+        arrays["feat"] = np.array(feats, np.float32).reshape(len(feats), latent_dim)
+    return arrays, [list(s.vehicles) for s in states]
+
+
+def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
+    n = a["ids"].shape[0] if "ids" in a else -1
+    expected = {"ids": ("int64", (n,)), "cls": ("int32", (n,)), "pos": ("float64", (n, 3)),
+                "vel": ("float64", (n, 3)), "conf": ("float32", (n,)), "seen": ("float64", (n, 2))}
+    for name, (dtype, shape) in expected.items():
+        if name not in a or a[name].dtype.name != dtype or a[name].shape != shape:
+            raise WireError("bad_shape", f"{name} must be {dtype} {shape}")
+    vehicles = header.get("vehicles")
+    if not isinstance(vehicles, list) or len(vehicles) != n or \
+            not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in vehicles):
+        raise WireError("bad_header", "vehicles must list each object's contributing vehicles")
+    for name in ("pos", "vel", "seen", "conf"):
+        if not np.all(np.isfinite(a[name])):
+            raise WireError("bad_value", f"{name} not finite")
+    rows = a.get("feat_rows")
+    feats = a.get("feat")
+    if (rows is None) != (feats is None) or (rows is not None and (
+            rows.ndim != 1 or feats.ndim != 2 or len(rows) != len(feats) or (len(rows) and (
+                rows.min() < 0 or rows.max() >= n)) or rows.dtype.name != "int32" or feats.dtype.name != "float32")):
+        raise WireError("bad_shape", "feat_rows and feat must pair up")
+    states = [ObjectState(int(a["ids"][i]), int(a["cls"][i]), tuple(float(x) for x in a["pos"][i]),
+                          tuple(float(x) for x in a["vel"][i]), float(a["conf"][i]), float(a["seen"][i, 0]),
+                          float(a["seen"][i, 1]), tuple(vehicles[i])) for i in range(n)]
+    return states, rows, feats
+
+
+def encode_delta(delta: Delta, latent_dim: int) -> list[bytes]:
+    arrays, vehicles = _states_to_arrays(delta.changed, latent_dim)
+    arrays["removed"] = np.array(delta.removed, np.int64)
+    header = {"version": delta.version, "t_s": delta.t_s, "frames": list(delta.frames), "vehicles": vehicles}
+    return encode(DELTA, header, arrays)
+
+
+def decode_delta(msg: Message) -> Delta:
+    h = msg.header
+    version = _require(h, "version", int)
+    t_s = _require(h, "t_s", (int, float))
+    frames = h.get("frames")
+    if not isinstance(frames, list) or not all(isinstance(f, str) for f in frames):
+        raise WireError("bad_header", "frames must be a list of frame ids")
+    removed = msg.arrays.get("removed")
+    if removed is None or removed.dtype.name != "int64" or removed.ndim != 1:
+        raise WireError("bad_shape", "removed must be int64 (R,)")
+    states, rows, feats = _arrays_to_states(h, msg.arrays)
+    if rows is not None:
+        states = list(states)
+        for r, f in zip(rows, feats):
+            s = states[int(r)]
+            states[int(r)] = ObjectState(s.id, s.cls, s.position_m, s.velocity_mps, s.confidence, s.first_seen_s,
+                                         s.last_seen_s, s.vehicles, f.copy())
+    return Delta(version, float(t_s), tuple(frames), tuple(states), tuple(int(x) for x in removed))
+
+
+def encode_snapshot(snapshot: Snapshot, latent_dim: int) -> list[bytes]:
+    arrays, vehicles = _states_to_arrays(snapshot.objects, latent_dim, snapshot.features)
+    return encode(SNAPSHOT, {"version": snapshot.version, "t_s": snapshot.t_s, "vehicles": vehicles}, arrays)
+
+
+def decode_snapshot(msg: Message) -> Snapshot:
+    h = msg.header
+    version = _require(h, "version", int)
+    t_s = _require(h, "t_s", (int, float))
+    states, rows, feats = _arrays_to_states(h, msg.arrays)
+    features: dict[int, list[np.ndarray]] = {}
+    if rows is not None:
+        for r, f in zip(rows, feats):
+            features.setdefault(states[int(r)].id, []).append(f.copy())
+    return Snapshot(version, float(t_s), tuple(states), {k: np.stack(v) for k, v in features.items()})
