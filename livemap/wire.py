@@ -149,10 +149,12 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
     return states, rows, feats
 
 
-def encode_delta(delta: Delta, latent_dim: int) -> list[bytes]:
+def encode_delta(delta: Delta, latent_dim: int, extra: dict | None = None) -> list[bytes]:
+    """``extra`` header fields ride along (the edge's ``epoch``: a restarted edge starts a new one)."""
     arrays, vehicles = _states_to_arrays(delta.changed, latent_dim)
     arrays["removed"] = np.array(delta.removed, np.int64)
-    header = {"version": delta.version, "t_s": delta.t_s, "frames": list(delta.frames), "vehicles": vehicles}
+    header = {**(extra or {}), "version": delta.version, "t_s": delta.t_s, "frames": list(delta.frames),
+              "vehicles": vehicles}
     return encode(DELTA, header, arrays)
 
 
@@ -176,9 +178,10 @@ def decode_delta(msg: Message) -> Delta:
     return Delta(version, float(t_s), tuple(frames), tuple(states), tuple(int(x) for x in removed))
 
 
-def encode_snapshot(snapshot: Snapshot, latent_dim: int) -> list[bytes]:
+def encode_snapshot(snapshot: Snapshot, latent_dim: int, extra: dict | None = None) -> list[bytes]:
     arrays, vehicles = _states_to_arrays(snapshot.objects, latent_dim, snapshot.features)
-    return encode(SNAPSHOT, {"version": snapshot.version, "t_s": snapshot.t_s, "vehicles": vehicles}, arrays)
+    header = {**(extra or {}), "version": snapshot.version, "t_s": snapshot.t_s, "vehicles": vehicles}
+    return encode(SNAPSHOT, header, arrays)
 
 
 def decode_snapshot(msg: Message) -> Snapshot:
