@@ -1,0 +1,18 @@
+# livemap-edge --config config/edge.yaml   (installed as /etc/livemap/edge.yaml)
+endpoints:
+  upload: tcp://*:5555        # vehicles' DEALER sockets connect here
+  deltas: tcp://*:5556        # map deltas are published here
+  snapshots: tcp://*:5557
+  stats_http: 127.0.0.1:8088  # GET /stats
+workers: 2                    # parallel server queues for the stages vehicles left to the edge
+queue_size: 512
+deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
+policy:                       # the control plane's answer until HEAD/D-HEAD land
+  x: 1
+  y: 3
+data_plane:
+  detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
+  features: vae
+  vae: /opt/livemap/models/vae_encoder.onnx
+map:
+  ttl_s: 1.0

@@ -1,0 +1,17 @@
+# livemap-vehicle --config config/vehicle.yaml   (installed as /etc/livemap/vehicle.yaml)
+vehicle_id: cav_0
+source: realsense            # or a trace folder, or a .db3/.bag recording (poses: its sidecar)
+replay: realtime
+partition: null              # null: ask the edge (control request); 0..4 to fix y
+max_in_flight: 4
+heartbeat_s: 1.0
+edge_timeout_s: 3.0          # after this long without a word from the edge, run everything locally
+records: /var/log/livemap/frames.jsonl
+endpoints:
+  upload: tcp://edge.local:5555
+  deltas: tcp://edge.local:5556
+  snapshots: tcp://edge.local:5557
+data_plane:
+  detector: /opt/livemap/models/detector.onnx
+  features: vae              # must match the edge
+  vae: /opt/livemap/models/vae_encoder.onnx
