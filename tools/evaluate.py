@@ -101,10 +101,42 @@ def _frames_in_time_order(trace):
     return heapq.merge(*iters, key=lambda f: (f.t_s, f.vehicle_id))
 
 
+def visible_truth(trace, config: EvalConfig) -> dict[float, list]:
+    """Per step time, the objects visible to at least one connected vehicle (ground truth only, no images)."""
+    steps = {s["t_s"]: s for s in trace.steps()}
+    visible: dict[float, set[int]] = defaultdict(set)
+    for vehicle in trace.vehicles:
+        for frame in trace.frames(vehicle, load_images=False):
+            cam = frame.cam_to_world[:3, 3]
+            for obj in frame.objects:
+                if observable(obj, cam, config.min_visible_fraction, config.min_box_px, config.range_m):
+                    visible[frame.t_s].add(obj.id)
+    return {t: [steps[t]["objects"][i] for i in sorted(visible.get(t, ()))] for t in sorted(steps)}
+
+
+def make_step(t_s: float, truths: list, states) -> _Step:
+    """The ground truth and the map at one step; the map objects updated at ``t_s`` are the hypotheses."""
+    states = list(states)
+    updated = np.array([abs(s.last_seen_s - t_s) < 1e-9 for s in states], bool)
+    return _Step(t_s, [o.id for o in truths], [o.cls for o in truths],
+                 [(o.center_m, o.size_m, o.yaw_rad) for o in truths],
+                 np.array([o.center_m for o in truths]).reshape(-1, 3), [s.id for s in states],
+                 [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3), updated)
+
+
+def write_tracks_header(writer) -> None:
+    writer.writerow(["t_s", "id", "cls", "x_m", "y_m", "z_m", "last_seen_s"])
+
+
+def write_tracks(writer, t_s: float, states) -> None:
+    for s in states:
+        writer.writerow([f"{t_s:.3f}", s.id, CLASS_NAMES[s.cls], f"{s.position_m[0]:.3f}", f"{s.position_m[1]:.3f}",
+                         f"{s.position_m[2]:.3f}", f"{s.last_seen_s:.3f}"])
+
+
 def evaluate(trace_dir, detector: str | None = None, features: str | None = None, partition: int = 3,
              vae_path: str | None = None, config: EvalConfig | None = None, export_tracks: str | None = None,
              progress: bool = False) -> dict:
-    import motmetrics as mm
     from tqdm import tqdm
 
     config = config or EvalConfig()
@@ -115,35 +147,21 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     kind = plane.extraction.kind
     live = LiveMap(config.map, kind, plane.extraction.latent_dim)
     replicas = {v: LocalMapReplica(config.map, kind, plane.extraction.latent_dim) for v in trace.vehicles}
-    steps_gt = {s["step"]: s for s in trace.steps()}
-    visible_by_step: dict[int, set[int]] = defaultdict(set)
-    step_of_time: dict[float, int] = {s["t_s"]: s["step"] for s in trace.steps()}
-    bytes_shipped = 0
-    bytes_raw = 0
-    rejected = Counter()
-    frames = 0
+    truth = visible_truth(trace, config)
+    bytes_shipped = bytes_raw = frames = 0
     steps: list[_Step] = []
     stage_s = Counter()
     tracks = open(export_tracks, "w", newline="") if export_tracks else None
     writer = csv.writer(tracks) if tracks else None
     if writer:
-        writer.writerow(["t_s", "id", "cls", "x_m", "y_m", "z_m", "last_seen_s"])
+        write_tracks_header(writer)
     started = time.perf_counter()
 
     def close_step(t_s: float) -> None:
-        step = steps_gt[step_of_time[t_s]]
-        ids = sorted(visible_by_step.get(step["step"], ()))
-        objs = [step["objects"][i] for i in ids]
         states = live.objects()
-        updated = np.array([abs(s.last_seen_s - t_s) < 1e-9 for s in states], bool)
-        steps.append(_Step(t_s, ids, [o.cls for o in objs], [(o.center_m, o.size_m, o.yaw_rad) for o in objs],
-                           np.array([o.center_m for o in objs]).reshape(-1, 3), [s.id for s in states],
-                           [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3),
-                           updated))
+        steps.append(make_step(t_s, truth.get(t_s, []), states))
         if writer:
-            for s in states:
-                writer.writerow([f"{t_s:.3f}", s.id, CLASS_NAMES[s.cls], f"{s.position_m[0]:.3f}",
-                                 f"{s.position_m[1]:.3f}", f"{s.position_m[2]:.3f}", f"{s.last_seen_s:.3f}"])
+            write_tracks(writer, t_s, states)
 
     current_t = None
     n_frames_total = sum(len(trace.frame_records(v)) for v in trace.vehicles)
@@ -151,18 +169,13 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
         if current_t is not None and frame.t_s != current_t:
             close_step(current_t)
         current_t = frame.t_s
-        cam = frame.cam_to_world[:3, 3]
-        for obj in frame.objects:
-            if observable(obj, cam, config.min_visible_fraction, config.min_box_px, config.range_m):
-                visible_by_step[step_of_time[frame.t_s]].add(obj.id)
         t0 = time.perf_counter()
         inter = plane.vehicle_stages(frame, partition, replicas[frame.vehicle_id])
         t1 = time.perf_counter()
         wire = inter.to_wire()
         bytes_shipped += sum(len(b) for b in wire)
         bytes_raw += inter.nbytes_raw()
-        received = Intermediate.from_wire(wire)
-        obs, proposals, version = plane.edge_stages(received)
+        obs, proposals, version = plane.edge_stages(Intermediate.from_wire(wire))
         t2 = time.perf_counter()
         delta = live.apply(obs, proposals, version)
         t3 = time.perf_counter()
@@ -177,6 +190,21 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
         close_step(current_t)
     if tracks:
         tracks.close()
+    wall_s = time.perf_counter() - started
+    return {
+        "trace": str(trace_dir), "detector": detector, "features": features, "partition": partition,
+        "frames": frames, **score_steps(steps, config),
+        "map_objects_created": live.counters["objects_created"],
+        "counters": {**plane.counters, **live.counters},
+        "bytes_per_frame": round(bytes_shipped / max(frames, 1)), "raw_bytes_per_frame": round(bytes_raw / max(frames, 1)),
+        "seconds": {k: round(v, 3) for k, v in stage_s.items()} | {"wall": round(wall_s, 2)},
+        "config": config.model_dump(mode="json"),
+    }
+
+
+def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
+    """The map against ground truth over all steps: the paper's detected ratio, CLEAR-MOT, IDF1, RMSE."""
+    import motmetrics as mm
 
     # Identity of each map object: the ground truth it was most often associated with (global, like IDF1).
     votes: dict[int, Counter] = defaultdict(Counter)
@@ -234,9 +262,11 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     mh = mm.metrics.create()
     names = [n for n, acc in accumulators.items() if len(acc.events)]
     summary = mh.compute_many([accumulators[n] for n in names], names=names,
-                              metrics=["mota", "motp", "idf1", "num_switches", "num_objects"])
+                              metrics=["mota", "motp", "idf1", "num_switches", "num_objects"]) if names else None
 
     def row(name: str) -> dict:
+        if summary is None or name not in names:
+            return {"mota": None, "motp_m": None, "idf1": None, "id_switches": 0}
         r = summary.loc[name]
         return {"mota": _num(r["mota"]), "motp_m": _num(r["motp"]), "idf1": _num(r["idf1"]),
                 "id_switches": int(r["num_switches"])}
@@ -247,18 +277,9 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
             per_class[cls] = {"ground_truth": per_class_total[cls],
                               "detected_ratio": _ratio(per_class_detected[cls], per_class_total[cls]),
                               **(row(cls) if cls in names else {})}
-    wall_s = time.perf_counter() - started
-    return {
-        "trace": str(trace_dir), "detector": detector, "features": features, "partition": partition,
-        "frames": frames, "steps": len(steps), "ground_truth": total_gt, "detected": detected,
-        "detected_ratio": _ratio(detected, total_gt), **row("all"),
-        "rmse_m": _rmse(errors_box), "rmse_centre_m": _rmse(errors_centre),
-        "map_objects_created": live.counters["objects_created"], "per_class": per_class,
-        "counters": {**plane.counters, **live.counters, **{f"rejected_{k}": v for k, v in rejected.items()}},
-        "bytes_per_frame": round(bytes_shipped / max(frames, 1)), "raw_bytes_per_frame": round(bytes_raw / max(frames, 1)),
-        "seconds": {k: round(v, 3) for k, v in stage_s.items()} | {"wall": round(wall_s, 2)},
-        "config": config.model_dump(mode="json"),
-    }
+    return {"steps": len(steps), "ground_truth": total_gt, "detected": detected,
+            "detected_ratio": _ratio(detected, total_gt), **row("all"),
+            "rmse_m": _rmse(errors_box), "rmse_centre_m": _rmse(errors_centre), "per_class": per_class}
 
 
 def _num(x) -> float | None:
