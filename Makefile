@@ -5,7 +5,6 @@ SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,dev
 # pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
-DEMO_TRACE ?= .cache/traces/default
 
 .PHONY: setup system-packages demo test bench clean
 
@@ -30,10 +29,7 @@ system-packages:
 	fi
 
 demo: setup
-	@if [ ! -f $(DEMO_TRACE)/trace.json ]; then \
-	  $(VENV)/bin/livemap trace generate --out $(DEMO_TRACE); fi
-	$(VENV)/bin/livemap trace info $(DEMO_TRACE)
-	$(VENV)/bin/livemap trace check-geometry $(DEMO_TRACE)
+	$(VENV)/bin/livemap demo --json out/demo/summary.json
 
 test: setup
 	$(PY) -m pytest -q

@@ -119,6 +119,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tools.demo import format_summary, run_demo
+
+    if args.partition is not None and args.partition not in range(5):
+        raise ConfigError(f"--partition must be 0..4, got {args.partition}")
+    if args.vehicles < 1 or args.seconds <= 0:
+        raise ConfigError("--vehicles must be >= 1 and --seconds > 0")
+    result = run_demo(vehicles=args.vehicles, seconds=args.seconds, partition=args.partition, json_path=args.json,
+                      out_dir=Path(args.out), progress=not args.no_progress)
+    print(format_summary(result))
+    print(f"plots: {Path(args.out) / 'latency_cdf.png'}, {Path(args.out) / 'top_view.png'}")
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- parser
 
 
@@ -204,6 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--export-tracks", metavar="PATH", help="CSV of every map object at every time step")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
+    demo.add_argument("--vehicles", type=int, default=4)
+    demo.add_argument("--seconds", type=float, default=10.0)
+    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge decides)")
+    demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
+    demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
+    demo.add_argument("--no-progress", action="store_true")
+    demo.set_defaults(func=cmd_demo)
     return parser
 
 

@@ -1,0 +1,295 @@
+"""``livemap demo``: one edge server and N vehicle agents as real processes on loopback, replaying the
+default synthetic trace (generated and cached on first use), then a summary of latency, bytes and map
+accuracy, a JSON file and plots under ``out/demo/``.
+
+The demo itself is a third party on the wire: it subscribes to the edge's deltas like any vehicle, keeps a
+replica of the map, and scores that replica against the trace's ground truth with the evaluation's rules.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from livemap import wire
+from livemap.config import GeneratorConfig
+from livemap.map import LocalMapReplica
+from livemap.trace import open_trace, write_json_atomic
+from tools.evaluate import EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth
+
+DEFAULT_TRACE = Path(".cache/traces/default")
+
+
+def free_ports(n: int) -> list[int]:
+    sockets, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        sockets.append(s)
+        ports.append(s.getsockname()[1])
+    for s in sockets:
+        s.close()
+    return ports
+
+
+def ensure_trace(vehicles: int, seconds: float, progress: bool = True) -> Path:
+    """The default trace (4 vehicles, 10 s) or, for other sizes, one cached beside it."""
+    default = GeneratorConfig()
+    if vehicles <= default.vehicles and seconds <= default.seconds:
+        path = DEFAULT_TRACE
+        config = default
+    else:
+        path = DEFAULT_TRACE.with_name(f"demo-v{vehicles}-s{seconds:g}")
+        config = GeneratorConfig(vehicles=vehicles, seconds=seconds)
+    if not (path / "trace.json").exists():
+        from tools.citygen.generate import generate_trace
+
+        print(f"generating the demo trace {path} (first run only)", file=sys.stderr)
+        generate_trace(config, path, overwrite=path.exists(), progress=progress)
+    return path
+
+
+class MapObserver(threading.Thread):
+    """Subscribes to the edge's deltas, keeps a replica, remembers the map at the end of each step."""
+
+    def __init__(self, deltas: str, snapshots: str, feature_kind: str, latent_dim: int):
+        super().__init__(daemon=True)
+        import zmq
+
+        self.ctx = zmq.Context.instance()
+        self.sub = self.ctx.socket(zmq.SUB)
+        self.sub.setsockopt(zmq.LINGER, 0)
+        self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self.sub.connect(deltas)
+        self.snap = self.ctx.socket(zmq.DEALER)
+        self.snap.setsockopt(zmq.LINGER, 0)
+        self.snap.connect(snapshots)
+        self.replica = LocalMapReplica(feature_kind=feature_kind, latent_dim=latent_dim)
+        self.latent_dim = latent_dim
+        self.states_by_t: dict[float, list] = {}
+        self.deltas = 0
+        self.gaps = 0
+        self._stop = threading.Event()
+
+    def run(self) -> None:
+        import zmq
+
+        poller = zmq.Poller()
+        poller.register(self.sub, zmq.POLLIN)
+        poller.register(self.snap, zmq.POLLIN)
+        while not self._stop.is_set():
+            for sock, _ in poller.poll(100):
+                frames = sock.recv_multipart()
+                try:
+                    msg = wire.decode(frames)
+                    if msg.type == wire.SNAPSHOT:
+                        self.replica.load_snapshot(wire.decode_snapshot(msg))
+                        continue
+                    if msg.type != wire.DELTA:
+                        continue
+                    delta = wire.decode_delta(msg)
+                except wire.WireError as exc:
+                    print(f"demo observer: bad message from the edge: {exc}", file=sys.stderr)
+                    continue
+                self.deltas += 1
+                if not self.replica.apply(delta):
+                    self.gaps += 1
+                    self.snap.send_multipart(wire.encode(wire.SNAPSHOT_REQUEST, {"vehicle_id": "demo-observer"}))
+                    continue
+                self.states_by_t[delta.t_s] = list(self.replica.states.values())
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.join(timeout=2)
+        self.sub.close()
+        self.snap.close()
+
+
+def _stats(url: str) -> dict | None:
+    try:
+        with urllib.request.urlopen(url, timeout=1.0) as response:
+            return json.loads(response.read())
+    except (OSError, ValueError):
+        return None
+
+
+def _percentiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p95": None, "p99": None}
+    return {f"p{q}": round(float(np.percentile(values, q)), 2) for q in (50, 95, 99)}
+
+
+def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = None, json_path: str | None = None,
+             out_dir: Path = Path("out/demo"), progress: bool = True) -> dict:
+    trace_dir = ensure_trace(vehicles, seconds, progress)
+    trace = open_trace(trace_dir)
+    vehicle_ids = trace.vehicles[:vehicles]
+    run_dir = out_dir / "run"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    upload, deltas, snapshots, http = free_ports(4)
+    shipped = SHIPPED_DETECTOR.exists()
+    data_plane = {"detector": str(SHIPPED_DETECTOR) if shipped else "oracle",
+                  "features": "vae" if SHIPPED_VAE.exists() else "none",
+                  "oracle_trace": str(trace_dir.resolve())}
+    if SHIPPED_VAE.exists():
+        data_plane["vae"] = str(SHIPPED_VAE)
+    edge_config = {"endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
+                                 "snapshots": f"tcp://127.0.0.1:{snapshots}", "stats_http": f"127.0.0.1:{http}"},
+                   "workers": 2, "policy": {"x": 1, "y": 3 if partition is None else partition},
+                   "data_plane": data_plane}
+    (run_dir / "edge.yaml").write_text(yaml.safe_dump(edge_config))
+    stats_url = f"http://127.0.0.1:{http}/stats"
+    processes: list[subprocess.Popen] = []
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    observer = None
+    try:
+        edge_log = open(run_dir / "edge.log", "w")
+        processes.append(subprocess.Popen([sys.executable, "-m", "edge_server", "--config", str(run_dir / "edge.yaml")],
+                                          stdout=edge_log, stderr=subprocess.STDOUT, env=env))
+        deadline = time.monotonic() + 60
+        while _stats(stats_url) is None:
+            if processes[0].poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the edge server did not start; see {run_dir / 'edge.log'}")
+            time.sleep(0.2)
+        latent_dim = 0
+        if data_plane["features"] == "vae":
+            from livemap.features import VaeEncoder
+
+            latent_dim = VaeEncoder(SHIPPED_VAE).latent_dim
+        observer = MapObserver(f"tcp://127.0.0.1:{deltas}", f"tcp://127.0.0.1:{snapshots}",
+                               "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
+        observer.start()
+        time.sleep(0.3)  # let the subscription reach the publisher before the first delta
+        for vid in vehicle_ids:
+            config = {"vehicle_id": vid, "source": str(trace_dir.resolve()), "replay": "realtime",
+                      "partition": partition, "records": str(run_dir / f"{vid}.jsonl"),
+                      "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
+                                    "snapshots": f"tcp://127.0.0.1:{snapshots}"},
+                      "data_plane": {k: v for k, v in data_plane.items() if k != "oracle_trace"}}
+            if seconds < trace.meta.get("seconds", seconds):
+                config["max_frames"] = max(1, int(round(seconds * trace.fps)))
+            (run_dir / f"{vid}.yaml").write_text(yaml.safe_dump(config))
+            log = open(run_dir / f"{vid}.log", "w")
+            processes.append(subprocess.Popen([sys.executable, "-m", "vehicle_agent", "--config",
+                                               str(run_dir / f"{vid}.yaml")], stdout=log, stderr=subprocess.STDOUT,
+                                              env=env))
+        limit = time.monotonic() + seconds * 3 + 60
+        for proc in processes[1:]:
+            proc.wait(timeout=max(1.0, limit - time.monotonic()))
+        time.sleep(0.3)
+        edge_stats = _stats(stats_url) or {}
+    finally:
+        if observer is not None:
+            observer.stop()
+        for proc in processes:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in processes:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+    vehicles_out = []
+    all_latency: dict[str, list[float]] = {}
+    for vid in vehicle_ids:
+        records = [json.loads(line) for line in (run_dir / f"{vid}.jsonl").read_text().splitlines() if line.strip()]
+        latency = [r["latency_ms"] for r in records if r.get("latency_ms") is not None]
+        all_latency[vid] = latency
+        vehicles_out.append({"id": vid, "frames": len(records),
+                             "y": dict(Counter(str(r.get("y")) for r in records)),
+                             "modes": dict(Counter(r.get("mode") for r in records)),
+                             "status": dict(Counter(r.get("status") for r in records)),
+                             "latency_ms": _percentiles(latency),
+                             "bytes_per_frame": round(float(np.mean([r.get("bytes") or 0 for r in records])), 1)
+                             if records else 0.0})
+    config = EvalConfig()
+    truth = visible_truth(trace, config)
+    steps = [make_step(t, truth.get(t, []), states) for t, states in sorted(observer.states_by_t.items())]
+    accuracy = score_steps(steps, config)
+    result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats,
+              "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],
+                           "idf1": accuracy["idf1"], "steps": accuracy["steps"],
+                           "ground_truth": accuracy["ground_truth"]},
+              "observer": {"deltas": observer.deltas, "gaps": observer.gaps},
+              "data_plane": data_plane}
+    _plots(out_dir, all_latency, trace, observer)
+    if json_path:
+        write_json_atomic(Path(json_path), result)
+    return result
+
+
+def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapObserver) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for vid, values in latency.items():
+        if values:
+            xs = np.sort(values)
+            ax.plot(xs, np.arange(1, len(xs) + 1) / len(xs), label=vid)
+    ax.set_xlabel("latency (ms): frame start to its delta, on the vehicle's clock")
+    ax.set_ylabel("cumulative probability")
+    ax.set_title("LiveMap demo: latency per vehicle")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "latency_cdf.png", dpi=120)
+    plt.close(fig)
+
+    if not observer.states_by_t:
+        return
+    t_last = max(observer.states_by_t)
+    steps = {s["t_s"]: s for s in trace.steps()}
+    truth = steps.get(t_last) or steps[max(steps)]
+    fig, ax = plt.subplots(figsize=(7, 7))
+    gt = np.array([o.center_m for o in truth["objects"].values()])
+    ax.scatter(gt[:, 0], gt[:, 1], s=12, facecolors="none", edgecolors="grey", label="ground truth")
+    states = [s for s in observer.states_by_t[t_last] if abs(s.last_seen_s - t_last) < 1.0]
+    if states:
+        pos = np.array([s.position_m for s in states])
+        ax.scatter(pos[:, 0], pos[:, 1], s=10, c="tab:red", label="map")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(f"map against ground truth at t = {t_last:.1f} s")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "top_view.png", dpi=120)
+    plt.close(fig)
+
+
+def format_summary(result: dict) -> str:
+    lines = [f"LiveMap demo on {result['trace']}: {len(result['vehicles'])} vehicles, "
+             f"partition {result['partition'] if result['partition'] is not None else 'from the edge'}",
+             f"{'vehicle':<8} {'frames':>6} {'y':>10} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'bytes/frame':>12}"]
+    for v in result["vehicles"]:
+        lat = v["latency_ms"]
+        ys = ",".join(f"{k}:{n}" for k, n in sorted(v["y"].items()))
+        lines.append(f"{v['id']:<8} {v['frames']:>6} {ys:>10} {_fmt(lat['p50']):>8} {_fmt(lat['p95']):>8} "
+                     f"{_fmt(lat['p99']):>8} {v['bytes_per_frame']:>12.0f}")
+    edge = result["edge"]
+    lines.append(f"edge: {edge.get('frames_received')} received, {edge.get('frames_applied')} applied, dropped "
+                 f"{edge.get('frames_dropped')}, rejected {edge.get('messages_rejected')}")
+    acc = result["accuracy"]
+    lines.append(f"map against ground truth: detected ratio {_fmt(acc['detected_ratio'], '.3f')}, "
+                 f"MOTA {_fmt(acc['mota'], '.3f')}, IDF1 {_fmt(acc['idf1'], '.3f')} over {acc['steps']} steps")
+    return "\n".join(lines)
+
+
+def _fmt(x, spec: str = ".1f") -> str:
+    return "-" if x is None else format(x, spec)
