@@ -59,7 +59,7 @@ class ObjectState:
     first_seen_s: float
     last_seen_s: float
     vehicles: tuple[str, ...]
-    new_feature: np.ndarray | None = None  # the latent appended by this update (latent features only)
+    new_feature: np.ndarray | None = None  # the feature this update stored: a latent (D,) or ORB set (K, 32)
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ class Snapshot:
     version: int
     t_s: float
     objects: tuple[ObjectState, ...]
-    features: dict[int, np.ndarray]  # object id -> (k, D) stored latents, oldest first
+    features: dict[int, list[np.ndarray]]  # object id -> stored features (latents or ORB sets), oldest first
 
 
 @dataclass
@@ -173,7 +173,8 @@ class _ObjectStore:
                 self._drift_m = drift
 
     def add_feature(self, slot: int, feature) -> np.ndarray | None:
-        """Append one view's feature to the object's bounded set; returns the latent stored, if any."""
+        """Append one view's feature to the object's bounded set; returns what was stored (a latent, or ORB
+        descriptors), which the delta carries so that replicas hold the very same set."""
         if self.feature_kind == FEATURE_LATENT:
             f = np.asarray(feature, np.float32)
             if f.shape != (self.latent_dim,) or not np.all(np.isfinite(f)):
@@ -184,11 +185,21 @@ class _ObjectStore:
             self.bank_count[slot] = min(self.bank_count[slot] + 1, k)
             return f
         if self.feature_kind == FEATURE_ORB and feature is not None and len(feature):
+            desc = np.asarray(feature, np.uint8).reshape(-1, 32)
             views = self.orb[slot]
-            views.append(np.asarray(feature, np.uint8))
+            views.append(desc)
             if len(views) > self.config.max_features_per_object:
                 views.pop(0)
+            return desc
         return None
+
+    def views(self, slot: int) -> list[np.ndarray]:
+        """Stored features of an object, oldest first: latents (D,) or ORB descriptor sets (K, 32)."""
+        if self.feature_kind == FEATURE_LATENT:
+            return list(self.latents(slot))
+        if self.feature_kind == FEATURE_ORB:
+            return [v.copy() for v in self.orb[slot]]
+        return []
 
     def latents(self, slot: int) -> np.ndarray:
         """Stored latents of an object, oldest first."""
@@ -432,9 +443,8 @@ class LiveMap:
 
     def snapshot(self) -> Snapshot:
         ids = sorted(self._prov)
-        features = {}
-        if self.store.feature_kind == FEATURE_LATENT:
-            features = {i: self.store.latents(self.store.slot_of[i]) for i in ids}
+        features = {i: self.store.views(self.store.slot_of[i]) for i in ids} \
+            if self.store.feature_kind != FEATURE_NONE else {}
         return Snapshot(self.version, self.time_s, tuple(self._state(i) for i in ids), features)
 
     def objects(self) -> list[ObjectState]:

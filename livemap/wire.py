@@ -96,7 +96,7 @@ def decode_upload(msg: Message) -> tuple[Intermediate, int]:
 # ---------------------------------------------------------------------------------------- deltas
 
 
-def _states_to_arrays(states, latent_dim: int, features: dict[int, np.ndarray] | None = None):
+def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None = None):
     n = len(states)
     arrays = {
         "ids": np.array([s.id for s in states], np.int64),
@@ -106,20 +106,18 @@ def _states_to_arrays(states, latent_dim: int, features: dict[int, np.ndarray] |
         "conf": np.array([s.confidence for s in states], np.float32),
         "seen": np.array([(s.first_seen_s, s.last_seen_s) for s in states], np.float64).reshape(n, 2),
     }
-    rows, feats = [], []
-    if features is None:  # a delta: each state's newly stored latent
-        for i, s in enumerate(states):
-            if s.new_feature is not None:
-                rows.append(i)
-                feats.append(np.asarray(s.new_feature, np.float32))
-    else:  # a snapshot: every stored latent, oldest first
-        for i, s in enumerate(states):
-            for f in features.get(s.id, ()):
-                rows.append(i)
-                feats.append(np.asarray(f, np.float32))
+    # A delta carries each state's newly stored feature; a snapshot every stored one, oldest first.
+    pairs = [(i, s.new_feature) for i, s in enumerate(states) if s.new_feature is not None] if features is None \
+        else [(i, f) for i, s in enumerate(states) for f in features.get(s.id, ())]
+    latent = [(i, np.asarray(f, np.float32)) for i, f in pairs if np.asarray(f).dtype != np.uint8]
+    orb = [(i, np.asarray(f, np.uint8).reshape(-1, 32)) for i, f in pairs if np.asarray(f).dtype == np.uint8]
     if latent_dim:
-        arrays["feat_rows"] = np.array(rows, np.int32)
-        arrays["feat"] = np.array(feats, np.float32).reshape(len(feats), latent_dim)
+        arrays["feat_rows"] = np.array([i for i, _ in latent], np.int32)
+        arrays["feat"] = np.array([f for _, f in latent], np.float32).reshape(len(latent), latent_dim)
+    if orb:
+        arrays["orb_rows"] = np.array([i for i, _ in orb], np.int32)
+        arrays["orb_counts"] = np.array([len(f) for _, f in orb], np.int32)
+        arrays["orb"] = np.concatenate([f for _, f in orb]).reshape(-1, 32)
     return arrays, [list(s.vehicles) for s in states]
 
 
@@ -146,7 +144,20 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
     states = [ObjectState(int(a["ids"][i]), int(a["cls"][i]), tuple(float(x) for x in a["pos"][i]),
                           tuple(float(x) for x in a["vel"][i]), float(a["conf"][i]), float(a["seen"][i, 0]),
                           float(a["seen"][i, 1]), tuple(vehicles[i])) for i in range(n)]
-    return states, rows, feats
+    pairs = [(int(r), f.copy()) for r, f in zip(rows, feats)] if rows is not None else []
+    orb_rows, counts, orb = a.get("orb_rows"), a.get("orb_counts"), a.get("orb")
+    if orb_rows is not None or counts is not None or orb is not None:
+        if orb_rows is None or counts is None or orb is None or orb_rows.dtype.name != "int32" \
+                or counts.dtype.name != "int32" or orb.dtype.name != "uint8" or orb.ndim != 2 or orb.shape[1] != 32 \
+                or orb_rows.shape != counts.shape or orb_rows.ndim != 1 or (len(counts) and (
+                    counts.min() < 1 or orb_rows.min() < 0 or orb_rows.max() >= n)) \
+                or int(counts.sum()) != orb.shape[0]:
+            raise WireError("bad_shape", "orb_rows, orb_counts and orb must pair up")
+        offset = 0
+        for r, c in zip(orb_rows, counts):
+            pairs.append((int(r), orb[offset:offset + int(c)].copy()))
+            offset += int(c)
+    return states, pairs
 
 
 def encode_delta(delta: Delta, latent_dim: int, extra: dict | None = None) -> list[bytes]:
@@ -168,13 +179,11 @@ def decode_delta(msg: Message) -> Delta:
     removed = msg.arrays.get("removed")
     if removed is None or removed.dtype.name != "int64" or removed.ndim != 1:
         raise WireError("bad_shape", "removed must be int64 (R,)")
-    states, rows, feats = _arrays_to_states(h, msg.arrays)
-    if rows is not None:
-        states = list(states)
-        for r, f in zip(rows, feats):
-            s = states[int(r)]
-            states[int(r)] = ObjectState(s.id, s.cls, s.position_m, s.velocity_mps, s.confidence, s.first_seen_s,
-                                         s.last_seen_s, s.vehicles, f.copy())
+    states, pairs = _arrays_to_states(h, msg.arrays)
+    for r, f in pairs:
+        s = states[r]
+        states[r] = ObjectState(s.id, s.cls, s.position_m, s.velocity_mps, s.confidence, s.first_seen_s,
+                                s.last_seen_s, s.vehicles, f)
     return Delta(version, float(t_s), tuple(frames), tuple(states), tuple(int(x) for x in removed))
 
 
@@ -188,9 +197,8 @@ def decode_snapshot(msg: Message) -> Snapshot:
     h = msg.header
     version = _require(h, "version", int)
     t_s = _require(h, "t_s", (int, float))
-    states, rows, feats = _arrays_to_states(h, msg.arrays)
+    states, pairs = _arrays_to_states(h, msg.arrays)
     features: dict[int, list[np.ndarray]] = {}
-    if rows is not None:
-        for r, f in zip(rows, feats):
-            features.setdefault(states[int(r)].id, []).append(f.copy())
-    return Snapshot(version, float(t_s), tuple(states), {k: np.stack(v) for k, v in features.items()})
+    for r, f in pairs:
+        features.setdefault(states[r].id, []).append(f)
+    return Snapshot(version, float(t_s), tuple(states), features)

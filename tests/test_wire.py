@@ -36,8 +36,30 @@ def test_delta_and_snapshot_round_trip_rebuild_the_same_replica():
     probe = FrameObservations("v:9", "v0", 0.5, np.array([0], np.int32), np.array([[0.7, 0, 1]], np.float32),
                               np.array([0.9], np.float32), np.array([[3, 0, 1]], np.float32))
     assert fresh.match(probe).object_ids == live.match(probe).object_ids
-    assert {k: v.tolist() for k, v in snap.features.items()} == \
-        {k: v.tolist() for k, v in live.snapshot().features.items()}
+    assert {k: [f.tolist() for f in v] for k, v in snap.features.items()} == \
+        {k: [f.tolist() for f in v] for k, v in live.snapshot().features.items()}
+
+
+def test_orb_descriptors_travel_with_deltas_and_snapshots():
+    from livemap.map import FEATURE_ORB
+
+    live = LiveMap(feature_kind=FEATURE_ORB)
+    rng = np.random.default_rng(0)
+    replica = LocalMapReplica(feature_kind=FEATURE_ORB)
+    for k in range(3):
+        descs = [rng.integers(0, 256, (5, 32), dtype=np.uint8), np.zeros((0, 32), np.uint8)]
+        d = live.apply(FrameObservations(f"v:{k}", "v0", 0.1 * k, np.array([0, 2], np.int32),
+                                         np.array([[0, 0, 1], [20, 0, 1]], np.float32), np.array([0.9, 0.5], np.float32),
+                                         descs))
+        assert replica.apply(wire.decode_delta(wire.decode(wire.encode_delta(d, 0))))
+    for obj_id in live.store.slot_of:
+        mine = live.store.views(live.store.slot_of[obj_id])
+        theirs = replica.store.views(replica.store.slot_of[obj_id])
+        assert len(mine) == len(theirs) and all(np.array_equal(a, b) for a, b in zip(mine, theirs))
+    fresh = LocalMapReplica(feature_kind=FEATURE_ORB)
+    fresh.load_snapshot(wire.decode_snapshot(wire.decode(wire.encode_snapshot(live.snapshot(), 0))))
+    assert [len(fresh.store.views(fresh.store.slot_of[i])) for i in sorted(fresh.states)] == \
+        [len(live.store.views(live.store.slot_of[i])) for i in sorted(live.store.slot_of)]
 
 
 @pytest.mark.parametrize("frames, reason", [
