@@ -1,4 +1,4 @@
 """The edge daemon (``livemap-edge``): front end -> FIFO queue -> parallel workers -> map owner -> broadcast.
 
-Not built yet: it lands with the runtime issue.
+``daemon`` is the daemon, ``workers`` the stage worker processes, ``stats`` the counters behind ``GET /stats``.
 """

@@ -226,6 +226,7 @@ class VehicleConfig(StrictModel):
     source_vehicle: str | None = Field(None, description="which vehicle of a trace (default: vehicle_id)")
     poses: Path | None = Field(None, description="pose sidecar of a recording (default: beside it)")
     replay: Literal["realtime", "fast"] = "realtime"
+    replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
     max_in_flight: int = Field(4, ge=1, le=256)
     heartbeat_s: float = Field(1.0, gt=0.0, le=60.0)

@@ -81,7 +81,7 @@ class MapObserver(threading.Thread):
         self.states_by_t: dict[float, list] = {}
         self.deltas = 0
         self.gaps = 0
-        self._stop = threading.Event()
+        self._stopping = threading.Event()
 
     def run(self) -> None:
         import zmq
@@ -89,7 +89,7 @@ class MapObserver(threading.Thread):
         poller = zmq.Poller()
         poller.register(self.sub, zmq.POLLIN)
         poller.register(self.snap, zmq.POLLIN)
-        while not self._stop.is_set():
+        while not self._stopping.is_set():
             for sock, _ in poller.poll(100):
                 frames = sock.recv_multipart()
                 try:
@@ -111,7 +111,7 @@ class MapObserver(threading.Thread):
                 self.states_by_t[delta.t_s] = list(self.replica.states.values())
 
     def stop(self) -> None:
-        self._stop.set()
+        self._stopping.set()
         self.join(timeout=2)
         self.sub.close()
         self.snap.close()
@@ -138,6 +138,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     vehicle_ids = trace.vehicles[:vehicles]
     run_dir = out_dir / "run"
     run_dir.mkdir(parents=True, exist_ok=True)
+    for old in run_dir.glob("*.jsonl"):  # vehicles append their records: start each demo afresh
+        old.unlink()
     upload, deltas, snapshots, http = free_ports(4)
     shipped = SHIPPED_DETECTOR.exists()
     data_plane = {"detector": str(SHIPPED_DETECTOR) if shipped else "oracle",
@@ -172,8 +174,10 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                                "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
         observer.start()
         time.sleep(0.3)  # let the subscription reach the publisher before the first delta
+        start_unix_s = time.time() + 4.0 + 0.5 * len(vehicle_ids)  # all vehicles replay the trace in step
         for vid in vehicle_ids:
             config = {"vehicle_id": vid, "source": str(trace_dir.resolve()), "replay": "realtime",
+                      "replay_start_unix_s": start_unix_s,
                       "partition": partition, "records": str(run_dir / f"{vid}.jsonl"),
                       "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
                                     "snapshots": f"tcp://127.0.0.1:{snapshots}"},

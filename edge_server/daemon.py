@@ -1,0 +1,575 @@
+"""``livemap-edge``: the edge server (DESIGN.md, "Edge server" and "Wire").
+
+    vehicles --DEALER--> ROUTER upload ---> bounded FIFO ---> K workers (y < 3: edge stages)  --+
+                           |   (y >= 3: straight to the owner, no stage)                         |
+                           |                                                                     v
+                           +<-- RESULT / CONTROL_RESPONSE / HEARTBEAT --- map owner (this process):
+                                                                          reorder by arrival -> LiveMap.apply
+    vehicles <--SUB-- PUB deltas <---------------------------------------- DELTA (with the epoch)
+    vehicles --DEALER--> ROUTER snapshots: SNAPSHOT_REQUEST -> SNAPSHOT
+
+The main loop has one shape: ``recv -> validate -> compute -> publish``. Every valid upload is a received
+frame and ends applied or dropped with a reason (``queue_full``, ``deadline``, ``worker_failed``, a stage's
+``PipelineError`` reason, ``stage_error``, ``shutdown``), and the vehicle is told with a ``RESULT``. Invalid
+messages are counted by ``WireError.reason`` in ``messages_rejected``, logged (rate-limited) and dropped;
+the daemon carries on. A random epoch chosen at start rides in every DELTA, SNAPSHOT, HEARTBEAT and RESULT,
+so a vehicle notices a restarted edge.
+
+Usage: ``livemap-edge --config FILE [--set key=value ...] [--print-config]`` (or ``python -m edge_server``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import logging
+import os
+import re
+import secrets
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import sdnotify
+import zmq
+from zmq.utils.monitor import recv_monitor_message
+
+from edge_server.stats import LogLimiter, Stats
+from edge_server.workers import WorkerOutcome, WorkerPool
+from livemap import wire
+from livemap.codec import DEFAULT_LIMITS
+from livemap.config import ConfigError, EdgeConfig, StaticPolicy, dump_config, load_config
+from livemap.map import FEATURE_LATENT, LiveMap
+from livemap.pipeline import DataPlane, Intermediate, PipelineError, data_plane_from_config
+
+log = logging.getLogger("livemap.edge")
+
+PROG = "livemap-edge"
+POLL_MS = 50  # the loop wakes at least this often (deadlines, worker health, signals, watchdog)
+MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the queue is served
+WORKER_START_TIMEOUT_S = 120.0
+STATUS_EVERY_S = 5.0
+VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # as livemap.config.VehicleConfig.vehicle_id
+
+
+class StartupError(RuntimeError):
+    """The daemon could not start (a socket would not bind, a worker would not start)."""
+
+
+def decide(state: dict, policy: StaticPolicy) -> tuple[int, int]:
+    """The control decision for one vehicle: ``x`` (scheduled) and ``y`` (partition point).
+
+    Static until the control plane lands: it will replace this one function (``EdgeDaemon.decide``) with
+    HEAD's decision over ``state``."""
+    return int(policy.x), int(policy.y)
+
+
+@dataclass
+class Pending:
+    """A received frame, from the FIFO until its RESULT is sent."""
+
+    seq: int  # arrival order: the map applies frames strictly in this order
+    identity: bytes
+    vehicle_id: str
+    frame_id: str
+    upload_seq: int  # the vehicle's own sequence number, echoed in the RESULT
+    y: int
+    received_s: float  # monotonic, at receipt
+    inter: Intermediate | None
+
+
+class Notifier:
+    """systemd's sd_notify: READY=1, STATUS= lines, STOPPING=1, and WATCHDOG=1 every third of WATCHDOG_USEC
+    (so within half of it even when a loop turn runs late) where systemd asks for it."""
+
+    def __init__(self):
+        self._notifier = sdnotify.SystemdNotifier()
+        self.enabled = bool(os.environ.get("NOTIFY_SOCKET"))
+        usec = os.environ.get("WATCHDOG_USEC", "")
+        pid = os.environ.get("WATCHDOG_PID", "")
+        self.watchdog_s = None
+        if usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
+            self.watchdog_s = int(usec) / 3e6
+        self._next_watchdog = 0.0
+
+    def notify(self, line: str) -> None:
+        if self.enabled:
+            self._notifier.notify(line)
+
+    def tick(self, now: float) -> None:
+        if self.watchdog_s is not None and now >= self._next_watchdog:
+            self.notify("WATCHDOG=1")
+            self._next_watchdog = now + self.watchdog_s
+
+
+def parse_host_port(text: str, key: str = "endpoints.stats_http") -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"{key}: expected host:port (or '' to disable), got {text!r}")
+    return host, int(port)
+
+
+class _StatsHandler(BaseHTTPRequestHandler):
+    server_version = "livemap-edge"
+
+    def do_GET(self) -> None:
+        if self.path.split("?", 1)[0] != "/stats":
+            self.send_error(404, "only GET /stats is served")
+            return
+        body = json.dumps(self.server.stats.as_dict()).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, fmt: str, *args) -> None:
+        log.debug("stats http: " + fmt, *args)
+
+
+class StatsServer:
+    """``GET /stats`` on a ThreadingHTTPServer in a daemon thread."""
+
+    def __init__(self, host: str, port: int, stats: Stats):
+        self.httpd = ThreadingHTTPServer((host, port), _StatsHandler)
+        self.httpd.daemon_threads = True
+        self.httpd.stats = stats
+        self.address = self.httpd.server_address[:2]
+        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.2},
+                                       name="stats-http", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        self.thread.join(2.0)
+
+
+class EdgeDaemon:
+    """The edge server: front end, FIFO, worker pool, map owner, broadcast."""
+
+    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO"):
+        self.config = config
+        self.plane = plane  # the owner's own stages: y >= 3 frames (unpacking, cleaning) need no worker
+        self.kind, self.latent_dim = plane.extraction.kind, int(plane.extraction.latent_dim)
+        self.live = LiveMap(config.map, self.kind, self.latent_dim)
+        self.epoch = secrets.token_hex(8)
+        self.stats = Stats(self.epoch)
+        self.decide = functools.partial(decide, policy=config.policy)  # the control plane replaces this
+        self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
+        self.log_level = log_level
+        self.stop_requested = False  # set by SIGTERM/SIGINT; the loop ends at its next turn
+        self.fifo: deque[Pending] = deque()
+        self.in_progress: dict[int, Pending] = {}  # arrival seq -> frame, dispatched or processed, not answered
+        self.finished: dict[int, WorkerOutcome] = {}  # the reorder buffer: outcomes waiting for their turn
+        self.next_seq = 1  # the next arrival sequence number to hand out
+        self.next_apply = 1  # the next arrival sequence number to apply (or answer as dropped)
+        self.limiter = LogLimiter(log)
+        self.notifier = Notifier()
+        self.ctx = zmq.Context()
+        self.sockets: list[zmq.Socket] = []
+        self.http: StatsServer | None = None
+        self.pool: WorkerPool | None = None
+        self.monitor: zmq.Socket | None = None
+        self._tmpdir: str | None = None
+        self._next_status_s = 0.0
+        self._next_health_s = 0.0
+
+    # ------------------------------------------------------------------------------------ set up
+
+    def _socket(self, kind: int, endpoint: str, receiving: bool = True) -> zmq.Socket:
+        sock = self.ctx.socket(kind)
+        self.sockets.append(sock)
+        sock.setsockopt(zmq.LINGER, 0)
+        if receiving:
+            sock.setsockopt(zmq.MAXMSGSIZE, self.config.max_message_bytes)
+        if kind == zmq.ROUTER:
+            sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # an undeliverable reply raises: counted, not silent
+            sock.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting vehicle takes its identity back
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            raise StartupError(f"cannot bind {endpoint}: {exc}") from None
+        return sock
+
+    def start(self) -> None:
+        ep = self.config.endpoints
+        self.upload = self._socket(zmq.ROUTER, ep.upload)
+        self.deltas = self._socket(zmq.PUB, ep.deltas, receiving=False)
+        self.snapshots = self._socket(zmq.ROUTER, ep.snapshots)
+        self.monitor = self.upload.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        self._tmpdir = tempfile.mkdtemp(prefix="livemap-edge-")
+        self.pool = WorkerPool(self.ctx, f"ipc://{self._tmpdir}/workers", self.config.workers,
+                               self.config.data_plane.model_dump_json(), self._finish, self.stats,
+                               stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level)
+        self.pool.start_all()
+        self._wait_for_workers()
+        if self.config.endpoints.stats_http:
+            host, port = parse_host_port(self.config.endpoints.stats_http)
+            try:
+                self.http = StatsServer(host, port, self.stats)
+            except OSError as exc:
+                raise StartupError(f"cannot serve /stats on {host}:{port}: {exc}") from None
+            self.http.start()
+        self.poller = zmq.Poller()
+        for sock in (self.upload, self.snapshots, self.pool.socket, self.monitor):
+            self.poller.register(sock, zmq.POLLIN)
+        stats_at = f", /stats on http://{self.http.address[0]}:{self.http.address[1]}" if self.http else ""
+        log.info("edge ready: epoch %s, uploads %s, deltas %s, snapshots %s, %d workers, features %s%s",
+                 self.epoch, ep.upload, ep.deltas, ep.snapshots, self.config.workers, self.kind, stats_at)
+        self.notifier.notify("READY=1")
+        self.notifier.notify(f"STATUS=ready, epoch {self.epoch}")
+
+    def _wait_for_workers(self) -> None:
+        deadline = time.monotonic() + WORKER_START_TIMEOUT_S
+        while not self.pool.all_ready():
+            if self.stop_requested:
+                raise StartupError("stopped while the workers were starting")
+            failure = self.pool.startup_failure()
+            if failure:
+                raise StartupError(failure + " (its log above says why)")
+            if time.monotonic() > deadline:
+                raise StartupError(f"workers not ready after {WORKER_START_TIMEOUT_S:.0f} s")
+            if self.pool.socket.poll(100):
+                self.pool.receive()
+            self.notifier.tick(time.monotonic())
+        for w in self.pool.workers:
+            if (w.feature_kind, w.latent_dim) != (self.kind, self.latent_dim):
+                raise StartupError(f"worker {w.index} extracts {w.feature_kind}/{w.latent_dim}, "
+                                   f"the owner {self.kind}/{self.latent_dim}")
+
+    # ------------------------------------------------------------------------------------ the loop
+
+    def run(self) -> int:
+        while not self.stop_requested:
+            ready = dict(self.poller.poll(POLL_MS))
+            if self.upload in ready:
+                self.receive_vehicle_messages()  # recv -> validate -> FIFO (or reply)
+            if self.pool.socket in ready:
+                self.pool.receive()  # workers' results -> the reorder buffer
+            if self.snapshots in ready:
+                self.serve_snapshots()
+            if self.monitor in ready:
+                self.count_connection_events()
+            now = time.monotonic()
+            if now >= self._next_health_s:
+                self.pool.check(now)  # crashed or stalled workers: their frames dropped, restarted
+                self._next_health_s = now + 0.1
+            self.dispatch()  # compute: FIFO -> least-loaded worker, or the owner's own stages for y >= 3
+            self.apply_in_order()  # compute + publish: map, DELTA, RESULT, strictly in arrival order
+            self.housekeeping(now)
+        self.shutdown()
+        return 0
+
+    def stop(self, signum=None, _frame=None) -> None:
+        if not self.stop_requested:
+            log.info("%s: shutting down", signal.Signals(signum).name if signum else "stop requested")
+        self.stop_requested = True
+
+    # -------------------------------------------------------------------------------- receive
+
+    def receive_vehicle_messages(self) -> None:
+        for _ in range(MAX_RECV_BATCH):
+            try:
+                frames = self.upload.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            identity, body = frames[0], frames[1:]
+            try:
+                self.handle_vehicle_message(identity, body, time.monotonic())
+            except wire.WireError as exc:
+                self.reject(identity, exc)
+
+    def reject(self, identity: bytes, exc: wire.WireError) -> None:
+        self.stats.rejected(exc.reason)
+        self.limiter.warning(f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64], exc)
+
+    def _vehicle_id(self, identity: bytes) -> str:
+        try:
+            vehicle_id = identity.decode("ascii")
+        except UnicodeDecodeError:
+            vehicle_id = ""
+        if not VEHICLE_ID.match(vehicle_id):
+            raise wire.WireError("bad_identity", "a vehicle's DEALER identity must be its vehicle id")
+        return vehicle_id
+
+    def handle_vehicle_message(self, identity: bytes, body: list[bytes], now: float) -> None:
+        size = sum(len(f) for f in body)
+        if size > self.config.max_message_bytes:
+            raise wire.WireError("oversized", f"{size} bytes > max_message_bytes {self.config.max_message_bytes}")
+        vehicle_id = self._vehicle_id(identity)
+        msg = wire.decode(body, self.limits)
+        if msg.type == wire.UPLOAD:
+            self.handle_upload(identity, vehicle_id, msg, now)
+        elif msg.type == wire.CONTROL_REQUEST:
+            self.handle_control(identity, vehicle_id, msg, now)
+        elif msg.type == wire.HEARTBEAT:
+            self.stats.seen(vehicle_id, now)
+            self.stats.count("heartbeats")
+            reply = {"epoch": self.epoch, "version": self.live.version}
+            if isinstance(msg.header.get("seq"), int):
+                reply["seq"] = msg.header["seq"]
+            self.reply(identity, wire.encode(wire.HEARTBEAT, reply))
+        else:
+            raise wire.WireError("unexpected_type", f"{wire.TYPE_NAMES[msg.type]} is not sent to the edge")
+
+    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Message, now: float) -> None:
+        try:
+            inter, upload_seq = wire.decode_upload(msg)
+            if inter.header["vehicle_id"] != vehicle_id:
+                raise wire.WireError("identity_mismatch", f"upload for {inter.header['vehicle_id']!r} "
+                                                          f"from {vehicle_id!r}")
+        except wire.WireError as exc:
+            # Tell the vehicle where it can be told (it would otherwise wait for this frame until a timeout).
+            frame_id, seq = msg.header.get("frame_id"), msg.header.get("seq")
+            if isinstance(frame_id, str) and len(frame_id) <= 256 and isinstance(seq, int) \
+                    and not isinstance(seq, bool):
+                self._send_result(identity, frame_id, seq, "rejected", exc.reason)
+            raise
+        self.stats.seen(vehicle_id, now)
+        self.stats.received(vehicle_id)
+        frame_id = inter.header["frame_id"]
+        if len(self.fifo) >= self.config.queue_size:
+            self.stats.dropped(vehicle_id, "queue_full")
+            self.limiter.warning("drop:queue_full", "queue full (%d): frame %s dropped", len(self.fifo), frame_id)
+            self._send_result(identity, frame_id, upload_seq, "dropped", "queue_full")
+            return
+        self.fifo.append(Pending(self.next_seq, identity, vehicle_id, frame_id, upload_seq, inter.y, now, inter))
+        self.next_seq += 1
+
+    def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.Message, now: float) -> None:
+        h = msg.header
+        seq, state = h.get("seq"), h.get("state")
+        if not isinstance(seq, int) or isinstance(seq, bool) or not isinstance(state, dict):
+            raise wire.WireError("bad_header", "a control request needs an int seq and a state map")
+        if h.get("vehicle_id", vehicle_id) != vehicle_id:
+            raise wire.WireError("identity_mismatch", f"control request for {h.get('vehicle_id')!r}")
+        self.stats.seen(vehicle_id, now)
+        self.stats.count("control_requests")
+        x, y = self.decide(state)
+        self.reply(identity, wire.encode(wire.CONTROL_RESPONSE, {"seq": seq, "x": x, "y": y, "epoch": self.epoch}))
+
+    def serve_snapshots(self) -> None:
+        for _ in range(MAX_RECV_BATCH):
+            try:
+                frames = self.snapshots.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            identity, body = frames[0], frames[1:]
+            try:
+                size = sum(len(f) for f in body)
+                if size > self.config.max_message_bytes:
+                    raise wire.WireError("oversized", f"{size} bytes")
+                msg = wire.decode(body, self.limits)
+                if msg.type != wire.SNAPSHOT_REQUEST:
+                    raise wire.WireError("unexpected_type", f"{wire.TYPE_NAMES[msg.type]} on the snapshot socket")
+            except wire.WireError as exc:
+                self.reject(identity, exc)
+                continue
+            extra = {"epoch": self.epoch}
+            if isinstance(msg.header.get("seq"), int):
+                extra["seq"] = msg.header["seq"]
+            self.stats.count("snapshots_served")
+            self.reply(identity, wire.encode_snapshot(self.live.snapshot(), self.latent_dim, extra=extra),
+                       sock=self.snapshots)
+
+    def count_connection_events(self) -> None:
+        while self.monitor.poll(0):
+            event = recv_monitor_message(self.monitor)
+            if event["event"] == zmq.EVENT_ACCEPTED:
+                self.stats.count("connections_accepted")
+            elif event["event"] == zmq.EVENT_DISCONNECTED:
+                # Also how a frame over ZMQ_MAXMSGSIZE shows: libzmq cuts that peer's connection.
+                self.stats.count("connections_dropped")
+
+    # -------------------------------------------------------------------------------- compute
+
+    def dispatch(self) -> None:
+        """FIFO head first: too old -> dropped; y >= 3 -> the owner's stages now; y < 3 -> a worker."""
+        deadline_s = self.config.deadline_s
+        while self.fifo:
+            head = self.fifo[0]
+            if time.monotonic() - head.received_s > deadline_s:
+                self.fifo.popleft()
+                self.in_progress[head.seq] = head
+                self._finish(head.seq, WorkerOutcome(head.seq, "deadline"))
+                continue
+            if head.y >= 3:
+                self.fifo.popleft()
+                self.in_progress[head.seq] = head
+                self._finish(head.seq, self.owner_stages(head))
+                continue
+            worker = self.pool.least_loaded()
+            if worker is None:
+                break  # every worker is busy: the frame waits in the FIFO
+            self.fifo.popleft()
+            self.in_progress[head.seq] = head
+            inter, head.inter = head.inter, None
+            if not self.pool.submit(worker, head.seq, head.received_s, deadline_s, inter):
+                self._finish(head.seq, WorkerOutcome(head.seq, "worker_failed"))
+        self.stats.set_queue(len(self.fifo))
+
+    def owner_stages(self, p: Pending) -> WorkerOutcome:
+        inter, p.inter = p.inter, None
+        t0 = time.perf_counter()
+        try:
+            obs, proposals, version = self.plane.edge_stages(inter)
+        except PipelineError as exc:
+            return WorkerOutcome(p.seq, exc.reason)
+        return WorkerOutcome(p.seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version)
+
+    def _finish(self, seq: int, outcome: WorkerOutcome) -> None:
+        if seq in self.finished or seq not in self.in_progress:
+            log.error("frame %d finished twice or never started; outcome %s ignored", seq, outcome.reason)
+            return
+        self.finished[seq] = outcome
+
+    def apply_in_order(self) -> None:
+        while self.next_apply in self.finished:
+            seq = self.next_apply
+            self.next_apply += 1
+            outcome = self.finished.pop(seq)
+            p = self.in_progress.pop(seq)
+            reason = outcome.reason if outcome.reason is not None else self._check_observations(outcome)
+            if reason is None:
+                # Not guarded: the observations are checked, so a failure here is a bug that may have left
+                # the map half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles
+                # then reload a snapshot) rather than publishing deltas that no longer describe its map.
+                delta = self.live.apply(outcome.obs, outcome.proposals, outcome.proposals_version)
+                self.deltas.send_multipart(wire.encode_delta(delta, self.latent_dim, extra={"epoch": self.epoch}),
+                                           copy=False)
+                self.stats.count("deltas_published")
+                self.stats.applied(p.vehicle_id, self.live.version, len(self.live))
+                self._send_result(p.identity, p.frame_id, p.upload_seq, "applied", None)
+                continue
+            self.stats.dropped(p.vehicle_id, reason)
+            self.limiter.warning(f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id, reason)
+            self._send_result(p.identity, p.frame_id, p.upload_seq, "dropped", reason)
+
+    def _check_observations(self, outcome: WorkerOutcome) -> str | None:
+        """What the map needs that the wire checks cannot know: the latent size this edge's map uses."""
+        feats = outcome.obs.features
+        if self.kind == FEATURE_LATENT and feats is not None and np.shape(feats)[1:] != (self.latent_dim,):
+            return "bad_feature_dim"
+        return None
+
+    # -------------------------------------------------------------------------------- publish
+
+    def _send_result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> None:
+        self.reply(identity, wire.encode(wire.RESULT, {"frame_id": frame_id, "seq": upload_seq, "status": status,
+                                                       "reason": reason, "version": self.live.version,
+                                                       "epoch": self.epoch}))
+
+    def reply(self, identity: bytes, frames: list[bytes], sock: zmq.Socket | None = None) -> None:
+        try:
+            (sock or self.upload).send_multipart([identity, *frames], flags=zmq.NOBLOCK, copy=False)
+        except zmq.ZMQError as exc:  # the vehicle went away (EHOSTUNREACH) or does not read (EAGAIN)
+            self.stats.count("replies_undeliverable")
+            self.limiter.warning("undeliverable", "reply to %r undeliverable: %s", identity[:64], exc)
+
+    def housekeeping(self, now: float) -> None:
+        self.notifier.tick(now)
+        if now >= self._next_status_s:
+            self._next_status_s = now + STATUS_EVERY_S
+            self.notifier.notify("STATUS=" + self.stats.status_line())
+            for vid, v in self.stats.expire_vehicles(now, self.config.vehicle_timeout_s):
+                log.info("vehicle %s silent for %.0f s: gone (%d frames, %d applied, %d dropped)", vid,
+                         now - v.last_seen_s, v.frames, v.applied, v.dropped)
+
+    # -------------------------------------------------------------------------------- shut down
+
+    def shutdown(self) -> None:
+        """Answer every frame still here (dropped: ``shutdown``), stop the workers, close everything."""
+        self.notifier.notify("STOPPING=1")
+        for p in self.fifo:
+            self.in_progress[p.seq] = p
+        self.fifo.clear()
+        for seq in sorted(self.in_progress):
+            self.finished.setdefault(seq, WorkerOutcome(seq, "shutdown"))
+        if self.in_progress:
+            log.info("%d frame(s) in progress at shutdown", len(self.in_progress))
+        self.apply_in_order()
+        self.close()
+        log.info("edge stopped: %s", self.stats.status_line())
+
+    def close(self) -> None:
+        if self.http is not None:
+            self.http.stop()
+            self.http = None
+        if self.pool is not None:
+            self.pool.stop()
+            self.pool = None
+        if self.monitor is not None:
+            self.upload.disable_monitor()
+            self.monitor.close(linger=0)
+            self.monitor = None
+        for sock in self.sockets:
+            sock.close(linger=0)
+        self.sockets.clear()
+        if not self.ctx.closed:
+            self.ctx.term()
+        if self._tmpdir:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+
+# ------------------------------------------------------------------------------------------ main
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog=PROG, description="The LiveMap edge server.")
+    parser.add_argument("--config", metavar="FILE", help="edge configuration (YAML); defaults without it")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                        help="override one configuration key (dotted, e.g. endpoints.upload=tcp://*:6000)")
+    parser.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    source = args.config or "<defaults>"
+    try:
+        config = load_config(args.config, EdgeConfig, args.set)
+        if config.endpoints.stats_http:
+            parse_host_port(config.endpoints.stats_http)
+    except ConfigError as exc:
+        where = "" if str(exc).startswith(source) else f"{source}: "
+        print(f"{PROG}: {where}{exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(dump_config(config), end="")
+        return 0
+    try:
+        plane = data_plane_from_config(config.data_plane)
+    except (ValueError, OSError) as exc:  # a model or trace the configuration names is missing or wrong
+        print(f"{PROG}: {source}: data_plane: {exc}", file=sys.stderr)
+        return 2
+    daemon = EdgeDaemon(config, plane, log_level=args.log_level)
+    signal.signal(signal.SIGTERM, daemon.stop)
+    signal.signal(signal.SIGINT, daemon.stop)
+    try:
+        daemon.start()
+        return daemon.run()
+    except StartupError as exc:
+        log.error("%s", exc)
+        return 0 if daemon.stop_requested else 1
+    finally:
+        daemon.close()  # idempotent; also after an unexpected error, so no worker outlives the daemon
+
+
+if __name__ == "__main__":
+    sys.exit(main())

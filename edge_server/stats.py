@@ -1,0 +1,147 @@
+"""The edge daemon's counters, in one place, readable from the ``GET /stats`` thread; rate-limited logging.
+
+The main loop writes; the HTTP thread reads ``as_dict()``. One lock guards both (the writes are a few
+increments per frame). Every received frame ends applied or dropped with a reason, so
+``frames_received == frames_applied + sum(frames_dropped) + frames_in_progress`` at any moment.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+
+@dataclass
+class VehicleStats:
+    frames: int = 0  # frames received (valid uploads)
+    applied: int = 0
+    dropped: int = 0
+    last_seen_s: float = 0.0  # monotonic, of any valid message
+    alive: bool = True
+
+
+class Stats:
+    def __init__(self, epoch: str, now_s: float | None = None):
+        self._lock = threading.Lock()
+        self.epoch = epoch
+        self.started_s = time.monotonic() if now_s is None else now_s
+        self.frames_received = 0
+        self.frames_applied = 0
+        self.frames_dropped: Counter[str] = Counter()
+        self.messages_rejected: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter()  # heartbeats, control_requests, snapshots_served, ...
+        self.vehicles: dict[str, VehicleStats] = {}
+        self.workers: dict[int, dict] = {}
+        self.queue_length = 0
+        self.map_version = 0
+        self.map_objects = 0
+
+    # -- writers (main loop) -----------------------------------------------------------------------
+
+    def seen(self, vehicle_id: str, now_s: float) -> None:
+        with self._lock:
+            v = self.vehicles.get(vehicle_id)
+            if v is None:
+                v = self.vehicles[vehicle_id] = VehicleStats()
+            v.last_seen_s, v.alive = now_s, True
+
+    def received(self, vehicle_id: str) -> None:
+        with self._lock:
+            self.frames_received += 1
+            self.vehicles[vehicle_id].frames += 1
+
+    def applied(self, vehicle_id: str, map_version: int, map_objects: int) -> None:
+        with self._lock:
+            self.frames_applied += 1
+            self.map_version, self.map_objects = map_version, map_objects
+            if vehicle_id in self.vehicles:
+                self.vehicles[vehicle_id].applied += 1
+
+    def dropped(self, vehicle_id: str, reason: str) -> None:
+        with self._lock:
+            self.frames_dropped[reason] += 1
+            if vehicle_id in self.vehicles:
+                self.vehicles[vehicle_id].dropped += 1
+
+    def rejected(self, reason: str) -> None:
+        with self._lock:
+            self.messages_rejected[reason] += 1
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] += n
+
+    def set_queue(self, length: int) -> None:
+        self.queue_length = length  # a single int store: no lock needed
+
+    def set_worker(self, index: int, **fields) -> None:
+        with self._lock:
+            self.workers.setdefault(index, {}).update(fields)
+
+    def expire_vehicles(self, now_s: float, timeout_s: float) -> list[tuple[str, VehicleStats]]:
+        """Mark vehicles silent for ``timeout_s`` as gone; returns those newly gone (to log)."""
+        gone = []
+        with self._lock:
+            for vid, v in self.vehicles.items():
+                if v.alive and now_s - v.last_seen_s > timeout_s:
+                    v.alive = False
+                    gone.append((vid, v))
+        return gone
+
+    # -- reader (any thread) -----------------------------------------------------------------------
+
+    def as_dict(self, now_s: float | None = None) -> dict:
+        now_s = time.monotonic() if now_s is None else now_s
+        with self._lock:
+            dropped = sum(self.frames_dropped.values())
+            return {
+                "frames_received": self.frames_received,
+                "frames_applied": self.frames_applied,
+                "frames_dropped": dict(self.frames_dropped),
+                "frames_in_progress": self.frames_received - self.frames_applied - dropped,
+                "messages_rejected": dict(self.messages_rejected),
+                "queue_length": self.queue_length,
+                "vehicles": {vid: {"frames": v.frames, "applied": v.applied, "dropped": v.dropped,
+                                   "last_seen_s_ago": round(now_s - v.last_seen_s, 3), "alive": v.alive}
+                             for vid, v in sorted(self.vehicles.items())},
+                "map": {"version": self.map_version, "objects": self.map_objects, "epoch": self.epoch},
+                "workers": {str(i): {"outstanding": w.get("outstanding", 0), "processed": w.get("processed", 0),
+                                     "failed": w.get("failed", 0), "restarts": max(w.get("generation", 1) - 1, 0),
+                                     "pid": w.get("pid"), "ready": w.get("ready", False)}
+                            for i, w in sorted(self.workers.items())},
+                "counters": dict(self.counters),
+                "uptime_s": round(now_s - self.started_s, 3),
+            }
+
+    def status_line(self) -> str:
+        """A short systemd STATUS= line."""
+        with self._lock:
+            alive = sum(v.alive for v in self.vehicles.values())
+            return (f"map v{self.map_version}, {self.map_objects} objects; frames {self.frames_received} received, "
+                    f"{self.frames_applied} applied, {sum(self.frames_dropped.values())} dropped; "
+                    f"queue {self.queue_length}; {alive} vehicles")
+
+
+class LogLimiter:
+    """One log line per key per interval; the lines in between are counted and reported with the next, so a
+    flood of bad input costs a counter increment, not a log line, per message."""
+
+    def __init__(self, logger: logging.Logger, every_s: float = 1.0):
+        self.logger, self.every_s = logger, every_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def log(self, level: int, key: str, msg: str, *args, exc_info: bool = False) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) < self.every_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        self._last[key] = now
+        more = self._suppressed.pop(key, 0)
+        self.logger.log(level, msg + (f" (and {more} more like it since)" if more else ""), *args, exc_info=exc_info)
+
+    def warning(self, key: str, msg: str, *args) -> None:
+        self.log(logging.WARNING, key, msg, *args)

@@ -1,0 +1,468 @@
+"""The edge's parallel server queues (DESIGN.md, "Edge server"; the paper's min-load parallel queues).
+
+Each worker is a separate process (``python -m edge_server.workers``) with its own ``DataPlane`` built by
+``data_plane_from_config``; it runs the stages a vehicle did not (``DataPlane.edge_stages``) for frames
+with y < 3 and hands back ``FrameObservations``. The map owner (the daemon's main process) talks to its
+workers over one ZeroMQ ROUTER bound on an ``ipc://`` endpoint; each worker is a DEALER whose identity
+names its slot and generation (``w0.3``: slot 0, third start), so a late answer from a dead worker is
+recognised and ignored.
+
+Internal messages (never pickled; arrays with ``livemap.codec``, uncompressed on the loopback):
+
+* owner -> worker ``[b"job", header, buffers...]``: header ``{"job": {"seq", "received_s", "deadline_s"},
+  "inter": <the intermediate's header>}``, the intermediate's arrays.
+* worker -> owner ``[b"ready", header]``: ``{"pid", "feature_kind", "latent_dim"}`` once its data plane is built.
+* worker -> owner ``[b"result", header, buffers...]``: ``{"seq", "status": "ok"|"dropped", "reason",
+  "stage_ms", "obs": {...}, "proposals", "proposals_version"}`` and the observations' arrays.
+
+``WorkerPool`` is the owner's side: it starts the workers, assigns each frame to the ready worker with the
+fewest outstanding frames, notices a crash (or a stall), drops that worker's outstanding frames as
+``worker_failed`` and restarts it with a capped backoff.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import zmq
+
+from edge_server.stats import LogLimiter
+from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
+from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations
+from livemap.pipeline import Intermediate, PipelineError
+
+log = logging.getLogger("livemap.edge.workers")
+
+JOB, RESULT, READY = b"job", b"result", b"ready"
+PIPELINE_DEPTH = 2  # frames handed to one worker at a time: one in progress, one waiting in its socket
+RESTART_BACKOFF_S = (0.2, 10.0)  # first delay after a crash, cap (doubles while it keeps crashing)
+STABLE_AFTER_S = 5.0  # a worker that ran this long before dying restarts without backoff
+# Jobs carry what an upload decompressed to (the owner decodes uploads with DEFAULT_LIMITS), uncompressed:
+# the internal sockets accept any frame that limit allows, plus the job's wrapper around the header.
+INTERNAL_LIMITS = Limits(max_header_bytes=DEFAULT_LIMITS.max_header_bytes + 4096)
+INTERNAL_MAX_FRAME_BYTES = max(INTERNAL_LIMITS.max_array_bytes, INTERNAL_LIMITS.max_header_bytes)
+EXIT_PROTOCOL_ERROR = 3  # a worker that cannot read its owner's job exits: the owner sees a crash
+
+
+class WorkerProtocolError(ValueError):
+    """A malformed internal message (a bug or a dying worker, not network input)."""
+
+
+# ------------------------------------------------------------------------------ observations codec
+
+
+def encode_observations(obs: FrameObservations) -> tuple[dict, dict[str, np.ndarray]]:
+    """``FrameObservations`` as a header and arrays, exactly (dtypes kept, so the map is the same whether a
+    frame went through a worker or not)."""
+    header = {"frame_id": obs.frame_id, "vehicle_id": obs.vehicle_id, "t_s": float(obs.t_s),
+              "features": FEATURE_NONE}
+    arrays = {"class_ids": np.asarray(obs.class_ids), "positions_m": np.asarray(obs.positions_m),
+              "confidences": np.asarray(obs.confidences)}
+    if obs.features is None:
+        header["features"] = None
+    elif isinstance(obs.features, np.ndarray):
+        header["features"] = FEATURE_LATENT
+        arrays["features"] = obs.features
+    else:  # ORB: one (k, 32) uint8 array per detection
+        header["features"] = FEATURE_ORB
+        descs = [np.asarray(d, np.uint8).reshape(-1, 32) for d in obs.features]
+        arrays["orb_counts"] = np.array([len(d) for d in descs], np.int32)
+        arrays["orb"] = np.concatenate(descs) if descs else np.zeros((0, 32), np.uint8)
+    return header, arrays
+
+
+def decode_observations(header: dict, arrays: dict[str, np.ndarray]) -> FrameObservations:
+    try:
+        frame_id, vehicle_id, t_s = header["frame_id"], header["vehicle_id"], float(header["t_s"])
+        class_ids, positions, confidences = arrays["class_ids"], arrays["positions_m"], arrays["confidences"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise WorkerProtocolError(f"observations incomplete ({exc})") from None
+    n = class_ids.shape[0] if class_ids.ndim == 1 else -1
+    if positions.shape != (n, 3) or confidences.shape != (n,):
+        raise WorkerProtocolError("observations' arrays disagree in length")
+    kind = header.get("features")
+    features: object = None
+    if kind == FEATURE_LATENT:
+        features = arrays.get("features")
+        if features is None or features.ndim != 2 or features.shape[0] != n:
+            raise WorkerProtocolError("latent features must be (N, D)")
+    elif kind == FEATURE_ORB:
+        counts, flat = arrays.get("orb_counts"), arrays.get("orb")
+        if counts is None or flat is None or counts.shape != (n,) or int(counts.sum()) != flat.shape[0]:
+            raise WorkerProtocolError("ORB descriptors do not add up")
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        features = [flat[offsets[i]:offsets[i + 1]] for i in range(n)]
+    elif kind not in (None, FEATURE_NONE):
+        raise WorkerProtocolError(f"unknown feature kind {kind!r}")
+    return FrameObservations(frame_id, vehicle_id, t_s, class_ids, positions, confidences, features)
+
+
+def encode_job(seq: int, received_s: float, deadline_s: float, inter: Intermediate) -> list[bytes]:
+    job = {"seq": int(seq), "received_s": float(received_s), "deadline_s": float(deadline_s)}
+    return [JOB, *encode_arrays({"job": job, "inter": inter.header}, inter.arrays, compress=False)]
+
+
+def decode_job(frames: list[bytes], limits: Limits) -> tuple[dict, Intermediate]:
+    if len(frames) < 2 or frames[0] != JOB:
+        raise WorkerProtocolError("not a job")
+    try:
+        header, arrays = decode_arrays(frames[1:], limits)
+    except CodecError as exc:
+        raise WorkerProtocolError(str(exc)) from None
+    job, inter_header = header.get("job"), header.get("inter")
+    if not isinstance(job, dict) or not isinstance(inter_header, dict) or not isinstance(job.get("seq"), int):
+        raise WorkerProtocolError("job header incomplete")
+    return job, Intermediate(inter_header, arrays)
+
+
+def encode_result(seq: int, reason: str | None, stage_ms: float, obs: FrameObservations | None = None,
+                  proposals=None, proposals_version=None) -> list[bytes]:
+    header: dict = {"seq": int(seq), "status": "ok" if reason is None else "dropped", "reason": reason,
+                    "stage_ms": float(stage_ms)}
+    arrays: dict[str, np.ndarray] = {}
+    if obs is not None:
+        header["obs"], arrays = encode_observations(obs)
+        header["proposals"] = None if proposals is None else [None if p is None else int(p) for p in proposals]
+        header["proposals_version"] = proposals_version
+    return [RESULT, *encode_arrays(header, arrays, compress=False)]
+
+
+@dataclass
+class WorkerOutcome:
+    seq: int
+    reason: str | None  # None: processed; else why the frame is dropped
+    stage_ms: float = 0.0
+    obs: FrameObservations | None = None
+    proposals: list | None = None
+    proposals_version: int | None = None
+
+
+def decode_result(frames: list[bytes], limits: Limits) -> WorkerOutcome:
+    try:
+        header, arrays = decode_arrays(frames[1:], limits)
+    except CodecError as exc:
+        raise WorkerProtocolError(str(exc)) from None
+    seq, status = header.get("seq"), header.get("status")
+    if not isinstance(seq, int) or status not in ("ok", "dropped"):
+        raise WorkerProtocolError("result header incomplete")
+    stage_ms = float(header.get("stage_ms") or 0.0)
+    if status == "dropped":
+        return WorkerOutcome(seq, str(header.get("reason") or "stage_error"), stage_ms)
+    if not isinstance(header.get("obs"), dict):
+        raise WorkerProtocolError("result without observations")
+    proposals, version = header.get("proposals"), header.get("proposals_version")
+    if proposals is not None and not (isinstance(proposals, list)
+                                      and all(p is None or isinstance(p, int) for p in proposals)):
+        raise WorkerProtocolError("proposals must be a list of ids")
+    return WorkerOutcome(seq, None, stage_ms, decode_observations(header["obs"], arrays), proposals,
+                         version if isinstance(version, int) else None)
+
+
+# ------------------------------------------------------------------------------------- the worker
+
+
+def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: int) -> int:
+    """A worker's loop: recv a job -> check its deadline -> edge stages -> send the result."""
+    from livemap.config import DataPlaneConfig
+    from livemap.pipeline import data_plane_from_config
+
+    stop = {"now": False}
+
+    def _stop(signum, _frame):
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the owner stops us
+    plane = data_plane_from_config(DataPlaneConfig.model_validate_json(data_plane_json))
+    limiter = LogLimiter(log, every_s=5.0)
+
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.IDENTITY, identity.encode())
+    sock.setsockopt(zmq.MAXMSGSIZE, INTERNAL_MAX_FRAME_BYTES)
+    sock.connect(endpoint)
+    sock.send_multipart([READY, json.dumps({"pid": os.getpid(), "feature_kind": plane.extraction.kind,
+                                            "latent_dim": plane.extraction.latent_dim}).encode()])
+    log.info("worker %s ready (pid %d)", identity, os.getpid())
+    try:
+        while not stop["now"]:
+            if not sock.poll(500):
+                if os.getppid() != parent_pid:
+                    log.error("worker %s: the edge daemon (pid %d) is gone; exiting", identity, parent_pid)
+                    return 1
+                continue
+            frames = sock.recv_multipart()
+            try:
+                job, inter = decode_job(frames, INTERNAL_LIMITS)
+            except WorkerProtocolError as exc:  # a bug in the owner: exit, so the owner drops and restarts
+                log.error("worker %s: unreadable job (%s); exiting", identity, exc)
+                return EXIT_PROTOCOL_ERROR
+            seq = job["seq"]
+            waited_s = time.monotonic() - float(job.get("received_s", 0.0))
+            if waited_s > float(job.get("deadline_s", float("inf"))):
+                sock.send_multipart(encode_result(seq, "deadline", 0.0))
+                continue
+            t0 = time.perf_counter()
+            try:
+                obs, proposals, version = plane.edge_stages(inter)
+            except PipelineError as exc:
+                sock.send_multipart(encode_result(seq, exc.reason, (time.perf_counter() - t0) * 1e3))
+                continue
+            except Exception:  # noqa: BLE001 -- a stage failing on one frame (e.g. the oracle without its ground truth)
+                limiter.log(logging.ERROR, "stage_error", "worker %s: edge stages failed on frame %r", identity,
+                            inter.header.get("frame_id"), exc_info=True)
+                sock.send_multipart(encode_result(seq, "stage_error", (time.perf_counter() - t0) * 1e3))
+                continue
+            sock.send_multipart(encode_result(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals,
+                                              version))
+    finally:
+        sock.close(linger=0)
+        ctx.term()
+    log.info("worker %s stopped", identity)
+    return 0
+
+
+def worker_main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m edge_server.workers",
+                                     description="One LiveMap edge worker (started by livemap-edge).")
+    parser.add_argument("--connect", required=True, help="the owner's ipc:// endpoint")
+    parser.add_argument("--identity", required=True)
+    parser.add_argument("--data-plane", required=True, help="DataPlaneConfig as JSON")
+    parser.add_argument("--parent-pid", type=int, required=True)
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format=f"%(asctime)s %(levelname)s worker {args.identity}: %(message)s")
+    return run_worker(args.connect, args.identity, args.data_plane, args.parent_pid)
+
+
+# ------------------------------------------------------------------------------- the owner's side
+
+
+@dataclass
+class Worker:
+    """The owner's view of one worker slot."""
+
+    index: int
+    generation: int = 0
+    process: subprocess.Popen | None = None
+    ready: bool = False
+    started_s: float = 0.0
+    outstanding: dict[int, float] = field(default_factory=dict)  # arrival seq -> dispatched at (monotonic)
+    processed: int = 0
+    failed: int = 0
+    restart_at_s: float | None = None
+    backoff_s: float = RESTART_BACKOFF_S[0]
+    feature_kind: str | None = None
+    latent_dim: int | None = None
+
+    @property
+    def identity(self) -> bytes:
+        return f"w{self.index}.{self.generation}".encode()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None else None
+
+
+class WorkerPool:
+    """K worker processes behind one ROUTER; min-load assignment; crash and stall detection; restarts.
+
+    ``on_done(seq, outcome)`` is called exactly once for every frame handed to ``submit``: with the
+    worker's result, or with a drop (``worker_failed``) if its worker died or stalled first.
+    """
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, count: int, data_plane_json: str,
+                 on_done: Callable[[int, WorkerOutcome], None], stats, stall_s: float,
+                 log_level: str = "INFO"):
+        self.endpoint = endpoint
+        self.data_plane_json = data_plane_json
+        self.on_done = on_done
+        self.stats = stats
+        self.stall_s = stall_s
+        self.log_level = log_level
+        self.socket = ctx.socket(zmq.ROUTER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a send to a vanished worker raises, never vanishes
+        self.socket.setsockopt(zmq.MAXMSGSIZE, INTERNAL_MAX_FRAME_BYTES)
+        self.socket.bind(endpoint)
+        self.workers = [Worker(i) for i in range(count)]
+        self._by_identity: dict[bytes, Worker] = {}
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def start_all(self) -> None:
+        for w in self.workers:
+            self._start(w)
+
+    def _start(self, w: Worker) -> None:
+        self._by_identity.pop(w.identity, None)
+        w.generation += 1
+        w.ready, w.restart_at_s, w.started_s = False, None, time.monotonic()
+        cmd = [sys.executable, "-m", "edge_server.workers", "--connect", self.endpoint,
+               "--identity", w.identity.decode(), "--data-plane", self.data_plane_json,
+               "--parent-pid", str(os.getpid()), "--log-level", self.log_level]
+        try:
+            w.process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            w.process = None
+            w.restart_at_s = time.monotonic() + RESTART_BACKOFF_S[1]
+            log.error("worker %d could not be started (%s); retrying in %.0f s", w.index, exc, RESTART_BACKOFF_S[1])
+            self._publish(w)
+            return
+        self._by_identity[w.identity] = w
+        log.info("worker %d started (pid %d, generation %d)", w.index, w.process.pid, w.generation)
+        self._publish(w)
+
+    def all_ready(self) -> bool:
+        return all(w.ready for w in self.workers)
+
+    def startup_failure(self) -> str | None:
+        """At start: a worker that exited before it was ready (its own log says why)."""
+        for w in self.workers:
+            if w.process is not None and not w.ready and w.process.poll() is not None:
+                return f"worker {w.index} exited with status {w.process.returncode} before it was ready"
+        return None
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        procs = [w.process for w in self.workers if w.process is not None and w.process.poll() is None]
+        for p in procs:
+            p.terminate()
+        deadline = time.monotonic() + timeout_s
+        for p in procs:
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                log.warning("worker pid %d did not stop in %.1f s; killing it", p.pid, timeout_s)
+                p.kill()
+                p.wait(1.0)
+        self.socket.close(linger=0)
+
+    # -- assignment --------------------------------------------------------------------------------
+
+    def least_loaded(self) -> Worker | None:
+        """The ready worker with the fewest outstanding frames (lowest index on a tie), if one has room."""
+        best = None
+        for w in self.workers:
+            if w.ready and len(w.outstanding) < PIPELINE_DEPTH and (best is None or len(w.outstanding) <
+                                                                   len(best.outstanding)):
+                best = w
+        return best
+
+    def submit(self, w: Worker, seq: int, received_s: float, deadline_s: float, inter: Intermediate) -> bool:
+        """Hand one frame to ``w``; False (and the worker is marked failed) if it is not reachable."""
+        try:
+            self.socket.send_multipart([w.identity, *encode_job(seq, received_s, deadline_s, inter)],
+                                       flags=zmq.NOBLOCK, copy=False)
+        except zmq.ZMQError as exc:  # EHOSTUNREACH (gone) or EAGAIN (its pipe is full)
+            log.error("worker %d unreachable (%s)", w.index, exc)
+            self._fail(w, f"unreachable: {exc}")
+            return False
+        w.outstanding[seq] = time.monotonic()
+        self._publish(w)
+        return True
+
+    def outstanding_total(self) -> int:
+        return sum(len(w.outstanding) for w in self.workers)
+
+    # -- results and health ------------------------------------------------------------------------
+
+    def receive(self) -> None:
+        """Every message waiting from the workers: ready notices and results."""
+        while True:
+            try:
+                frames = self.socket.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            identity, body = frames[0], frames[1:]
+            w = self._by_identity.get(identity)
+            if w is None or not body:
+                log.warning("message from unknown or stale worker %r ignored", identity)
+                continue
+            if body[0] == READY:
+                self._on_ready(w, body)
+            elif body[0] == RESULT:
+                try:
+                    outcome = decode_result(body, INTERNAL_LIMITS)
+                except WorkerProtocolError as exc:
+                    log.error("worker %d sent a malformed result: %s", w.index, exc)
+                    self._fail(w, "malformed result")
+                    continue
+                if w.outstanding.pop(outcome.seq, None) is None:
+                    log.warning("worker %d answered frame %d it was not given", w.index, outcome.seq)
+                    continue
+                w.processed += 1
+                self._publish(w)
+                self.on_done(outcome.seq, outcome)
+            else:
+                log.warning("worker %d sent an unknown message kind %r", w.index, body[0][:16])
+
+    def _on_ready(self, w: Worker, body: list[bytes]) -> None:
+        try:
+            info = json.loads(body[1])
+            w.feature_kind, w.latent_dim = str(info["feature_kind"]), int(info["latent_dim"])
+        except (IndexError, ValueError, KeyError, TypeError) as exc:
+            log.error("worker %d sent a malformed ready notice (%s)", w.index, exc)
+            self._fail(w, "malformed ready notice")
+            return
+        w.ready = True
+        w.backoff_s = RESTART_BACKOFF_S[0] if time.monotonic() - w.started_s < STABLE_AFTER_S else w.backoff_s
+        self._publish(w)
+
+    def check(self, now: float) -> None:
+        """Crashed or stalled workers: drop their frames, schedule (or do) their restart."""
+        for w in self.workers:
+            if w.process is not None and w.restart_at_s is None:
+                code = w.process.poll()
+                if code is not None:
+                    self._fail(w, f"exited with status {code}")
+                elif w.outstanding and now - min(w.outstanding.values()) > self.stall_s:
+                    log.error("worker %d stalled: a frame outstanding for over %.1f s; killing it", w.index,
+                              self.stall_s)
+                    w.process.kill()
+                    w.process.wait(2.0)
+                    self._fail(w, "stalled")
+            if w.restart_at_s is not None and now >= w.restart_at_s:
+                self._start(w)
+
+    def _fail(self, w: Worker, why: str) -> None:
+        if w.restart_at_s is not None:
+            return  # already failed, restart pending
+        if w.process is not None and w.process.poll() is None:
+            w.process.kill()
+            w.process.wait(2.0)
+        lost = sorted(w.outstanding)
+        w.outstanding.clear()
+        w.ready = False
+        w.failed += 1
+        ran_s = time.monotonic() - w.started_s
+        delay = 0.0 if ran_s >= STABLE_AFTER_S else w.backoff_s
+        if ran_s < STABLE_AFTER_S:
+            w.backoff_s = min(w.backoff_s * 2, RESTART_BACKOFF_S[1])
+        w.restart_at_s = time.monotonic() + delay
+        self._by_identity.pop(w.identity, None)
+        self.stats.count("workers_failed")
+        log.error("worker %d (pid %s) failed: %s; %d outstanding frame(s) dropped; restart in %.1f s",
+                  w.index, w.pid, why, len(lost), delay)
+        self._publish(w)
+        for seq in lost:
+            self.on_done(seq, WorkerOutcome(seq, "worker_failed"))
+
+    def _publish(self, w: Worker) -> None:
+        self.stats.set_worker(w.index, pid=w.pid, ready=w.ready, generation=w.generation,
+                              outstanding=len(w.outstanding), processed=w.processed, failed=w.failed)
+
+
+if __name__ == "__main__":
+    sys.exit(worker_main())

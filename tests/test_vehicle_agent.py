@@ -1,0 +1,416 @@
+"""The vehicle daemon end to end: the real ``livemap-vehicle`` process against a minimal fake edge.
+
+The fake edge is real ZeroMQ on random 127.0.0.1 ports: it answers uploads with RESULT applied (after
+running the edge stages into a ``LiveMap``), publishes the deltas, answers heartbeats, control requests and
+snapshot requests. Every wait is bounded and every process is killed in ``finally``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+import zmq
+
+from livemap import wire
+from livemap.config import DataPlaneConfig
+from livemap.map import LiveMap
+from livemap.pipeline import data_plane_from_config
+from livemap.trace import open_trace
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES = 8  # cav_0 of the session's small trace: 1.6 s at 5 fps
+RUN_TIMEOUT_S = 20.0
+# For runs that stop before connecting (bad configuration or source): port 9 on loopback, never contacted.
+NO_ENDPOINTS = {name: "tcp://127.0.0.1:9" for name in ("upload", "deltas", "snapshots")}
+
+
+class FakeEdge:
+    """A minimal edge on 127.0.0.1: ROUTER uploads, PUB deltas, ROUTER snapshots, in a thread.
+
+    ``x``/``y``: the control answer. ``delay_s``: after the first message from a vehicle, read nothing for
+    this long (the vehicle must go local, then resynchronise). ``answer_uploads`` False: uploads are taken
+    but never answered. ``gap_after``: skip one map version after that many frames (a gap in the deltas).
+    ``drop``: frame indices answered ``dropped``. ``restart_after``: after that many frames the edge
+    restarts (a new epoch and an empty map) and the upload in flight is lost with it. ``mute_after``: after
+    that many frames no more deltas are published (results and heartbeats still are).
+    """
+
+    def __init__(self, trace_dir: Path, x: int = 1, y: int = 3, delay_s: float = 0.0, answer_uploads: bool = True,
+                 gap_after: int | None = None, drop: tuple[int, ...] = (), restart_after: int | None = None,
+                 mute_after: int | None = None):
+        self.plane = data_plane_from_config(DataPlaneConfig(), trace=open_trace(trace_dir))
+        self.map = LiveMap()
+        self.x, self.y, self.delay_s = x, y, delay_s
+        self.answer_uploads, self.gap_after, self.drop = answer_uploads, gap_after, drop
+        self.restart_after, self.mute_after = restart_after, mute_after
+        self.epoch = 7
+        self.received: list[tuple[str, dict]] = []  # (message type name, header)
+        self.uploaded_y: list[int] = []
+        self.identities: set[bytes] = set()
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> FakeEdge:
+        self._thread.start()
+        assert self._ready.wait(5), "fake edge did not start"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        assert not self._thread.is_alive(), "fake edge did not shut down"
+
+    def endpoints(self) -> dict:
+        return {name: f"tcp://127.0.0.1:{port}" for name, port in self.ports.items()}
+
+    def count(self, type_name: str) -> int:
+        return sum(1 for name, _ in self.received if name == type_name)
+
+    def _run(self) -> None:
+        ctx = zmq.Context()
+        sockets = []
+        try:
+            router, pub, snaps = (ctx.socket(kind) for kind in (zmq.ROUTER, zmq.PUB, zmq.ROUTER))
+            sockets = [router, pub, snaps]
+            for s in sockets:
+                s.setsockopt(zmq.LINGER, 0)
+            self.ports = {"upload": router.bind_to_random_port("tcp://127.0.0.1"),
+                          "deltas": pub.bind_to_random_port("tcp://127.0.0.1"),
+                          "snapshots": snaps.bind_to_random_port("tcp://127.0.0.1")}
+            self._ready.set()
+            poller = zmq.Poller()
+            poller.register(router, zmq.POLLIN)
+            poller.register(snaps, zmq.POLLIN)
+            first_heard = None
+            while not self._stop.is_set():
+                if first_heard is not None and time.monotonic() < first_heard + self.delay_s:
+                    time.sleep(0.01)  # silent: messages queue up unread
+                    continue
+                events = dict(poller.poll(20))
+                if events and first_heard is None:
+                    first_heard = time.monotonic()  # the first message starts the silence, left unread
+                    if self.delay_s:
+                        continue
+                if router in events:
+                    identity, *frames = router.recv_multipart()
+                    self.identities.add(identity)
+                    self._on_upload_socket(router, pub, identity, wire.decode(frames))
+                if snaps in events:
+                    identity, *frames = snaps.recv_multipart()
+                    msg = wire.decode(frames)
+                    self.received.append((wire.TYPE_NAMES[msg.type], msg.header))
+                    reply = wire.encode_snapshot(self.map.snapshot(), 0, {"epoch": self.epoch})
+                    snaps.send_multipart([identity, *reply])
+        except Exception as exc:  # surfaced by the test, not swallowed
+            self.errors.append(repr(exc))
+            raise
+        finally:
+            for s in sockets:
+                s.close(linger=0)
+            ctx.term()
+
+    def _on_upload_socket(self, router, pub, identity: bytes, msg: wire.Message) -> None:
+        name = wire.TYPE_NAMES[msg.type]
+        self.received.append((name, msg.header))
+        if msg.type == wire.HEARTBEAT:
+            router.send_multipart([identity, *wire.encode(wire.HEARTBEAT, {"epoch": self.epoch,
+                                                                           "version": self.map.version})])
+        elif msg.type == wire.CONTROL_REQUEST:
+            header = {"seq": msg.header["seq"], "x": self.x, "y": self.y}
+            router.send_multipart([identity, *wire.encode(wire.CONTROL_RESPONSE, header)])
+        elif msg.type == wire.UPLOAD:
+            inter, seq = wire.decode_upload(msg)
+            self.uploaded_y.append(inter.y)
+            if not self.answer_uploads:
+                return
+            if self.restart_after is not None and len(self.uploaded_y) == self.restart_after + 1:
+                self.map, self.epoch = LiveMap(), self.epoch + 1  # this upload dies with the old edge
+                return
+            if inter.header["index"] in self.drop:
+                result = {"frame_id": inter.header["frame_id"], "seq": seq, "status": "dropped",
+                          "reason": "too_old", "version": self.map.version, "epoch": self.epoch}
+                router.send_multipart([identity, *wire.encode(wire.RESULT, result)])
+                return
+            obs, proposals, version = self.plane.edge_stages(inter)
+            if self.gap_after is not None and len(self.uploaded_y) == self.gap_after + 1:
+                self.map.version += 1  # a delta the vehicle never sees
+            delta = self.map.apply(obs, proposals, version)
+            if self.mute_after is None or len(self.uploaded_y) <= self.mute_after:
+                pub.send_multipart(wire.encode_delta(delta, 0, {"epoch": self.epoch}))
+            result = {"frame_id": inter.header["frame_id"], "seq": seq, "status": "applied", "reason": None,
+                      "version": delta.version, "epoch": self.epoch}
+            router.send_multipart([identity, *wire.encode(wire.RESULT, result)])
+
+
+@contextlib.contextmanager
+def unused_endpoints():
+    """Endpoints nothing listens on: the ports stay bound (never listening) until the block ends, so no
+    other process can take them meanwhile."""
+    with contextlib.ExitStack() as stack:
+        ports = []
+        for _ in range(3):
+            s = stack.enter_context(socket.socket())
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+        yield {name: f"tcp://127.0.0.1:{p}" for name, p in zip(("upload", "deltas", "snapshots"), ports)}
+
+
+def write_config(tmp_path: Path, trace: Path, endpoints: dict, **values) -> Path:
+    config = {"vehicle_id": "cav_0", "source": str(trace), "replay": "fast",
+              "heartbeat_s": 0.1, "edge_timeout_s": 0.5, "records": str(tmp_path / "records.jsonl"),
+              "endpoints": endpoints, **values}
+    path = tmp_path / "vehicle.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def start(config: Path, *extra: str, python_flags: tuple[str, ...] = (), env: dict | None = None) -> subprocess.Popen:
+    env = {**{k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")},
+           "PYTHONPATH": str(ROOT), **(env or {})}
+    return subprocess.Popen([sys.executable, *python_flags, "-m", "vehicle_agent", "--config", str(config), *extra],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def run_vehicle(config: Path, *extra: str, python_flags: tuple[str, ...] = (),
+                env: dict | None = None) -> tuple[int, str, float]:
+    t0 = time.monotonic()
+    proc = start(config, *extra, python_flags=python_flags, env=env)
+    try:
+        _, err = proc.communicate(timeout=RUN_TIMEOUT_S)
+        return proc.returncode, err, time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=5)
+
+
+def read_records(config: Path) -> list[dict]:
+    path = Path(yaml.safe_load(config.read_text())["records"])
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def assert_one_record_per_frame(records: list[dict], frames: int = FRAMES, vehicle: str = "cav_0") -> None:
+    ids = [r["frame_id"] for r in records]
+    assert sorted(ids, key=lambda f: int(f.split(":")[1])) == [f"{vehicle}:{i}" for i in range(frames)], ids
+    for r in records:
+        assert set(r) == {"vehicle_id", "frame_id", "index", "t_s", "y", "mode", "status", "reason", "stage_ms",
+                          "bytes", "latency_ms"}
+        assert r["vehicle_id"] == vehicle
+
+
+# ------------------------------------------------------------------------------------------------ tests
+
+
+def test_configured_partition_uploads_every_frame_once(small_trace, tmp_path):
+    """A trace's vehicle replayed under another id: the frames are that vehicle's (the edge checks)."""
+    with FakeEdge(small_trace, y=0) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), vehicle_id="veh-a", source_vehicle="cav_0",
+                              partition=2, max_in_flight=2)
+        rc, err, _ = run_vehicle(config)
+        assert rc == 0, err
+        assert not edge.errors
+    records = read_records(config)
+    assert_one_record_per_frame(records, vehicle="veh-a")
+    for r in records:
+        assert (r["mode"], r["status"], r["y"]) == ("edge", "applied", 2), r
+        assert r["latency_ms"] > 0 and r["bytes"] > 0 and "project_ms" in r["stage_ms"]
+    assert edge.uploaded_y == [2] * FRAMES
+    assert edge.identities == {b"veh-a"}
+    assert edge.count("control_request") == 0  # a fixed partition asks nobody
+    assert edge.count("snapshot_request") >= 1  # the initial synchronisation
+    assert "8 frames (edge 8, local 0" in err and "latency edge p50" in err
+
+
+@pytest.mark.parametrize("x, y", [(1, 4), (1, 0), (0, 1)])
+def test_partition_from_the_control_response(small_trace, tmp_path, x, y):
+    with FakeEdge(small_trace, x=x, y=y) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints())
+        rc, err, _ = run_vehicle(config)
+        assert rc == 0, err
+        assert not edge.errors
+    records = read_records(config)
+    assert_one_record_per_frame(records)
+    requests = [h for name, h in edge.received if name == "control_request"]
+    assert requests and requests[0]["vehicle_id"] == "cav_0" and isinstance(requests[0]["seq"], int)
+    assert set(requests[0]["state"]) == {"vehicle_id", "frames", "latency_ms_last", "in_flight"}
+    later = records[1:]  # the very first frame may still use the default y=3
+    if x == 1:
+        assert all((r["mode"], r["status"], r["y"]) == ("edge", "applied", y) for r in later), later
+        assert all(r["latency_ms"] > 0 for r in records)
+        assert set(edge.uploaded_y[1:]) == {y}
+    else:
+        assert all((r["mode"], r["status"], r["reason"]) == ("local", "local", "not_scheduled") for r in later)
+
+
+def test_gap_in_the_deltas_asks_for_a_snapshot_and_drops_are_recorded(small_trace, tmp_path):
+    with FakeEdge(small_trace, gap_after=3, drop=(6,)) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), partition=4, max_in_flight=1)
+        rc, err, _ = run_vehicle(config)
+        assert rc == 0, err
+    records = {r["index"]: r for r in read_records(config)}
+    assert_one_record_per_frame(list(records.values()))
+    assert (records[6]["status"], records[6]["reason"], records[6]["latency_ms"]) == ("dropped", "too_old", None)
+    assert all(r["status"] == "applied" and r["latency_ms"] > 0 for i, r in records.items() if i != 6)
+    assert edge.count("snapshot_request") >= 2, edge.received  # the start, and the gap
+    assert "gaps=1" in err
+
+
+def test_missed_deltas_of_a_quiet_edge_are_caught_by_the_heartbeat(small_trace, tmp_path):
+    with FakeEdge(small_trace, mute_after=5) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), partition=3)
+        rc, err, _ = run_vehicle(config)
+        assert rc == 0, err
+    records = read_records(config)
+    assert_one_record_per_frame(records)
+    # the last frames' deltas never came: the snapshot the heartbeat check asked for covers them
+    assert all(r["status"] == "applied" and r["latency_ms"] > 0 for r in records), records
+    assert edge.count("snapshot_request") >= 2 and "a heartbeat ago" in err
+
+
+def test_without_an_edge_everything_runs_locally(small_trace, tmp_path):
+    """Also: systemd READY/WATCHDOG notifications, and no torch import (``-X importtime`` lists every module)."""
+    notify_dir = Path(tempfile.mkdtemp(prefix="lmv-"))  # short: AF_UNIX paths are limited to 108 bytes
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notifications: list[str] = []
+    done = threading.Event()
+
+    def collect():  # like systemd: read the notifications as they come
+        while not done.is_set():
+            try:
+                notifications.append(notify.recv(4096).decode())
+            except TimeoutError:
+                continue
+
+    collector = threading.Thread(target=collect, daemon=True)
+    try:
+        notify.bind(str(notify_dir / "notify"))
+        notify.settimeout(0.05)
+        collector.start()
+        with unused_endpoints() as endpoints:
+            config = write_config(tmp_path, small_trace, endpoints, edge_timeout_s=0.3)
+            rc, err, _ = run_vehicle(config, python_flags=("-X", "importtime"),
+                                     env={"NOTIFY_SOCKET": str(notify_dir / "notify"), "WATCHDOG_USEC": "100000"})
+    finally:
+        done.set()
+        collector.join(5)
+        notify.close()
+        shutil.rmtree(notify_dir, ignore_errors=True)
+    assert rc == 0, err
+    assert "READY=1" in notifications and "WATCHDOG=1" in notifications and "STOPPING=1" in notifications
+    records = read_records(config)
+    assert_one_record_per_frame(records)
+    for r in records:
+        assert (r["mode"], r["status"], r["reason"], r["bytes"]) == ("local", "local", "edge_down", 0), r
+        assert r["latency_ms"] > 0 and "combine_ms" in r["stage_ms"]
+    assert "8 frames (edge 0, local 8" in err
+    imported = {line.split("|")[-1].strip() for line in err.splitlines() if line.startswith("import time:")}
+    assert "livemap.pipeline" in imported and "zmq" in imported  # -X importtime did report
+    assert not {m for m in imported if m == "torch" or m.startswith("torch.")}, "the vehicle imported torch"
+
+
+def test_late_edge_goes_local_then_resynchronises(small_trace, tmp_path):
+    with FakeEdge(small_trace, delay_s=0.8) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
+                              edge_timeout_s=0.3)
+        rc, err, wall_s = run_vehicle(config)
+        assert rc == 0, err
+        assert not edge.errors
+    records = read_records(config)
+    assert_one_record_per_frame(records)
+    modes = [r["mode"] for r in sorted(records, key=lambda r: r["index"])]
+    assert modes[0] == "local" and modes[-1] == "edge", modes
+    assert all(r["status"] == "local" and r["reason"] in ("edge_down", "syncing") for r in records
+               if r["mode"] == "local")
+    assert all(r["t_s"] == pytest.approx(0.2 * r["index"]) for r in records)
+    assert all(r["status"] == "applied" and r["latency_ms"] > 0 for r in records if r["mode"] == "edge")
+    assert edge.count("snapshot_request") >= 1
+    assert "edge heard" in err and "edge up" in err
+    assert wall_s >= 1.4  # realtime: the frames span 1.4 s of recording
+
+
+def test_edge_restart_loses_the_frame_in_flight_then_resynchronises(small_trace, tmp_path):
+    with FakeEdge(small_trace, restart_after=2) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
+                              max_in_flight=1)
+        rc, err, _ = run_vehicle(config)
+        assert rc == 0, err
+        assert not edge.errors
+    records = sorted(read_records(config), key=lambda r: r["index"])
+    assert_one_record_per_frame(records)
+    assert [(r["status"], r["reason"]) for r in records[:3]] == [("applied", None), ("applied", None),
+                                                                ("lost", "edge_down")]
+    assert records[-1]["status"] == "applied", records  # back on the restarted edge
+    assert edge.count("snapshot_request") >= 2 and "edge up: epoch 8" in err
+
+
+def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
+    with FakeEdge(small_trace, answer_uploads=False) as edge:
+        config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
+                              edge_timeout_s=5.0, max_in_flight=8)
+        proc = start(config)
+        try:
+            deadline = time.monotonic() + RUN_TIMEOUT_S
+            while len(edge.uploaded_y) < 3 and time.monotonic() < deadline and proc.poll() is None:
+                time.sleep(0.02)
+            assert len(edge.uploaded_y) >= 3, "the vehicle never uploaded"
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=10)
+            stop_s = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate(timeout=5)
+    assert proc.returncode == 0, err
+    assert stop_s < 3.0, stop_s  # waits at most 1 s for results
+    records = read_records(config)
+    ids = [r["frame_id"] for r in records]
+    assert len(ids) == len(set(ids)) and 3 <= len(ids) < FRAMES
+    assert sorted(r["index"] for r in records) == list(range(len(records)))
+    assert {(r["status"], r["reason"]) for r in records} <= {("lost", "shutdown"), ("skipped", "shutdown")}
+    assert sum(r["status"] == "lost" for r in records) >= 3
+    assert "lost" in err
+
+
+@pytest.mark.parametrize("setting, key", [("max_in_flight=0", "max_in_flight"), ("bogus_key=1", "bogus_key"),
+                                          ("partition=5", "partition"), ("endpoints.upload=nowhere", "endpoints.upload"),
+                                          ("heartbeat_s=1.0", "heartbeat_s")])
+def test_bad_config_exits_2_naming_file_and_key(small_trace, tmp_path, setting, key):
+    config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
+    rc, err, _ = run_vehicle(config, "--set", setting)
+    assert rc == 2
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(config) in lines[0] and key in lines[0], err
+
+
+def test_missing_source_and_print_config(small_trace, tmp_path):
+    config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
+    rc, err, _ = run_vehicle(config, "--set", f"source={tmp_path / 'nowhere'}")
+    assert rc == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1, err
+    rc, err, _ = run_vehicle(config, "--set", "source_vehicle=cav_9")
+    assert rc == 2 and "cav_9" in err, err
+    proc = start(config, "--print-config", "--set", "partition=1")
+    try:
+        out, err = proc.communicate(timeout=RUN_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=5)
+    assert proc.returncode == 0, err
+    printed = yaml.safe_load(out)
+    assert printed["vehicle_id"] == "cav_0" and printed["partition"] == 1 and printed["replay"] == "fast"
