@@ -223,3 +223,21 @@ def test_malformed_messages_are_counted_while_a_good_vehicle_goes_on(tmp_path, l
     finally:
         attacker.close()
         rt.close()
+
+
+def test_demo_runs_and_reports(tmp_path):
+    """`livemap demo`, as `make demo` runs it (shorter), in a fresh folder: it generates its trace."""
+    result = subprocess.run([sys.executable, "-m", "tools.cli", "demo", "--vehicles", "2", "--seconds", "2",
+                             "--json", str(tmp_path / "demo.json"), "--no-progress"], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=600,
+                            env={**__import__("os").environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((tmp_path / "demo.json").read_text())
+    assert [v["id"] for v in summary["vehicles"]] == ["cav_0", "cav_1"]
+    for v in summary["vehicles"]:
+        assert v["frames"] == 20 and v["latency_ms"]["p50"] > 0 and v["bytes_per_frame"] > 0
+        assert set(v["latency_ms"]) == {"p50", "p95", "p99"}
+    assert summary["edge"]["frames_applied"] == 40
+    assert 0.0 <= summary["accuracy"]["detected_ratio"] <= 1.0 and summary["accuracy"]["mota"] is not None
+    assert (tmp_path / "out/demo/latency_cdf.png").stat().st_size > 1000
+    assert (tmp_path / "out/demo/top_view.png").stat().st_size > 1000
