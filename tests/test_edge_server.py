@@ -27,6 +27,7 @@ import yaml
 import zmq
 
 from livemap import wire
+from tools.demo import free_ports
 from livemap.detection import Detections
 from livemap.geometry import Intrinsics
 from livemap.pipeline import DataPlane
@@ -41,20 +42,6 @@ VEHICLE = "v0"
 
 
 # ------------------------------------------------------------------------------------------ helpers
-
-
-def free_ports(n: int) -> list[int]:
-    """Ports the kernel hands out for 127.0.0.1:0 (held together, so they differ)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def make_frame(index: int, t_s: float | None = None, vehicle: str = VEHICLE) -> Frame:

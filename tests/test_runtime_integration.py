@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,7 +12,6 @@ import urllib.request
 from collections import Counter
 from pathlib import Path
 
-import lz4.block
 import msgpack
 import numpy as np
 import pytest
@@ -21,23 +19,11 @@ import yaml
 import zmq
 
 from livemap import wire
+from tools.demo import free_ports
 from livemap.config import GeneratorConfig
 from livemap.trace import open_trace
 
 WAIT_S = 60.0
-
-
-def free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 class Runtime:
