@@ -302,7 +302,7 @@ class DataPlane:
     extraction: Extraction = field(default_factory=Extraction.none)
     centre_from_class: bool = True  # project to the estimated object centre, not the surface seen
     counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "nonfinite_features": 0,
-                                                     "empty_crops": 0})
+                                                     "nonfinite_positions": 0})
 
     # -- vehicle side ------------------------------------------------------------------------------
 
@@ -434,6 +434,7 @@ class DataPlane:
     def _clean(self, obs: FrameObservations) -> FrameObservations:
         """Drop detections that must not become objects: non-finite positions or features."""
         keep = np.all(np.isfinite(obs.positions_m), axis=1) if len(obs) else np.zeros(0, bool)
+        self.counters["nonfinite_positions"] += int((~keep).sum())
         features = obs.features
         if self.extraction.kind == FEATURE_LATENT and features is not None and len(obs):
             finite = np.all(np.isfinite(features), axis=1)

@@ -67,10 +67,7 @@ class Upsample:
 
 @dataclass(frozen=True)
 class Yolo:
-    """A detection head: the previous layer's output, decoded with these anchors at this stride."""
-
-    head: int
-    stride: int
+    """A detection head: the previous layer's output is one of the model's outputs, in layer order."""
 
 
 Layer = Union[Conv, MaxPool, Route, Upsample, Yolo]
@@ -94,13 +91,13 @@ def darknet_layers(num_classes: int, widths: Mapping[int, int], num_anchors: Seq
         Conv(w[10], 3), MaxPool(2, 1),                    # 10, 11
         Conv(w[12], 3), Conv(w[13], 1), Conv(w[14], 3),   # 12, 13, 14
         Conv(head_filters[0], 1, batch_normalize=False),  # 15
-        Yolo(0, 32),                                      # 16
+        Yolo(),                                           # 16
         Route((13,)),                                     # 17
         Conv(w[18], 1), Upsample(2),                      # 18, 19
         Route((19, 8)),                                   # 20
         Conv(w[21], 3),                                   # 21
         Conv(head_filters[1], 1, batch_normalize=False),  # 22
-        Yolo(1, 16),                                      # 23
+        Yolo(),                                           # 23
     ]
 
 
@@ -172,7 +169,8 @@ class YoloV3Tiny(nn.Module):
         self.widths = resolve_widths(widths)
         self.anchors: Anchors = anchors
         self.specs: tuple[Layer, ...] = tuple(darknet_layers(num_classes, self.widths, [len(a) for a in anchors]))
-        self.strides: tuple[int, ...] = tuple(s.stride for s in self.specs if isinstance(s, Yolo))
+        self.strides: tuple[int, ...] = tuple(s for s, spec in zip(layer_strides(self.specs), self.specs)
+                                              if isinstance(spec, Yolo))
 
         channels: list[int] = []  # output channels of each layer so far
         modules: list[nn.Module] = []
@@ -200,7 +198,7 @@ class YoloV3Tiny(nn.Module):
         heads: list[torch.Tensor] = []
         for spec, module in zip(self.specs, self.layers):
             if isinstance(spec, Route):
-                x = torch.cat([outputs[i] for i in spec.layers], dim=1) if len(spec.layers) > 1 else outputs[spec.layers[0]]
+                x = torch.cat([outputs[i] for i in spec.layers], dim=1)
             elif isinstance(spec, Yolo):
                 heads.append(x)
             else:
@@ -218,24 +216,27 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def layer_strides(specs: Sequence[Layer]) -> list[int]:
+    """Each layer's output stride (input pixels per output cell): the maxpools divide, upsampling multiplies."""
+    strides: list[int] = []
+    for spec in specs:
+        prev = strides[-1] if strides else 1
+        if isinstance(spec, MaxPool):
+            prev *= spec.stride
+        elif isinstance(spec, Upsample):
+            prev //= spec.stride
+        elif isinstance(spec, Route):
+            prev = strides[spec.layers[0]]
+        strides.append(prev)
+    return strides
+
+
 def conv_macs(model: YoloV3Tiny, input_size_wh: tuple[int, int] = (416, 416)) -> int:
     """Multiply-adds of all convolutions for one image (``out_h * out_w * out_c * in_c * k * k`` summed);
     darknet's "BFLOPs" is twice this. Pooling, batch norm and activations are left out (they are tiny)."""
     w, h = input_size_wh
     if w % MAX_STRIDE or h % MAX_STRIDE:
         raise ValueError(f"input size {input_size_wh} must be a multiple of {MAX_STRIDE} on both sides")
-    sizes: list[tuple[int, int]] = []  # (h, w) of each layer's output
-    total = 0
-    for spec, module in zip(model.specs, model.layers):
-        prev = sizes[-1] if sizes else (h, w)
-        if isinstance(spec, Conv):
-            conv = module.conv  # type: ignore[union-attr]
-            total += prev[0] * prev[1] * conv.out_channels * conv.in_channels * spec.size * spec.size
-        elif isinstance(spec, MaxPool):
-            prev = (prev[0] // spec.stride, prev[1] // spec.stride)
-        elif isinstance(spec, Upsample):
-            prev = (prev[0] * spec.stride, prev[1] * spec.stride)
-        elif isinstance(spec, Route):
-            prev = sizes[spec.layers[0]]
-        sizes.append(prev)
-    return total
+    strides = layer_strides(model.specs)
+    return sum((h // s) * (w // s) * block.conv.out_channels * block.conv.in_channels * block.conv.kernel_size[0]
+               * block.conv.kernel_size[1] for i, block in model.conv_blocks() for s in [strides[i]])

@@ -176,3 +176,19 @@ def test_wire_limits_reject_truncated_and_random(trace_frames):
     for bad in (wire[:-1], [b"\x93\x01\x02"], [np.random.default_rng(0).bytes(200)] * 3):
         with pytest.raises(PipelineError):
             Intermediate.from_wire(bad)
+
+
+def test_nonfinite_positions_from_the_wire_make_no_object(trace_frames):
+    trace, frames = trace_frames
+    frame = max(frames, key=lambda f: len(OracleDetector().detect_frame(f)))
+    plane = DataPlane(oracle_detect(OracleDetector(), trace))
+    inter = plane.vehicle_stages(frame, 3)
+    n = len(inter.arrays["positions"])
+    assert n >= 2
+    positions = inter.arrays["positions"].copy()
+    positions[0, 1] = np.nan
+    positions[1, 2] = np.inf
+    inter.arrays["positions"] = positions
+    obs, _, _ = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+    assert len(obs) == n - 2 and plane.counters["nonfinite_positions"] == 2
+    assert len(LiveMap().apply(obs).changed) == n - 2

@@ -1,0 +1,93 @@
+"""Network slimming (Liu et al., ICCV 2017), the paper's pruning: sparsity training, channel pruning, fine-tune.
+
+1. Train with ``loss + lambda * bn_l1_penalty(model)``: an L1 penalty on the batch-norm scales (gamma) drives
+   the scales of unneeded channels towards zero.
+2. ``global_threshold`` picks one threshold over all prunable layers from the sorted ``|gamma|``, and
+   ``prune`` removes the channels below it: a new, narrower ``YoloV3Tiny`` gets the kept weights.
+3. Fine-tune, and repeat 1-3 while the accuracy allows.
+
+Prunable: every conv with batch norm (the heads' outputs are the predictions and stay). A removed channel
+carried ``leaky(gamma * x_hat + beta)``, about ``leaky(beta)`` once gamma is near zero; it is dropped, not
+folded into the next layer (fine-tuning recovers the small shift), so pruning is exact when gamma and beta of
+every removed channel are zero. The channel bookkeeping follows darknet's routes: the concatenation before
+layer 21 holds the upsampled layer 18 then layer 8, so layer 21 keeps the input channels of both.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from models.yolo import HEAD_CONVS, IN_CHANNELS, Conv, ConvBlock, Route, YoloV3Tiny
+
+IMAGE = -1  # the source index of the network input's channels
+
+
+def prunable_blocks(model: YoloV3Tiny) -> list[tuple[int, ConvBlock]]:
+    """``(layer index, block)`` of every conv whose output channels may be pruned (those with batch norm)."""
+    return [(i, b) for i, b in model.conv_blocks() if b.bn is not None and i not in HEAD_CONVS]
+
+
+def bn_l1_penalty(model: YoloV3Tiny) -> torch.Tensor:
+    """Sum of ``|gamma|`` over the prunable batch norms (differentiable; scale it by lambda in the loss)."""
+    return torch.stack([b.bn.weight.abs().sum() for _, b in prunable_blocks(model)]).sum()  # type: ignore[union-attr]
+
+
+def _abs_gammas(model: YoloV3Tiny) -> dict[int, torch.Tensor]:
+    return {i: b.bn.weight.detach().abs() for i, b in prunable_blocks(model)}  # type: ignore[union-attr]
+
+
+def global_threshold(model: YoloV3Tiny, prune_ratio: float) -> float:
+    """The ``|gamma|`` below which ``prune_ratio`` of all prunable channels lie (ties may prune fewer)."""
+    if not 0.0 <= prune_ratio < 1.0:
+        raise ValueError(f"prune_ratio must be in [0, 1), got {prune_ratio}")
+    ordered = torch.sort(torch.cat(list(_abs_gammas(model).values()))).values
+    return float(ordered[int(prune_ratio * ordered.numel())]) if prune_ratio > 0 else 0.0
+
+
+def input_sources(model: YoloV3Tiny) -> dict[int, list[tuple[int, int]]]:
+    """For each conv (by layer index), where its input channels come from, in order: ``(source conv layer or
+    IMAGE, channels)``. Pooling and upsampling pass channels through; a route concatenates its layers'."""
+    sources: list[list[tuple[int, int]]] = []  # per layer: the provenance of its output channels
+    inputs: dict[int, list[tuple[int, int]]] = {}
+    for i, spec in enumerate(model.specs):
+        prev = sources[-1] if sources else [(IMAGE, IN_CHANNELS)]
+        if isinstance(spec, Conv):
+            inputs[i] = prev
+            sources.append([(i, spec.filters)])
+        elif isinstance(spec, Route):
+            sources.append([seg for j in spec.layers for seg in sources[j]])
+        else:
+            sources.append(prev)
+    return inputs
+
+
+def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
+    """A new model without the channels whose ``|gamma| < threshold``; each prunable layer keeps at least
+    ``min_channels`` (its largest). Returns it and, per prunable layer index, the kept channel indices."""
+    if min_channels < 1:
+        raise ValueError(f"min_channels must be at least 1, got {min_channels}")
+    kept: dict[int, torch.Tensor] = {}
+    for i, gamma in _abs_gammas(model).items():
+        keep = torch.nonzero(gamma >= threshold).flatten()
+        floor = min(min_channels, gamma.numel())
+        kept[i] = keep if keep.numel() >= floor else torch.sort(torch.topk(gamma, floor).indices).values
+
+    new = YoloV3Tiny(model.num_classes, {i: int(k.numel()) for i, k in kept.items()}, model.anchors)
+    sources = input_sources(model)
+
+    def kept_of(layer: int, channels: int) -> torch.Tensor:
+        return kept[layer] if layer in kept else torch.arange(channels)
+
+    with torch.no_grad():
+        for (i, old), (_, dst) in zip(model.conv_blocks(), new.conv_blocks()):
+            offsets = torch.cumsum(torch.tensor([0] + [n for _, n in sources[i]]), 0)
+            in_idx = torch.cat([kept_of(src, n) + offsets[k] for k, (src, n) in enumerate(sources[i])])
+            out_idx = kept_of(i, old.conv.out_channels)
+            dst.conv.weight.copy_(old.conv.weight[out_idx][:, in_idx])
+            if old.conv.bias is not None:
+                dst.conv.bias.copy_(old.conv.bias[out_idx])
+            if old.bn is not None:
+                for name in ("weight", "bias", "running_mean", "running_var"):
+                    getattr(dst.bn, name).copy_(getattr(old.bn, name)[out_idx])
+                dst.bn.num_batches_tracked.copy_(old.bn.num_batches_tracked)
+    return new.train(model.training), kept
