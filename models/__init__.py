@@ -1,5 +1,17 @@
-"""Model definitions (torch), training, pruning, export, and the shipped ONNX files with their model card.
+"""Model definitions (torch), training, pruning and export; the vehicle never imports this package (it runs
+the exported ONNX files with onnxruntime).
 
-Not built yet: it lands with the models issue. Training data comes from ``livemap trace export-yolo`` and
-``livemap trace export-crops``.
+Detector (paper, "Object Detection": YOLOv3-tiny cut from 80 to 10 classes, then network-slimmed):
+
+* ``yolo``: ``YoloV3Tiny``, darknet's yolov3-tiny with every channel width a parameter; parameter and
+  multiply-add counts.
+* ``darknet``: read a darknet ``.cfg`` and ``.weights``; ``slice_classes`` takes COCO's 80 classes to ours.
+* ``slimming``: network slimming (L1 on batch-norm scales, a global threshold, channel surgery).
+* ``dataset``, ``loss``: YOLO-format training data (``livemap trace export-yolo``) and the YOLOv3 loss.
+* ``export``: the self-describing ONNX file ``livemap.detection.OnnxDetector`` loads.
+
+Features (paper, "Feature Extraction"): ``vae``, the variational autoencoder and its ONNX encoder, trained
+on ``livemap trace export-crops``; ``reid``, re-identification evaluation of features on those crops.
+
+``info``: what any LiveMap ONNX file says about itself (``livemap model info``).
 """

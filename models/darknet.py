@@ -119,19 +119,20 @@ class _Options:
     def error(self, why: str) -> DarknetError:
         return DarknetError(f"{self.path}:{self.section.line}: [{self.section.name}] {why}")
 
-    def ints(self, key: str, default: int | None = None) -> list[int]:
+    def numbers(self, key: str, default: int | None = None, cast: type = int) -> list:
+        """A comma-separated list (``cast`` each), ``[default]`` when absent; absent without a default: error."""
         value = self.section.options.get(key)
         if value is None:
             if default is None:
                 raise self.error(f"needs {key!r}")
             return [default]
         try:
-            return [int(v) for v in value.split(",") if v.strip()]
+            return [cast(v) for v in value.split(",") if v.strip()]
         except ValueError:
-            raise self.error(f"{key}={value!r} is not an integer list") from None
+            raise self.error(f"{key}={value!r} is not a list of {cast.__name__}s") from None
 
-    def int(self, key: str, default: int | None = None) -> int:
-        values = self.ints(key, default)
+    def integer(self, key: str, default: int | None = None) -> int:
+        values = self.numbers(key, default)
         if len(values) != 1:
             raise self.error(f"{key} must be one integer, got {self.section.options[key]!r}")
         return values[0]
@@ -142,7 +143,8 @@ def read_cfg(path: Path | str) -> DarknetCfg:
     path = Path(path)
     sections = parse_sections(path)
     net = _Options(path, sections[0])
-    width, height, channels = net.int("width"), net.int("height"), net.int("channels", IN_CHANNELS)
+    width, height = net.integer("width"), net.integer("height")
+    channels = net.integer("channels", IN_CHANNELS)
     if channels != IN_CHANNELS:
         raise net.error(f"channels={channels}; LiveMap's detector takes {IN_CHANNELS} (RGB)")
 
@@ -181,33 +183,33 @@ def _layer(opts: _Options, index: int, heads: list[tuple[int, tuple[tuple[float,
     """One layer from its section (``index``: its darknet layer index); a [yolo] appends to ``heads``."""
     name = opts.section.name
     if name == "convolutional":
-        bn = opts.int("batch_normalize", 0)
+        bn = opts.integer("batch_normalize", 0)
         activation = opts.section.options.get("activation", "logistic")
         if (bn, activation) not in ((1, "leaky"), (0, "linear")):
             raise opts.error(f"batch_normalize={bn} with activation={activation}; yolov3-tiny has leaky convs "
                              "with batch norm and linear heads without")
-        if opts.int("stride", 1) != 1 or opts.int("pad", 0) != 1:
+        if opts.integer("stride", 1) != 1 or opts.integer("pad", 0) != 1:
             raise opts.error("yolov3-tiny's convs have stride=1 and pad=1")
-        filters, size = opts.int("filters", 1), opts.int("size", 1)
+        filters, size = opts.integer("filters", 1), opts.integer("size", 1)
         if filters < 1 or size < 1 or size % 2 == 0:
             raise opts.error(f"filters={filters}, size={size}: need filters >= 1 and an odd size")
         return Conv(filters, size, bool(bn))
     if name == "maxpool":
-        stride = opts.int("stride", 1)
-        return MaxPool(opts.int("size", stride), stride)
+        stride = opts.integer("stride", 1)
+        return MaxPool(opts.integer("size", stride), stride)
     if name == "upsample":
-        return Upsample(opts.int("stride", 2))
+        return Upsample(opts.integer("stride", 2))
     if name == "route":
-        refs = [r + index if r < 0 else r for r in opts.ints("layers")]
+        refs = [r + index if r < 0 else r for r in opts.numbers("layers")]
         if not refs or not all(0 <= r < index for r in refs):
             raise opts.error(f"layers={opts.section.options['layers']!r} must name earlier layers")
         return Route(tuple(refs))
     # yolo
-    mask, values = opts.ints("mask"), opts.ints("anchors")
-    num, classes = opts.int("num", len(values) // 2), opts.int("classes")
+    mask, values = opts.numbers("mask"), opts.numbers("anchors", cast=float)
+    num, classes = opts.integer("num", len(values) // 2), opts.integer("classes")
     if len(values) != 2 * num or not all(0 <= m < num for m in mask) or classes < 1:
         raise opts.error(f"needs classes >= 1, num={num} anchors as w,h pairs and mask indices below num")
-    pairs = [(float(values[2 * m]), float(values[2 * m + 1])) for m in mask]
+    pairs = [(values[2 * m], values[2 * m + 1]) for m in mask]
     heads.append((classes, tuple(pairs)))
     return Yolo()
 
@@ -280,7 +282,8 @@ def slice_classes(model: YoloV3Tiny, class_ids: Sequence[int] = COCO_IDS) -> Yol
     old_out = 5 + model.num_classes
     state = model.state_dict()
     for i, anchors in zip(HEAD_CONVS, model.anchors):
-        rows = torch.tensor([a * old_out + k for a in range(len(anchors)) for k in [0, 1, 2, 3, 4, *(5 + c for c in ids)]])
+        keep = [0, 1, 2, 3, 4] + [5 + c for c in ids]  # tx, ty, tw, th, objectness, classes
+        rows = torch.tensor([a * old_out + k for a in range(len(anchors)) for k in keep])
         for name in ("weight", "bias"):
             key = f"layers.{i}.conv.{name}"
             state[key] = state[key][rows]

@@ -12,9 +12,11 @@ Counts for the default widths (``count_parameters``, ``conv_macs``; see ``tests/
 * Convolution multiply-adds at 416 x 416: 2,782,480,896 for 80 classes (darknet's site gives 5.56 billion
   FLOPs, two per multiply-add), 2,727,968,256 for 10 classes.
 
-Darknet's second-to-last maxpool (size 2, stride 1) pads right and bottom with -inf so the 13 x 13 map stays
-13 x 13; replicating the last row and column is the same thing (``max(x, x) = max(x, -inf)``) and, unlike a
-zero pad, stays exact when the activations there are negative (leaky ReLU lets them be).
+Darknet's last maxpool (size 2, stride 1) keeps the 13 x 13 map 13 x 13 by letting the window run off the
+right and bottom edges, where it ignores the missing cells (pads with -inf). ``DarknetMaxPool`` does exactly
+that with a padded ``max_pool2d`` (its padding is -inf) and a slice, plain ONNX MaxPool + Slice; a zero pad
+(ultralytics' ``ZeroPad2d((0, 1, 0, 1))``) would differ there wherever the activations are negative, which
+leaky ReLU allows.
 """
 
 from __future__ import annotations
@@ -137,16 +139,20 @@ class ConvBlock(nn.Module):
 
 
 class DarknetMaxPool(nn.Module):
-    """Darknet's maxpool: a stride-1 pool pads right/bottom (by replication, see module doc) to keep the size."""
+    """Darknet's maxpool; stride 1 keeps the size, windows starting ``(size - 1) // 2`` cells before each
+    output cell and ignoring cells outside the map (see the module doc)."""
 
     def __init__(self, spec: MaxPool):
         super().__init__()
         self.size, self.stride = spec.size, spec.stride
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.stride == 1:
-            x = F.pad(x, (0, self.size - 1, 0, self.size - 1), mode="replicate")
-        return F.max_pool2d(x, self.size, self.stride)
+        if self.stride != 1:
+            return F.max_pool2d(x, self.size, self.stride)
+        h, w = x.shape[-2:]
+        pad = self.size // 2  # torch pads both sides with -inf; drop the outputs darknet does not have
+        start = pad - (self.size - 1) // 2
+        return F.max_pool2d(x, self.size, 1, padding=pad)[..., start:start + h, start:start + w]
 
 
 class YoloV3Tiny(nn.Module):

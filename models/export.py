@@ -1,0 +1,84 @@
+"""Export a ``YoloV3Tiny`` to the self-describing ONNX file ``livemap.detection.OnnxDetector`` runs.
+
+The graph (torch's default dynamo exporter, opset 18, batch 1, fixed input size, batch norm folded into the
+convs) outputs the raw head maps. The metadata is checked with the detector's own parser before anything is
+written, so an exported file always loads. Besides the detector keys it records ``livemap.training_data``
+(a hash of the training set) and ``livemap.parameters`` (the torch model's trainable parameter count).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import onnx
+import torch
+
+from livemap.detection import DETECTOR_KIND, DetectorMetadata
+from models.yolo import YoloV3Tiny, count_parameters
+
+OPSET = 18
+INPUT_NAME = "images"
+UNIT_NORMALISATION: dict = {"scale": 1 / 255, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
+
+
+def detector_metadata(model: YoloV3Tiny, classes: Sequence[str], input_size_wh: tuple[int, int], version: str,
+                      training_data_hash: str, normalisation: Mapping = UNIT_NORMALISATION) -> dict[str, str]:
+    """The ``metadata_props`` of the exported file (string values, JSON where structured)."""
+    return {
+        "livemap.kind": DETECTOR_KIND,
+        "livemap.classes": json.dumps(list(classes)),
+        "livemap.input_size": json.dumps([int(v) for v in input_size_wh]),
+        "livemap.normalisation": json.dumps(dict(normalisation)),
+        "livemap.anchors": json.dumps([[list(p) for p in head] for head in model.anchors]),
+        "livemap.strides": json.dumps(list(model.strides)),
+        "livemap.version": version,
+        "livemap.training_data": training_data_hash,
+        "livemap.parameters": str(count_parameters(model)),
+    }
+
+
+def export_detector(model: YoloV3Tiny, path: Path | str, classes: Sequence[str],
+                    input_size_wh: tuple[int, int] = (416, 416), *, version: str, training_data_hash: str,
+                    normalisation: Mapping = UNIT_NORMALISATION) -> Path:
+    """Write ``model`` (evaluated in eval mode; its mode is restored) as a LiveMap detector ONNX file.
+
+    ``classes`` are the model's class names in output order (a subset of ``livemap.classes.CLASS_NAMES``).
+    """
+    path = Path(path)
+    if len(classes) != model.num_classes:
+        raise ValueError(f"{len(classes)} class names for a model with {model.num_classes} classes")
+    if not training_data_hash.strip():
+        raise ValueError("training_data_hash is empty; record which data the model was trained on")
+    props = detector_metadata(model, classes, input_size_wh, version, training_data_hash, normalisation)
+    try:
+        DetectorMetadata.from_props(props, path)
+    except ValueError as exc:  # livemap's ModelError names the path and the key
+        raise ValueError(f"cannot export: {exc}") from None
+
+    width, height = input_size_wh
+    was_training = model.training
+    model.eval()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            raw = Path(tmp) / "model.onnx"
+            torch.onnx.export(model, (torch.zeros(1, 3, height, width),), raw, opset_version=OPSET, dynamo=True,
+                              external_data=False, input_names=[INPUT_NAME],
+                              output_names=[f"head_stride{s}" for s in model.strides], verbose=False)
+            proto = onnx.load(raw)
+    finally:
+        model.train(was_training)
+
+    for node in proto.graph.node:  # the exporter's per-node stack traces would ship this machine's paths
+        del node.metadata_props[:]
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, props)
+    onnx.checker.check_model(proto)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    onnx.save(proto, partial)
+    os.replace(partial, path)  # a reader never sees half a model
+    return path
