@@ -119,6 +119,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_model_info(args: argparse.Namespace) -> int:
+    from livemap.onnx_model import ModelError
+    from models.info import model_info
+
+    try:
+        info = model_info(args.model)
+    except ModelError as exc:
+        raise ConfigError(str(exc)) from None
+    if args.json:
+        _write_json(args.json, info)
+    print(json.dumps(info, indent=2))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tools.demo import format_summary, run_demo
 
@@ -218,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--export-tracks", metavar="PATH", help="CSV of every map object at every time step")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    model = top.add_parser("model", help="inspect models").add_subparsers(dest="model_command", required=True)
+    minfo = model.add_parser("info", help="a model's LiveMap metadata and parameter count")
+    minfo.add_argument("model", help="an .onnx file")
+    minfo.add_argument("--json", metavar="PATH", help="also write it as JSON")
+    minfo.set_defaults(func=cmd_model_info)
 
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
