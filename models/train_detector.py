@@ -1,0 +1,345 @@
+"""Train ``models.yolo.YoloV3Tiny`` on a YOLO dataset (``livemap trace export-yolo``), with optional network
+slimming's sparsity penalty (paper, "Object Detection": ``loss + lambda * sum |gamma|``).
+
+``python -m models.train_detector --data DATA.yaml --out DIR [--epochs N --batch 16 --imgsz 416 --lr 1e-3
+--seed K --sparsity-l1 X --resume --weights W]``
+
+``DIR`` receives ``last.pt`` (after every epoch: model, optimizer, epoch; what ``--resume`` continues),
+``best.pt`` (the epoch with the best val mAP@0.5) and ``metrics.jsonl`` (one line per epoch: loss terms,
+val mAP@0.5 and mAP@0.5:0.95 from ``models.evaluate_detector``, learning rate, seconds). A run is seeded:
+model init, batch order (per epoch) and augmentation (per epoch and image) follow from ``seed``, so a
+resumed run continues as the uninterrupted one would.
+
+Schedule: linear warmup over ``warmup_epochs`` then cosine decay to ``FINAL_LR_FRACTION`` of ``lr``, set
+per step from the global step (nothing to restore on resume). Weight decay applies to conv weights only,
+not to batch-norm scales (the L1 penalty's business) or biases.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from livemap.classes import CLASS_INDEX, COCO_IDS
+from models.dataset import (Augment, DataConfig, YoloDataset, as_size_wh, collate, label_path_for, list_images,
+                            load_data_yaml)
+from models.evaluate_detector import evaluate
+from models.loss import YoloLoss
+from models.yolo import HEAD_CONVS, MAX_STRIDE, YoloV3Tiny, resolve_widths
+
+log = logging.getLogger("models.train_detector")
+
+CHECKPOINT_FORMAT = "livemap-yolov3-tiny/1"
+LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.jsonl"
+FINAL_LR_FRACTION = 0.01
+GRAD_CLIP_NORM = 10.0
+OBJECTS_PER_IMAGE_PRIOR = 8  # objectness bias init: about this many objects per image and head (Ultralytics)
+
+
+# ---------------------------------------------------------------------------------------------- data hash
+
+
+def data_hash(data_yaml: Path | str | DataConfig) -> str:
+    """SHA-256 (hex) over the class names, and per split (train, then val) each image's name relative to
+    its split folder, sorted, with its label file's bytes: the same data gives the same hash wherever it
+    lies, and any changed label, added or removed image changes it."""
+    config = data_yaml if isinstance(data_yaml, DataConfig) else load_data_yaml(data_yaml)
+    digest = hashlib.sha256(json.dumps(list(config.names)).encode())
+    for split in ("train", "val"):
+        for folder in config.splits[split]:
+            for image in list_images(folder):
+                label = label_path_for(image)
+                digest.update(f"\0{split}\0{image.relative_to(folder).as_posix()}\0".encode())
+                digest.update(label.read_bytes() if label.exists() else b"<no label file>")
+    return digest.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(path: Path, checkpoint: Mapping[str, Any]) -> None:
+    """Write atomically (a reader or a crash never leaves half a checkpoint)."""
+    partial = path.with_name(path.name + ".partial")
+    torch.save(dict(checkpoint), partial)
+    os.replace(partial, path)
+
+
+def model_checkpoint(model: YoloV3Tiny, names: Sequence[str], input_size_wh: tuple[int, int], data_hash_hex: str,
+                     **extra: Any) -> dict[str, Any]:
+    """What rebuilds a (possibly pruned) model: its widths, classes, anchors and weights, and its data."""
+    return {"format": CHECKPOINT_FORMAT, "num_classes": model.num_classes, "names": list(names),
+            "widths": dict(model.widths), "anchors": [[list(p) for p in head] for head in model.anchors],
+            "input_size": list(input_size_wh), "data_hash": data_hash_hex,
+            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **extra}
+
+
+def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> tuple[YoloV3Tiny, dict[str, Any]]:
+    """The model of a ``model_checkpoint`` file (eval mode) and the checkpoint dict."""
+    path = Path(path)
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: checkpoint does not exist") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (written by models.train_detector)")
+    anchors = tuple(tuple((float(w), float(h)) for w, h in head) for head in checkpoint["anchors"])
+    model = YoloV3Tiny(checkpoint["num_classes"], {int(k): v for k, v in checkpoint["widths"].items()}, anchors)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval(), checkpoint
+
+
+def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int] | None,
+                  init_weights: Path | str | None) -> YoloV3Tiny:
+    """A fresh model, or one started from ``init_weights``: a checkpoint of this trainer (its widths: a
+    pruned model fine-tunes as it is; its classes cut to ``names`` by name when they differ) or a darknet
+    ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which must be LiveMap classes)."""
+    if init_weights is None:
+        return YoloV3Tiny(len(names), widths)
+    path = Path(init_weights)
+    from models.darknet import DarknetError, load_weights, slice_classes
+
+    if path.suffix == ".weights":
+        model = YoloV3Tiny(len(names), widths)
+        try:
+            load_weights(model, path)
+            return model
+        except DarknetError:
+            unknown = [n for n in names if n not in CLASS_INDEX]
+            if unknown:
+                raise ValueError(f"{path}: does not fit a {len(names)}-class model, and the classes {unknown} "
+                                 "are not COCO classes LiveMap knows, so COCO's 80 cannot be cut to them") from None
+            coco = YoloV3Tiny(80, widths)
+            load_weights(coco, path)
+            return slice_classes(coco, [COCO_IDS[CLASS_INDEX[n]] for n in names])
+    model, checkpoint = load_checkpoint(path)
+    if widths is not None and resolve_widths(widths) != model.widths:
+        raise ValueError(f"{path}: its widths {list(model.widths.values())} differ from the widths asked for")
+    if list(checkpoint["names"]) != list(names):
+        missing = [n for n in names if n not in checkpoint["names"]]
+        if missing:
+            raise ValueError(f"{path}: has classes {checkpoint['names']}, not the dataset's {missing}")
+        model = slice_classes(model, [checkpoint["names"].index(n) for n in names])
+    return model.train()
+
+
+def init_head_biases(model: YoloV3Tiny, input_size_wh: tuple[int, int]) -> None:
+    """Start objectness and class logits at their priors (few objects per image, one class each) rather
+    than at 0.5, so the first steps are not spent pushing thousands of empty cells down."""
+    w, h = input_size_wh
+    with torch.no_grad():
+        for layer, anchors, stride in zip(HEAD_CONVS, model.anchors, model.strides):
+            p_obj = min(OBJECTS_PER_IMAGE_PRIOR / ((w / stride) * (h / stride) * len(anchors)), 0.5)
+            p_cls = 1.0 / max(model.num_classes, 2)
+            bias = model.layers[layer].conv.bias.view(len(anchors), 5 + model.num_classes)
+            bias[:, 4] = math.log(p_obj / (1.0 - p_obj))
+            bias[:, 5:] = math.log(p_cls / (1.0 - p_cls))
+
+
+# ---------------------------------------------------------------------------------------------- schedule
+
+
+def lr_at(step: int, total_steps: int, warmup_steps: int, base_lr: float,
+          final_fraction: float = FINAL_LR_FRACTION) -> float:
+    """Linear warmup to ``base_lr`` over ``warmup_steps``, then cosine decay to ``final_fraction * base_lr``."""
+    if step < warmup_steps:
+        return base_lr * (step + 1) / warmup_steps
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+    return base_lr * (final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def make_optimizer(model: torch.nn.Module, name: str, lr: float, weight_decay: float) -> torch.optim.Optimizer:
+    decay = [p for n, p in model.named_parameters() if n.endswith("conv.weight")]
+    rest = [p for n, p in model.named_parameters() if not n.endswith("conv.weight")]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    if name == "adamw":
+        return torch.optim.AdamW(groups, lr=lr, betas=(0.937, 0.999))
+    if name == "sgd":
+        return torch.optim.SGD(groups, lr=lr, momentum=0.937, nesterov=True)
+    raise ValueError(f"optimizer must be 'adamw' or 'sgd', got {name!r}")
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def _bn_l1_penalty():
+    try:
+        from models.slimming import bn_l1_penalty
+    except ImportError as exc:
+        raise RuntimeError(f"sparsity_l1 > 0 needs models.slimming.bn_l1_penalty, which cannot be imported "
+                           f"({exc}); train with sparsity_l1=0 or install the models package") from None
+    return bn_l1_penalty
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    return int(np.random.SeedSequence((seed, epoch)).generate_state(1)[0])
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_size: int = 16,
+          input_size: int | Sequence[int] = 416, lr: float = 1e-3, seed: int = 0, device: str = "auto",
+          sparsity_l1: float = 0.0, resume: bool = False, init_weights: Path | str | None = None,
+          widths: Mapping[int, int] | Sequence[int] | None = None, *, optimizer: str = "adamw",
+          weight_decay: float = 5e-4, warmup_epochs: float = 1.0, augment: Augment | None = None,
+          workers: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
+
+    ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
+    (``models.yolo.resolve_widths``). On resume the model, widths included, comes from ``last.pt``.
+    ``workers``: data-loader processes (default: 0 on CPU, where the model is the bottleneck; 4 on CUDA).
+    """
+    size_wh = as_size_wh(input_size)
+    if any(s % MAX_STRIDE or s <= 0 for s in size_wh):
+        raise ValueError(f"input size {list(size_wh)} must be positive multiples of {MAX_STRIDE}")
+    if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0:
+        raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0; got {epochs}, "
+                         f"{batch_size}, {lr}, {sparsity_l1}")
+    penalty = _bn_l1_penalty() if sparsity_l1 > 0 else None
+    out = Path(out_dir)
+    if not resume and (out / LAST).exists():
+        raise FileExistsError(f"{out / LAST} exists: pass resume=True (--resume) to continue it, or choose "
+                              "another output folder")
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    config = load_data_yaml(data_yaml)
+    digest = data_hash(config)
+    train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed)
+    YoloDataset(config, "val", size_wh)  # check the val labels now, not after the first epoch
+
+    start_epoch, best_map50, best_epoch = 0, None, None
+    if resume:
+        if not (out / LAST).exists():
+            raise FileNotFoundError(f"{out / LAST}: nothing to resume")
+        model, checkpoint = load_checkpoint(out / LAST)
+        if checkpoint["data_hash"] != digest:
+            log.warning("%s was trained on other data (hash %s..., now %s...)", out / LAST,
+                        checkpoint["data_hash"][:12], digest[:12])
+        start_epoch, best_map50, best_epoch = checkpoint["epoch"], checkpoint["best_map50"], checkpoint["best_epoch"]
+        _keep_metrics_up_to(out / METRICS, start_epoch)
+    else:
+        model = initial_model(config.names, widths, init_weights)
+        if init_weights is None:
+            init_head_biases(model, size_wh)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / METRICS).write_text("", encoding="utf-8")
+    model.to(dev).train()
+    opt = make_optimizer(model, optimizer, lr, weight_decay)
+    if resume:
+        opt.load_state_dict(checkpoint["optimizer"])
+    criterion = YoloLoss(model.anchors, model.strides, model.num_classes)
+
+    steps_per_epoch = math.ceil(len(train_set) / batch_size)
+    total_steps = epochs * steps_per_epoch
+    warmup_steps = min(max(1, round(warmup_epochs * steps_per_epoch)), max(1, total_steps // 2))
+    workers = (4 if dev.type == "cuda" else 0) if workers is None else workers
+    settings = {"epochs": epochs, "batch_size": batch_size, "input_size": list(size_wh), "lr": lr, "seed": seed,
+                "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
+                "warmup_epochs": warmup_epochs, "init_weights": None if init_weights is None else str(init_weights),
+                "data": str(config.yaml_path)}
+    log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d", model.num_classes,
+             config.yaml_path, len(train_set), dev, start_epoch + 1, epochs)
+
+    run_start = time.perf_counter()
+    for epoch in range(start_epoch, epochs):
+        epoch_start = time.perf_counter()
+        train_set.set_epoch(epoch)
+        order = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
+        loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, generator=order, collate_fn=collate,
+                            num_workers=workers, pin_memory=dev.type == "cuda")
+        sums: dict[str, float] = {}
+        images_seen = 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress)
+        for i, (images, targets, _) in enumerate(bar):
+            step = epoch * steps_per_epoch + i
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step, total_steps, warmup_steps, lr)
+            loss, parts = criterion(model(images.to(dev, non_blocking=True)), targets.to(dev))
+            if penalty is not None:
+                l1 = penalty(model)
+                loss = loss + sparsity_l1 * l1
+                parts["l1"] = l1.detach()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP_NORM)
+            opt.step()
+            n = images.shape[0]
+            images_seen += n
+            for k, v in {"loss": loss.detach(), **parts}.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+            bar.set_postfix(loss=f"{sums['loss'] / images_seen:.3f}")
+        train_s = time.perf_counter() - epoch_start
+
+        val = evaluate(model, config, "val", size_wh)
+        improved = best_map50 is None or (not math.isnan(val["map50"]) and val["map50"] > best_map50)
+        if improved:
+            best_map50, best_epoch = val["map50"], epoch + 1
+        record = {"epoch": epoch + 1, **{k: v / max(images_seen, 1) for k, v in sums.items()},
+                  "lr": opt.param_groups[0]["lr"], "val_map50": val["map50"], "val_map50_95": val["map50_95"],
+                  "val_detections": val["detections"], "train_images_per_s": images_seen / train_s,
+                  "epoch_s": time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start}
+        common = model_checkpoint(model, config.names, size_wh, digest, epoch=epoch + 1, best_map50=best_map50,
+                                  best_epoch=best_epoch, metrics=record, settings=settings)
+        save_checkpoint(out / LAST, {**common, "optimizer": opt.state_dict()})
+        if improved:
+            save_checkpoint(out / BEST, common)
+        with open(out / METRICS, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(record) + "\n")
+        log.info("epoch %d/%d: loss %.4f, val mAP@0.5 %.4f, mAP@0.5:0.95 %.4f (%.1f s)", epoch + 1, epochs,
+                 record.get("loss", float("nan")), val["map50"], val["map50_95"], record["epoch_s"])
+    return {"out": str(out), "epochs": epochs, "start_epoch": start_epoch, "best_map50": best_map50,
+            "best_epoch": best_epoch, "data_hash": digest, "last": str(out / LAST),
+            "best": str(out / BEST) if (out / BEST).exists() else None}
+
+
+def _keep_metrics_up_to(path: Path, epoch: int) -> None:
+    """Drop metric lines of epochs after the checkpoint (written before a crash that lost their state)."""
+    if not path.exists():
+        return
+    lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    path.write_text("".join(ln + "\n" for ln in lines if json.loads(ln)["epoch"] <= epoch), encoding="utf-8")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m models.train_detector", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, help="data.yaml (livemap trace export-yolo)")
+    parser.add_argument("--out", required=True, help="output folder (last.pt, best.pt, metrics.jsonl)")
+    parser.add_argument("--epochs", type=int, default=100)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--imgsz", type=int, default=416, help="square input side, a multiple of 32")
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    parser.add_argument("--sparsity-l1", type=float, default=0.0, help="lambda of the batch-norm L1 penalty")
+    parser.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    parser.add_argument("--weights", default=None, help="initial weights: a .pt checkpoint or darknet .weights")
+    parser.add_argument("--widths", default=None, help="comma-separated widths of the 11 batch-norm convs")
+    parser.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw")
+    parser.add_argument("--workers", type=int, default=None)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    widths = [int(w) for w in args.widths.split(",")] if args.widths else None
+    summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
+                    args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
+                    workers=args.workers)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,294 @@
+"""Detector training: the YOLO dataset reader, the YOLOv3 loss, training with checkpoints and resume, and the
+pycocotools evaluation, on a tiny synthetic dataset of coloured rectangles written by the tests."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("pycocotools")
+
+from livemap.classes import CLASS_INDEX
+from livemap.detection import Detections
+from models import train_detector
+from models.dataset import NO_AUGMENT, Augment, DatasetError, YoloDataset, collate, load_data_yaml
+from models.evaluate_detector import coco_map, detection_boxes, evaluate, truth_boxes
+from models.loss import YoloLoss
+from models.train_detector import data_hash, load_checkpoint, lr_at, train
+from models.yolo import YoloV3Tiny
+
+NAMES = ["car", "person"]
+COLOURS_RGB = {0: (230, 40, 40), 1: (40, 70, 230)}
+BACKGROUND = 60
+IMGSZ = 64
+SMALL_WIDTHS = [8, 8, 16, 16, 32, 32, 64, 16, 32, 16, 32]  # a narrow YoloV3Tiny: fast on two cores
+
+
+def write_dataset(root: Path, n_train: int = 8, n_val: int = 4, seed: int = 0, names: list[str] = NAMES) -> Path:
+    """64 x 64 (every fourth 64 x 48, to exercise the letterbox) images with one or two non-overlapping
+    rectangles (one in each half), labelled in YOLO format; returns data.yaml."""
+    rng = np.random.default_rng(seed)
+    for split, n in (("train", n_train), ("val", n_val)):
+        (root / "images" / split).mkdir(parents=True)
+        (root / "labels" / split).mkdir(parents=True)
+        for i in range(n):
+            w, h = (64, 48) if i % 4 == 0 else (64, 64)
+            image = np.full((h, w, 3), BACKGROUND, np.uint8)
+            lines = []
+            for half in range(int(rng.integers(1, 3))):
+                cls = int(rng.integers(0, 2))
+                bw, bh = int(rng.integers(12, 26)), int(rng.integers(12, min(h, 40)))
+                x0 = half * 32 + int(rng.integers(0, 32 - bw + 1))
+                y0 = int(rng.integers(0, h - bh + 1))
+                image[y0:y0 + bh, x0:x0 + bw] = COLOURS_RGB[cls]
+                lines.append(f"{cls} {(x0 + bw / 2) / w:.6f} {(y0 + bh / 2) / h:.6f} {bw / w:.6f} {bh / h:.6f}")
+            cv2.imwrite(str(root / "images" / split / f"img{i:02d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            (root / "labels" / split / f"img{i:02d}.txt").write_text("\n".join(lines) + "\n")
+    data = {"path": str(root), "train": "images/train", "val": "images/val", "nc": len(names), "names": names}
+    (root / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    return root / "data.yaml"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These models are tiny: a second thread only adds OpenMP contention (ruinous on a loaded machine)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def data_yaml(tmp_path) -> Path:
+    return write_dataset(tmp_path / "ds")
+
+
+def centre_colours(image: np.ndarray, targets: np.ndarray) -> list[tuple[int, tuple[int, ...]]]:
+    return [(int(t[0]), tuple(int(v) for v in image[int(t[2]), int(t[1])])) for t in targets]
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+
+
+def test_letterboxed_targets_land_on_their_rectangles(data_yaml):
+    ds = YoloDataset(data_yaml, "val", IMGSZ)
+    image, targets, info = ds.load(0)  # a 64 x 48 image: 8 rows of grey above and below
+    assert image.shape == (64, 64, 3) and (info.width_px, info.height_px) == (64, 48)
+    assert info.fit.pad_top_px == 8 and (image[:8] == 114).all() and (image[-8:] == 114).all()
+    label = np.loadtxt(ds.samples[0].label_path, ndmin=2)
+    np.testing.assert_allclose(targets[:, 2], label[:, 2] * 48 + 8, atol=1e-4)
+    np.testing.assert_allclose(targets[:, 4], label[:, 4] * 48, atol=1e-4)
+    for i in range(len(ds)):
+        image, targets, _ = ds.load(i)
+        assert all(colour == COLOURS_RGB[cls] for cls, colour in centre_colours(image, targets))
+    images, batch_targets, infos = collate([ds[i] for i in range(len(ds))])
+    assert images.shape == (len(ds), 3, 64, 64) and images.dtype == torch.float32
+    assert 0 <= images.min() <= images.max() <= 1
+    assert batch_targets.shape == (ds.num_objects, 6) and len(infos) == len(ds)
+    assert sorted(set(batch_targets[:, 0].tolist())) == list(range(len(ds)))
+
+
+def test_augmentation_moves_boxes_with_the_image_and_is_seeded(data_yaml):
+    geometric = Augment(flip_lr=0.5, hsv_h=0.0, hsv_s=0.0, hsv_v=0.0, scale=0.3, translate=0.1)
+    ds = YoloDataset(data_yaml, "train", IMGSZ, geometric, seed=3)
+    plain = YoloDataset(data_yaml, "train", IMGSZ)
+    changed = 0
+    for epoch in range(3):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            image, targets, _ = ds.load(i)
+            assert all(colour == COLOURS_RGB[cls] for cls, colour in centre_colours(image, targets))
+            assert ((targets[:, 1:3] >= 0) & (targets[:, 1:3] <= IMGSZ)).all()
+            changed += not np.array_equal(image, plain.load(i)[0])
+    assert changed > len(ds)
+    full = YoloDataset(data_yaml, "train", IMGSZ, Augment(), seed=3)
+    again = YoloDataset(data_yaml, "train", IMGSZ, Augment(), seed=3)
+    full.set_epoch(1), again.set_epoch(1)
+    a, b = full.load(2), again.load(2)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    again.set_epoch(2)
+    assert not np.array_equal(a[0], again.load(2)[0])
+
+
+@pytest.mark.parametrize("line, why", [
+    ("0 0.5 0.5 0.2", "expected 5 fields"),
+    ("0 0.5 0.5 0.2 0.2 0.1", "expected 5 fields"),
+    ("0 0.5 abc 0.2 0.2", "non-numeric"),
+    ("2 0.5 0.5 0.2 0.2", "class '2'"),
+    ("-1 0.5 0.5 0.2 0.2", "class '-1'"),
+    ("0.5 0.5 0.5 0.2 0.2", "class '0.5'"),
+    ("0 1.5 0.5 0.2 0.2", "normalised to [0, 1]"),
+    ("0 0.5 0.5 -0.2 0.2", "normalised to [0, 1]"),
+    ("0 0.5 0.5 0.2 0", "size must be positive"),
+    ("1 0.5 0.5 nan 0.2", "normalised to [0, 1]"),
+])
+def test_malformed_label_lines_are_refused_with_file_and_line(data_yaml, line, why):
+    label = data_yaml.parent / "labels" / "val" / "img01.txt"
+    label.write_text("0 0.5 0.5 0.2 0.2\n\n" + line + "\n")  # the blank line still counts
+    with pytest.raises(DatasetError, match="expected|non-numeric|class|normalised|positive") as err:
+        YoloDataset(data_yaml, "val", IMGSZ)
+    assert f"{label}:3:" in str(err.value) and why in str(err.value)
+
+
+def test_missing_folders_and_keys_name_the_file(data_yaml):
+    root = data_yaml.parent
+    data = yaml.safe_load(data_yaml.read_text())
+    del data["names"]
+    bad_yaml = root / "bad.yaml"
+    bad_yaml.write_text(yaml.safe_dump(data))
+    with pytest.raises(DatasetError, match=f"{bad_yaml}: missing key\\(s\\) names"):
+        load_data_yaml(bad_yaml)
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_data_yaml(root / "nope.yaml")
+    shutil.rmtree(root / "labels" / "val")
+    with pytest.raises(DatasetError, match=f"{root / 'labels' / 'val'}: label folder does not exist"):
+        YoloDataset(data_yaml, "val", IMGSZ)
+    shutil.rmtree(root / "images" / "train")
+    with pytest.raises(DatasetError, match=f"{root / 'images' / 'train'}: image folder does not exist"):
+        YoloDataset(data_yaml, "train", IMGSZ)
+
+
+def test_data_hash_follows_the_data_not_its_place(data_yaml, tmp_path):
+    digest = data_hash(data_yaml)
+    moved = tmp_path / "moved"
+    shutil.copytree(data_yaml.parent, moved)  # its data.yaml still names the old path, which then goes
+    shutil.rmtree(data_yaml.parent)
+    assert data_hash(moved / "data.yaml") == digest
+    (moved / "labels" / "train" / "img03.txt").write_text("1 0.5 0.5 0.1 0.1\n")
+    assert data_hash(moved / "data.yaml") != digest
+
+
+# ---------------------------------------------------------------------------------------------- loss
+
+
+def test_a_box_of_an_anchors_shape_goes_to_that_anchor_and_its_cell():
+    model = YoloV3Tiny(2, SMALL_WIDTHS)
+    loss = YoloLoss(model.anchors, model.strides, 2)
+    # (81, 82) is the first anchor of the stride-32 head; (23, 27) the second of the stride-16 head
+    targets = torch.tensor([[0, 1, 100.0, 50.0, 81.0, 82.0], [1, 0, 40.0, 70.0, 23.0, 27.0]])
+    found = loss.assign(targets, [(13, 13), (26, 26)])
+    assert found.head.tolist() == [0, 1] and found.anchor.tolist() == [0, 1]
+    assert found.col.tolist() == [3, 2] and found.row.tolist() == [1, 4]
+    torch.testing.assert_close(found.txy, torch.tensor([[100 / 32 - 3, 50 / 32 - 1], [40 / 16 - 2, 70 / 16 - 4]]))
+    torch.testing.assert_close(found.twh, torch.zeros(2, 2), atol=1e-6, rtol=0)
+
+
+def test_training_steps_reduce_the_loss(data_yaml):
+    torch.manual_seed(0)
+    model = YoloV3Tiny(2, SMALL_WIDTHS).train()
+    criterion = YoloLoss(model.anchors, model.strides, 2)
+    images, targets, _ = collate([YoloDataset(data_yaml, "train", IMGSZ)[i] for i in range(8)])
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        total, parts = criterion(model(images), targets)
+        assert set(parts) == {"xy", "wh", "obj", "cls"} and torch.isclose(total.detach(), sum(parts.values()))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        losses.append(float(total.detach()))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+def test_a_killed_run_resumes_exactly_where_it_stopped(data_yaml, tmp_path, monkeypatch):
+    kwargs = dict(epochs=2, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=7, device="cpu", widths=SMALL_WIDTHS,
+                  sparsity_l1=1e-4, progress=False)
+    straight = train(data_yaml, tmp_path / "straight", **kwargs)
+
+    calls = []
+
+    def killed_in_second_epoch(*args, **kw):  # the process dies after epoch 2's steps, before its checkpoint
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return evaluate(*args, **kw)
+
+    monkeypatch.setattr(train_detector, "evaluate", killed_in_second_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        train(data_yaml, tmp_path / "split", **kwargs)
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path / "split" / "last.pt")[1]["epoch"] == 1
+    with pytest.raises(FileExistsError, match="resume"):
+        train(data_yaml, tmp_path / "split", **kwargs)
+    resumed = train(data_yaml, tmp_path / "split", resume=True, **kwargs)
+    assert resumed["start_epoch"] == 1 and straight["data_hash"] == resumed["data_hash"] == data_hash(data_yaml)
+
+    a, ckpt_a = load_checkpoint(tmp_path / "straight" / "last.pt")
+    b, ckpt_b = load_checkpoint(tmp_path / "split" / "last.pt")
+    assert ckpt_a["epoch"] == ckpt_b["epoch"] == 2 and "optimizer" in ckpt_b
+    assert b.widths == YoloV3Tiny(2, SMALL_WIDTHS).widths and ckpt_b["names"] == NAMES
+    for key, value in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[key], value, msg=key)
+    _, ckpt_best = load_checkpoint(tmp_path / "split" / "best.pt")
+    assert ckpt_best["epoch"] == ckpt_best["best_epoch"] and "optimizer" not in ckpt_best
+
+    records = [json.loads(line) for line in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records] == [1, 2]
+    for r in records:
+        assert {"loss", "xy", "wh", "obj", "cls", "l1", "lr", "val_map50", "val_map50_95", "wall_s"} <= set(r)
+        assert 0.0 <= r["val_map50_95"] <= r["val_map50"] <= 1.0
+
+
+def test_lr_schedule_warms_up_then_decays():
+    lrs = [lr_at(step, 100, 10, 1.0) for step in range(100)]
+    assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
+    assert all(x >= y for x, y in zip(lrs[9:], lrs[10:])) and lrs[-1] == pytest.approx(0.01, abs=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+
+
+def test_perfect_predictions_score_one(data_yaml):
+    ds = YoloDataset(data_yaml, "val", IMGSZ)
+    truth = [truth_boxes(s.labels, *cv2.imread(str(s.image_path)).shape[1::-1]) for s in ds.samples]
+    assert coco_map(truth, truth, 2) == (1.0, 1.0)
+    # through the runtime's inclusive-bounds Detections, as evaluate() sees them
+    ids = {CLASS_INDEX[n]: i for i, n in enumerate(NAMES)}
+    dets = []
+    for t in truth:
+        x, y, w, h = t.boxes_xywh.T
+        d = Detections(np.stack([x, y, x + w - 1, y + h - 1], 1), [CLASS_INDEX[NAMES[c]] for c in t.classes],
+                       np.linspace(0.9, 0.8, len(x)))
+        dets.append(detection_boxes(d, ids, t.width_px, t.height_px))
+    assert coco_map(truth, dets, 2) == pytest.approx((1.0, 1.0))
+    wrong_class = [type(t)(t.width_px, t.height_px, t.boxes_xywh, 1 - t.classes, t.scores) for t in truth]
+    assert coco_map(truth, wrong_class, 2) == (0.0, 0.0)
+
+
+def test_training_learns_the_rectangles_and_its_onnx_export_scores_the_same(tmp_path):
+    data = write_dataset(tmp_path / "ds", n_train=16, n_val=4, seed=2)
+    train(data, tmp_path / "run", epochs=25, batch_size=8, input_size=IMGSZ, lr=3e-3, seed=2, device="cpu",
+          widths=SMALL_WIDTHS, augment=NO_AUGMENT, progress=False)
+    model, checkpoint = load_checkpoint(tmp_path / "run" / "last.pt")
+    # on the images it trained on, through the runtime's decoding: the loss and the decoder agree
+    result = evaluate(model, data, "train", IMGSZ)
+    assert result["map50"] > 0.7 and 0.0 < result["map50_95"] <= result["map50"]
+    for module in ("onnx", "onnxscript", "onnxruntime"):
+        pytest.importorskip(module)
+    export = pytest.importorskip("models.export")
+    onnx_path = export.export_detector(model, tmp_path / "m.onnx", NAMES, (IMGSZ, IMGSZ), version="test",
+                                       training_data_hash=checkpoint["data_hash"])
+    from_onnx = evaluate(onnx_path, data, "train")
+    assert from_onnx["input_size"] == [IMGSZ, IMGSZ] and from_onnx["providers"] == ["CPUExecutionProvider"]
+    assert from_onnx["map50"] == pytest.approx(result["map50"], abs=0.01)
+    assert from_onnx["map50_95"] == pytest.approx(result["map50_95"], abs=0.01)
+
+
+def test_evaluate_a_torch_model_on_a_dataset_of_its_own_classes(tmp_path):
+    data = write_dataset(tmp_path / "ds", names=["red box", "blue box"])
+    torch.manual_seed(0)
+    model = YoloV3Tiny(2, SMALL_WIDTHS).train()
+    result = evaluate(model, data, "val", IMGSZ)
+    assert result["images"] == 4 and result["objects"] > 0 and result["detections"] > 0
+    assert 0.0 <= result["map50_95"] <= result["map50"] <= 1.0 and result["latency_ms_median"] > 0
+    assert model.training  # evaluation runs in eval mode and gives the model back as it was
