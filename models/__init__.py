@@ -8,7 +8,12 @@ Detector (paper, "Object Detection": YOLOv3-tiny cut from 80 to 10 classes, then
 * ``darknet``: read a darknet ``.cfg`` and ``.weights``; ``slice_classes`` takes COCO's 80 classes to ours.
 * ``slimming``: network slimming (L1 on batch-norm scales, a global threshold, channel surgery).
 * ``dataset``, ``loss``: YOLO-format training data (``livemap trace export-yolo``) and the YOLOv3 loss.
+* ``train_detector``: training (CPU or CUDA, checkpoints and resume, the sparsity penalty for slimming).
+* ``evaluate_detector``: mAP@0.5 and mAP@0.5:0.95 with pycocotools, through the runtime's own decoder.
 * ``export``: the self-describing ONNX file ``livemap.detection.OnnxDetector`` loads.
+
+No trained model is shipped yet (``models/*.onnx``): the data plane's defaults fall back to the oracle
+detector and no features until they are.
 
 Features (paper, "Feature Extraction"): ``vae``, the variational autoencoder and its ONNX encoder, trained
 on ``livemap trace export-crops``; ``reid``, re-identification evaluation of features on those crops.
