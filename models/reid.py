@@ -15,6 +15,9 @@ query's frame is never a candidate. ``any_view``: true matches are the same obje
 ``cross_vehicle`` protocol is the multi-view case the paper stresses: true matches are the same object seen
 by *another vehicle*; views of the query's object from its own vehicle are removed from the candidates
 (they would be easy near-duplicates, "junk" in the Market-1501 sense), other objects stay as distractors.
+``min_gap_s`` does the same for ``any_view`` within a time window (neighbouring frames are near-copies).
+A query counts only if it has a true match *and* a distractor of its class: with one object of a class
+in view every ranking is perfect and would only inflate the scores.
 
 Ties (ORB gives 1.0 to every pair without descriptors, common on small crops) are broken in one fixed,
 seeded random order, so a feature that cannot tell candidates apart scores chance rather than whatever
@@ -28,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import logging
 import math
 import sys
@@ -175,36 +177,50 @@ def ranking_metrics(distances: np.ndarray, positives: np.ndarray, tie_key: np.nd
 
 @dataclass
 class _Labels:
-    """Per-crop integer labels for vectorised masks."""
+    """Per-crop labels for vectorised candidate and true-match masks."""
 
     obj: np.ndarray
     cls: np.ndarray
     vehicle: np.ndarray
     frame: np.ndarray
+    t_s: np.ndarray
+    min_gap_s: float
 
     @classmethod
-    def of(cls, records: Sequence[CropRecord]) -> "_Labels":
+    def of(cls, records: Sequence[CropRecord], min_gap_s: float) -> _Labels:
         def codes(values: list) -> np.ndarray:
             index: dict = {}
             return np.array([index.setdefault(v, len(index)) for v in values], dtype=np.int64)
 
         return cls(obj=codes([r.object_id for r in records]), cls=codes([r.cls for r in records]),
                    vehicle=codes([r.vehicle_id for r in records]),
-                   frame=codes([(r.vehicle_id, r.frame_index) for r in records]))
+                   frame=codes([(r.vehicle_id, r.frame_index) for r in records]),
+                   t_s=np.array([r.t_s for r in records], dtype=np.float64), min_gap_s=float(min_gap_s))
 
     def candidates(self, q: int, protocol: str) -> np.ndarray:
-        """Bool mask of the crops query ``q`` is ranked against."""
+        """Bool mask of the crops query ``q`` is ranked against: its class, outside its frame, junk removed.
+
+        Junk (neither match nor distractor): the query object's views from its own vehicle under
+        ``cross_vehicle``, and those closer than ``min_gap_s`` in time under ``any_view``.
+        """
         mask = (self.cls == self.cls[q]) & (self.frame != self.frame[q])
+        own = (self.obj == self.obj[q]) & (self.vehicle == self.vehicle[q])
         if protocol == "cross_vehicle":
-            mask &= ~((self.obj == self.obj[q]) & (self.vehicle == self.vehicle[q]))
+            mask &= ~own
+        elif self.min_gap_s > 0:
+            mask &= ~(own & (np.abs(self.t_s - self.t_s[q]) < self.min_gap_s))
         return mask
 
     def positives(self, q: int, protocol: str) -> np.ndarray:
-        """Bool mask of the query's true matches (a subset of its candidates)."""
-        same = (self.obj == self.obj[q]) & (self.frame != self.frame[q])
-        if protocol == "cross_vehicle":
-            same &= self.vehicle != self.vehicle[q]
-        return same
+        """Bool mask of the query's true matches: the candidates that are its object."""
+        return (self.obj == self.obj[q]) & self.candidates(q, protocol)
+
+    def eligible(self, q: int, protocol: str) -> bool:
+        """A query scores something only with a true match and a distractor (a class with one object,
+        or one object in view, would rank trivially)."""
+        cand = self.candidates(q, protocol)
+        same = self.obj == self.obj[q]
+        return bool((cand & same).any() and (cand & ~same).any())
 
 
 def _summarise(scores: list[tuple[float, float]]) -> dict[str, float | None]:
@@ -222,6 +238,7 @@ def evaluate_reid(
     vae_path: str | Path,
     *,
     max_queries: int = DEFAULT_MAX_QUERIES,
+    min_gap_s: float = 0.0,
     seed: int = 0,
     orb: OrbExtractor | None = None,
     providers: Sequence[Any] | None = ("CPUExecutionProvider",),
@@ -229,8 +246,10 @@ def evaluate_reid(
 ) -> dict[str, Any]:
     """Rank-1 and mAP of VAE and ORB features on ``crops_dir`` (export_crops output); a JSON-able dict.
 
-    Up to ``max_queries`` queries per protocol are drawn (seeded) from the crops that have a true match;
-    the two features are scored on the same queries. The result holds, per protocol (``any_view`` at the
+    Up to ``max_queries`` queries per protocol are drawn (seeded) from the crops that have a true match
+    and a distractor among their candidates; the two features are scored on the same queries.
+    ``min_gap_s`` > 0 makes ``any_view`` skip the query object's own-vehicle views closer than that in
+    time (at 10 fps the next frame is a near-duplicate); the default, 0, only excludes the query's frame. The result holds, per protocol (``any_view`` at the
     top level as ``vae``/``orb``/``chance``, ``cross_vehicle`` under its own key): query count and rank-1 /
     mAP of each feature and of chance (rank-1: the expected value; mAP: one random ranking); plus crop,
     object and candidate counts, bytes per object (VAE: ``latent_dim * 4``; ORB: measured mean of
@@ -241,7 +260,7 @@ def evaluate_reid(
     t0 = time.perf_counter()
     records = read_crops_csv(crops_dir)
     crops = [read_crop(r)[1] for r in tqdm(records, desc="read crops", unit="crop", disable=not progress)]
-    labels = _Labels.of(records)
+    labels = _Labels.of(records, min_gap_s)
     n = len(records)
     rng = np.random.default_rng(seed)
     tie_key = rng.permutation(n)  # one fixed random tie order
@@ -249,9 +268,10 @@ def evaluate_reid(
 
     queries: dict[str, np.ndarray] = {}
     for protocol in PROTOCOLS:
-        eligible = np.array([q for q in range(n) if labels.positives(q, protocol).any()], dtype=np.int64)
-        chosen = rng.choice(eligible, size=min(max_queries, len(eligible)), replace=False) if len(eligible) else eligible
-        queries[protocol] = np.sort(chosen)
+        eligible = np.array([q for q in range(n) if labels.eligible(q, protocol)], dtype=np.int64)
+        if len(eligible) > max_queries:
+            eligible = rng.choice(eligible, size=max_queries, replace=False)
+        queries[protocol] = np.sort(eligible)
     t_read = time.perf_counter()
 
     encoder = VaeEncoder(vae_path, providers=providers)
@@ -313,9 +333,10 @@ def evaluate_reid(
         "vae_path": str(Path(vae_path).resolve()),
         "vae_version": encoder.version,
         "crops": n,
-        "objects": int(len(np.unique(labels.obj))),
-        "vehicles": int(len(np.unique(labels.vehicle))),
+        "objects": len(np.unique(labels.obj)),
+        "vehicles": len(np.unique(labels.vehicle)),
         "max_queries": max_queries,
+        "min_gap_s": min_gap_s,
         "seed": seed,
         "protocol": "any_view",
         **any_view,
@@ -336,8 +357,9 @@ def _fmt(value: float | None) -> str:
 
 def format_report(report: dict[str, Any]) -> str:
     """A short human-readable table of :func:`evaluate_reid`'s result."""
-    lines = [f"{report['crops']} crops, {report['objects']} objects, {report['vehicles']} vehicles; "
-             f"VAE {report['vae_version']}"]
+    head = (f"{report['crops']} crops, {report['objects']} objects, {report['vehicles']} vehicles; "
+            f"VAE {report['vae_version']}")
+    lines = [head]
     for name, block in (("any_view", report), ("cross_vehicle", report["cross_vehicle"])):
         lines.append(f"{name}: {block['queries']} queries, {block['mean_candidates_per_query']:.0f} candidates each")
         for feature in ("vae", "orb", "chance"):
@@ -355,12 +377,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--vae", required=True, type=Path, help="VAE encoder ONNX file")
     parser.add_argument("--json", type=Path, help="write the full result here")
     parser.add_argument("--max-queries", type=int, default=DEFAULT_MAX_QUERIES)
+    parser.add_argument("--min-gap-s", type=float, default=0.0,
+                        help="any_view: ignore the query object's own-vehicle views closer than this in time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        report = evaluate_reid(args.crops, args.vae, max_queries=args.max_queries, seed=args.seed,
+        report = evaluate_reid(args.crops, args.vae, max_queries=args.max_queries, min_gap_s=args.min_gap_s,
+                               seed=args.seed,
                                progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as exc:  # CropsCsvError, ModelError: messages name the file
         print(f"error: {exc}", file=sys.stderr)
