@@ -380,7 +380,7 @@ class DataPlane:
         if y in (1, 2) and "crops" in state:
             arrays["crops"], arrays["crop_shapes"] = pack_crops(state["crops"])
         if y >= 3:
-            arrays.update(_pack_features(self.extraction.kind, state["features"], len(state["boxes"])))
+            arrays.update(_pack_features(self.extraction, state["features"], len(state["boxes"])))
         if y == 4:
             arrays["proposals"] = state["proposals"]
             header["proposals_version"] = int(state["proposals_version"])
@@ -453,9 +453,10 @@ class DataPlane:
 _STAGE_NAMES = {1: "detect", 2: "project", 3: "extract", 4: "match"}
 
 
-def _pack_features(kind: str, features, n: int) -> dict[str, np.ndarray]:
+def _pack_features(extraction: Extraction, features, n: int) -> dict[str, np.ndarray]:
+    kind = extraction.kind
     if kind == FEATURE_LATENT:
-        return {"features": np.asarray(features, np.float32).reshape(n, -1)}
+        return {"features": np.asarray(features, np.float32).reshape(n, extraction.latent_dim)}
     if kind == FEATURE_ORB:
         counts = np.array([len(f) for f in features], np.int32)
         flat = np.concatenate([np.asarray(f, np.uint8).reshape(-1, 32) for f in features]) if n else \

@@ -192,3 +192,13 @@ def test_nonfinite_positions_from_the_wire_make_no_object(trace_frames):
     obs, _, _ = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
     assert len(obs) == n - 2 and plane.counters["nonfinite_positions"] == 2
     assert len(LiveMap().apply(obs).changed) == n - 2
+
+
+@pytest.mark.parametrize("y", PARTITIONS)
+def test_a_frame_without_detections_with_latent_features(trace_frames, encoder_path, y):
+    trace, frames = trace_frames
+    plane = DataPlane(lambda acq: Detections.empty(), Extraction.vae(VaeEncoder(encoder_path)))
+    live = LiveMap(feature_kind=FEATURE_LATENT, latent_dim=plane.extraction.latent_dim)
+    inter = plane.vehicle_stages(frames[0], y, LocalMapReplica(feature_kind=FEATURE_LATENT, latent_dim=25))
+    delta = live.apply(*plane.edge_stages(Intermediate.from_wire(inter.to_wire())))
+    assert delta.changed == () and delta.version == 1
