@@ -38,6 +38,7 @@ bench: setup
 	$(PY) bench/bench_trace_generation.py
 	$(PY) bench/bench_stages.py
 	$(PY) bench/bench_matching.py
+	$(PY) bench/bench_runtime.py
 
 clean:
 	rm -rf $(VENV) .cache out
