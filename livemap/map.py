@@ -212,7 +212,8 @@ class _ObjectStore:
     def _rebuild_index(self) -> None:
         slots = np.flatnonzero(self.alive)
         self._tree_slots = slots
-        self._tree = cKDTree(self.pos[slots]) if len(slots) else None
+        # Unbalanced, uncompacted: builds twice as fast, and the tree is rebuilt often while queried little.
+        self._tree = cKDTree(self.pos[slots], balanced_tree=False, compact_nodes=False) if len(slots) else None
         self._indexed_pos[slots] = self.pos[slots]
         self._unindexed.clear()
         self._drift_m = 0.0
