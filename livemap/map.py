@@ -115,6 +115,7 @@ class _ObjectStore:
         self._unindexed: set[int] = set()
         self._drift_m = 0.0
         self._max_speed = 0.0  # of any alive object since the last index build: bounds predictions
+        self._t_ref = 0.0  # the time the index's predicted positions are for
 
     # -- slots -------------------------------------------------------------------------------------
 
@@ -167,8 +168,11 @@ class _ObjectStore:
         if speed > self._max_speed:
             self._max_speed = speed
         if slot not in self._unindexed:
+            # How far its prediction for the index's reference time now lies from where the index has it.
+            ahead = max(self._t_ref - t_pos, 0.0)
             ix, iy, iz = self._indexed_pos[slot].tolist()
-            drift = math.sqrt((position[0] - ix) ** 2 + (position[1] - iy) ** 2 + (position[2] - iz) ** 2)
+            drift = math.sqrt((position[0] + velocity[0] * ahead - ix) ** 2 + (position[1] + velocity[1] * ahead - iy) ** 2
+                              + (position[2] + velocity[2] * ahead - iz) ** 2)
             if drift > self._drift_m:
                 self._drift_m = drift
 
@@ -209,12 +213,20 @@ class _ObjectStore:
 
     # -- candidates --------------------------------------------------------------------------------
 
-    def _rebuild_index(self) -> None:
+    def _predicted(self, slots: np.ndarray, t_s: float) -> np.ndarray:
+        return self.pos[slots] + self.vel[slots] * np.maximum(t_s - self.t_pos[slots], 0.0)[:, None]
+
+    def _rebuild_index(self, t_ref: float) -> None:
+        """Index every alive object at its predicted position for ``t_ref``. A prediction for time t lies
+        within max_speed * |t - t_ref| of that (the clamped prediction is 1-Lipschitz in time), so queries
+        widen their radius by that, plus the drift of objects updated since."""
         slots = np.flatnonzero(self.alive)
         self._tree_slots = slots
+        self._t_ref = t_ref
+        indexed = self._predicted(slots, t_ref)
         # Unbalanced, uncompacted: builds twice as fast, and the tree is rebuilt often while queried little.
-        self._tree = cKDTree(self.pos[slots], balanced_tree=False, compact_nodes=False) if len(slots) else None
-        self._indexed_pos[slots] = self.pos[slots]
+        self._tree = cKDTree(indexed, balanced_tree=False, compact_nodes=False) if len(slots) else None
+        self._indexed_pos[slots] = indexed
         self._unindexed.clear()
         self._drift_m = 0.0
         self._max_speed = float(self.speed[slots].max()) if len(slots) else 0.0
@@ -225,15 +237,17 @@ class _ObjectStore:
 
         Returns ``(slots, predicted, sq_dist)`` with the squared distances of every point to every slot.
         The index query widens the radius by the drift since the last build and by the farthest a
-        prediction can move (the fastest object over the TTL), so it misses nothing brute force finds.
+        prediction can have moved since the index's reference time, so it misses nothing brute force finds.
         """
         if not self.slot_of:
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((len(points_m), 0))
         min_seen = t_s - self.config.ttl_s
         if use_index:
-            if self._drift_m > self.config.index_slack_m or len(self._unindexed) > 64 or self._tree is None:
-                self._rebuild_index()
-            reach = self._max_speed * self.config.ttl_s
+            slack = self.config.index_slack_m
+            if self._tree is None or self._drift_m > slack or len(self._unindexed) > 64 \
+                    or self._max_speed * abs(t_s - self._t_ref) > slack:
+                self._rebuild_index(t_s)
+            reach = self._max_speed * abs(t_s - self._t_ref)
             slots = np.zeros(0, np.int64)
             if self._tree is not None:
                 hits = self._tree.query_ball_point(points_m, radius_m + self._drift_m + reach)
@@ -245,7 +259,7 @@ class _ObjectStore:
         else:
             slots = np.flatnonzero(self.alive)
         slots = slots[self.t_pos[slots] >= min_seen]
-        pred = self.pos[slots] + self.vel[slots] * np.maximum(t_s - self.t_pos[slots], 0.0)[:, None]
+        pred = self._predicted(slots, t_s)
         diff = pred[None, :, :] - points_m[:, None, :]
         sq_dist = np.einsum("ijk,ijk->ij", diff, diff)
         keep = (sq_dist <= radius_m * radius_m).any(axis=0)
@@ -318,9 +332,11 @@ class _Provenance:
     first_seen_s: float
     last_seen_s: float
     confidence: float
+    cls: int = 0
     position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vehicles: dict[str, float] = field(default_factory=dict)  # vehicle -> last time it saw the object
+    vehicles_sorted: tuple[str, ...] = ()
     views: dict[str, tuple[float, tuple, float]] = field(default_factory=dict)  # vehicle -> (t, g, P)
     history: list[tuple[float, tuple]] = field(default_factory=list)
 
@@ -403,7 +419,7 @@ class LiveMap:
             obj_id = self._next_id
             self._next_id += 1
             slot = self.store.add(obj_id, int(obs.class_ids[i]), (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
-            prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf)
+            prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf, cls=int(obs.class_ids[i]))
             self._prov[obj_id] = prov
             self.counters["objects_created"] += 1
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
@@ -424,13 +440,17 @@ class LiveMap:
                 sz += pm * (pz + vz * dt)
             sw = max(sw, 1e-9)
             position = (sx / sw, sy / sw, sz / sw)
-        prov.history.append((t_s, position))
+        history = prov.history
+        history.append((t_s, position))
         oldest = t_s - cfg.trajectory_window_s
-        prov.history = [h for h in prov.history[-cfg.history_len:] if h[0] >= oldest]
+        while len(history) > cfg.history_len or history[0][0] < oldest:
+            del history[0]
         prov.position_m, prov.velocity_mps = position, _fit_velocity(prov.history, cfg.trajectory_min_span_s)
         self.store.move(slot, position, prov.velocity_mps, t_s)
         prov.last_seen_s = t_s
         prov.confidence = max(view[2] for view in prov.views.values())
+        if vehicle not in prov.vehicles:
+            prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
         prov.vehicles[vehicle] = t_s
         heapq.heappush(self._expiry, (t_s, obj_id))
         stored = self.store.add_feature(slot, feature)
@@ -438,9 +458,8 @@ class LiveMap:
 
     def _state(self, obj_id: int, new_feature: np.ndarray | None = None) -> ObjectState:
         prov = self._prov[obj_id]
-        return ObjectState(obj_id, int(self.store.cls[self.store.slot_of[obj_id]]), prov.position_m,
-                           prov.velocity_mps, prov.confidence, prov.first_seen_s, prov.last_seen_s,
-                           tuple(sorted(prov.vehicles)), new_feature)
+        return ObjectState(obj_id, prov.cls, prov.position_m, prov.velocity_mps, prov.confidence, prov.first_seen_s,
+                           prov.last_seen_s, prov.vehicles_sorted, new_feature)
 
     def snapshot(self) -> Snapshot:
         ids = sorted(self._prov)

@@ -123,3 +123,25 @@ def test_spatial_index_gives_the_brute_force_answer(seed, n_objects):
     probe = obs(0.5, np.asarray(probe_pos) + rng.normal(0, 0.8, (len(probe_pos), 3)),
                 classes=[s.cls for s in live.objects()][:30])
     assert live.match(probe, use_index=True).object_ids == live.match(probe, use_index=False).object_ids
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), n_objects=st.integers(20, 300), speed=st.floats(0.0, 25.0))
+def test_spatial_index_stays_exact_while_objects_move(seed, n_objects, speed):
+    """The index holds predictions for a reference time; as time goes on and objects move, every frame's
+    matching must still equal brute force's."""
+    rng = np.random.default_rng(seed)
+    start = np.c_[rng.uniform(-200, 200, (n_objects, 2)), np.ones(n_objects)]
+    velocity = np.c_[rng.normal(0, speed, (n_objects, 2)), np.zeros(n_objects)]
+    classes = rng.integers(0, 3, n_objects)
+    indexed, brute = LiveMap(MapConfig(ttl_s=2.0)), LiveMap(MapConfig(ttl_s=2.0))
+    for f in range(40):
+        t = 0.05 * f
+        seen = rng.choice(n_objects, min(30, n_objects), replace=False)
+        probe = obs(t, start[seen] + velocity[seen] * t + rng.normal(0, 0.3, (len(seen), 3)) * [1, 1, 0],
+                    classes=classes[seen])
+        a = indexed.match(probe, use_index=True).object_ids
+        b = brute.match(probe, use_index=False).object_ids
+        assert a == b, f"frame {f}"
+        indexed.apply(probe, use_index=True)
+        brute.apply(probe, use_index=False)
