@@ -2,8 +2,10 @@
 expiry, versioned deltas, snapshots, and the vehicle-side replica.
 
 Hot state lives in arrays indexed by slot (``_ObjectStore``), so matching a frame against a map of tens of
-thousands of objects touches only the candidates: a k-d tree (scipy) over the positions at its last build,
-queried with a radius that covers how far any object can have moved since. The effective gate is the
+thousands of objects touches only the candidates: a k-d tree (scipy) over the objects' predicted positions
+for a reference time, queried with a radius widened by how far any prediction can have moved since (the
+fastest object times the time elapsed, plus the drift of objects updated since the build). The effective
+gate is the
 smaller of the paper's 100 m and the distance beyond which the geo term alone exceeds the new-object cost:
 a candidate further away could never be assigned, so leaving it out changes no result.
 
