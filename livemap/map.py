@@ -5,9 +5,8 @@ Hot state lives in arrays indexed by slot (``_ObjectStore``), so matching a fram
 thousands of objects touches only the candidates: a k-d tree (scipy) over the objects' predicted positions
 for a reference time, queried with a radius widened by how far any prediction can have moved since (the
 fastest object times the time elapsed, plus the drift of objects updated since the build). The effective
-gate is the
-smaller of the paper's 100 m and the distance beyond which the geo term alone exceeds the new-object cost:
-a candidate further away could never be assigned, so leaving it out changes no result.
+gate is the smaller of the paper's 100 m and the distance beyond which the geo term alone exceeds the
+new-object cost: a candidate further away could never be assigned, so leaving it out changes no result.
 
 Matching is a pure function of the store and the frame, so a vehicle's replica (built from the deltas)
 gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact.
