@@ -18,11 +18,13 @@ import onnx
 import torch
 
 from livemap.detection import DETECTOR_KIND, DetectorMetadata
+from models.dataset import INPUT_SCALE
 from models.yolo import YoloV3Tiny, count_parameters
 
 OPSET = 18
 INPUT_NAME = "images"
-UNIT_NORMALISATION: dict = {"scale": 1 / 255, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
+# What models.dataset trains on, so an exported model is told the normalisation it learned with.
+UNIT_NORMALISATION: dict = {"scale": INPUT_SCALE, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]}
 
 
 def detector_metadata(model: YoloV3Tiny, classes: Sequence[str], input_size_wh: tuple[int, int], version: str,
