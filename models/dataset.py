@@ -223,11 +223,30 @@ def random_affine(image: np.ndarray, boxes_xyxy: np.ndarray, rng: np.random.Gene
     image = cv2.warpAffine(image, matrix, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                            borderValue=(LETTERBOX_PAD_VALUE,) * 3)
     moved = boxes_xyxy * s + np.array([matrix[0, 2], matrix[1, 2]] * 2)
+    return image, _kept_boxes(moved, w, h)
+
+
+def _kept_boxes(moved: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Boxes clipped to a ``w x h`` image, without those mostly cut off: rows ``(index, x0, y0, x1, y1)``."""
     clipped = np.clip(moved, 0.0, [w, h, w, h])
     area = np.prod(moved[:, 2:] - moved[:, :2], axis=1)
     kept_area = np.prod(np.maximum(clipped[:, 2:] - clipped[:, :2], 0.0), axis=1)
     keep = (kept_area >= MIN_KEPT_AREA_FRACTION * area) & ((clipped[:, 2:] - clipped[:, :2]) >= MIN_BOX_SIDE_PX).all(1)
-    return image, np.concatenate([np.flatnonzero(keep)[:, None], clipped[keep]], axis=1)
+    return np.concatenate([np.flatnonzero(keep)[:, None], clipped[keep]], axis=1)
+
+
+def random_crop(image: np.ndarray, boxes_xyxy: np.ndarray, rng: np.random.Generator,
+                size_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A ``size_wh`` window at a uniformly drawn place (the image must be at least that large); boxes as in
+    ``random_affine``. Training on such windows of a larger canvas keeps objects at the scale the detector
+    sees at inference while each step costs only the window's pixels."""
+    h, w = image.shape[:2]
+    cw, ch = size_wh
+    if cw > w or ch > h:
+        raise ValueError(f"crop {cw}x{ch} is larger than the {w}x{h} canvas")
+    x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+    window = np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw])
+    return window, _kept_boxes(boxes_xyxy - np.array([x0, y0, x0, y0], float), cw, ch)
 
 
 def hsv_jitter(image_rgb: np.ndarray, rng: np.random.Generator, gain_h: float, gain_s: float,
@@ -279,17 +298,27 @@ def load_samples(config: DataConfig, split: str) -> list[Sample]:
 
 
 class YoloDataset(Dataset):
-    """One split of a YOLO dataset, letterboxed to ``input_size`` (one side, or ``(width, height)``).
+    """One split of a YOLO dataset, letterboxed to ``input_size`` (one side, or ``(width, height)``); or, for
+    training with ``canvas_size``, letterboxed to the canvas and cut to a random ``input_size`` window (the
+    item's ``info.fit`` is then the canvas's).
 
     An item is ``(image, targets, info)``: image ``3 x H x W`` float in ``[0, 1]``, targets ``(n, 5)``
     ``class, cx, cy, w, h`` in input pixels (edges), and an ``ImageInfo``. ``collate`` batches them.
     """
 
     def __init__(self, data: DataConfig | Path | str, split: str, input_size: int | Sequence[int],
-                 augment: Augment | None = None, seed: int = 0):
+                 augment: Augment | None = None, seed: int = 0, canvas_size: int | Sequence[int] | None = None):
         self.config = data if isinstance(data, DataConfig) else load_data_yaml(data)
         self.split = split
         self.input_size_wh = as_size_wh(input_size)
+        # canvas: letterbox to this (larger) size, then take a random input-sized window of it
+        self.canvas_size_wh = None if canvas_size is None else as_size_wh(canvas_size)
+        if self.canvas_size_wh is not None and (self.canvas_size_wh[0] < self.input_size_wh[0]
+                                                or self.canvas_size_wh[1] < self.input_size_wh[1]):
+            raise ValueError(f"canvas {list(self.canvas_size_wh)} must be at least the input size "
+                             f"{list(self.input_size_wh)}")
+        if self.canvas_size_wh is not None and (augment or NO_AUGMENT) == NO_AUGMENT:
+            raise ValueError("a canvas is for training: its random window is drawn with the augmentation")
         self.augment = augment or NO_AUGMENT
         self.seed = int(seed)
         self.epoch = 0
@@ -311,7 +340,7 @@ class YoloDataset(Dataset):
         sample = self.samples[index]
         rgb = read_image_rgb(sample.image_path)
         h0, w0 = rgb.shape[:2]
-        image, fit = letterbox(rgb, self.input_size_wh)
+        image, fit = letterbox(rgb, self.canvas_size_wh or self.input_size_wh)
         cls, cxcywh = sample.labels[:, :1], sample.labels[:, 1:].astype(np.float64)
         # normalised edges -> input-pixel edges: input = image * scale + pad
         centre = cxcywh[:, :2] * (w0 * fit.scale_x, h0 * fit.scale_y) + (fit.pad_left_px, fit.pad_top_px)
@@ -323,6 +352,9 @@ class YoloDataset(Dataset):
             rng = np.random.default_rng((self.seed, self.epoch, index))
             if aug.scale or aug.translate:
                 image, kept = random_affine(image, boxes, rng, aug.scale, aug.translate)
+                cls, boxes = cls[kept[:, 0].astype(np.int64)], kept[:, 1:]
+            if self.canvas_size_wh is not None:
+                image, kept = random_crop(image, boxes, rng, self.input_size_wh)
                 cls, boxes = cls[kept[:, 0].astype(np.int64)], kept[:, 1:]
             if rng.random() < aug.flip_lr:
                 image = np.ascontiguousarray(image[:, ::-1])

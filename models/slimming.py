@@ -32,7 +32,7 @@ def bn_l1_penalty(model: YoloV3Tiny) -> torch.Tensor:
     return torch.stack([b.bn.weight.abs().sum() for _, b in prunable_blocks(model)]).sum()  # type: ignore[union-attr]
 
 
-def _abs_gammas(model: YoloV3Tiny) -> dict[int, torch.Tensor]:
+def abs_gammas(model: YoloV3Tiny) -> dict[int, torch.Tensor]:
     return {i: b.bn.weight.detach().abs() for i, b in prunable_blocks(model)}  # type: ignore[union-attr]
 
 
@@ -40,7 +40,7 @@ def global_threshold(model: YoloV3Tiny, prune_ratio: float) -> float:
     """The ``|gamma|`` below which ``prune_ratio`` of all prunable channels lie (ties may prune fewer)."""
     if not 0.0 <= prune_ratio < 1.0:
         raise ValueError(f"prune_ratio must be in [0, 1), got {prune_ratio}")
-    ordered = torch.sort(torch.cat(list(_abs_gammas(model).values()))).values
+    ordered = torch.sort(torch.cat(list(abs_gammas(model).values()))).values
     return float(ordered[int(prune_ratio * ordered.numel())]) if prune_ratio > 0 else 0.0
 
 
@@ -67,7 +67,7 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4) -> tuple[Y
     if min_channels < 1:
         raise ValueError(f"min_channels must be at least 1, got {min_channels}")
     kept: dict[int, torch.Tensor] = {}
-    for i, gamma in _abs_gammas(model).items():
+    for i, gamma in abs_gammas(model).items():
         keep = torch.nonzero(gamma >= threshold).flatten()
         floor = min(min_channels, gamma.numel())
         kept[i] = keep if keep.numel() >= floor else torch.sort(torch.topk(gamma, floor).indices).values

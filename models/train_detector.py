@@ -197,16 +197,23 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           sparsity_l1: float = 0.0, resume: bool = False, init_weights: Path | str | None = None,
           widths: Mapping[int, int] | Sequence[int] | None = None, *, optimizer: str = "adamw",
           weight_decay: float = 5e-4, warmup_epochs: float = 1.0, augment: Augment | None = None,
-          workers: int | None = None, progress: bool = True) -> dict[str, Any]:
+          workers: int | None = None, progress: bool = True,
+          canvas_size: int | Sequence[int] | None = None) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
     (``models.yolo.resolve_widths``). On resume the model, widths included, comes from ``last.pt``.
     ``workers``: data-loader processes (default: 0 on CPU, where the model is the bottleneck; 4 on CUDA).
+    ``canvas_size``: train on random ``input_size`` windows of images letterboxed to this larger size, and
+    validate (and record as the model's input size) at the canvas: small objects keep the scale they
+    have at inference while a step costs only the window (``models.dataset.random_crop``).
     """
     size_wh = as_size_wh(input_size)
-    if any(s % MAX_STRIDE or s <= 0 for s in size_wh):
-        raise ValueError(f"input size {list(size_wh)} must be positive multiples of {MAX_STRIDE}")
+    canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
+    infer_wh = canvas_wh or size_wh  # what validation, the checkpoint and the export use
+    if any(s % MAX_STRIDE or s <= 0 for s in (*size_wh, *infer_wh)):
+        raise ValueError(f"input size {list(size_wh)} and canvas {list(infer_wh)} must be positive multiples "
+                         f"of {MAX_STRIDE}")
     if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0; got {epochs}, "
                          f"{batch_size}, {lr}, {sparsity_l1}")
@@ -219,8 +226,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     torch.manual_seed(seed)
     config = load_data_yaml(data_yaml)
     digest = data_hash(config)
-    train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed)
-    YoloDataset(config, "val", size_wh)  # check the val labels now, not after the first epoch
+    train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed, canvas_size=canvas_wh)
+    YoloDataset(config, "val", infer_wh)  # check the val labels now, not after the first epoch
 
     start_epoch, best_map50, best_epoch = 0, None, None
     if resume:
@@ -249,6 +256,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     warmup_steps = min(max(1, round(warmup_epochs * steps_per_epoch)), max(1, total_steps // 2))
     workers = (4 if dev.type == "cuda" else 0) if workers is None else workers
     settings = {"epochs": epochs, "batch_size": batch_size, "input_size": list(size_wh), "lr": lr, "seed": seed,
+                "canvas_size": None if canvas_wh is None else list(canvas_wh),
                 "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
                 "warmup_epochs": warmup_epochs, "init_weights": None if init_weights is None else str(init_weights),
                 "data": str(config.yaml_path)}
@@ -285,7 +293,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             bar.set_postfix(loss=f"{sums['loss'] / images_seen:.3f}")
         train_s = time.perf_counter() - epoch_start
 
-        val = evaluate(model, config, "val", size_wh)
+        val = evaluate(model, config, "val", infer_wh)
         improved = best_map50 is None or (not math.isnan(val["map50"]) and val["map50"] > best_map50)
         if improved:
             best_map50, best_epoch = val["map50"], epoch + 1
@@ -293,7 +301,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                   "lr": opt.param_groups[0]["lr"], "val_map50": val["map50"], "val_map50_95": val["map50_95"],
                   "val_detections": val["detections"], "train_images_per_s": images_seen / train_s,
                   "epoch_s": time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start}
-        common = model_checkpoint(model, config.names, size_wh, digest, epoch=epoch + 1, best_map50=best_map50,
+        common = model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch + 1, best_map50=best_map50,
                                   best_epoch=best_epoch, metrics=record, settings=settings)
         save_checkpoint(out / LAST, {**common, "optimizer": opt.state_dict()})
         if improved:
@@ -315,13 +323,27 @@ def _keep_metrics_up_to(path: Path, epoch: int) -> None:
     path.write_text("".join(ln + "\n" for ln in lines if json.loads(ln)["epoch"] <= epoch), encoding="utf-8")
 
 
+def parse_size(text: str) -> int | tuple[int, int]:
+    """``416`` (square) or ``640x480`` (width x height)."""
+    try:
+        parts = [int(p) for p in text.lower().split("x")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size (416, or WxH such as 640x480)") from None
+    if len(parts) not in (1, 2) or min(parts) <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a size (416, or WxH such as 640x480)")
+    return parts[0] if len(parts) == 1 else (parts[0], parts[1])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.train_detector", description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True, help="data.yaml (livemap trace export-yolo)")
     parser.add_argument("--out", required=True, help="output folder (last.pt, best.pt, metrics.jsonl)")
     parser.add_argument("--epochs", type=int, default=100)
     parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--imgsz", type=int, default=416, help="square input side, a multiple of 32")
+    parser.add_argument("--imgsz", type=parse_size, default=416, help="input side, or WxH; multiples of 32")
+    parser.add_argument("--canvas", type=parse_size, default=None,
+                        help="train on random --imgsz windows of images letterboxed to this size (WxH), "
+                             "and validate at it")
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
@@ -336,7 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
-                    workers=args.workers)
+                    workers=args.workers, canvas_size=args.canvas)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -117,6 +117,32 @@ def test_augmentation_moves_boxes_with_the_image_and_is_seeded(data_yaml):
     assert not np.array_equal(a[0], again.load(2)[0])
 
 
+def test_canvas_windows_keep_the_canvas_scale_and_their_boxes(data_yaml):
+    """Training on windows of a larger canvas: each item is an input-sized window whose boxes still sit on
+    their rectangles, at the canvas's scale (twice the plain letterbox here), different windows per epoch."""
+    geometric = Augment(flip_lr=0.5, hsv_h=0.0, hsv_s=0.0, hsv_v=0.0, scale=0.0, translate=0.0)
+    ds = YoloDataset(data_yaml, "train", 32, geometric, seed=1, canvas_size=IMGSZ * 2)
+    plain = YoloDataset(data_yaml, "train", IMGSZ)
+    seen_windows = set()
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        for i in range(len(ds)):
+            image, targets, _ = ds.load(i)
+            assert image.shape == (32, 32, 3)
+            assert all(colour == COLOURS_RGB[cls] for cls, colour in centre_colours(image, targets))
+            assert ((targets[:, 1:3] >= 0) & (targets[:, 1:3] <= 32)).all()
+            full_sizes = plain.load(i)[1][:, 3:]
+            for w, h in targets[:, 3:]:  # an uncut box is twice its plain size
+                if w > 2 * full_sizes[:, 0].min() - 1e-3:
+                    assert np.isclose(full_sizes * 2, (w, h), atol=1e-3).all(1).any()
+            seen_windows.add((i, image.tobytes()))
+    assert len(seen_windows) > len(ds)
+    with pytest.raises(ValueError, match="at least the input size"):
+        YoloDataset(data_yaml, "train", IMGSZ, geometric, canvas_size=32)
+    with pytest.raises(ValueError, match="canvas is for training"):
+        YoloDataset(data_yaml, "val", 32, canvas_size=IMGSZ)
+
+
 @pytest.mark.parametrize("line, why", [
     ("0 0.5 0.5 0.2", "expected 5 fields"),
     ("0 0.5 0.5 0.2 0.2 0.1", "expected 5 fields"),

@@ -7,6 +7,7 @@ from (seed, object id).
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import tempfile
@@ -24,6 +25,8 @@ from tools.citygen.meshes import object_mesh
 from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
 from tools.citygen.render import Lighting, Renderer, RenderItem
+
+log = logging.getLogger("tools.citygen")
 from tools.citygen.scene import build_city
 
 
@@ -136,8 +139,10 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                     writer.add_step(step, t_s, truths)
                     for vid in mobility.connected_ids:
                         ego = poses.get(vid)
-                        if ego is None:
-                            raise RuntimeError(f"connected vehicle {vid} is not in the simulation at step {step}")
+                        if ego is None:  # it left the network and waits to re-enter: no frame this step
+                            log.info("connected vehicle %s is re-entering the network: no frame at step %d",
+                                     vid, step)
+                            continue
                         heading = np.array([math.cos(ego.yaw_rad), math.sin(ego.yaw_rad), 0.0])
                         position = np.asarray(ego.center_m) + heading * (ego.size_m[0] / 2.0 - 0.2)
                         position[2] = ego.center_m[2] - ego.size_m[2] / 2.0 + cam.height_m

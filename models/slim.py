@@ -1,0 +1,201 @@
+"""Network slimming in rounds (paper, "Object Detection"): prune the sparsity-trained detector, fine-tune,
+repeat, and report every step.
+
+``python -m models.slim --data DATA.yaml --base BASE.pt --out DIR [--test TEST.yaml --target-fraction 0.05
+--rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --export models/detector.onnx]``
+
+``BASE.pt`` is a ``models.train_detector`` checkpoint trained with ``--sparsity-l1`` (the unpruned model).
+Round ``r`` of ``R`` prunes to at most ``target_fraction ** (r / R)`` of the base's parameters: one global
+threshold on the batch-norm scales ``|gamma|``, the largest that keeps the model within the budget
+(``threshold_for_budget``), then channel surgery (``models.slimming.prune``), then fine-tuning with
+``models.train_detector.train`` (with the sparsity penalty in every round but the last, so the next round
+finds small scales again). ``DIR/round<r>/`` holds that round's training run; a rerun skips finished rounds
+and resumes an interrupted fine-tune.
+
+Every stage (the base, each round after pruning and after fine-tuning) is measured on the same footing and
+written to ``DIR/slimming.json``: parameters (and the fraction of the base's), FLOPs, mAP@0.5 and
+mAP@0.5:0.95 (pycocotools, through ``models.evaluate_detector``) on ``DATA.yaml``'s val split (the one
+fine-tuning selects epochs on) and, with ``--test``, on ``TEST.yaml``'s (held out from everything), and
+onnxruntime CPU latency at batch 1 (``models.profile``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from models.dataset import load_data_yaml
+from models.evaluate_detector import evaluate
+from models.export import export_detector
+from models.profile import profile
+from models.slimming import abs_gammas, prune
+from models.train_detector import BEST, LAST, parse_size, load_checkpoint, model_checkpoint, save_checkpoint, train
+from models.yolo import YoloV3Tiny, count_parameters
+
+log = logging.getLogger("models.slim")
+
+REPORT = "slimming.json"
+ROUND_DONE = "round.json"
+
+
+def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: int = 4) -> float:
+    """The largest ``|gamma|`` threshold whose pruned model has at most ``max_parameters`` parameters
+    (binary search over the sorted scales; more pruning never adds parameters)."""
+    ordered = torch.unique(torch.cat(list(abs_gammas(model).values())))  # sorted ascending
+
+    def size(k: int) -> int:
+        return count_parameters(prune(model, float(ordered[k]), min_channels)[0])
+
+    if size(0) <= max_parameters:
+        return float(ordered[0])
+    lo, hi = 0, len(ordered) - 1  # size(lo) > budget; find the first k with size(k) <= budget
+    if size(hi) > max_parameters:
+        raise ValueError(f"even keeping {min_channels} channels per layer exceeds {max_parameters} parameters")
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if size(mid) <= max_parameters else (mid, hi)
+    return float(ordered[hi])
+
+
+def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple[int, int], data: Path,
+            test: Path | None, base_parameters: int, data_hash: str, latency_runs: int) -> dict[str, Any]:
+    model = model.eval()
+    row: dict[str, Any] = {"stage": stage}
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path = export_detector(model, Path(tmp) / "model.onnx", names, infer_wh, version="slimming",
+                                    training_data_hash=data_hash)
+        row.update(profile(model, onnx_path, infer_wh, latency_runs))
+    row["parameter_fraction"] = row["parameters"] / base_parameters
+    val = evaluate(model, data, "val", infer_wh)
+    row.update(val_map50=val["map50"], val_map50_95=val["map50_95"])
+    if test is not None:
+        held = evaluate(model, test, "val", infer_wh)
+        row.update(test_map50=held["map50"], test_map50_95=held["map50_95"])
+    row["widths"] = list(model.widths.values())
+    log.info("%s: %s", stage, json.dumps({k: v for k, v in row.items() if k != "widths"}))
+    return row
+
+
+def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_fraction: float = 0.05,
+         rounds: int = 2, epochs: int = 4, batch: int = 16, imgsz=320, canvas=None, lr: float = 1e-3,
+         sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, latency_runs: int = 30,
+         progress: bool = True) -> dict[str, Any]:
+    if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
+        raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
+                         f"{rounds}, {epochs}")
+    out.mkdir(parents=True, exist_ok=True)
+    base_model, base_ckpt = load_checkpoint(base)
+    names = list(base_ckpt["names"])
+    infer_wh = tuple(base_ckpt["input_size"])
+    digest = base_ckpt["data_hash"]
+    config = load_data_yaml(data)
+    if list(config.names) != names:
+        raise ValueError(f"{data}: classes {list(config.names)} differ from {base}'s {names}")
+    base_parameters = count_parameters(base_model)
+    report_path = out / REPORT
+    report = json.loads(report_path.read_text()) if report_path.exists() else {"rows": []}
+    report.update(base=str(base), data=str(data), test=None if test is None else str(test),
+                  target_fraction=target_fraction, rounds=rounds, epochs_per_round=epochs, sparsity_l1=sparsity_l1,
+                  base_parameters=base_parameters, input_size=list(infer_wh))
+    done = {row["stage"] for row in report["rows"]}
+
+    def record(row: dict) -> None:
+        report["rows"].append(row)
+        report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
+
+    if "unpruned" not in done:
+        record(measure("unpruned", base_model, names, infer_wh, data, test, base_parameters, digest, latency_runs))
+    current = base
+    for r in range(1, rounds + 1):
+        round_dir = out / f"round{r}"
+        if (round_dir / ROUND_DONE).exists():
+            current = round_dir / BEST
+            continue
+        budget = int(base_parameters * target_fraction ** (r / rounds))
+        model, _ = load_checkpoint(current)
+        pruned_path = round_dir / "pruned.pt"
+        if not pruned_path.exists():
+            threshold = threshold_for_budget(model, budget, min_channels)
+            pruned, _ = prune(model, threshold, min_channels)
+            round_dir.mkdir(parents=True, exist_ok=True)
+            save_checkpoint(pruned_path, model_checkpoint(pruned, names, infer_wh, digest, threshold=threshold))
+            log.info("round %d: threshold %.4g keeps %d of %d parameters (budget %d)", r, threshold,
+                     count_parameters(pruned), base_parameters, budget)
+        pruned, pruned_ckpt = load_checkpoint(pruned_path)
+        if f"round {r} pruned" not in done:
+            record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
+                           latency_runs) | {"threshold": pruned_ckpt["threshold"]})
+        last_round = r == rounds
+        train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
+              resume=(round_dir / LAST).exists(), init_weights=pruned_path, canvas_size=canvas, progress=progress)
+        tuned, _ = load_checkpoint(round_dir / BEST)
+        record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
+                       latency_runs))
+        (round_dir / ROUND_DONE).write_text(json.dumps({"round": r, "budget": budget}), encoding="utf-8")
+        current = round_dir / BEST
+    report["final"] = str(current)
+    report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return report
+
+
+def format_table(report: dict[str, Any]) -> str:
+    has_test = any("test_map50" in r for r in report["rows"])
+    head = ["stage", "params", "fraction", "GFLOPs", "val mAP50", "val mAP50-95"]
+    head += ["test mAP50", "test mAP50-95"] if has_test else []
+    head += ["ms p50"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in report["rows"]:
+        cells = [r["stage"], f"{r['parameters']:,}", f"{r['parameter_fraction']:.2%}", f"{r['gflops']:.2f}",
+                 f"{r['val_map50']:.3f}", f"{r['val_map50_95']:.3f}"]
+        cells += [f"{r.get('test_map50', float('nan')):.3f}", f"{r.get('test_map50_95', float('nan')):.3f}"] if has_test else []
+        cells += [f"{r['latency_ms_p50']:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m models.slim", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, type=Path, help="data.yaml (fine-tuning and its val split)")
+    parser.add_argument("--base", required=True, type=Path, help="sparsity-trained checkpoint (train_detector)")
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--test", type=Path, default=None, help="a data.yaml whose val split is only reported")
+    parser.add_argument("--target-fraction", type=float, default=0.05, help="parameters kept at the end")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs per round")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--imgsz", type=parse_size, default=320)
+    parser.add_argument("--canvas", type=parse_size, default=None)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--sparsity-l1", type=float, default=5e-4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--min-channels", type=int, default=4)
+    parser.add_argument("--export", type=Path, default=None, help="write the final model as this ONNX file")
+    parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test)):
+        if path is not None and not path.is_file():
+            parser.error(f"{flag} {path}: file does not exist")
+    report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
+                  rounds=args.rounds, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz, canvas=args.canvas,
+                  lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
+                  progress=not args.no_progress)
+    print(format_table(report))
+    if args.export is not None:
+        model, ckpt = load_checkpoint(report["final"])
+        export_detector(model, args.export, ckpt["names"], tuple(ckpt["input_size"]), version=args.version,
+                        training_data_hash=ckpt["data_hash"])
+        print(f"wrote {args.export}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""Build the shipped models' training and held-out data from freshly generated traces.
+
+``python -m models.training_data --out .cache/model-data``
+
+Writes, under ``OUT`` (each step skipped when its output already exists, so an interrupted build resumes):
+
+* ``traces/<scenario>-s<seed>``: ``livemap trace generate`` output;
+* ``yolo/<scenario>-s<seed>``: ``livemap trace export-yolo`` of each trace, every frame in one split;
+* ``crops/<scenario>-s<seed>``: ``livemap trace export-crops`` of each trace (the VAE's data);
+* ``data.yaml`` and ``test.yaml``: the detector's dataset. ``train`` lists the training traces' images. The
+  held-out traces are a *scenario the training never sees* (by default the training uses ``grid`` and
+  ``highway`` and the held-out frames come from ``intersection``), on seeds of their own. ``data.yaml``'s
+  ``val`` is the first held-out seed of each held-out scenario, which training and slimming use to pick
+  epochs and thresholds; ``test.yaml``'s ``val`` holds the other held-out seeds, touched by nothing but
+  the final report, so its mAP is the cross-scenario number ``models/MODEL_CARD.md`` reports.
+* ``manifest.json``: what was generated, with every setting, and the seconds each step took.
+
+Frames are recorded at a low rate (``--fps``, default 2) over more vehicles and seeds: consecutive frames
+at 10 fps are near copies, so for the same rendering cost a slow rate gives many more distinct views.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import yaml
+
+from livemap.classes import CLASS_NAMES
+from livemap.config import GeneratorConfig
+from livemap.trace import write_json_atomic
+from tools.citygen.generate import generate_trace
+from tools.export import export_crops, export_yolo
+
+log = logging.getLogger("models.training_data")
+
+DEFAULT_TRAIN_SCENARIOS = ("grid", "highway")
+DEFAULT_HELDOUT_SCENARIOS = ("intersection",)
+DATA_YAML, TEST_YAML = "data.yaml", "test.yaml"
+
+
+@dataclass(frozen=True)
+class TraceSpec:
+    scenario: str
+    seed: int
+    vehicles: int
+    seconds: float
+    fps: float
+    role: str  # "train" or "heldout"
+
+    @property
+    def name(self) -> str:
+        return f"{self.scenario}-s{self.seed}"
+
+
+def plan(train_scenarios, heldout_scenarios, train_seeds: int, heldout_seeds: int, first_seed: int,
+         vehicles: int, seconds: float, fps: float) -> list[TraceSpec]:
+    """Seeds are consecutive from ``first_seed``; held-out traces take the seeds after the training ones,
+    so no seed (city, lighting, traffic) is shared between the two."""
+    specs = [TraceSpec(s, first_seed + k, vehicles, seconds, fps, "train")
+             for s in train_scenarios for k in range(train_seeds)]
+    specs += [TraceSpec(s, first_seed + train_seeds + k, vehicles, seconds, fps, "heldout")
+              for s in heldout_scenarios for k in range(heldout_seeds)]
+    return specs
+
+
+def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, dict[str, float]] = {}
+    for spec in specs:
+        trace_dir, yolo_dir, crops_dir = (out_dir / kind / spec.name for kind in ("traces", "yolo", "crops"))
+        steps = timings.setdefault(spec.name, {})
+        if not trace_dir.exists():
+            started = time.perf_counter()
+            config = GeneratorConfig(scenario=spec.scenario, seed=spec.seed, vehicles=spec.vehicles,
+                                     seconds=spec.seconds, fps=spec.fps)
+            generate_trace(config, trace_dir, progress=progress)
+            steps["generate_s"] = round(time.perf_counter() - started, 1)
+        if not yolo_dir.exists():
+            started = time.perf_counter()
+            export_yolo(trace_dir, yolo_dir, val_fraction=0.0, progress=progress)
+            steps["export_yolo_s"] = round(time.perf_counter() - started, 1)
+        if not crops_dir.exists():
+            started = time.perf_counter()
+            export_crops(trace_dir, crops_dir, progress=progress)
+            steps["export_crops_s"] = round(time.perf_counter() - started, 1)
+        log.info("%s (%s) ready", spec.name, spec.role)
+
+    heldout = [s for s in specs if s.role == "heldout"]
+    selection = [s for s in heldout if s.seed == min(h.seed for h in heldout if h.scenario == s.scenario)]
+    for name, val in ((DATA_YAML, selection), (TEST_YAML, [s for s in heldout if s not in selection])):
+        data = {
+            "path": str(out_dir.resolve() / "yolo"),
+            "train": [f"{s.name}/images/train" for s in specs if s.role == "train"],
+            "val": [f"{s.name}/images/train" for s in val],
+            "nc": len(CLASS_NAMES),
+            "names": list(CLASS_NAMES),
+        }
+        (out_dir / name).write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    manifest = {"traces": [asdict(s) | {"name": s.name} for s in specs], "timings_s": timings}
+    previous = out_dir / "manifest.json"
+    if previous.exists():  # keep the timings of steps an earlier (interrupted) run did
+        old = json.loads(previous.read_text(encoding="utf-8")).get("timings_s", {})
+        for name, steps in old.items():
+            manifest["timings_s"].setdefault(name, {}).update({k: v for k, v in steps.items()
+                                                              if k not in manifest["timings_s"][name]})
+    write_json_atomic(previous, manifest)
+    return manifest
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m models.training_data", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--train-scenarios", default=",".join(DEFAULT_TRAIN_SCENARIOS))
+    parser.add_argument("--heldout-scenarios", default=",".join(DEFAULT_HELDOUT_SCENARIOS))
+    parser.add_argument("--train-seeds", type=int, default=12, help="seeds per training scenario")
+    parser.add_argument("--heldout-seeds", type=int, default=2, help="seeds per held-out scenario")
+    parser.add_argument("--first-seed", type=int, default=100)
+    parser.add_argument("--vehicles", type=int, default=6)
+    parser.add_argument("--seconds", type=float, default=12.0)
+    parser.add_argument("--fps", type=float, default=2.0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+
+    def scenarios(text: str, flag: str) -> tuple[str, ...]:
+        names = tuple(s for s in text.split(",") if s)
+        allowed = ("intersection", "highway", "grid")
+        bad = [s for s in names if s not in allowed]
+        if bad or not names:
+            parser.error(f"{flag}: {','.join(bad) or 'empty'} is not a scenario (choose from {', '.join(allowed)})")
+        return names
+
+    train, heldout = scenarios(args.train_scenarios, "--train-scenarios"), scenarios(args.heldout_scenarios,
+                                                                                     "--heldout-scenarios")
+    if args.train_seeds < 1 or args.heldout_seeds < 2:
+        parser.error("need --train-seeds >= 1 and --heldout-seeds >= 2 (one to select with, one to report on)")
+    specs = plan(train, heldout, args.train_seeds, args.heldout_seeds, args.first_seed, args.vehicles,
+                 args.seconds, args.fps)
+    manifest = build(args.out, specs, progress=not args.no_progress)
+    print(json.dumps({"traces": len(manifest["traces"]), "data_yaml": str(args.out / DATA_YAML),
+                      "test_yaml": str(args.out / TEST_YAML)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Slimming rounds (models.slim) and the size/speed profile (models.profile) on a tiny detector."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from models.profile import count_flops
+from models.slim import format_table, slim, threshold_for_budget
+from models.slimming import abs_gammas, prune
+from models.train_detector import load_checkpoint, train
+from models.yolo import YoloV3Tiny, count_parameters
+from test_models_train import IMGSZ, NAMES, SMALL_WIDTHS, write_dataset
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def spread_gammas(model: YoloV3Tiny, seed: int = 0) -> YoloV3Tiny:
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for _, block in model.conv_blocks():
+            if block.bn is not None:
+                block.bn.weight.copy_(torch.rand(block.bn.weight.shape, generator=generator))
+    return model
+
+
+def test_threshold_for_budget_is_the_least_pruning_within_the_budget():
+    model = spread_gammas(YoloV3Tiny(2, SMALL_WIDTHS))
+    full = count_parameters(model)
+    for fraction in (0.7, 0.3, 0.1):
+        budget = int(full * fraction)
+        threshold = threshold_for_budget(model, budget)
+        assert count_parameters(prune(model, threshold)[0]) <= budget
+        ordered = torch.unique(torch.cat(list(abs_gammas(model).values())))
+        below = ordered[ordered < threshold]
+        if len(below):  # the next smaller threshold keeps more and breaks the budget
+            assert count_parameters(prune(model, float(below[-1]))[0]) > budget
+    with pytest.raises(ValueError, match="exceeds"):
+        threshold_for_budget(model, 10)
+
+
+def test_flops_follow_the_widths_and_the_input_size():
+    wide, narrow = YoloV3Tiny(2, SMALL_WIDTHS), YoloV3Tiny(2, [w // 2 for w in SMALL_WIDTHS])
+    assert count_flops(narrow, (64, 64)) < count_flops(wide, (64, 64))
+    assert count_flops(wide, (128, 64)) == pytest.approx(2 * count_flops(wide, (64, 64)), rel=0.02)
+    # the full 10-class model: 2.73 G multiply-adds at 416 x 416 (counted in test_models_yolo), 2 FLOPs each
+    assert count_flops(YoloV3Tiny(10), (416, 416)) == pytest.approx(2 * 2.73e9, rel=0.01)
+
+
+def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
+    data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
+    train(data, tmp_path / "base", epochs=2, batch_size=4, input_size=IMGSZ, seed=0, device="cpu",
+          sparsity_l1=1e-3, widths=SMALL_WIDTHS, progress=False)
+    base = tmp_path / "base" / "best.pt"
+    report = slim(data, base, tmp_path / "slim", test=data, target_fraction=0.25, rounds=2, epochs=1, batch=4,
+                  imgsz=IMGSZ, latency_runs=3, progress=False)
+    stages = [r["stage"] for r in report["rows"]]
+    assert stages == ["unpruned", "round 1 pruned", "round 1 fine-tuned", "round 2 pruned", "round 2 fine-tuned"]
+    fractions = [r["parameter_fraction"] for r in report["rows"]]
+    assert fractions[0] == 1.0 and fractions[1] <= 0.25 ** 0.5 and fractions[-1] <= 0.25
+    assert fractions[-1] == fractions[-2]  # fine-tuning keeps the pruned widths
+    for row in report["rows"]:
+        assert row["gflops"] > 0 and row["latency_ms_p50"] > 0
+        assert 0.0 <= row["val_map50"] <= 1.0 and 0.0 <= row["test_map50"] <= 1.0
+    final, checkpoint = load_checkpoint(report["final"])
+    assert count_parameters(final) == report["rows"][-1]["parameters"] and checkpoint["names"] == NAMES
+    assert "round 2 fine-tuned" in format_table(report)
+
+    again = slim(data, base, tmp_path / "slim", target_fraction=0.25, rounds=2, epochs=1, batch=4, imgsz=IMGSZ,
+                 latency_runs=3, progress=False)  # every round is done: nothing is redone
+    assert [r["stage"] for r in again["rows"]] == stages
+    assert json.loads((tmp_path / "slim" / "slimming.json").read_text())["final"] == report["final"]
