@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -545,3 +546,31 @@ def test_export_refuses_inconsistent_arguments(tmp_path):
     with pytest.raises(ValueError, match="divisible"):
         export_detector(model, tmp_path / "m.onnx", ["car", "bus"], (100, 96), version="v", training_data_hash="h")
     assert not list(tmp_path.iterdir())
+
+
+def test_int8_quantisation_keeps_metadata_and_stays_close(exported, tmp_path):
+    """QDQ int8 of the exported detector: it loads as a detector with the same metadata (plus the
+    quantisation note), has QuantizeLinear nodes, and its head outputs follow the float model's."""
+    import onnx
+    import onnxruntime as ort
+
+    from models.quantize import quantize_detector
+
+    _, path = exported
+    rng = np.random.default_rng(1)
+    images = []
+    for i in range(8):
+        image = cv2.GaussianBlur(rng.integers(0, 256, (96, 128, 3), dtype=np.uint8), (9, 9), 3)
+        images.append(tmp_path / f"calib{i}.png")
+        cv2.imwrite(str(images[-1]), image)
+    out = quantize_detector(path, tmp_path / "int8.onnx", images)
+    proto = onnx.load(out)
+    assert any(n.op_type == "QuantizeLinear" for n in proto.graph.node)
+    float_det = OnnxDetector(path, providers=["CPUExecutionProvider"])
+    int8_det = OnnxDetector(out, providers=["CPUExecutionProvider"])
+    assert int8_det.meta.as_dict() == float_det.meta.as_dict()
+    assert "int8 QDQ" in int8_det.metadata_props["livemap.quantization"]
+    x, _ = float_det.preprocess(cv2.cvtColor(cv2.imread(str(images[0])), cv2.COLOR_BGR2RGB))
+    run = lambda p: ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(None, {"images": x})
+    for f, q in zip(run(path), run(out)):
+        assert np.corrcoef(f.ravel(), q.ravel())[0, 1] > 0.9
