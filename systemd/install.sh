@@ -20,6 +20,10 @@ id livemap >/dev/null 2>&1 || useradd --system --home-dir /var/lib/livemap --she
 getent group plugdev >/dev/null && usermod -aG plugdev livemap || true
 "$python" -m venv "$prefix/venv"
 "$prefix/venv/bin/pip" install --quiet "$here[$extras]"
+install -d -m 0755 "$prefix/models"  # the shipped models, where config/<role>.yaml points
+for model in detector.onnx vae_encoder.onnx; do
+  if [ -e "$here/models/$model" ]; then install -m 0644 "$here/models/$model" "$prefix/models/$model"; fi
+done
 install -d -m 0755 /etc/livemap
 if [ ! -e "/etc/livemap/$role.yaml" ]; then
   install -m 0644 "$here/config/$role.yaml" "/etc/livemap/$role.yaml"
