@@ -6,7 +6,7 @@ EXTRAS ?= vehicle,edge,sim,train,dev
 # pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
 
-.PHONY: setup system-packages demo test bench clean
+.PHONY: setup system-packages demo test bench models clean
 
 setup: $(VENV)/.installed
 
@@ -39,6 +39,26 @@ bench: setup
 	$(PY) bench/bench_stages.py
 	$(PY) bench/bench_matching.py
 	$(PY) bench/bench_runtime.py
+	$(PY) bench/bench_detector.py
+
+# Rebuild the shipped models from freshly generated traces (hours on two cores; every step resumes).
+# models/MODEL_CARD.md lists what each step gives and how long it took.
+MODEL_DATA ?= .cache/model-data
+RUNS ?= .cache/runs
+VAE_SEEDS := 100 101 102 103 104 105
+resume_if = $$([ -e $(1)/last.pt ] && echo --resume)
+models: setup
+	$(PY) -m models.training_data --out $(MODEL_DATA) --no-progress
+	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
+	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(call resume_if,$(RUNS)/base)
+	$(PY) -m models.slim --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
+	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
+	  --sparsity-l1 5e-4 --export models/detector.onnx --no-progress
+	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
+	  --out $(RUNS)/detector_int8.onnx
+	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \
+	  $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/highway-s$(s)) --out $(RUNS)/vae --epochs 12 --seed 0 --no-progress
+	$(PY) -m models.vae export --checkpoint $(RUNS)/vae/last.pt --out models/vae_encoder.onnx
 
 clean:
 	rm -rf $(VENV) .cache out
