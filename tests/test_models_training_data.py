@@ -1,0 +1,53 @@
+"""models.training_data: which traces train, which select, which only report (no generation here: the
+generator and the exports have their own tests; this checks the plan and the dataset files)."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from models import training_data
+from models.training_data import build, main, plan
+
+
+def test_plan_keeps_held_out_scenarios_and_seeds_apart():
+    specs = plan(("grid", "highway"), ("intersection",), 3, 2, 100, 6, 12.0, 2.0)
+    train = [s for s in specs if s.role == "train"]
+    held = [s for s in specs if s.role == "heldout"]
+    assert [s.name for s in train] == ["grid-s100", "grid-s101", "grid-s102", "highway-s100", "highway-s101",
+                                       "highway-s102"]
+    assert [s.name for s in held] == ["intersection-s103", "intersection-s104"]
+    assert not {s.seed for s in train} & {s.seed for s in held}
+
+
+def test_build_writes_selection_and_test_splits_and_resumes(tmp_path, monkeypatch):
+    calls = []
+
+    def fake(kind):
+        def write(src_or_config, out, **kwargs):
+            calls.append((kind, out.name))
+            (out / "images" / "train").mkdir(parents=True)
+        return write
+
+    monkeypatch.setattr(training_data, "generate_trace", lambda config, out, progress: fake("trace")(config, out))
+    monkeypatch.setattr(training_data, "export_yolo", fake("yolo"))
+    monkeypatch.setattr(training_data, "export_crops", fake("crops"))
+    specs = plan(("grid",), ("intersection", "highway"), 2, 2, 10, 1, 1.0, 2.0)
+    build(tmp_path, specs, progress=False)
+    data = yaml.safe_load((tmp_path / "data.yaml").read_text())
+    test = yaml.safe_load((tmp_path / "test.yaml").read_text())
+    assert data["train"] == test["train"] == ["grid-s10/images/train", "grid-s11/images/train"]
+    assert data["val"] == ["intersection-s12/images/train", "highway-s12/images/train"]
+    assert test["val"] == ["intersection-s13/images/train", "highway-s13/images/train"]
+    assert len(calls) == 3 * len(specs)
+    build(tmp_path, specs, progress=False)  # everything exists: nothing is redone
+    assert len(calls) == 3 * len(specs)
+
+
+def test_command_line_refuses_unknown_scenarios_and_a_single_held_out_seed(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--train-scenarios", "grid,moon"])
+    assert "moon is not a scenario" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path), "--heldout-seeds", "1"])
+    assert "--heldout-seeds >= 2" in capsys.readouterr().err
