@@ -12,6 +12,9 @@ policy:                       # the control plane's answer until HEAD/D-HEAD lan
   y: 3
 data_plane:
   detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
+  detection:
+    conf_threshold: 0.25       # boxes kept from the detector
+    iou_threshold: 0.45
   features: vae
   vae: /opt/livemap/models/vae_encoder.onnx
 map:

@@ -13,5 +13,8 @@ endpoints:
   snapshots: tcp://edge.local:5557
 data_plane:
   detector: /opt/livemap/models/detector.onnx
+  detection:
+    conf_threshold: 0.25       # boxes kept from the detector
+    iou_threshold: 0.45
   features: vae              # must match the edge
   vae: /opt/livemap/models/vae_encoder.onnx

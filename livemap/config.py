@@ -195,10 +195,18 @@ class MapConfig(StrictModel):
 # ------------------------------------------------------------------------------------------- runtime
 
 
+class DetectionConfig(StrictModel):
+    """What an ONNX detector keeps of its raw output."""
+
+    conf_threshold: float = Field(0.25, ge=0.0, le=1.0, description="objectness x class score to keep a box")
+    iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="class-aware NMS overlap")
+
+
 class DataPlaneConfig(StrictModel):
     """The stages' models; a vehicle and its edge must agree on ``features``."""
 
     detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only) or a .onnx path")
+    detection: DetectionConfig = DetectionConfig()
     features: Literal["vae", "orb", "none"] = "none"
     vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae)")
     oracle_trace: Path | None = Field(None, description="the trace an edge's oracle reads ground truth from (y=0)")

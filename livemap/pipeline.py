@@ -493,7 +493,8 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
             trace = open_trace(config.oracle_trace)
         detect = oracle_detect(OracleDetector(), trace)
     else:
-        detect = onnx_detect(OnnxDetector(config.detector))
+        detect = onnx_detect(OnnxDetector(config.detector, conf_threshold=config.detection.conf_threshold,
+                                          iou_threshold=config.detection.iou_threshold))
     if config.features == "vae":
         if config.vae is None:
             raise ValueError("features: vae needs data_plane.vae, the encoder's .onnx path")

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from livemap.classes import CLASS_NAMES
-from livemap.config import DataPlaneConfig, MapConfig, StrictModel
+from livemap.config import DataPlaneConfig, DetectionConfig, MapConfig, StrictModel
 from livemap.detection import OracleDetector
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, Intermediate, data_plane_from_config, oracle_detect
@@ -50,6 +50,7 @@ class EvalConfig(StrictModel):
     min_box_px: float = Field(6.0, ge=0.0)
     range_m: float = Field(50.0, gt=0.0)
     match_radius_m: float = Field(1.0, gt=0.0)
+    detection: DetectionConfig = DetectionConfig()  # an ONNX detector's thresholds
     map: MapConfig = MapConfig()
 
 
@@ -65,7 +66,8 @@ def build_data_plane(trace, detector: str, features: str, vae_path: str | None, 
     """The data plane to evaluate; the oracle uses the evaluation's own visibility rule."""
     if features == "vae" and vae_path is None:
         vae_path = str(SHIPPED_VAE)
-    plane = data_plane_from_config(DataPlaneConfig(detector=detector, features=features, vae=vae_path), trace)
+    plane = data_plane_from_config(DataPlaneConfig(detector=detector, detection=config.detection,
+                                                   features=features, vae=vae_path), trace)
     if detector == "oracle":
         plane.detect = oracle_detect(OracleDetector(min_visible_fraction=config.min_visible_fraction,
                                                     min_box_px=config.min_box_px, max_range_m=config.range_m), trace)
