@@ -116,9 +116,11 @@ class ImageBoxes:
     scores: np.ndarray  # (n,) float
 
 
-def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_classes: int) -> tuple[float, float]:
+def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_classes: int,
+             per_class_ap50: dict[int, float] | None = None) -> tuple[float, float]:
     """``(mAP@0.5, mAP@0.5:0.95)`` by pycocotools' COCOeval over in-memory ground truth and detections
-    (image ``i`` of each list is the same image). NaN when there is no ground truth at all."""
+    (image ``i`` of each list is the same image). NaN when there is no ground truth at all. A
+    ``per_class_ap50`` dict receives each class's AP@0.5 (classes without ground truth left out)."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 
@@ -146,6 +148,13 @@ def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_
         coco_eval.accumulate()
         coco_eval.summarize()
     map50_95, map50 = (max(float(v), 0.0) for v in coco_eval.stats[:2])  # -1: no ground truth of any class
+    if per_class_ap50 is not None:
+        # precision[iou, recall, class, area, max_dets]: IoU 0.5, all areas, 100 detections; -1 = no truth
+        precision = coco_eval.eval["precision"][0, :, :, 0, -1]
+        for k, cat_id in enumerate(coco_eval.params.catIds):
+            column = precision[:, k]
+            if (column > -1).any():
+                per_class_ap50[int(cat_id) - 1] = float(column[column > -1].mean())
     return map50, map50_95
 
 
@@ -230,9 +239,14 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
     finally:
         if torch_model is not None:
             torch_model.train(was_training)
-    map50, map50_95 = coco_map(truth, found, config.num_classes)
+    per_class: dict[int, float] = {}
+    map50, map50_95 = coco_map(truth, found, config.num_classes, per_class)
+    objects_per_class = np.bincount(np.concatenate([t.classes for t in truth]).astype(np.int64),
+                                    minlength=config.num_classes) if truth else np.zeros(config.num_classes, int)
     return {"split": split, "images": len(truth), "objects": int(sum(len(t.classes) for t in truth)),
             "detections": int(sum(len(d.classes) for d in found)), "map50": map50, "map50_95": map50_95,
+            "per_class": {config.names[k]: {"ap50": ap, "objects": int(objects_per_class[k])}
+                          for k, ap in sorted(per_class.items())},
             "latency_ms_median": statistics.median(latency_ms), "inference_ms_median": statistics.median(inference_ms),
             "providers": list(detector.providers), "input_size": list(detector.meta.input_size_wh),
             "conf_threshold": detector.conf_threshold, "iou_threshold": detector.iou_threshold}

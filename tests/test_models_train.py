@@ -278,6 +278,9 @@ def test_perfect_predictions_score_one(data_yaml):
     ds = YoloDataset(data_yaml, "val", IMGSZ)
     truth = [truth_boxes(s.labels, *cv2.imread(str(s.image_path)).shape[1::-1]) for s in ds.samples]
     assert coco_map(truth, truth, 2) == (1.0, 1.0)
+    per_class = {}
+    coco_map(truth, truth, 2, per_class)
+    assert per_class == {0: 1.0, 1: 1.0}
     # through the runtime's inclusive-bounds Detections, as evaluate() sees them
     ids = {CLASS_INDEX[n]: i for i, n in enumerate(NAMES)}
     dets = []
@@ -288,7 +291,8 @@ def test_perfect_predictions_score_one(data_yaml):
         dets.append(detection_boxes(d, ids, t.width_px, t.height_px))
     assert coco_map(truth, dets, 2) == pytest.approx((1.0, 1.0))
     wrong_class = [type(t)(t.width_px, t.height_px, t.boxes_xywh, 1 - t.classes, t.scores) for t in truth]
-    assert coco_map(truth, wrong_class, 2) == (0.0, 0.0)
+    per_class = {}
+    assert coco_map(truth, wrong_class, 2, per_class) == (0.0, 0.0) and per_class == {0: 0.0, 1: 0.0}
 
 
 def test_training_learns_the_rectangles_and_its_onnx_export_scores_the_same(tmp_path):
