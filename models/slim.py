@@ -9,8 +9,10 @@ Round ``r`` of ``R`` prunes to at most ``target_fraction ** (r / R)`` of the bas
 threshold on the batch-norm scales ``|gamma|``, the largest that keeps the model within the budget
 (``threshold_for_budget``), then channel surgery (``models.slimming.prune``), then fine-tuning with
 ``models.train_detector.train`` (with the sparsity penalty in every round but the last, so the next round
-finds small scales again). ``DIR/round<r>/`` holds that round's training run; a rerun skips finished rounds
-and resumes an interrupted fine-tune.
+finds small scales again). ``--final-epochs N`` then continues the last round's fine-tune to ``N`` epochs in
+all (``train_detector``'s resume: the cosine schedule restarts for the longer run, from where it stopped),
+which the most heavily pruned model needs most. ``DIR/round<r>/`` holds that round's training run; a rerun
+skips finished rounds and resumes an interrupted fine-tune.
 
 Every stage (the base, each round after pruning and after fine-tuning) is measured on the same footing and
 written to ``DIR/slimming.json``: parameters (and the fraction of the base's), FLOPs, mAP@0.5 and
@@ -86,7 +88,7 @@ def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple
 def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_fraction: float = 0.05,
          rounds: int = 2, epochs: int = 4, batch: int = 16, imgsz=320, canvas=None, lr: float = 1e-3,
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, latency_runs: int = 30,
-         progress: bool = True) -> dict[str, Any]:
+         final_epochs: int | None = None, progress: bool = True) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -140,6 +142,15 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
                        latency_runs))
         (round_dir / ROUND_DONE).write_text(json.dumps({"round": r, "budget": budget}), encoding="utf-8")
         current = round_dir / BEST
+    if final_epochs is not None and final_epochs > epochs:
+        # continue the last round's fine-tune (its cosine schedule restarted for the longer run) and report it
+        round_dir = out / f"round{rounds}"
+        stage = f"round {rounds} fine-tuned to {final_epochs} epochs"
+        if stage not in done:
+            train(data, round_dir, final_epochs, batch, imgsz, lr, seed, "auto", 0.0, resume=True,
+                  init_weights=round_dir / "pruned.pt", canvas_size=canvas, progress=progress)
+            tuned, _ = load_checkpoint(round_dir / BEST)
+            record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs))
     report["final"] = str(current)
     report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
     return report
@@ -169,6 +180,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--target-fraction", type=float, default=0.05, help="parameters kept at the end")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs per round")
+    parser.add_argument("--final-epochs", type=int, default=None,
+                        help="then continue the last round's fine-tune to this many epochs in all")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--imgsz", type=parse_size, default=320)
     parser.add_argument("--canvas", type=parse_size, default=None)
@@ -187,7 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
                   rounds=args.rounds, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz, canvas=args.canvas,
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
-                  progress=not args.no_progress)
+                  final_epochs=args.final_epochs, progress=not args.no_progress)
     print(format_table(report))
     if args.export is not None:
         model, ckpt = load_checkpoint(report["final"])

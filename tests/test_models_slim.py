@@ -61,9 +61,11 @@ def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
           sparsity_l1=1e-3, widths=SMALL_WIDTHS, progress=False)
     base = tmp_path / "base" / "best.pt"
     report = slim(data, base, tmp_path / "slim", test=data, target_fraction=0.25, rounds=2, epochs=1, batch=4,
-                  imgsz=IMGSZ, latency_runs=3, progress=False)
+                  imgsz=IMGSZ, latency_runs=3, final_epochs=2, progress=False)
     stages = [r["stage"] for r in report["rows"]]
-    assert stages == ["unpruned", "round 1 pruned", "round 1 fine-tuned", "round 2 pruned", "round 2 fine-tuned"]
+    assert stages == ["unpruned", "round 1 pruned", "round 1 fine-tuned", "round 2 pruned", "round 2 fine-tuned",
+                      "round 2 fine-tuned to 2 epochs"]
+    assert load_checkpoint(tmp_path / "slim" / "round2" / "last.pt")[1]["epoch"] == 2
     fractions = [r["parameter_fraction"] for r in report["rows"]]
     assert fractions[0] == 1.0 and fractions[1] <= 0.25 ** 0.5 and fractions[-1] <= 0.25
     assert fractions[-1] == fractions[-2]  # fine-tuning keeps the pruned widths
@@ -75,6 +77,6 @@ def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
     assert "round 2 fine-tuned" in format_table(report)
 
     again = slim(data, base, tmp_path / "slim", target_fraction=0.25, rounds=2, epochs=1, batch=4, imgsz=IMGSZ,
-                 latency_runs=3, progress=False)  # every round is done: nothing is redone
+                 latency_runs=3, final_epochs=2, progress=False)  # every round is done: nothing is redone
     assert [r["stage"] for r in again["rows"]] == stages
     assert json.loads((tmp_path / "slim" / "slimming.json").read_text())["final"] == report["final"]
