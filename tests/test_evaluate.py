@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from tools.evaluate import evaluate
@@ -47,3 +48,31 @@ def test_eval_bad_input(small_trace, args, message):
     base = ["--trace", str(small_trace)] if args[0] != "--trace" else []
     result = livemap("eval", *base, *args, "--no-progress")
     assert result.returncode == 2 and message in result.stderr, result.stderr
+
+
+def test_hypotheses_on_objects_outside_the_ground_truth_set_are_ignored_not_false_positives():
+    """A map object on a real object the ground-truth set leaves out (too far, hidden) is neither a hit nor a
+    false positive; one on nothing is a false positive; one on a counted object is a hit."""
+    from types import SimpleNamespace
+
+    from tools.evaluate import EvalConfig, make_step, score_steps
+
+    def obj(i, x):
+        return SimpleNamespace(id=i, cls="car", center_m=(x, 0.0, 0.75), size_m=(4.0, 1.8, 1.5), yaw_rad=0.0)
+
+    def state(i, x, t):
+        return SimpleNamespace(id=i, cls=2, position_m=np.array([x, 0.0, 0.75]), last_seen_s=t)
+
+    def states(t):  # one on the counted object, one on the far one, one on nothing
+        return [state(10, 0.5, t), state(11, 80.0, t), state(12, 40.0, t)]
+
+    counted, far = obj(1, 0.0), obj(2, 80.0)
+    world = {1: counted, 2: far}
+    steps = []
+    for t in (0.0, 0.1, 0.2):
+        steps.append(make_step(t, [counted], states(t), world))
+    result = score_steps(steps, EvalConfig())
+    assert result["detected_ratio"] == 1.0 and result["ignored_hypotheses"] == 3
+    assert result["mota"] == pytest.approx(1.0 - 3 / 3)  # only the three on nothing count as false positives
+    without_world = score_steps([make_step(s.t_s, [counted], states(s.t_s)) for s in steps], EvalConfig())
+    assert without_world["ignored_hypotheses"] == 0 and without_world["mota"] == pytest.approx(1.0 - 6 / 3)

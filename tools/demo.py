@@ -27,7 +27,8 @@ from livemap import wire
 from livemap.config import GeneratorConfig
 from livemap.map import LocalMapReplica
 from livemap.trace import open_trace, write_json_atomic
-from tools.evaluate import EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth
+from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth,
+                            world_objects)
 
 DEFAULT_TRACE = Path(".cache/traces/default")
 
@@ -221,7 +222,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                              if records else 0.0})
     config = EvalConfig()
     truth = visible_truth(trace, config)
-    steps = [make_step(t, truth.get(t, []), states) for t, states in sorted(observer.states_by_t.items())]
+    world = world_objects(trace)
+    steps = [make_step(t, truth.get(t, []), states, world.get(t)) for t, states in sorted(observer.states_by_t.items())]
     accuracy = score_steps(steps, config)
     result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats,
               "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],

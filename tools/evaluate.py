@@ -14,7 +14,11 @@ What is scored
   ground truth, summed over steps.
 * CLEAR-MOT and identity metrics from py-motmetrics (MOTA, MOTP in metres, IDF1, identity switches) on
   world positions, with the objects the map updated at that step as hypotheses and ``match_radius_m`` as
-  the distance limit; per class the same with each class alone.
+  the distance limit; per class the same with each class alone. A hypothesis within ``match_radius_m`` of
+  a real object that the ground-truth set leaves out (beyond ``range_m``, mostly hidden, too small) and of
+  no counted one is ignored, neither a hit nor a false positive, as MOT benchmarks treat detections of
+  their "ignore" objects; ``ignored_hypotheses`` counts them. (The oracle sees exactly the counted set,
+  so this only matters for real detectors.)
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ import heapq
 import math
 import time
 from collections import Counter, defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +101,7 @@ class _Step:
     map_cls: list[int]
     map_pos: np.ndarray
     updated: np.ndarray  # bool per map object: updated at this step (the MOT hypotheses)
+    uncounted_boxes: list = field(default_factory=list)  # real objects outside the ground-truth set
 
 
 def _frames_in_time_order(trace):
@@ -116,14 +122,23 @@ def visible_truth(trace, config: EvalConfig) -> dict[float, list]:
     return {t: [steps[t]["objects"][i] for i in sorted(visible.get(t, ()))] for t in sorted(steps)}
 
 
-def make_step(t_s: float, truths: list, states) -> _Step:
-    """The ground truth and the map at one step; the map objects updated at ``t_s`` are the hypotheses."""
+def make_step(t_s: float, truths: list, states, world: Mapping | None = None) -> _Step:
+    """The ground truth and the map at one step; the map objects updated at ``t_s`` are the hypotheses.
+    ``world`` (id -> object, every object at the step) gives the real objects outside the ground-truth set."""
     states = list(states)
     updated = np.array([abs(s.last_seen_s - t_s) < 1e-9 for s in states], bool)
+    counted = {o.id for o in truths}
+    uncounted = [(o.center_m, o.size_m, o.yaw_rad) for i, o in (world or {}).items() if i not in counted]
     return _Step(t_s, [o.id for o in truths], [o.cls for o in truths],
                  [(o.center_m, o.size_m, o.yaw_rad) for o in truths],
                  np.array([o.center_m for o in truths]).reshape(-1, 3), [s.id for s in states],
-                 [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3), updated)
+                 [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3), updated,
+                 uncounted)
+
+
+def world_objects(trace) -> dict[float, Mapping]:
+    """Per step time, every object in the world (id -> ObjectTruth)."""
+    return {s["t_s"]: s["objects"] for s in trace.steps()}
 
 
 def write_tracks_header(writer) -> None:
@@ -150,6 +165,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     live = LiveMap(config.map, kind, plane.extraction.latent_dim)
     replicas = {v: LocalMapReplica(config.map, kind, plane.extraction.latent_dim) for v in trace.vehicles}
     truth = visible_truth(trace, config)
+    world = world_objects(trace)
     bytes_shipped = bytes_raw = frames = 0
     steps: list[_Step] = []
     stage_s = Counter()
@@ -161,7 +177,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
 
     def close_step(t_s: float) -> None:
         states = live.objects()
-        steps.append(make_step(t_s, truth.get(t_s, []), states))
+        steps.append(make_step(t_s, truth.get(t_s, []), states, world.get(t_s)))
         if writer:
             write_tracks(writer, t_s, states)
 
@@ -222,7 +238,7 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
                 votes[st.map_ids[hyp[h]]][st.gt_ids[g]] += 1
     identity = {m: c.most_common(1)[0][0] for m, c in votes.items()}
 
-    detected = total_gt = 0
+    detected = total_gt = ignored_hypotheses = 0
     per_class_detected, per_class_total = Counter(), Counter()
     errors_box, errors_centre = [], []
     accumulators = {"all": mm.MOTAccumulator(auto_id=True)}
@@ -248,6 +264,13 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
                 errors_box.append(float(d.min()))
                 errors_centre.append(float(np.linalg.norm(st.map_pos[k] - st.gt_centres[g])))
         hyp = np.flatnonzero(st.updated)
+        if len(hyp) and st.uncounted_boxes:  # on a real object the set leaves out: neither right nor wrong
+            on_uncounted = _box_distances(st.uncounted_boxes, st.map_pos[hyp]).min(0) < config.match_radius_m
+            on_counted = (_box_distances(st.gt_boxes, st.map_pos[hyp]).min(0) < config.match_radius_m
+                          if st.gt_boxes else np.zeros(len(hyp), bool))
+            ignore = on_uncounted & ~on_counted
+            ignored_hypotheses += int(ignore.sum())
+            hyp = hyp[~ignore]
         for name, acc in accumulators.items():
             gsel = [g for g, c in enumerate(st.gt_cls) if name == "all" or c == name]
             hsel = [h for h in hyp if name == "all" or CLASS_NAMES[st.map_cls[h]] == name]
@@ -280,7 +303,7 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
                               "detected_ratio": _ratio(per_class_detected[cls], per_class_total[cls]),
                               **(row(cls) if cls in names else {})}
     return {"steps": len(steps), "ground_truth": total_gt, "detected": detected,
-            "detected_ratio": _ratio(detected, total_gt), **row("all"),
+            "detected_ratio": _ratio(detected, total_gt), **row("all"), "ignored_hypotheses": ignored_hypotheses,
             "rmse_m": _rmse(errors_box), "rmse_centre_m": _rmse(errors_centre), "per_class": per_class}
 
 
