@@ -52,7 +52,7 @@ models: setup
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
 	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(call resume_if,$(RUNS)/base)
 	$(PY) -m models.slim --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
-	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
+	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --final-epochs 10 --imgsz 320 --canvas 640x480 \
 	  --sparsity-l1 5e-4 --export models/detector.onnx --no-progress
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx

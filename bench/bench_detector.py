@@ -60,9 +60,10 @@ def main() -> int:
         for _ in range(args.rounds):
             for name, session in sessions.items():
                 times[name] += session_latency_ms(session, args.runs, warmup=3)
+        file_bytes = {name: Path(path).stat().st_size for name, path in files.items()}
     result = {"input_size": list(meta.input_size_wh), "threads": args.threads, "rounds": args.rounds,
               "runs_per_round": args.runs, "unpruned_weights": "trained" if args.unpruned else "fresh init",
-              "models": {name: {"file": str(files[name]), "file_bytes": Path(files[name]).stat().st_size}
+              "models": {name: {"file": str(files[name]), "file_bytes": file_bytes[name]}
                          | summarise_ms(t) for name, t in times.items()}}
     base = result["models"]["unpruned"]["latency_ms_p50"]
     for name, row in result["models"].items():

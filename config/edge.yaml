@@ -13,7 +13,7 @@ policy:                       # the control plane's answer until HEAD/D-HEAD lan
 data_plane:
   detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
   detection:
-    conf_threshold: 0.25       # boxes kept from the detector
+    conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
     iou_threshold: 0.45
   features: vae
   vae: /opt/livemap/models/vae_encoder.onnx

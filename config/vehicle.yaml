@@ -14,7 +14,7 @@ endpoints:
 data_plane:
   detector: /opt/livemap/models/detector.onnx
   detection:
-    conf_threshold: 0.25       # boxes kept from the detector
+    conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
     iou_threshold: 0.45
   features: vae              # must match the edge
   vae: /opt/livemap/models/vae_encoder.onnx

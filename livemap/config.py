@@ -198,7 +198,9 @@ class MapConfig(StrictModel):
 class DetectionConfig(StrictModel):
     """What an ONNX detector keeps of its raw output."""
 
-    conf_threshold: float = Field(0.25, ge=0.0, le=1.0, description="objectness x class score to keep a box")
+    # 0.45: the shipped detector's best trade-off of detected ratio against MOTA on a tuning trace
+    # (intersection seed 114; models/MODEL_CARD.md); lower finds a little more and adds false positives.
+    conf_threshold: float = Field(0.45, ge=0.0, le=1.0, description="objectness x class score to keep a box")
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="class-aware NMS overlap")
 
 
