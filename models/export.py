@@ -79,8 +79,14 @@ def export_detector(model: YoloV3Tiny, path: Path | str, classes: Sequence[str],
     del proto.metadata_props[:]
     onnx.helper.set_model_props(proto, props)
     onnx.checker.check_model(proto)
+    return save_onnx_atomic(proto, path)
+
+
+def save_onnx_atomic(proto: "onnx.ModelProto", path: Path) -> Path:
+    """Write ``proto`` to ``path`` through a temporary file renamed into place: a reader (a daemon loading
+    the shipped model) never sees half a model."""
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
     onnx.save(proto, partial)
-    os.replace(partial, path)  # a reader never sees half a model
+    os.replace(partial, path)
     return path

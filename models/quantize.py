@@ -25,6 +25,7 @@ import onnx
 
 from livemap.detection import OnnxDetector
 from models.dataset import load_data_yaml, read_image_rgb, split_images
+from models.export import save_onnx_atomic
 
 log = logging.getLogger("models.quantize")
 
@@ -72,10 +73,7 @@ def quantize_detector(model_path: Path, out_path: Path, images: Sequence[Path]) 
     del proto.metadata_props[:]
     onnx.helper.set_model_props(proto, props | {
         "livemap.quantization": f"int8 QDQ (onnxruntime quantize_static, MinMax, {len(images)} images)"})
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    partial = out_path.with_name(out_path.name + ".partial")
-    onnx.save(proto, partial)
-    partial.replace(out_path)
+    save_onnx_atomic(proto, out_path)
     OnnxDetector(out_path, providers=("CPUExecutionProvider",))  # it loads, metadata and shapes checked
     return out_path
 

@@ -12,15 +12,7 @@ from models.slim import format_table, slim, threshold_for_budget
 from models.slimming import abs_gammas, prune
 from models.train_detector import load_checkpoint, train
 from models.yolo import YoloV3Tiny, count_parameters
-from test_models_train import IMGSZ, NAMES, SMALL_WIDTHS, write_dataset
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from test_models_train import IMGSZ, NAMES, SMALL_WIDTHS, one_thread, write_dataset  # noqa: F401 (autouse fixture)
 
 
 def spread_gammas(model: YoloV3Tiny, seed: int = 0) -> YoloV3Tiny:
