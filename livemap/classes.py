@@ -40,3 +40,24 @@ CLASS_FOOTPRINT_M: dict[str, tuple[float, float]] = {
     "fire hydrant": (0.4, 0.4),
     "stop sign": (0.08, 0.76),
 }
+
+# Classes a detector confuses with one another on one physical object (a bus read as a truck in one frame and
+# a car in the next; a bicycle as a motorcycle). Within a group, NMS suppresses across classes and matching
+# lets detections join one map object, whose class is the one its detections' confidence most supports.
+CONFUSABLE_CLASS_GROUPS: tuple[tuple[str, ...], ...] = (("car", "truck", "bus"), ("bicycle", "motorcycle"))
+
+
+def class_group_ids(groups) -> tuple[int, ...]:
+    """Per class index, the index of its group's first class (a class in no group is its own group). Raises
+    ``ValueError`` naming an unknown class, or a class listed in two groups."""
+    group_of = list(range(len(CLASS_NAMES)))
+    seen: dict[str, int] = {}
+    for k, group in enumerate(groups):
+        members = [class_index(name) for name in group]
+        for name in group:
+            if name in seen:
+                raise ValueError(f"class {name!r} is in class groups {seen[name]} and {k}; a class may be in one")
+            seen[name] = k
+        for i in members:
+            group_of[i] = min(members)
+    return tuple(group_of)

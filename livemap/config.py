@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from livemap.classes import CLASS_NAMES
+from livemap.classes import CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -164,6 +164,9 @@ class MatchingConfig(StrictModel):
     # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
     # is measured in units of this scale (1 m where not listed).
     class_scale_m: dict[str, float] = Field(default_factory=lambda: {"truck": 1.5, "bus": 2.0, "train": 2.0})
+    class_groups: list[list[str]] = Field(
+        default_factory=lambda: [list(g) for g in CONFUSABLE_CLASS_GROUPS],
+        description="classes that may match one map object (its class: the best supported); others must agree")
 
     @model_validator(mode="after")
     def _known_classes(self) -> "MatchingConfig":
@@ -172,7 +175,15 @@ class MatchingConfig(StrictModel):
                 raise ValueError(f"class_scale_m: unknown class {cls!r}")
             if not 0.1 <= scale <= 50.0:
                 raise ValueError(f"class_scale_m.{cls}: must be in [0.1, 50] m, got {scale}")
+        try:
+            class_group_ids(self.class_groups)
+        except ValueError as exc:
+            raise ValueError(f"class_groups: {exc}") from None
         return self
+
+    def group_ids(self) -> np.ndarray:
+        """Group index per class index: detections and objects may match only within a group."""
+        return np.array(class_group_ids(self.class_groups), np.int32)
 
     def scales_m(self) -> np.ndarray:
         """Geo scale per class index."""
@@ -201,7 +212,24 @@ class DetectionConfig(StrictModel):
     # 0.45: the shipped detector's best trade-off of detected ratio against MOTA on a tuning trace
     # (intersection seed 114; models/MODEL_CARD.md); lower finds a little more and adds false positives.
     conf_threshold: float = Field(0.45, ge=0.0, le=1.0, description="objectness x class score to keep a box")
-    iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="class-aware NMS overlap")
+    iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="NMS overlap")
+    nms_class_groups: list[list[str]] = Field(
+        default_factory=lambda: [list(g) for g in CONFUSABLE_CLASS_GROUPS],
+        description="classes NMS suppresses across (one box per object); other classes are suppressed apart")
+    # A detector sometimes gives one object two boxes (a person and their upper body) that image NMS keeps;
+    # lifted to the world they land a few decimetres apart, closer than two such objects can stand.
+    duplicate_width_fraction: float = Field(
+        1.0, ge=0.0, le=10.0,
+        description="one frame's detections of a class group whose world centres are closer than this "
+                    "fraction of the wider class footprint's width are one object (the most confident kept); 0: off")
+
+    @model_validator(mode="after")
+    def _known_groups(self) -> "DetectionConfig":
+        try:
+            class_group_ids(self.nms_class_groups)
+        except ValueError as exc:
+            raise ValueError(f"nms_class_groups: {exc}") from None
+        return self
 
 
 class DataPlaneConfig(StrictModel):

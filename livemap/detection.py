@@ -46,7 +46,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import cv2
 import numpy as np
 
-from livemap.classes import CLASS_INDEX, CLASS_NAMES
+from livemap.classes import CLASS_INDEX, CLASS_NAMES, class_group_ids
 from livemap.onnx_model import GPU_PROVIDERS, ModelError, metadata_normalisation, open_session
 from livemap.trace import Frame, observable
 
@@ -266,10 +266,13 @@ class OnnxDetector:
 
     ``providers`` is an order of preference; those this onnxruntime build lacks are skipped and the CPU is
     always the last resort. One log line says what was wanted and what is used.
+    ``nms_class_groups`` lists LiveMap classes suppressed across one another (one box per object when the
+    model hesitates between them); by default NMS is per class, as COCO-style evaluation expects.
     """
 
     def __init__(self, path, providers: Sequence[str] = DEFAULT_PROVIDERS, conf_threshold: float = 0.25,
-                 iou_threshold: float = 0.45, max_detections: int = 300):
+                 iou_threshold: float = 0.45, max_detections: int = 300,
+                 nms_class_groups: Sequence[Sequence[str]] = ()):
         self.path = Path(path)
         if not 0.0 <= conf_threshold <= 1.0 or not 0.0 <= iou_threshold <= 1.0:
             raise ValueError(f"thresholds must be in [0, 1], got conf {conf_threshold}, iou {iou_threshold}")
@@ -287,11 +290,17 @@ class OnnxDetector:
         self.providers = tuple(self.session.get_providers())
         self.meta = DetectorMetadata.from_props(self.metadata_props, self.path)
         self._check_graph()
-        self._class_map = np.array([CLASS_INDEX[c] for c in self.meta.classes], np.int32)
+        self._set_classes(np.array([CLASS_INDEX[c] for c in self.meta.classes], np.int32), nms_class_groups)
         self._mul = (self.meta.scale / np.array(self.meta.std_rgb, np.float32)).astype(np.float32)
         self._sub = (np.array(self.meta.mean_rgb, np.float32) / np.array(self.meta.std_rgb, np.float32))
         self._anchors = [np.array(a, np.float32) for a in self.meta.anchors_px]
 
+
+    def _set_classes(self, class_map: np.ndarray, nms_class_groups: Sequence[Sequence[str]]) -> None:
+        """Model output class -> LiveMap class index, and -> the key NMS suppresses within."""
+        self._class_map = class_map
+        self.nms_class_groups = [list(g) for g in nms_class_groups]
+        self._nms_key = np.array(class_group_ids(self.nms_class_groups), np.int32)[class_map]
 
     def _check_graph(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -322,6 +331,7 @@ class OnnxDetector:
                 "providers": list(self.providers), "providers_wanted": list(self.providers_wanted),
                 "input": self._input_name, "outputs": list(self._output_names),
                 "conf_threshold": self.conf_threshold, "iou_threshold": self.iou_threshold,
+                "nms_class_groups": self.nms_class_groups,
                 "max_detections": self.max_detections}
 
     def preprocess(self, color_rgb: np.ndarray) -> tuple[np.ndarray, Letterbox]:
@@ -412,7 +422,7 @@ class OnnxDetector:
             return Detections.empty()
 
         xywh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
-        kept = np.asarray(cv2.dnn.NMSBoxesBatched(xywh, scores, classes, 0.0, self.iou_threshold,
+        kept = np.asarray(cv2.dnn.NMSBoxesBatched(xywh, scores, self._nms_key[classes], 0.0, self.iou_threshold,
                                                   top_k=self.max_detections), dtype=np.int64).reshape(-1)
         kept = kept[np.argsort(-scores[kept], kind="stable")][: self.max_detections]
         edges = boxes[kept]

@@ -96,6 +96,7 @@ class _ObjectStore:
         self.feature_kind = feature_kind
         self.latent_dim = latent_dim
         self.class_scales_m = config.matching.scales_m()
+        self.class_group = config.matching.group_ids()
         self.capacity = 0
         self.ids = np.zeros(0, np.int64)
         self.cls = np.zeros(0, np.int32)
@@ -316,7 +317,8 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     if not len(slots):
         return MatchResult([None] * n, 0)
     cost = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2) + _feature_costs(store, obs, slots, config)
-    invalid = (geo_sq > config.gate_m ** 2) | (class_ids[:, None] != store.cls[slots][None, :])
+    groups = store.class_group
+    invalid = (geo_sq > config.gate_m ** 2) | (groups[class_ids][:, None] != groups[store.cls[slots]][None, :])
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     rows, cols = linear_sum_assignment(cost)
     result: list[int | None] = [None] * n
@@ -334,6 +336,7 @@ class _Provenance:
     last_seen_s: float
     confidence: float
     cls: int = 0
+    class_support: dict[int, float] = field(default_factory=dict)  # class -> summed detection confidence
     position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vehicles: dict[str, float] = field(default_factory=dict)  # vehicle -> last time it saw the object
@@ -401,9 +404,10 @@ class LiveMap:
         ids = [p for p in proposals if p is not None]
         if len(ids) != len(set(ids)):
             return False
+        groups = self.store.class_group
         for i, p in enumerate(proposals):
-            if p is not None and (p not in self._prov or int(self.store.cls[self.store.slot_of[p]])
-                                  != int(obs.class_ids[i])):
+            if p is not None and (p not in self._prov or groups[self.store.cls[self.store.slot_of[p]]]
+                                  != groups[int(obs.class_ids[i])]):
                 return False
         return True
 
@@ -415,12 +419,13 @@ class LiveMap:
         t_s, vehicle = float(obs.t_s), obs.vehicle_id
         gx, gy, gz = (float(x) for x in obs.positions_m[i])
         conf = float(obs.confidences[i])
+        cls = int(obs.class_ids[i])
         feature = obs.features[i] if obs.features is not None else None
         if obj_id is None:
             obj_id = self._next_id
             self._next_id += 1
-            slot = self.store.add(obj_id, int(obs.class_ids[i]), (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
-            prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf, cls=int(obs.class_ids[i]))
+            slot = self.store.add(obj_id, cls, (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
+            prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf, cls=cls)
             self._prov[obj_id] = prov
             self.counters["objects_created"] += 1
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
@@ -450,6 +455,12 @@ class LiveMap:
         self.store.move(slot, position, prov.velocity_mps, t_s)
         prov.last_seen_s = t_s
         prov.confidence = max(view[2] for view in prov.views.values())
+        # Class: the one the detections' summed confidence supports most (matching kept them in one group).
+        support = prov.class_support
+        support[cls] = support.get(cls, 0.0) + conf
+        if support[cls] > support.get(prov.cls, 0.0):
+            prov.cls = cls
+            self.store.cls[slot] = cls
         if vehicle not in prov.vehicles:
             prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
         prov.vehicles[vehicle] = t_s
@@ -551,6 +562,7 @@ class LocalMapReplica:
             self.store.add(state.id, state.cls, state.position_m, state.velocity_mps, state.last_seen_s)
         else:
             self.store.move(slot, state.position_m, state.velocity_mps, state.last_seen_s)
+            self.store.cls[slot] = state.cls  # the edge's class vote (within the object's class group)
         self.states[state.id] = state
 
     def match(self, obs: FrameObservations) -> MatchResult:

@@ -23,11 +23,11 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES
+from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
 from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
 from livemap.detection import Detections
 from livemap.features import crop_boxes
@@ -117,6 +117,32 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
         positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid
+
+
+def unique_detections(positions_m: np.ndarray, class_ids: np.ndarray, confidences: np.ndarray,
+                      width_fraction: float, class_groups: Sequence[Sequence[str]] = ()) -> np.ndarray:
+    """Mask of one frame's detections that are not duplicates: greedily by confidence, a detection is dropped
+    when a kept one of its class group lies closer than ``width_fraction`` times the wider of the two
+    classes' footprint widths (two such objects would overlap). Pairwise distances: a frame has tens of
+    detections, where a spatial index costs more than it saves."""
+    n = len(positions_m)
+    keep = np.ones(n, bool)
+    if n < 2:
+        return keep
+    class_ids = np.asarray(class_ids, np.int64)
+    group = np.array(class_group_ids(class_groups), np.int64)[class_ids]
+    width = np.array([CLASS_FOOTPRINT_M[CLASS_NAMES[c]][1] for c in class_ids])
+    pos = np.asarray(positions_m, np.float64)
+    kept: list[int] = []
+    for i in np.argsort(-np.asarray(confidences), kind="stable"):
+        if kept:
+            k = np.array(kept)
+            close = np.linalg.norm(pos[k] - pos[i], axis=1) < width_fraction * np.maximum(width[k], width[i])
+            if np.any(close & (group[k] == group[i])):
+                keep[i] = False
+                continue
+        kept.append(int(i))
+    return keep
 
 
 def pack_crops(crops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -301,8 +327,11 @@ class DataPlane:
     detect: Callable[[Acquired], Detections]
     extraction: Extraction = field(default_factory=Extraction.none)
     centre_from_class: bool = True  # project to the estimated object centre, not the surface seen
-    counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "nonfinite_features": 0,
-                                                     "nonfinite_positions": 0})
+    # One object's several detections in a frame merged after projection (DetectionConfig's defaults); 0: off
+    duplicate_width_fraction: float = 1.0
+    duplicate_class_groups: tuple[tuple[str, ...], ...] = CONFUSABLE_CLASS_GROUPS
+    counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "duplicate_detections": 0,
+                                                     "nonfinite_features": 0, "nonfinite_positions": 0})
 
     # -- vehicle side ------------------------------------------------------------------------------
 
@@ -340,11 +369,17 @@ class DataPlane:
                                        state["class_ids"] if self.centre_from_class else None)
             self.counters["invalid_depth"] += int((~valid).sum())
             state["invalid_depth"] = int((~valid).sum())
+            keep = valid.copy()
+            if self.duplicate_width_fraction > 0.0:
+                unique = unique_detections(positions[valid], state["class_ids"][valid], state["confidences"][valid],
+                                           self.duplicate_width_fraction, self.duplicate_class_groups)
+                keep[np.flatnonzero(valid)[~unique]] = False
+                self.counters["duplicate_detections"] += int((~unique).sum())
             for key in ("boxes", "class_ids", "confidences"):
-                state[key] = state[key][valid]
-            state["positions"] = positions[valid]
+                state[key] = state[key][keep]
+            state["positions"] = positions[keep]
             if "crops" in state:
-                state["crops"] = [c for c, ok in zip(state["crops"], valid) if ok]
+                state["crops"] = [c for c, ok in zip(state["crops"], keep) if ok]
         elif stage == 3:
             if self.extraction.kind == FEATURE_NONE:
                 state["features"] = None
@@ -494,7 +529,8 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
         detect = oracle_detect(OracleDetector(), trace)
     else:
         detect = onnx_detect(OnnxDetector(config.detector, conf_threshold=config.detection.conf_threshold,
-                                          iou_threshold=config.detection.iou_threshold))
+                                          iou_threshold=config.detection.iou_threshold,
+                                          nms_class_groups=config.detection.nms_class_groups))
     if config.features == "vae":
         if config.vae is None:
             raise ValueError("features: vae needs data_plane.vae, the encoder's .onnx path")
@@ -503,4 +539,6 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
         extraction = Extraction.orb(OrbExtractor())
     else:
         extraction = Extraction.none()
-    return DataPlane(detect, extraction, centre_from_class=config.centre_from_class)
+    return DataPlane(detect, extraction, centre_from_class=config.centre_from_class,
+                     duplicate_width_fraction=config.detection.duplicate_width_fraction,
+                     duplicate_class_groups=tuple(tuple(g) for g in config.detection.nms_class_groups))

@@ -93,7 +93,7 @@ class TorchDetector(OnnxDetector):
         self.providers_wanted = self.providers = tuple(self.session.get_providers())
         self.meta = DetectorMetadata(tuple(classes), as_size_wh(input_size), INPUT_SCALE, (0.0, 0.0, 0.0),
                                      (1.0, 1.0, 1.0), model.anchors, tuple(model.strides), "torch")
-        self._class_map = runtime_class_ids(classes)
+        self._set_classes(runtime_class_ids(classes), ())  # per-class NMS, as COCO-style scoring expects
         self._mul = np.full(3, INPUT_SCALE, np.float32)
         self._sub = np.zeros(3, np.float32)
         self._anchors = [np.array(a, np.float32) for a in self.meta.anchors_px]

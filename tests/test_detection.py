@@ -94,6 +94,21 @@ def test_nms_removes_same_class_duplicates_and_keeps_other_classes(tmp_path):
     assert dets.confidences[0] == pytest.approx(1 / (1 + np.exp(-8.0)) / (1 + np.exp(-8.0)), rel=1e-4)
 
 
+def test_nms_class_groups_suppress_across_confusable_classes_only(tmp_path):
+    car, bus, person = CLASS_INDEX["car"], CLASS_INDEX["bus"], CLASS_INDEX["person"]
+    plants = [Plant(0, 1, 200, 200, 120, 120, car, obj_logit=8.0),
+              Plant(0, 2, 200, 200, 118, 118, bus, obj_logit=6.0),  # the same object read as a bus
+              Plant(0, 0, 205, 205, 110, 110, person, obj_logit=5.0)]  # overlaps, another group: kept
+    path = _model_file(tmp_path, plants=plants)
+    grouped = OnnxDetector(path, providers=("CPUExecutionProvider",), nms_class_groups=[["car", "truck", "bus"]])
+    assert grouped.detect(_image()).class_names == ["car", "person"]
+    assert grouped.describe()["nms_class_groups"] == [["car", "truck", "bus"]]
+    per_class = OnnxDetector(path, providers=("CPUExecutionProvider",))
+    assert per_class.detect(_image()).class_names == ["car", "bus", "person"]
+    with pytest.raises(ValueError, match="'lorry'"):
+        OnnxDetector(path, providers=("CPUExecutionProvider",), nms_class_groups=[["car", "lorry"]])
+
+
 def test_confidence_threshold_and_max_detections(tmp_path):
     plants = [Plant(0, 0, 50 + 64 * i, 200, 40, 40, 2, obj_logit=6.0) for i in range(5)]
     plants.append(Plant(0, 0, 200, 330, 40, 40, 2, obj_logit=-2.0))  # sigmoid(-2) ~ 0.12 < 0.25

@@ -39,6 +39,41 @@ def test_near_matches_far_and_other_class_do_not():
     assert len(live) == 3
 
 
+def test_confusable_classes_join_one_object_whose_class_is_the_best_supported():
+    car, truck, bus = CLASS_INDEX["car"], CLASS_INDEX["truck"], CLASS_INDEX["bus"]
+    live = LiveMap()
+    obj_id = live.apply(obs(0.0, [[0.0, 0.0, 1.0]], classes=[car], conf=[0.5])).changed[0].id
+    d = live.apply(obs(0.1, [[0.2, 0.0, 1.0]], classes=[truck], conf=[0.4]))
+    assert d.changed[0].id == obj_id and d.changed[0].cls == car  # 0.5 for car against 0.4 for truck
+    d = live.apply(obs(0.2, [[0.3, 0.0, 1.0]], classes=[truck], conf=[0.3]))
+    assert d.changed[0].id == obj_id and d.changed[0].cls == truck  # 0.7 against 0.5
+    d = live.apply(obs(0.3, [[0.3, 0.0, 1.0]], classes=[bus], conf=[0.9]))
+    assert d.changed[0].cls == bus and len(live) == 1
+    # A person at the same place is another object, and a map without groups keeps classes apart.
+    assert live.apply(obs(0.4, [[0.3, 0.0, 1.0]], classes=[PERSON])).changed[0].id != obj_id
+    strict = LiveMap(MapConfig(matching=MatchingConfig(class_groups=[])))
+    first = strict.apply(obs(0.0, [[0.0, 0.0, 1.0]], classes=[car])).changed[0].id
+    assert strict.apply(obs(0.1, [[0.1, 0.0, 1.0]], classes=[truck])).changed[0].id != first
+
+
+def test_replica_follows_the_class_vote_and_matches_like_the_edge():
+    car, truck = CLASS_INDEX["car"], CLASS_INDEX["truck"]
+    live, replica = LiveMap(), LocalMapReplica()
+    for k, (cls, conf) in enumerate([(car, 0.3), (truck, 0.9)]):
+        assert replica.apply(live.apply(obs(k * 0.1, [[0.1 * k, 0.0, 1.0]], classes=[cls], conf=[conf])))
+    (state,) = live.objects()
+    assert state.cls == truck and replica.states[state.id].cls == truck
+    probe = obs(0.2, [[0.2, 0.0, 1.0], [0.2, 0.0, 1.0]], classes=[car, PERSON])
+    assert replica.match(probe).object_ids == live.match(probe).object_ids == [state.id, None]
+
+
+def test_class_groups_are_validated_by_name():
+    with pytest.raises(ValueError, match="class_groups.*'lorry'"):
+        MatchingConfig(class_groups=[["car", "lorry"]])
+    with pytest.raises(ValueError, match="class_groups.*'car' is in class groups 0 and 1"):
+        MatchingConfig(class_groups=[["car", "truck"], ["bus", "car"]])
+
+
 def test_assignment_is_global_not_greedy():
     live = LiveMap()
     d0 = live.apply(obs(0.0, [[0.0, 0.0, 1.0], [1.6, 0.0, 1.0]]))

@@ -8,10 +8,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from livemap.classes import CLASS_INDEX
 from livemap.detection import Detections, OracleDetector
 from livemap.features import OrbExtractor, VaeEncoder
 from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica
-from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect
+from livemap.pipeline import (PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect,
+                              unique_detections)
 from livemap.trace import ObjectTruth, open_trace
 from tests.onnx_encoder_fixture import build_encoder
 
@@ -162,11 +164,48 @@ def test_malformed_intermediates_are_rejected(trace_frames, y, change, reason):
     trace, frames = trace_frames
     frame = max(frames, key=lambda f: len(OracleDetector().detect_frame(f)))
     plane = DataPlane(lambda acq: Detections(np.array([[300, 450, 340, 500]] * 3, np.float32),
-                                             np.zeros(3, np.int32), np.full(3, 0.9, np.float32)))
+                                             np.zeros(3, np.int32), np.full(3, 0.9, np.float32)),
+                      duplicate_width_fraction=0.0)  # three rows on the wire, whatever they overlap
     inter = plane.vehicle_stages(frame, y)
     with pytest.raises(PipelineError) as err:
         Intermediate.from_wire(_mutate(inter, **change))
     assert err.value.reason == reason
+
+
+def test_duplicate_detections_of_one_object_are_merged_after_projection():
+    person, car, truck = CLASS_INDEX["person"], CLASS_INDEX["car"], CLASS_INDEX["truck"]
+    positions = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.8, 1.0],  # persons: 0.3 m is one, 0.8 m two
+                          [0.1, 0.0, 1.0],  # a car where the first person is: another group, kept
+                          [10.0, 0.0, 1.0], [11.5, 0.0, 1.0],  # a car and a truck 1.5 m apart: one vehicle
+                          [20.0, 0.0, 1.0], [23.0, 0.0, 1.0]])  # two cars 3 m apart: two
+    classes = np.array([person, person, person, car, car, truck, car, car])
+    conf = np.array([0.5, 0.9, 0.6, 0.7, 0.4, 0.8, 0.6, 0.6])
+    keep = unique_detections(positions, classes, conf, 1.0, [["car", "truck", "bus"]])
+    assert keep.tolist() == [False, True, True, True, False, True, True, True]  # the less confident goes
+    assert unique_detections(positions, classes, conf, 1.0).tolist() == [False, True, True, True, True, True,
+                                                                         True, True]  # no groups
+    assert unique_detections(positions, classes, conf, 0.0).all()
+
+
+def test_data_plane_drops_duplicates_with_their_crops_and_counts_them(trace_frames, encoder_path):
+    trace, frames = trace_frames
+    frame = max(frames, key=lambda f: len(OracleDetector().detect_frame(f)))
+    dets = OracleDetector().detect_frame(frame)
+    # the first box again, less confident: the same object detected twice
+    twice = Detections(np.concatenate([dets.boxes_px, dets.boxes_px[:1]]),
+                       np.concatenate([dets.class_ids, dets.class_ids[:1]]),
+                       np.concatenate([dets.confidences, dets.confidences[:1] * 0.5]))
+
+    def observe(detections):
+        plane = DataPlane(lambda acq: detections, Extraction.vae(VaeEncoder(encoder_path)))
+        obs, _, _ = plane.edge_stages(Intermediate.from_wire(plane.vehicle_stages(frame, 3).to_wire()))
+        return obs, plane.counters["duplicate_detections"]
+
+    (once, dropped_once), (doubled, dropped_doubled) = observe(dets), observe(twice)
+    assert dropped_doubled == dropped_once + 1
+    assert len(doubled) == len(doubled.features) == len(once)
+    np.testing.assert_array_equal(doubled.confidences, once.confidences)
+    np.testing.assert_allclose(doubled.features, once.features, atol=1e-6)
 
 
 def test_wire_limits_reject_truncated_and_random(trace_frames):

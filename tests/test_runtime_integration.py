@@ -224,13 +224,15 @@ def test_demo_runs_and_reports(tmp_path):
         assert v["frames"] == 20 and v["latency_ms"]["p50"] > 0 and v["bytes_per_frame"] > 0
         assert set(v["latency_ms"]) == {"p50", "p95", "p99"}
     # With the shipped detector on a loaded 2-core machine a realtime vehicle skips a frame it cannot start
-    # in time, and the edge may drop a late one; every frame still has exactly one outcome, none is lost.
+    # in time (how many depends on the load: throughput is bench/'s business), and the edge may drop a late
+    # one; every frame still has exactly one outcome, none is lost, and each vehicle reaches the map.
     edge = summary["edge"]
     for v in summary["vehicles"]:
         assert set(v["status"]) <= {"applied", "dropped", "skipped"} and sum(v["status"].values()) == 20
+        assert v["status"].get("applied", 0) >= 1
     sent = sum(v["status"].get("applied", 0) + v["status"].get("dropped", 0) for v in summary["vehicles"])
     assert edge["frames_received"] == sent
-    assert edge["frames_applied"] + sum(edge["frames_dropped"].values()) == sent and edge["frames_applied"] >= 20
+    assert edge["frames_applied"] + sum(edge["frames_dropped"].values()) == sent
     assert 0.0 <= summary["accuracy"]["detected_ratio"] <= 1.0 and summary["accuracy"]["mota"] is not None
     assert (tmp_path / "out/demo/latency_cdf.png").stat().st_size > 1000
     assert (tmp_path / "out/demo/top_view.png").stat().st_size > 1000
