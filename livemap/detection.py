@@ -295,7 +295,6 @@ class OnnxDetector:
         self._sub = (np.array(self.meta.mean_rgb, np.float32) / np.array(self.meta.std_rgb, np.float32))
         self._anchors = [np.array(a, np.float32) for a in self.meta.anchors_px]
 
-
     def _set_classes(self, class_map: np.ndarray, nms_class_groups: Sequence[Sequence[str]]) -> None:
         """Model output class -> LiveMap class index, and -> the key NMS suppresses within."""
         self._class_map = class_map
