@@ -47,13 +47,14 @@ REPORT = "slimming.json"
 ROUND_DONE = "round.json"
 
 
-def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: int = 4) -> float:
+def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: int = 4,
+                         channel_multiple: int = 1) -> float:
     """The largest ``|gamma|`` threshold whose pruned model has at most ``max_parameters`` parameters
     (binary search over the sorted scales; more pruning never adds parameters)."""
     ordered = torch.unique(torch.cat(list(abs_gammas(model).values())))  # sorted ascending
 
     def size(k: int) -> int:
-        return count_parameters(prune(model, float(ordered[k]), min_channels)[0])
+        return count_parameters(prune(model, float(ordered[k]), min_channels, channel_multiple)[0])
 
     if size(0) <= max_parameters:
         return float(ordered[0])
@@ -87,7 +88,8 @@ def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple
 
 def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_fraction: float = 0.05,
          rounds: int = 2, epochs: int = 4, batch: int = 16, imgsz=320, canvas=None, lr: float = 1e-3,
-         sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, latency_runs: int = 30,
+         sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
+         latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
@@ -124,8 +126,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         model, _ = load_checkpoint(current)
         pruned_path = round_dir / "pruned.pt"
         if not pruned_path.exists():
-            threshold = threshold_for_budget(model, budget, min_channels)
-            pruned, _ = prune(model, threshold, min_channels)
+            threshold = threshold_for_budget(model, budget, min_channels, channel_multiple)
+            pruned, _ = prune(model, threshold, min_channels, channel_multiple)
             round_dir.mkdir(parents=True, exist_ok=True)
             save_checkpoint(pruned_path, model_checkpoint(pruned, names, infer_wh, digest, threshold=threshold))
             log.info("round %d: threshold %.4g keeps %d of %d parameters (budget %d)", r, threshold,
@@ -189,6 +191,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sparsity-l1", type=float, default=5e-4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-channels", type=int, default=4)
+    parser.add_argument("--channel-multiple", type=int, default=1,
+                        help="pruned widths rounded up to a multiple of this (8: onnxruntime's CPU blocks)")
     parser.add_argument("--export", type=Path, default=None, help="write the final model as this ONNX file")
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
@@ -200,6 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
                   rounds=args.rounds, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz, canvas=args.canvas,
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
+                  channel_multiple=args.channel_multiple,
                   final_epochs=args.final_epochs, progress=not args.no_progress)
     print(format_table(report))
     if args.export is not None:

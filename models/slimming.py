@@ -61,16 +61,24 @@ def input_sources(model: YoloV3Tiny) -> dict[int, list[tuple[int, int]]]:
     return inputs
 
 
-def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
+def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4,
+          channel_multiple: int = 1) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
     """A new model without the channels whose ``|gamma| < threshold``; each prunable layer keeps at least
-    ``min_channels`` (its largest). Returns it and, per prunable layer index, the kept channel indices."""
-    if min_channels < 1:
-        raise ValueError(f"min_channels must be at least 1, got {min_channels}")
+    ``min_channels``, and a multiple of ``channel_multiple`` (or all it has), adding its largest remaining
+    scales. Returns it and, per prunable layer index, the kept channel indices (in channel order).
+
+    ``channel_multiple`` 8 suits CPU runtimes: onnxruntime computes convolutions in blocks of 8 or 16
+    channels (NCHWc), and a width off the block pays for padding and layout reorders (measured in
+    ``models/MODEL_CARD.md``)."""
+    if min_channels < 1 or channel_multiple < 1:
+        raise ValueError(f"min_channels and channel_multiple must be at least 1, got {min_channels}, "
+                         f"{channel_multiple}")
     kept: dict[int, torch.Tensor] = {}
     for i, gamma in abs_gammas(model).items():
-        keep = torch.nonzero(gamma >= threshold).flatten()
-        floor = min(min_channels, gamma.numel())
-        kept[i] = keep if keep.numel() >= floor else torch.sort(torch.topk(gamma, floor).indices).values
+        count = max(int((gamma >= threshold).sum()), min(min_channels, gamma.numel()))
+        count = min(-(-count // channel_multiple) * channel_multiple, gamma.numel())
+        # the ``count`` largest scales: exactly the channels at or above the threshold when nothing is added
+        kept[i] = torch.sort(torch.topk(gamma, count).indices).values
 
     new = YoloV3Tiny(model.num_classes, {i: int(k.numel()) for i, k in kept.items()}, model.anchors)
     sources = input_sources(model)

@@ -37,6 +37,10 @@ def test_threshold_for_budget_is_the_least_pruning_within_the_budget():
             assert count_parameters(prune(model, float(below[-1]))[0]) > budget
     with pytest.raises(ValueError, match="exceeds"):
         threshold_for_budget(model, 10)
+    budget = int(full * 0.3)
+    rounded = prune(model, threshold_for_budget(model, budget, channel_multiple=8), channel_multiple=8)[0]
+    assert count_parameters(rounded) <= budget
+    assert all(w % 8 == 0 or w == SMALL_WIDTHS[i] for i, w in enumerate(rounded.widths.values()))
 
 
 def test_flops_follow_the_widths_and_the_input_size():

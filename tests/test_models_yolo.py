@@ -463,6 +463,23 @@ def test_prune_keeps_min_channels_per_layer():
         pruned(torch.rand(1, 3, 64, 64))
 
 
+def test_prune_rounds_widths_up_to_the_channel_multiple_with_the_largest_scales():
+    model = _randomise(YoloV3Tiny(2, widths=[16] * len(DEFAULT_WIDTHS)))
+    gammas = torch.linspace(0.01, 0.16, 16)[torch.randperm(16, generator=torch.Generator().manual_seed(3))]
+    with torch.no_grad():
+        model.layers[4].bn.weight.copy_(gammas)
+    plain, kept_plain = prune(model, threshold=0.125, min_channels=1)
+    rounded, kept = prune(model, threshold=0.125, min_channels=1, channel_multiple=8)
+    assert plain.widths[4] == 4 and rounded.widths[4] == 8  # 0.13 to 0.16, then 0.09 to 0.12 added
+    assert set(kept_plain[4].tolist()) <= set(kept[4].tolist())
+    assert kept[4].tolist() == sorted(torch.topk(gammas, 8).indices.tolist())
+    assert all(w % 8 == 0 or w == 16 for w in rounded.widths.values())
+    with torch.no_grad():
+        rounded(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="channel_multiple"):
+        prune(model, 0.1, channel_multiple=0)
+
+
 # ---------------------------------------------------------------------------------------------- export, info
 
 
