@@ -158,7 +158,10 @@ class MatchingConfig(StrictModel):
 
     gate_m: float = Field(100.0, gt=0.0, le=1000.0, description="candidates within this of the prediction")
     geo_weight_per_m2: float = Field(1.0, ge=0.0, le=1e3, description="w: cost per squared metre")
-    vae_weight: float = Field(0.05, ge=0.0, le=1e3, description="cost per unit squared latent distance")
+    # 0.01: chosen with the shipped models on tuning traces (intersection seeds 114, 115; models/MODEL_CARD.md):
+    # with positions this good a heavier appearance term splits objects whose views look different (0.05:
+    # MOTA 0.60 / 0.44 there, 0.01: 0.63 / 0.48)
+    vae_weight: float = Field(0.01, ge=0.0, le=1e3, description="cost per unit squared latent distance")
     orb_weight: float = Field(2.0, ge=0.0, le=1e3, description="cost per unit ORB distance (0..1)")
     new_object_cost: float = Field(4.0, gt=0.0, le=1e6, description="above this a detection is a new object")
     # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
