@@ -244,6 +244,8 @@ class DataPlaneConfig(StrictModel):
     vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae)")
     oracle_trace: Path | None = Field(None, description="the trace an edge's oracle reads ground truth from (y=0)")
     centre_from_class: bool = True
+    onnx_threads: int = Field(0, ge=0, le=256, description="onnxruntime threads per model; 0: its default (all "
+                                                            "cores); 1 when processes share a machine's cores")
 
 
 class VehicleEndpoints(StrictModel):

@@ -272,7 +272,7 @@ class OnnxDetector:
 
     def __init__(self, path, providers: Sequence[str] = DEFAULT_PROVIDERS, conf_threshold: float = 0.25,
                  iou_threshold: float = 0.45, max_detections: int = 300,
-                 nms_class_groups: Sequence[Sequence[str]] = ()):
+                 nms_class_groups: Sequence[Sequence[str]] = (), session_options: Any = None):
         self.path = Path(path)
         if not 0.0 <= conf_threshold <= 1.0 or not 0.0 <= iou_threshold <= 1.0:
             raise ValueError(f"thresholds must be in [0, 1], got conf {conf_threshold}, iou {iou_threshold}")
@@ -286,7 +286,7 @@ class OnnxDetector:
                                          "bad_images": 0}
         self.last_timings_ms: dict[str, float] = {"preprocess_ms": 0.0, "inference_ms": 0.0, "postprocess_ms": 0.0}
 
-        self.session, self.metadata_props = open_session(self.path, self.providers_wanted, log)
+        self.session, self.metadata_props = open_session(self.path, self.providers_wanted, log, session_options)
         self.providers = tuple(self.session.get_providers())
         self.meta = DetectorMetadata.from_props(self.metadata_props, self.path)
         self._check_graph()

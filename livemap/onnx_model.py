@@ -36,6 +36,19 @@ def select_providers(wanted: Sequence[Any], available: Sequence[str]) -> list[An
     return chosen
 
 
+def session_options(intra_op_threads: int = 0) -> Any:
+    """onnxruntime session options; ``intra_op_threads`` > 0 caps the threads one model uses (several
+    processes sharing one machine's cores), 0 leaves onnxruntime's default (all cores)."""
+    import onnxruntime as ort
+
+    if intra_op_threads < 0:
+        raise ValueError(f"intra_op_threads must be >= 0, got {intra_op_threads}")
+    options = ort.SessionOptions()
+    if intra_op_threads:
+        options.intra_op_num_threads = int(intra_op_threads)
+    return options
+
+
 def open_session(path, wanted: Sequence[Any], log: logging.Logger, session_options: Any = None):
     """An ``InferenceSession`` on the first available of ``wanted``; returns ``(session, metadata)``.
 

@@ -521,6 +521,7 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
     from the frames themselves on a vehicle, from ``trace`` (or ``config.oracle_trace``) on an edge."""
     from livemap.detection import OnnxDetector, OracleDetector
     from livemap.features import OrbExtractor, VaeEncoder
+    from livemap.onnx_model import session_options
     from livemap.trace import open_trace
 
     if config.detector == "oracle":
@@ -530,11 +531,12 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
     else:
         detect = onnx_detect(OnnxDetector(config.detector, conf_threshold=config.detection.conf_threshold,
                                           iou_threshold=config.detection.iou_threshold,
-                                          nms_class_groups=config.detection.nms_class_groups))
+                                          nms_class_groups=config.detection.nms_class_groups,
+                                          session_options=session_options(config.onnx_threads)))
     if config.features == "vae":
         if config.vae is None:
             raise ValueError("features: vae needs data_plane.vae, the encoder's .onnx path")
-        extraction = Extraction.vae(VaeEncoder(config.vae))
+        extraction = Extraction.vae(VaeEncoder(config.vae, session_options=session_options(config.onnx_threads)))
     elif config.features == "orb":
         extraction = Extraction.orb(OrbExtractor())
     else:

@@ -384,3 +384,14 @@ def test_oracle_noise_misses_and_false_positives_stay_in_the_image():
     assert 100 <= n_fp <= 200  # Poisson(3) per frame over 50 frames
     gone = OracleDetector(miss_rate=1.0).detect_frame(_frame(objects))
     assert len(gone) == 0
+
+
+def test_session_options_cap_the_threads_of_a_model(tmp_path):
+    from livemap.onnx_model import session_options
+
+    assert session_options(1).intra_op_num_threads == 1
+    assert session_options(0).intra_op_num_threads == 0  # onnxruntime's default
+    with pytest.raises(ValueError, match="intra_op_threads"):
+        session_options(-1)
+    det = OnnxDetector(_model_file(tmp_path), providers=("CPUExecutionProvider",), session_options=session_options(1))
+    assert det.session.get_session_options().intra_op_num_threads == 1

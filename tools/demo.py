@@ -182,7 +182,10 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                       "partition": partition, "records": str(run_dir / f"{vid}.jsonl"),
                       "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
                                     "snapshots": f"tcp://127.0.0.1:{snapshots}"},
-                      "data_plane": {k: v for k, v in data_plane.items() if k != "oracle_trace"}}
+                      # the vehicles share this machine's cores where each would have its own computer:
+                      # one onnxruntime thread each, not all cores each
+                      "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
+                                     "onnx_threads": 1}}
             if seconds < trace.meta.get("seconds", seconds):
                 config["max_frames"] = max(1, int(round(seconds * trace.fps)))
             (run_dir / f"{vid}.yaml").write_text(yaml.safe_dump(config))
