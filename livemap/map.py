@@ -256,7 +256,8 @@ class _ObjectStore:
                 found = np.fromiter(itertools.chain.from_iterable(hits), np.int64)
                 slots = self._tree_slots[np.unique(found)]
             if self._unindexed:
-                slots = np.concatenate([slots, np.fromiter(self._unindexed, np.int64)])
+                # a slot freed and reused since the build is in the tree (as its old object) and unindexed
+                slots = np.union1d(slots, np.fromiter(self._unindexed, np.int64))
             slots = slots[self.alive[slots]]
         else:
             slots = np.flatnonzero(self.alive)

@@ -160,6 +160,23 @@ def test_spatial_index_gives_the_brute_force_answer(seed, n_objects):
     assert live.match(probe, use_index=True).object_ids == live.match(probe, use_index=False).object_ids
 
 
+def test_a_slot_reused_after_expiry_is_one_candidate_not_two():
+    """An object expires after the index was built and a new one takes its slot at the same place: the slot is
+    in the tree (as the old object) and among the unindexed; it must be one candidate, or two detections
+    can both be given the one object."""
+    live = LiveMap(MapConfig(ttl_s=0.5))
+    live.apply(obs(0.0, [[0.0, 0.0, 1.0]]))
+    live.apply(obs(0.1, [[0.1, 0.0, 1.0]]))  # builds the index with the object's slot
+    (old,) = live.objects()
+    (new,) = live.apply(obs(1.0, [[0.0, 0.0, 1.0]])).changed  # the old one expires, the new one reuses its slot
+    assert new.id != old.id and live.store.slot_of[new.id] == 0 and 0 in live.store._unindexed
+    slots, _, _ = live.store.candidates(np.array([[0.0, 0.0, 1.0]]), 1.05, 2.0)
+    assert slots.tolist() == [live.store.slot_of[new.id]]
+    two = live.match(obs(1.05, [[0.05, 0.0, 1.0], [0.4, 0.0, 1.0]])).object_ids
+    assert two == live.match(obs(1.05, [[0.05, 0.0, 1.0], [0.4, 0.0, 1.0]]), use_index=False).object_ids
+    assert two == [new.id, None]
+
+
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), n_objects=st.integers(20, 300), speed=st.floats(0.0, 25.0))
 def test_spatial_index_stays_exact_while_objects_move(seed, n_objects, speed):
