@@ -25,10 +25,13 @@ def test_oracle_map_accuracy(intersection):
 
 
 @pytest.mark.slow
-def test_every_partition_exports_the_same_tracks(intersection, tmp_path):
+@pytest.mark.parametrize("detector, features", [("oracle", "orb"), (None, None)])  # None: the shipped models
+def test_every_partition_exports_the_same_tracks(intersection, tmp_path, detector, features):
+    """With the shipped detector too: its duplicates, class groups and class votes must not depend on y (a
+    reused index slot once made y=4 differ there and nowhere with the oracle)."""
     texts = []
     for y in range(5):
         path = tmp_path / f"{y}.csv"
-        evaluate(intersection, detector="oracle", features="orb", partition=y, export_tracks=str(path))
+        evaluate(intersection, detector=detector, features=features, partition=y, export_tracks=str(path))
         texts.append(path.read_text())
     assert all(t == texts[0] for t in texts[1:])
