@@ -35,10 +35,9 @@ def count_flops(model: YoloV3Tiny, input_size_wh: tuple[int, int]) -> int:
 def onnx_session(path: Path | str, threads: int | None = None):
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    if threads:
-        options.intra_op_num_threads = threads
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    from livemap.onnx_model import session_options
+
+    return ort.InferenceSession(str(path), session_options(threads or 0), providers=["CPUExecutionProvider"])
 
 
 def session_latency_ms(session, runs: int = 30, warmup: int = 5) -> list[float]:
