@@ -58,7 +58,7 @@ models: setup
 	  --sparsity-l1 5e-4 --no-progress
 	$(PY) -m models.slim --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
 	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --final-epochs 24 --imgsz 320 --canvas 640x480 \
-	  --sparsity-l1 5e-4 --export models/detector.onnx --version 1.1 --no-progress
+	  --sparsity-l1 5e-4 --export models/detector.onnx --pad-channels 8 --version 1.2 --no-progress
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx
 	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \

@@ -37,7 +37,7 @@ from models.dataset import load_data_yaml
 from models.evaluate_detector import evaluate
 from models.export import export_detector
 from models.profile import profile
-from models.slimming import abs_gammas, prune
+from models.slimming import abs_gammas, pad_channels, prune
 from models.train_detector import BEST, LAST, parse_size, load_checkpoint, model_checkpoint, save_checkpoint, train
 from models.yolo import YoloV3Tiny, count_parameters
 
@@ -194,6 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--channel-multiple", type=int, default=1,
                         help="pruned widths rounded up to a multiple of this (8: onnxruntime's CPU blocks)")
     parser.add_argument("--export", type=Path, default=None, help="write the final model as this ONNX file")
+    parser.add_argument("--pad-channels", type=int, default=1,
+                        help="export with widths padded by exact-zero channels to a multiple of this (8: "
+                             "onnxruntime's CPU blocks; the same outputs, faster on the CPU)")
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -209,6 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table(report))
     if args.export is not None:
         model, ckpt = load_checkpoint(report["final"])
+        if args.pad_channels > 1:
+            model = pad_channels(model, args.pad_channels)
         export_detector(model, args.export, ckpt["names"], tuple(ckpt["input_size"]), version=args.version,
                         training_data_hash=ckpt["data_hash"])
         print(f"wrote {args.export}")

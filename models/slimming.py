@@ -99,3 +99,36 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4,
                     getattr(dst.bn, name).copy_(getattr(old.bn, name)[out_idx])
                 dst.bn.num_batches_tracked.copy_(old.bn.num_batches_tracked)
     return new.train(model.training), kept
+
+
+def pad_channels(model: YoloV3Tiny, multiple: int) -> YoloV3Tiny:
+    """The same function with every prunable layer widened to a multiple of ``multiple`` by channels that are
+    exactly zero (zero weights in and out, batch-norm scale and shift 0), so ``leaky(0) = 0`` flows through
+    pooling, upsampling and the route unchanged. For CPU runtimes that compute convolutions in blocks of 8
+    or 16 channels (onnxruntime's NCHWc): a width off the block costs padding and layout reorders at run
+    time, which this pays once in the file instead (``models/MODEL_CARD.md`` measures it)."""
+    if multiple < 1:
+        raise ValueError(f"multiple must be at least 1, got {multiple}")
+    widths = {i: -(-b.conv.out_channels // multiple) * multiple for i, b in prunable_blocks(model)}
+    new = YoloV3Tiny(model.num_classes, widths, model.anchors)
+    old_sources, new_sources = input_sources(model), input_sources(new)
+    with torch.no_grad():
+        for (i, old), (_, dst) in zip(model.conv_blocks(), new.conv_blocks()):
+            out = old.conv.out_channels
+            old_at = torch.cumsum(torch.tensor([0] + [n for _, n in old_sources[i]]), 0).tolist()
+            new_at = torch.cumsum(torch.tensor([0] + [n for _, n in new_sources[i]]), 0).tolist()
+            dst.conv.weight.zero_()
+            for k, (_, n) in enumerate(old_sources[i]):  # each source's channels, then its zero padding
+                dst.conv.weight[:out, new_at[k]:new_at[k] + n] = old.conv.weight[:, old_at[k]:old_at[k] + n]
+            if old.conv.bias is not None:
+                dst.conv.bias.zero_()
+                dst.conv.bias[:out] = old.conv.bias
+            if old.bn is not None:
+                dst.bn.weight.zero_()
+                dst.bn.bias.zero_()
+                dst.bn.running_mean.zero_()
+                dst.bn.running_var.fill_(1.0)
+                for name in ("weight", "bias", "running_mean", "running_var"):
+                    getattr(dst.bn, name)[:out] = getattr(old.bn, name)
+                dst.bn.num_batches_tracked.copy_(old.bn.num_batches_tracked)
+    return new.train(model.training)

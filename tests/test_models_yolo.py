@@ -22,7 +22,7 @@ from livemap.onnx_model import ModelError
 from models.darknet import DarknetError, load_darknet, load_weights, read_cfg, slice_classes
 from models.export import export_detector
 from models.info import model_info
-from models.slimming import bn_l1_penalty, global_threshold, prunable_blocks, prune
+from models.slimming import bn_l1_penalty, global_threshold, pad_channels, prunable_blocks, prune
 from models.yolo import (DEFAULT_ANCHORS, DEFAULT_WIDTHS, DarknetMaxPool, MaxPool, YoloV3Tiny, conv_macs,
                          count_parameters)
 
@@ -478,6 +478,20 @@ def test_prune_rounds_widths_up_to_the_channel_multiple_with_the_largest_scales(
         rounded(torch.rand(1, 3, 64, 64))
     with pytest.raises(ValueError, match="channel_multiple"):
         prune(model, 0.1, channel_multiple=0)
+
+
+def test_padding_channels_with_zeros_keeps_the_outputs():
+    model = _randomise(YoloV3Tiny(10, widths=[12, 16, 40, 64, 135, 4, 4, 9, 30, 4, 242]), seed=4).eval()
+    padded = pad_channels(model, 8).eval()
+    assert list(padded.widths.values()) == [16, 16, 40, 64, 136, 8, 8, 16, 32, 8, 248]
+    assert padded.layers[21].conv.in_channels == padded.widths[18] + padded.widths[8]
+    x = torch.rand(1, 3, 96, 128)
+    with torch.no_grad():
+        for before, after in zip(model(x), padded(x)):
+            torch.testing.assert_close(after, before, rtol=0, atol=1e-4)
+    assert pad_channels(padded, 8).widths == padded.widths
+    with pytest.raises(ValueError, match="multiple"):
+        pad_channels(model, 0)
 
 
 # ---------------------------------------------------------------------------------------------- export, info
