@@ -67,18 +67,25 @@ def main() -> None:
 
     oracle = OracleDetector()
     orb = OrbExtractor()
+    # the models as the data plane runs them (livemap.pipeline.data_plane_from_config's defaults)
+    from livemap.config import DetectionConfig
+    from livemap.onnx_model import session_options
+
+    detection = DetectionConfig()
     detector = None
     detector_path = args.detector or (str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else None)
     if detector_path:
         from livemap.detection import OnnxDetector
 
-        detector = OnnxDetector(detector_path)
+        detector = OnnxDetector(detector_path, conf_threshold=detection.conf_threshold,
+                                iou_threshold=detection.iou_threshold, nms_class_groups=detection.nms_class_groups,
+                                session_options=session_options())
     vae = None
     vae_path = args.vae or (str(SHIPPED_VAE) if SHIPPED_VAE.exists() else None)
     if vae_path:
         from livemap.features import VaeEncoder
 
-        vae = VaeEncoder(vae_path)
+        vae = VaeEncoder(vae_path, session_options=session_options())
 
     # Per-stage latency, each stage on its real inputs, one frame at a time.
     plane = DataPlane(oracle_detect(oracle, trace), Extraction.orb(orb))

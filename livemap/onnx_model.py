@@ -36,9 +36,15 @@ def select_providers(wanted: Sequence[Any], available: Sequence[str]) -> list[An
     return chosen
 
 
-def session_options(intra_op_threads: int = 0) -> Any:
+def session_options(intra_op_threads: int = 0, allow_spinning: bool = False) -> Any:
     """onnxruntime session options; ``intra_op_threads`` > 0 caps the threads one model uses (several
-    processes sharing one machine's cores), 0 leaves onnxruntime's default (all cores)."""
+    processes sharing one machine's cores), 0 leaves onnxruntime's default (all cores).
+
+    ``allow_spinning`` False: after a run the session's threads sleep instead of busy-waiting for the next.
+    The data plane runs the detector and the VAE in turn in one process, and each session's spinning threads
+    then take the cores from the other: measured on the 2-core CPU, the detector's median went from 16-18 ms
+    to 24-29 ms with both spinning (``models/MODEL_CARD.md``). A single model run back to back gains a
+    little from spinning."""
     import onnxruntime as ort
 
     if intra_op_threads < 0:
@@ -46,6 +52,8 @@ def session_options(intra_op_threads: int = 0) -> Any:
     options = ort.SessionOptions()
     if intra_op_threads:
         options.intra_op_num_threads = int(intra_op_threads)
+    if not allow_spinning:
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return options
 
 

@@ -37,7 +37,9 @@ def onnx_session(path: Path | str, threads: int | None = None):
 
     from livemap.onnx_model import session_options
 
-    return ort.InferenceSession(str(path), session_options(threads or 0), providers=["CPUExecutionProvider"])
+    # one model timed back to back: onnxruntime's default busy-waiting between runs, as before
+    return ort.InferenceSession(str(path), session_options(threads or 0, allow_spinning=True),
+                                providers=["CPUExecutionProvider"])
 
 
 def session_latency_ms(session, runs: int = 30, warmup: int = 5) -> list[float]:

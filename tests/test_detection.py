@@ -391,6 +391,9 @@ def test_session_options_cap_the_threads_of_a_model(tmp_path):
 
     assert session_options(1).intra_op_num_threads == 1
     assert session_options(0).intra_op_num_threads == 0  # onnxruntime's default
+    assert session_options().get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    with pytest.raises(RuntimeError):  # not set: onnxruntime's default (spinning)
+        session_options(allow_spinning=True).get_session_config_entry("session.intra_op.allow_spinning")
     with pytest.raises(ValueError, match="intra_op_threads"):
         session_options(-1)
     det = OnnxDetector(_model_file(tmp_path), providers=("CPUExecutionProvider",), session_options=session_options(1))
