@@ -153,6 +153,17 @@ def dump_config(config: BaseModel) -> str:
 
 
 
+def _confusable_groups() -> list[list[str]]:
+    return [list(g) for g in CONFUSABLE_CLASS_GROUPS]
+
+
+def _check_class_groups(key: str, groups: list[list[str]]) -> None:
+    try:
+        class_group_ids(groups)
+    except ValueError as exc:
+        raise ValueError(f"{key}: {exc}") from None
+
+
 class MatchingConfig(StrictModel):
     """The paper's location-aware matching: D = feature term + w * geo distance^2 (eq. 5)."""
 
@@ -168,7 +179,7 @@ class MatchingConfig(StrictModel):
     # is measured in units of this scale (1 m where not listed).
     class_scale_m: dict[str, float] = Field(default_factory=lambda: {"truck": 1.5, "bus": 2.0, "train": 2.0})
     class_groups: list[list[str]] = Field(
-        default_factory=lambda: [list(g) for g in CONFUSABLE_CLASS_GROUPS],
+        default_factory=_confusable_groups,
         description="classes that may match one map object (its class: the best supported); others must agree")
 
     @model_validator(mode="after")
@@ -178,10 +189,7 @@ class MatchingConfig(StrictModel):
                 raise ValueError(f"class_scale_m: unknown class {cls!r}")
             if not 0.1 <= scale <= 50.0:
                 raise ValueError(f"class_scale_m.{cls}: must be in [0.1, 50] m, got {scale}")
-        try:
-            class_group_ids(self.class_groups)
-        except ValueError as exc:
-            raise ValueError(f"class_groups: {exc}") from None
+        _check_class_groups("class_groups", self.class_groups)
         return self
 
     def group_ids(self) -> np.ndarray:
@@ -217,7 +225,7 @@ class DetectionConfig(StrictModel):
     conf_threshold: float = Field(0.45, ge=0.0, le=1.0, description="objectness x class score to keep a box")
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="NMS overlap")
     nms_class_groups: list[list[str]] = Field(
-        default_factory=lambda: [list(g) for g in CONFUSABLE_CLASS_GROUPS],
+        default_factory=_confusable_groups,
         description="classes NMS suppresses across (one box per object); other classes are suppressed apart")
     # A detector sometimes gives one object two boxes (a person and their upper body) that image NMS keeps;
     # lifted to the world they land a few decimetres apart, closer than two such objects can stand.
@@ -228,10 +236,7 @@ class DetectionConfig(StrictModel):
 
     @model_validator(mode="after")
     def _known_groups(self) -> "DetectionConfig":
-        try:
-            class_group_ids(self.nms_class_groups)
-        except ValueError as exc:
-            raise ValueError(f"nms_class_groups: {exc}") from None
+        _check_class_groups("nms_class_groups", self.nms_class_groups)
         return self
 
 

@@ -119,19 +119,23 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
     return positions, valid
 
 
+_CLASS_WIDTH_M = np.array([CLASS_FOOTPRINT_M[name][1] for name in CLASS_NAMES])
+
+
 def unique_detections(positions_m: np.ndarray, class_ids: np.ndarray, confidences: np.ndarray,
-                      width_fraction: float, class_groups: Sequence[Sequence[str]] = ()) -> np.ndarray:
+                      width_fraction: float, group_of_class: Sequence[int] | None = None) -> np.ndarray:
     """Mask of one frame's detections that are not duplicates: greedily by confidence, a detection is dropped
-    when a kept one of its class group lies closer than ``width_fraction`` times the wider of the two
-    classes' footprint widths (two such objects would overlap). Pairwise distances: a frame has tens of
-    detections, where a spatial index costs more than it saves."""
+    when a kept one of its class group (``group_of_class``: ``livemap.classes.class_group_ids``; None: each
+    class alone) lies closer than ``width_fraction`` times the wider of the two classes' footprint widths
+    (two such objects would overlap). Pairwise distances: a frame has tens of detections, where a spatial
+    index costs more than it saves."""
     n = len(positions_m)
     keep = np.ones(n, bool)
     if n < 2:
         return keep
     class_ids = np.asarray(class_ids, np.int64)
-    group = np.array(class_group_ids(class_groups), np.int64)[class_ids]
-    width = np.array([CLASS_FOOTPRINT_M[CLASS_NAMES[c]][1] for c in class_ids])
+    group = class_ids if group_of_class is None else np.asarray(group_of_class, np.int64)[class_ids]
+    width = _CLASS_WIDTH_M[class_ids]
     pos = np.asarray(positions_m, np.float64)
     kept: list[int] = []
     for i in np.argsort(-np.asarray(confidences), kind="stable"):
@@ -333,6 +337,9 @@ class DataPlane:
     counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "duplicate_detections": 0,
                                                      "nonfinite_features": 0, "nonfinite_positions": 0})
 
+    def __post_init__(self) -> None:
+        self._duplicate_group_of_class = class_group_ids(self.duplicate_class_groups)  # once, not per frame
+
     # -- vehicle side ------------------------------------------------------------------------------
 
     def vehicle_stages(self, frame: Frame, y: int, replica: LocalMapReplica | None = None) -> Intermediate:
@@ -372,7 +379,7 @@ class DataPlane:
             keep = valid.copy()
             if self.duplicate_width_fraction > 0.0:
                 unique = unique_detections(positions[valid], state["class_ids"][valid], state["confidences"][valid],
-                                           self.duplicate_width_fraction, self.duplicate_class_groups)
+                                           self.duplicate_width_fraction, self._duplicate_group_of_class)
                 keep[np.flatnonzero(valid)[~unique]] = False
                 self.counters["duplicate_detections"] += int((~unique).sum())
             for key in ("boxes", "class_ids", "confidences"):

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from livemap.classes import CLASS_INDEX
+from livemap.classes import CLASS_INDEX, class_group_ids
 from livemap.detection import Detections, OracleDetector
 from livemap.features import OrbExtractor, VaeEncoder
 from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica
@@ -180,7 +180,7 @@ def test_duplicate_detections_of_one_object_are_merged_after_projection():
                           [20.0, 0.0, 1.0], [23.0, 0.0, 1.0]])  # two cars 3 m apart: two
     classes = np.array([person, person, person, car, car, truck, car, car])
     conf = np.array([0.5, 0.9, 0.6, 0.7, 0.4, 0.8, 0.6, 0.6])
-    keep = unique_detections(positions, classes, conf, 1.0, [["car", "truck", "bus"]])
+    keep = unique_detections(positions, classes, conf, 1.0, class_group_ids([["car", "truck", "bus"]]))
     assert keep.tolist() == [False, True, True, True, False, True, True, True]  # the less confident goes
     assert unique_detections(positions, classes, conf, 1.0).tolist() == [False, True, True, True, True, True,
                                                                          True, True]  # no groups
