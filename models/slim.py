@@ -48,19 +48,20 @@ ROUND_DONE = "round.json"
 
 
 def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: int = 4,
-                         channel_multiple: int = 1) -> float:
+                         channel_multiple: int = 1, min_fraction: float = 0.0) -> float:
     """The largest ``|gamma|`` threshold whose pruned model has at most ``max_parameters`` parameters
     (binary search over the sorted scales; more pruning never adds parameters)."""
     ordered = torch.unique(torch.cat(list(abs_gammas(model).values())))  # sorted ascending
 
     def size(k: int) -> int:
-        return count_parameters(prune(model, float(ordered[k]), min_channels, channel_multiple)[0])
+        return count_parameters(prune(model, float(ordered[k]), min_channels, channel_multiple, min_fraction)[0])
 
     if size(0) <= max_parameters:
         return float(ordered[0])
     lo, hi = 0, len(ordered) - 1  # size(lo) > budget; find the first k with size(k) <= budget
     if size(hi) > max_parameters:
-        raise ValueError(f"even keeping {min_channels} channels per layer exceeds {max_parameters} parameters")
+        raise ValueError(f"even keeping {min_channels} channels and {min_fraction:.0%} of each layer exceeds "
+                         f"{max_parameters} parameters")
     while hi - lo > 1:
         mid = (lo + hi) // 2
         lo, hi = (lo, mid) if size(mid) <= max_parameters else (mid, hi)
@@ -89,7 +90,7 @@ def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple
 def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_fraction: float = 0.05,
          rounds: int = 2, epochs: int = 4, batch: int = 16, imgsz=320, canvas=None, lr: float = 1e-3,
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
-         latency_runs: int = 30,
+         min_fraction: float = 0.0, latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
@@ -125,9 +126,13 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         budget = int(base_parameters * target_fraction ** (r / rounds))
         model, _ = load_checkpoint(current)
         pruned_path = round_dir / "pruned.pt"
+        last_round = r == rounds
         if not pruned_path.exists():
-            threshold = threshold_for_budget(model, budget, min_channels, channel_multiple)
-            pruned, _ = prune(model, threshold, min_channels, channel_multiple)
+            # width rules shape the shipped widths, the last round's; the earlier, larger budgets leave every
+            # path wide, and rounding their widths would only spend budget on channels pruned later
+            multiple, floor = (channel_multiple, min_fraction) if last_round else (1, 0.0)
+            threshold = threshold_for_budget(model, budget, min_channels, multiple, floor)
+            pruned, _ = prune(model, threshold, min_channels, multiple, floor)
             round_dir.mkdir(parents=True, exist_ok=True)
             save_checkpoint(pruned_path, model_checkpoint(pruned, names, infer_wh, digest, threshold=threshold))
             log.info("round %d: threshold %.4g keeps %d of %d parameters (budget %d)", r, threshold,
@@ -136,7 +141,6 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         if f"round {r} pruned" not in done:
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
                            latency_runs) | {"threshold": pruned_ckpt["threshold"]})
-        last_round = r == rounds
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
               resume=(round_dir / LAST).exists(), init_weights=pruned_path, canvas_size=canvas, progress=progress)
         tuned, _ = load_checkpoint(round_dir / BEST)
@@ -192,7 +196,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-channels", type=int, default=4)
     parser.add_argument("--channel-multiple", type=int, default=1,
-                        help="pruned widths rounded up to a multiple of this (8: onnxruntime's CPU blocks)")
+                        help="the last round's widths rounded up to a multiple of this (8: onnxruntime's CPU "
+                             "blocks)")
+    parser.add_argument("--min-fraction", type=float, default=0.0,
+                        help="in the last round each layer keeps at least this fraction of its channels")
     parser.add_argument("--export", type=Path, default=None, help="write the final model as this ONNX file")
     parser.add_argument("--pad-channels", type=int, default=1,
                         help="export with widths padded by exact-zero channels to a multiple of this (8: "
@@ -207,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
                   rounds=args.rounds, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz, canvas=args.canvas,
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
-                  channel_multiple=args.channel_multiple,
+                  channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
                   final_epochs=args.final_epochs, progress=not args.no_progress)
     print(format_table(report))
     if args.export is not None:

@@ -15,6 +15,8 @@ layer 21 holds the upsampled layer 18 then layer 8, so layer 21 keeps the input 
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from models.yolo import HEAD_CONVS, IN_CHANNELS, Conv, ConvBlock, Route, YoloV3Tiny
@@ -61,11 +63,16 @@ def input_sources(model: YoloV3Tiny) -> dict[int, list[tuple[int, int]]]:
     return inputs
 
 
-def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4,
-          channel_multiple: int = 1) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
+def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4, channel_multiple: int = 1,
+          min_fraction: float = 0.0) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
     """A new model without the channels whose ``|gamma| < threshold``; each prunable layer keeps at least
-    ``min_channels``, and a multiple of ``channel_multiple`` (or all it has), adding its largest remaining
-    scales. Returns it and, per prunable layer index, the kept channel indices (in channel order).
+    ``min_channels`` and ``min_fraction`` of its channels, and a multiple of ``channel_multiple`` (or all it
+    has), adding its largest remaining scales. Returns it and, per prunable layer index, the kept channel
+    indices (in channel order).
+
+    ``min_fraction`` keeps one global threshold from emptying a whole path: at 5% of the parameters it left
+    the stride-32 branch (the head with the large anchors: buses, near trucks) 4 channels wide, and the
+    pruned model stopped finding buses (``models/MODEL_CARD.md``).
 
     ``channel_multiple`` 8 suits CPU runtimes: onnxruntime computes convolutions in blocks of 8 or 16
     channels (NCHWc), and a width off the block pays for padding and layout reorders (measured in
@@ -73,9 +80,12 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4,
     if min_channels < 1 or channel_multiple < 1:
         raise ValueError(f"min_channels and channel_multiple must be at least 1, got {min_channels}, "
                          f"{channel_multiple}")
+    if not 0.0 <= min_fraction <= 1.0:
+        raise ValueError(f"min_fraction must be within [0, 1], got {min_fraction}")
     kept: dict[int, torch.Tensor] = {}
     for i, gamma in abs_gammas(model).items():
-        count = max(int((gamma >= threshold).sum()), min(min_channels, gamma.numel()))
+        floor = max(min_channels, math.ceil(min_fraction * gamma.numel()))
+        count = max(int((gamma >= threshold).sum()), min(floor, gamma.numel()))
         count = min(-(-count // channel_multiple) * channel_multiple, gamma.numel())
         # the ``count`` largest scales: exactly the channels at or above the threshold when nothing is added
         kept[i] = torch.sort(torch.topk(gamma, count).indices).values

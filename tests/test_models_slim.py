@@ -76,3 +76,19 @@ def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
                  latency_runs=3, final_epochs=2, progress=False)  # every round is done: nothing is redone
     assert [r["stage"] for r in again["rows"]] == stages
     assert json.loads((tmp_path / "slim" / "slimming.json").read_text())["final"] == report["final"]
+
+
+def test_width_rules_shape_only_the_last_round(tmp_path):
+    data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
+    train(data, tmp_path / "base", epochs=1, batch_size=4, input_size=IMGSZ, seed=0, device="cpu",
+          sparsity_l1=1e-3, widths=SMALL_WIDTHS, progress=False)
+    report = slim(data, tmp_path / "base" / "best.pt", tmp_path / "slim", target_fraction=0.25, rounds=2, epochs=1,
+                  batch=4, imgsz=IMGSZ, latency_runs=3, channel_multiple=8, min_fraction=0.3, progress=False)
+    rows = {r["stage"]: r for r in report["rows"]}
+    first, last = rows["round 1 pruned"]["widths"], rows["round 2 pruned"]["widths"]
+    plain = prune(load_checkpoint(tmp_path / "base" / "best.pt")[0],
+                  load_checkpoint(tmp_path / "slim" / "round1" / "pruned.pt")[1]["threshold"])[0]
+    assert first == list(plain.widths.values())  # round 1: the threshold alone
+    assert last != first
+    for before, after in zip(first, last):
+        assert after == before or (after % 8 == 0 and after >= 0.3 * before)

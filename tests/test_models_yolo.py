@@ -463,6 +463,22 @@ def test_prune_keeps_min_channels_per_layer():
         pruned(torch.rand(1, 3, 64, 64))
 
 
+def test_prune_keeps_a_fraction_of_every_layer():
+    model = _randomise(YoloV3Tiny(2, widths=[16] * len(DEFAULT_WIDTHS)))
+    with torch.no_grad():
+        for _, block in model.conv_blocks():
+            if block.bn is not None:
+                block.bn.weight.fill_(0.01)  # every layer below the threshold
+        model.layers[4].bn.weight[:10] = 0.9
+    pruned, kept = prune(model, threshold=0.5, min_channels=1, min_fraction=0.25)
+    assert pruned.widths[4] == 10  # above the threshold: more than the floor
+    assert all(w == 4 for i, w in pruned.widths.items() if i != 4)  # the floor: a quarter of 16
+    with torch.no_grad():
+        pruned(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="min_fraction"):
+        prune(model, 0.1, min_fraction=1.5)
+
+
 def test_prune_rounds_widths_up_to_the_channel_multiple_with_the_largest_scales():
     model = _randomise(YoloV3Tiny(2, widths=[16] * len(DEFAULT_WIDTHS)))
     gammas = torch.linspace(0.01, 0.16, 16)[torch.randperm(16, generator=torch.Generator().manual_seed(3))]
