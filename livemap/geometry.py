@@ -254,18 +254,74 @@ def box_corners_m(center_m, size_m, yaw_rad: float) -> np.ndarray:
     return local @ rot.T + np.asarray(center_m, dtype=np.float64)
 
 
-def centre_offset_m(length_m: float, width_m: float, apparent_width_m: float) -> float:
+# Spread of a box's apparent width below what an angle shows as a fraction of the object's length (a box a
+# little too narrow), and above it (a part hidden: occlusion, the image border, a detector's box on part of a
+# long vehicle; hidden parts are common, a box wider than its object is not).
+_APPARENT_BELOW_FRACTION = 0.08
+_APPARENT_HIDDEN_FRACTION = 0.3
+# Spread of a measured surface angle, and the weight every angle keeps when the measurement is wrong (a depth
+# strip on the background behind a loose box).
+_SURFACE_ANGLE_SIGMA_RAD = 0.1
+_SURFACE_ANGLE_FLOOR = 0.02
+
+
+def centre_offset_m(length_m: float, width_m: float, apparent_width_m: float,
+                    surface_angle_rad: float = math.nan) -> float:
     """How far behind its visible surface an upright box's centre lies, along the viewing ray.
 
-    A box of footprint (length, width) seen at angle ``phi`` between its length and the ray shows an
-    apparent width ``L sin(phi) + W cos(phi)`` and a depth extent ``L cos(phi) + W sin(phi)``; the centre
-    is half the depth extent behind the near surface. ``phi`` is read off the measured apparent width
-    (where two angles fit, their offsets are averaged). A bus seen end-on is 6 m deep, side-on 1.3 m.
+    The detection's point is the surface seen at the box's centre, and a box around an object's silhouette
+    is centred near the object's centre: the ray through it, at angle ``phi`` to the object's length, enters
+    the footprint (length, width) ``min(W / 2 / sin(phi), L / 2 / cos(phi))`` before the centre (through
+    the side, or the end). ``phi`` is weighed by the box's apparent width, ``L sin(phi) + W cos(phi)`` for
+    the whole object, which a partly hidden object under-reports (narrower than an angle shows is likely,
+    wider is not), and, when known, by ``surface_angle_rad``: the surface at the box centre against the
+    plane square to the ray (the side is at ``pi/2 - phi``, the end at ``phi``). The angle is what tells
+    half a bus seen side-on (flat: 1.3 m to its centre) from a whole bus seen end-on at a slant (the same
+    apparent width, receding: about 6 m). The offsets are averaged over the angles, weighed by how well each
+    fits (on tuning traces a weighted median placed objects further from their centres).
     """
     phi = np.linspace(0.0, math.pi / 2.0, 91)
     shown = length_m * np.sin(phi) + width_m * np.cos(phi)
-    depth = length_m * np.cos(phi) + width_m * np.sin(phi)
-    sigma = 0.08 * max(length_m, width_m) + 1e-6
+    with np.errstate(divide="ignore"):
+        reach = np.minimum(width_m / 2.0 / np.sin(phi), length_m / 2.0 / np.cos(phi))
+    scale = max(length_m, width_m) + 1e-6
     apparent = float(np.clip(apparent_width_m, shown.min(), shown.max()))
-    weights = np.exp(-0.5 * ((shown - apparent) / sigma) ** 2)
-    return float(np.sum(weights * depth) / np.sum(weights) / 2.0)
+    excess = shown - apparent
+    sigma = np.where(excess < 0.0, _APPARENT_BELOW_FRACTION, _APPARENT_HIDDEN_FRACTION) * scale
+    weights = np.exp(-0.5 * (excess / sigma) ** 2)
+    if math.isfinite(surface_angle_rad):
+        side_seen = length_m * np.sin(phi) >= width_m * np.cos(phi)  # the face the box centre falls on
+        predicted = np.where(side_seen, math.pi / 2.0 - phi, phi)
+        weights = weights * (_SURFACE_ANGLE_FLOOR + np.exp(
+            -0.5 * ((predicted - surface_angle_rad) / _SURFACE_ANGLE_SIGMA_RAD) ** 2))
+    return float(np.sum(weights * reach) / np.sum(weights))
+
+
+def surface_angle_rad(depth_window_m: np.ndarray, origin_px: tuple[int, int], intrinsics: Intrinsics,
+                      cam_to_world: np.ndarray) -> float:
+    """The angle (0..pi/2) between the surface seen in a depth window and the vertical plane square to the
+    viewing ray, from the median depths of the window's left and right thirds, horizontally in the world;
+    NaN when the window is under 3 pixels wide or a third has no valid depth.
+
+    ``depth_window_m``: the pixels ``robust_depth_window`` gives for a box (so a vehicle that ships only them
+    lets the edge compute the same), its top-left pixel at ``origin_px`` (column, row)."""
+    window = np.asarray(depth_window_m, dtype=np.float64)
+    if window.ndim != 2 or window.shape[1] < 3 or window.shape[0] < 1:
+        return math.nan
+    third = window.shape[1] // 3
+    points = []
+    for first in (0, window.shape[1] - third):
+        strip = window[:, first:first + third]
+        valid = strip[np.isfinite(strip) & (strip > 0)]
+        if not valid.size:
+            return math.nan
+        u = origin_px[0] + first + (third - 1) / 2.0
+        v = origin_px[1] + (window.shape[0] - 1) / 2.0
+        points.append(camera_to_world(pixel_to_camera(u, v, float(np.median(valid)), intrinsics), cam_to_world))
+    along = points[1][:2] - points[0][:2]
+    ray = (points[0][:2] + points[1][:2]) / 2.0 - np.asarray(cam_to_world, dtype=np.float64)[:2, 3]
+    norm_along, norm_ray = float(np.linalg.norm(along)), float(np.linalg.norm(ray))
+    if norm_along < 1e-9 or norm_ray < 1e-9:
+        return math.nan
+    cos_to_ray = abs(float(np.dot(along, ray))) / (norm_along * norm_ray)
+    return float(math.asin(min(cos_to_ray, 1.0)))

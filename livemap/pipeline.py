@@ -32,7 +32,7 @@ from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, enc
 from livemap.detection import Detections
 from livemap.features import crop_boxes
 from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, pixel_to_camera, robust_depth,
-                              robust_depth_window)
+                              robust_depth_window, surface_angle_rad)
 from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica
 from livemap.trace import Frame, depth_m_to_mm, depth_mm_to_m
 
@@ -113,7 +113,8 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
             norm = float(np.linalg.norm(ray))
             if norm > 1e-6:
                 apparent_m = (box[2] - box[0] + 1.0) * d / intrinsics.fx
-                surface[:2] += ray / norm * centre_offset_m(length_m, width_m, apparent_m)
+                angle = surface_angle_rad(window, (int(c0), int(r0)), intrinsics, cam_to_world)
+                surface[:2] += ray / norm * centre_offset_m(length_m, width_m, apparent_m, angle)
         positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid

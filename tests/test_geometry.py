@@ -11,11 +11,13 @@ from livemap.geometry import (
     camera_pose,
     camera_to_pixel,
     camera_to_world,
+    centre_offset_m,
     gl_projection_matrix,
     gl_view_matrix,
     pixel_to_camera,
     point_to_box_distance_m,
     robust_depth,
+    surface_angle_rad,
     world_to_camera,
 )
 
@@ -127,3 +129,64 @@ def test_robust_depth_on_its_window_equals_the_whole_image(u0, v0, w, h, seed):
     whole = robust_depth(depth, box, seed=[seed, 3])
     window = robust_depth(depth[r0:r1, c0:c1], box, seed=[seed, 3], origin_px=(c0, r0), image_size=(741, 540))
     assert (math.isnan(whole) and math.isnan(window)) or whole == window
+
+
+def _reach_m(length_m, width_m, phi_rad):
+    """Where the ray through a box's centre at ``phi`` to its length enters its footprint."""
+    return min(width_m / 2 / max(math.sin(phi_rad), 1e-12), length_m / 2 / max(math.cos(phi_rad), 1e-12))
+
+
+@pytest.mark.parametrize("phi_deg", [0, 5, 45, 70, 90])
+def test_centre_offset_of_a_whole_bus_follows_the_ray_through_its_centre(phi_deg):
+    length, width, phi = 12.0, 2.55, math.radians(phi_deg)
+    shown = length * math.sin(phi) + width * math.cos(phi)
+    side = length * math.sin(phi) >= width * math.cos(phi)
+    angle = math.pi / 2 - phi if side else phi
+    assert centre_offset_m(length, width, shown, angle) == pytest.approx(_reach_m(length, width, phi), rel=0.1)
+
+
+def test_centre_offset_keeps_half_a_bus_seen_side_on_inside_the_bus():
+    # Half a bus side-on (occluded, at the image border, or a detector's box on half of it) shows 6 m, as a
+    # whole bus at a slant does; its surface, square to the ray, is what says it is the side: the point must
+    # stay within the bus's 2.55 m width (it was moved 6 m, through the bus and beyond, before the angle).
+    assert centre_offset_m(12.0, 2.55, 6.0, surface_angle_rad=0.0) < 2.55
+    assert centre_offset_m(12.0, 2.55, 6.0) > 2.55
+    assert centre_offset_m(12.0, 2.55, 2.55, surface_angle_rad=0.0) == pytest.approx(6.0, abs=0.5)  # end-on
+
+
+def test_centre_offset_of_a_round_object_is_its_radius():
+    assert centre_offset_m(0.4, 0.4, 0.4, surface_angle_rad=0.3) == pytest.approx(0.2, abs=0.02)
+
+
+def _plane_depth_window(cam_to_world, intrinsics, point_m, along_m, box):
+    """Axial depth of the pixels of ``box`` (c0, r0, c1, r1) looking at the vertical plane through
+    ``point_m`` spanned by the horizontal ``along_m`` and the vertical."""
+    c0, r0, c1, r1 = box
+    u, v = np.meshgrid(np.arange(c0, c1, dtype=float), np.arange(r0, r1, dtype=float))
+    rays = camera_to_world(pixel_to_camera(u, v, 1.0, intrinsics), cam_to_world) - cam_to_world[:3, 3]
+    normal = np.cross(np.append(np.asarray(along_m, float), 0.0), [0.0, 0.0, 1.0])
+    t = (np.asarray(point_m) - cam_to_world[:3, 3]) @ normal / (rays @ normal)
+    return t  # rays have axial depth 1, so the ray parameter is the axial depth
+
+
+@pytest.mark.parametrize("yaw_deg,plane_deg", [(0, 0), (0, 30), (20, 60), (-35, 80), (90, 15)])
+def test_surface_angle_of_a_plane_against_the_square_to_the_ray(yaw_deg, plane_deg):
+    pose = camera_pose((1.0, -2.0, 1.5), math.radians(yaw_deg))
+    heading = np.array([math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))])
+    centre = np.append(pose[:2, 3] + 15.0 * heading, 1.5)  # 15 m ahead, on the optical axis
+    square = np.array([-heading[1], heading[0]])  # square to the ray through the image centre
+    c, s = math.cos(math.radians(plane_deg)), math.sin(math.radians(plane_deg))
+    along = c * square + s * heading
+    box = (350, 255, 391, 285)
+    window = _plane_depth_window(pose, INTR, centre, along, box)
+    angle = surface_angle_rad(window, box[:2], INTR, pose)
+    assert math.degrees(angle) == pytest.approx(plane_deg, abs=1.5)
+
+
+def test_surface_angle_needs_depth_on_both_sides():
+    pose = camera_pose((0.0, 0.0, 1.5), 0.0)
+    window = np.full((10, 12), 10.0)
+    window[:, :4] = 0.0  # no valid depth in the left third
+    assert math.isnan(surface_angle_rad(window, (300, 200), INTR, pose))
+    assert math.isnan(surface_angle_rad(np.full((10, 2), 10.0), (300, 200), INTR, pose))
+    assert surface_angle_rad(np.full((10, 12), 10.0), (364, 200), INTR, pose) == pytest.approx(0.0, abs=0.01)
