@@ -208,6 +208,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if not 0.0 <= args.min_fraction <= 1.0:
+        parser.error(f"--min-fraction {args.min_fraction}: must be within 0..1")
+    if args.channel_multiple < 1 or args.min_channels < 1:
+        parser.error(f"--channel-multiple {args.channel_multiple} and --min-channels {args.min_channels} must be "
+                     "at least 1")
     for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test)):
         if path is not None and not path.is_file():
             parser.error(f"{flag} {path}: file does not exist")

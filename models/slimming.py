@@ -84,7 +84,7 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4, channel_mu
         raise ValueError(f"min_fraction must be within [0, 1], got {min_fraction}")
     kept: dict[int, torch.Tensor] = {}
     for i, gamma in abs_gammas(model).items():
-        floor = max(min_channels, math.ceil(min_fraction * gamma.numel()))
+        floor = max(min_channels, math.ceil(min_fraction * gamma.numel() - 1e-9))  # 0.15 * 20 is 3.0000000000000004
         count = max(int((gamma >= threshold).sum()), min(floor, gamma.numel()))
         count = min(-(-count // channel_multiple) * channel_multiple, gamma.numel())
         # the ``count`` largest scales: exactly the channels at or above the threshold when nothing is added

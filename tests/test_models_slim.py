@@ -92,3 +92,12 @@ def test_width_rules_shape_only_the_last_round(tmp_path):
     assert last != first
     for before, after in zip(first, last):
         assert after == before or (after % 8 == 0 and after >= 0.3 * before)
+
+
+@pytest.mark.parametrize("flags,named", [(["--min-fraction", "1.5"], "--min-fraction"),
+                                         (["--channel-multiple", "0"], "--channel-multiple")])
+def test_cli_refuses_bad_width_rules(tmp_path, capsys, flags, named):
+    from models.slim import main
+    with pytest.raises(SystemExit) as exc:
+        main(["--data", str(tmp_path / "d.yaml"), "--base", str(tmp_path / "b.pt"), "--out", str(tmp_path), *flags])
+    assert exc.value.code == 2 and named in capsys.readouterr().err
