@@ -211,7 +211,21 @@ class MapConfig(StrictModel):
     history_len: int = Field(10, ge=2, le=100)
     max_features_per_object: int = Field(8, ge=1, le=64, description="bounded multi-view feature set")
     index_slack_m: float = Field(5.0, gt=0.0, le=100.0, description="movement before the spatial index is rebuilt")
+    # What a consumer sees (livemap.map.reported_view). 3 and 0.1 s: chosen on tuning traces (intersection
+    # seeds 114, 115; models/MODEL_CARD.md): most false detections last one or two frames.
+    report_min_observations: int = Field(
+        3, ge=1, le=1000, description="detections combined before an object is reported (confirmed)")
+    report_coast_s: float = Field(
+        0.1, ge=0.0, le=60.0, description="an object not seen for longer is not reported (it stays in the map "
+                                          "until ttl_s, to be re-associated)")
     matching: MatchingConfig = MatchingConfig()
+
+    @model_validator(mode="after")
+    def _coast_within_ttl(self):
+        if self.report_coast_s > self.ttl_s:
+            raise ValueError(f"report_coast_s ({self.report_coast_s}) must not exceed ttl_s ({self.ttl_s}): "
+                             "an expired object cannot be reported")
+        return self
 
 
 # ------------------------------------------------------------------------------------------- runtime

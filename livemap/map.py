@@ -17,8 +17,8 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-from dataclasses import dataclass, field
-from typing import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -60,6 +60,7 @@ class ObjectState:
     first_seen_s: float
     last_seen_s: float
     vehicles: tuple[str, ...]
+    observations: int = 1  # detections combined into the object so far (what confirms it: ``reported_view``)
     new_feature: np.ndarray | None = None  # the feature this update stored: a latent (D,) or ORB set (K, 32)
 
 
@@ -344,6 +345,7 @@ class _Provenance:
     vehicles_sorted: tuple[str, ...] = ()
     views: dict[str, tuple[float, tuple, float]] = field(default_factory=dict)  # vehicle -> (t, g, P)
     history: list[tuple[float, tuple]] = field(default_factory=list)
+    observations: int = 0
 
 
 class LiveMap:
@@ -455,6 +457,7 @@ class LiveMap:
         prov.position_m, prov.velocity_mps = position, _fit_velocity(prov.history, cfg.trajectory_min_span_s)
         self.store.move(slot, position, prov.velocity_mps, t_s)
         prov.last_seen_s = t_s
+        prov.observations += 1
         prov.confidence = max(view[2] for view in prov.views.values())
         # Class: the one the detections' summed confidence supports most (matching kept them in one group).
         support = prov.class_support
@@ -472,7 +475,7 @@ class LiveMap:
     def _state(self, obj_id: int, new_feature: np.ndarray | None = None) -> ObjectState:
         prov = self._prov[obj_id]
         return ObjectState(obj_id, prov.cls, prov.position_m, prov.velocity_mps, prov.confidence, prov.first_seen_s,
-                           prov.last_seen_s, prov.vehicles_sorted, new_feature)
+                           prov.last_seen_s, prov.vehicles_sorted, prov.observations, new_feature)
 
     def snapshot(self) -> Snapshot:
         ids = sorted(self._prov)
@@ -482,6 +485,22 @@ class LiveMap:
 
     def objects(self) -> list[ObjectState]:
         return [self._state(i) for i in sorted(self._prov)]
+
+
+def reported_view(states: Iterable[ObjectState], t_s: float, config: MapConfig) -> list[ObjectState]:
+    """The map a consumer should act on at ``t_s``: confirmed objects (at least
+    ``report_min_observations`` detections combined) seen within ``report_coast_s``, moved to ``t_s`` along
+    their velocity. The map itself keeps every object for its TTL, to re-associate what it sees again; a
+    false detection seldom repeats, and an object the cameras stopped seeing is mostly gone."""
+    out = []
+    for s in states:
+        age_s = t_s - s.last_seen_s
+        if s.observations < config.report_min_observations or age_s > config.report_coast_s + 1e-6:
+            continue
+        if age_s > 0.0:
+            s = replace(s, position_m=tuple(p + v * age_s for p, v in zip(s.position_m, s.velocity_mps)))
+        out.append(s)
+    return out
 
 
 def _fit_velocity(history: list[tuple[float, tuple[float, float, float]]],

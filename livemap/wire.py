@@ -16,7 +16,7 @@ unpickled; sizes are capped before anything is decompressed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, enc
 from livemap.map import Delta, ObjectState, Snapshot
 from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 
-PROTOCOL = b"LMAP/1"
+PROTOCOL = b"LMAP/2"  # 2: object states carry their observation count
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # also set as ZMQ_MAXMSGSIZE on receiving sockets
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
@@ -105,6 +105,7 @@ def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None 
         "vel": np.array([s.velocity_mps for s in states], np.float64).reshape(n, 3),
         "conf": np.array([s.confidence for s in states], np.float32),
         "seen": np.array([(s.first_seen_s, s.last_seen_s) for s in states], np.float64).reshape(n, 2),
+        "obs": np.array([s.observations for s in states], np.int32),
     }
     # A delta carries each state's newly stored feature; a snapshot every stored one, oldest first.
     pairs = [(i, s.new_feature) for i, s in enumerate(states) if s.new_feature is not None] if features is None \
@@ -124,7 +125,8 @@ def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None 
 def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
     n = a["ids"].shape[0] if "ids" in a else -1
     expected = {"ids": ("int64", (n,)), "cls": ("int32", (n,)), "pos": ("float64", (n, 3)),
-                "vel": ("float64", (n, 3)), "conf": ("float32", (n,)), "seen": ("float64", (n, 2))}
+                "vel": ("float64", (n, 3)), "conf": ("float32", (n,)), "seen": ("float64", (n, 2)),
+                "obs": ("int32", (n,))}
     for name, (dtype, shape) in expected.items():
         if name not in a or a[name].dtype.name != dtype or a[name].shape != shape:
             raise WireError("bad_shape", f"{name} must be {dtype} {shape}")
@@ -135,6 +137,8 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
     for name in ("pos", "vel", "seen", "conf"):
         if not np.all(np.isfinite(a[name])):
             raise WireError("bad_value", f"{name} not finite")
+    if n and a["obs"].min() < 1:
+        raise WireError("bad_value", "obs (observations per object) must be at least 1")
     rows = a.get("feat_rows")
     feats = a.get("feat")
     if (rows is None) != (feats is None) or (rows is not None and (
@@ -143,7 +147,7 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
         raise WireError("bad_shape", "feat_rows and feat must pair up")
     states = [ObjectState(int(a["ids"][i]), int(a["cls"][i]), tuple(float(x) for x in a["pos"][i]),
                           tuple(float(x) for x in a["vel"][i]), float(a["conf"][i]), float(a["seen"][i, 0]),
-                          float(a["seen"][i, 1]), tuple(vehicles[i])) for i in range(n)]
+                          float(a["seen"][i, 1]), tuple(vehicles[i]), int(a["obs"][i])) for i in range(n)]
     pairs = [(int(r), f.copy()) for r, f in zip(rows, feats)] if rows is not None else []
     orb_rows, counts, orb = a.get("orb_rows"), a.get("orb_counts"), a.get("orb")
     if orb_rows is not None or counts is not None or orb is not None:
@@ -182,8 +186,7 @@ def decode_delta(msg: Message) -> Delta:
     states, pairs = _arrays_to_states(h, msg.arrays)
     for r, f in pairs:
         s = states[r]
-        states[r] = ObjectState(s.id, s.cls, s.position_m, s.velocity_mps, s.confidence, s.first_seen_s,
-                                s.last_seen_s, s.vehicles, f)
+        states[r] = replace(s, new_feature=f)
     return Delta(version, float(t_s), tuple(frames), tuple(states), tuple(int(x) for x in removed))
 
 

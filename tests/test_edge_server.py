@@ -377,7 +377,7 @@ def _malformed_uploads() -> list[tuple[str, list[bytes]]]:
     wrong_shape = {**y3.arrays, "positions": np.ascontiguousarray(y3.arrays["positions"][:, :2])}
     foreign_dtype = msgpack.packb({"arrays": [["boxes", "complex64", [1, 4], "raw"]]})
     return [
-        ("bad_protocol", [b"LMAP/2", *good[1:]]),
+        ("bad_protocol", [b"LMAP/99", *good[1:]]),  # a protocol version this edge does not speak
         ("bad_protocol", [b"HTTP/1.1", b"\x01", b"\x80"]),
         ("bad_type", [wire.PROTOCOL, b"\x63", good[2]]),
         ("truncated", [wire.PROTOCOL, b"\x01"]),

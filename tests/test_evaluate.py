@@ -61,7 +61,8 @@ def test_hypotheses_on_objects_outside_the_ground_truth_set_are_ignored_not_fals
         return SimpleNamespace(id=i, cls="car", center_m=(x, 0.0, 0.75), size_m=(4.0, 1.8, 1.5), yaw_rad=0.0)
 
     def state(i, x, t):
-        return SimpleNamespace(id=i, cls=2, position_m=np.array([x, 0.0, 0.75]), last_seen_s=t)
+        return SimpleNamespace(id=i, cls=2, position_m=np.array([x, 0.0, 0.75]), velocity_mps=(0.0, 0.0, 0.0),
+                               last_seen_s=t, observations=5)
 
     def states(t):  # one on the counted object, one on the far one, one on nothing
         return [state(10, 0.5, t), state(11, 80.0, t), state(12, 40.0, t)]
@@ -76,3 +77,32 @@ def test_hypotheses_on_objects_outside_the_ground_truth_set_are_ignored_not_fals
     assert result["mota"] == pytest.approx(1.0 - 3 / 3)  # only the three on nothing count as false positives
     without_world = score_steps([make_step(s.t_s, [counted], states(s.t_s)) for s in steps], EvalConfig())
     assert without_world["ignored_hypotheses"] == 0 and without_world["mota"] == pytest.approx(1.0 - 6 / 3)
+
+
+def test_mota_scores_the_reported_view_and_the_detected_ratio_what_the_map_holds():
+    """An object seen once is in the map but not reported: a miss for MOTA, yet detected (the paper's
+    criterion); a confirmed object the cameras missed for one step is reported where its velocity takes it."""
+    from types import SimpleNamespace
+
+    from livemap.config import MapConfig
+    from livemap.map import ObjectState
+    from tools.evaluate import EvalConfig, make_step, score_steps
+
+    truth = SimpleNamespace(id=1, cls="car", center_m=(0.0, 0.0, 0.75), size_m=(4.0, 1.8, 1.5), yaw_rad=0.0)
+
+    def car(t, observations, seen_s, x):
+        return ObjectState(7, 2, (x, 0.0, 0.75), (10.0, 0.0, 0.0), 0.9, 0.0, seen_s, ("v0",), observations)
+
+    def moved(t):
+        return SimpleNamespace(**{**vars(truth), "center_m": (10.0 * t, 0.0, 0.75)})
+
+    config = EvalConfig(map=MapConfig(report_min_observations=3, report_coast_s=0.1))
+    once = score_steps([make_step(0.0, [truth], [car(0.0, 1, 0.0, 0.0)], None, config.map)], config)
+    assert once["detected_ratio"] == 1.0 and once["misses"] == 1 and once["mota"] == 0.0
+    # seen at 0.0 s and 0.1 s, missed at 0.2 s: the map still holds it at 1.0 m, 3 m short of the truth's box
+    steps = [make_step(0.1, [moved(0.1)], [car(0.1, 3, 0.1, 1.0)], None, config.map),
+             make_step(0.2, [moved(0.2)], [car(0.2, 3, 0.1, 1.0)], None, config.map)]
+    coasted = score_steps(steps, config)
+    assert coasted["misses"] == 0 and coasted["false_positives"] == 0 and coasted["mota"] == 1.0
+    late = score_steps([make_step(0.3, [moved(0.3)], [car(0.3, 3, 0.1, 1.0)], None, config.map)], config)
+    assert late["misses"] == 1  # beyond report_coast_s: not reported

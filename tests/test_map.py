@@ -197,3 +197,27 @@ def test_spatial_index_stays_exact_while_objects_move(seed, n_objects, speed):
         assert a == b, f"frame {f}"
         indexed.apply(probe, use_index=True)
         brute.apply(probe, use_index=False)
+
+
+def test_reported_view_confirms_coasts_and_predicts():
+    from livemap.map import reported_view
+
+    config = MapConfig(report_min_observations=2, report_coast_s=0.25)
+    live = LiveMap(config)
+    live.apply(obs(0.0, [[0, 0, 1], [30, 0, 1]]))
+    assert [s.observations for s in live.objects()] == [1, 1]
+    assert reported_view(live.objects(), 0.0, config) == []  # each seen once: not confirmed
+    live.apply(obs(0.2, [[2, 0, 1]]))  # the first object again, 2 m on; the second is not seen
+    view = reported_view(live.objects(), 0.2, config)
+    assert [(s.id, s.observations) for s in view] == [(1, 2)]
+    velocity_x = live.objects()[0].velocity_mps[0]
+    assert velocity_x == pytest.approx(10.0, rel=0.05)
+    ahead = reported_view(live.objects(), 0.4, config)  # 0.2 s unseen: moved along its velocity
+    assert ahead[0].position_m[0] == pytest.approx(live.objects()[0].position_m[0] + 0.2 * velocity_x)
+    assert reported_view(live.objects(), 0.5, config) == []  # 0.3 s unseen: beyond report_coast_s
+    assert len(live) == 2  # the map keeps both until the TTL
+
+
+def test_report_coast_longer_than_the_ttl_is_refused():
+    with pytest.raises(ValueError, match="report_coast_s"):
+        MapConfig(ttl_s=0.5, report_coast_s=1.0)

@@ -24,10 +24,12 @@ def test_delta_and_snapshot_round_trip_rebuild_the_same_replica():
         back = wire.decode_delta(wire.decode(wire.encode_delta(d, 3)))
         assert back.version == d.version and back.frames == d.frames and back.removed == d.removed
         assert [s.position_m for s in back.changed] == [s.position_m for s in d.changed]
+        assert [s.observations for s in back.changed] == [s.observations for s in d.changed]
         direct.apply(d)
         wired.apply(back)
     assert direct.states.keys() == wired.states.keys()
     assert all(direct.states[k].position_m == wired.states[k].position_m for k in direct.states)
+    assert sorted(s.observations for s in wired.states.values()) == [4, 4]  # two objects, four frames
     assert all(np.array_equal(direct.store.latents(direct.store.slot_of[k]), wired.store.latents(wired.store.slot_of[k]))
                for k in direct.states)
     snap = wire.decode_snapshot(wire.decode(wire.encode_snapshot(live.snapshot(), 3)))
@@ -87,5 +89,14 @@ def test_bad_delta_contents():
     msg = wire.decode(wire.encode_delta(deltas[-1], 3))
     msg.arrays["feat_rows"] = np.array([99], np.int32)
     msg.arrays["feat"] = np.zeros((1, 3), np.float32)
+    with pytest.raises(wire.WireError, match="bad_shape"):
+        wire.decode_delta(msg)
+    msg = wire.decode(wire.encode_delta(deltas[-1], 3))
+    msg.arrays["obs"] = np.zeros_like(msg.arrays["obs"])
+    with pytest.raises(wire.WireError, match="bad_value") as err:
+        wire.decode_delta(msg)
+    assert "obs" in str(err.value)
+    msg = wire.decode(wire.encode_delta(deltas[-1], 3))
+    del msg.arrays["obs"]  # a delta of protocol 1, which had no observation counts
     with pytest.raises(wire.WireError, match="bad_shape"):
         wire.decode_delta(msg)

@@ -25,7 +25,7 @@ import yaml
 
 from livemap import wire
 from livemap.config import GeneratorConfig
-from livemap.map import LocalMapReplica
+from livemap.map import LocalMapReplica, reported_view
 from livemap.trace import open_trace, write_json_atomic
 from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth,
                             world_objects)
@@ -226,7 +226,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     config = EvalConfig()
     truth = visible_truth(trace, config)
     world = world_objects(trace)
-    steps = [make_step(t, truth.get(t, []), states, world.get(t)) for t, states in sorted(observer.states_by_t.items())]
+    steps = [make_step(t, truth.get(t, []), states, world.get(t), config.map)
+             for t, states in sorted(observer.states_by_t.items())]
     accuracy = score_steps(steps, config)
     result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats,
               "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],
@@ -234,13 +235,13 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                            "ground_truth": accuracy["ground_truth"]},
               "observer": {"deltas": observer.deltas, "gaps": observer.gaps},
               "data_plane": data_plane}
-    _plots(out_dir, all_latency, trace, observer)
+    _plots(out_dir, all_latency, trace, observer, config.map)
     if json_path:
         write_json_atomic(Path(json_path), result)
     return result
 
 
-def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapObserver) -> None:
+def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapObserver, map_config) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -268,10 +269,10 @@ def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapO
     fig, ax = plt.subplots(figsize=(7, 7))
     gt = np.array([o.center_m for o in truth["objects"].values()])
     ax.scatter(gt[:, 0], gt[:, 1], s=12, facecolors="none", edgecolors="grey", label="ground truth")
-    states = [s for s in observer.states_by_t[t_last] if abs(s.last_seen_s - t_last) < 1.0]
+    states = reported_view(observer.states_by_t[t_last], t_last, map_config)
     if states:
         pos = np.array([s.position_m for s in states])
-        ax.scatter(pos[:, 0], pos[:, 1], s=10, c="tab:red", label="map")
+        ax.scatter(pos[:, 0], pos[:, 1], s=10, c="tab:red", label="map (reported)")
     ax.set_aspect("equal")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")

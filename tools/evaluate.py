@@ -12,9 +12,11 @@ What is scored
   ``match_radius_m`` (1 m). A map object's identity is the ground-truth object it was most often associated
   with over the whole trace (the same global assignment IDF1 uses); ``detected_ratio`` is detected over
   ground truth, summed over steps.
-* CLEAR-MOT and identity metrics from py-motmetrics (MOTA, MOTP in metres, IDF1, identity switches) on
-  world positions, with the objects the map updated at that step as hypotheses and ``match_radius_m`` as
-  the distance limit; per class the same with each class alone. A hypothesis within ``match_radius_m`` of
+* CLEAR-MOT and identity metrics from py-motmetrics (MOTA, MOTP in metres, IDF1, identity switches, and
+  MOTA's misses and false positives) on world positions, with the map's reported view at that step as
+  hypotheses (``livemap.map.reported_view``: confirmed objects seen within ``map.report_coast_s``, moved to
+  the step) and ``match_radius_m`` as the distance limit; per class the same with each class alone. The
+  detected ratio judges what the map holds, the paper's criterion; MOTA what it reports. A hypothesis within ``match_radius_m`` of
   a real object that the ground-truth set leaves out (beyond ``range_m``, mostly hidden, too small) and of
   no counted one is ignored, neither a hit nor a false positive, as MOT benchmarks treat detections of
   their "ignore" objects; ``ignored_hypotheses`` counts them. (The oracle sees exactly the counted set,
@@ -38,7 +40,7 @@ from scipy.optimize import linear_sum_assignment
 from livemap.classes import CLASS_NAMES
 from livemap.config import DataPlaneConfig, DetectionConfig, MapConfig, StrictModel
 from livemap.detection import OracleDetector
-from livemap.map import LiveMap, LocalMapReplica
+from livemap.map import LiveMap, LocalMapReplica, reported_view
 from livemap.pipeline import DataPlane, Intermediate, data_plane_from_config, oracle_detect
 from livemap.trace import observable, open_trace
 from pydantic import Field
@@ -100,7 +102,10 @@ class _Step:
     map_ids: list[int]
     map_cls: list[int]
     map_pos: np.ndarray
-    updated: np.ndarray  # bool per map object: updated at this step (the MOT hypotheses)
+    updated: np.ndarray  # bool per map object: updated at this step (what the identity votes count)
+    hyp_ids: list[int]  # the reported view: the MOT hypotheses
+    hyp_cls: list[int]
+    hyp_pos: np.ndarray
     uncounted_boxes: list = field(default_factory=list)  # real objects outside the ground-truth set
 
 
@@ -122,18 +127,22 @@ def visible_truth(trace, config: EvalConfig) -> dict[float, list]:
     return {t: [steps[t]["objects"][i] for i in sorted(visible.get(t, ()))] for t in sorted(steps)}
 
 
-def make_step(t_s: float, truths: list, states, world: Mapping | None = None) -> _Step:
-    """The ground truth and the map at one step; the map objects updated at ``t_s`` are the hypotheses.
-    ``world`` (id -> object, every object at the step) gives the real objects outside the ground-truth set."""
+def make_step(t_s: float, truths: list, states, world: Mapping | None = None,
+              map_config: MapConfig | None = None) -> _Step:
+    """The ground truth and the map at one step; the map's reported view at ``t_s`` (``map_config``'s rule)
+    gives the hypotheses. ``world`` (id -> object, every object at the step) gives the real objects outside
+    the ground-truth set."""
     states = list(states)
     updated = np.array([abs(s.last_seen_s - t_s) < 1e-9 for s in states], bool)
+    reported = reported_view(states, t_s, map_config or MapConfig())
     counted = {o.id for o in truths}
     uncounted = [(o.center_m, o.size_m, o.yaw_rad) for i, o in (world or {}).items() if i not in counted]
     return _Step(t_s, [o.id for o in truths], [o.cls for o in truths],
                  [(o.center_m, o.size_m, o.yaw_rad) for o in truths],
                  np.array([o.center_m for o in truths]).reshape(-1, 3), [s.id for s in states],
                  [s.cls for s in states], np.array([s.position_m for s in states]).reshape(-1, 3), updated,
-                 uncounted)
+                 [s.id for s in reported], [s.cls for s in reported],
+                 np.array([s.position_m for s in reported]).reshape(-1, 3), uncounted)
 
 
 def world_objects(trace) -> dict[float, Mapping]:
@@ -177,7 +186,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
 
     def close_step(t_s: float) -> None:
         states = live.objects()
-        steps.append(make_step(t_s, truth.get(t_s, []), states, world.get(t_s)))
+        steps.append(make_step(t_s, truth.get(t_s, []), states, world.get(t_s), config.map))
         if writer:
             write_tracks(writer, t_s, states)
 
@@ -263,38 +272,40 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
                 k = ks[int(np.argmin(d))]
                 errors_box.append(float(d.min()))
                 errors_centre.append(float(np.linalg.norm(st.map_pos[k] - st.gt_centres[g])))
-        hyp = np.flatnonzero(st.updated)
+        hyp = np.arange(len(st.hyp_ids))
         if len(hyp) and st.uncounted_boxes:  # on a real object the set leaves out: neither right nor wrong
-            on_uncounted = _box_distances(st.uncounted_boxes, st.map_pos[hyp]).min(0) < config.match_radius_m
-            on_counted = (_box_distances(st.gt_boxes, st.map_pos[hyp]).min(0) < config.match_radius_m
+            on_uncounted = _box_distances(st.uncounted_boxes, st.hyp_pos).min(0) < config.match_radius_m
+            on_counted = (_box_distances(st.gt_boxes, st.hyp_pos).min(0) < config.match_radius_m
                           if st.gt_boxes else np.zeros(len(hyp), bool))
             ignore = on_uncounted & ~on_counted
             ignored_hypotheses += int(ignore.sum())
             hyp = hyp[~ignore]
         for name, acc in accumulators.items():
             gsel = [g for g, c in enumerate(st.gt_cls) if name == "all" or c == name]
-            hsel = [h for h in hyp if name == "all" or CLASS_NAMES[st.map_cls[h]] == name]
+            hsel = [h for h in hyp if name == "all" or CLASS_NAMES[st.hyp_cls[h]] == name]
             if name != "all" and not gsel and not hsel:
                 continue
-            dist = _box_distances([st.gt_boxes[g] for g in gsel], st.map_pos[hsel]) if gsel and hsel else \
+            dist = _box_distances([st.gt_boxes[g] for g in gsel], st.hyp_pos[hsel]) if gsel and hsel else \
                 np.zeros((len(gsel), len(hsel)))
             if name == "all" and gsel and hsel:
-                cls_ok = np.array([[CLASS_NAMES[st.map_cls[h]] == st.gt_cls[g] for h in hsel] for g in gsel])
+                cls_ok = np.array([[CLASS_NAMES[st.hyp_cls[h]] == st.gt_cls[g] for h in hsel] for g in gsel])
                 dist = np.where(cls_ok, dist, np.nan)
             dist = np.where(dist < config.match_radius_m, dist, np.nan)
-            acc.update([st.gt_ids[g] for g in gsel], [st.map_ids[h] for h in hsel], dist)
+            acc.update([st.gt_ids[g] for g in gsel], [st.hyp_ids[h] for h in hsel], dist)
 
     mh = mm.metrics.create()
     names = [n for n, acc in accumulators.items() if len(acc.events)]
     summary = mh.compute_many([accumulators[n] for n in names], names=names,
-                              metrics=["mota", "motp", "idf1", "num_switches", "num_objects"]) if names else None
+                              metrics=["mota", "motp", "idf1", "num_switches", "num_misses",
+                                       "num_false_positives", "num_objects"]) if names else None
 
     def row(name: str) -> dict:
         if summary is None or name not in names:
-            return {"mota": None, "motp_m": None, "idf1": None, "id_switches": 0}
+            return {"mota": None, "motp_m": None, "idf1": None, "id_switches": 0, "misses": 0, "false_positives": 0}
         r = summary.loc[name]
         return {"mota": _num(r["mota"]), "motp_m": _num(r["motp"]), "idf1": _num(r["idf1"]),
-                "id_switches": int(r["num_switches"])}
+                "id_switches": int(r["num_switches"]), "misses": int(r["num_misses"]),
+                "false_positives": int(r["num_false_positives"])}
 
     per_class = {}
     for cls in CLASS_NAMES:
@@ -330,9 +341,12 @@ def format_result(r: dict) -> str:
              f"detected ratio {f(r['detected_ratio'])} ({r['detected']}/{r['ground_truth']})  MOTA {f(r['mota'])}  "
              f"MOTP {f(r['motp_m'])} m  IDF1 {f(r['idf1'])}  ID switches {r['id_switches']}  "
              f"RMSE {f(r['rmse_m'])} m (to the box; {f(r['rmse_centre_m'])} m to its centre)",
-             f"{'class':<14} {'truth':>6} {'detected':>9} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5}"]
+             f"MOTA's errors: {r['misses']} misses, {r['false_positives']} false positives, {r['id_switches']} ID "
+             f"switches; {r['ignored_hypotheses']} hypotheses on uncounted objects ignored",
+             f"{'class':<14} {'truth':>6} {'detected':>9} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5} {'miss':>5} {'FP':>5}"]
     for cls, row in r["per_class"].items():
         lines.append(f"{cls:<14} {row['ground_truth']:>6} {f(row['detected_ratio']):>9} {f(row.get('mota')):>7} "
-                     f"{f(row.get('idf1')):>7} {row.get('id_switches', 0):>5}")
+                     f"{f(row.get('idf1')):>7} {row.get('id_switches', 0):>5} {row.get('misses', 0):>5} "
+                     f"{row.get('false_positives', 0):>5}")
     lines.append(f"shipped {r['bytes_per_frame']} B/frame (raw {r['raw_bytes_per_frame']} B); counters {r['counters']}")
     return "\n".join(lines)
