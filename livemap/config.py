@@ -234,8 +234,8 @@ class MapConfig(StrictModel):
 class DetectionConfig(StrictModel):
     """What an ONNX detector keeps of its raw output."""
 
-    # 0.45: the shipped detector's best trade-off of detected ratio against MOTA on a tuning trace
-    # (intersection seed 114; models/MODEL_CARD.md); lower finds a little more and adds false positives.
+    # 0.45: the shipped detector's best trade-off of detected ratio against MOTA on tuning traces
+    # (intersection seeds 114, 115; models/MODEL_CARD.md); lower finds a little more and adds false positives.
     conf_threshold: float = Field(0.45, ge=0.0, le=1.0, description="objectness x class score to keep a box")
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="NMS overlap")
     nms_class_groups: list[list[str]] = Field(
