@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -307,7 +308,8 @@ class YoloDataset(Dataset):
     """
 
     def __init__(self, data: DataConfig | Path | str, split: str, input_size: int | Sequence[int],
-                 augment: Augment | None = None, seed: int = 0, canvas_size: int | Sequence[int] | None = None):
+                 augment: Augment | None = None, seed: int = 0, canvas_size: int | Sequence[int] | None = None,
+                 cache_images: bool = False):
         self.config = data if isinstance(data, DataConfig) else load_data_yaml(data)
         self.split = split
         self.input_size_wh = as_size_wh(input_size)
@@ -323,6 +325,10 @@ class YoloDataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.samples = load_samples(self.config, split)
+        # ``cache_images``: keep each letterboxed image in memory after its first read (decoding is most
+        # of the loading time); given up, with a warning, when the whole split would not fit in half the
+        # memory available
+        self._cache: dict[int, tuple[np.ndarray, Letterbox, int, int]] | None = {} if cache_images else None
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -338,9 +344,14 @@ class YoloDataset(Dataset):
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray, ImageInfo]:
         """Letterboxed (and, when training, augmented) RGB uint8 image, targets in input pixels, and info."""
         sample = self.samples[index]
-        rgb = read_image_rgb(sample.image_path)
-        h0, w0 = rgb.shape[:2]
-        image, fit = letterbox(rgb, self.canvas_size_wh or self.input_size_wh)
+        cached = self._cache.get(index) if self._cache is not None else None
+        if cached is None:
+            rgb = read_image_rgb(sample.image_path)
+            h0, w0 = rgb.shape[:2]
+            image, fit = letterbox(rgb, self.canvas_size_wh or self.input_size_wh)
+            self._remember(index, image, fit, w0, h0)
+        else:
+            image, fit, w0, h0 = cached
         cls, cxcywh = sample.labels[:, :1], sample.labels[:, 1:].astype(np.float64)
         # normalised edges -> input-pixel edges: input = image * scale + pad
         centre = cxcywh[:, :2] * (w0 * fit.scale_x, h0 * fit.scale_y) + (fit.pad_left_px, fit.pad_top_px)
@@ -364,6 +375,24 @@ class YoloDataset(Dataset):
                 image = hsv_jitter(image, rng, aug.hsv_h, aug.hsv_s, aug.hsv_v)
         targets = np.concatenate([cls, (boxes[:, :2] + boxes[:, 2:]) / 2.0, boxes[:, 2:] - boxes[:, :2]], axis=1)
         return image, targets.astype(np.float32).reshape(-1, 5), ImageInfo(sample.image_path, w0, h0, fit)
+
+    def _remember(self, index: int, image: np.ndarray, fit: Letterbox, w0: int, h0: int) -> None:
+        if self._cache is None:
+            return
+        if not self._cache:
+            need = image.nbytes * len(self.samples)
+            try:
+                available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+            except (ValueError, OSError, AttributeError):  # not Linux: trust the caller
+                available = None
+            if available is not None and need > available // 2:
+                log.warning("%s: caching the %s split would take %.1f GB of %.1f GB available; reading from "
+                            "disk instead", self.config.yaml_path, self.split, need / 1e9, available / 1e9)
+                self._cache = None
+                return
+            log.info("caching the %s split in memory (about %.1f GB)", self.split, need / 1e9)
+        image.flags.writeable = False  # augmentation makes new arrays; a cached image must never change
+        self._cache[index] = (image, fit, w0, h0)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, ImageInfo]:
         image, targets, info = self.load(index)

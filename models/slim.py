@@ -91,7 +91,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          rounds: int = 2, epochs: int = 4, batch: int = 16, imgsz=320, canvas=None, lr: float = 1e-3,
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
          min_fraction: float = 0.0, latency_runs: int = 30,
-         final_epochs: int | None = None, progress: bool = True) -> dict[str, Any]:
+         final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
+         cache_images: bool = False) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -142,7 +143,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
                            latency_runs) | {"threshold": pruned_ckpt["threshold"]})
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
-              resume=(round_dir / LAST).exists(), init_weights=pruned_path, canvas_size=canvas, progress=progress)
+              resume=(round_dir / LAST).exists(), init_weights=pruned_path, canvas_size=canvas, progress=progress,
+              channels_last=channels_last, cache_images=cache_images)
         tuned, _ = load_checkpoint(round_dir / BEST)
         record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
                        latency_runs))
@@ -154,7 +156,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         stage = f"round {rounds} fine-tuned to {final_epochs} epochs"
         if stage not in done:
             train(data, round_dir, final_epochs, batch, imgsz, lr, seed, "auto", 0.0, resume=True,
-                  init_weights=round_dir / "pruned.pt", canvas_size=canvas, progress=progress)
+                  init_weights=round_dir / "pruned.pt", canvas_size=canvas, progress=progress,
+                  channels_last=channels_last, cache_images=cache_images)
             tuned, _ = load_checkpoint(round_dir / BEST)
             record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs))
     report["final"] = str(current)
@@ -206,6 +209,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "onnxruntime's CPU blocks; the same outputs, faster on the CPU)")
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--channels-last", action="store_true", help="fine-tune in NHWC layout (faster on CPU)")
+    parser.add_argument("--cache-images", action="store_true", help="keep the training images in memory")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not 0.0 <= args.min_fraction <= 1.0:
@@ -220,7 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   rounds=args.rounds, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz, canvas=args.canvas,
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
                   channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
-                  final_epochs=args.final_epochs, progress=not args.no_progress)
+                  final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
+                  cache_images=args.cache_images)
     print(format_table(report))
     if args.export is not None:
         model, ckpt = load_checkpoint(report["final"])

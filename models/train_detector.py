@@ -83,7 +83,7 @@ def model_checkpoint(model: YoloV3Tiny, names: Sequence[str], input_size_wh: tup
     return {"format": CHECKPOINT_FORMAT, "num_classes": model.num_classes, "names": list(names),
             "widths": dict(model.widths), "anchors": [[list(p) for p in head] for head in model.anchors],
             "input_size": list(input_size_wh), "data_hash": data_hash_hex,
-            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **extra}
+            "model": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, **extra}
 
 
 def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") -> tuple[YoloV3Tiny, dict[str, Any]]:
@@ -199,7 +199,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           widths: Mapping[int, int] | Sequence[int] | None = None, *, optimizer: str = "adamw",
           weight_decay: float = 5e-4, warmup_epochs: float = 1.0, augment: Augment | None = None,
           workers: int | None = None, progress: bool = True,
-          canvas_size: int | Sequence[int] | None = None) -> dict[str, Any]:
+          canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
+          cache_images: bool = False) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -208,6 +209,10 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     ``canvas_size``: train on random ``input_size`` windows of images letterboxed to this larger size, and
     validate (and record as the model's input size) at the canvas: small objects keep the scale they
     have at inference while a step costs only the window (``models.dataset.random_crop``).
+    ``channels_last``: train in NHWC memory layout, which oneDNN's CPU convolutions and max-pooling run
+    faster (``bench/bench_training.py``); the same model, up to the order of float sums.
+    ``cache_images``: keep the letterboxed training images in memory after the first epoch (decoding is
+    most of the loading; ``models.dataset.YoloDataset``); needs ``workers`` 0, whose process keeps them.
     """
     size_wh = as_size_wh(input_size)
     canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
@@ -227,7 +232,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     torch.manual_seed(seed)
     config = load_data_yaml(data_yaml)
     digest = data_hash(config)
-    train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed, canvas_size=canvas_wh)
+    train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed, canvas_size=canvas_wh,
+                            cache_images=cache_images)
     YoloDataset(config, "val", infer_wh)  # check the val labels now, not after the first epoch
 
     start_epoch, best_map50, best_epoch = 0, None, None
@@ -246,7 +252,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             init_head_biases(model, size_wh)
         out.mkdir(parents=True, exist_ok=True)
         (out / METRICS).write_text("", encoding="utf-8")
-    model.to(dev).train()
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    model.to(dev, memory_format=memory_format).train()
     opt = make_optimizer(model, optimizer, lr, weight_decay)
     if resume:
         opt.load_state_dict(checkpoint["optimizer"])
@@ -255,11 +262,15 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     steps_per_epoch = math.ceil(len(train_set) / batch_size)
     total_steps = epochs * steps_per_epoch
     warmup_steps = min(max(1, round(warmup_epochs * steps_per_epoch)), max(1, total_steps // 2))
-    workers = (4 if dev.type == "cuda" else 0) if workers is None else workers
+    workers = (4 if dev.type == "cuda" and not cache_images else 0) if workers is None else workers
+    if cache_images and workers:
+        raise ValueError(f"cache_images needs workers=0 (got {workers}): loader processes start anew each epoch "
+                         "and would keep nothing")
     settings = {"epochs": epochs, "batch_size": batch_size, "input_size": list(size_wh), "lr": lr, "seed": seed,
                 "canvas_size": None if canvas_wh is None else list(canvas_wh),
                 "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
                 "warmup_epochs": warmup_epochs, "init_weights": None if init_weights is None else str(init_weights),
+                "channels_last": channels_last, "cache_images": cache_images,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs)
@@ -278,7 +289,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             step = epoch * steps_per_epoch + i
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, total_steps, warmup_steps, lr)
-            loss, parts = criterion(model(images.to(dev, non_blocking=True)), targets.to(dev))
+            loss, parts = criterion(model(images.to(dev, non_blocking=True, memory_format=memory_format)),
+                                    targets.to(dev))
             if penalty is not None:
                 l1 = penalty(model)
                 loss = loss + sparsity_l1 * l1
@@ -354,12 +366,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--widths", default=None, help="comma-separated widths of the 11 batch-norm convs")
     parser.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw")
     parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--channels-last", action="store_true",
+                        help="NHWC memory layout: faster on CPU (bench/bench_training.py); sums in another order")
+    parser.add_argument("--cache-images", action="store_true",
+                        help="keep the letterboxed training images in memory after the first epoch (--workers 0)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
-                    workers=args.workers, canvas_size=args.canvas)
+                    workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
+                    cache_images=args.cache_images)
     print(json.dumps(summary, indent=2))
     return 0
 

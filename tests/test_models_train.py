@@ -322,3 +322,39 @@ def test_evaluate_a_torch_model_on_a_dataset_of_its_own_classes(tmp_path):
     assert result["images"] == 4 and result["objects"] > 0 and result["detections"] > 0
     assert 0.0 <= result["map50_95"] <= result["map50"] <= 1.0 and result["latency_ms_median"] > 0
     assert model.training  # evaluation runs in eval mode and gives the model back as it was
+
+
+def test_cached_images_train_the_same_weights_and_stay_unchanged(data_yaml, tmp_path):
+    kwargs = dict(epochs=2, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=3, device="cpu", widths=SMALL_WIDTHS,
+                  progress=False)
+    train(data_yaml, tmp_path / "disk", **kwargs)
+    train(data_yaml, tmp_path / "cached", cache_images=True, **kwargs)
+    a, _ = load_checkpoint(tmp_path / "disk" / "last.pt")
+    b, ckpt = load_checkpoint(tmp_path / "cached" / "last.pt")
+    assert ckpt["settings"]["cache_images"] is True
+    for key, value in a.state_dict().items():
+        assert torch.equal(b.state_dict()[key], value), key  # the same images, bit for bit
+
+    data = YoloDataset(data_yaml, "train", IMGSZ, Augment(), seed=1, cache_images=True)
+    first = [data[i][0] for i in range(len(data))]
+    assert len(data._cache) == len(data)
+    assert all(not image.flags.writeable for image, *_ in data._cache.values())
+    again = [data[i][0] for i in range(len(data))]  # same epoch: the same draws, now from memory
+    assert all(torch.equal(x, y) for x, y in zip(first, again))
+    with pytest.raises(ValueError, match="workers=0"):
+        train(data_yaml, tmp_path / "workers", cache_images=True, workers=1, **kwargs)
+
+
+def test_channels_last_training_is_the_same_model(data_yaml, tmp_path):
+    """NHWC changes only the order of float sums: one epoch lands where the NCHW one does, to rounding."""
+    kwargs = dict(epochs=1, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=5, device="cpu", widths=SMALL_WIDTHS,
+                  progress=False)
+    train(data_yaml, tmp_path / "nchw", **kwargs)
+    train(data_yaml, tmp_path / "nhwc", channels_last=True, **kwargs)
+    a, _ = load_checkpoint(tmp_path / "nchw" / "last.pt")
+    b, ckpt = load_checkpoint(tmp_path / "nhwc" / "last.pt")
+    assert ckpt["settings"]["channels_last"] is True
+    assert all(v.is_contiguous() for v in ckpt["model"].values())  # checkpoints do not depend on the layout
+    x = torch.rand(2, 3, IMGSZ, IMGSZ)
+    for out_a, out_b in zip(a(x), b(x)):
+        torch.testing.assert_close(out_b, out_a, rtol=1e-3, atol=1e-3)
