@@ -2,10 +2,11 @@
 side in one run (interleaved rounds, so machine noise falls on all alike).
 
 Each measurement is the second of two real ``models.train_detector.train`` epochs (augmentation, loss,
-the L1 penalty, AdamW; the second, so that an image cache is full) over the same images with the same seed, on a subset of a YOLO dataset's training split (what
-``models.training_data`` writes), at the shipped recipe's sizes (320x320 windows of a 640x480 canvas,
-batch 16); the number is the trainer's own ``train_images_per_s`` (the loop, not its validation). The
-recipe the shipped detector was built with is the first configuration; the ratio is its time over each.
+the L1 penalty, AdamW; the second, so that an image cache is full) over the same images with the same
+seed, on a subset of a YOLO dataset's training split (what ``models.training_data`` writes), at the
+shipped recipe's sizes (320x320 windows of a 640x480 canvas, batch 16); the number is the trainer's own
+``train_images_per_s`` (the loop, not its validation). The recipe the shipped detector was built with is
+the first configuration; the ratio is its time over each.
 
     .venv/bin/python bench/bench_training.py --data .cache/model-data/data.yaml [--images 96 --rounds 2
         --widths W,W,... --json PATH]

@@ -16,10 +16,10 @@ What is scored
   MOTA's misses and false positives) on world positions, with the map's reported view at that step as
   hypotheses (``livemap.map.reported_view``: confirmed objects seen within ``map.report_coast_s``, moved to
   the step) and ``match_radius_m`` as the distance limit; per class the same with each class alone. The
-  detected ratio judges what the map holds, the paper's criterion; MOTA what it reports. A hypothesis within ``match_radius_m`` of
-  a real object that the ground-truth set leaves out (beyond ``range_m``, mostly hidden, too small) and of
-  no counted one is ignored, neither a hit nor a false positive, as MOT benchmarks treat detections of
-  their "ignore" objects; ``ignored_hypotheses`` counts them. (The oracle sees exactly the counted set,
+  detected ratio judges what the map holds, the paper's criterion; MOTA what it reports. A hypothesis
+  within ``match_radius_m`` of a real object that the ground-truth set leaves out (beyond ``range_m``,
+  mostly hidden, too small) and of no counted one is ignored, neither a hit nor a false positive, as MOT
+  benchmarks treat detections of their "ignore" objects; ``ignored_hypotheses`` counts them. (The oracle sees exactly the counted set,
   so this only matters for real detectors.)
 """
 
