@@ -97,6 +97,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
     out.mkdir(parents=True, exist_ok=True)
+    trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
+                           cache_images=cache_images)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -143,8 +145,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
                            latency_runs) | {"threshold": pruned_ckpt["threshold"]})
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
-              resume=(round_dir / LAST).exists(), init_weights=pruned_path, canvas_size=canvas, progress=progress,
-              channels_last=channels_last, cache_images=cache_images)
+              resume=(round_dir / LAST).exists(), init_weights=pruned_path, **trainer_options)
         tuned, _ = load_checkpoint(round_dir / BEST)
         record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
                        latency_runs))
@@ -156,8 +157,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         stage = f"round {rounds} fine-tuned to {final_epochs} epochs"
         if stage not in done:
             train(data, round_dir, final_epochs, batch, imgsz, lr, seed, "auto", 0.0, resume=True,
-                  init_weights=round_dir / "pruned.pt", canvas_size=canvas, progress=progress,
-                  channels_last=channels_last, cache_images=cache_images)
+                  init_weights=round_dir / "pruned.pt", **trainer_options)
             tuned, _ = load_checkpoint(round_dir / BEST)
             record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs))
     report["final"] = str(current)

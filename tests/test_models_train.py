@@ -324,14 +324,20 @@ def test_evaluate_a_torch_model_on_a_dataset_of_its_own_classes(tmp_path):
     assert model.training  # evaluation runs in eval mode and gives the model back as it was
 
 
+def train_both_ways(data_yaml, tmp_path, option: str, epochs: int, seed: int):
+    """The same small run without and with a trainer option: both models, and the checkpoint of the second."""
+    kwargs = dict(epochs=epochs, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=seed, device="cpu",
+                  widths=SMALL_WIDTHS, progress=False)
+    train(data_yaml, tmp_path / "without", **kwargs)
+    train(data_yaml, tmp_path / "with", **kwargs, **{option: True})
+    a, _ = load_checkpoint(tmp_path / "without" / "last.pt")
+    b, ckpt = load_checkpoint(tmp_path / "with" / "last.pt")
+    assert ckpt["settings"][option] is True
+    return a, b, ckpt, kwargs
+
+
 def test_cached_images_train_the_same_weights_and_stay_unchanged(data_yaml, tmp_path):
-    kwargs = dict(epochs=2, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=3, device="cpu", widths=SMALL_WIDTHS,
-                  progress=False)
-    train(data_yaml, tmp_path / "disk", **kwargs)
-    train(data_yaml, tmp_path / "cached", cache_images=True, **kwargs)
-    a, _ = load_checkpoint(tmp_path / "disk" / "last.pt")
-    b, ckpt = load_checkpoint(tmp_path / "cached" / "last.pt")
-    assert ckpt["settings"]["cache_images"] is True
+    a, b, _, kwargs = train_both_ways(data_yaml, tmp_path, "cache_images", epochs=2, seed=3)
     for key, value in a.state_dict().items():
         assert torch.equal(b.state_dict()[key], value), key  # the same images, bit for bit
 
@@ -347,13 +353,7 @@ def test_cached_images_train_the_same_weights_and_stay_unchanged(data_yaml, tmp_
 
 def test_channels_last_training_is_the_same_model(data_yaml, tmp_path):
     """NHWC changes only the order of float sums: one epoch lands where the NCHW one does, to rounding."""
-    kwargs = dict(epochs=1, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=5, device="cpu", widths=SMALL_WIDTHS,
-                  progress=False)
-    train(data_yaml, tmp_path / "nchw", **kwargs)
-    train(data_yaml, tmp_path / "nhwc", channels_last=True, **kwargs)
-    a, _ = load_checkpoint(tmp_path / "nchw" / "last.pt")
-    b, ckpt = load_checkpoint(tmp_path / "nhwc" / "last.pt")
-    assert ckpt["settings"]["channels_last"] is True
+    a, b, ckpt, _ = train_both_ways(data_yaml, tmp_path, "channels_last", epochs=1, seed=5)
     assert all(v.is_contiguous() for v in ckpt["model"].values())  # checkpoints do not depend on the layout
     x = torch.rand(2, 3, IMGSZ, IMGSZ)
     for out_a, out_b in zip(a(x), b(x)):
