@@ -41,24 +41,27 @@ bench: setup
 	$(PY) bench/bench_runtime.py
 	$(PY) bench/bench_detector.py
 
-# Rebuild the shipped models from freshly generated traces (hours on two cores; every step resumes).
+# Rebuild the shipped models from freshly generated traces (about 2 hours on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.
 MODEL_DATA ?= .cache/model-data
 RUNS ?= .cache/runs
 VAE_SEEDS := 100 101 102 103 104 105
 resume_if = $$([ -e $(1)/last.pt ] && echo --resume)
+# NHWC layout and the letterboxed images kept in memory (about 3.2 GB): 0.71 of the time per step (bench_training)
+TRAINER_OPTIONS := --channels-last --cache-images
+SLIM_ARGS = --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
+  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 \
+  --channel-multiple 8 --min-fraction 0.15 $(TRAINER_OPTIONS)
+
 models: setup
 	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --no-progress
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
-	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(call resume_if,$(RUNS)/base)
-	# the shipped detector's last round was fine-tuned to 10 epochs, then continued to 24 (each continuation
+	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) $(call resume_if,$(RUNS)/base)
+	# the shipped detector's last round was fine-tuned to 12 epochs, then continued to 24 (each continuation
 	# restarts the cosine schedule), so both steps are needed to reproduce it
-	$(PY) -m models.slim --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
-	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --final-epochs 10 --imgsz 320 --canvas 640x480 \
-	  --sparsity-l1 5e-4 --no-progress
-	$(PY) -m models.slim --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
-	  --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --final-epochs 24 --imgsz 320 --canvas 640x480 \
-	  --sparsity-l1 5e-4 --export models/detector.onnx --pad-channels 8 --version 1.2 --no-progress
+	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 12 --no-progress
+	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 24 --export models/detector.onnx --pad-channels 16 --version 1.3 \
+	  --no-progress
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx
 	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \

@@ -205,8 +205,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="in the last round each layer keeps at least this fraction of its channels")
     parser.add_argument("--export", type=Path, default=None, help="write the final model as this ONNX file")
     parser.add_argument("--pad-channels", type=int, default=1,
-                        help="export with widths padded by exact-zero channels to a multiple of this (8: "
-                             "onnxruntime's CPU blocks; the same outputs, faster on the CPU)")
+                        help="export with widths padded by exact-zero channels to a multiple of this (the same "
+                             "outputs, faster on the CPU: onnxruntime's convolution blocks are 16 channels "
+                             "with AVX-512, 8 with AVX2)")
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--channels-last", action="store_true", help="fine-tune in NHWC layout (faster on CPU)")
