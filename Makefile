@@ -41,7 +41,7 @@ bench: setup
 	$(PY) bench/bench_runtime.py
 	$(PY) bench/bench_detector.py
 
-# Rebuild the shipped models from freshly generated traces (about 2 hours on two cores; every step resumes).
+# Rebuild the shipped models from freshly generated traces (about 2 h 15 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.
 MODEL_DATA ?= .cache/model-data
 RUNS ?= .cache/runs
@@ -57,10 +57,10 @@ models: setup
 	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --no-progress
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
 	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) $(call resume_if,$(RUNS)/base)
-	# the shipped detector's last round was fine-tuned to 12 epochs, then continued to 24 (each continuation
-	# restarts the cosine schedule), so both steps are needed to reproduce it
-	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 12 --no-progress
-	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 24 --export models/detector.onnx --pad-channels 16 --version 1.3 \
+	# the shipped detector's last round was fine-tuned to 12 epochs, continued to 24, then to 36 (each
+	# continuation restarts the cosine schedule), so every step is needed to reproduce it
+	for epochs in 12 24; do $(PY) -m models.slim $(SLIM_ARGS) --final-epochs $$epochs --no-progress || exit 1; done
+	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 36 --export models/detector.onnx --pad-channels 16 --version 1.4 \
 	  --no-progress
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx
