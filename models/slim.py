@@ -92,13 +92,13 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
          min_fraction: float = 0.0, latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
-         cache_images: bool = False) -> dict[str, Any]:
+         cache_images: bool = False, repeat_threshold: float | None = None) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
     out.mkdir(parents=True, exist_ok=True)
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
-                           cache_images=cache_images)  # every fine-tune alike
+                           cache_images=cache_images, repeat_threshold=repeat_threshold)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -211,9 +211,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--channels-last", action="store_true", help="fine-tune in NHWC layout (faster on CPU)")
+    parser.add_argument("--repeat-threshold", type=float, default=None,
+                        help="fine-tune with repeat-factor sampling (models.train_detector --repeat-threshold)")
     parser.add_argument("--cache-images", action="store_true", help="keep the training images in memory")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.repeat_threshold is not None and not 0.0 < args.repeat_threshold <= 1.0:
+        parser.error(f"--repeat-threshold {args.repeat_threshold}: must be within (0, 1]")
     if not 0.0 <= args.min_fraction <= 1.0:
         parser.error(f"--min-fraction {args.min_fraction}: must be within 0..1")
     if args.channel_multiple < 1 or args.min_channels < 1:
@@ -227,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
                   channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
-                  cache_images=args.cache_images)
+                  cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
     print(format_table(report))
     if args.export is not None:
         model, ckpt = load_checkpoint(report["final"])

@@ -30,12 +30,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, WeightedRandomSampler
 from tqdm import tqdm
 
 from livemap.classes import CLASS_INDEX, COCO_IDS
 from models.dataset import (Augment, DataConfig, YoloDataset, as_size_wh, collate, label_path_for, list_images,
-                            load_data_yaml)
+                            load_data_yaml, repeat_factors)
 from models.evaluate_detector import evaluate
 from models.loss import YoloLoss
 from models.yolo import HEAD_CONVS, MAX_STRIDE, YoloV3Tiny, resolve_widths
@@ -200,7 +200,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           weight_decay: float = 5e-4, warmup_epochs: float = 1.0, augment: Augment | None = None,
           workers: int | None = None, progress: bool = True,
           canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
-          cache_images: bool = False) -> dict[str, Any]:
+          cache_images: bool = False, repeat_threshold: float | None = None) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -213,6 +213,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     faster (``bench/bench_training.py``); the same model, up to the order of float sums.
     ``cache_images``: keep the letterboxed training images in memory after the first epoch (decoding is
     most of the loading; ``models.dataset.YoloDataset``); needs ``workers`` 0, whose process keeps them.
+    ``repeat_threshold``: draw each epoch's images with replacement, images of classes present in fewer than
+    this fraction of the images more often (``models.dataset.repeat_factors``); None: a plain shuffle.
     """
     size_wh = as_size_wh(input_size)
     canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
@@ -235,6 +237,11 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed, canvas_size=canvas_wh,
                             cache_images=cache_images)
     YoloDataset(config, "val", infer_wh)  # check the val labels now, not after the first epoch
+    sample_weights = None
+    if repeat_threshold is not None:
+        sample_weights = torch.as_tensor(repeat_factors(train_set.samples, config.num_classes, repeat_threshold))
+        log.info("repeat-factor sampling (threshold %g): image weights %.2f..%.2f, mean %.2f", repeat_threshold,
+                 sample_weights.min(), sample_weights.max(), sample_weights.mean())
 
     start_epoch, best_map50, best_epoch = 0, None, None
     if resume:
@@ -270,7 +277,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "canvas_size": None if canvas_wh is None else list(canvas_wh),
                 "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
                 "warmup_epochs": warmup_epochs, "init_weights": None if init_weights is None else str(init_weights),
-                "channels_last": channels_last, "cache_images": cache_images,
+                "channels_last": channels_last, "cache_images": cache_images, "repeat_threshold": repeat_threshold,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs)
@@ -280,8 +287,12 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         epoch_start = time.perf_counter()
         train_set.set_epoch(epoch)
         order = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
-        loader = DataLoader(train_set, batch_size=batch_size, shuffle=True, generator=order, collate_fn=collate,
-                            num_workers=workers, pin_memory=dev.type == "cuda")
+        # as many draws as images per epoch either way, so the schedule's steps do not change; the plain
+        # shuffle stays the DataLoader's own, whose draws from ``order`` earlier models were trained with
+        draw = (dict(shuffle=True) if sample_weights is None else
+                dict(sampler=WeightedRandomSampler(sample_weights, len(train_set), replacement=True, generator=order)))
+        loader = DataLoader(train_set, batch_size=batch_size, generator=order, collate_fn=collate,
+                            num_workers=workers, pin_memory=dev.type == "cuda", **draw)
         sums: dict[str, float] = {}
         images_seen = 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress)
@@ -370,13 +381,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="NHWC memory layout: faster on CPU (bench/bench_training.py); sums in another order")
     parser.add_argument("--cache-images", action="store_true",
                         help="keep the letterboxed training images in memory after the first epoch (--workers 0)")
+    parser.add_argument("--repeat-threshold", type=float, default=None,
+                        help="repeat-factor sampling: images of classes in fewer than this fraction of the images "
+                             "are drawn more often (LVIS; e.g. 0.3)")
     args = parser.parse_args(argv)
+    if args.repeat_threshold is not None and not 0.0 < args.repeat_threshold <= 1.0:
+        parser.error(f"--repeat-threshold {args.repeat_threshold}: must be within (0, 1]")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
-                    cache_images=args.cache_images)
+                    cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
     print(json.dumps(summary, indent=2))
     return 0
 

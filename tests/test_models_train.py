@@ -18,7 +18,8 @@ pytest.importorskip("pycocotools")
 from livemap.classes import CLASS_INDEX
 from livemap.detection import Detections
 from models import train_detector
-from models.dataset import NO_AUGMENT, Augment, DatasetError, YoloDataset, collate, load_data_yaml
+from models.dataset import (NO_AUGMENT, Augment, DatasetError, Sample, YoloDataset, collate, load_data_yaml,
+                            repeat_factors)
 from models.evaluate_detector import coco_map, detection_boxes, evaluate, truth_boxes
 from models.loss import YoloLoss
 from models.train_detector import data_hash, load_checkpoint, lr_at, train
@@ -358,3 +359,42 @@ def test_channels_last_training_is_the_same_model(data_yaml, tmp_path):
     x = torch.rand(2, 3, IMGSZ, IMGSZ)
     for out_a, out_b in zip(a(x), b(x)):
         torch.testing.assert_close(out_b, out_a, rtol=1e-3, atol=1e-3)
+
+
+def test_repeat_factors_favour_images_of_rare_classes():
+    def sample(*classes):
+        labels = np.array([[c, 0.5, 0.5, 0.1, 0.1] for c in classes], np.float32).reshape(-1, 5)
+        return Sample(Path("i.png"), Path("i.txt"), labels)
+
+    # class 0 in 8 of 10 images, class 1 in 2, class 2 in none, two background images
+    samples = [sample(0, 0)] * 6 + [sample(0, 1, 1)] * 2 + [sample()] * 2
+    weights = repeat_factors(samples, 3, threshold=0.5)
+    rare = np.sqrt(0.5 / 0.2)
+    np.testing.assert_allclose(weights, [1.0] * 6 + [rare] * 2 + [1.0] * 2)  # common: 1; an absent class: none
+    with pytest.raises(ValueError, match="repeat threshold"):
+        repeat_factors(samples, 3, threshold=0.0)
+
+
+def test_repeat_factor_sampling_trains_and_is_recorded(data_yaml, tmp_path, monkeypatch):
+    """The weighted draw replaces the shuffle with as many images per epoch; without it the loader is the
+    plain shuffle the shipped detector was trained with."""
+    loaders = []
+    real_loader = train_detector.DataLoader
+
+    def spy(dataset, **kwargs):
+        loaders.append((dataset, kwargs))
+        return real_loader(dataset, **kwargs)
+
+    monkeypatch.setattr(train_detector, "DataLoader", spy)
+    kwargs = dict(epochs=1, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=2, device="cpu", widths=SMALL_WIDTHS,
+                  progress=False)
+    train(data_yaml, tmp_path / "plain", **kwargs)
+    train(data_yaml, tmp_path / "repeat", **kwargs, repeat_threshold=1.0)
+    (_, plain), (dataset, weighted) = loaders
+    assert plain.get("shuffle") is True and "sampler" not in plain
+    sampler = weighted["sampler"]
+    assert isinstance(sampler, torch.utils.data.WeightedRandomSampler) and sampler.replacement
+    assert sampler.num_samples == len(dataset)
+    np.testing.assert_allclose(sampler.weights.numpy(), repeat_factors(dataset.samples, len(NAMES), 1.0))
+    _, ckpt = load_checkpoint(tmp_path / "repeat" / "last.pt")
+    assert ckpt["settings"]["repeat_threshold"] == 1.0
