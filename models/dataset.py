@@ -298,14 +298,19 @@ def load_samples(config: DataConfig, split: str) -> list[Sample]:
     return samples
 
 
+def check_repeat_threshold(threshold: float) -> float:
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"repeat threshold {threshold}: must be within (0, 1]")
+    return threshold
+
+
 def repeat_factors(samples: Sequence[Sample], num_classes: int, threshold: float) -> np.ndarray:
     """Repeat-factor sampling weights (Gupta et al., LVIS, 2019; detectron2's ``RepeatFactorTrainingSampler``):
     a class present in a fraction ``f`` of the images gets ``max(1, sqrt(threshold / f))``, and an image the
     largest factor of its classes (1 for a background image). Drawn with torch's ``WeightedRandomSampler``,
     images of rare classes are seen more often without changing the loss. Detectron2 is not a dependency,
     hence this formula here."""
-    if not 0.0 < threshold <= 1.0:
-        raise ValueError(f"repeat threshold {threshold}: must be within (0, 1]")
+    check_repeat_threshold(threshold)
     present = [np.unique(s.labels[:, 0].astype(int)) if len(s.labels) else np.zeros(0, int) for s in samples]
     images_with = np.zeros(num_classes)
     for classes in present:

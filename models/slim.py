@@ -38,7 +38,8 @@ from models.evaluate_detector import evaluate
 from models.export import export_detector
 from models.profile import profile
 from models.slimming import abs_gammas, pad_channels, prune
-from models.train_detector import BEST, LAST, parse_size, load_checkpoint, model_checkpoint, save_checkpoint, train
+from models.train_detector import (BEST, LAST, load_checkpoint, model_checkpoint, parse_size, repeat_threshold_arg,
+                                   save_checkpoint, train)
 from models.yolo import YoloV3Tiny, count_parameters
 
 log = logging.getLogger("models.slim")
@@ -211,13 +212,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--version", default="1.0", help="livemap.version of the exported file")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--channels-last", action="store_true", help="fine-tune in NHWC layout (faster on CPU)")
-    parser.add_argument("--repeat-threshold", type=float, default=None,
+    parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="fine-tune with repeat-factor sampling (models.train_detector --repeat-threshold)")
     parser.add_argument("--cache-images", action="store_true", help="keep the training images in memory")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.repeat_threshold is not None and not 0.0 < args.repeat_threshold <= 1.0:
-        parser.error(f"--repeat-threshold {args.repeat_threshold}: must be within (0, 1]")
     if not 0.0 <= args.min_fraction <= 1.0:
         parser.error(f"--min-fraction {args.min_fraction}: must be within 0..1")
     if args.channel_multiple < 1 or args.min_channels < 1:

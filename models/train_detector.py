@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from livemap.classes import CLASS_INDEX, COCO_IDS
 from models.dataset import (Augment, DataConfig, YoloDataset, as_size_wh, collate, label_path_for, list_images,
-                            load_data_yaml, repeat_factors)
+                            check_repeat_threshold, load_data_yaml, repeat_factors)
 from models.evaluate_detector import evaluate
 from models.loss import YoloLoss
 from models.yolo import HEAD_CONVS, MAX_STRIDE, YoloV3Tiny, resolve_widths
@@ -358,6 +358,14 @@ def parse_size(text: str) -> int | tuple[int, int]:
     return parts[0] if len(parts) == 1 else (parts[0], parts[1])
 
 
+def repeat_threshold_arg(text: str) -> float:
+    """argparse type of ``--repeat-threshold`` (here and in ``models.slim``): a clear error naming the flag."""
+    try:
+        return check_repeat_threshold(float(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.train_detector", description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True, help="data.yaml (livemap trace export-yolo)")
@@ -381,12 +389,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="NHWC memory layout: faster on CPU (bench/bench_training.py); sums in another order")
     parser.add_argument("--cache-images", action="store_true",
                         help="keep the letterboxed training images in memory after the first epoch (--workers 0)")
-    parser.add_argument("--repeat-threshold", type=float, default=None,
+    parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="repeat-factor sampling: images of classes in fewer than this fraction of the images "
                              "are drawn more often (LVIS; e.g. 0.3)")
     args = parser.parse_args(argv)
-    if args.repeat_threshold is not None and not 0.0 < args.repeat_threshold <= 1.0:
-        parser.error(f"--repeat-threshold {args.repeat_threshold}: must be within (0, 1]")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,

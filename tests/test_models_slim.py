@@ -97,7 +97,7 @@ def test_width_rules_shape_only_the_last_round(tmp_path):
 @pytest.mark.parametrize("flags,named", [(["--min-fraction", "1.5"], "--min-fraction"),
                                          (["--channel-multiple", "0"], "--channel-multiple"),
                                          (["--repeat-threshold", "0"], "--repeat-threshold")])
-def test_cli_refuses_bad_width_rules(tmp_path, capsys, flags, named):
+def test_cli_refuses_bad_values(tmp_path, capsys, flags, named):
     from models.slim import main
     with pytest.raises(SystemExit) as exc:
         main(["--data", str(tmp_path / "d.yaml"), "--base", str(tmp_path / "b.pt"), "--out", str(tmp_path), *flags])
