@@ -49,6 +49,11 @@ class DepthNoiseConfig(StrictModel):
     max_depth_m: float = Field(65.0, gt=0.0, le=65.535)
 
 
+# the classes SUMO's background traffic is drawn from (tools.citygen.mobility.VEHICLE_TYPES; a test keeps the two
+# alike: the config cannot import the generator, which needs SUMO and OpenGL)
+BackgroundClass = Literal["car", "bus", "truck", "motorcycle", "bicycle"]
+
+
 class GeneratorConfig(StrictModel):
     """``livemap trace generate``: every CLI flag has a key here."""
 
@@ -62,6 +67,9 @@ class GeneratorConfig(StrictModel):
     warmup_s: float = Field(20.0, ge=0.0, le=600.0, description="SUMO time simulated before recording")
     sumo_net: Path | None = None
     sumo_routes: Path | None = None
+    traffic_mix: dict[BackgroundClass, float] | None = Field(
+        None, description="share of the background vehicles per class, e.g. {bus: 0.2, bicycle: 0.2}; the "
+        "classes not named share the rest in their default proportions (the default mix when unset)")
     camera: CameraConfig = CameraConfig()
     depth_noise: DepthNoiseConfig = DepthNoiseConfig()
 
@@ -69,6 +77,20 @@ class GeneratorConfig(StrictModel):
     def _routes_need_net(self) -> "GeneratorConfig":
         if self.sumo_routes is not None and self.sumo_net is None:
             raise ValueError("sumo_routes needs sumo_net")
+        return self
+
+    @model_validator(mode="after")
+    def _mix_is_shares(self) -> "GeneratorConfig":
+        if self.traffic_mix is None:
+            return self
+        bad = {cls: share for cls, share in self.traffic_mix.items() if not 0.0 <= share <= 1.0}
+        if bad:
+            raise ValueError(f"traffic_mix: shares must lie in [0, 1], got {bad}")
+        total = sum(self.traffic_mix.values())
+        every_class_named = set(self.traffic_mix) == set(BackgroundClass.__args__)
+        if total > 1.0 + 1e-9 or (every_class_named and abs(total - 1.0) > 1e-9):
+            raise ValueError(f"traffic_mix: shares add up to {total:g}; they must add up to at most 1 "
+                             "(exactly 1 when every class is named)")
         return self
 
 

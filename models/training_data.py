@@ -13,6 +13,10 @@ Writes, under ``OUT`` (each step skipped when its output already exists, so an i
   ``val`` is the first held-out seed of each held-out scenario, which training and slimming use to pick
   epochs and thresholds; ``test.yaml``'s ``val`` holds the other held-out seeds, touched by nothing but
   the final report, so its mAP is the cross-scenario number ``models/MODEL_CARD.md`` reports.
+* ``data-mix.yaml`` (with ``--mix-seeds N``): ``data.yaml`` with more training traces, ``<scenario>-mix-s<seed>``,
+  whose background traffic has the ``--mix`` shares (by default more buses and two-wheelers, the classes the
+  default traffic has fewest of); same ``val``. ``data.yaml`` is left as it was, so a model trained on it
+  still reproduces.
 * ``manifest.json``: what was generated, with every setting, and the seconds each step took.
 
 Frames are recorded at a low rate (``--fps``, default 2) over more vehicles and seeds: consecutive frames
@@ -32,7 +36,7 @@ from pathlib import Path
 import yaml
 
 from livemap.classes import CLASS_NAMES
-from livemap.config import GeneratorConfig
+from livemap.config import ConfigError, GeneratorConfig, validate_config
 from livemap.trace import write_json_atomic
 from tools.citygen.generate import generate_trace
 from tools.export import export_crops, export_yolo
@@ -41,7 +45,7 @@ log = logging.getLogger("models.training_data")
 
 DEFAULT_TRAIN_SCENARIOS = ("grid", "highway")
 DEFAULT_HELDOUT_SCENARIOS = ("intersection",)
-DATA_YAML, TEST_YAML = "data.yaml", "test.yaml"
+DATA_YAML, TEST_YAML, MIX_YAML = "data.yaml", "test.yaml", "data-mix.yaml"
 
 
 @dataclass(frozen=True)
@@ -51,21 +55,29 @@ class TraceSpec:
     vehicles: int
     seconds: float
     fps: float
-    role: str  # "train" or "heldout"
+    role: str  # "train", "heldout" or "mix" (extra training traces with their own traffic mix)
+    traffic_mix: tuple[tuple[str, float], ...] | None = None  # GeneratorConfig.traffic_mix as pairs (hashable)
 
     @property
     def name(self) -> str:
-        return f"{self.scenario}-s{self.seed}"
+        return f"{self.scenario}-mix-s{self.seed}" if self.role == "mix" else f"{self.scenario}-s{self.seed}"
+
+
+DEFAULT_MIX = (("bus", 0.2), ("motorcycle", 0.2), ("bicycle", 0.2))
 
 
 def plan(train_scenarios, heldout_scenarios, train_seeds: int, heldout_seeds: int, first_seed: int,
-         vehicles: int, seconds: float, fps: float) -> list[TraceSpec]:
+         vehicles: int, seconds: float, fps: float, mix_seeds: int = 0,
+         mix: tuple[tuple[str, float], ...] = DEFAULT_MIX) -> list[TraceSpec]:
     """Seeds are consecutive from ``first_seed``; held-out traces take the seeds after the training ones,
-    so no seed (city, lighting, traffic) is shared between the two."""
+    and the mixed-traffic training traces (``mix_seeds`` per training scenario) the seeds after those, so
+    no seed (city, lighting, traffic) is shared between training and held-out traces."""
     specs = [TraceSpec(s, first_seed + k, vehicles, seconds, fps, "train")
              for s in train_scenarios for k in range(train_seeds)]
     specs += [TraceSpec(s, first_seed + train_seeds + k, vehicles, seconds, fps, "heldout")
               for s in heldout_scenarios for k in range(heldout_seeds)]
+    specs += [TraceSpec(s, first_seed + train_seeds + heldout_seeds + k, vehicles, seconds, fps, "mix", tuple(mix))
+              for s in train_scenarios for k in range(mix_seeds)]
     return specs
 
 
@@ -78,7 +90,8 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
         if not trace_dir.exists():
             started = time.perf_counter()
             config = GeneratorConfig(scenario=spec.scenario, seed=spec.seed, vehicles=spec.vehicles,
-                                     seconds=spec.seconds, fps=spec.fps)
+                                     seconds=spec.seconds, fps=spec.fps,
+                                     traffic_mix=None if spec.traffic_mix is None else dict(spec.traffic_mix))
             generate_trace(config, trace_dir, progress=progress)
             steps["generate_s"] = round(time.perf_counter() - started, 1)
         if not yolo_dir.exists():
@@ -93,10 +106,14 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
 
     heldout = [s for s in specs if s.role == "heldout"]
     selection = [s for s in heldout if s.seed == min(h.seed for h in heldout if h.scenario == s.scenario)]
-    for name, val in ((DATA_YAML, selection), (TEST_YAML, [s for s in heldout if s not in selection])):
+    train = [s for s in specs if s.role == "train"]
+    files = [(DATA_YAML, train, selection), (TEST_YAML, train, [s for s in heldout if s not in selection])]
+    if any(s.role == "mix" for s in specs):
+        files.append((MIX_YAML, train + [s for s in specs if s.role == "mix"], selection))
+    for name, train_specs, val in files:
         data = {
             "path": str(out_dir.resolve() / "yolo"),
-            "train": [f"{s.name}/images/train" for s in specs if s.role == "train"],
+            "train": [f"{s.name}/images/train" for s in train_specs],
             "val": [f"{s.name}/images/train" for s in val],
             "nc": len(CLASS_NAMES),
             "names": list(CLASS_NAMES),
@@ -113,6 +130,24 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
     return manifest
 
 
+def _mix_arg(text: str) -> tuple[tuple[str, float], ...]:
+    """``bus=0.2,bicycle=0.2`` checked by the generator's own configuration (so the rules live in one place)."""
+    pairs = []
+    for item in (part for part in text.split(",") if part):
+        cls, sep, share = item.partition("=")
+        try:
+            pairs.append((cls.strip(), float(share)))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{item!r} is not CLASS=SHARE") from None
+        if not sep:
+            raise argparse.ArgumentTypeError(f"{item!r} is not CLASS=SHARE")
+    try:
+        validate_config(GeneratorConfig, {"traffic_mix": dict(pairs)}, text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return tuple(pairs)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.training_data", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path)
@@ -124,6 +159,12 @@ def main(argv=None) -> int:
     parser.add_argument("--vehicles", type=int, default=6)
     parser.add_argument("--seconds", type=float, default=12.0)
     parser.add_argument("--fps", type=float, default=2.0)
+    parser.add_argument("--mix-seeds", type=int, default=0,
+                        help="extra training traces per training scenario with the --mix traffic (data-mix.yaml)")
+    parser.add_argument("--mix", type=_mix_arg, default=DEFAULT_MIX, metavar="CLASS=SHARE,...",
+                        help="background traffic of the --mix-seeds traces (livemap.config.GeneratorConfig."
+                        "traffic_mix; default %(default)s)".replace("%(default)s",
+                                                                     ",".join(f"{c}={v:g}" for c, v in DEFAULT_MIX)))
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -140,11 +181,16 @@ def main(argv=None) -> int:
                                                                                      "--heldout-scenarios")
     if args.train_seeds < 1 or args.heldout_seeds < 2:
         parser.error("need --train-seeds >= 1 and --heldout-seeds >= 2 (one to select with, one to report on)")
+    if args.mix_seeds < 0:
+        parser.error(f"--mix-seeds: {args.mix_seeds} is negative")
     specs = plan(train, heldout, args.train_seeds, args.heldout_seeds, args.first_seed, args.vehicles,
-                 args.seconds, args.fps)
+                 args.seconds, args.fps, args.mix_seeds, args.mix)
     manifest = build(args.out, specs, progress=not args.no_progress)
-    print(json.dumps({"traces": len(manifest["traces"]), "data_yaml": str(args.out / DATA_YAML),
-                      "test_yaml": str(args.out / TEST_YAML)}))
+    written = {"traces": len(manifest["traces"]), "data_yaml": str(args.out / DATA_YAML),
+               "test_yaml": str(args.out / TEST_YAML)}
+    if args.mix_seeds:
+        written["mix_yaml"] = str(args.out / MIX_YAML)
+    print(json.dumps(written))
     return 0
 
 

@@ -158,3 +158,49 @@ def test_users_own_sumo_scenario(tmp_path):
     assert trace.meta["scenario"] == "user"
     classes = [o.cls for o in trace.steps()[0]["objects"].values()]
     assert "truck" in classes  # the user's delivery van, mapped from its vClass
+
+
+def test_background_classes_in_config_are_the_generators():
+    from typing import get_args
+
+    from livemap.config import BackgroundClass
+    from tools.citygen.mobility import VEHICLE_TYPES
+
+    assert set(get_args(BackgroundClass)) == {t[2] for t in VEHICLE_TYPES}
+
+
+def test_traffic_mix_shares():
+    from tools.citygen.mobility import VEHICLE_TYPES, background_type_shares
+
+    classes = np.array([t[2] for t in VEHICLE_TYPES])
+    default = background_type_shares()
+    assert default.sum() == pytest.approx(1.0)
+    mixed = background_type_shares({"bus": 0.2, "bicycle": 0.3})
+    assert mixed[classes == "bus"].sum() == pytest.approx(0.2)
+    assert mixed[classes == "bicycle"].sum() == pytest.approx(0.3)
+    rest = ~np.isin(classes, ["bus", "bicycle"])
+    assert mixed[rest].sum() == pytest.approx(0.5)
+    # the classes not named, and the types within a class, keep their default proportions
+    np.testing.assert_allclose(mixed[rest] / mixed[rest].sum(), default[rest] / default[rest].sum())
+    only_trucks = background_type_shares({"truck": 1.0})
+    assert only_trucks[classes == "truck"].sum() == pytest.approx(1.0) and (only_trucks[classes != "truck"] == 0).all()
+    with pytest.raises(ValueError, match="person"):
+        background_type_shares({"person": 0.1})
+
+
+def test_cli_traffic_mix_changes_the_background_traffic(tmp_path):
+    out = tmp_path / "buses"
+    result = livemap("trace", "generate", "--scenario", "grid", "--vehicles", "1", "--background-vehicles", "12",
+                     "--pedestrians", "0", "--seconds", "0.2", "--fps", "5", "--seed", "4", "--set", "warmup_s=3",
+                     "--set", "traffic_mix.bus=1.0", "--out", str(out), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    trace = open_trace(out)
+    assert trace.meta["generator"]["traffic_mix"] == {"bus": 1.0}
+    road_users = [o.cls for step in trace.steps() for o in step["objects"].values()
+                  if o.cls in ("car", "bus", "truck", "motorcycle", "bicycle")]
+    assert road_users.count("bus") >= 10
+    assert set(road_users) <= {"bus", "car"} and road_users.count("car") <= len(trace.steps())  # the camera car
+    bad = livemap("trace", "generate", "--set", "traffic_mix.bus=0.8", "--set", "traffic_mix.car=0.5",
+                  "--out", str(tmp_path / "never"))
+    assert bad.returncode == 2 and "traffic_mix: shares add up to 1.3" in bad.stderr
+    assert not (tmp_path / "never").exists()

@@ -51,3 +51,42 @@ def test_command_line_refuses_unknown_scenarios_and_a_single_held_out_seed(tmp_p
     with pytest.raises(SystemExit):
         main(["--out", str(tmp_path), "--heldout-seeds", "1"])
     assert "--heldout-seeds >= 2" in capsys.readouterr().err
+
+
+def test_mixed_traffic_traces_train_only_in_their_own_dataset_file(tmp_path, monkeypatch):
+    configs = []
+
+    def fake_generate(config, out, progress):
+        configs.append(config)
+        (out / "images" / "train").mkdir(parents=True)
+
+    def fake_export(src, out, **kwargs):
+        (out / "images" / "train").mkdir(parents=True)
+
+    monkeypatch.setattr(training_data, "generate_trace", fake_generate)
+    monkeypatch.setattr(training_data, "export_yolo", fake_export)
+    monkeypatch.setattr(training_data, "export_crops", fake_export)
+    specs = plan(("grid",), ("intersection",), 2, 2, 10, 1, 1.0, 2.0, mix_seeds=2, mix=(("bus", 0.5),))
+    assert [s.name for s in specs if s.role == "mix"] == ["grid-mix-s14", "grid-mix-s15"]
+    assert not {s.seed for s in specs if s.role == "mix"} & {s.seed for s in specs if s.role == "heldout"}
+    build(tmp_path, specs, progress=False)
+    assert [c.traffic_mix for c in configs] == [None, None, None, None, {"bus": 0.5}, {"bus": 0.5}]
+    data = yaml.safe_load((tmp_path / "data.yaml").read_text())
+    mixed = yaml.safe_load((tmp_path / "data-mix.yaml").read_text())
+    assert data["train"] == ["grid-s10/images/train", "grid-s11/images/train"]  # unchanged by the extra traces
+    assert mixed["train"] == data["train"] + ["grid-mix-s14/images/train", "grid-mix-s15/images/train"]
+    assert mixed["val"] == data["val"] == ["intersection-s12/images/train"]
+
+
+@pytest.mark.parametrize("mix, message", [
+    ("bus=2", "shares must lie in [0, 1]"),
+    ("bus=0.7,car=0.5", "shares add up to 1.2"),
+    ("person=0.2", "traffic_mix.person"),
+    ("bus0.2", "'bus0.2' is not CLASS=SHARE"),
+])
+def test_command_line_refuses_a_bad_traffic_mix(tmp_path, capsys, mix, message):
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "data"), "--mix-seeds", "1", "--mix", mix])
+    err = capsys.readouterr().err
+    assert "--mix" in err and message in err
+    assert not (tmp_path / "data").exists()

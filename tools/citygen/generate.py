@@ -102,7 +102,7 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         frames = 0
         try:
             with Mobility(net_path, work_dir, step_s, config.seed, config.vehicles, config.background_vehicles,
-                          config.pedestrians, config.sumo_routes) as mobility:
+                          config.pedestrians, config.sumo_routes, config.traffic_mix) as mobility:
                 ids: dict[str, int] = {}
                 next_id = max(statics, default=0) + 1
                 for vid in mobility.connected_ids:

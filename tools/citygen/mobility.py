@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -32,6 +33,27 @@ PERSON_TYPES = (
     ("ped_tall", 0.34, 0.58, 1.86, 1.4),
 )
 _TYPE_INFO = {t[0]: t for t in VEHICLE_TYPES + (CAV_TYPE,)}
+
+
+def background_type_shares(traffic_mix: Mapping[str, float] | None = None) -> np.ndarray:
+    """Probability of each of ``VEHICLE_TYPES`` for a background vehicle. ``traffic_mix`` (validated by
+    ``GeneratorConfig``) sets a class's share; the types within a class, and the classes not named, keep
+    their default proportions (the unnamed share what the named leave)."""
+    defaults = np.array([t[7] for t in VEHICLE_TYPES])
+    if traffic_mix is None:
+        return defaults / defaults.sum()
+    classes = np.array([t[2] for t in VEHICLE_TYPES])
+    unknown = set(traffic_mix) - set(classes)
+    if unknown:
+        raise ValueError(f"traffic_mix: {sorted(unknown)} not among the background classes {sorted(set(classes))}")
+    shares = np.zeros(len(VEHICLE_TYPES))
+    for cls, share in traffic_mix.items():
+        in_class = classes == cls
+        shares[in_class] = share * defaults[in_class] / defaults[in_class].sum()
+    rest = ~np.isin(classes, list(traffic_mix))
+    if rest.any():
+        shares[rest] = (1.0 - sum(traffic_mix.values())) * defaults[rest] / defaults[rest].sum()
+    return shares / shares.sum()
 _PERSON_INFO = {t[0]: t for t in PERSON_TYPES}
 
 
@@ -78,12 +100,14 @@ class Mobility:
     """Runs SUMO with ``n_connected`` connected vehicles (``cav_0``...) and keeps the traffic level."""
 
     def __init__(self, net_path: Path, work_dir: Path, step_s: float, seed: int, n_connected: int,
-                 n_background: int, n_pedestrians: int, routes_path: Path | None = None):
+                 n_background: int, n_pedestrians: int, routes_path: Path | None = None,
+                 traffic_mix: Mapping[str, float] | None = None):
         import libsumo
 
         self._sumo = libsumo
         self.rng = np.random.default_rng(seed)
         self.n_connected, self.n_background, self.n_pedestrians = n_connected, n_background, n_pedestrians
+        self._type_shares = background_type_shares(traffic_mix)
         vtypes = work_dir / "vtypes.rou.xml"
         vtypes.write_text(_vtypes_xml())
         route_files = str(vtypes) + (f",{routes_path}" if routes_path else "")
@@ -145,8 +169,7 @@ class Mobility:
                                departSpeed="random", departLane="best")
 
     def _add_background(self, depart_pos: str) -> None:
-        shares = np.array([t[7] for t in VEHICLE_TYPES])
-        type_id = VEHICLE_TYPES[self.rng.choice(len(VEHICLE_TYPES), p=shares / shares.sum())][0]
+        type_id = VEHICLE_TYPES[self.rng.choice(len(VEHICLE_TYPES), p=self._type_shares)][0]
         if not self._vehicle_edges[_TYPE_INFO[type_id][1]]:
             type_id = "car_sedan"
         self._add_vehicle(f"bg_{self._serial}", type_id, depart_pos)
