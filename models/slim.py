@@ -11,7 +11,9 @@ threshold on the batch-norm scales ``|gamma|``, the largest that keeps the model
 ``models.train_detector.train`` (with the sparsity penalty in every round but the last, so the next round
 finds small scales again). ``--final-epochs N`` then continues the last round's fine-tune to ``N`` epochs in
 all (``train_detector``'s resume: the cosine schedule restarts for the longer run, from where it stopped),
-which the most heavily pruned model needs most. ``DIR/round<r>/`` holds that round's training run; a rerun
+which the most heavily pruned model needs most; a continuation may be given another ``--data`` (the same
+classes and val split with more training images: ``models.training_data``'s ``data-mix.yaml``), and each
+row of the report names the file its stage used. ``DIR/round<r>/`` holds that round's training run; a rerun
 skips finished rounds and resumes an interrupted fine-tune.
 
 Every stage (the base, each round after pruning and after fine-tuning) is measured on the same footing and
@@ -116,7 +118,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
     done = {row["stage"] for row in report["rows"]}
 
     def record(row: dict) -> None:
-        report["rows"].append(row)
+        report["rows"].append(row | {"data": str(data)})  # a continuation may train on more data (--data)
         report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
 
     if "unpruned" not in done:

@@ -10,7 +10,7 @@ import torch
 from models.profile import count_flops
 from models.slim import format_table, slim, threshold_for_budget
 from models.slimming import abs_gammas, prune
-from models.train_detector import load_checkpoint, train
+from models.train_detector import data_hash, load_checkpoint, train
 from models.yolo import YoloV3Tiny, count_parameters
 from test_models_train import IMGSZ, NAMES, SMALL_WIDTHS, one_thread, write_dataset  # noqa: F401 (autouse fixture)
 
@@ -76,6 +76,14 @@ def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
                  latency_runs=3, final_epochs=2, progress=False)  # every round is done: nothing is redone
     assert [r["stage"] for r in again["rows"]] == stages
     assert json.loads((tmp_path / "slim" / "slimming.json").read_text())["final"] == report["final"]
+
+    # a continuation on more data: its row names that data, and the checkpoint carries its hash
+    more = write_dataset(tmp_path / "more", n_train=12, n_val=4, seed=4)
+    longer = slim(more, base, tmp_path / "slim", target_fraction=0.25, rounds=2, epochs=1, batch=4, imgsz=IMGSZ,
+                  latency_runs=3, final_epochs=3, progress=False)
+    assert [r["stage"] for r in longer["rows"]] == stages + ["round 2 fine-tuned to 3 epochs"]
+    assert {r["data"] for r in longer["rows"][:-1]} == {str(data)} and longer["rows"][-1]["data"] == str(more)
+    assert load_checkpoint(tmp_path / "slim" / "round2" / "last.pt")[1]["data_hash"] == data_hash(more)
 
 
 def test_width_rules_shape_only_the_last_round(tmp_path):
