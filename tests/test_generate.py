@@ -204,3 +204,11 @@ def test_cli_traffic_mix_changes_the_background_traffic(tmp_path):
                   "--out", str(tmp_path / "never"))
     assert bad.returncode == 2 and "traffic_mix: shares add up to 1.3" in bad.stderr
     assert not (tmp_path / "never").exists()
+
+
+def test_cli_output_into_a_closed_pipe_ends_quietly(small_trace):
+    reader = subprocess.Popen([sys.executable, "-m", "tools.cli", "trace", "info", str(small_trace)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    reader.stdout.close()  # like `| head` that has read its lines and gone
+    _, err = reader.communicate(timeout=60)
+    assert reader.returncode == 141 and b"Traceback" not in err, err.decode()
