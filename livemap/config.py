@@ -8,7 +8,7 @@ parsed as YAML scalars) and validates: an unknown key, a wrong type or an out-of
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Sequence, TypeVar
+from typing import Literal, Sequence, TypeVar, get_args
 
 import numpy as np
 import yaml
@@ -87,7 +87,7 @@ class GeneratorConfig(StrictModel):
         if bad:
             raise ValueError(f"traffic_mix: shares must lie in [0, 1], got {bad}")
         total = sum(self.traffic_mix.values())
-        every_class_named = set(self.traffic_mix) == set(BackgroundClass.__args__)
+        every_class_named = set(self.traffic_mix) == set(get_args(BackgroundClass))
         if total > 1.0 + 1e-9 or (every_class_named and abs(total - 1.0) > 1e-9):
             raise ValueError(f"traffic_mix: shares add up to {total:g}; they must add up to at most 1 "
                              "(exactly 1 when every class is named)")

@@ -134,13 +134,11 @@ def _mix_arg(text: str) -> tuple[tuple[str, float], ...]:
     """``bus=0.2,bicycle=0.2`` checked by the generator's own configuration (so the rules live in one place)."""
     pairs = []
     for item in (part for part in text.split(",") if part):
-        cls, sep, share = item.partition("=")
+        cls, _, share = item.partition("=")
         try:
             pairs.append((cls.strip(), float(share)))
-        except ValueError:
+        except ValueError:  # also no "=" (an empty share)
             raise argparse.ArgumentTypeError(f"{item!r} is not CLASS=SHARE") from None
-        if not sep:
-            raise argparse.ArgumentTypeError(f"{item!r} is not CLASS=SHARE")
     try:
         validate_config(GeneratorConfig, {"traffic_mix": dict(pairs)}, text)
     except ConfigError as exc:
@@ -163,8 +161,7 @@ def main(argv=None) -> int:
                         help="extra training traces per training scenario with the --mix traffic (data-mix.yaml)")
     parser.add_argument("--mix", type=_mix_arg, default=DEFAULT_MIX, metavar="CLASS=SHARE,...",
                         help="background traffic of the --mix-seeds traces (livemap.config.GeneratorConfig."
-                        "traffic_mix; default %(default)s)".replace("%(default)s",
-                                                                     ",".join(f"{c}={v:g}" for c, v in DEFAULT_MIX)))
+                        f"traffic_mix; default {','.join(f'{c}={v:g}' for c, v in DEFAULT_MIX)})")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
