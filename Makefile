@@ -41,7 +41,7 @@ bench: setup
 	$(PY) bench/bench_runtime.py
 	$(PY) bench/bench_detector.py
 
-# Rebuild the shipped models from freshly generated traces (about 2 h 15 min on two cores; every step resumes).
+# Rebuild the shipped models from freshly generated traces (about 3 h 30 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.
 MODEL_DATA ?= .cache/model-data
 RUNS ?= .cache/runs
@@ -49,19 +49,23 @@ VAE_SEEDS := 100 101 102 103 104 105
 resume_if = $$([ -e $(1)/last.pt ] && echo --resume)
 # NHWC layout and the letterboxed images kept in memory (about 3.2 GB): 0.71 of the time per step (bench_training)
 TRAINER_OPTIONS := --channels-last --cache-images
-SLIM_ARGS = --data $(MODEL_DATA)/data.yaml --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
+SLIM_ARGS = --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
   --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 \
   --channel-multiple 8 --min-fraction 0.15 $(TRAINER_OPTIONS)
 
 models: setup
-	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --no-progress
+	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --mix-seeds 4 --no-progress
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
 	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) $(call resume_if,$(RUNS)/base)
-	# the shipped detector's last round was fine-tuned to 12 epochs, continued to 24, then to 36 (each
-	# continuation restarts the cosine schedule), so every step is needed to reproduce it
-	for epochs in 12 24; do $(PY) -m models.slim $(SLIM_ARGS) --final-epochs $$epochs --no-progress || exit 1; done
-	$(PY) -m models.slim $(SLIM_ARGS) --final-epochs 36 --export models/detector.onnx --pad-channels 16 --version 1.4 \
-	  --no-progress
+	# the shipped detector's last round was fine-tuned to 12 epochs, continued to 24 and 36, then with the
+	# mixed-traffic traces added (data-mix.yaml) to 48 and 60 (each continuation restarts the cosine
+	# schedule), so every step is needed to reproduce it
+	for epochs in 12 24 36; do \
+	  $(PY) -m models.slim --data $(MODEL_DATA)/data.yaml $(SLIM_ARGS) --final-epochs $$epochs --no-progress || exit 1; \
+	done
+	$(PY) -m models.slim --data $(MODEL_DATA)/data-mix.yaml $(SLIM_ARGS) --final-epochs 48 --no-progress
+	$(PY) -m models.slim --data $(MODEL_DATA)/data-mix.yaml $(SLIM_ARGS) --final-epochs 60 --export models/detector.onnx \
+	  --pad-channels 16 --version 1.5 --no-progress
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx
 	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \
