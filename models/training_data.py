@@ -106,10 +106,10 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
 
     heldout = [s for s in specs if s.role == "heldout"]
     selection = [s for s in heldout if s.seed == min(h.seed for h in heldout if h.scenario == s.scenario)]
-    train = [s for s in specs if s.role == "train"]
+    train, mix = ([s for s in specs if s.role == role] for role in ("train", "mix"))
     files = [(DATA_YAML, train, selection), (TEST_YAML, train, [s for s in heldout if s not in selection])]
-    if any(s.role == "mix" for s in specs):
-        files.append((MIX_YAML, train + [s for s in specs if s.role == "mix"], selection))
+    if mix:
+        files.append((MIX_YAML, train + mix, selection))
     for name, train_specs, val in files:
         data = {
             "path": str(out_dir.resolve() / "yolo"),
