@@ -46,6 +46,7 @@ CHECKPOINT_FORMAT = "livemap-yolov3-tiny/1"
 LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.jsonl"
 FINAL_LR_FRACTION = 0.01
 GRAD_CLIP_NORM = 10.0
+CALIBRATION_IMAGES = 256  # batch-norm statistics of a model imported from ONNX (models.onnx_import)
 OBJECTS_PER_IMAGE_PRIOR = 8  # objectness bias init: about this many objects per image and head (Ultralytics)
 
 
@@ -103,9 +104,11 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
 
 def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int] | None,
                   init_weights: Path | str | None) -> YoloV3Tiny:
-    """A fresh model, or one started from ``init_weights``: a checkpoint of this trainer (its widths: a
-    pruned model fine-tunes as it is; its classes cut to ``names`` by name when they differ) or a darknet
-    ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which must be LiveMap classes)."""
+    """A fresh model, or one started from ``init_weights``: a checkpoint of this trainer or a detector ONNX file
+    ``models.export`` wrote (``models.onnx_import``; its batch norms then need ``calibrate_batch_norms``)
+    (either way its widths: a pruned model fine-tunes as it is; its classes cut to ``names`` by name when
+    they differ), or a darknet ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which
+    must be LiveMap classes)."""
     if init_weights is None:
         return YoloV3Tiny(len(names), widths)
     path = Path(init_weights)
@@ -124,14 +127,21 @@ def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int
             coco = YoloV3Tiny(80, widths)
             load_weights(coco, path)
             return slice_classes(coco, [COCO_IDS[CLASS_INDEX[n]] for n in names])
-    model, checkpoint = load_checkpoint(path)
+    if path.suffix == ".onnx":
+        from models.onnx_import import load_exported_detector
+
+        model, meta = load_exported_detector(path)
+        model_names = list(meta.classes)
+    else:
+        model, checkpoint = load_checkpoint(path)
+        model_names = list(checkpoint["names"])
     if widths is not None and resolve_widths(widths) != model.widths:
         raise ValueError(f"{path}: its widths {list(model.widths.values())} differ from the widths asked for")
-    if list(checkpoint["names"]) != list(names):
-        missing = [n for n in names if n not in checkpoint["names"]]
+    if model_names != list(names):
+        missing = [n for n in names if n not in model_names]
         if missing:
-            raise ValueError(f"{path}: has classes {checkpoint['names']}, not the dataset's {missing}")
-        model = slice_classes(model, [checkpoint["names"].index(n) for n in names])
+            raise ValueError(f"{path}: has classes {model_names}, not the dataset's {missing}")
+        model = slice_classes(model, [model_names.index(n) for n in names])
     return model.train()
 
 
@@ -257,6 +267,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         model = initial_model(config.names, widths, init_weights)
         if init_weights is None:
             init_head_biases(model, size_wh)
+        elif Path(init_weights).suffix == ".onnx":
+            _calibrate_imported(model, train_set, batch_size, seed)
         out.mkdir(parents=True, exist_ok=True)
         (out / METRICS).write_text("", encoding="utf-8")
     memory_format = torch.channels_last if channels_last else torch.contiguous_format
@@ -339,6 +351,19 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             "best": str(out / BEST) if (out / BEST).exists() else None}
 
 
+def _calibrate_imported(model: YoloV3Tiny, train_set: YoloDataset, batch_size: int, seed: int) -> None:
+    """An ONNX file's folded batch norms get the statistics of the first epoch's first training images
+    (augmented as training sees them; ``models.onnx_import.calibrate_batch_norms``)."""
+    from models.onnx_import import calibrate_batch_norms
+
+    train_set.set_epoch(0)
+    order = torch.Generator().manual_seed(seed)
+    picked = torch.randperm(len(train_set), generator=order)[:CALIBRATION_IMAGES].tolist()
+    loader = DataLoader(torch.utils.data.Subset(train_set, picked), batch_size=batch_size, collate_fn=collate)
+    images = calibrate_batch_norms(model, (batch for batch, _, _ in loader))
+    log.info("batch norms of the imported model calibrated on %d training images", images)
+
+
 def _keep_metrics_up_to(path: Path, epoch: int) -> None:
     """Drop metric lines of epochs after the checkpoint (written before a crash that lost their state)."""
     if not path.exists():
@@ -381,7 +406,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
     parser.add_argument("--sparsity-l1", type=float, default=0.0, help="lambda of the batch-norm L1 penalty")
     parser.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
-    parser.add_argument("--weights", default=None, help="initial weights: a .pt checkpoint or darknet .weights")
+    parser.add_argument("--weights", default=None, help="initial weights: a .pt checkpoint, a detector .onnx that models.export wrote "
+                        "(models/detector.onnx), or darknet .weights")
     parser.add_argument("--widths", default=None, help="comma-separated widths of the 11 batch-norm convs")
     parser.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw")
     parser.add_argument("--workers", type=int, default=None)

@@ -16,7 +16,10 @@ Writes, under ``OUT`` (each step skipped when its output already exists, so an i
 * ``data-mix.yaml`` (with ``--mix-seeds N``): ``data.yaml`` with more training traces, ``<scenario>-mix-s<seed>``,
   whose background traffic has the ``--mix`` shares (by default more buses and two-wheelers, the classes the
   default traffic has fewest of); same ``val``. ``data.yaml`` is left as it was, so a model trained on it
-  still reproduces.
+  still reproduces. ``--mix-seeds N1,N2,...`` (with one ``--mix`` per group, or none for the default) adds
+  further groups, ``<scenario>-mix<g>-s<seed>``, each with the seeds after the previous group's, and
+  ``data-mix<g>.yaml`` holding the training traces and groups 1 to ``g``: a model fine-tuned on one file
+  continues on the next, and every earlier file stays as it was.
 * ``manifest.json``: what was generated, with every setting, and the seconds each step took.
 
 Frames are recorded at a low rate (``--fps``, default 2) over more vehicles and seeds: consecutive frames
@@ -32,6 +35,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 import yaml
 
@@ -57,27 +61,40 @@ class TraceSpec:
     fps: float
     role: str  # "train", "heldout" or "mix" (extra training traces with their own traffic mix)
     traffic_mix: tuple[tuple[str, float], ...] | None = None  # GeneratorConfig.traffic_mix as pairs (hashable)
+    mix_group: int = 0  # a "mix" trace's group (1, 2, ...: the order of --mix-seeds)
 
     @property
     def name(self) -> str:
-        return f"{self.scenario}-mix-s{self.seed}" if self.role == "mix" else f"{self.scenario}-s{self.seed}"
+        if self.role != "mix":
+            return f"{self.scenario}-s{self.seed}"
+        return f"{self.scenario}-mix{'' if self.mix_group == 1 else self.mix_group}-s{self.seed}"
+
+
+def mix_yaml_name(group: int) -> str:
+    """The dataset file of the training traces and mixed-traffic groups 1 to ``group``."""
+    return MIX_YAML if group == 1 else f"data-mix{group}.yaml"
 
 
 DEFAULT_MIX = (("bus", 0.2), ("motorcycle", 0.2), ("bicycle", 0.2))
 
 
+MixGroup = tuple[int, tuple[tuple[str, float], ...]]  # (seeds per training scenario, traffic mix)
+
+
 def plan(train_scenarios, heldout_scenarios, train_seeds: int, heldout_seeds: int, first_seed: int,
-         vehicles: int, seconds: float, fps: float, mix_seeds: int = 0,
-         mix: tuple[tuple[str, float], ...] = DEFAULT_MIX) -> list[TraceSpec]:
+         vehicles: int, seconds: float, fps: float, mix_groups: Sequence[MixGroup] = ()) -> list[TraceSpec]:
     """Seeds are consecutive from ``first_seed``; held-out traces take the seeds after the training ones,
-    and the mixed-traffic training traces (``mix_seeds`` per training scenario) the seeds after those, so
-    no seed (city, lighting, traffic) is shared between training and held-out traces."""
+    and the mixed-traffic training traces (group after group, each ``seeds`` per training scenario) the
+    seeds after those, so no seed (city, lighting, traffic) is shared between training and held-out traces."""
     specs = [TraceSpec(s, first_seed + k, vehicles, seconds, fps, "train")
              for s in train_scenarios for k in range(train_seeds)]
     specs += [TraceSpec(s, first_seed + train_seeds + k, vehicles, seconds, fps, "heldout")
               for s in heldout_scenarios for k in range(heldout_seeds)]
-    specs += [TraceSpec(s, first_seed + train_seeds + heldout_seeds + k, vehicles, seconds, fps, "mix", tuple(mix))
-              for s in train_scenarios for k in range(mix_seeds)]
+    next_seed = first_seed + train_seeds + heldout_seeds
+    for group, (seeds, mix) in enumerate(mix_groups, start=1):
+        specs += [TraceSpec(s, next_seed + k, vehicles, seconds, fps, "mix", tuple(mix), group)
+                  for s in train_scenarios for k in range(seeds)]
+        next_seed += seeds
     return specs
 
 
@@ -108,8 +125,8 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
     selection = [s for s in heldout if s.seed == min(h.seed for h in heldout if h.scenario == s.scenario)]
     train, mix = ([s for s in specs if s.role == role] for role in ("train", "mix"))
     files = [(DATA_YAML, train, selection), (TEST_YAML, train, [s for s in heldout if s not in selection])]
-    if mix:
-        files.append((MIX_YAML, train + mix, selection))
+    for group in sorted({s.mix_group for s in mix}):
+        files.append((mix_yaml_name(group), train + [s for s in mix if s.mix_group <= group], selection))
     for name, train_specs, val in files:
         data = {
             "path": str(out_dir.resolve() / "yolo"),
@@ -128,6 +145,17 @@ def build(out_dir: Path, specs: list[TraceSpec], progress: bool = True) -> dict:
                                                               if k not in manifest["timings_s"][name]})
     write_json_atomic(previous, manifest)
     return manifest
+
+
+def _seed_counts_arg(text: str) -> tuple[int, ...]:
+    """``4`` or ``4,4``: the mixed-traffic traces per training scenario of each group."""
+    try:
+        counts = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of counts") from None
+    if any(n < 1 for n in counts):
+        raise argparse.ArgumentTypeError(f"{text!r}: every group needs at least one seed")
+    return counts
 
 
 def _mix_arg(text: str) -> tuple[tuple[str, float], ...]:
@@ -157,11 +185,13 @@ def main(argv=None) -> int:
     parser.add_argument("--vehicles", type=int, default=6)
     parser.add_argument("--seconds", type=float, default=12.0)
     parser.add_argument("--fps", type=float, default=2.0)
-    parser.add_argument("--mix-seeds", type=int, default=0,
-                        help="extra training traces per training scenario with the --mix traffic (data-mix.yaml)")
-    parser.add_argument("--mix", type=_mix_arg, default=DEFAULT_MIX, metavar="CLASS=SHARE,...",
-                        help="background traffic of the --mix-seeds traces (livemap.config.GeneratorConfig."
-                        f"traffic_mix; default {','.join(f'{c}={v:g}' for c, v in DEFAULT_MIX)})")
+    parser.add_argument("--mix-seeds", type=_seed_counts_arg, default=(), metavar="N[,N2,...]",
+                        help="extra training traces per training scenario with the --mix traffic (data-mix.yaml); "
+                             "more counts add further groups (data-mix2.yaml, ...)")
+    parser.add_argument("--mix", type=_mix_arg, action="append", default=None, metavar="CLASS=SHARE,...",
+                        help="background traffic of the --mix-seeds traces, once per group "
+                        "(livemap.config.GeneratorConfig.traffic_mix; default "
+                        f"{','.join(f'{c}={v:g}' for c, v in DEFAULT_MIX)} for every group)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -178,15 +208,17 @@ def main(argv=None) -> int:
                                                                                      "--heldout-scenarios")
     if args.train_seeds < 1 or args.heldout_seeds < 2:
         parser.error("need --train-seeds >= 1 and --heldout-seeds >= 2 (one to select with, one to report on)")
-    if args.mix_seeds < 0:
-        parser.error(f"--mix-seeds: {args.mix_seeds} is negative")
+    mixes = args.mix or [DEFAULT_MIX] * len(args.mix_seeds)
+    if len(mixes) != len(args.mix_seeds):
+        parser.error(f"--mix: given {len(mixes)} times for {len(args.mix_seeds)} --mix-seeds groups; give one per "
+                     "group, or none for the default")
     specs = plan(train, heldout, args.train_seeds, args.heldout_seeds, args.first_seed, args.vehicles,
-                 args.seconds, args.fps, args.mix_seeds, args.mix)
+                 args.seconds, args.fps, list(zip(args.mix_seeds, mixes)))
     manifest = build(args.out, specs, progress=not args.no_progress)
     written = {"traces": len(manifest["traces"]), "data_yaml": str(args.out / DATA_YAML),
                "test_yaml": str(args.out / TEST_YAML)}
     if args.mix_seeds:
-        written["mix_yaml"] = str(args.out / MIX_YAML)
+        written["mix_yaml"] = [str(args.out / mix_yaml_name(g)) for g in range(1, len(args.mix_seeds) + 1)]
     print(json.dumps(written))
     return 0
 

@@ -66,16 +66,20 @@ def test_mixed_traffic_traces_train_only_in_their_own_dataset_file(tmp_path, mon
     monkeypatch.setattr(training_data, "generate_trace", fake_generate)
     monkeypatch.setattr(training_data, "export_yolo", fake_export)
     monkeypatch.setattr(training_data, "export_crops", fake_export)
-    specs = plan(("grid",), ("intersection",), 2, 2, 10, 1, 1.0, 2.0, mix_seeds=2, mix=(("bus", 0.5),))
-    assert [s.name for s in specs if s.role == "mix"] == ["grid-mix-s14", "grid-mix-s15"]
+    specs = plan(("grid",), ("intersection",), 2, 2, 10, 1, 1.0, 2.0,
+                 mix_groups=[(2, (("bus", 0.5),)), (1, (("bicycle", 0.3),))])
+    assert [s.name for s in specs if s.role == "mix"] == ["grid-mix-s14", "grid-mix-s15", "grid-mix2-s16"]
     assert not {s.seed for s in specs if s.role == "mix"} & {s.seed for s in specs if s.role == "heldout"}
     build(tmp_path, specs, progress=False)
-    assert [c.traffic_mix for c in configs] == [None, None, None, None, {"bus": 0.5}, {"bus": 0.5}]
+    assert [c.traffic_mix for c in configs] == [None, None, None, None, {"bus": 0.5}, {"bus": 0.5},
+                                                {"bicycle": 0.3}]
     data = yaml.safe_load((tmp_path / "data.yaml").read_text())
     mixed = yaml.safe_load((tmp_path / "data-mix.yaml").read_text())
+    mixed2 = yaml.safe_load((tmp_path / "data-mix2.yaml").read_text())
     assert data["train"] == ["grid-s10/images/train", "grid-s11/images/train"]  # unchanged by the extra traces
     assert mixed["train"] == data["train"] + ["grid-mix-s14/images/train", "grid-mix-s15/images/train"]
-    assert mixed["val"] == data["val"] == ["intersection-s12/images/train"]
+    assert mixed2["train"] == mixed["train"] + ["grid-mix2-s16/images/train"]  # a group adds to the one before
+    assert mixed2["val"] == mixed["val"] == data["val"] == ["intersection-s12/images/train"]
 
 
 @pytest.mark.parametrize("mix, message", [
@@ -89,4 +93,16 @@ def test_command_line_refuses_a_bad_traffic_mix(tmp_path, capsys, mix, message):
         main(["--out", str(tmp_path / "data"), "--mix-seeds", "1", "--mix", mix])
     err = capsys.readouterr().err
     assert "--mix" in err and message in err
+    assert not (tmp_path / "data").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--mix-seeds", "4,x"], "'4,x' is not a comma-separated list of counts"),
+    (["--mix-seeds", "4,0"], "every group needs at least one seed"),
+    (["--mix-seeds", "4,4", "--mix", "bus=0.2"], "given 1 times for 2 --mix-seeds groups"),
+])
+def test_command_line_refuses_bad_mixed_traffic_groups(tmp_path, capsys, args, message):
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "data"), *args])
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
