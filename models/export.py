@@ -4,12 +4,17 @@ The graph (torch's default dynamo exporter, opset 18, batch 1, fixed input size,
 convs) outputs the raw head maps. The metadata is checked with the detector's own parser before anything is
 written, so an exported file always loads. Besides the detector keys it records ``livemap.training_data``
 (a hash of the training set) and ``livemap.parameters`` (the torch model's trainable parameter count).
+
+``python -m models.export --checkpoint RUN/best.pt --out models/detector.onnx --version 1.6 [--pad-channels 16]``
+exports a ``models.train_detector`` checkpoint (``export_checkpoint``).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -90,3 +95,37 @@ def save_onnx_atomic(proto: "onnx.ModelProto", path: Path) -> Path:
     onnx.save(proto, partial)
     os.replace(partial, path)
     return path
+
+
+def export_checkpoint(checkpoint: Path | str, path: Path | str, *, version: str, pad_channels: int = 1) -> Path:
+    """Export a ``models.train_detector`` checkpoint at its recorded input size, with its data's hash; widths
+    padded by exact-zero channels to a multiple of ``pad_channels`` (``models.slimming.pad_channels``)."""
+    from models.slimming import pad_channels as pad
+    from models.train_detector import load_checkpoint
+
+    model, ckpt = load_checkpoint(checkpoint)
+    if pad_channels > 1:
+        model = pad(model, pad_channels)
+    return export_detector(model, path, ckpt["names"], tuple(ckpt["input_size"]), version=version,
+                           training_data_hash=ckpt["data_hash"])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m models.export", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, type=Path, help="a models.train_detector .pt checkpoint")
+    parser.add_argument("--out", required=True, type=Path, help="the .onnx file to write")
+    parser.add_argument("--version", required=True, help="livemap.version of the exported file")
+    parser.add_argument("--pad-channels", type=int, default=1,
+                        help="pad widths with exact-zero channels to a multiple of this (16 suits AVX-512 CPUs; "
+                             "models/MODEL_CARD.md)")
+    args = parser.parse_args(argv)
+    if not args.checkpoint.is_file():
+        parser.error(f"--checkpoint {args.checkpoint}: file does not exist")
+    if args.pad_channels < 1:
+        parser.error(f"--pad-channels {args.pad_channels} must be at least 1")
+    print(f"wrote {export_checkpoint(args.checkpoint, args.out, version=args.version, pad_channels=args.pad_channels)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -37,9 +37,9 @@ import torch
 
 from models.dataset import load_data_yaml
 from models.evaluate_detector import evaluate
-from models.export import export_detector
+from models.export import export_checkpoint, export_detector
 from models.profile import profile
-from models.slimming import abs_gammas, pad_channels, prune
+from models.slimming import abs_gammas, prune
 from models.train_detector import (BEST, LAST, load_checkpoint, model_checkpoint, parse_size, repeat_threshold_arg,
                                    save_checkpoint, train)
 from models.yolo import YoloV3Tiny, count_parameters
@@ -235,11 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
     print(format_table(report))
     if args.export is not None:
-        model, ckpt = load_checkpoint(report["final"])
-        if args.pad_channels > 1:
-            model = pad_channels(model, args.pad_channels)
-        export_detector(model, args.export, ckpt["names"], tuple(ckpt["input_size"]), version=args.version,
-                        training_data_hash=ckpt["data_hash"])
+        export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)
         print(f"wrote {args.export}")
     return 0
 

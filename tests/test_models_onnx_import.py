@@ -13,7 +13,7 @@ for _module in ("onnx", "onnxscript", "onnxruntime", "pycocotools"):
 import onnx  # noqa: E402
 
 from livemap.onnx_model import ModelError  # noqa: E402
-from models.export import export_detector  # noqa: E402
+from models.export import export_detector, main as export_main  # noqa: E402
 from models.onnx_import import calibrate_batch_norms, load_exported_detector  # noqa: E402
 from models.slimming import pad_channels  # noqa: E402
 from models.train_detector import load_checkpoint, train  # noqa: E402
@@ -88,11 +88,14 @@ def test_training_starts_from_an_exported_detector(tmp_path):
     train(data, tmp_path / "first", epochs=20, batch_size=8, input_size=IMGSZ, lr=3e-3, seed=2, device="cpu",
           widths=SMALL_WIDTHS, progress=False)
     first, first_checkpoint = load_checkpoint(tmp_path / "first" / "best.pt")
-    path = export(pad_channels(first, 16), tmp_path / "first.onnx")
+    path = tmp_path / "first.onnx"  # as a user would: the export command, padded like the shipped model
+    assert export_main(["--checkpoint", str(tmp_path / "first" / "best.pt"), "--out", str(path),
+                        "--version", "test", "--pad-channels", "16"]) == 0
     summary = train(data, tmp_path / "again", epochs=1, batch_size=8, input_size=IMGSZ, lr=1e-4, seed=2,
                     device="cpu", init_weights=path, progress=False)
     again, checkpoint = load_checkpoint(tmp_path / "again" / "last.pt")
-    assert again.widths == first.widths and checkpoint["settings"]["init_weights"] == str(path)
+    assert again.widths == first.widths  # the file has 16 where they have 8: the padding came off
+    assert checkpoint["settings"]["init_weights"] == str(path)
     # one epoch at a small rate from the imported model keeps what it had learned (a fresh start scores ~0)
     assert summary["best_map50"] > 0.5 * first_checkpoint["best_map50"] > 0
 
@@ -114,3 +117,9 @@ def test_files_that_are_not_our_detector_are_refused_naming_the_file(tmp_path):
     onnx.save(proto, tmp_path / "renamed.onnx")
     with pytest.raises(ModelError, match=r"renamed\.onnx: no initializer 'layers\.4\.conv\.weight'"):
         load_exported_detector(tmp_path / "renamed.onnx")
+
+
+def test_the_export_command_refuses_a_missing_checkpoint(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        export_main(["--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "m.onnx"), "--version", "1"])
+    assert "nope.pt: file does not exist" in capsys.readouterr().err and not (tmp_path / "m.onnx").exists()
