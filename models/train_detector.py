@@ -104,11 +104,11 @@ def load_checkpoint(path: Path | str, map_location: str | torch.device = "cpu") 
 
 def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int] | None,
                   init_weights: Path | str | None) -> YoloV3Tiny:
-    """A fresh model, or one started from ``init_weights``: a checkpoint of this trainer or a detector ONNX file
-    ``models.export`` wrote (``models.onnx_import``; its batch norms then need ``calibrate_batch_norms``)
-    (either way its widths: a pruned model fine-tunes as it is; its classes cut to ``names`` by name when
-    they differ), or a darknet ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which
-    must be LiveMap classes)."""
+    """A fresh model, or one started from ``init_weights``: a checkpoint of this trainer, or a detector ONNX
+    file ``models.export`` wrote (``models.onnx_import``; ``train`` then calibrates its batch norms), at its
+    widths (a pruned model fine-tunes as it is) with its classes cut to ``names`` by name when they differ;
+    or a darknet ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which must be LiveMap
+    classes)."""
     if init_weights is None:
         return YoloV3Tiny(len(names), widths)
     path = Path(init_weights)
@@ -406,8 +406,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
     parser.add_argument("--sparsity-l1", type=float, default=0.0, help="lambda of the batch-norm L1 penalty")
     parser.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
-    parser.add_argument("--weights", default=None, help="initial weights: a .pt checkpoint, a detector .onnx that models.export wrote "
-                        "(models/detector.onnx), or darknet .weights")
+    parser.add_argument("--weights", default=None,
+                        help="initial weights: a .pt checkpoint, a detector .onnx that models.export wrote "
+                             "(models/detector.onnx), or darknet .weights")
     parser.add_argument("--widths", default=None, help="comma-separated widths of the 11 batch-norm convs")
     parser.add_argument("--optimizer", choices=("adamw", "sgd"), default="adamw")
     parser.add_argument("--workers", type=int, default=None)
