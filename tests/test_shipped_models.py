@@ -34,6 +34,25 @@ def test_the_pruned_detector_is_shipped_small_and_self_describing():
     assert len(dets) <= detector.max_detections
 
 
+def test_the_shipped_detector_reads_back_as_a_trainable_model_computing_the_same():
+    pytest.importorskip("onnx")
+    import onnxruntime as ort
+    import torch
+
+    from models.onnx_import import load_exported_detector
+
+    model, meta = load_exported_detector(DETECTOR)
+    info = model_info(DETECTOR)
+    # the zero padding comes off: fewer parameters than the file holds
+    assert count_parameters(model) < info["parameters"] and list(meta.classes) == list(CLASS_NAMES)
+    width, height = meta.input_size_wh
+    x = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
+    session = ort.InferenceSession(str(DETECTOR), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        for got, want in zip(model(x), session.run(None, {session.get_inputs()[0].name: x.numpy()})):
+            np.testing.assert_allclose(got.numpy(), want, atol=1e-3, rtol=1e-4)
+
+
 def test_the_vae_encoder_is_shipped_and_its_feature_fits_128_bytes():
     assert VAE.stat().st_size < MAX_FILE_BYTES
     encoder = VaeEncoder(VAE)
