@@ -15,7 +15,7 @@ What the file holds, and how it is undone:
 * ``models.slimming.pad_channels`` may have widened layers with channels that are exactly zero (weights and
   bias 0, so ``leaky(0) = 0`` everywhere downstream): such channels are dropped again (exactly; ``prune``
   does the surgery), so the model trains at the width it was pruned to. The parameter count is then that of
-  the pruned model (``models/MODEL_CARD.md``: 419,674 for 1.5), not the padded file's.
+  the pruned model (``models/MODEL_CARD.md``: 419,674 for 1.5 and 1.6), not the padded file's.
 
 The layer list must be ``models.yolo``'s: the exporter names each conv's initializers after its module
 (``layers.<k>.conv.weight``, ``layers.<k>.conv.weight_bias`` for a folded bias, ``layers.<k>.conv.bias`` for
@@ -34,7 +34,7 @@ import torch
 from livemap.detection import DetectorMetadata
 from livemap.onnx_model import ModelError, ModelNotFoundError
 from models.slimming import prune
-from models.yolo import HEAD_CONVS, YoloV3Tiny, resolve_widths
+from models.yolo import YoloV3Tiny, resolve_widths
 
 log = logging.getLogger("models.onnx_import")
 
@@ -94,15 +94,14 @@ def load_exported_detector(path: Path | str) -> tuple[YoloV3Tiny, DetectorMetada
             flat = block.conv.weight.reshape(block.conv.out_channels, -1)
             dead = (flat == 0).all(dim=1) & (bn.bias == 0)  # constant zero: leaky(0) = 0 wherever it goes
             bn.weight.copy_(torch.where(dead, 0.0, _LIVE_GAMMA))
-    padded = {k: int((model.layers[k].bn.weight == 0).sum()) for k in stored if k not in HEAD_CONVS}
-    if any(padded.values()):
+    padded = sum(int((model.layers[k].bn.weight == 0).sum()) for k in stored)  # the heads are not in stored
+    if padded:
         model, _ = prune(model, 0.5 * _LIVE_GAMMA, min_channels=1)
         with torch.no_grad():  # the kept scales are the placeholder 1: set the identity's again
             for k, block in model.conv_blocks():
                 if block.bn is not None:
                     block.bn.weight.fill_(1.0)
-        log.info("%s: dropped %d zero padding channels (widths %s)", path.name, sum(padded.values()),
-                 list(model.widths.values()))
+        log.info("%s: dropped %d zero padding channels (widths %s)", path.name, padded, list(model.widths.values()))
     return model.eval(), meta
 
 
