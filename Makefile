@@ -57,7 +57,7 @@ models: setup
 	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --mix-seeds 4,4 \
 	  --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
-	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) $(call resume_if,$(RUNS)/base)
+	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) --no-progress $(call resume_if,$(RUNS)/base)
 	# the shipped detector's last round was fine-tuned to 12 epochs, continued to 24 and 36, then with the
 	# mixed-traffic traces added (data-mix.yaml) to 48 and 60 (each continuation restarts the cosine
 	# schedule), so every step is needed to reproduce it
@@ -70,7 +70,7 @@ models: setup
 	# 1.6: that file (models.onnx_import) fine-tuned 8 more epochs with the second mixed-traffic group
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data-mix2.yaml --out $(RUNS)/finetune-1.6 \
 	  --weights $(RUNS)/detector-1.5.onnx --epochs 8 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 --seed 0 \
-	  $(TRAINER_OPTIONS) $(call resume_if,$(RUNS)/finetune-1.6)
+	  $(TRAINER_OPTIONS) --no-progress $(call resume_if,$(RUNS)/finetune-1.6)
 	$(PY) -m models.export --checkpoint $(RUNS)/finetune-1.6/last.pt --out models/detector.onnx --pad-channels 16 \
 	  --version 1.6
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \

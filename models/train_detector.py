@@ -419,13 +419,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="repeat-factor sampling: images of classes in fewer than this fraction of the images "
                              "are drawn more often (LVIS; e.g. 0.3)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (logs: one line per epoch)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
-                    cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
+                    cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
+                    progress=not args.no_progress)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -398,3 +398,13 @@ def test_repeat_factor_sampling_trains_and_is_recorded(data_yaml, tmp_path, monk
     np.testing.assert_allclose(sampler.weights.numpy(), repeat_factors(dataset.samples, len(NAMES), 1.0))
     _, ckpt = load_checkpoint(tmp_path / "repeat" / "last.pt")
     assert ckpt["settings"]["repeat_threshold"] == 1.0
+
+
+def test_the_command_line_trains_without_progress_bars(data_yaml, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert train_detector.main(["--data", str(data_yaml), "--out", str(out), "--epochs", "1", "--batch", "4",
+                                "--imgsz", str(IMGSZ), "--device", "cpu", "--widths",
+                                ",".join(map(str, SMALL_WIDTHS)), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["epochs"] == 1 and (out / "last.pt").exists()
+    assert "batch/s" not in captured.err and "s/batch" not in captured.err  # no tqdm bar
