@@ -24,6 +24,8 @@ import torch
 
 from livemap.detection import DETECTOR_KIND, DetectorMetadata
 from models.dataset import INPUT_SCALE
+from models.slimming import pad_channels as pad_to_multiple
+from models.train_detector import load_checkpoint
 from models.yolo import YoloV3Tiny, count_parameters
 
 OPSET = 18
@@ -100,12 +102,9 @@ def save_onnx_atomic(proto: "onnx.ModelProto", path: Path) -> Path:
 def export_checkpoint(checkpoint: Path | str, path: Path | str, *, version: str, pad_channels: int = 1) -> Path:
     """Export a ``models.train_detector`` checkpoint at its recorded input size, with its data's hash; widths
     padded by exact-zero channels to a multiple of ``pad_channels`` (``models.slimming.pad_channels``)."""
-    from models.slimming import pad_channels as pad
-    from models.train_detector import load_checkpoint
-
     model, ckpt = load_checkpoint(checkpoint)
     if pad_channels > 1:
-        model = pad(model, pad_channels)
+        model = pad_to_multiple(model, pad_channels)
     return export_detector(model, path, ckpt["names"], tuple(ckpt["input_size"]), version=version,
                            training_data_hash=ckpt["data_hash"])
 

@@ -35,9 +35,9 @@ def _value_info(value: Any) -> dict[str, Any]:
     return {"name": value.name, "dtype": onnx.helper.tensor_dtype_to_np_dtype(tensor.elem_type).name, "shape": shape}
 
 
-def model_info(path: Path | str) -> dict[str, Any]:
-    """The model's metadata, interface and size; a ``ModelError`` naming the file if it is not a LiveMap model."""
-    path = Path(path)
+def load_model_file(path: Path) -> tuple[Any, dict[str, str]]:
+    """The ``onnx.ModelProto`` of ``path`` and its ``metadata_props``; a ``ModelError`` naming the file if it is
+    missing or not ONNX."""
     if not path.is_file():
         raise ModelNotFoundError(f"{path}: model file does not exist")
     import onnx  # train/dev extras only: a vehicle never calls this
@@ -46,7 +46,13 @@ def model_info(path: Path | str) -> dict[str, Any]:
         proto = onnx.load(path, load_external_data=False)
     except Exception as exc:  # protobuf raises its own DecodeError types
         raise ModelError(f"{path}: not an ONNX model ({type(exc).__name__}: {exc})") from None
-    props = {p.key: p.value for p in proto.metadata_props}
+    return proto, {p.key: p.value for p in proto.metadata_props}
+
+
+def model_info(path: Path | str) -> dict[str, Any]:
+    """The model's metadata, interface and size; a ``ModelError`` naming the file if it is not a LiveMap model."""
+    path = Path(path)
+    proto, props = load_model_file(path)
     if META_PREFIX + "kind" not in props:
         raise ModelError(f"{path}: no LiveMap metadata ('{META_PREFIX}kind' missing); not a LiveMap model")
 

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 
 from livemap.detection import DetectorMetadata
-from livemap.onnx_model import ModelError, ModelNotFoundError
+from livemap.onnx_model import ModelError
+from models.info import load_model_file
 from models.slimming import prune
 from models.yolo import YoloV3Tiny, resolve_widths
 
@@ -42,16 +43,9 @@ _LIVE_GAMMA = 1.0  # placeholder scales: live channels 1, dead ones 0, so prune(
 
 
 def _initializers(path: Path):
-    import onnx  # train/dev extras only
-    from onnx import numpy_helper
+    from onnx import numpy_helper  # train/dev extras only
 
-    if not path.is_file():
-        raise ModelNotFoundError(f"{path}: model file does not exist")
-    try:
-        proto = onnx.load(path, load_external_data=False)
-    except Exception as exc:  # protobuf raises its own DecodeError types
-        raise ModelError(f"{path}: not an ONNX model ({type(exc).__name__}: {exc})") from None
-    props = {p.key: p.value for p in proto.metadata_props}
+    proto, props = load_model_file(path)
     meta = DetectorMetadata.from_props(props, path)  # a ModelError naming the file and the key
     return meta, {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer}
 
