@@ -117,10 +117,13 @@ class ImageBoxes:
 
 
 def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_classes: int,
-             per_class_ap50: dict[int, float] | None = None) -> tuple[float, float]:
+             per_class_ap50: dict[int, float] | None = None,
+             per_area_ap50: dict[str, float] | None = None) -> tuple[float, float]:
     """``(mAP@0.5, mAP@0.5:0.95)`` by pycocotools' COCOeval over in-memory ground truth and detections
     (image ``i`` of each list is the same image). NaN when there is no ground truth at all. A
-    ``per_class_ap50`` dict receives each class's AP@0.5 (classes without ground truth left out)."""
+    ``per_class_ap50`` dict receives each class's AP@0.5 (classes without ground truth left out); a
+    ``per_area_ap50`` dict mAP@0.5 over COCO's box areas (``small`` under 32x32 image pixels, ``medium``,
+    ``large`` over 96x96; each a mean over the classes with ground truth of that size)."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 
@@ -155,6 +158,15 @@ def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_
             column = precision[:, k]
             if (column > -1).any():
                 per_class_ap50[int(cat_id) - 1] = float(column[column > -1].mean())
+    if per_area_ap50 is not None:
+        for a, label in enumerate(coco_eval.params.areaRngLbl):
+            if label == "all":
+                continue
+            by_class = coco_eval.eval["precision"][0, :, :, a, -1]  # (recall, class)
+            aps = [by_class[:, k][by_class[:, k] > -1].mean() for k in range(by_class.shape[1])
+                   if (by_class[:, k] > -1).any()]
+            if aps:
+                per_area_ap50[label] = float(np.mean(aps))
     return map50, map50_95
 
 
@@ -240,13 +252,15 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
         if torch_model is not None:
             torch_model.train(was_training)
     per_class: dict[int, float] = {}
-    map50, map50_95 = coco_map(truth, found, config.num_classes, per_class)
+    per_area: dict[str, float] = {}
+    map50, map50_95 = coco_map(truth, found, config.num_classes, per_class, per_area)
     objects_per_class = np.bincount(np.concatenate([t.classes for t in truth]).astype(np.int64),
                                     minlength=config.num_classes) if truth else np.zeros(config.num_classes, int)
     return {"split": split, "images": len(truth), "objects": int(sum(len(t.classes) for t in truth)),
             "detections": int(sum(len(d.classes) for d in found)), "map50": map50, "map50_95": map50_95,
             "per_class": {config.names[k]: {"ap50": ap, "objects": int(objects_per_class[k])}
                           for k, ap in sorted(per_class.items())},
+            "ap50_by_area": per_area,
             "latency_ms_median": statistics.median(latency_ms), "inference_ms_median": statistics.median(inference_ms),
             "providers": list(detector.providers), "input_size": list(detector.meta.input_size_wh),
             "conf_threshold": detector.conf_threshold, "iou_threshold": detector.iou_threshold}

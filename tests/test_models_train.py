@@ -296,6 +296,18 @@ def test_perfect_predictions_score_one(data_yaml):
     assert coco_map(truth, wrong_class, 2, per_class) == (0.0, 0.0) and per_class == {0: 0.0, 1: 0.0}
 
 
+def test_map_by_box_area_tells_found_small_boxes_from_missed_large_ones():
+    from models.evaluate_detector import ImageBoxes
+
+    boxes = np.array([[10.0, 10.0, 10.0, 10.0], [200.0, 100.0, 120.0, 120.0]])  # 100 px^2 and 14,400 px^2
+    truth = [ImageBoxes(640, 480, boxes, np.array([0, 1]), np.ones(2))]
+    found_small_only = [ImageBoxes(640, 480, boxes[:1], np.array([0]), np.array([0.9]))]
+    per_area = {}
+    map50, _ = coco_map(truth, found_small_only, 2, per_area_ap50=per_area)
+    assert per_area == pytest.approx({"small": 1.0, "large": 0.0})  # no medium ground truth: left out
+    assert map50 == pytest.approx(0.5)
+
+
 def test_training_learns_the_rectangles_and_its_onnx_export_scores_the_same(tmp_path):
     data = write_dataset(tmp_path / "ds", n_train=16, n_val=4, seed=2)
     train(data, tmp_path / "run", epochs=25, batch_size=8, input_size=IMGSZ, lr=3e-3, seed=2, device="cpu",
