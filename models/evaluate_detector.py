@@ -170,6 +170,43 @@ def coco_map(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_
     return map50, map50_95
 
 
+HEIGHT_BANDS_PX = (16, 32, 64)  # box heights in image pixels: under 16, 16-32, 32-64, 64 and over
+
+
+def _xywh_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) IoU of COCO ``x, y, w, h`` boxes."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, :2] + a[:, None, 2:], b[None, :, :2] + b[None, :, 2:])
+    inter = np.clip(rb - lt, 0.0, None).prod(axis=2)
+    return inter / np.maximum(a[:, None, 2:].prod(axis=2) + b[None, :, 2:].prod(axis=2) - inter, 1e-9)
+
+
+def recall_by_height(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], conf_threshold: float,
+                     iou_threshold: float = 0.5, bands_px: Sequence[int] = HEIGHT_BANDS_PX) -> dict[str, dict]:
+    """Recall at one confidence threshold (the data plane's, where mAP integrates over all), by the truth
+    boxes' height: in each image, detections scoring at least ``conf_threshold`` are assigned one-to-one to
+    ground truth of their class with IoU at least ``iou_threshold`` (scipy's ``linear_sum_assignment``,
+    most overlap first). Returns ``{band: {"objects": n, "recall": r}}``, bands like ``"16-32"``."""
+    from scipy.optimize import linear_sum_assignment
+
+    names = ([f"<{bands_px[0]}"] + [f"{lo}-{hi}" for lo, hi in zip(bands_px, bands_px[1:])]
+             + [f">={bands_px[-1]}"])
+    found, total = np.zeros(len(names), int), np.zeros(len(names), int)
+    for gt, det in zip(truth, detections, strict=True):
+        band = np.searchsorted(np.asarray(bands_px), gt.boxes_xywh[:, 3], side="right")
+        np.add.at(total, band, 1)
+        keep = det.scores >= conf_threshold
+        if not keep.any() or not len(gt.classes):
+            continue
+        iou = _xywh_iou(gt.boxes_xywh, det.boxes_xywh[keep])
+        iou[gt.classes[:, None] != det.classes[keep][None, :]] = 0.0
+        rows, cols = linear_sum_assignment(-iou)
+        hit = rows[iou[rows, cols] >= iou_threshold]
+        np.add.at(found, band[hit], 1)
+    return {name: {"objects": int(n), "recall": float(f / n) if n else None}
+            for name, f, n in zip(names, found, total)}
+
+
 def truth_boxes(labels: np.ndarray, width_px: int, height_px: int) -> ImageBoxes:
     """Ground truth of one image from its normalised ``class, cx, cy, w, h`` labels."""
     scale = np.array([width_px, height_px] * 2, np.float64)
@@ -219,9 +256,11 @@ def make_detector(model: Any, names: Sequence[str], input_size: int | Sequence[i
 def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
              input_size: int | Sequence[int] | None = None, conf_threshold: float = DEFAULT_CONF_THRESHOLD,
              iou_threshold: float = DEFAULT_IOU_THRESHOLD, max_detections: int = DEFAULT_MAX_DETECTIONS,
-             device: torch.device | str | None = None, progress: bool = False) -> dict[str, Any]:
+             device: torch.device | str | None = None, progress: bool = False,
+             recall_conf_threshold: float | None = None) -> dict[str, Any]:
     """mAP@0.5, mAP@0.5:0.95 and the median per-image latency (``detect``: letterbox to boxes) of a model
-    on a split. ``model``: a torch ``YoloV3Tiny`` (needs ``input_size``; 416 if not given), a ``.pt``
+    on a split; with ``recall_conf_threshold``, also ``recall_by_height`` at it (of the boxes the mAP run
+    keeps: its NMS, not the data plane's class groups). ``model``: a torch ``YoloV3Tiny`` (needs ``input_size``; 416 if not given), a ``.pt``
     checkpoint or ``.onnx`` path (their own input size), or an ``OnnxDetector``. Latency is measured where
     the model runs (``providers`` in the result says where)."""
     config = data_yaml if isinstance(data_yaml, DataConfig) else load_data_yaml(data_yaml)
@@ -256,6 +295,9 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
     map50, map50_95 = coco_map(truth, found, config.num_classes, per_class, per_area)
     objects_per_class = np.bincount(np.concatenate([t.classes for t in truth]).astype(np.int64),
                                     minlength=config.num_classes) if truth else np.zeros(config.num_classes, int)
+    recall = {} if recall_conf_threshold is None else {
+        "recall_by_height": recall_by_height(truth, found, recall_conf_threshold),
+        "recall_conf_threshold": recall_conf_threshold}
     return {"split": split, "images": len(truth), "objects": int(sum(len(t.classes) for t in truth)),
             "detections": int(sum(len(d.classes) for d in found)), "map50": map50, "map50_95": map50_95,
             "per_class": {config.names[k]: {"ap50": ap, "objects": int(objects_per_class[k])}
@@ -263,7 +305,7 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
             "ap50_by_area": per_area,
             "latency_ms_median": statistics.median(latency_ms), "inference_ms_median": statistics.median(inference_ms),
             "providers": list(detector.providers), "input_size": list(detector.meta.input_size_wh),
-            "conf_threshold": detector.conf_threshold, "iou_threshold": detector.iou_threshold}
+            "conf_threshold": detector.conf_threshold, "iou_threshold": detector.iou_threshold, **recall}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -275,10 +317,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--conf", type=float, default=DEFAULT_CONF_THRESHOLD)
     parser.add_argument("--iou", type=float, default=DEFAULT_IOU_THRESHOLD)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--recall-at", type=float, default=None, metavar="CONF",
+                        help="also report recall by box height at this confidence (the data plane's: 0.45)")
     args = parser.parse_args(argv)
+    if args.recall_at is not None and not 0.0 <= args.recall_at <= 1.0:
+        parser.error(f"--recall-at must be in [0, 1], got {args.recall_at}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     report = evaluate(args.model, args.data, args.split, args.imgsz, args.conf, args.iou, device=args.device,
-                      progress=True)
+                      progress=True, recall_conf_threshold=args.recall_at)
     json.dump(report, sys.stdout, indent=2)
     print()
     return 0

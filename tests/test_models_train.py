@@ -308,6 +308,32 @@ def test_map_by_box_area_tells_found_small_boxes_from_missed_large_ones():
     assert map50 == pytest.approx(0.5)
 
 
+def test_recall_by_height_counts_same_class_overlaps_above_the_threshold_once():
+    from models.evaluate_detector import ImageBoxes, recall_by_height
+
+    truth = [ImageBoxes(640, 480, np.array([[10.0, 10.0, 8.0, 10.0], [100.0, 100.0, 40.0, 20.0],
+                                            [300.0, 100.0, 60.0, 80.0], [400.0, 100.0, 60.0, 80.0]]),
+                        np.array([0, 0, 1, 1]), np.ones(4))]
+    dets = [ImageBoxes(640, 480, np.array([[10.0, 10.0, 8.0, 10.0],  # the small box, found
+                                           [100.0, 100.0, 40.0, 20.0],  # the 20 px one, but too faint
+                                           [300.0, 100.0, 60.0, 80.0],  # the first tall one, wrong class
+                                           [402.0, 102.0, 60.0, 80.0],  # the second tall one
+                                           [401.0, 101.0, 60.0, 80.0]]),  # and again: one match only
+                       np.array([0, 0, 0, 1, 1]), np.array([0.9, 0.3, 0.9, 0.8, 0.7]))]
+    recall = recall_by_height(truth, dets, conf_threshold=0.45)
+    assert recall == {"<16": {"objects": 1, "recall": 1.0}, "16-32": {"objects": 1, "recall": 0.0},
+                      "32-64": {"objects": 0, "recall": None}, ">=64": {"objects": 2, "recall": 0.5}}
+    assert recall_by_height(truth, dets, conf_threshold=0.2)["16-32"]["recall"] == 1.0
+
+
+def test_evaluate_command_refuses_a_recall_threshold_outside_0_1(capsys):
+    from models import evaluate_detector
+
+    with pytest.raises(SystemExit):
+        evaluate_detector.main(["--model", "m.onnx", "--data", "d.yaml", "--recall-at", "45"])
+    assert "--recall-at must be in [0, 1], got 45" in capsys.readouterr().err
+
+
 def test_training_learns_the_rectangles_and_its_onnx_export_scores_the_same(tmp_path):
     data = write_dataset(tmp_path / "ds", n_train=16, n_val=4, seed=2)
     train(data, tmp_path / "run", epochs=25, batch_size=8, input_size=IMGSZ, lr=3e-3, seed=2, device="cpu",
