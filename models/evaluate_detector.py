@@ -185,8 +185,8 @@ def recall_by_height(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxe
                      iou_threshold: float = 0.5, bands_px: Sequence[int] = HEIGHT_BANDS_PX) -> dict[str, dict]:
     """Recall at one confidence threshold (the data plane's, where mAP integrates over all), by the truth
     boxes' height: in each image, detections scoring at least ``conf_threshold`` are assigned one-to-one to
-    ground truth of their class with IoU at least ``iou_threshold`` (scipy's ``linear_sum_assignment``,
-    most overlap first). Returns ``{band: {"objects": n, "recall": r}}``, bands like ``"16-32"``."""
+    ground truth of their class with IoU at least ``iou_threshold`` (the assignment of most total overlap,
+    scipy's ``linear_sum_assignment``). Returns ``{band: {"objects": n, "recall": r}}``, bands like ``"16-32"``."""
     from scipy.optimize import linear_sum_assignment
 
     names = ([f"<{bands_px[0]}"] + [f"{lo}-{hi}" for lo, hi in zip(bands_px, bands_px[1:])]
@@ -260,8 +260,9 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
              recall_conf_threshold: float | None = None) -> dict[str, Any]:
     """mAP@0.5, mAP@0.5:0.95 and the median per-image latency (``detect``: letterbox to boxes) of a model
     on a split; with ``recall_conf_threshold``, also ``recall_by_height`` at it (of the boxes the mAP run
-    keeps: its NMS, not the data plane's class groups). ``model``: a torch ``YoloV3Tiny`` (needs ``input_size``; 416 if not given), a ``.pt``
-    checkpoint or ``.onnx`` path (their own input size), or an ``OnnxDetector``. Latency is measured where
+    keeps: its NMS, not the data plane's class groups). ``model``: a torch ``YoloV3Tiny`` (needs
+    ``input_size``; 416 if not given), a ``.pt`` checkpoint or ``.onnx`` path (their own input size), or an
+    ``OnnxDetector``. Latency is measured where
     the model runs (``providers`` in the result says where)."""
     config = data_yaml if isinstance(data_yaml, DataConfig) else load_data_yaml(data_yaml)
     samples = load_samples(config, split)

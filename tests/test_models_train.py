@@ -20,7 +20,8 @@ from livemap.detection import Detections
 from models import train_detector
 from models.dataset import (NO_AUGMENT, Augment, DatasetError, Sample, YoloDataset, collate, load_data_yaml,
                             repeat_factors)
-from models.evaluate_detector import coco_map, detection_boxes, evaluate, truth_boxes
+from models.evaluate_detector import (ImageBoxes, coco_map, detection_boxes, evaluate, recall_by_height,
+                                      truth_boxes)
 from models.loss import YoloLoss
 from models.train_detector import data_hash, load_checkpoint, lr_at, train
 from models.yolo import YoloV3Tiny
@@ -297,8 +298,6 @@ def test_perfect_predictions_score_one(data_yaml):
 
 
 def test_map_by_box_area_tells_found_small_boxes_from_missed_large_ones():
-    from models.evaluate_detector import ImageBoxes
-
     boxes = np.array([[10.0, 10.0, 10.0, 10.0], [200.0, 100.0, 120.0, 120.0]])  # 100 px^2 and 14,400 px^2
     truth = [ImageBoxes(640, 480, boxes, np.array([0, 1]), np.ones(2))]
     found_small_only = [ImageBoxes(640, 480, boxes[:1], np.array([0]), np.array([0.9]))]
@@ -309,8 +308,6 @@ def test_map_by_box_area_tells_found_small_boxes_from_missed_large_ones():
 
 
 def test_recall_by_height_counts_same_class_overlaps_above_the_threshold_once():
-    from models.evaluate_detector import ImageBoxes, recall_by_height
-
     truth = [ImageBoxes(640, 480, np.array([[10.0, 10.0, 8.0, 10.0], [100.0, 100.0, 40.0, 20.0],
                                             [300.0, 100.0, 60.0, 80.0], [400.0, 100.0, 60.0, 80.0]]),
                         np.array([0, 0, 1, 1]), np.ones(4))]
