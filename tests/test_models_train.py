@@ -354,9 +354,11 @@ def test_evaluate_a_torch_model_on_a_dataset_of_its_own_classes(tmp_path):
     data = write_dataset(tmp_path / "ds", names=["red box", "blue box"])
     torch.manual_seed(0)
     model = YoloV3Tiny(2, SMALL_WIDTHS).train()
-    result = evaluate(model, data, "val", IMGSZ)
+    result = evaluate(model, data, "val", IMGSZ, recall_conf_threshold=0.001)
     assert result["images"] == 4 and result["objects"] > 0 and result["detections"] > 0
     assert 0.0 <= result["map50_95"] <= result["map50"] <= 1.0 and result["latency_ms_median"] > 0
+    assert sum(band["objects"] for band in result["recall_by_height"].values()) == result["objects"]
+    assert set(result["ap50_by_area"]) <= {"small", "medium", "large"}
     assert model.training  # evaluation runs in eval mode and gives the model back as it was
 
 
