@@ -30,6 +30,7 @@ from tqdm import tqdm
 from livemap.classes import CLASS_INDEX, CLASS_NAMES
 from livemap.detection import Detections, DetectorMetadata, OnnxDetector
 from models.dataset import INPUT_SCALE, DataConfig, as_size_wh, load_data_yaml, load_samples, read_image_rgb
+from models.loss import box_iou
 
 log = logging.getLogger("models.evaluate_detector")
 
@@ -174,11 +175,11 @@ HEIGHT_BANDS_PX = (16, 32, 64)  # box heights in image pixels: under 16, 16-32, 
 
 
 def _xywh_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n, m) IoU of COCO ``x, y, w, h`` boxes."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, :2] + a[:, None, 2:], b[None, :, :2] + b[None, :, 2:])
-    inter = np.clip(rb - lt, 0.0, None).prod(axis=2)
-    return inter / np.maximum(a[:, None, 2:].prod(axis=2) + b[None, :, 2:].prod(axis=2) - inter, 1e-9)
+    """(n, m) IoU of COCO ``x, y, w, h`` boxes (``models.loss.box_iou`` on their corners)."""
+    def corners(xywh: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.concatenate([xywh[:, :2], xywh[:, :2] + xywh[:, 2:]], axis=1))
+
+    return box_iou(corners(a), corners(b)).numpy()
 
 
 def recall_by_height(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], conf_threshold: float,
