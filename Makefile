@@ -41,13 +41,13 @@ bench: setup
 	$(PY) bench/bench_runtime.py
 	$(PY) bench/bench_detector.py
 
-# Rebuild the shipped models from freshly generated traces (about 3 h 50 min on two cores; every step resumes).
+# Rebuild the shipped models from freshly generated traces (about 3 h 15 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.
 MODEL_DATA ?= .cache/model-data
 RUNS ?= .cache/runs
 VAE_SEEDS := 100 101 102 103 104 105
 resume_if = $$([ -e $(1)/last.pt ] && echo --resume)
-# NHWC layout and the letterboxed images kept in memory (about 3.2 GB): 0.71 of the time per step (bench_training)
+# NHWC layout and the letterboxed images kept in memory (about 5.3 GB): 0.71 of the time per step (bench_training)
 TRAINER_OPTIONS := --channels-last --cache-images
 SLIM_ARGS = --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
   --out $(RUNS)/slim --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 \
@@ -56,23 +56,16 @@ SLIM_ARGS = --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
 models: setup
 	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --mix-seeds 4,4 \
 	  --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
-	$(PY) -m models.train_detector --data $(MODEL_DATA)/data.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
+	$(PY) -m models.train_detector --data $(MODEL_DATA)/data-mix2.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
 	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) --no-progress $(call resume_if,$(RUNS)/base)
-	# the shipped detector's last round was fine-tuned to 12 epochs, continued to 24 and 36, then with the
-	# mixed-traffic traces added (data-mix.yaml) to 48 and 60 (each continuation restarts the cosine
-	# schedule), so every step is needed to reproduce it
-	for epochs in 12 24 36; do \
-	  $(PY) -m models.slim --data $(MODEL_DATA)/data.yaml $(SLIM_ARGS) --final-epochs $$epochs --no-progress || exit 1; \
+	# the shipped detector's last round was fine-tuned to 12 epochs, then continued to 24 (the cosine schedule
+	# restarted), so both steps are needed to reproduce it; it is the last epoch (round2/last.pt): best.pt, kept by
+	# the selection mAP@0.5, stayed at epoch 10, which epoch 24 tied
+	for epochs in 12 24; do \
+	  $(PY) -m models.slim --data $(MODEL_DATA)/data-mix2.yaml $(SLIM_ARGS) --final-epochs $$epochs --no-progress || exit 1; \
 	done
-	$(PY) -m models.slim --data $(MODEL_DATA)/data-mix.yaml $(SLIM_ARGS) --final-epochs 48 --no-progress
-	$(PY) -m models.slim --data $(MODEL_DATA)/data-mix.yaml $(SLIM_ARGS) --final-epochs 60 \
-	  --export $(RUNS)/detector-1.5.onnx --pad-channels 16 --version 1.5 --no-progress
-	# 1.6: that file (models.onnx_import) fine-tuned 8 more epochs with the second mixed-traffic group
-	$(PY) -m models.train_detector --data $(MODEL_DATA)/data-mix2.yaml --out $(RUNS)/finetune-1.6 \
-	  --weights $(RUNS)/detector-1.5.onnx --epochs 8 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 --seed 0 \
-	  $(TRAINER_OPTIONS) --no-progress $(call resume_if,$(RUNS)/finetune-1.6)
-	$(PY) -m models.export --checkpoint $(RUNS)/finetune-1.6/last.pt --out models/detector.onnx --pad-channels 16 \
-	  --version 1.6
+	$(PY) -m models.export --checkpoint $(RUNS)/slim/round2/last.pt --out models/detector.onnx --pad-channels 16 \
+	  --version 1.7
 	$(PY) -m models.quantize --model models/detector.onnx --calib $(MODEL_DATA)/data.yaml --images 200 \
 	  --out $(RUNS)/detector_int8.onnx
 	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \
