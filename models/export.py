@@ -5,7 +5,7 @@ convs) outputs the raw head maps. The metadata is checked with the detector's ow
 written, so an exported file always loads. Besides the detector keys it records ``livemap.training_data``
 (a hash of the training set) and ``livemap.parameters`` (the torch model's trainable parameter count).
 
-``python -m models.export --checkpoint RUN/best.pt --out models/detector.onnx --version 1.6 [--pad-channels 16]``
+``python -m models.export --checkpoint RUN/last.pt --out models/detector.onnx --version 1.7 [--pad-channels 16]``
 exports a ``models.train_detector`` checkpoint (``export_checkpoint``).
 """
 
