@@ -237,6 +237,13 @@ class MapConfig(StrictModel):
     # seeds 114, 115; models/MODEL_CARD.md): most false detections last one or two frames.
     report_min_observations: int = Field(
         3, ge=1, le=1000, description="detections combined before an object is reported (confirmed)")
+    # 1.0 (overlapping footprints, the rule detection.duplicate_width_fraction applies to one frame): chosen
+    # on twelve tuning traces (models/MODEL_CARD.md): it cuts the false positives by 30%, most of them cars and
+    # traffic lights held twice, for 16 more misses; 1.5 tied, 2.0 hid real neighbours.
+    report_duplicate_width_fraction: float = Field(
+        1.0, ge=0.0, le=10.0,
+        description="confirmed objects of a class group closer than this fraction of the wider class footprint's "
+                    "width are reported once (the one with more detections); 0: off")
     report_coast_s: float = Field(
         0.1, ge=0.0, le=60.0, description="an object not seen for longer is not reported (it stays in the map "
                                           "until ttl_s, to be re-associated)")

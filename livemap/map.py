@@ -24,6 +24,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES
 from livemap.config import MapConfig, MatchingConfig
 
 FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB = "none", "latent", "orb"
@@ -487,11 +488,51 @@ class LiveMap:
         return [self._state(i) for i in sorted(self._prov)]
 
 
+_CLASS_WIDTH_M = np.array([CLASS_FOOTPRINT_M[name][1] for name in CLASS_NAMES])
+
+
+def unique_by_footprint(positions_m: np.ndarray, class_ids: np.ndarray, priority: np.ndarray,
+                        width_fraction: float, group_of_class: Sequence[int] | None = None) -> np.ndarray:
+    """Mask of the items (one frame's detections, or map objects) that are not duplicates: greedily by
+    ``priority`` (highest first; ties in input order), an item is dropped when a kept one of its class group
+    (``group_of_class``: ``livemap.classes.class_group_ids``; None: each class alone) lies closer than
+    ``width_fraction`` times the wider of the two classes' footprint widths: two such objects would
+    overlap. Candidate pairs come from a k-d tree, so a whole map costs about what its close pairs do."""
+    n = len(positions_m)
+    keep = np.ones(n, bool)
+    if n < 2 or width_fraction <= 0.0:
+        return keep
+    class_ids = np.asarray(class_ids, np.int64)
+    group = class_ids if group_of_class is None else np.asarray(group_of_class, np.int64)[class_ids]
+    width = _CLASS_WIDTH_M[class_ids]
+    pos = np.asarray(positions_m, np.float64)
+    pairs = cKDTree(pos).query_pairs(width_fraction * float(width.max()), output_type="ndarray")
+    if not len(pairs):
+        return keep
+    i, j = pairs[:, 0], pairs[:, 1]
+    close = (group[i] == group[j]) & (np.linalg.norm(pos[i] - pos[j], axis=1)
+                                      < width_fraction * np.maximum(width[i], width[j]))
+    neighbours: dict[int, list[int]] = {}
+    for a, b in pairs[close].tolist():
+        neighbours.setdefault(a, []).append(b)
+        neighbours.setdefault(b, []).append(a)
+    decided = np.zeros(n, bool)
+    for k in np.argsort(-np.asarray(priority, np.float64), kind="stable").tolist():
+        if any(decided[m] and keep[m] for m in neighbours.get(k, ())):
+            keep[k] = False
+        decided[k] = True
+    return keep
+
+
 def reported_view(states: Iterable[ObjectState], t_s: float, config: MapConfig) -> list[ObjectState]:
     """The map a consumer should act on at ``t_s``: confirmed objects (at least
     ``report_min_observations`` detections combined) seen within ``report_coast_s``, moved to ``t_s`` along
     their velocity. The map itself keeps every object for its TTL, to re-associate what it sees again; a
-    false detection seldom repeats, and an object the cameras stopped seeing is mostly gone."""
+    false detection seldom repeats, and an object the cameras stopped seeing is mostly gone. Two of these
+    objects of one class group (``matching.class_groups``) closer than ``report_duplicate_width_fraction``
+    of the wider class footprint's width would overlap: they are one object the map holds twice (views
+    that matching did not join, often from two vehicles), and only the one with more detections combined is
+    reported."""
     out = []
     for s in states:
         age_s = t_s - s.last_seen_s
@@ -500,6 +541,11 @@ def reported_view(states: Iterable[ObjectState], t_s: float, config: MapConfig) 
         if age_s > 0.0:
             s = replace(s, position_m=tuple(p + v * age_s for p, v in zip(s.position_m, s.velocity_mps)))
         out.append(s)
+    if len(out) > 1 and config.report_duplicate_width_fraction > 0.0:
+        keep = unique_by_footprint(np.array([s.position_m for s in out]), np.array([s.cls for s in out]),
+                                   np.array([s.observations for s in out]), config.report_duplicate_width_fraction,
+                                   config.matching.group_ids())
+        out = [s for s, k in zip(out, keep) if k]
     return out
 
 

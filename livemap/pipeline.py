@@ -33,7 +33,8 @@ from livemap.detection import Detections
 from livemap.features import crop_boxes
 from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, pixel_to_camera, robust_depth,
                               robust_depth_window, surface_angle_rad)
-from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica
+from livemap.map import (FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica,
+                         unique_by_footprint)
 from livemap.trace import Frame, depth_m_to_mm, depth_mm_to_m
 
 PARTITIONS = (0, 1, 2, 3, 4)
@@ -118,36 +119,6 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
         positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid
-
-
-_CLASS_WIDTH_M = np.array([CLASS_FOOTPRINT_M[name][1] for name in CLASS_NAMES])
-
-
-def unique_detections(positions_m: np.ndarray, class_ids: np.ndarray, confidences: np.ndarray,
-                      width_fraction: float, group_of_class: Sequence[int] | None = None) -> np.ndarray:
-    """Mask of one frame's detections that are not duplicates: greedily by confidence, a detection is dropped
-    when a kept one of its class group (``group_of_class``: ``livemap.classes.class_group_ids``; None: each
-    class alone) lies closer than ``width_fraction`` times the wider of the two classes' footprint widths
-    (two such objects would overlap). Pairwise distances: a frame has tens of detections, where a spatial
-    index costs more than it saves."""
-    n = len(positions_m)
-    keep = np.ones(n, bool)
-    if n < 2:
-        return keep
-    class_ids = np.asarray(class_ids, np.int64)
-    group = class_ids if group_of_class is None else np.asarray(group_of_class, np.int64)[class_ids]
-    width = _CLASS_WIDTH_M[class_ids]
-    pos = np.asarray(positions_m, np.float64)
-    kept: list[int] = []
-    for i in np.argsort(-np.asarray(confidences), kind="stable"):
-        if kept:
-            k = np.array(kept)
-            close = np.linalg.norm(pos[k] - pos[i], axis=1) < width_fraction * np.maximum(width[k], width[i])
-            if np.any(close & (group[k] == group[i])):
-                keep[i] = False
-                continue
-        kept.append(int(i))
-    return keep
 
 
 def pack_crops(crops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -379,8 +350,8 @@ class DataPlane:
             state["invalid_depth"] = int((~valid).sum())
             keep = valid.copy()
             if self.duplicate_width_fraction > 0.0:
-                unique = unique_detections(positions[valid], state["class_ids"][valid], state["confidences"][valid],
-                                           self.duplicate_width_fraction, self._duplicate_group_of_class)
+                unique = unique_by_footprint(positions[valid], state["class_ids"][valid], state["confidences"][valid],
+                                             self.duplicate_width_fraction, self._duplicate_group_of_class)
                 keep[np.flatnonzero(valid)[~unique]] = False
                 self.counters["duplicate_detections"] += int((~unique).sum())
             for key in ("boxes", "class_ids", "confidences"):

@@ -218,6 +218,48 @@ def test_reported_view_confirms_coasts_and_predicts():
     assert len(live) == 2  # the map keeps both until the TTL
 
 
+def test_reported_view_reports_an_object_held_twice_once():
+    from livemap.map import ObjectState, reported_view
+
+    def state(obj_id, cls, x, y, observations):
+        return ObjectState(obj_id, CLASS_INDEX[cls], (x, y, 1.0), (0.0, 0.0, 0.0), 0.9, 0.0, 1.0, ("a",), observations)
+
+    states = [state(1, "car", 0.0, 0.0, 3), state(2, "car", 1.0, 0.0, 5),  # 1 m apart: one car, held twice
+              state(3, "person", 0.5, 0.0, 4),  # on the cars: another class group, its own object
+              state(4, "truck", 20.0, 0.0, 4), state(5, "bus", 21.5, 0.0, 3),  # one group: one vehicle
+              state(6, "person", 10.0, 0.0, 3), state(7, "person", 10.8, 0.0, 3),  # 0.8 m: two people
+              state(8, "car", 30.0, 0.0, 2), state(9, "car", 30.5, 0.0, 9)]  # 8 is unconfirmed: 9 stays
+    config = MapConfig(report_min_observations=3, report_duplicate_width_fraction=1.0)
+    assert [s.id for s in reported_view(states, 1.0, config)] == [2, 3, 4, 6, 7, 9]
+    off = MapConfig(report_min_observations=3, report_duplicate_width_fraction=0.0)
+    assert [s.id for s in reported_view(states, 1.0, off)] == [1, 2, 3, 4, 5, 6, 7, 9]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 40), st.floats(0.0, 3.0))
+def test_unique_by_footprint_is_the_greedy_rule(seed, n, width_fraction):
+    """The k-d tree's candidate pairs give what the plain greedy loop over every pair gives."""
+    from livemap.classes import class_group_ids
+    from livemap.map import _CLASS_WIDTH_M, unique_by_footprint
+
+    rng = np.random.default_rng(seed)
+    positions = rng.uniform(0.0, 6.0, (n, 3))
+    classes = rng.integers(0, len(CLASS_INDEX), n)
+    priority = rng.integers(0, 4, n).astype(float)  # ties: input order
+    groups = np.array(class_group_ids([["car", "truck", "bus"], ["bicycle", "motorcycle"]]))
+    expected = np.ones(n, bool)
+    kept: list[int] = []
+    for i in np.argsort(-priority, kind="stable"):
+        for k in kept:
+            if groups[classes[k]] == groups[classes[i]] and np.linalg.norm(positions[k] - positions[i]) < \
+                    width_fraction * max(_CLASS_WIDTH_M[classes[k]], _CLASS_WIDTH_M[classes[i]]):
+                expected[i] = False
+                break
+        else:
+            kept.append(int(i))
+    assert unique_by_footprint(positions, classes, priority, width_fraction, groups).tolist() == expected.tolist()
+
+
 def test_report_coast_longer_than_the_ttl_is_refused():
     with pytest.raises(ValueError, match="report_coast_s"):
         MapConfig(ttl_s=0.5, report_coast_s=1.0)

@@ -11,9 +11,8 @@ from hypothesis import strategies as st
 from livemap.classes import CLASS_INDEX, class_group_ids
 from livemap.detection import Detections, OracleDetector
 from livemap.features import OrbExtractor, VaeEncoder
-from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica
-from livemap.pipeline import (PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect,
-                              unique_detections)
+from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica, unique_by_footprint
+from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect
 from livemap.trace import ObjectTruth, open_trace
 from tests.onnx_encoder_fixture import build_encoder
 
@@ -180,11 +179,11 @@ def test_duplicate_detections_of_one_object_are_merged_after_projection():
                           [20.0, 0.0, 1.0], [23.0, 0.0, 1.0]])  # two cars 3 m apart: two
     classes = np.array([person, person, person, car, car, truck, car, car])
     conf = np.array([0.5, 0.9, 0.6, 0.7, 0.4, 0.8, 0.6, 0.6])
-    keep = unique_detections(positions, classes, conf, 1.0, class_group_ids([["car", "truck", "bus"]]))
+    keep = unique_by_footprint(positions, classes, conf, 1.0, class_group_ids([["car", "truck", "bus"]]))
     assert keep.tolist() == [False, True, True, True, False, True, True, True]  # the less confident goes
-    assert unique_detections(positions, classes, conf, 1.0).tolist() == [False, True, True, True, True, True,
-                                                                         True, True]  # no groups
-    assert unique_detections(positions, classes, conf, 0.0).all()
+    assert unique_by_footprint(positions, classes, conf, 1.0).tolist() == [False, True, True, True, True, True,
+                                                                           True, True]  # no groups
+    assert unique_by_footprint(positions, classes, conf, 0.0).all()
 
 
 def test_data_plane_drops_duplicates_with_their_crops_and_counts_them(trace_frames, encoder_path):
