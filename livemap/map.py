@@ -499,16 +499,15 @@ def unique_by_footprint(positions_m: np.ndarray, class_ids: np.ndarray, priority
     ``width_fraction`` times the wider of the two classes' footprint widths: two such objects would
     overlap. Candidate pairs come from a k-d tree, so a whole map costs about what its close pairs do."""
     n = len(positions_m)
-    keep = np.ones(n, bool)
     if n < 2 or width_fraction <= 0.0:
-        return keep
+        return np.ones(n, bool)
     class_ids = np.asarray(class_ids, np.int64)
     group = class_ids if group_of_class is None else np.asarray(group_of_class, np.int64)[class_ids]
     width = _CLASS_WIDTH_M[class_ids]
     pos = np.asarray(positions_m, np.float64)
     pairs = cKDTree(pos).query_pairs(width_fraction * float(width.max()), output_type="ndarray")
     if not len(pairs):
-        return keep
+        return np.ones(n, bool)
     i, j = pairs[:, 0], pairs[:, 1]
     close = (group[i] == group[j]) & (np.linalg.norm(pos[i] - pos[j], axis=1)
                                       < width_fraction * np.maximum(width[i], width[j]))
@@ -516,11 +515,9 @@ def unique_by_footprint(positions_m: np.ndarray, class_ids: np.ndarray, priority
     for a, b in pairs[close].tolist():
         neighbours.setdefault(a, []).append(b)
         neighbours.setdefault(b, []).append(a)
-    decided = np.zeros(n, bool)
+    keep = np.zeros(n, bool)  # an item not yet reached is not kept, so only higher priorities count
     for k in np.argsort(-np.asarray(priority, np.float64), kind="stable").tolist():
-        if any(decided[m] and keep[m] for m in neighbours.get(k, ())):
-            keep[k] = False
-        decided[k] = True
+        keep[k] = not any(keep[m] for m in neighbours.get(k, ()))
     return keep
 
 
