@@ -2,7 +2,7 @@
 client made of real ZeroMQ sockets (vehicle DEALER, SUB, snapshot DEALER) and ``GET /stats``.
 
 Every socket is tracked and closed with linger=0, every wait is bounded, and every daemon is killed in a
-fixture finaliser, so a hang fails loudly instead of stalling the suite.
+fixture finaliser (``tools.processes`` starts and stops it), so a hang fails loudly instead of stalling the suite.
 """
 
 from __future__ import annotations
@@ -10,14 +10,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 import urllib.error
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -27,11 +25,11 @@ import yaml
 import zmq
 
 from livemap import wire
-from tools.demo import free_ports
 from livemap.detection import Detections
 from livemap.geometry import Intrinsics
 from livemap.pipeline import DataPlane
 from livemap.trace import Frame, ObjectTruth, TraceWriter
+from tools.processes import EDGE, Daemon, LoopbackPorts, Supervisor, wait_until
 
 WAIT_S = 15.0  # the longest any single wait may take before the test fails
 MAX_MESSAGE_BYTES = 256 * 1024
@@ -73,87 +71,61 @@ def write_oracle_trace(path: Path, frames: int) -> Path:
 
 @dataclass
 class Edge:
-    proc: subprocess.Popen
-    upload: str
-    deltas: str
-    snapshots: str
-    stats_url: str
-    log_path: Path
-    notify: socket.socket
-    config_path: Path
-    startup_notes: list[bytes] = field(default_factory=list)  # sd_notify messages up to READY=1
+    daemon: Daemon
+    ports: LoopbackPorts
+    supervisor: Supervisor
+
+    @property
+    def proc(self) -> subprocess.Popen:
+        return self.daemon.proc
+
+    @property
+    def upload(self) -> str:
+        return self.ports.vehicle_endpoints()["upload"]
+
+    @property
+    def deltas(self) -> str:
+        return self.ports.vehicle_endpoints()["deltas"]
+
+    @property
+    def snapshots(self) -> str:
+        return self.ports.vehicle_endpoints()["snapshots"]
 
     def log(self) -> str:
-        return self.log_path.read_text(errors="replace")[-6000:]
+        return self.daemon.log(6000)
 
     def stats(self, path: str = "/stats") -> dict:
-        with urllib.request.urlopen(self.stats_url + path, timeout=WAIT_S) as resp:
+        with urllib.request.urlopen(f"http://127.0.0.1:{self.ports.http}{path}", timeout=WAIT_S) as resp:
             return json.loads(resp.read())
 
     def wait_stats(self, predicate, what: str) -> dict:
-        deadline = time.monotonic() + WAIT_S
-        while True:
-            stats = self.stats()
-            if predicate(stats):
-                return stats
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out waiting for {what}; stats {json.dumps(stats)}\n{self.log()}")
-            time.sleep(0.05)
+        last = {}
 
-    def notifications(self, timeout_s: float) -> list[bytes]:
-        out, deadline = [], time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
-            self.notify.settimeout(left)
-            try:
-                out.append(self.notify.recv(4096))
-            except TimeoutError:
-                break
-        return out
+        def satisfied():
+            last["stats"] = stats = self.stats()
+            return stats if predicate(stats) else None
+
+        return wait_until(satisfied, WAIT_S, what, context=lambda: f"stats {json.dumps(last.get('stats'))}\n{self.log()}")
 
 
 def start_edge(workdir: Path, watchdog_usec: int | None = None, **config) -> Edge:
-    workdir.mkdir(parents=True, exist_ok=True)
-    p_up, p_delta, p_snap, p_http = free_ports(4)
-    endpoints = {"upload": f"tcp://127.0.0.1:{p_up}", "deltas": f"tcp://127.0.0.1:{p_delta}",
-                 "snapshots": f"tcp://127.0.0.1:{p_snap}", "stats_http": f"127.0.0.1:{p_http}"}
-    cfg = {"endpoints": endpoints, "max_message_bytes": MAX_MESSAGE_BYTES, **config}
-    config_path = workdir / "edge.yaml"
-    config_path.write_text(yaml.safe_dump(cfg))
-    sock_dir = tempfile.mkdtemp(prefix="lm-notify-")  # short: AF_UNIX paths are limited to 107 bytes
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(os.path.join(sock_dir, "n"))
-    env = {**os.environ, "NOTIFY_SOCKET": os.path.join(sock_dir, "n")}
-    if watchdog_usec:
-        env["WATCHDOG_USEC"] = str(watchdog_usec)
-    log_path = workdir / "edge.log"
-    with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "edge_server", "--config", str(config_path)],
-                                stdout=log_file, stderr=subprocess.STDOUT, env=env)
-    edge = Edge(proc, endpoints["upload"], endpoints["deltas"], endpoints["snapshots"], f"http://127.0.0.1:{p_http}",
-                log_path, notify, config_path)
-    deadline = time.monotonic() + 60.0
-    while True:
-        if proc.poll() is not None:
-            stop_edge(edge)
-            raise AssertionError(f"edge exited with {proc.returncode} before READY=1\n{edge.log()}")
-        if time.monotonic() > deadline:
-            stop_edge(edge)
-            raise AssertionError(f"edge sent no READY=1 in 60 s\n{edge.log()}")
-        edge.startup_notes += edge.notifications(0.2)
-        if any(b"READY=1" in m.split(b"\n") for m in edge.startup_notes):
-            return edge
+    """The edge daemon on free loopback ports, ready (READY=1); ``stop_edge`` stops it."""
+    ports = LoopbackPorts.allocate()
+    supervisor = Supervisor(workdir)
+    daemon = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "max_message_bytes": MAX_MESSAGE_BYTES,
+                                     **config},
+                              env={"WATCHDOG_USEC": str(watchdog_usec)} if watchdog_usec else None)
+    try:
+        daemon.wait_ready(60.0)
+    except BaseException:
+        supervisor.stop_all()
+        raise
+    return Edge(daemon, ports, supervisor)
 
 
 def stop_edge(edge: Edge) -> None:
     """SIGTERM, then SIGKILL if it does not go within 10 s (the SIGTERM test checks the clean path)."""
-    if edge.proc.poll() is None:
-        edge.proc.terminate()
-        try:
-            edge.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            edge.proc.kill()
-            edge.proc.wait(10)
-    edge.notify.close()
+    edge.supervisor.stop_all()
 
 
 class Client:
@@ -476,10 +448,12 @@ def test_signals_stop_cleanly_with_watchdog_and_exit_0(tmp_path, signum):
     edge = start_edge(tmp_path, watchdog_usec=300_000, workers=1)
     c = Client()
     try:
-        notes = edge.notifications(1.0)
-        beats = [m for m in notes if b"WATCHDOG=1" in m.split(b"\n")]
-        assert len(beats) >= 6, notes  # within half of WATCHDOG_USEC, i.e. every 0.15 s at least
-        assert any(m.startswith(b"STATUS=") for m in edge.startup_notes + notes), edge.startup_notes
+        daemon = edge.daemon
+        beats = lambda: [n for n in daemon.notes if n.has("WATCHDOG=1") and n.t_s > daemon.ready_at_s]
+        daemon.wait_for(lambda: len(beats()) >= 6, WAIT_S, "6 WATCHDOG=1 after READY=1")
+        # within half of WATCHDOG_USEC, i.e. every 0.15 s at least: 6 in the first second after READY=1
+        assert beats()[5].t_s - daemon.ready_at_s <= 1.0, daemon.notes
+        assert any(n.text.startswith("STATUS=") for n in daemon.notes), daemon.notes
         worker_pid = edge.stats()["workers"]["0"]["pid"]
         dealer = c.socket(zmq.DEALER, edge.upload, VEHICLE.encode())
         frame_id, _ = c.upload(dealer, make_frame(1), 1)
@@ -490,7 +464,7 @@ def test_signals_stop_cleanly_with_watchdog_and_exit_0(tmp_path, signum):
         assert time.monotonic() - t0 < 5.0
         with pytest.raises(ProcessLookupError):
             os.kill(worker_pid, 0)  # the worker went with it
-        assert any(b"STOPPING=1" in m for m in edge.notifications(0.5))
+        wait_until(lambda: any(n.has("STOPPING=1") for n in daemon.notes), WAIT_S, "STOPPING=1", context=daemon.log)
     finally:
         c.close()
         stop_edge(edge)
