@@ -2,20 +2,15 @@
 
 The fake edge is real ZeroMQ on random 127.0.0.1 ports: it answers uploads with RESULT applied (after
 running the edge stages into a ``LiveMap``), publishes the deltas, answers heartbeats, control requests and
-snapshot requests. Every wait is bounded and every process is killed in ``finally``.
+snapshot requests. Every wait is bounded, and ``tools.processes`` stops every daemon a test started.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
-import shutil
 import signal
 import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -29,8 +24,9 @@ from livemap.config import DataPlaneConfig
 from livemap.map import LiveMap
 from livemap.pipeline import data_plane_from_config
 from livemap.trace import open_trace
+from tools.processes import VEHICLE, Daemon, Supervisor, trace_source
+from tools.processes import write_config as write_daemon_config
 
-ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 8  # cav_0 of the session's small trace: 1.6 s at 5 fps
 RUN_TIMEOUT_S = 20.0
 # For runs that stop before connecting (bad configuration or source): port 9 on loopback, never contacted.
@@ -171,32 +167,25 @@ def unused_endpoints():
 
 
 def write_config(tmp_path: Path, trace: Path, endpoints: dict, **values) -> Path:
-    config = {"vehicle_id": "cav_0", "source": str(trace), "replay": "fast",
+    config = {"vehicle_id": "cav_0", **trace_source(trace, replay="fast"),
               "heartbeat_s": 0.1, "edge_timeout_s": 0.5, "records": str(tmp_path / "records.jsonl"),
               "endpoints": endpoints, **values}
-    path = tmp_path / "vehicle.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_daemon_config(VEHICLE, config, tmp_path / "vehicle.yaml")
 
 
-def start(config: Path, *extra: str, python_flags: tuple[str, ...] = (), env: dict | None = None) -> subprocess.Popen:
-    env = {**{k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")},
-           "PYTHONPATH": str(ROOT), **(env or {})}
-    return subprocess.Popen([sys.executable, *python_flags, "-m", "vehicle_agent", "--config", str(config), *extra],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def run_daemon(config: Path, *extra: str, python_flags: tuple[str, ...] = (), env: dict | None = None) -> Daemon:
+    """The vehicle daemon run to its end (at most RUN_TIMEOUT_S), its log and notifications kept."""
+    with Supervisor(config.parent) as supervisor:
+        vehicle = supervisor.start(VEHICLE, config, extra_args=extra, python_flags=python_flags, env=env)
+        vehicle.wait(RUN_TIMEOUT_S)
+    return vehicle
 
 
 def run_vehicle(config: Path, *extra: str, python_flags: tuple[str, ...] = (),
                 env: dict | None = None) -> tuple[int, str, float]:
     t0 = time.monotonic()
-    proc = start(config, *extra, python_flags=python_flags, env=env)
-    try:
-        _, err = proc.communicate(timeout=RUN_TIMEOUT_S)
-        return proc.returncode, err, time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=5)
+    vehicle = run_daemon(config, *extra, python_flags=python_flags, env=env)
+    return vehicle.returncode, vehicle.log(), time.monotonic() - t0
 
 
 def read_records(config: Path) -> list[dict]:
@@ -284,32 +273,11 @@ def test_missed_deltas_of_a_quiet_edge_are_caught_by_the_heartbeat(small_trace, 
 
 def test_without_an_edge_everything_runs_locally(small_trace, tmp_path):
     """Also: systemd READY/WATCHDOG notifications, and no torch import (``-X importtime`` lists every module)."""
-    notify_dir = Path(tempfile.mkdtemp(prefix="lmv-"))  # short: AF_UNIX paths are limited to 108 bytes
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notifications: list[str] = []
-    done = threading.Event()
-
-    def collect():  # like systemd: read the notifications as they come
-        while not done.is_set():
-            try:
-                notifications.append(notify.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    collector = threading.Thread(target=collect, daemon=True)
-    try:
-        notify.bind(str(notify_dir / "notify"))
-        notify.settimeout(0.05)
-        collector.start()
-        with unused_endpoints() as endpoints:
-            config = write_config(tmp_path, small_trace, endpoints, edge_timeout_s=0.3)
-            rc, err, _ = run_vehicle(config, python_flags=("-X", "importtime"),
-                                     env={"NOTIFY_SOCKET": str(notify_dir / "notify"), "WATCHDOG_USEC": "100000"})
-    finally:
-        done.set()
-        collector.join(5)
-        notify.close()
-        shutil.rmtree(notify_dir, ignore_errors=True)
+    with unused_endpoints() as endpoints:
+        config = write_config(tmp_path, small_trace, endpoints, edge_timeout_s=0.3)
+        vehicle = run_daemon(config, python_flags=("-X", "importtime"), env={"WATCHDOG_USEC": "100000"})
+    rc, err = vehicle.returncode, vehicle.log()
+    notifications = [n.text for n in vehicle.notes]  # like systemd: read as they came, on the daemon's NOTIFY_SOCKET
     assert rc == 0, err
     assert "READY=1" in notifications and "WATCHDOG=1" in notifications and "STOPPING=1" in notifications
     records = read_records(config)
@@ -362,21 +330,15 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
     with FakeEdge(small_trace, answer_uploads=False) as edge:
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
                               edge_timeout_s=5.0, max_in_flight=8)
-        proc = start(config)
-        try:
-            deadline = time.monotonic() + RUN_TIMEOUT_S
-            while len(edge.uploaded_y) < 3 and time.monotonic() < deadline and proc.poll() is None:
-                time.sleep(0.02)
-            assert len(edge.uploaded_y) >= 3, "the vehicle never uploaded"
+        with Supervisor(tmp_path) as supervisor:
+            vehicle = supervisor.start(VEHICLE, config)
+            vehicle.wait_for(lambda: len(edge.uploaded_y) >= 3, RUN_TIMEOUT_S, "the vehicle's first 3 uploads")
             t0 = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            _, err = proc.communicate(timeout=10)
+            vehicle.send_signal(signal.SIGTERM)
+            vehicle.wait(10)
             stop_s = time.monotonic() - t0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate(timeout=5)
-    assert proc.returncode == 0, err
+    err = vehicle.log()
+    assert vehicle.returncode == 0, err
     assert stop_s < 3.0, stop_s  # waits at most 1 s for results
     records = read_records(config)
     ids = [r["frame_id"] for r in records]
@@ -404,13 +366,11 @@ def test_missing_source_and_print_config(small_trace, tmp_path):
     assert rc == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1, err
     rc, err, _ = run_vehicle(config, "--set", "source_vehicle=cav_9")
     assert rc == 2 and "cav_9" in err, err
-    proc = start(config, "--print-config", "--set", "partition=1")
-    try:
-        out, err = proc.communicate(timeout=RUN_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=5)
-    assert proc.returncode == 0, err
+    with Supervisor(tmp_path) as supervisor:
+        vehicle = supervisor.start(VEHICLE, config, name="print-config", split_stdout=True,
+                                   extra_args=("--print-config", "--set", "partition=1"))
+        vehicle.wait(RUN_TIMEOUT_S)
+    out, err = vehicle.stdout(), vehicle.log()
+    assert vehicle.returncode == 0, err
     printed = yaml.safe_load(out)
     assert printed["vehicle_id"] == "cav_0" and printed["partition"] == 1 and printed["replay"] == "fast"
