@@ -1,88 +1,74 @@
 """The runtime with real processes on loopback: the real ``livemap-edge`` and ``livemap-vehicle`` daemons
-replaying a generated trace. Every wait is bounded and every process is killed in a finaliser."""
+replaying a generated trace, started through ``tools.processes``. Every wait is on a condition with a
+bound (records written, the edge's /stats), never on the clock, and every daemon is stopped in a finaliser."""
 
 from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
-import time
-import urllib.request
+import threading
 from collections import Counter
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
-import yaml
 import zmq
 
 from livemap import wire
-from tools.demo import free_ports
 from livemap.config import GeneratorConfig
 from livemap.trace import open_trace
+from tools.processes import EDGE, VEHICLE, Daemon, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
 
 WAIT_S = 60.0
 
 
 class Runtime:
-    """One edge and its vehicles, as subprocesses with configuration files in ``root``."""
+    """One edge and its vehicles, as daemons with their configuration files and logs in ``root``."""
 
     def __init__(self, root: Path, trace: Path, features: str = "orb"):
         self.root, self.trace, self.features = root, trace, features
-        self.ports = dict(zip(("upload", "deltas", "snapshots", "http"), free_ports(4)))
-        self.edge: subprocess.Popen | None = None
-        self.vehicles: dict[str, subprocess.Popen] = {}
+        self.ports = LoopbackPorts.allocate()
+        self.supervisor = Supervisor(root)
+        self.edge: Daemon | None = None
+        self.vehicles: dict[str, Daemon] = {}
 
     def endpoints(self) -> dict:
-        return {k: f"tcp://127.0.0.1:{self.ports[k]}" for k in ("upload", "deltas", "snapshots")}
+        return self.ports.vehicle_endpoints()
 
-    def start_edge(self, **extra) -> None:
-        config = {"endpoints": {**self.endpoints(), "stats_http": f"127.0.0.1:{self.ports['http']}"},
-                  "workers": 2, "data_plane": {"detector": "oracle", "features": self.features,
-                                               "oracle_trace": str(self.trace)}, **extra}
-        path = self.root / "edge.yaml"
-        path.write_text(yaml.safe_dump(config))
-        self.edge = subprocess.Popen([sys.executable, "-m", "edge_server", "--config", str(path)],
-                                     stdout=open(self.root / "edge.log", "a"), stderr=subprocess.STDOUT)
-        limit = time.monotonic() + WAIT_S
-        while self.stats() is None:
-            assert self.edge.poll() is None, (self.root / "edge.log").read_text()
-            assert time.monotonic() < limit, "the edge did not come up"
-            time.sleep(0.1)
+    def start_edge(self, ready: bool = True, **extra) -> None:
+        """``ready``: return once it is ready (else call ``self.edge.wait_ready``)."""
+        config = {"endpoints": self.ports.edge_endpoints(), "workers": 2,
+                  "data_plane": {"detector": "oracle", "features": self.features, "oracle_trace": str(self.trace)},
+                  **extra}
+        self.edge = self.supervisor.start(EDGE, config)
+        if ready:
+            self.edge.wait_ready(WAIT_S)
 
     def stop_edge(self, sig=signal.SIGTERM) -> None:
         self.edge.send_signal(sig)
-        self.edge.wait(timeout=WAIT_S)
+        self.edge.wait(WAIT_S)
 
-    def start_vehicle(self, vid: str, **extra) -> Path:
+    def start_vehicle(self, vid: str, replay: str | None = None, **extra) -> Path:
         records = self.root / f"{vid}.jsonl"
-        config = {"vehicle_id": vid, "source": str(self.trace), "records": str(records),
+        config = {"vehicle_id": vid, **trace_source(self.trace, replay=replay), "records": str(records),
                   "endpoints": self.endpoints(), "data_plane": {"detector": "oracle", "features": self.features},
                   **extra}
-        path = self.root / f"{vid}.yaml"
-        path.write_text(yaml.safe_dump(config))
-        self.vehicles[vid] = subprocess.Popen([sys.executable, "-m", "vehicle_agent", "--config", str(path)],
-                                              stdout=open(self.root / f"{vid}.log", "a"), stderr=subprocess.STDOUT)
+        self.vehicles[vid] = self.supervisor.start(VEHICLE, config, name=vid)
         return records
 
     def wait_vehicles(self) -> None:
-        for vid, proc in self.vehicles.items():
-            assert proc.wait(timeout=WAIT_S) == 0, (self.root / f"{vid}.log").read_text()[-3000:]
+        for vid, vehicle in self.vehicles.items():
+            assert vehicle.wait(WAIT_S) == 0, vehicle.log(3000)
 
     def stats(self) -> dict | None:
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{self.ports['http']}/stats", timeout=1) as r:
-                return json.loads(r.read())
-        except OSError:
-            return None
+        return edge_stats(self.ports.stats_url)
 
     def close(self) -> None:
-        for proc in [*self.vehicles.values(), self.edge]:
-            if proc is not None and proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+        self.supervisor.stop_all()
 
 
 def records(path: Path) -> list[dict]:
@@ -97,6 +83,99 @@ def long_trace(tmp_path_factory) -> Path:
     generate_trace(GeneratorConfig(vehicles=1, background_vehicles=20, pedestrians=30, seconds=6.0, fps=5.0, seed=202,
                                    warmup_s=10.0), out, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def slow_trace(tmp_path_factory) -> Path:
+    """12 frames a second apart: a realtime replay long enough for a vehicle to lose its edge, go on alone,
+    and find the edge again (its timeouts and zmq's reconnect backoff take a few seconds)."""
+    from tools.citygen.generate import generate_trace
+
+    out = tmp_path_factory.mktemp("runtime") / "slow"
+    generate_trace(GeneratorConfig(vehicles=1, background_vehicles=20, pedestrians=30, seconds=12.0, fps=1.0, seed=202,
+                                   warmup_s=10.0), out, progress=False)
+    return out
+
+
+class Gate:
+    """A TCP forwarder a vehicle connects to instead of the edge: what is behind its three addresses can
+    change (``forward_to``) while the vehicle keeps them, as when an edge restarts behind a stable address."""
+
+    NAMES = ("upload", "deltas", "snapshots")
+
+    def __init__(self):
+        self._listeners = {name: socket.create_server(("127.0.0.1", 0)) for name in self.NAMES}
+        self._target: LoopbackPorts | None = None
+        self._connections: list[socket.socket] = []
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        for name, listener in self._listeners.items():
+            listener.settimeout(0.1)
+            threading.Thread(target=self._accept, args=(name, listener), daemon=True).start()
+
+    def endpoints(self) -> dict:
+        return {name: f"tcp://127.0.0.1:{s.getsockname()[1]}" for name, s in self._listeners.items()}
+
+    def forward_to(self, edge: LoopbackPorts | None) -> None:
+        """Cut every connection; new ones go to ``edge`` (None: accepted and closed at once, like no edge)."""
+        with self._lock:
+            self._target = edge
+            connections, self._connections = self._connections, []
+        for s in connections:
+            _shut(s)
+
+    def close(self) -> None:
+        self._closed.set()
+        self.forward_to(None)
+        for s in self._listeners.values():
+            s.close()
+
+    def _accept(self, name: str, listener: socket.socket) -> None:
+        while not self._closed.is_set():
+            try:
+                client, _ = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            client.settimeout(None)
+            with self._lock:  # not to an edge that forward_to has just replaced
+                try:
+                    if self._target is None:
+                        raise ConnectionRefusedError
+                    upstream = socket.create_connection(("127.0.0.1", getattr(self._target, name)), timeout=2.0)
+                except OSError:
+                    _shut(client)
+                    continue
+                upstream.settimeout(None)
+                self._connections += [client, upstream]
+            for src, dst in ((client, upstream), (upstream, client)):
+                threading.Thread(target=_pump, args=(src, dst), daemon=True).start()
+
+
+def _pump(src: socket.socket, dst: socket.socket) -> None:
+    try:
+        while data := src.recv(65536):
+            dst.sendall(data)
+    except OSError:
+        pass
+    finally:  # one side gone (the edge killed, the gate switched): the other goes too, as over a real link
+        _shut(src)
+        _shut(dst)
+
+
+def _shut(s: socket.socket) -> None:
+    try:
+        s.shutdown(socket.SHUT_RDWR)  # wakes a thread blocked in recv on it, which close alone may not
+    except OSError:
+        pass
+    s.close()
+
+
+def records_so_far(path: Path) -> list[dict]:
+    """What a running vehicle has recorded (complete lines only: it may be writing the next)."""
+    text = path.read_text() if path.exists() else ""
+    return [json.loads(line) for line in text.split("\n")[:-1] if line.strip()]
 
 
 @pytest.fixture
@@ -124,28 +203,44 @@ def test_every_partition_builds_the_map(runtime, y):
     assert runtime.edge.returncode == 0
 
 
-def test_edge_killed_and_restarted_mid_run(tmp_path, long_trace):
-    rt = Runtime(tmp_path, long_trace, features="none")
+def test_edge_killed_and_restarted_mid_run(tmp_path, slow_trace):
+    """The edge is SIGKILLed mid-run and a new edge (a new epoch, an empty map) takes over its addresses. The
+    new one is started beforehand behind a forwarder, so no step depends on how long an edge takes to start
+    on a loaded machine; each step waits on what the vehicle has recorded."""
+    first = Runtime(tmp_path / "first", slow_trace, features="none")
+    second = Runtime(tmp_path / "second", slow_trace, features="none")
+    gate = Gate()
     try:
-        rt.start_edge()
-        out = rt.start_vehicle("cav_0", partition=3, replay="realtime", edge_timeout_s=0.8, heartbeat_s=0.2)
-        time.sleep(2.0)
-        rt.stop_edge(signal.SIGKILL)
-        time.sleep(1.5)
-        rt.start_edge()  # a new epoch: the vehicle must resynchronise from a snapshot
-        rt.wait_vehicles()
+        first.start_edge(ready=False)
+        second.start_edge(ready=False)
+        first.edge.wait_ready(WAIT_S)
+        second.edge.wait_ready(WAIT_S)
+        gate.forward_to(first.ports)
+        out = first.start_vehicle("cav_0", partition=3, replay="realtime", edge_timeout_s=2.0, heartbeat_s=0.2,
+                                  endpoints=gate.endpoints())
+        vehicle = first.vehicles["cav_0"]
+        vehicle.wait_for(lambda: any(r["status"] == "applied" for r in records_so_far(out)), WAIT_S,
+                         "a frame applied by the first edge")
+        first.stop_edge(signal.SIGKILL)
+        gate.forward_to(None)
+        vehicle.wait_for(lambda: any(r["reason"] == "edge_down" for r in records_so_far(out)), WAIT_S,
+                         "a frame processed locally once the vehicle took the edge for down")
+        gate.forward_to(second.ports)  # the edge is back: a new epoch, the vehicle must resynchronise
+        first.wait_vehicles()
         rows = records(out)
-        frames = len(open_trace(long_trace).frame_records("cav_0"))
+        frames = len(open_trace(slow_trace).frame_records("cav_0"))
         assert sorted(r["index"] for r in rows) == list(range(frames)), "every frame exactly once"
         statuses = [r["status"] for r in rows]
-        assert statuses[0] == "applied" and statuses[-1] == "applied"
+        assert statuses[0] == "applied" and statuses[-1] == "applied", statuses
         assert "local" in statuses  # it went on by itself while the edge was away
         assert set(statuses) <= {"applied", "local", "lost", "dropped", "skipped"}
         first_local = statuses.index("local")
         assert "applied" in statuses[first_local:], "it came back to the edge"
-        assert rt.stats()["frames_applied"] > 0
+        assert second.stats()["frames_applied"] > 0
     finally:
-        rt.close()
+        gate.close()
+        first.close()
+        second.close()
 
 
 def _malformed(good: list[bytes], max_bytes: int) -> dict[str, list[bytes]]:
@@ -189,23 +284,28 @@ def test_malformed_messages_are_counted_while_a_good_vehicle_goes_on(tmp_path, l
         inter = DataPlane(oracle_detect(OracleDetector())).vehicle_stages(frame, 3)
         inter.header["vehicle_id"] = "intruder"
         good = wire.encode_upload(inter, seq=1)
-        time.sleep(1.0)
+        rt.vehicles["cav_0"].wait_for(lambda: any(r["status"] == "applied" for r in records_so_far(out)), WAIT_S,
+                                      "the good vehicle's first frame applied")
+        recorded_before_attack = len(records_so_far(out))
         sent = Counter()
         for name, frames in _malformed(good, max_bytes).items():
             for _ in range(3):
                 attacker.send_multipart(frames)
                 sent[name] += 1
-                time.sleep(0.05)
         rt.wait_vehicles()
-        stats = rt.stats()
+        stats = wait_until(lambda: (s := rt.stats()) and sum(s["messages_rejected"].values()) >= sum(sent.values()) - 3
+                           and s, WAIT_S, "the edge to count the malformed messages", context=lambda: str(rt.stats()))
         rejected = stats["messages_rejected"]
         assert sum(rejected.values()) >= sum(sent.values()) - 3  # every malformed message counted (random: any reason)
         for reason in ("bad_protocol", "truncated", "bad_lz4", "oversized", "bad_dtype", "bad_shape"):
             assert rejected.get(reason, 0) >= 3, (reason, rejected)
         rows = records(out)
         assert len(rows) == len(open_trace(long_trace).frame_records("cav_0"))
-        assert sum(r["status"] == "applied" for r in rows) >= len(rows) - 2, Counter(r["status"] for r in rows)
-        assert rt.edge.poll() is None  # the edge never fell over
+        # A realtime vehicle on a loaded CPU skips the frames it cannot start in time; those never reach the edge.
+        uploaded = [r for r in rows if r["status"] != "skipped"]
+        assert sum(r["status"] == "applied" for r in uploaded) >= len(uploaded) - 2, Counter(r["status"] for r in rows)
+        assert any(r["status"] == "applied" for r in rows[recorded_before_attack:]), "the good vehicle went on"
+        assert rt.edge.running  # the edge never fell over
     finally:
         attacker.close()
         rt.close()

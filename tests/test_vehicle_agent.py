@@ -57,6 +57,7 @@ class FakeEdge:
         self.uploaded_y: list[int] = []
         self.identities: set[bytes] = set()
         self.errors: list[str] = []
+        self.on_upload = None  # called with the number of uploads so far, in the edge's thread, as each arrives
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -132,6 +133,8 @@ class FakeEdge:
         elif msg.type == wire.UPLOAD:
             inter, seq = wire.decode_upload(msg)
             self.uploaded_y.append(inter.y)
+            if self.on_upload is not None:
+                self.on_upload(len(self.uploaded_y))
             if not self.answer_uploads:
                 return
             if self.restart_after is not None and len(self.uploaded_y) == self.restart_after + 1:
@@ -331,12 +334,18 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
                               edge_timeout_s=5.0, max_in_flight=8)
         with Supervisor(tmp_path) as supervisor:
+            signalled_s = []
+
+            def sigterm_at_the_third_upload(uploads: int) -> None:  # at once: a loaded CPU may be slow to poll
+                if uploads == 3:
+                    signalled_s.append(time.monotonic())
+                    vehicle.send_signal(signal.SIGTERM)
+
+            edge.on_upload = sigterm_at_the_third_upload
             vehicle = supervisor.start(VEHICLE, config)
-            vehicle.wait_for(lambda: len(edge.uploaded_y) >= 3, RUN_TIMEOUT_S, "the vehicle's first 3 uploads")
-            t0 = time.monotonic()
-            vehicle.send_signal(signal.SIGTERM)
+            vehicle.wait_for(lambda: signalled_s, RUN_TIMEOUT_S, "the vehicle's first 3 uploads")
             vehicle.wait(10)
-            stop_s = time.monotonic() - t0
+            stop_s = time.monotonic() - signalled_s[0]
     err = vehicle.log()
     assert vehicle.returncode == 0, err
     assert stop_s < 3.0, stop_s  # waits at most 1 s for results
