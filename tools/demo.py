@@ -9,19 +9,13 @@ replica of the map, and scores that replica against the trace's ground truth wit
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from livemap import wire
 from livemap.config import GeneratorConfig
@@ -29,20 +23,10 @@ from livemap.map import LocalMapReplica, reported_view
 from livemap.trace import open_trace, write_json_atomic
 from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth,
                             world_objects)
+from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
 
 DEFAULT_TRACE = Path(".cache/traces/default")
-
-
-def free_ports(n: int) -> list[int]:
-    sockets, ports = [], []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        sockets.append(s)
-        ports.append(s.getsockname()[1])
-    for s in sockets:
-        s.close()
-    return ports
+STARTUP_MARGIN_S = 4.0  # the vehicles' common replay start: this long after they are launched, plus 0.5 s each
 
 
 def ensure_trace(vehicles: int, seconds: float, progress: bool = True) -> Path:
@@ -73,6 +57,7 @@ class MapObserver(threading.Thread):
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        self._handshake = self.sub.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)  # before connect: not missed
         self.sub.connect(deltas)
         self.snap = self.ctx.socket(zmq.DEALER)
         self.snap.setsockopt(zmq.LINGER, 0)
@@ -83,6 +68,14 @@ class MapObserver(threading.Thread):
         self.deltas = 0
         self.gaps = 0
         self._stopping = threading.Event()
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        """Until the SUB has a connection to the edge (its subscription goes out right after the handshake), or
+        ``timeout_s``; call before ``start``."""
+        connected = bool(self._handshake.poll(int(timeout_s * 1000)))
+        self.sub.disable_monitor()
+        self._handshake.close(linger=0)
+        return connected
 
     def run(self) -> None:
         import zmq
@@ -118,14 +111,6 @@ class MapObserver(threading.Thread):
         self.snap.close()
 
 
-def _stats(url: str) -> dict | None:
-    try:
-        with urllib.request.urlopen(url, timeout=1.0) as response:
-            return json.loads(response.read())
-    except (OSError, ValueError):
-        return None
-
-
 def _percentiles(values: list[float]) -> dict:
     if not values:
         return {"p50": None, "p95": None, "p99": None}
@@ -141,74 +126,56 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     run_dir.mkdir(parents=True, exist_ok=True)
     for old in run_dir.glob("*.jsonl"):  # vehicles append their records: start each demo afresh
         old.unlink()
-    upload, deltas, snapshots, http = free_ports(4)
+    ports = LoopbackPorts.allocate()
+    endpoints = ports.vehicle_endpoints()
     shipped = SHIPPED_DETECTOR.exists()
     data_plane = {"detector": str(SHIPPED_DETECTOR) if shipped else "oracle",
                   "features": "vae" if SHIPPED_VAE.exists() else "none",
                   "oracle_trace": str(trace_dir.resolve())}
     if SHIPPED_VAE.exists():
         data_plane["vae"] = str(SHIPPED_VAE)
-    edge_config = {"endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
-                                 "snapshots": f"tcp://127.0.0.1:{snapshots}", "stats_http": f"127.0.0.1:{http}"},
-                   "workers": 2, "policy": {"x": 1, "y": 3 if partition is None else partition},
-                   "data_plane": data_plane}
-    (run_dir / "edge.yaml").write_text(yaml.safe_dump(edge_config))
-    stats_url = f"http://127.0.0.1:{http}/stats"
-    processes: list[subprocess.Popen] = []
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    edge_config = {"endpoints": ports.edge_endpoints(), "workers": 2,
+                   "policy": {"x": 1, "y": 3 if partition is None else partition}, "data_plane": data_plane}
     observer = None
-    try:
-        edge_log = open(run_dir / "edge.log", "w")
-        processes.append(subprocess.Popen([sys.executable, "-m", "edge_server", "--config", str(run_dir / "edge.yaml")],
-                                          stdout=edge_log, stderr=subprocess.STDOUT, env=env))
-        deadline = time.monotonic() + 60
-        while _stats(stats_url) is None:
-            if processes[0].poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the edge server did not start; see {run_dir / 'edge.log'}")
-            time.sleep(0.2)
-        latent_dim = 0
-        if data_plane["features"] == "vae":
-            from livemap.features import VaeEncoder
+    with Supervisor(run_dir) as supervisor:  # stops the daemons however this block ends (Ctrl-C included)
+        try:
+            supervisor.start(EDGE, edge_config).wait_ready()
+            latent_dim = 0
+            if data_plane["features"] == "vae":
+                from livemap.features import VaeEncoder
 
-            latent_dim = VaeEncoder(SHIPPED_VAE).latent_dim
-        observer = MapObserver(f"tcp://127.0.0.1:{deltas}", f"tcp://127.0.0.1:{snapshots}",
-                               "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
-        observer.start()
-        time.sleep(0.3)  # let the subscription reach the publisher before the first delta
-        start_unix_s = time.time() + 4.0 + 0.5 * len(vehicle_ids)  # all vehicles replay the trace in step
-        for vid in vehicle_ids:
-            config = {"vehicle_id": vid, "source": str(trace_dir.resolve()), "replay": "realtime",
-                      "replay_start_unix_s": start_unix_s,
-                      "partition": partition, "records": str(run_dir / f"{vid}.jsonl"),
-                      "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
-                                    "snapshots": f"tcp://127.0.0.1:{snapshots}"},
-                      # the vehicles share this machine's cores where each would have its own computer:
-                      # one onnxruntime thread each, not all cores each
-                      "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
-                                     "onnx_threads": 1}}
-            if seconds < trace.meta.get("seconds", seconds):
-                config["max_frames"] = max(1, int(round(seconds * trace.fps)))
-            (run_dir / f"{vid}.yaml").write_text(yaml.safe_dump(config))
-            log = open(run_dir / f"{vid}.log", "w")
-            processes.append(subprocess.Popen([sys.executable, "-m", "vehicle_agent", "--config",
-                                               str(run_dir / f"{vid}.yaml")], stdout=log, stderr=subprocess.STDOUT,
-                                              env=env))
-        limit = time.monotonic() + seconds * 3 + 60
-        for proc in processes[1:]:
-            proc.wait(timeout=max(1.0, limit - time.monotonic()))
-        time.sleep(0.3)
-        edge_stats = _stats(stats_url) or {}
-    finally:
-        if observer is not None:
-            observer.stop()
-        for proc in processes:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in processes:
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+                latent_dim = VaeEncoder(SHIPPED_VAE).latent_dim
+            observer = MapObserver(endpoints["deltas"], endpoints["snapshots"],
+                                   "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
+            if not observer.wait_connected(10.0):
+                raise RuntimeError(f"the demo's observer could not connect to the edge's deltas at {endpoints['deltas']}")
+            observer.start()
+            start_unix_s = time.time() + STARTUP_MARGIN_S + 0.5 * len(vehicle_ids)  # all replay the trace in step
+            vehicles = []
+            for vid in vehicle_ids:
+                config = {"vehicle_id": vid, **trace_source(trace_dir, replay="realtime",
+                                                            replay_start_unix_s=start_unix_s),
+                          "partition": partition, "records": str(run_dir / f"{vid}.jsonl"), "endpoints": endpoints,
+                          # the vehicles share this machine's cores where each would have its own computer:
+                          # one onnxruntime thread each, not all cores each
+                          "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
+                                         "onnx_threads": 1}}
+                if seconds < trace.meta.get("seconds", seconds):
+                    config["max_frames"] = max(1, int(round(seconds * trace.fps)))
+                vehicles.append(supervisor.start(VEHICLE, config, name=vid))
+            limit = time.monotonic() + seconds * 3 + 60
+            for vehicle in vehicles:
+                vehicle.wait(max(1.0, limit - time.monotonic()))
+            edge_state = edge_stats(ports.stats_url) or {}
+            try:  # the last deltas may still be on their way to the observer
+                wait_until(lambda: observer.replica.version >= edge_state.get("map", {}).get("version", 0), 5.0,
+                           "the demo's observer to receive the edge's last deltas")
+            except TimeoutError as exc:
+                print(f"livemap demo: {exc}; scoring the map it has", file=sys.stderr)
+            edge_stats_out = edge_stats(ports.stats_url) or edge_state
+        finally:
+            if observer is not None:
+                observer.stop()
 
     vehicles_out = []
     all_latency: dict[str, list[float]] = {}
@@ -224,12 +191,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                              "bytes_per_frame": round(float(np.mean([r.get("bytes") or 0 for r in records])), 1)
                              if records else 0.0})
     config = EvalConfig()
-    truth = visible_truth(trace, config)
-    world = world_objects(trace)
-    steps = [make_step(t, truth.get(t, []), states, world.get(t), config.map)
-             for t, states in sorted(observer.states_by_t.items())]
-    accuracy = score_steps(steps, config)
-    result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats,
+    accuracy = score_map(trace, vehicle_ids, observer.states_by_t, config)
+    result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats_out,
               "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],
                            "idf1": accuracy["idf1"], "steps": accuracy["steps"],
                            "ground_truth": accuracy["ground_truth"]},
@@ -239,6 +202,15 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     if json_path:
         write_json_atomic(Path(json_path), result)
     return result
+
+
+def score_map(trace, vehicle_ids: list[str], states_by_t: dict[float, list], config: EvalConfig) -> dict:
+    """The map the observer saw at each step against the objects that the vehicles which ran could see (not
+    those of the trace's other vehicles), with the evaluation's rules."""
+    truth = visible_truth(trace, config, vehicles=vehicle_ids)
+    world = world_objects(trace)
+    steps = [make_step(t, truth.get(t, []), states, world.get(t), config.map) for t, states in sorted(states_by_t.items())]
+    return score_steps(steps, config)
 
 
 def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapObserver, map_config) -> None:

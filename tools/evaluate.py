@@ -31,7 +31,7 @@ import math
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -114,11 +114,12 @@ def _frames_in_time_order(trace):
     return heapq.merge(*iters, key=lambda f: (f.t_s, f.vehicle_id))
 
 
-def visible_truth(trace, config: EvalConfig) -> dict[float, list]:
-    """Per step time, the objects visible to at least one connected vehicle (ground truth only, no images)."""
+def visible_truth(trace, config: EvalConfig, vehicles: Sequence[str] | None = None) -> dict[float, list]:
+    """Per step time, the objects visible to at least one of ``vehicles`` (default: every connected vehicle
+    of the trace; a run of some of them can only know what those saw). Ground truth only, no images."""
     steps = {s["t_s"]: s for s in trace.steps()}
     visible: dict[float, set[int]] = defaultdict(set)
-    for vehicle in trace.vehicles:
+    for vehicle in trace.vehicles if vehicles is None else vehicles:
         for frame in trace.frames(vehicle, load_images=False):
             cam = frame.cam_to_world[:3, 3]
             for obj in frame.objects:
