@@ -14,22 +14,18 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import signal
-import subprocess
-import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from livemap import wire
 from livemap.detection import OracleDetector
 from livemap.pipeline import DataPlane, oracle_detect
 from livemap.trace import open_trace
-from tools.demo import ensure_trace, free_ports, run_demo
+from tools.demo import ensure_trace, run_demo
+from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
 
 THROUGHPUT_AIM_FPS = 1000.0
 MEMORY_AIM_MB = 300.0
@@ -53,8 +49,10 @@ def latency(seconds: float) -> list[dict]:
 
 
 def _stats(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=2.0) as response:
-        return json.loads(response.read())
+    stats = edge_stats(url)
+    if stats is None:
+        raise RuntimeError(f"the edge's {url} did not answer")
+    return stats
 
 
 def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict:
@@ -65,36 +63,25 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
     plane = DataPlane(oracle_detect(OracleDetector()))
     frames = list(heapq.merge(*[trace.frames(v) for v in trace.vehicles], key=lambda f: (f.t_s, f.vehicle_id)))
     intermediates = [plane.vehicle_stages(f, 3) for f in frames[:200]]
-    upload, deltas, snapshots, http = free_ports(4)
-    with tempfile.TemporaryDirectory() as tmp:
-        config = {"endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
-                                "snapshots": f"tcp://127.0.0.1:{snapshots}", "stats_http": f"127.0.0.1:{http}"},
-                  "workers": 1, "queue_size": 4096, "deadline_s": 5.0}
-        (Path(tmp) / "edge.yaml").write_text(yaml.safe_dump(config))
-        edge = subprocess.Popen([sys.executable, "-m", "edge_server", "--config", str(Path(tmp) / "edge.yaml")],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ports = LoopbackPorts.allocate()
+    upload = ports.vehicle_endpoints()["upload"]
+    with tempfile.TemporaryDirectory() as tmp, Supervisor(tmp) as supervisor:
+        config = {"endpoints": ports.edge_endpoints(), "workers": 1, "queue_size": 4096, "deadline_s": 5.0}
+        supervisor.start(EDGE, config).wait_ready()
         ctx = zmq.Context.instance()
         sockets = []
         try:
-            url = f"http://127.0.0.1:{http}/stats"
-            limit = time.monotonic() + 60
-            while True:
-                try:
-                    _stats(url)
-                    break
-                except OSError:
-                    if time.monotonic() > limit or edge.poll() is not None:
-                        raise RuntimeError("the edge did not start")
-                    time.sleep(0.2)
+            url = ports.stats_url
             poller = zmq.Poller()
             for k in range(n_vehicles):
                 s = ctx.socket(zmq.DEALER)
                 s.setsockopt(zmq.LINGER, 0)
                 s.setsockopt(zmq.IDENTITY, f"bench_{k}".encode())
-                s.connect(f"tcp://127.0.0.1:{upload}")
+                s.connect(upload)
                 poller.register(s, zmq.POLLIN)
                 sockets.append(s)
-            time.sleep(0.5)
+            wait_until(lambda: _stats(url)["counters"].get("connections_accepted", 0) >= n_vehicles, 30.0,
+                       f"the edge to accept {n_vehicles} connections")
             outstanding = [0] * n_vehicles
             seq = [0] * n_vehicles
             offsets = np.arange(n_vehicles) * 400.0  # each vehicle in its own part of the city
@@ -131,11 +118,6 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
         finally:
             for s in sockets:
                 s.close()
-            edge.send_signal(signal.SIGTERM)
-            try:
-                edge.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                edge.kill()
     applied = end_stats["frames_applied"] - start_stats["frames_applied"]
     fps = applied / elapsed
     result = {"vehicles": n_vehicles, "seconds": round(elapsed, 2), "frames_applied": applied,
@@ -148,29 +130,26 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
 
 def memory(seconds: float) -> dict:
     trace_dir = ensure_trace(4, 10.0, progress=False)
-    upload, deltas, snapshots = free_ports(3)
-    with tempfile.TemporaryDirectory() as tmp:
-        config = {"vehicle_id": "cav_0", "source": str(trace_dir.resolve()), "replay": "realtime",
+    endpoints = LoopbackPorts.allocate().vehicle_endpoints()  # nothing listens: the vehicle runs alone
+    with tempfile.TemporaryDirectory() as tmp, Supervisor(tmp) as supervisor:
+        config = {"vehicle_id": "cav_0", **trace_source(trace_dir, replay="realtime"),
                   "partition": 3, "max_frames": max(1, int(seconds * 10)), "edge_timeout_s": 1.0,
-                  "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
-                                "snapshots": f"tcp://127.0.0.1:{snapshots}"}}
-        (Path(tmp) / "vehicle.yaml").write_text(yaml.safe_dump(config))
-        proc = subprocess.Popen([sys.executable, "-m", "vehicle_agent", "--config", str(Path(tmp) / "vehicle.yaml")],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                  "endpoints": endpoints}
+        vehicle = supervisor.start(VEHICLE, config)
         peak_kb = 0
         torch = False
-        while proc.poll() is None:
+        while vehicle.running:
             try:
-                status = Path(f"/proc/{proc.pid}/status").read_text()
-                maps = Path(f"/proc/{proc.pid}/maps").read_text()
+                status = Path(f"/proc/{vehicle.pid}/status").read_text()
+                maps = Path(f"/proc/{vehicle.pid}/maps").read_text()
             except OSError:
                 break
             for line in status.splitlines():
                 if line.startswith("VmHWM:"):
                     peak_kb = max(peak_kb, int(line.split()[1]))
             torch = torch or "libtorch" in maps
-            time.sleep(0.2)
-        proc.wait()
+            time.sleep(0.2)  # the sampling interval of the peak
+        vehicle.wait(10.0)
     mb = peak_kb / 1024
     print(f"  vehicle daemon (no edge: runs everything locally, worst case): peak RSS {mb:.0f} MB "
           f"({mb / MEMORY_AIM_MB:.2f}x the {MEMORY_AIM_MB:.0f} MB aim); torch loaded: {torch}")

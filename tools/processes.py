@@ -22,6 +22,7 @@ that means for each daemon). Every wait is bounded and names what it waited for 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -31,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence, TypeVar
@@ -150,9 +152,6 @@ def wait_until(predicate: Callable[[], T], timeout_s: float, what: str, interval
 
 def edge_stats(url: str, timeout_s: float = 2.0) -> dict | None:
     """The edge's ``GET /stats``, or None while it does not answer."""
-    import json
-    import urllib.request
-
     try:
         with urllib.request.urlopen(url, timeout=timeout_s) as response:
             return json.loads(response.read())
