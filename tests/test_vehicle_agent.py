@@ -170,8 +170,10 @@ def unused_endpoints():
 
 
 def write_config(tmp_path: Path, trace: Path, endpoints: dict, **values) -> Path:
+    """A vehicle on ``trace``; its edge is down after 2 s of silence (a loaded CPU can keep a responsive edge
+    quiet for half a second; the tests about an edge that goes away set their own, shorter, timeout)."""
     config = {"vehicle_id": "cav_0", **trace_source(trace, replay="fast"),
-              "heartbeat_s": 0.1, "edge_timeout_s": 0.5, "records": str(tmp_path / "records.jsonl"),
+              "heartbeat_s": 0.1, "edge_timeout_s": 2.0, "records": str(tmp_path / "records.jsonl"),
               "endpoints": endpoints, **values}
     return write_daemon_config(VEHICLE, config, tmp_path / "vehicle.yaml")
 
@@ -317,7 +319,7 @@ def test_late_edge_goes_local_then_resynchronises(small_trace, tmp_path):
 def test_edge_restart_loses_the_frame_in_flight_then_resynchronises(small_trace, tmp_path):
     with FakeEdge(small_trace, restart_after=2) as edge:
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
-                              max_in_flight=1)
+                              max_in_flight=1, edge_timeout_s=0.5)
         rc, err, _ = run_vehicle(config)
         assert rc == 0, err
         assert not edge.errors
@@ -360,7 +362,7 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
 
 @pytest.mark.parametrize("setting, key", [("max_in_flight=0", "max_in_flight"), ("bogus_key=1", "bogus_key"),
                                           ("partition=5", "partition"), ("endpoints.upload=nowhere", "endpoints.upload"),
-                                          ("heartbeat_s=1.0", "heartbeat_s")])
+                                          ("heartbeat_s=2.0", "heartbeat_s")])
 def test_bad_config_exits_2_naming_file_and_key(small_trace, tmp_path, setting, key):
     config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
     rc, err, _ = run_vehicle(config, "--set", setting)
