@@ -22,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from livemap import wire
+from livemap.codec import unpack_ragged
 from livemap.config import GeneratorConfig
 from livemap.detection import OracleDetector
 from livemap.features import OrbExtractor
 from livemap.map import LiveMap, LocalMapReplica
-from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, acquire, oracle_detect
+from livemap.pipeline import PARTITIONS, DataPlane, Extraction, acquire, oracle_detect
 from livemap.trace import open_trace
 from tools.evaluate import SHIPPED_DETECTOR, SHIPPED_VAE
 
@@ -108,16 +110,14 @@ def main() -> None:
         times["extract_orb"].append(stage["extract_ms"])
         crops_inter = plane.vehicle_stages(frame, 2, None)
         if vae is not None and "crops" in crops_inter.arrays:
-            from livemap.pipeline import unpack_crops
-
-            crops = unpack_crops(crops_inter.arrays["crops"], crops_inter.arrays["crop_shapes"])
+            crops = unpack_ragged(crops_inter.arrays["crops"], crops_inter.arrays["crop_shapes"], (3,))
             _, ms = timed(vae.extract, crops)
             times["extract_vae"].append(ms)
         orb_bytes += int(inter.arrays["orb"].nbytes)
         n_objects += len(inter.arrays["boxes"])
-        (wire, received), ms = timed(lambda i: (w := i.to_wire(), Intermediate.from_wire(w)), inter)
+        received, ms = timed(lambda i: wire.decode(wire.encode(wire.Upload(1, i))), inter)
         times["wire_y3_encode_decode"].append(ms)
-        obs, _, _ = plane.edge_stages(received)
+        obs, _, _ = plane.edge_stages(received.intermediate)
         _, ms = timed(live.apply, obs)
         times["match_combine"].append(ms)
 
@@ -128,11 +128,11 @@ def main() -> None:
         live_y, replica = LiveMap(feature_kind="orb"), LocalMapReplica(feature_kind="orb")
         raw, compressed = [], []
         for frame in frames:
-            inter = plane_y.vehicle_stages(frame, y, replica)
-            wire = inter.to_wire()
-            raw.append(inter.nbytes_raw())
-            compressed.append(sum(len(b) for b in wire))
-            delta = live_y.apply(*plane_y.edge_stages(Intermediate.from_wire(wire)))
+            upload = wire.Upload(len(raw) + 1, plane_y.vehicle_stages(frame, y, replica))
+            shipped = wire.encode(upload)
+            raw.append(sum(len(b) for b in wire.encode(upload, compress=False)))
+            compressed.append(sum(len(b) for b in shipped))
+            delta = live_y.apply(*plane_y.edge_stages(wire.decode(shipped).intermediate))
             replica.apply(delta)
         sizes[y] = {"raw_bytes": int(np.mean(raw)), "compressed_bytes": int(np.mean(compressed)),
                     "ratio": round(float(np.mean(compressed)) / max(float(np.mean(raw)), 1.0), 3)}

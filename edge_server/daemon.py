@@ -21,11 +21,9 @@ Usage: ``livemap-edge --config FILE [--set key=value ...] [--print-config]`` (or
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import os
-import re
 import secrets
 import shutil
 import signal
@@ -42,12 +40,16 @@ import sdnotify
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
+from edge_server.control import ControlPlane
 from edge_server.stats import LogLimiter, Stats
 from edge_server.workers import WorkerOutcome, WorkerPool
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS
-from livemap.config import ConfigError, EdgeConfig, StaticPolicy, dump_config, load_config
+from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
+from livemap.control import build_policy
+from livemap.limits import is_vehicle_id
 from livemap.map import FEATURE_LATENT, LiveMap
+from livemap.partition import partition
 from livemap.pipeline import DataPlane, Intermediate, PipelineError, data_plane_from_config
 
 log = logging.getLogger("livemap.edge")
@@ -57,19 +59,10 @@ POLL_MS = 50  # the loop wakes at least this often (deadlines, worker health, si
 MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the queue is served
 WORKER_START_TIMEOUT_S = 120.0
 STATUS_EVERY_S = 5.0
-VEHICLE_ID = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # as livemap.config.VehicleConfig.vehicle_id
 
 
 class StartupError(RuntimeError):
     """The daemon could not start (a socket would not bind, a worker would not start)."""
-
-
-def decide(state: dict, policy: StaticPolicy) -> tuple[int, int]:
-    """The control decision for one vehicle: ``x`` (scheduled) and ``y`` (partition point).
-
-    Static until the control plane lands: it will replace this one function (``EdgeDaemon.decide``) with
-    HEAD's decision over ``state``."""
-    return int(policy.x), int(policy.y)
 
 
 @dataclass
@@ -166,7 +159,8 @@ class EdgeDaemon:
         self.live = LiveMap(config.map, self.kind, self.latent_dim)
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
-        self.decide = functools.partial(decide, policy=config.policy)  # the control plane replaces this
+        self.control = ControlPlane(build_policy(config.control.policy), config.control.interval_s,
+                                    config.vehicle_timeout_s)
         self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
         self.log_level = log_level
         self.stop_requested = False  # set by SIGTERM/SIGINT; the loop ends at its next turn
@@ -290,6 +284,10 @@ class EdgeDaemon:
                 self.handle_vehicle_message(identity, body, time.monotonic())
             except wire.WireError as exc:
                 self.reject(identity, exc)
+            except Exception as exc:  # noqa: BLE001 -- no message may crash the edge: a bug here is counted
+                self.limiter.log(logging.ERROR, "internal_error", "message from %r failed: %s", identity[:64], exc,
+                                 exc_info=True)
+                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
 
     def reject(self, identity: bytes, exc: wire.WireError) -> None:
         self.stats.rejected(exc.reason)
@@ -300,7 +298,7 @@ class EdgeDaemon:
             vehicle_id = identity.decode("ascii")
         except UnicodeDecodeError:
             vehicle_id = ""
-        if not VEHICLE_ID.match(vehicle_id):
+        if not is_vehicle_id(vehicle_id):
             raise wire.WireError("bad_identity", "a vehicle's DEALER identity must be its vehicle id")
         return vehicle_id
 
@@ -309,37 +307,36 @@ class EdgeDaemon:
         if size > self.config.max_message_bytes:
             raise wire.WireError("oversized", f"{size} bytes > max_message_bytes {self.config.max_message_bytes}")
         vehicle_id = self._vehicle_id(identity)
-        msg = wire.decode(body, self.limits)
-        if msg.type == wire.UPLOAD:
+        try:
+            msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat))
+        except wire.WireError as exc:
+            self._reject_upload(identity, exc)
+            raise
+        if isinstance(msg, wire.Upload):
             self.handle_upload(identity, vehicle_id, msg, now)
-        elif msg.type == wire.CONTROL_REQUEST:
+        elif isinstance(msg, wire.ControlRequest):
             self.handle_control(identity, vehicle_id, msg, now)
-        elif msg.type == wire.HEARTBEAT:
+        else:
+            if msg.vehicle_id is not None and msg.vehicle_id != vehicle_id:
+                raise wire.WireError("identity_mismatch", f"heartbeat for {msg.vehicle_id!r} from {vehicle_id!r}")
             self.stats.seen(vehicle_id, now)
             self.stats.count("heartbeats")
-            reply = {"epoch": self.epoch, "version": self.live.version}
-            if isinstance(msg.header.get("seq"), int):
-                reply["seq"] = msg.header["seq"]
-            self.reply(identity, wire.encode(wire.HEARTBEAT, reply))
-        else:
-            raise wire.WireError("unexpected_type", f"{wire.TYPE_NAMES[msg.type]} is not sent to the edge")
+            self.reply(identity, wire.encode(wire.Heartbeat(msg.seq, epoch=self.epoch, version=self.live.version)))
 
-    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Message, now: float) -> None:
-        try:
-            inter, upload_seq = wire.decode_upload(msg)
-            if inter.header["vehicle_id"] != vehicle_id:
-                raise wire.WireError("identity_mismatch", f"upload for {inter.header['vehicle_id']!r} "
-                                                          f"from {vehicle_id!r}")
-        except wire.WireError as exc:
-            # Tell the vehicle where it can be told (it would otherwise wait for this frame until a timeout).
-            frame_id, seq = msg.header.get("frame_id"), msg.header.get("seq")
-            if isinstance(frame_id, str) and len(frame_id) <= 256 and isinstance(seq, int) \
-                    and not isinstance(seq, bool):
-                self._send_result(identity, frame_id, seq, "rejected", exc.reason)
-            raise
+    def _reject_upload(self, identity: bytes, exc: wire.WireError) -> None:
+        """Tell the vehicle where it can be told (it would otherwise wait for this frame until a timeout)."""
+        header = exc.header if exc.record is wire.Upload else None
+        frame_id, seq = (header or {}).get("frame_id"), (header or {}).get("seq")
+        if isinstance(frame_id, str) and len(frame_id) <= 256 and type(seq) is int and seq >= 0:
+            self._send_result(identity, frame_id, seq, "rejected", exc.reason)
+
+    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float) -> None:
+        inter, upload_seq, frame_id = msg.intermediate, msg.seq, msg.frame_id
+        if msg.vehicle_id != vehicle_id:
+            self._send_result(identity, frame_id, upload_seq, "rejected", "identity_mismatch")
+            raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
         self.stats.seen(vehicle_id, now)
         self.stats.received(vehicle_id)
-        frame_id = inter.header["frame_id"]
         if len(self.fifo) >= self.config.queue_size:
             self.stats.dropped(vehicle_id, "queue_full")
             self.limiter.warning("drop:queue_full", "queue full (%d): frame %s dropped", len(self.fifo), frame_id)
@@ -348,17 +345,13 @@ class EdgeDaemon:
         self.fifo.append(Pending(self.next_seq, identity, vehicle_id, frame_id, upload_seq, inter.y, now, inter))
         self.next_seq += 1
 
-    def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.Message, now: float) -> None:
-        h = msg.header
-        seq, state = h.get("seq"), h.get("state")
-        if not isinstance(seq, int) or isinstance(seq, bool) or not isinstance(state, dict):
-            raise wire.WireError("bad_header", "a control request needs an int seq and a state map")
-        if h.get("vehicle_id", vehicle_id) != vehicle_id:
-            raise wire.WireError("identity_mismatch", f"control request for {h.get('vehicle_id')!r}")
+    def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
+        if msg.vehicle_id != vehicle_id:
+            raise wire.WireError("identity_mismatch", f"control request for {msg.vehicle_id!r} from {vehicle_id!r}")
         self.stats.seen(vehicle_id, now)
         self.stats.count("control_requests")
-        x, y = self.decide(state)
-        self.reply(identity, wire.encode(wire.CONTROL_RESPONSE, {"seq": seq, "x": x, "y": y, "epoch": self.epoch}))
+        decision = self.control.on_request(msg.report, now)
+        self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch)))
 
     def serve_snapshots(self) -> None:
         for _ in range(MAX_RECV_BATCH):
@@ -371,18 +364,16 @@ class EdgeDaemon:
                 size = sum(len(f) for f in body)
                 if size > self.config.max_message_bytes:
                     raise wire.WireError("oversized", f"{size} bytes")
-                msg = wire.decode(body, self.limits)
-                if msg.type != wire.SNAPSHOT_REQUEST:
-                    raise wire.WireError("unexpected_type", f"{wire.TYPE_NAMES[msg.type]} on the snapshot socket")
+                msg = wire.decode(body, self.limits, expect=(wire.SnapshotRequest,))
+                self.stats.count("snapshots_served")
+                snapshot = wire.SnapshotMessage(self.live.snapshot(), self.latent_dim, self.epoch, msg.seq)
+                self.reply(identity, wire.encode(snapshot), sock=self.snapshots)
             except wire.WireError as exc:
                 self.reject(identity, exc)
-                continue
-            extra = {"epoch": self.epoch}
-            if isinstance(msg.header.get("seq"), int):
-                extra["seq"] = msg.header["seq"]
-            self.stats.count("snapshots_served")
-            self.reply(identity, wire.encode_snapshot(self.live.snapshot(), self.latent_dim, extra=extra),
-                       sock=self.snapshots)
+            except Exception as exc:  # noqa: BLE001 -- no message may crash the edge
+                self.limiter.log(logging.ERROR, "internal_error", "snapshot request from %r failed: %s",
+                                 identity[:64], exc, exc_info=True)
+                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
 
     def count_connection_events(self) -> None:
         while self.monitor.poll(0):
@@ -405,7 +396,7 @@ class EdgeDaemon:
                 self.in_progress[head.seq] = head
                 self._finish(head.seq, WorkerOutcome(head.seq, "deadline"))
                 continue
-            if head.y >= 3:
+            if not partition(head.y).edge_plane_stages:  # y >= 3: nothing for a worker to run
                 self.fifo.popleft()
                 self.in_progress[head.seq] = head
                 self._finish(head.seq, self.owner_stages(head))
@@ -447,7 +438,7 @@ class EdgeDaemon:
                 # the map half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles
                 # then reload a snapshot) rather than publishing deltas that no longer describe its map.
                 delta = self.live.apply(outcome.obs, outcome.proposals, outcome.proposals_version)
-                self.deltas.send_multipart(wire.encode_delta(delta, self.latent_dim, extra={"epoch": self.epoch}),
+                self.deltas.send_multipart(wire.encode(wire.DeltaMessage(delta, self.latent_dim, self.epoch)),
                                            copy=False)
                 self.stats.count("deltas_published")
                 self.stats.applied(p.vehicle_id, self.live.version, len(self.live))
@@ -467,9 +458,8 @@ class EdgeDaemon:
     # -------------------------------------------------------------------------------- publish
 
     def _send_result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> None:
-        self.reply(identity, wire.encode(wire.RESULT, {"frame_id": frame_id, "seq": upload_seq, "status": status,
-                                                       "reason": reason, "version": self.live.version,
-                                                       "epoch": self.epoch}))
+        self.reply(identity, wire.encode(wire.Result(frame_id, upload_seq, status, reason, self.live.version,
+                                                     self.epoch)))
 
     def reply(self, identity: bytes, frames: list[bytes], sock: zmq.Socket | None = None) -> None:
         try:

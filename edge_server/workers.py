@@ -7,13 +7,10 @@ workers over one ZeroMQ ROUTER bound on an ``ipc://`` endpoint; each worker is a
 names its slot and generation (``w0.3``: slot 0, third start), so a late answer from a dead worker is
 recognised and ignored.
 
-Internal messages (never pickled; arrays with ``livemap.codec``, uncompressed on the loopback):
-
-* owner -> worker ``[b"job", header, buffers...]``: header ``{"job": {"seq", "received_s", "deadline_s"},
-  "inter": <the intermediate's header>}``, the intermediate's arrays.
-* worker -> owner ``[b"ready", header]``: ``{"pid", "feature_kind", "latent_dim"}`` once its data plane is built.
-* worker -> owner ``[b"result", header, buffers...]``: ``{"seq", "status": "ok"|"dropped", "reason",
-  "stage_ms", "obs": {...}, "proposals", "proposals_version"}`` and the observations' arrays.
+Internal messages are ``livemap.wire`` records under their own protocol frame (``wire.WORKER_PROTOCOL``),
+never pickled, arrays uncompressed on the loopback: owner -> worker ``WorkerJob`` (a frame's intermediate with
+its arrival seq, receipt time and deadline); worker -> owner ``WorkerReady`` (once its data plane is built) and
+``WorkerResult`` (observations, or why the frame is dropped).
 
 ``WorkerPool`` is the owner's side: it starts the workers, assigns each frame to the ready worker with the
 fewest outstanding frames, notices a crash (or a stall), drops that worker's outstanding frames as
@@ -23,7 +20,6 @@ fewest outstanding frames, notices a crash (or a stall), drops that worker's out
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
@@ -33,17 +29,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
 import zmq
 
 from edge_server.stats import LogLimiter
-from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
-from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations
+from livemap import wire
+from livemap.codec import DEFAULT_LIMITS, Limits
 from livemap.pipeline import Intermediate, PipelineError
 
 log = logging.getLogger("livemap.edge.workers")
 
-JOB, RESULT, READY = b"job", b"result", b"ready"
 PIPELINE_DEPTH = 2  # frames handed to one worker at a time: one in progress, one waiting in its socket
 RESTART_BACKOFF_S = (0.2, 10.0)  # first delay after a crash, cap (doubles while it keeps crashing)
 STABLE_AFTER_S = 5.0  # a worker that ran this long before dying restarts without backoff
@@ -54,118 +48,7 @@ INTERNAL_MAX_FRAME_BYTES = max(INTERNAL_LIMITS.max_array_bytes, INTERNAL_LIMITS.
 EXIT_PROTOCOL_ERROR = 3  # a worker that cannot read its owner's job exits: the owner sees a crash
 
 
-class WorkerProtocolError(ValueError):
-    """A malformed internal message (a bug or a dying worker, not network input)."""
-
-
-# ------------------------------------------------------------------------------ observations codec
-
-
-def encode_observations(obs: FrameObservations) -> tuple[dict, dict[str, np.ndarray]]:
-    """``FrameObservations`` as a header and arrays, exactly (dtypes kept, so the map is the same whether a
-    frame went through a worker or not)."""
-    header = {"frame_id": obs.frame_id, "vehicle_id": obs.vehicle_id, "t_s": float(obs.t_s),
-              "features": FEATURE_NONE}
-    arrays = {"class_ids": np.asarray(obs.class_ids), "positions_m": np.asarray(obs.positions_m),
-              "confidences": np.asarray(obs.confidences)}
-    if obs.features is None:
-        header["features"] = None
-    elif isinstance(obs.features, np.ndarray):
-        header["features"] = FEATURE_LATENT
-        arrays["features"] = obs.features
-    else:  # ORB: one (k, 32) uint8 array per detection
-        header["features"] = FEATURE_ORB
-        descs = [np.asarray(d, np.uint8).reshape(-1, 32) for d in obs.features]
-        arrays["orb_counts"] = np.array([len(d) for d in descs], np.int32)
-        arrays["orb"] = np.concatenate(descs) if descs else np.zeros((0, 32), np.uint8)
-    return header, arrays
-
-
-def decode_observations(header: dict, arrays: dict[str, np.ndarray]) -> FrameObservations:
-    try:
-        frame_id, vehicle_id, t_s = header["frame_id"], header["vehicle_id"], float(header["t_s"])
-        class_ids, positions, confidences = arrays["class_ids"], arrays["positions_m"], arrays["confidences"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise WorkerProtocolError(f"observations incomplete ({exc})") from None
-    n = class_ids.shape[0] if class_ids.ndim == 1 else -1
-    if positions.shape != (n, 3) or confidences.shape != (n,):
-        raise WorkerProtocolError("observations' arrays disagree in length")
-    kind = header.get("features")
-    features: object = None
-    if kind == FEATURE_LATENT:
-        features = arrays.get("features")
-        if features is None or features.ndim != 2 or features.shape[0] != n:
-            raise WorkerProtocolError("latent features must be (N, D)")
-    elif kind == FEATURE_ORB:
-        counts, flat = arrays.get("orb_counts"), arrays.get("orb")
-        if counts is None or flat is None or counts.shape != (n,) or int(counts.sum()) != flat.shape[0]:
-            raise WorkerProtocolError("ORB descriptors do not add up")
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        features = [flat[offsets[i]:offsets[i + 1]] for i in range(n)]
-    elif kind not in (None, FEATURE_NONE):
-        raise WorkerProtocolError(f"unknown feature kind {kind!r}")
-    return FrameObservations(frame_id, vehicle_id, t_s, class_ids, positions, confidences, features)
-
-
-def encode_job(seq: int, received_s: float, deadline_s: float, inter: Intermediate) -> list[bytes]:
-    job = {"seq": int(seq), "received_s": float(received_s), "deadline_s": float(deadline_s)}
-    return [JOB, *encode_arrays({"job": job, "inter": inter.header}, inter.arrays, compress=False)]
-
-
-def decode_job(frames: list[bytes], limits: Limits) -> tuple[dict, Intermediate]:
-    if len(frames) < 2 or frames[0] != JOB:
-        raise WorkerProtocolError("not a job")
-    try:
-        header, arrays = decode_arrays(frames[1:], limits)
-    except CodecError as exc:
-        raise WorkerProtocolError(str(exc)) from None
-    job, inter_header = header.get("job"), header.get("inter")
-    if not isinstance(job, dict) or not isinstance(inter_header, dict) or not isinstance(job.get("seq"), int):
-        raise WorkerProtocolError("job header incomplete")
-    return job, Intermediate(inter_header, arrays)
-
-
-def encode_result(seq: int, reason: str | None, stage_ms: float, obs: FrameObservations | None = None,
-                  proposals=None, proposals_version=None) -> list[bytes]:
-    header: dict = {"seq": int(seq), "status": "ok" if reason is None else "dropped", "reason": reason,
-                    "stage_ms": float(stage_ms)}
-    arrays: dict[str, np.ndarray] = {}
-    if obs is not None:
-        header["obs"], arrays = encode_observations(obs)
-        header["proposals"] = None if proposals is None else [None if p is None else int(p) for p in proposals]
-        header["proposals_version"] = proposals_version
-    return [RESULT, *encode_arrays(header, arrays, compress=False)]
-
-
-@dataclass
-class WorkerOutcome:
-    seq: int
-    reason: str | None  # None: processed; else why the frame is dropped
-    stage_ms: float = 0.0
-    obs: FrameObservations | None = None
-    proposals: list | None = None
-    proposals_version: int | None = None
-
-
-def decode_result(frames: list[bytes], limits: Limits) -> WorkerOutcome:
-    try:
-        header, arrays = decode_arrays(frames[1:], limits)
-    except CodecError as exc:
-        raise WorkerProtocolError(str(exc)) from None
-    seq, status = header.get("seq"), header.get("status")
-    if not isinstance(seq, int) or status not in ("ok", "dropped"):
-        raise WorkerProtocolError("result header incomplete")
-    stage_ms = float(header.get("stage_ms") or 0.0)
-    if status == "dropped":
-        return WorkerOutcome(seq, str(header.get("reason") or "stage_error"), stage_ms)
-    if not isinstance(header.get("obs"), dict):
-        raise WorkerProtocolError("result without observations")
-    proposals, version = header.get("proposals"), header.get("proposals_version")
-    if proposals is not None and not (isinstance(proposals, list)
-                                      and all(p is None or isinstance(p, int) for p in proposals)):
-        raise WorkerProtocolError("proposals must be a list of ids")
-    return WorkerOutcome(seq, None, stage_ms, decode_observations(header["obs"], arrays), proposals,
-                         version if isinstance(version, int) else None)
+WorkerOutcome = wire.WorkerResult  # what the owner receives for each frame (processed, or dropped with a reason)
 
 
 # ------------------------------------------------------------------------------------- the worker
@@ -192,8 +75,8 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
     sock.setsockopt(zmq.IDENTITY, identity.encode())
     sock.setsockopt(zmq.MAXMSGSIZE, INTERNAL_MAX_FRAME_BYTES)
     sock.connect(endpoint)
-    sock.send_multipart([READY, json.dumps({"pid": os.getpid(), "feature_kind": plane.extraction.kind,
-                                            "latent_dim": plane.extraction.latent_dim}).encode()])
+    sock.send_multipart(wire.encode(wire.WorkerReady(os.getpid(), plane.extraction.kind,
+                                                     int(plane.extraction.latent_dim))))
     log.info("worker %s ready (pid %d)", identity, os.getpid())
     try:
         while not stop["now"]:
@@ -204,28 +87,29 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
                 continue
             frames = sock.recv_multipart()
             try:
-                job, inter = decode_job(frames, INTERNAL_LIMITS)
-            except WorkerProtocolError as exc:  # a bug in the owner: exit, so the owner drops and restarts
+                job = wire.decode_worker(frames, INTERNAL_LIMITS, expect=(wire.WorkerJob,))
+            except wire.WireError as exc:  # a bug in the owner: exit, so the owner drops and restarts
                 log.error("worker %s: unreadable job (%s); exiting", identity, exc)
                 return EXIT_PROTOCOL_ERROR
-            seq = job["seq"]
-            waited_s = time.monotonic() - float(job.get("received_s", 0.0))
-            if waited_s > float(job.get("deadline_s", float("inf"))):
-                sock.send_multipart(encode_result(seq, "deadline", 0.0))
+            seq, inter = job.seq, job.intermediate
+            if time.monotonic() - job.received_s > job.deadline_s:
+                sock.send_multipart(wire.encode(WorkerOutcome(seq, "deadline"), compress=False))
                 continue
             t0 = time.perf_counter()
             try:
                 obs, proposals, version = plane.edge_stages(inter)
             except PipelineError as exc:
-                sock.send_multipart(encode_result(seq, exc.reason, (time.perf_counter() - t0) * 1e3))
+                sock.send_multipart(wire.encode(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3),
+                                                compress=False))
                 continue
             except Exception:  # noqa: BLE001 -- a stage failing on one frame (e.g. the oracle without its ground truth)
                 limiter.log(logging.ERROR, "stage_error", "worker %s: edge stages failed on frame %r", identity,
                             inter.header.get("frame_id"), exc_info=True)
-                sock.send_multipart(encode_result(seq, "stage_error", (time.perf_counter() - t0) * 1e3))
+                sock.send_multipart(wire.encode(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3),
+                                                compress=False))
                 continue
-            sock.send_multipart(encode_result(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals,
-                                              version))
+            sock.send_multipart(wire.encode(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals,
+                                                          version), compress=False))
     finally:
         sock.close(linger=0)
         ctx.term()
@@ -363,8 +247,9 @@ class WorkerPool:
     def submit(self, w: Worker, seq: int, received_s: float, deadline_s: float, inter: Intermediate) -> bool:
         """Hand one frame to ``w``; False (and the worker is marked failed) if it is not reachable."""
         try:
-            self.socket.send_multipart([w.identity, *encode_job(seq, received_s, deadline_s, inter)],
-                                       flags=zmq.NOBLOCK, copy=False)
+            job = wire.WorkerJob(seq, received_s, deadline_s, inter)
+            self.socket.send_multipart([w.identity, *wire.encode(job, compress=False)], flags=zmq.NOBLOCK,
+                                       copy=False)
         except zmq.ZMQError as exc:  # EHOSTUNREACH (gone) or EAGAIN (its pipe is full)
             log.error("worker %d unreachable (%s)", w.index, exc)
             self._fail(w, f"unreachable: {exc}")
@@ -390,32 +275,24 @@ class WorkerPool:
             if w is None or not body:
                 log.warning("message from unknown or stale worker %r ignored", identity)
                 continue
-            if body[0] == READY:
-                self._on_ready(w, body)
-            elif body[0] == RESULT:
-                try:
-                    outcome = decode_result(body, INTERNAL_LIMITS)
-                except WorkerProtocolError as exc:
-                    log.error("worker %d sent a malformed result: %s", w.index, exc)
-                    self._fail(w, "malformed result")
-                    continue
-                if w.outstanding.pop(outcome.seq, None) is None:
-                    log.warning("worker %d answered frame %d it was not given", w.index, outcome.seq)
-                    continue
-                w.processed += 1
-                self._publish(w)
-                self.on_done(outcome.seq, outcome)
-            else:
-                log.warning("worker %d sent an unknown message kind %r", w.index, body[0][:16])
+            try:
+                message = wire.decode_worker(body, INTERNAL_LIMITS, expect=(wire.WorkerReady, wire.WorkerResult))
+            except wire.WireError as exc:
+                log.error("worker %d sent a malformed message: %s", w.index, exc)
+                self._fail(w, "malformed message")
+                continue
+            if isinstance(message, wire.WorkerReady):
+                self._on_ready(w, message)
+                continue
+            if w.outstanding.pop(message.seq, None) is None:
+                log.warning("worker %d answered frame %d it was not given", w.index, message.seq)
+                continue
+            w.processed += 1
+            self._publish(w)
+            self.on_done(message.seq, message)
 
-    def _on_ready(self, w: Worker, body: list[bytes]) -> None:
-        try:
-            info = json.loads(body[1])
-            w.feature_kind, w.latent_dim = str(info["feature_kind"]), int(info["latent_dim"])
-        except (IndexError, ValueError, KeyError, TypeError) as exc:
-            log.error("worker %d sent a malformed ready notice (%s)", w.index, exc)
-            self._fail(w, "malformed ready notice")
-            return
+    def _on_ready(self, w: Worker, ready: wire.WorkerReady) -> None:
+        w.feature_kind, w.latent_dim = ready.feature_kind, ready.latent_dim
         w.ready = True
         w.backoff_s = RESTART_BACKOFF_S[0] if time.monotonic() - w.started_s < STABLE_AFTER_S else w.backoff_s
         self._publish(w)

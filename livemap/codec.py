@@ -11,12 +11,14 @@ decompression bomb cannot grow past it), and raises ``CodecError`` with the reas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import lz4.block
 import msgpack
 import numpy as np
 
+MAX_DIM = 1 << 24  # no axis longer than this, whatever the byte limits allow
 ALLOWED_DTYPES = frozenset({"uint8", "int32", "int64", "uint16", "float16", "float32", "float64", "bool"})
 CODEC_RAW, CODEC_LZ4, CODEC_LZ4_SHUFFLE = "raw", "lz4", "lz4s"
 
@@ -100,13 +102,15 @@ def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple
             raise CodecError("bad_dtype", f"array {name!r} has dtype {dtype_name!r}")
         if name in arrays:
             raise CodecError("bad_header", f"array {name!r} twice")
-        if len(shape) > limits.max_ndim or not all(isinstance(d, int) and 0 <= d <= 1 << 24 for d in shape):
+        # Python integers, and a bool is not a dimension: numpy's int64 product of [2**24, 2**24, 2**16] wraps
+        # to 0 and would pass every size check below, then fail in reshape.
+        if len(shape) > limits.max_ndim or not all(type(d) is int and 0 <= d <= MAX_DIM for d in shape):
             raise CodecError("bad_shape", f"array {name!r} has shape {shape!r:.80}")
         dtype = np.dtype(dtype_name)
-        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        nbytes = math.prod(shape) * dtype.itemsize
         total += nbytes
         if nbytes > limits.max_array_bytes or total > limits.max_total_bytes:
-            raise CodecError("oversized", f"array {name!r} of {nbytes} bytes")
+            raise CodecError("oversized", f"array {name!r} of {nbytes} bytes (total {total})")
         if codec == CODEC_LZ4_SHUFFLE and dtype.itemsize != 2:
             raise CodecError("bad_header", f"array {name!r}: shuffle needs a 16-bit dtype")
         buf = bytes(buf)
@@ -125,3 +129,39 @@ def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple
             raise CodecError("bad_size", f"array {name!r}: {len(raw)} bytes for shape {shape} {dtype_name}")
         arrays[name] = np.frombuffer(raw, dtype).reshape(shape)
     return header, arrays
+
+
+# ------------------------------------------------------------------------------------------ ragged arrays
+
+
+def pack_ragged(parts: list[np.ndarray], lead_ndim: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Arrays of different leading shapes as one flat buffer and an ``(N, lead_ndim)`` int32 shape table.
+
+    The one packer for every list of unequal arrays on the wire (crops, ORB descriptors, depth patches, a
+    snapshot's features): part ``i`` has shape ``shapes[i] + tail`` where ``tail`` is the same for all parts and
+    given back to ``unpack_ragged``."""
+    shapes = np.array([p.shape[:lead_ndim] for p in parts], np.int32).reshape(len(parts), lead_ndim)
+    flat = np.concatenate([np.asarray(p, dtype).ravel() for p in parts]) if parts else np.zeros(0, dtype)
+    return flat.astype(dtype, copy=False), shapes
+
+
+def ragged_sizes(shapes: np.ndarray, tail: tuple[int, ...] = ()) -> list[int]:
+    """Elements of each part, in Python integers (a shape table from the network must not wrap int64)."""
+    per_tail = math.prod(tail)
+    return [math.prod(int(d) for d in row) * per_tail for row in shapes.tolist()]
+
+
+def unpack_ragged(flat: np.ndarray, shapes: np.ndarray, tail: tuple[int, ...] = ()) -> list[np.ndarray]:
+    """The parts ``pack_ragged`` packed; ``ValueError`` when ``shapes`` is not an (N, k) table of non-negative
+    sizes adding up to ``flat``'s length (callers turn it into their own rejection)."""
+    if shapes.ndim != 2 or flat.ndim != 1 or (shapes.size and shapes.min() < 0):
+        raise ValueError(f"a ragged table must be (N, k) non-negative with a flat buffer, got {shapes.shape} "
+                         f"and {flat.shape}")
+    sizes = ragged_sizes(shapes, tail)
+    if sum(sizes) != flat.size:
+        raise ValueError(f"ragged parts add up to {sum(sizes)} elements, the buffer has {flat.size}")
+    parts, offset = [], 0
+    for row, size in zip(shapes.tolist(), sizes):
+        parts.append(flat[offset:offset + size].reshape(*row, *tail))
+        offset += size
+    return parts

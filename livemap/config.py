@@ -8,13 +8,14 @@ parsed as YAML scalars) and validates: an unknown key, a wrong type or an out-of
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Sequence, TypeVar, get_args
+from typing import Annotated, Literal, Sequence, TypeVar, Union, get_args
 
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from livemap.classes import CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
+from livemap.limits import MAX_MESSAGE_BYTES, VEHICLE_ID_PATTERN
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -296,6 +297,53 @@ class DataPlaneConfig(StrictModel):
                                                             "cores); 1 when processes share a machine's cores")
 
 
+# ------------------------------------------------------------------------------------------- control plane
+# A policy (edge) or chooser (vehicle) is one configuration type here, a member of its union, and one class in
+# livemap.control (docs/design.md, "Where to add what").
+
+
+class StaticPolicyConfig(StrictModel):
+    """Every vehicle gets the same decision."""
+
+    type: Literal["static"] = "static"
+    x: int = Field(1, ge=0, le=1, description="scheduled (1: offloads at y) or not (0: every stage on the vehicle)")
+    y: int = Field(3, ge=0, le=4, description="partition point")
+
+
+PolicyConfig = Annotated[Union[StaticPolicyConfig], Field(discriminator="type")]
+
+
+class EdgeControlConfig(StrictModel):
+    """The edge's control plane: the policy, and how often it decides for the fleet."""
+
+    policy: PolicyConfig = StaticPolicyConfig()
+    interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="the fleet's decisions are remade this often "
+                                                                   "(HEAD's outer layer); a new vehicle at once")
+
+
+class EdgeChooserConfig(StrictModel):
+    """The vehicle acts on the edge's decisions."""
+
+    type: Literal["edge"] = "edge"
+
+
+ChooserConfig = Annotated[Union[EdgeChooserConfig], Field(discriminator="type")]
+
+
+class VehicleControlConfig(StrictModel):
+    """What the vehicle reports to the control plane, how often, and who decides."""
+
+    interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="a control request (the vehicle's report) "
+                                                                   "this often, while no fixed partition is set")
+    coverage_radius_m: float = Field(50.0, gt=0.0, le=10_000.0, description="the circle the camera covers "
+                                                                             "(the paper's 50 m perception range)")
+    chooser: ChooserConfig = EdgeChooserConfig()
+    gpu_model: str | None = Field(None, max_length=128, description="reported hardware: the GPU (not probed)")
+    gpu_max_mhz: float | None = Field(None, gt=0.0, le=1e5)
+    wireless_interface: str | None = Field(None, max_length=32, pattern=r"^[A-Za-z0-9_.-]+$",
+                                           description="read RSSI from /proc/net/wireless for this interface")
+
+
 class VehicleEndpoints(StrictModel):
     upload: str = Field("tcp://127.0.0.1:5555", description="edge ROUTER: uploads, control, heartbeats")
     deltas: str = Field("tcp://127.0.0.1:5556", description="edge PUB: map deltas")
@@ -312,7 +360,7 @@ class EdgeEndpoints(StrictModel):
 class VehicleConfig(StrictModel):
     """``livemap-vehicle``: one connected vehicle."""
 
-    vehicle_id: str = Field(..., min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
+    vehicle_id: str = Field(..., pattern=VEHICLE_ID_PATTERN, description="letters, digits, _.:- (at most 64)")
     source: str = Field(..., description="a trace folder, a .db3/.bag recording, or realsense[:SERIAL]")
     source_vehicle: str | None = Field(None, description="which vehicle of a trace (default: vehicle_id)")
     poses: Path | None = Field(None, description="pose sidecar of a recording (default: beside it)")
@@ -327,13 +375,7 @@ class VehicleConfig(StrictModel):
     endpoints: VehicleEndpoints = VehicleEndpoints()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
-
-
-class StaticPolicy(StrictModel):
-    """What the edge answers a control request with until the control plane lands."""
-
-    x: int = Field(1, ge=0, le=1, description="scheduled (1) or not (0)")
-    y: int = Field(3, ge=0, le=4)
+    control: VehicleControlConfig = VehicleControlConfig()
 
 
 class EdgeConfig(StrictModel):
@@ -343,8 +385,8 @@ class EdgeConfig(StrictModel):
     workers: int = Field(2, ge=1, le=64, description="parallel server queues for the stages vehicles did not run")
     queue_size: int = Field(512, ge=1, le=100_000)
     deadline_s: float = Field(1.0, gt=0.0, le=60.0, description="frames waiting longer are dropped")
-    max_message_bytes: int = Field(32 * 1024 * 1024, ge=1024, le=1 << 30)
+    max_message_bytes: int = Field(MAX_MESSAGE_BYTES, ge=1024, le=1 << 30)
     vehicle_timeout_s: float = Field(10.0, gt=0.0)
-    policy: StaticPolicy = StaticPolicy()
+    control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()

@@ -325,3 +325,10 @@ def surface_angle_rad(depth_window_m: np.ndarray, origin_px: tuple[int, int], in
         return math.nan
     cos_to_ray = abs(float(np.dot(along, ray))) / (norm_along * norm_ray)
     return float(math.asin(min(cos_to_ray, 1.0)))
+
+
+def camera_ground_pose(cam_to_world) -> tuple[tuple[float, float], float]:
+    """Where a camera is on the ground plane and where it looks: world ``(x, y)`` of its centre and the heading of
+    its forward (optical) axis, in radians from world +x towards +y (the control plane's vehicle position)."""
+    m = np.asarray(cam_to_world, dtype=np.float64)
+    return (float(m[0, 3]), float(m[1, 3])), math.atan2(float(m[1, 2]), float(m[0, 2]))

@@ -1,21 +1,21 @@
-"""The partitioned data plane (DESIGN.md, "The two planes"): stage functions, and where they run by ``y``.
+"""The partitioned data plane (docs/design.md, "The two planes"): the stage functions, and where they run
+by ``y`` as ``livemap.partition.PARTITION_TABLE`` declares it.
 
-    y | vehicle runs            | vehicle ships                                     | edge runs
-    0 | nothing                 | colour + depth + pose + intrinsics                | detect .. combine
-    1 | detect                  | boxes, classes, confidences, crops, depth patches | project .. combine
-    2 | + project               | boxes, world positions, crops                     | extract .. combine
-    3 | + extract               | boxes, world positions, features                  | match, combine
-    4 | + match (local replica) | the above + proposed object ids                   | combine (verify)
+The stages are typed functions, each taking the previous one's output::
 
-The stages are pure functions of typed inputs. Randomness (the depth sampler) is seeded from the frame's
-identity and the detection's index, and every stage reads the same representation wherever it runs:
-depth as 16-bit millimetres, positions as float32, crops as the exact pixels. So with lossless codecs the
-map is the same whatever ``y`` was (``tests/test_pipeline.py`` checks it on generated traces).
+    acquire(Frame) -> Acquired -> detect -> Detected -> project -> Located -> extract -> Described
+                                                                   (y = 4: the replica) -> match -> Proposed
 
-``vehicle_stages(frame, y)`` returns an ``Intermediate`` (a header and arrays, ``to_wire()`` for ZeroMQ);
-``edge_stages(intermediate)`` finishes it into ``FrameObservations`` (and proposals) for ``LiveMap.apply``.
-Input from the wire is checked (``Intermediate.from_wire``); a bad message raises ``PipelineError`` with a
-counter key, never crashes the edge.
+They are pure functions of typed inputs. Randomness (the depth sampler) is seeded from the frame's identity and
+the detection's index, and every stage reads the same representation wherever it runs: depth as 16-bit
+millimetres, positions as float32, crops as the exact pixels. So with lossless codecs the map is the same
+whatever ``y`` was (``tests/test_pipeline.py`` checks it on generated traces, through the production encoder).
+
+``DataPlane.vehicle_stages(frame, y)`` runs the table's vehicle stages and returns an ``Intermediate`` (a
+header and the arrays the table says ``y`` ships; ``livemap.wire.Upload`` puts it on the wire);
+``DataPlane.edge_stages(intermediate)`` runs the rest into ``FrameObservations`` (and y = 4's proposals) for
+``LiveMap.apply``. ``validate_intermediate`` checks an upload against the table; a bad one raises
+``PipelineError`` with a counter key, never crashes the edge.
 """
 
 from __future__ import annotations
@@ -28,18 +28,17 @@ from typing import Callable
 import numpy as np
 
 from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
-from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
+from livemap.codec import pack_ragged, unpack_ragged
 from livemap.detection import Detections
 from livemap.features import crop_boxes
+from livemap.limits import MAX_DETECTIONS, MAX_FRAME_ID_CHARS, MAX_IMAGE_SIDE_PX, MAX_VEHICLE_ID_CHARS
 from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, pixel_to_camera, robust_depth,
                               robust_depth_window, surface_angle_rad)
 from livemap.map import (FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica,
                          unique_by_footprint)
+from livemap.partition import ARRAY_DTYPES, PARTITIONS, Partition, partition
 from livemap.trace import Frame, depth_m_to_mm, depth_mm_to_m
 
-PARTITIONS = (0, 1, 2, 3, 4)
-MAX_DETECTIONS = 1000
-MAX_IMAGE_SIDE_PX = 8192
 DEPTH_UNITS_M = 0.001
 
 
@@ -81,26 +80,28 @@ def depth_patches(depth_mm: np.ndarray, boxes_px: np.ndarray) -> tuple[np.ndarra
     """The depth each detection's sampler can read: flat uint16 and (N, 4) rects ``c0, r0, c1, r1``."""
     height, width = depth_mm.shape
     rects = np.array([robust_depth_window(b, (width, height)) for b in boxes_px], np.int32).reshape(-1, 4)
-    flat = [depth_mm[r0:r1, c0:c1].ravel() for c0, r0, c1, r1 in rects]
-    return (np.concatenate(flat) if flat else np.zeros(0, np.uint16)).astype(np.uint16), rects
+    flat, _ = pack_ragged([depth_mm[r0:r1, c0:c1] for c0, r0, c1, r1 in rects], 2, np.uint16)
+    return flat, rects
 
 
-def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.ndarray,
+def depth_windows(flat: np.ndarray, rects: np.ndarray) -> list[np.ndarray]:
+    """``depth_patches``' flat depth back as one (rows, cols) uint16 window per rect."""
+    return unpack_ragged(flat, np.stack([rects[:, 3] - rects[:, 1], rects[:, 2] - rects[:, 0]], axis=1))
+
+
+def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], rects: np.ndarray,
             intrinsics: Intrinsics, cam_to_world: np.ndarray,
             class_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World positions (float32) of the box centres at their robust depth (paper eqs. 3-4); ``valid`` False
-    where the depth was invalid (such a detection makes no object). With ``class_ids`` each point is moved
-    from the surface seen to the object's estimated centre (``centre_offset_m``), so that views of one
-    object from different sides agree."""
+    where the depth was invalid (such a detection makes no object). ``windows_mm[i]`` is detection ``i``'s depth
+    window (``rects[i]``, 16-bit millimetres). With ``class_ids`` each point is moved from the surface seen to
+    the object's estimated centre (``centre_offset_m``), so that views of one object from different sides agree."""
     n = len(boxes_px)
     positions = np.zeros((n, 3), np.float32)
     valid = np.zeros(n, bool)
-    offset = 0
     size = (intrinsics.width, intrinsics.height)
-    for i, (box, (c0, r0, c1, r1)) in enumerate(zip(boxes_px, rects)):
-        count = int(max(c1 - c0, 0) * max(r1 - r0, 0))
-        window = depth_mm_to_m(patches[offset:offset + count].reshape(max(r1 - r0, 0), max(c1 - c0, 0)))
-        offset += count
+    for i, (box, window_mm, (c0, r0, _, _)) in enumerate(zip(boxes_px, windows_mm, rects)):
+        window = depth_mm_to_m(window_mm)
         d = robust_depth(window, box, seed=detection_seed(frame_id, i), origin_px=(int(c0), int(r0)),
                          image_size=size)
         if not np.isfinite(d):
@@ -119,21 +120,6 @@ def project(frame_id: str, boxes_px: np.ndarray, patches: np.ndarray, rects: np.
         positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid
-
-
-def pack_crops(crops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    shapes = np.array([c.shape[:2] for c in crops], np.int32).reshape(-1, 2)
-    flat = np.concatenate([c.ravel() for c in crops]) if crops else np.zeros(0, np.uint8)
-    return flat.astype(np.uint8), shapes
-
-
-def unpack_crops(flat: np.ndarray, shapes: np.ndarray) -> list[np.ndarray]:
-    crops, offset = [], 0
-    for h, w in shapes:
-        count = int(h) * int(w) * 3
-        crops.append(flat[offset:offset + count].reshape(int(h), int(w), 3))
-        offset += count
-    return crops
 
 
 def onnx_detect(detector) -> Callable[[Acquired], Detections]:
@@ -180,9 +166,76 @@ class Extraction:
         return cls(FEATURE_ORB, extractor.extract, 0)
 
 
+# ------------------------------------------------------------------------------------ the stages' outputs
+
+
+@dataclass
+class Detected:
+    """After ``detect``: boxes with their depth windows (and crops, when an extractor will need them)."""
+
+    frame_id: str
+    vehicle_id: str
+    t_s: float
+    boxes: np.ndarray  # (N, 4) float32 pixels x0, y0, x1, y1
+    class_ids: np.ndarray  # (N,) int32
+    confidences: np.ndarray  # (N,) float32
+    patches: np.ndarray  # flat uint16 depth windows (depth_patches)
+    rects: np.ndarray  # (N, 4) int32 c0, r0, c1, r1
+    intrinsics: Intrinsics
+    cam_to_world: np.ndarray  # 4 x 4 float64
+    crops: list[np.ndarray] | None  # RGB crops, or None without an extractor
+
+
+@dataclass
+class Located:
+    """After ``project``: world positions of the detections that had depth (and were not duplicates)."""
+
+    frame_id: str
+    vehicle_id: str
+    t_s: float
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    confidences: np.ndarray
+    positions: np.ndarray  # (N, 3) float32 world metres
+    invalid_depth: int  # detections dropped for want of depth
+    crops: list[np.ndarray] | None
+
+
+@dataclass
+class Described:
+    """After ``extract``: what matching needs (features: (N, D) latents, a list of ORB arrays, or None)."""
+
+    frame_id: str
+    vehicle_id: str
+    t_s: float
+    boxes: np.ndarray
+    class_ids: np.ndarray
+    confidences: np.ndarray
+    positions: np.ndarray
+    invalid_depth: int
+    features: object
+
+    def observations(self) -> FrameObservations:
+        return FrameObservations(self.frame_id, self.vehicle_id, self.t_s, self.class_ids, self.positions,
+                                 self.confidences, self.features)
+
+
+@dataclass
+class Proposed(Described):
+    """After ``match`` on a vehicle (y = 4): each detection's proposed map object (-1: a new one)."""
+
+    proposals: np.ndarray | None = None  # (N,) int64
+    proposals_version: int = 0  # the replica's map version the proposals were made against
+
+
+# The output type that ships at each y: the vehicle's last stage's.
+_SHIPPED_TYPE = {0: Acquired, 1: Detected, 2: Located, 3: Described, 4: Proposed}
+
+
 @dataclass
 class Intermediate:
-    """What a vehicle ships for partition point ``y``: a small header and named arrays."""
+    """What a vehicle ships for partition point ``y``: a small header and the arrays the partition table names.
+    On the wire it is ``livemap.wire.Upload``'s body (the one encoder, used by the daemons and the evaluation)."""
 
     header: dict
     arrays: dict[str, np.ndarray]
@@ -191,41 +244,24 @@ class Intermediate:
     def y(self) -> int:
         return int(self.header["y"])
 
-    def to_wire(self, compress: bool = True) -> list[bytes]:
-        return encode_arrays(self.header, self.arrays, compress=compress)
-
     def nbytes_raw(self) -> int:
         return sum(a.nbytes for a in self.arrays.values())
 
-    @classmethod
-    def from_wire(cls, frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> "Intermediate":
-        try:
-            header, arrays = decode_arrays(frames, limits)
-        except CodecError as exc:
-            raise PipelineError(exc.reason, str(exc)) from None
-        inter = cls(header, arrays)
-        validate_intermediate(inter)
-        return inter
 
-
-_REQUIRED = {
-    0: {"color": "uint8", "depth_mm": "uint16", "cam_to_world": "float64", "intrinsics": "float64"},
-    1: {"boxes": "float32", "class_ids": "int32", "confidences": "float32", "depth_patches": "uint16",
-        "patch_rects": "int32", "cam_to_world": "float64", "intrinsics": "float64"},
-    2: {"boxes": "float32", "class_ids": "int32", "confidences": "float32", "positions": "float32"},
-    3: {"boxes": "float32", "class_ids": "int32", "confidences": "float32", "positions": "float32"},
-    4: {"boxes": "float32", "class_ids": "int32", "confidences": "float32", "positions": "float32",
-        "proposals": "int64"},
-}
-_OPTIONAL = {"crops": "uint8", "crop_shapes": "int32", "features": "float32", "orb": "uint8", "orb_counts": "int32"}
+# ----------------------------------------------------------------------------------------- validation
 
 
 def _fail(reason: str, detail: str):
     raise PipelineError(reason, detail)
 
 
+def _is_int(value) -> bool:
+    return type(value) is int
+
+
 def validate_intermediate(inter: Intermediate) -> None:
-    """Every check the edge needs before trusting a vehicle's intermediate (network input is untrusted)."""
+    """Every check the edge needs before trusting a vehicle's intermediate (network input is untrusted); what
+    each ``y`` must and may carry comes from the partition table."""
     h, a = inter.header, inter.arrays
     for key, kind in (("frame_id", str), ("vehicle_id", str), ("index", int), ("t_s", (int, float)), ("y", int)):
         if not isinstance(h.get(key), kind) or isinstance(h.get(key), bool):
@@ -233,17 +269,22 @@ def validate_intermediate(inter: Intermediate) -> None:
     y = h["y"]
     if y not in PARTITIONS:
         _fail("bad_partition", f"y={y!r}")
-    if not np.isfinite(h["t_s"]) or len(h["frame_id"]) > 256 or len(h["vehicle_id"]) > 128:
+    row = partition(y)
+    if not np.isfinite(h["t_s"]) or len(h["frame_id"]) > MAX_FRAME_ID_CHARS \
+            or len(h["vehicle_id"]) > MAX_VEHICLE_ID_CHARS:
         _fail("bad_header", "t_s not finite or ids too long")
-    allowed = {**_REQUIRED[y], **_OPTIONAL}
-    for name, dtype in _REQUIRED[y].items():
+    for key in row.header:
+        if key in h and not _is_int(h[key]):
+            _fail("bad_header", f"header field {key!r} must be an integer")
+    allowed = row.allowed_arrays()
+    for name in row.ships:
         if name not in a:
             _fail("missing_array", f"y={y} needs {name!r}")
     for name, arr in a.items():
         if name not in allowed:
             _fail("unexpected_array", f"{name!r} at y={y}")
-        if arr.dtype.name != allowed[name]:
-            _fail("bad_dtype", f"{name!r} is {arr.dtype}, expected {allowed[name]}")
+        if arr.dtype.name != ARRAY_DTYPES[name]:
+            _fail("bad_dtype", f"{name!r} is {arr.dtype}, expected {ARRAY_DTYPES[name]}")
     if y == 0:
         color, depth = a["color"], a["depth_mm"]
         if color.ndim != 3 or color.shape[2] != 3 or depth.shape != color.shape[:2] \
@@ -260,10 +301,10 @@ def validate_intermediate(inter: Intermediate) -> None:
             _fail("bad_shape", "intrinsics size differs from the image")
     if y == 0:
         return
-    n = a["boxes"].shape[0]
+    n = a["boxes"].shape[0] if a["boxes"].ndim else -1
     if a["boxes"].shape != (n, 4) or n > MAX_DETECTIONS or not np.all(np.isfinite(a["boxes"])):
         _fail("bad_shape", "boxes must be a finite (N, 4) array")
-    for name in ("class_ids", "confidences") + (("proposals",) if y == 4 else ()):
+    for name in ("class_ids", "confidences") + (("proposals",) if "proposals" in row.ships else ()):
         if a[name].shape != (n,):
             _fail("bad_shape", f"{name} must have {n} entries")
     if n and (a["class_ids"].min() < 0 or a["class_ids"].max() >= len(CLASS_NAMES)):
@@ -271,29 +312,33 @@ def validate_intermediate(inter: Intermediate) -> None:
     if n and not (np.all(np.isfinite(a["confidences"])) and a["confidences"].min() >= 0
                   and a["confidences"].max() <= 1):
         _fail("bad_value", "confidences must lie in [0, 1]")
-    if y >= 2 and a["positions"].shape != (n, 3):
+    if "positions" in row.ships and a["positions"].shape != (n, 3):
         _fail("bad_shape", f"positions must be ({n}, 3)")
-    if y == 1:
+    if "patch_rects" in row.ships:
         rects = a["patch_rects"]
         if rects.shape != (n, 4) or (n and (rects.min() < 0 or np.any(rects[:, 2] < rects[:, 0])
                                             or np.any(rects[:, 3] < rects[:, 1]))):
             _fail("bad_shape", "patch_rects must be (N, 4) c0, r0, c1, r1")
-        if int(np.sum((rects[:, 2] - rects[:, 0]).astype(np.int64) * (rects[:, 3] - rects[:, 1]))) \
+        if a["depth_patches"].ndim != 1 or sum(int(c1 - c0) * int(r1 - r0) for c0, r0, c1, r1 in rects.tolist()) \
                 != a["depth_patches"].size:
             _fail("bad_shape", "depth patches do not add up to their rects")
     if "crops" in a or "crop_shapes" in a:
         shapes = a.get("crop_shapes")
-        if shapes is None or "crops" not in a or shapes.shape != (n, 2) or (n and shapes.min() < 1):
+        if shapes is None or "crops" not in a or shapes.shape != (n, 2) or (n and shapes.min() < 1) \
+                or a["crops"].ndim != 1:
             _fail("bad_shape", "crops need crop_shapes (N, 2) of positive sizes")
-        if int(np.sum(shapes[:, 0].astype(np.int64) * shapes[:, 1] * 3)) != a["crops"].size:
+        if sum(int(hh) * int(ww) * 3 for hh, ww in shapes.tolist()) != a["crops"].size:
             _fail("bad_shape", "crops do not add up to their shapes")
     if "features" in a and (a["features"].ndim != 2 or a["features"].shape[0] != n):
         _fail("bad_shape", f"features must be ({n}, D)")
     if "orb" in a or "orb_counts" in a:
         counts = a.get("orb_counts")
-        if counts is None or "orb" not in a or counts.shape != (n,) or (n and counts.min() < 0) \
-                or a["orb"].ndim != 2 or a["orb"].shape[1] != 32 or int(counts.sum()) != a["orb"].shape[0]:
-            _fail("bad_shape", "orb descriptors need orb_counts (N,) adding up to (K, 32)")
+        if counts is None or "orb" not in a or counts.shape != (n, 1) or (n and counts.min() < 0) \
+                or a["orb"].ndim != 1 or sum(int(c) for c in counts[:, 0].tolist()) * 32 != a["orb"].size:
+            _fail("bad_shape", "orb descriptors need orb_counts (N, 1) adding up to a flat (K * 32,) buffer")
+
+
+# ----------------------------------------------------------------------------------------- the data plane
 
 
 @dataclass
@@ -312,135 +357,139 @@ class DataPlane:
     def __post_init__(self) -> None:
         self._duplicate_group_of_class = class_group_ids(self.duplicate_class_groups)  # once, not per frame
 
+    # -- the stages ----------------------------------------------------------------------------------
+
+    def stage_detect(self, acq: Acquired) -> Detected:
+        det = self.detect(acq)
+        boxes = np.asarray(det.boxes_px, np.float32).reshape(-1, 4)
+        patches, rects = depth_patches(acq.depth_mm, boxes)
+        crops = crop_boxes(acq.color, boxes) if self.extraction.kind != FEATURE_NONE else None
+        return Detected(acq.frame_id, acq.vehicle_id, acq.t_s, boxes, np.asarray(det.class_ids, np.int32),
+                        np.asarray(det.confidences, np.float32), patches, rects, acq.intrinsics, acq.cam_to_world,
+                        crops)
+
+    def stage_project(self, det: Detected) -> Located:
+        positions, valid = project(det.frame_id, det.boxes, depth_windows(det.patches, det.rects), det.rects,
+                                   det.intrinsics, det.cam_to_world, det.class_ids if self.centre_from_class else None)
+        invalid = int((~valid).sum())
+        self.counters["invalid_depth"] += invalid
+        keep = valid.copy()
+        if self.duplicate_width_fraction > 0.0:
+            unique = unique_by_footprint(positions[valid], det.class_ids[valid], det.confidences[valid],
+                                         self.duplicate_width_fraction, self._duplicate_group_of_class)
+            keep[np.flatnonzero(valid)[~unique]] = False
+            self.counters["duplicate_detections"] += int((~unique).sum())
+        crops = None if det.crops is None else [c for c, ok in zip(det.crops, keep) if ok]
+        return Located(det.frame_id, det.vehicle_id, det.t_s, det.boxes[keep], det.class_ids[keep],
+                       det.confidences[keep], positions[keep], invalid, crops)
+
+    def stage_extract(self, loc: Located) -> Described:
+        if self.extraction.kind == FEATURE_NONE:
+            features = None
+        else:
+            if loc.crops is None:
+                raise PipelineError("missing_array", f"features {self.extraction.kind} need crops")
+            features = self.extraction.extract(loc.crops)
+        return Described(loc.frame_id, loc.vehicle_id, loc.t_s, loc.boxes, loc.class_ids, loc.confidences,
+                         loc.positions, loc.invalid_depth, features)
+
+    def stage_match(self, desc: Described, replica: LocalMapReplica | None) -> Proposed:
+        if replica is None:
+            raise ValueError("partition point 4 matches against a local map replica: pass one")
+        proposals = np.array([-1 if p is None else p for p in replica.match(desc.observations()).object_ids],
+                             np.int64)
+        return Proposed(**vars(desc), proposals=proposals, proposals_version=replica.version)
+
+    def _run(self, name: str, value, replica: LocalMapReplica | None = None):
+        if name == "match":
+            return self.stage_match(value, replica)
+        return {"detect": self.stage_detect, "project": self.stage_project, "extract": self.stage_extract}[name](value)
+
     # -- vehicle side ------------------------------------------------------------------------------
 
     def vehicle_stages(self, frame: Frame, y: int, replica: LocalMapReplica | None = None) -> Intermediate:
-        if y not in PARTITIONS:
-            raise ValueError(f"partition point y must be one of {PARTITIONS}, got {y!r}")
+        row = partition(y)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        acq = acquire(frame)
+        value = acquire(frame)
         timings["acquire_ms"] = (time.perf_counter() - t0) * 1e3
-        header = {"frame_id": acq.frame_id, "vehicle_id": acq.vehicle_id, "index": int(acq.index),
-                  "t_s": acq.t_s, "y": int(y)}
-        state = {"acq": acq, "frame_id": acq.frame_id, "vehicle_id": acq.vehicle_id, "t_s": acq.t_s}
-        for stage in range(1, y + 1):
+        header = {"frame_id": value.frame_id, "vehicle_id": value.vehicle_id, "index": int(value.index),
+                  "t_s": value.t_s, "y": int(y)}
+        for name in row.vehicle_stages:
             t0 = time.perf_counter()
-            self._run_stage(stage, state, replica)
-            timings[_STAGE_NAMES[stage] + "_ms"] = (time.perf_counter() - t0) * 1e3
+            value = self._run(name, value, replica)
+            timings[name + "_ms"] = (time.perf_counter() - t0) * 1e3
         header["stage_ms"] = timings
-        return Intermediate(header, self._ship(state, y, header))
+        arrays, extra = self._ship(row, value)
+        header.update(extra)
+        return Intermediate(header, arrays)
 
-    def _run_stage(self, stage: int, state: dict, replica: LocalMapReplica | None = None) -> None:
-        acq: Acquired | None = state.get("acq")
-        if stage == 1:
-            det = self.detect(acq)
-            state["boxes"] = np.asarray(det.boxes_px, np.float32).reshape(-1, 4)
-            state["class_ids"] = np.asarray(det.class_ids, np.int32)
-            state["confidences"] = np.asarray(det.confidences, np.float32)
-            state["patches"], state["rects"] = depth_patches(acq.depth_mm, state["boxes"])
-            if self.extraction.kind != FEATURE_NONE:
-                state["crops"] = crop_boxes(acq.color, state["boxes"])
-            state["intrinsics"], state["cam_to_world"] = acq.intrinsics, acq.cam_to_world
-        elif stage == 2:
-            positions, valid = project(state["frame_id"], state["boxes"], state["patches"], state["rects"],
-                                       state["intrinsics"], state["cam_to_world"],
-                                       state["class_ids"] if self.centre_from_class else None)
-            self.counters["invalid_depth"] += int((~valid).sum())
-            state["invalid_depth"] = int((~valid).sum())
-            keep = valid.copy()
-            if self.duplicate_width_fraction > 0.0:
-                unique = unique_by_footprint(positions[valid], state["class_ids"][valid], state["confidences"][valid],
-                                             self.duplicate_width_fraction, self._duplicate_group_of_class)
-                keep[np.flatnonzero(valid)[~unique]] = False
-                self.counters["duplicate_detections"] += int((~unique).sum())
-            for key in ("boxes", "class_ids", "confidences"):
-                state[key] = state[key][keep]
-            state["positions"] = positions[keep]
-            if "crops" in state:
-                state["crops"] = [c for c, ok in zip(state["crops"], keep) if ok]
-        elif stage == 3:
-            if self.extraction.kind == FEATURE_NONE:
-                state["features"] = None
-            else:
-                state["features"] = self.extraction.extract(state.pop("crops"))
-        elif stage == 4:
-            if replica is None:
-                raise ValueError("partition point 4 matches against a local map replica: pass one")
-            obs = self._observations(state)
-            state["proposals"] = np.array([-1 if p is None else p for p in replica.match(obs).object_ids],
-                                          np.int64)
-            state["proposals_version"] = replica.version
-
-    def _observations(self, state: dict) -> FrameObservations:
-        features = state.get("features")
-        return FrameObservations(state["frame_id"], state["vehicle_id"], state["t_s"], state["class_ids"],
-                                 state["positions"], state["confidences"], features)
-
-    def _ship(self, state: dict, y: int, header: dict) -> dict[str, np.ndarray]:
-        acq: Acquired = state["acq"]
-        intr = acq.intrinsics
-        intr_arr = np.array([intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height], np.float64)
-        if y == 0:
-            return {"color": acq.color, "depth_mm": acq.depth_mm, "cam_to_world": acq.cam_to_world,
-                    "intrinsics": intr_arr}
-        arrays = {"boxes": state["boxes"], "class_ids": state["class_ids"], "confidences": state["confidences"]}
-        if y == 1:
-            arrays.update(depth_patches=state["patches"], patch_rects=state["rects"],
-                          cam_to_world=acq.cam_to_world, intrinsics=intr_arr)
+    def _ship(self, row: Partition, value) -> tuple[dict[str, np.ndarray], dict]:
+        """The arrays (and header fields) the table says ``row.y`` ships, from its last stage's output."""
+        available: dict[str, np.ndarray] = {}
+        if isinstance(value, Acquired):
+            available.update(color=value.color, depth_mm=value.depth_mm)
         else:
-            arrays["positions"] = state["positions"]
-            header["invalid_depth"] = state["invalid_depth"]
-        if y in (1, 2) and "crops" in state:
-            arrays["crops"], arrays["crop_shapes"] = pack_crops(state["crops"])
-        if y >= 3:
-            arrays.update(_pack_features(self.extraction, state["features"], len(state["boxes"])))
-        if y == 4:
-            arrays["proposals"] = state["proposals"]
-            header["proposals_version"] = int(state["proposals_version"])
-        return arrays
+            available.update(boxes=value.boxes, class_ids=value.class_ids, confidences=value.confidences)
+        if isinstance(value, (Acquired, Detected)):
+            intr = value.intrinsics
+            available.update(cam_to_world=value.cam_to_world, intrinsics=np.array(
+                [intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height], np.float64))
+        if isinstance(value, Detected):
+            available.update(depth_patches=value.patches, patch_rects=value.rects)
+        if isinstance(value, (Located, Described)):
+            available["positions"] = value.positions
+        if isinstance(value, Proposed):
+            available["proposals"] = value.proposals
+        arrays = {name: available[name] for name in row.ships}
+        extra = {key: int(getattr(value, key)) for key in row.header}
+        if row.payload == "crops" and value.crops is not None:
+            arrays["crops"], arrays["crop_shapes"] = pack_ragged(value.crops, 2, np.uint8)
+        elif row.payload == "features":
+            arrays.update(_pack_features(self.extraction, value.features, len(value.boxes)))
+        return arrays, extra
 
     # -- edge side ---------------------------------------------------------------------------------
 
+    def received(self, inter: Intermediate):
+        """An (already validated) intermediate as the typed output of the vehicle's last stage."""
+        h, a = inter.header, inter.arrays
+        row = partition(inter.y)
+        ids = (h["frame_id"], h["vehicle_id"], float(h["t_s"]))
+        kind = self.extraction.kind
+        if row.y == 0:
+            return Acquired(h["frame_id"], h["vehicle_id"], int(h["index"]), float(h["t_s"]), a["color"],
+                            a["depth_mm"], _intrinsics(a["intrinsics"]), a["cam_to_world"], None)
+        crops = None
+        if row.payload == "crops" and kind != FEATURE_NONE:
+            if "crops" not in a:
+                raise PipelineError("missing_array", f"features {kind} need crops at y={row.y}")
+            crops = unpack_ragged(a["crops"], a["crop_shapes"], (3,))
+        detected = (a["boxes"], a["class_ids"], a["confidences"])
+        if row.y == 1:
+            return Detected(*ids, *detected, a["depth_patches"], a["patch_rects"], _intrinsics(a["intrinsics"]),
+                            a["cam_to_world"], crops)
+        invalid = int(h.get("invalid_depth", 0))
+        if row.y == 2:
+            return Located(*ids, *detected, a["positions"], invalid, crops)
+        described = Described(*ids, *detected, a["positions"], invalid, _unpack_features(kind, a))
+        if row.y == 3:
+            return described
+        version = h.get("proposals_version")
+        return Proposed(**vars(described), proposals=a["proposals"], proposals_version=version)
+
     def edge_stages(self, inter: Intermediate) -> tuple[FrameObservations, list[int | None] | None, int | None]:
         """The stages after ``y``; returns the observations for the map, and y=4's proposals and version."""
-        h, a = inter.header, inter.arrays
-        y = int(h["y"])
-        state: dict = {"frame_id": h["frame_id"], "vehicle_id": h["vehicle_id"], "t_s": float(h["t_s"])}
-        if y == 0:
-            intr = Intrinsics(*[float(x) for x in a["intrinsics"][:4]], int(a["intrinsics"][4]),
-                              int(a["intrinsics"][5]))
-            state["acq"] = Acquired(h["frame_id"], h["vehicle_id"], int(h["index"]), float(h["t_s"]), a["color"],
-                                    a["depth_mm"], intr, a["cam_to_world"], None)
-        else:
-            for key in ("boxes", "class_ids", "confidences"):
-                state[key] = a[key]
-        if y == 1:
-            state["patches"], state["rects"] = a["depth_patches"], a["patch_rects"]
-            state["cam_to_world"] = a["cam_to_world"]
-            state["intrinsics"] = Intrinsics(*[float(x) for x in a["intrinsics"][:4]], int(a["intrinsics"][4]),
-                                             int(a["intrinsics"][5]))
-        if y in (1, 2) and "crops" in a:
-            state["crops"] = unpack_crops(a["crops"], a["crop_shapes"])
-        if y >= 2:
-            state["positions"] = a["positions"]
-        if y >= 3:
-            state["features"] = _unpack_features(self.extraction.kind, a)
-        if y == 1 and self.extraction.kind != FEATURE_NONE and "crops" not in state:
-            raise PipelineError("missing_array", f"features {self.extraction.kind} need crops at y=1")
-        for stage in range(max(y, 0) + 1, 4):
-            if stage == 1 and state.get("acq") is not None:
-                self._run_stage(1, state)
-            elif stage in (2, 3):
-                if stage == 3 and self.extraction.kind != FEATURE_NONE and "crops" not in state:
-                    raise PipelineError("missing_array", f"features {self.extraction.kind} need crops")
-                self._run_stage(stage, state)
-        obs = self._clean(self._observations(state))
+        row = partition(inter.y)
+        value = self.received(inter)
+        for name in row.edge_plane_stages:
+            value = self._run(name, value)
+        obs = self._clean(value.observations())
         proposals = None
         version = None
-        if y == 4:
-            proposals = [None if p < 0 else int(p) for p in a["proposals"]]
-            version = h.get("proposals_version") if isinstance(h.get("proposals_version"), int) else None
+        if isinstance(value, Proposed):
+            proposals = [None if p < 0 else int(p) for p in value.proposals]
+            version = value.proposals_version if _is_int(value.proposals_version) else None
             if len(proposals) != len(obs):
                 proposals = None  # some rows were dropped as invalid: re-match
         return obs, proposals, version
@@ -464,7 +513,8 @@ class DataPlane:
                                  obs.confidences[keep], features)
 
 
-_STAGE_NAMES = {1: "detect", 2: "project", 3: "extract", 4: "match"}
+def _intrinsics(values: np.ndarray) -> Intrinsics:
+    return Intrinsics(*[float(x) for x in values[:4]], int(values[4]), int(values[5]))
 
 
 def _pack_features(extraction: Extraction, features, n: int) -> dict[str, np.ndarray]:
@@ -472,10 +522,8 @@ def _pack_features(extraction: Extraction, features, n: int) -> dict[str, np.nda
     if kind == FEATURE_LATENT:
         return {"features": np.asarray(features, np.float32).reshape(n, extraction.latent_dim)}
     if kind == FEATURE_ORB:
-        counts = np.array([len(f) for f in features], np.int32)
-        flat = np.concatenate([np.asarray(f, np.uint8).reshape(-1, 32) for f in features]) if n else \
-            np.zeros((0, 32), np.uint8)
-        return {"orb": flat.reshape(-1, 32), "orb_counts": counts}
+        flat, counts = pack_ragged([np.asarray(f, np.uint8).reshape(-1, 32) for f in features], 1, np.uint8)
+        return {"orb": flat, "orb_counts": counts}
     return {}
 
 
@@ -487,11 +535,7 @@ def _unpack_features(kind: str, arrays: dict[str, np.ndarray]):
     if kind == FEATURE_ORB:
         if "orb" not in arrays:
             raise PipelineError("missing_array", "orb descriptors expected")
-        out, offset = [], 0
-        for c in arrays["orb_counts"]:
-            out.append(arrays["orb"][offset:offset + int(c)])
-            offset += int(c)
-        return out
+        return unpack_ragged(arrays["orb"], arrays["orb_counts"], (32,))
     return None
 
 

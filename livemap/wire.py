@@ -1,99 +1,276 @@
-"""The LiveMap wire protocol over ZeroMQ (DESIGN.md, "Wire").
+"""The LiveMap wire protocol over ZeroMQ (docs/design.md, "Wire"): every message a typed record.
 
-Every message is ``[PROTOCOL, type, header, buffer...]``: a protocol/version frame, a one-byte message
-type, a msgpack header and raw (LZ4) array buffers (``livemap.codec``). Sockets:
+Every message is ``[PROTOCOL, type, header, buffer...]``: a protocol/version frame, a one-byte message type, a
+msgpack header and raw (LZ4) array buffers (``livemap.codec``). Sockets and the records on them:
 
-* vehicle DEALER -> edge ROUTER (``upload`` endpoint): ``UPLOAD`` (an intermediate), ``CONTROL_REQUEST``,
-  ``HEARTBEAT``; the edge answers on the same connection with ``RESULT`` (a frame's fate: applied or
-  dropped with a reason), ``CONTROL_RESPONSE`` and ``HEARTBEAT``.
-* edge PUB -> vehicle SUB (``deltas`` endpoint): ``DELTA``.
-* vehicle DEALER -> edge ROUTER (``snapshots`` endpoint): ``SNAPSHOT_REQUEST`` -> ``SNAPSHOT``.
+* vehicle DEALER -> edge ROUTER (``upload`` endpoint): ``Upload`` (an intermediate), ``ControlRequest`` (the
+  vehicle's ``VehicleReport``), ``Heartbeat``; the edge answers on the same connection with ``Result`` (a
+  frame's fate: applied, dropped with a reason, or rejected), ``ControlResponse`` and ``Heartbeat``.
+* edge PUB -> vehicle SUB (``deltas`` endpoint): ``DeltaMessage``.
+* vehicle DEALER -> edge ROUTER (``snapshots`` endpoint): ``SnapshotRequest`` -> ``SnapshotMessage``.
+* the edge's map owner <-> its workers (``ipc://``, ``WORKER_PROTOCOL``): ``WorkerJob``, ``WorkerReady``,
+  ``WorkerResult``.
 
-Input from the network is untrusted: ``decode`` checks the protocol, the type, the header's fields and the
-arrays' dtypes and shapes, and raises ``WireError`` with a short ``reason`` (the counter key). Nothing is
-unpickled; sizes are capped before anything is decompressed.
+``encode(record)`` gives the frames; ``decode(frames)`` checks the protocol, the type, the header's fields and the
+arrays' dtypes, shapes and values and returns the record, or raises ``WireError`` with a short ``reason`` (the
+counter key). Input from the network is untrusted: nothing is unpickled, sizes are capped (in Python integers)
+before anything is decompressed, and no exception but ``WireError`` leaves ``decode``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import ClassVar
 
 import numpy as np
 
-from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays
-from livemap.map import Delta, ObjectState, Snapshot
+from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays, pack_ragged, \
+    unpack_ragged
+from livemap.control.policy import ChannelQuality, Decision, Hardware, VehicleReport
+from livemap.limits import (MAX_FRAME_ID_CHARS, MAX_MESSAGE_BYTES, MAX_OBJECTS_PER_MESSAGE, MAX_REASON_CHARS,
+                            MAX_TEXT_CHARS, is_vehicle_id)
+from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
+from livemap.partition import PARTITIONS
 from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 
-PROTOCOL = b"LMAP/2"  # 2: object states carry their observation count
-MAX_MESSAGE_BYTES = 32 * 1024 * 1024  # also set as ZMQ_MAXMSGSIZE on receiving sockets
+PROTOCOL = b"LMAP/3"  # 3: typed records; ragged arrays packed one way; control requests carry a VehicleReport
+WORKER_PROTOCOL = b"LMAPW/1"  # the edge's internal owner <-> worker messages
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
-TYPE_NAMES = {UPLOAD: "upload", RESULT: "result", CONTROL_REQUEST: "control_request",
-              CONTROL_RESPONSE: "control_response", HEARTBEAT: "heartbeat", DELTA: "delta",
-              SNAPSHOT_REQUEST: "snapshot_request", SNAPSHOT: "snapshot"}
+WORKER_JOB, WORKER_READY, WORKER_RESULT = range(1, 4)
+
+__all__ = ["PROTOCOL", "WORKER_PROTOCOL", "MAX_MESSAGE_BYTES", "WireError", "encode", "decode", "decode_worker",
+           "Upload", "Result", "Heartbeat", "ControlRequest", "ControlResponse", "DeltaMessage",
+           "SnapshotRequest", "SnapshotMessage", "WorkerJob", "WorkerReady", "WorkerResult"]
 
 
 class WireError(ValueError):
+    """A rejected message. ``reason`` is the counter key; where the header was readable, ``record`` is the type the
+    message claimed and ``header`` its fields (so the edge can answer a malformed upload with a ``Result``)."""
+
     def __init__(self, reason: str, detail: str):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
+        self.record: type | None = None
+        self.header: dict | None = None
 
 
-@dataclass
-class Message:
-    type: int
-    header: dict
-    arrays: dict[str, np.ndarray]
+# ------------------------------------------------------------------------------------------ field checks
 
 
-def encode(msg_type: int, header: dict, arrays: dict[str, np.ndarray] | None = None,
-           compress: bool = True) -> list[bytes]:
-    return [PROTOCOL, bytes([msg_type]), *encode_arrays(header, arrays or {}, compress=compress)]
-
-
-def decode(frames: list, limits: Limits = DEFAULT_LIMITS) -> Message:
-    """Check and decode one message (without a ROUTER's identity frame)."""
-    frames = [bytes(f) for f in frames]
-    if len(frames) < 3:
-        raise WireError("truncated", f"{len(frames)} frames")
-    if frames[0] != PROTOCOL:
-        raise WireError("bad_protocol", f"protocol frame {frames[0][:16]!r}")
-    if len(frames[1]) != 1 or frames[1][0] not in TYPE_NAMES:
-        raise WireError("bad_type", f"message type {frames[1][:4]!r}")
-    try:
-        header, arrays = decode_arrays(frames[2:], limits)
-    except CodecError as exc:
-        raise WireError(exc.reason, str(exc)) from None
-    return Message(frames[1][0], header, arrays)
-
-
-def _require(header: dict, key: str, kind, reason: str = "bad_header"):
-    value = header.get(key)
-    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
-        raise WireError(reason, f"header field {key!r} missing or not {kind}")
+def _int(h: dict, key: str, optional: bool = False, lo: int | None = 0, hi: int | None = None):
+    value = h.get(key)
+    if value is None and optional:
+        return None
+    if type(value) is not int or (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise WireError("bad_header", f"{key!r} must be an integer{'' if lo is None else f' >= {lo}'}"
+                                      f"{'' if hi is None else f' <= {hi}'}, got {value!r:.40}")
     return value
 
 
-# ---------------------------------------------------------------------------------------- uploads
+def _float(h: dict, key: str, optional: bool = False, lo: float = -math.inf, hi: float = math.inf):
+    value = h.get(key)
+    if value is None and optional:
+        return None
+    if type(value) not in (int, float) or not math.isfinite(value) or not lo <= value <= hi:
+        raise WireError("bad_header", f"{key!r} must be a finite number in [{lo:g}, {hi:g}], got {value!r:.40}")
+    return float(value)
 
 
-def encode_upload(inter: Intermediate, seq: int) -> list[bytes]:
-    return encode(UPLOAD, {**inter.header, "seq": int(seq)}, inter.arrays)
+def _str(h: dict, key: str, optional: bool = False, max_chars: int = MAX_TEXT_CHARS):
+    value = h.get(key)
+    if value is None and optional:
+        return None
+    if not isinstance(value, str) or not value or len(value) > max_chars:
+        raise WireError("bad_header", f"{key!r} must be a string of 1..{max_chars} characters")
+    return value
 
 
-def decode_upload(msg: Message) -> tuple[Intermediate, int]:
-    header = dict(msg.header)
-    seq = _require(header, "seq", int)
-    header.pop("seq")
-    inter = Intermediate(header, msg.arrays)
-    try:
-        validate_intermediate(inter)
-    except PipelineError as exc:
-        raise WireError(exc.reason, str(exc)) from None
-    return inter, seq
+def _vehicle_id(h: dict, key: str = "vehicle_id") -> str:
+    value = h.get(key)
+    if not is_vehicle_id(value):
+        raise WireError("bad_header", f"{key!r} must be a vehicle id (letters, digits, _.:-, at most 64)")
+    return value
 
 
-# ---------------------------------------------------------------------------------------- deltas
+def _map(h: dict, key: str) -> dict:
+    value = h.get(key)
+    if not isinstance(value, dict):
+        raise WireError("bad_header", f"{key!r} must be a map")
+    return value
+
+
+def _no_arrays(arrays: dict) -> None:
+    if arrays:
+        raise WireError("unexpected_array", f"this message carries no arrays, got {sorted(arrays)[:4]}")
+
+
+# ------------------------------------------------------------------------------------------ the records
+
+
+@dataclass(frozen=True)
+class Upload:
+    """vehicle -> edge: one frame's intermediate; ``seq`` is the vehicle's own, echoed in the ``Result``."""
+
+    TYPE: ClassVar[int] = UPLOAD
+    seq: int
+    intermediate: Intermediate
+
+    @property
+    def vehicle_id(self) -> str:
+        return self.intermediate.header["vehicle_id"]
+
+    @property
+    def frame_id(self) -> str:
+        return self.intermediate.header["frame_id"]
+
+    def to_wire(self):
+        return {**self.intermediate.header, "seq": int(self.seq)}, self.intermediate.arrays
+
+    @classmethod
+    def from_wire(cls, header: dict, arrays: dict) -> "Upload":
+        header = dict(header)
+        seq = _int(header, "seq")
+        header.pop("seq")
+        inter = Intermediate(header, arrays)
+        try:
+            validate_intermediate(inter)
+        except PipelineError as exc:
+            raise WireError(exc.reason, str(exc)) from None
+        if not is_vehicle_id(header["vehicle_id"]):
+            raise WireError("bad_header", "vehicle_id must be a vehicle id")
+        return cls(seq, inter)
+
+
+RESULT_STATUSES = ("applied", "dropped", "rejected")
+
+
+@dataclass(frozen=True)
+class Result:
+    """edge -> vehicle: a frame's fate. ``rejected``: the upload was malformed (``reason`` says how)."""
+
+    TYPE: ClassVar[int] = RESULT
+    frame_id: str
+    seq: int
+    status: str
+    reason: str | None = None
+    version: int | None = None  # the edge's map version after it (applied: includes the frame)
+    epoch: str | None = None
+
+    def to_wire(self):
+        return asdict(self), {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "Result":
+        _no_arrays(arrays)
+        status = h.get("status")
+        if status not in RESULT_STATUSES:
+            raise WireError("bad_header", f"status must be one of {RESULT_STATUSES}")
+        return cls(_str(h, "frame_id", max_chars=MAX_FRAME_ID_CHARS), _int(h, "seq"), status,
+                   _str(h, "reason", optional=True, max_chars=MAX_REASON_CHARS), _int(h, "version", optional=True),
+                   _str(h, "epoch", optional=True))
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Both ways on the upload connection. A vehicle's carries its id and seq; the edge's answer echoes the seq
+    with its epoch and map version."""
+
+    TYPE: ClassVar[int] = HEARTBEAT
+    seq: int | None = None
+    vehicle_id: str | None = None
+    epoch: str | None = None
+    version: int | None = None
+
+    def to_wire(self):
+        return {k: v for k, v in asdict(self).items() if v is not None}, {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "Heartbeat":
+        _no_arrays(arrays)
+        vehicle_id = _vehicle_id(h) if h.get("vehicle_id") is not None else None
+        return cls(_int(h, "seq", optional=True), vehicle_id, _str(h, "epoch", optional=True),
+                   _int(h, "version", optional=True))
+
+
+def _report_to_header(report: VehicleReport) -> dict:
+    out = asdict(report)
+    out["position_m"] = None if report.position_m is None else [float(v) for v in report.position_m]
+    return out
+
+
+def _report_from_header(h: dict) -> VehicleReport:
+    hw, ch = _map(h, "hardware"), _map(h, "channel")
+    for sub, allowed in ((hw, Hardware), (ch, ChannelQuality), (h, VehicleReport)):
+        unknown = set(sub) - {f.name for f in fields(allowed)}
+        if unknown:
+            raise WireError("bad_header", f"unknown report field(s) {sorted(map(str, unknown))[:4]}")
+    position = h.get("position_m")
+    if position is not None:
+        if not isinstance(position, list) or len(position) != 2:
+            raise WireError("bad_header", "'position_m' must be [x, y]")
+        position = (_float({"x": position[0]}, "x", lo=-1e7, hi=1e7), _float({"y": position[1]}, "y", lo=-1e7,
+                                                                                hi=1e7))
+    y_last = _int(h, "y_last", optional=True)
+    if y_last is not None and y_last not in PARTITIONS:
+        raise WireError("bad_header", f"'y_last' must be one of {PARTITIONS}")
+    return VehicleReport(
+        vehicle_id=_vehicle_id(h), coverage_radius_m=_float(h, "coverage_radius_m", lo=0.0, hi=10_000.0),
+        position_m=position, heading_rad=_float(h, "heading_rad", optional=True, lo=-10.0, hi=10.0),
+        t_s=_float(h, "t_s", optional=True, lo=-1e12, hi=1e12),
+        hardware=Hardware(_str(hw, "cpu_model", optional=True), _int(hw, "cpu_cores", optional=True, lo=1, hi=4096),
+                          _float(hw, "cpu_max_mhz", optional=True, lo=0.0, hi=1e5),
+                          _str(hw, "gpu_model", optional=True), _float(hw, "gpu_max_mhz", optional=True, lo=0.0,
+                                                                       hi=1e5)),
+        channel=ChannelQuality(_float(ch, "rssi_dbm", optional=True, lo=-200.0, hi=50.0),
+                               _float(ch, "tx_power_dbm", optional=True, lo=-100.0, hi=100.0),
+                               _float(ch, "link_rate_mbps", optional=True, lo=0.0, hi=1e6)),
+        frames=_int(h, "frames", hi=1 << 62), frames_in_flight=_int(h, "frames_in_flight", hi=1 << 20),
+        latency_ms_last=_float(h, "latency_ms_last", optional=True, lo=0.0, hi=1e9), y_last=y_last)
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    """vehicle -> edge: the vehicle's state; answered by a ``ControlResponse`` with the same ``seq``."""
+
+    TYPE: ClassVar[int] = CONTROL_REQUEST
+    seq: int
+    report: VehicleReport
+
+    @property
+    def vehicle_id(self) -> str:
+        return self.report.vehicle_id
+
+    def to_wire(self):
+        return {"seq": int(self.seq), "report": _report_to_header(self.report)}, {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "ControlRequest":
+        _no_arrays(arrays)
+        return cls(_int(h, "seq"), _report_from_header(_map(h, "report")))
+
+
+@dataclass(frozen=True)
+class ControlResponse:
+    """edge -> vehicle: the policy's decision for it."""
+
+    TYPE: ClassVar[int] = CONTROL_RESPONSE
+    seq: int
+    decision: Decision
+    epoch: str | None = None
+
+    def to_wire(self):
+        return {"seq": int(self.seq), "x": self.decision.x, "y": self.decision.y, "epoch": self.epoch}, {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "ControlResponse":
+        _no_arrays(arrays)
+        x, y = _int(h, "x", hi=1), _int(h, "y", hi=max(PARTITIONS))
+        return cls(_int(h, "seq"), Decision(x, y), _str(h, "epoch", optional=True))
+
+
+# -------------------------------------------------------------------------------- object states (deltas)
 
 
 def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None = None):
@@ -117,30 +294,40 @@ def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None 
         arrays["feat"] = np.array([f for _, f in latent], np.float32).reshape(len(latent), latent_dim)
     if orb:
         arrays["orb_rows"] = np.array([i for i, _ in orb], np.int32)
-        arrays["orb_counts"] = np.array([len(f) for _, f in orb], np.int32)
-        arrays["orb"] = np.concatenate([f for _, f in orb]).reshape(-1, 32)
+        arrays["orb"], arrays["orb_counts"] = pack_ragged([f for _, f in orb], 1, np.uint8)
     return arrays, [list(s.vehicles) for s in states]
 
 
-def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
-    n = a["ids"].shape[0] if "ids" in a else -1
-    expected = {"ids": ("int64", (n,)), "cls": ("int32", (n,)), "pos": ("float64", (n, 3)),
-                "vel": ("float64", (n, 3)), "conf": ("float32", (n,)), "seen": ("float64", (n, 2)),
-                "obs": ("int32", (n,))}
-    for name, (dtype, shape) in expected.items():
+_STATE_ARRAYS = {"ids": ("int64", 1), "cls": ("int32", 1), "pos": ("float64", 3), "vel": ("float64", 3),
+                 "conf": ("float32", 1), "seen": ("float64", 2), "obs": ("int32", 1)}
+_FEATURE_ARRAYS = ("feat_rows", "feat", "orb_rows", "orb", "orb_counts")
+
+
+def _arrays_to_states(header: dict, a: dict[str, np.ndarray], allowed_extra: tuple[str, ...] = ()):
+    unexpected = set(a) - set(_STATE_ARRAYS) - set(_FEATURE_ARRAYS) - set(allowed_extra)
+    if unexpected:
+        raise WireError("unexpected_array", f"{sorted(unexpected)[:4]}")
+    n = a["ids"].shape[0] if "ids" in a and a["ids"].ndim == 1 else -1
+    if n > MAX_OBJECTS_PER_MESSAGE:
+        raise WireError("oversized", f"{n} objects in one message")
+    for name, (dtype, width) in _STATE_ARRAYS.items():
+        shape = (n,) if width == 1 else (n, width)
         if name not in a or a[name].dtype.name != dtype or a[name].shape != shape:
             raise WireError("bad_shape", f"{name} must be {dtype} {shape}")
     vehicles = header.get("vehicles")
     if not isinstance(vehicles, list) or len(vehicles) != n or \
-            not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in vehicles):
+            not all(isinstance(v, list) and all(is_vehicle_id(x) for x in v) for v in vehicles):
         raise WireError("bad_header", "vehicles must list each object's contributing vehicles")
     for name in ("pos", "vel", "seen", "conf"):
         if not np.all(np.isfinite(a[name])):
             raise WireError("bad_value", f"{name} not finite")
     if n and a["obs"].min() < 1:
         raise WireError("bad_value", "obs (observations per object) must be at least 1")
-    rows = a.get("feat_rows")
-    feats = a.get("feat")
+    if n and a["cls"].min() < 0:
+        raise WireError("bad_value", "class ids must be non-negative")
+    if len(np.unique(a["ids"])) != n:
+        raise WireError("bad_value", "object ids must be unique within a message")
+    rows, feats = a.get("feat_rows"), a.get("feat")
     if (rows is None) != (feats is None) or (rows is not None and (
             rows.ndim != 1 or feats.ndim != 2 or len(rows) != len(feats) or (len(rows) and (
                 rows.min() < 0 or rows.max() >= n)) or rows.dtype.name != "int32" or feats.dtype.name != "float32")):
@@ -152,56 +339,283 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray]):
     orb_rows, counts, orb = a.get("orb_rows"), a.get("orb_counts"), a.get("orb")
     if orb_rows is not None or counts is not None or orb is not None:
         if orb_rows is None or counts is None or orb is None or orb_rows.dtype.name != "int32" \
-                or counts.dtype.name != "int32" or orb.dtype.name != "uint8" or orb.ndim != 2 or orb.shape[1] != 32 \
-                or orb_rows.shape != counts.shape or orb_rows.ndim != 1 or (len(counts) and (
-                    counts.min() < 1 or orb_rows.min() < 0 or orb_rows.max() >= n)) \
-                or int(counts.sum()) != orb.shape[0]:
+                or counts.dtype.name != "int32" or orb.dtype.name != "uint8" or orb_rows.ndim != 1 \
+                or counts.shape != (len(orb_rows), 1) or (len(orb_rows) and (
+                    counts.min() < 1 or orb_rows.min() < 0 or orb_rows.max() >= n)):
             raise WireError("bad_shape", "orb_rows, orb_counts and orb must pair up")
-        offset = 0
-        for r, c in zip(orb_rows, counts):
-            pairs.append((int(r), orb[offset:offset + int(c)].copy()))
-            offset += int(c)
+        try:
+            parts = unpack_ragged(orb, counts, (32,))
+        except ValueError as exc:
+            raise WireError("bad_shape", f"orb: {exc}") from None
+        pairs.extend((int(r), f.copy()) for r, f in zip(orb_rows, parts))
     return states, pairs
 
 
-def encode_delta(delta: Delta, latent_dim: int, extra: dict | None = None) -> list[bytes]:
-    """``extra`` header fields ride along (the edge's ``epoch``: a restarted edge starts a new one)."""
-    arrays, vehicles = _states_to_arrays(delta.changed, latent_dim)
-    arrays["removed"] = np.array(delta.removed, np.int64)
-    header = {**(extra or {}), "version": delta.version, "t_s": delta.t_s, "frames": list(delta.frames),
-              "vehicles": vehicles}
-    return encode(DELTA, header, arrays)
+def _epoch_and_version(h: dict) -> tuple[int, float, str | None]:
+    return _int(h, "version"), _float(h, "t_s"), _str(h, "epoch", optional=True)
 
 
-def decode_delta(msg: Message) -> Delta:
-    h = msg.header
-    version = _require(h, "version", int)
-    t_s = _require(h, "t_s", (int, float))
-    frames = h.get("frames")
-    if not isinstance(frames, list) or not all(isinstance(f, str) for f in frames):
-        raise WireError("bad_header", "frames must be a list of frame ids")
-    removed = msg.arrays.get("removed")
-    if removed is None or removed.dtype.name != "int64" or removed.ndim != 1:
-        raise WireError("bad_shape", "removed must be int64 (R,)")
-    states, pairs = _arrays_to_states(h, msg.arrays)
-    for r, f in pairs:
-        s = states[r]
-        states[r] = replace(s, new_feature=f)
-    return Delta(version, float(t_s), tuple(frames), tuple(states), tuple(int(x) for x in removed))
+@dataclass(frozen=True)
+class DeltaMessage:
+    """edge -> every vehicle: what one applied frame changed in the map (``epoch``: a restarted edge has a new one)."""
+
+    TYPE: ClassVar[int] = DELTA
+    delta: Delta
+    latent_dim: int = 0  # the map's latent size (encoding only)
+    epoch: str | None = None
+
+    def to_wire(self):
+        arrays, vehicles = _states_to_arrays(self.delta.changed, self.latent_dim)
+        arrays["removed"] = np.array(self.delta.removed, np.int64)
+        d = self.delta
+        return {"epoch": self.epoch, "version": d.version, "t_s": d.t_s, "frames": list(d.frames),
+                "vehicles": vehicles}, arrays
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "DeltaMessage":
+        version, t_s, epoch = _epoch_and_version(h)
+        frames = h.get("frames")
+        if not isinstance(frames, list) or not all(isinstance(f, str) and len(f) <= MAX_FRAME_ID_CHARS
+                                                    for f in frames):
+            raise WireError("bad_header", "frames must be a list of frame ids")
+        removed = arrays.get("removed")
+        if removed is None or removed.dtype.name != "int64" or removed.ndim != 1:
+            raise WireError("bad_shape", "removed must be int64 (R,)")
+        states, pairs = _arrays_to_states(h, arrays, allowed_extra=("removed",))
+        for r, f in pairs:
+            states[r] = replace(states[r], new_feature=f)
+        delta = Delta(version, t_s, tuple(frames), tuple(states), tuple(int(x) for x in removed))
+        latent = arrays.get("feat")
+        return cls(delta, int(latent.shape[1]) if latent is not None else 0, epoch)
 
 
-def encode_snapshot(snapshot: Snapshot, latent_dim: int, extra: dict | None = None) -> list[bytes]:
-    arrays, vehicles = _states_to_arrays(snapshot.objects, latent_dim, snapshot.features)
-    header = {**(extra or {}), "version": snapshot.version, "t_s": snapshot.t_s, "vehicles": vehicles}
-    return encode(SNAPSHOT, header, arrays)
+@dataclass(frozen=True)
+class SnapshotRequest:
+    """vehicle -> edge (snapshots socket): send me the whole map."""
+
+    TYPE: ClassVar[int] = SNAPSHOT_REQUEST
+    vehicle_id: str
+    seq: int | None = None
+
+    def to_wire(self):
+        return {"vehicle_id": self.vehicle_id, "seq": self.seq}, {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "SnapshotRequest":
+        _no_arrays(arrays)
+        return cls(_vehicle_id(h), _int(h, "seq", optional=True))
 
 
-def decode_snapshot(msg: Message) -> Snapshot:
-    h = msg.header
-    version = _require(h, "version", int)
-    t_s = _require(h, "t_s", (int, float))
-    states, pairs = _arrays_to_states(h, msg.arrays)
-    features: dict[int, list[np.ndarray]] = {}
-    for r, f in pairs:
-        features.setdefault(states[r].id, []).append(f)
-    return Snapshot(version, float(t_s), tuple(states), features)
+@dataclass(frozen=True)
+class SnapshotMessage:
+    """edge -> one vehicle: the whole map at ``snapshot.version``, with every stored feature."""
+
+    TYPE: ClassVar[int] = SNAPSHOT
+    snapshot: Snapshot
+    latent_dim: int = 0
+    epoch: str | None = None
+    seq: int | None = None  # the request's
+
+    def to_wire(self):
+        s = self.snapshot
+        arrays, vehicles = _states_to_arrays(s.objects, self.latent_dim, s.features)
+        return {"epoch": self.epoch, "seq": self.seq, "version": s.version, "t_s": s.t_s, "vehicles": vehicles}, arrays
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "SnapshotMessage":
+        version, t_s, epoch = _epoch_and_version(h)
+        states, pairs = _arrays_to_states(h, arrays)
+        features: dict[int, list[np.ndarray]] = {}
+        for r, f in pairs:
+            features.setdefault(states[r].id, []).append(f)
+        latent = arrays.get("feat")
+        return cls(Snapshot(version, t_s, tuple(states), features), int(latent.shape[1]) if latent is not None else 0,
+                   epoch, _int(h, "seq", optional=True))
+
+
+MESSAGES = {cls.TYPE: cls for cls in (Upload, Result, ControlRequest, ControlResponse, Heartbeat, DeltaMessage,
+                                      SnapshotRequest, SnapshotMessage)}
+TYPE_NAMES = {UPLOAD: "upload", RESULT: "result", CONTROL_REQUEST: "control_request",
+              CONTROL_RESPONSE: "control_response", HEARTBEAT: "heartbeat", DELTA: "delta",
+              SNAPSHOT_REQUEST: "snapshot_request", SNAPSHOT: "snapshot"}
+
+
+# ------------------------------------------------------------------------------ the edge's worker protocol
+
+
+def _observations_to_wire(obs: FrameObservations) -> tuple[dict, dict[str, np.ndarray]]:
+    """``FrameObservations`` exactly (dtypes kept, so the map is the same whether a frame went through a worker)."""
+    header = {"frame_id": obs.frame_id, "vehicle_id": obs.vehicle_id, "t_s": float(obs.t_s), "features": None}
+    arrays = {"class_ids": np.asarray(obs.class_ids), "positions_m": np.asarray(obs.positions_m),
+              "confidences": np.asarray(obs.confidences)}
+    if isinstance(obs.features, np.ndarray):
+        header["features"] = "latent"
+        arrays["features"] = obs.features
+    elif obs.features is not None:  # ORB: one (k, 32) uint8 array per detection
+        header["features"] = "orb"
+        arrays["orb"], arrays["orb_counts"] = pack_ragged([np.asarray(d, np.uint8).reshape(-1, 32)
+                                                            for d in obs.features], 1, np.uint8)
+    return header, arrays
+
+
+def _observations_from_wire(header: dict, arrays: dict[str, np.ndarray]) -> FrameObservations:
+    frame_id, vehicle_id, t_s = _str(header, "frame_id", max_chars=MAX_FRAME_ID_CHARS), _vehicle_id(header), \
+        _float(header, "t_s")
+    try:
+        class_ids, positions, confidences = arrays["class_ids"], arrays["positions_m"], arrays["confidences"]
+    except KeyError as exc:
+        raise WireError("bad_shape", f"observations lack {exc}") from None
+    n = class_ids.shape[0] if class_ids.ndim == 1 else -1
+    if positions.shape != (n, 3) or confidences.shape != (n,):
+        raise WireError("bad_shape", "observations' arrays disagree in length")
+    kind = header.get("features")
+    features: object = None
+    if kind == "latent":
+        features = arrays.get("features")
+        if features is None or features.ndim != 2 or features.shape[0] != n:
+            raise WireError("bad_shape", "latent features must be (N, D)")
+    elif kind == "orb":
+        counts, flat = arrays.get("orb_counts"), arrays.get("orb")
+        if counts is None or flat is None or counts.shape != (n, 1):
+            raise WireError("bad_shape", "ORB descriptors need (N, 1) counts")
+        try:
+            features = unpack_ragged(flat, counts, (32,))
+        except ValueError as exc:
+            raise WireError("bad_shape", f"orb: {exc}") from None
+    elif kind is not None:
+        raise WireError("bad_header", f"unknown feature kind {kind!r:.20}")
+    return FrameObservations(frame_id, vehicle_id, t_s, class_ids, positions, confidences, features)
+
+
+@dataclass(frozen=True)
+class WorkerJob:
+    """owner -> worker: run the edge stages on one frame (``seq``: its arrival order) unless it waited too long."""
+
+    TYPE: ClassVar[int] = WORKER_JOB
+    seq: int
+    received_s: float  # monotonic, at the edge's receipt (owner and workers share the machine's clock)
+    deadline_s: float
+    intermediate: Intermediate
+
+    def to_wire(self):
+        job = {"seq": int(self.seq), "received_s": float(self.received_s), "deadline_s": float(self.deadline_s)}
+        return {"job": job, "inter": self.intermediate.header}, self.intermediate.arrays
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "WorkerJob":
+        job, inter = _map(h, "job"), _map(h, "inter")
+        return cls(_int(job, "seq"), _float(job, "received_s"), _float(job, "deadline_s", lo=0.0),
+                   Intermediate(inter, arrays))
+
+
+@dataclass(frozen=True)
+class WorkerReady:
+    """worker -> owner, once its data plane is built."""
+
+    TYPE: ClassVar[int] = WORKER_READY
+    pid: int
+    feature_kind: str
+    latent_dim: int
+
+    def to_wire(self):
+        return asdict(self), {}
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "WorkerReady":
+        return cls(_int(h, "pid"), _str(h, "feature_kind"), _int(h, "latent_dim"))
+
+
+@dataclass(frozen=True)
+class WorkerResult:
+    """worker -> owner: ``reason`` None: processed into ``obs``; else why the frame is dropped."""
+
+    TYPE: ClassVar[int] = WORKER_RESULT
+    seq: int
+    reason: str | None
+    stage_ms: float = 0.0
+    obs: FrameObservations | None = None
+    proposals: list | None = None
+    proposals_version: int | None = None
+
+    def to_wire(self):
+        header: dict = {"seq": int(self.seq), "reason": self.reason, "stage_ms": float(self.stage_ms)}
+        arrays: dict[str, np.ndarray] = {}
+        if self.obs is not None:
+            header["obs"], arrays = _observations_to_wire(self.obs)
+            header["proposals"] = None if self.proposals is None else [None if p is None else int(p)
+                                                                       for p in self.proposals]
+            header["proposals_version"] = self.proposals_version
+        return header, arrays
+
+    @classmethod
+    def from_wire(cls, h: dict, arrays: dict) -> "WorkerResult":
+        seq, reason = _int(h, "seq"), _str(h, "reason", optional=True, max_chars=MAX_REASON_CHARS)
+        stage_ms = _float(h, "stage_ms", lo=0.0)
+        if reason is not None:
+            return cls(seq, reason, stage_ms)
+        proposals = h.get("proposals")
+        if proposals is not None and not (isinstance(proposals, list)
+                                          and all(p is None or type(p) is int for p in proposals)):
+            raise WireError("bad_header", "proposals must be a list of ids")
+        return cls(seq, None, stage_ms, _observations_from_wire(_map(h, "obs"), arrays), proposals,
+                   _int(h, "proposals_version", optional=True))
+
+
+WORKER_MESSAGES = {cls.TYPE: cls for cls in (WorkerJob, WorkerReady, WorkerResult)}
+
+
+# ------------------------------------------------------------------------------------ encode and decode
+
+
+def encode(record, compress: bool = True) -> list[bytes]:
+    """The frames of one record (``[protocol, type, header, buffers...]``)."""
+    protocol = WORKER_PROTOCOL if type(record) in WORKER_MESSAGES.values() else PROTOCOL
+    header, arrays = record.to_wire()
+    return [protocol, bytes([record.TYPE]), *encode_arrays(header, arrays, compress=compress)]
+
+
+def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect):
+    frames = [bytes(f) for f in frames]
+    if len(frames) < 3:
+        raise WireError("truncated", f"{len(frames)} frames")
+    if frames[0] != protocol:
+        raise WireError("bad_protocol", f"protocol frame {frames[0][:16]!r}")
+    if len(frames[1]) != 1 or frames[1][0] not in types:
+        raise WireError("bad_type", f"message type {frames[1][:4]!r}")
+    cls = types[frames[1][0]]
+    if expect is not None and cls not in expect:
+        raise WireError("unexpected_type", f"{cls.__name__} is not expected here")
+    try:
+        header, arrays = decode_arrays(frames[2:], limits)
+    except CodecError as exc:
+        raise WireError(exc.reason, str(exc)) from None
+    try:
+        return cls.from_wire(header, arrays)
+    except WireError as exc:
+        exc.record, exc.header = cls, header
+        raise
+    except Exception as exc:  # noqa: BLE001 -- a check missed: still one counted rejection, never a crash
+        error = WireError("malformed", f"{cls.__name__}: {type(exc).__name__}: {exc!s:.120}")
+        error.record, error.header = cls, header
+        raise error from None
+
+
+def decode(frames: list, limits: Limits = DEFAULT_LIMITS, expect: tuple[type, ...] | None = None):
+    """One message from the network (without a ROUTER's identity frame), checked, as its record. ``expect``: the
+    record types this socket takes (another is ``unexpected_type``). Only ``WireError`` is raised."""
+    try:
+        return _decode(frames, limits, PROTOCOL, MESSAGES, expect)
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001 -- e.g. a frame that is not bytes-like
+        raise WireError("malformed", f"{type(exc).__name__}: {exc!s:.120}") from None
+
+
+def decode_worker(frames: list, limits: Limits, expect: tuple[type, ...] | None = None):
+    """One internal owner <-> worker message."""
+    try:
+        return _decode(frames, limits, WORKER_PROTOCOL, WORKER_MESSAGES, expect)
+    except WireError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise WireError("malformed", f"{type(exc).__name__}: {exc!s:.120}") from None

@@ -37,11 +37,12 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from livemap import wire
 from livemap.classes import CLASS_NAMES
 from livemap.config import DataPlaneConfig, DetectionConfig, MapConfig, StrictModel
 from livemap.detection import OracleDetector
 from livemap.map import LiveMap, LocalMapReplica, reported_view
-from livemap.pipeline import DataPlane, Intermediate, data_plane_from_config, oracle_detect
+from livemap.pipeline import DataPlane, data_plane_from_config, oracle_detect
 from livemap.trace import observable, open_trace
 from pydantic import Field
 
@@ -199,10 +200,12 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
         t0 = time.perf_counter()
         inter = plane.vehicle_stages(frame, partition, replicas[frame.vehicle_id])
         t1 = time.perf_counter()
-        wire = inter.to_wire()
-        bytes_shipped += sum(len(b) for b in wire)
-        bytes_raw += inter.nbytes_raw()
-        obs, proposals, version = plane.edge_stages(Intermediate.from_wire(wire))
+        # The daemons' encoder and decoder: what is counted is what a vehicle ships and the edge accepts.
+        upload = wire.Upload(frames + 1, inter)
+        shipped = wire.encode(upload)
+        bytes_shipped += sum(len(b) for b in shipped)
+        bytes_raw += sum(len(b) for b in wire.encode(upload, compress=False))
+        obs, proposals, version = plane.edge_stages(wire.decode(shipped, expect=(wire.Upload,)).intermediate)
         t2 = time.perf_counter()
         delta = live.apply(obs, proposals, version)
         t3 = time.perf_counter()

@@ -60,8 +60,12 @@ import zmq
 
 from livemap import wire
 from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
+from livemap.control import Decision, VehicleReport, build_chooser
+from livemap.geometry import camera_ground_pose
 from livemap.map import LiveMap, LocalMapReplica
+from livemap.partition import LOCAL_PARTITION
 from livemap.pipeline import DataPlane, Intermediate, data_plane_from_config
+from vehicle_agent.platform import probe_channel, probe_hardware
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
 
@@ -69,8 +73,6 @@ PROG = "livemap-vehicle"
 log = logging.getLogger("livemap.vehicle")
 
 DEFAULT_Y = 3  # until the edge's control plane answers
-LOCAL_Y = 3  # local frames: vehicle stages to 3, then the edge stages and combination here
-CONTROL_INTERVAL_S = 2.0  # control requests, while no fixed partition is configured
 RETRY_S = 0.05  # a heartbeat, control or snapshot request that found no connection is retried this soon
 POLL_MAX_S = 0.05  # longest one poll waits: timers and signals are looked at at least this often
 SHUTDOWN_WAIT_S = 1.0  # SIGTERM/SIGINT: in-flight results are waited for at most this long
@@ -123,10 +125,6 @@ class FrameRecord:
 
 def _ms_since(start_ns: int, now_ns: int | None = None) -> float:
     return ((time.monotonic_ns() if now_ns is None else now_ns) - start_ns) / 1e6
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 class DeltaReceiver(threading.Thread):
@@ -200,6 +198,10 @@ class VehicleAgent:
         self.state = DOWN
         self.sync_pending = False
         self.x, self.y = 1, (config.partition if config.partition is not None else DEFAULT_Y)
+        self.chooser = build_chooser(config.control.chooser)
+        self.hardware = probe_hardware(config.control.gpu_model, config.control.gpu_max_mhz)
+        self.pose: tuple[float, np.ndarray] | None = None  # the last frame's (t_s, cam_to_world)
+        self.y_last: int | None = None
         self.control_seq_applied = -1
         self.seq = itertools.count(1)
         self.heartbeat_seq = itertools.count(1)
@@ -231,11 +233,11 @@ class VehicleAgent:
         self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"))
         self.deltas = self.receiver.loop_end
         self.snapshots = self._socket(zmq.DEALER, endpoints.snapshots, "endpoints.snapshots", identity)
-        self.handlers: dict[zmq.Socket, dict[int, Callable[[wire.Message, int], None]]] = {
-            self.upload: {wire.RESULT: self._on_result, wire.HEARTBEAT: self._on_heartbeat,
-                          wire.CONTROL_RESPONSE: self._on_control},
-            self.deltas: {wire.DELTA: self._on_delta},
-            self.snapshots: {wire.SNAPSHOT: self._on_snapshot},
+        self.handlers: dict[zmq.Socket, dict[type, Callable[[object, int], None]]] = {
+            self.upload: {wire.Result: self._on_result, wire.Heartbeat: self._on_heartbeat,
+                          wire.ControlResponse: self._on_control},
+            self.deltas: {wire.DeltaMessage: self._on_delta},
+            self.snapshots: {wire.SnapshotMessage: self._on_snapshot},
         }
         self.poller = zmq.Poller()
         for sock in self.handlers:
@@ -329,12 +331,13 @@ class VehicleAgent:
             reason = self._local_reason() or "edge_down"
         start_ns = time.monotonic_ns()
         self.counters["frames"] += 1
+        self.pose = (float(frame.t_s), np.asarray(frame.cam_to_world, np.float64))
         inter = None
         if reason is None:
             y = self.y
             inter = self.plane.vehicle_stages(frame, y, self.replica)
             seq = next(self.seq)
-            message = wire.encode_upload(inter, seq)
+            message = wire.encode(wire.Upload(seq, inter))
             if self._send(self.upload, message, "upload"):
                 size = sum(len(part) for part in message)
                 self.counters["uploaded_bytes"] += size
@@ -357,7 +360,7 @@ class VehicleAgent:
     def _run_local(self, frame: Frame, start_ns: int, reason: str, inter: Intermediate | None) -> None:
         """Every stage on the vehicle: its stages (to y=3), the edge's, and combination into the local map."""
         if inter is None or inter.y == 0:  # y=0 shipped raw images: nothing detected yet
-            inter = self.plane.vehicle_stages(frame, LOCAL_Y, self.replica)
+            inter = self.plane.vehicle_stages(frame, LOCAL_PARTITION, self.replica)
         t0 = time.perf_counter()
         obs, _, _ = self.plane.edge_stages(inter)
         t1 = time.perf_counter()
@@ -414,7 +417,7 @@ class VehicleAgent:
                 self._receive(sock, handlers)
         self._timers()
 
-    def _receive(self, sock: zmq.Socket, handlers: dict[int, Callable[[wire.Message, int], None]]) -> None:
+    def _receive(self, sock: zmq.Socket, handlers: dict[type, Callable[[object, int], None]]) -> None:
         for _ in range(RECV_BATCH):
             try:
                 frames = sock.recv_multipart(zmq.NOBLOCK)
@@ -424,11 +427,8 @@ class VehicleAgent:
             if sock is self.deltas:  # stamped by the receiver thread when it arrived
                 arrival_ns, frames = int.from_bytes(frames[0], "little"), frames[1:]
             try:
-                msg = wire.decode(frames)
-                handler = handlers.get(msg.type)
-                if handler is None:
-                    raise wire.WireError("unexpected_type", f"{wire.TYPE_NAMES[msg.type]} on this socket")
-                handler(msg, arrival_ns)
+                msg = wire.decode(frames, expect=tuple(handlers))
+                handlers[type(msg)](msg, arrival_ns)
             except wire.WireError as exc:
                 self._reject(exc.reason, str(exc))
 
@@ -455,22 +455,17 @@ class VehicleAgent:
             log.info("edge epoch %s (replica has %s): resynchronising", epoch, self.replica_epoch)
             self._request_snapshot()
 
-    def _on_result(self, msg: wire.Message, arrival_ns: int) -> None:
-        h = msg.header
-        frame_id, seq, status, reason = h.get("frame_id"), h.get("seq"), h.get("status"), h.get("reason")
-        if not isinstance(frame_id, str) or not _is_int(seq) or status not in ("applied", "dropped", "rejected") \
-                or not (reason is None or isinstance(reason, str)) \
-                or not (h.get("version") is None or _is_int(h.get("version"))):
-            raise wire.WireError("bad_result", "a result needs frame_id, seq, status applied|dropped, reason")
+    def _on_result(self, msg: wire.Result, arrival_ns: int) -> None:
+        status, reason = msg.status, msg.reason
         if status == "rejected":  # the edge found the upload malformed: this frame is dropped
             status, reason = "dropped", f"rejected:{reason}"
-        self._heard_on_upload(h.get("epoch"))
-        record = self.pending.get(frame_id)
-        if record is None or record.seq != seq or record.result is not None:
+        self._heard_on_upload(msg.epoch)
+        record = self.pending.get(msg.frame_id)
+        if record is None or record.seq != msg.seq or record.result is not None:
             self.counters["results_late"] += 1  # recorded as lost already, or not ours
             return
         record.result, record.result_ns = status, arrival_ns
-        record.result_version, record.result_epoch = h.get("version"), h.get("epoch")
+        record.result_version, record.result_epoch = msg.version, msg.epoch
         if status == "dropped":
             self._finish(record, "dropped", reason or "dropped")
         elif record.latency_ms is not None:
@@ -480,12 +475,12 @@ class VehicleAgent:
             record.latency_ms = _ms_since(record.start_ns, covered_ns)
             self._finish(record, "applied")
 
-    def _on_heartbeat(self, msg: wire.Message, arrival_ns: int) -> None:
+    def _on_heartbeat(self, msg: wire.Heartbeat, arrival_ns: int) -> None:
         """Liveness, and a check that no delta went missing while the edge was quiet: the replica must have
         reached the version the edge reported one heartbeat earlier."""
-        epoch, version = msg.header.get("epoch"), msg.header.get("version")
+        epoch, version = msg.epoch, msg.version
         self._heard_on_upload(epoch)
-        if self.state != UP or self.sync_pending or not _is_int(version) or epoch != self.replica_epoch:
+        if self.state != UP or self.sync_pending or version is None or epoch != self.replica_epoch:
             self.edge_version_heard = None
             return
         if self.edge_version_heard is not None and self.replica.version < self.edge_version_heard:
@@ -497,24 +492,32 @@ class VehicleAgent:
         else:
             self.edge_version_heard = version if version > self.replica.version else None
 
-    def _on_control(self, msg: wire.Message, arrival_ns: int) -> None:
-        h = msg.header
-        seq, x, y = h.get("seq"), h.get("x"), h.get("y")
-        if not (_is_int(seq) and _is_int(x) and _is_int(y) and x in (0, 1) and 0 <= y <= 4):
-            raise wire.WireError("bad_control", f"control response needs seq, x in (0, 1), y in 0..4, got {h}")
-        self._heard_on_upload(h.get("epoch"))
+    def _on_control(self, msg: wire.ControlResponse, arrival_ns: int) -> None:
+        self._heard_on_upload(msg.epoch)
         self.counters["control_responses"] += 1
-        if seq < self.control_seq_applied:
+        if msg.seq < self.control_seq_applied:
             self.counters["control_stale"] += 1
             return
-        self.control_seq_applied = seq
-        if self.config.partition is None and (x, y) != (self.x, self.y):
-            log.info("control plane: x=%d y=%d (was x=%d y=%d)", x, y, self.x, self.y)
-            self.x, self.y = x, y
+        self.control_seq_applied = msg.seq
+        self._apply_decision(self.chooser.choose(self.report(), msg.decision))
 
-    def _on_delta(self, msg: wire.Message, arrival_ns: int) -> None:
-        delta = wire.decode_delta(msg)
-        epoch = msg.header.get("epoch")
+    def _apply_decision(self, decision: Decision | None) -> None:
+        if self.config.partition is None and decision is not None and (decision.x, decision.y) != (self.x, self.y):
+            log.info("control plane: x=%d y=%d (was x=%d y=%d)", decision.x, decision.y, self.x, self.y)
+            self.x, self.y = decision.x, decision.y
+
+    def report(self) -> VehicleReport:
+        """This vehicle's state for the control plane (a control request carries it; a chooser reads it)."""
+        position = heading = t_s = None
+        if self.pose is not None:
+            t_s, (position, heading) = self.pose[0], camera_ground_pose(self.pose[1])
+        control = self.config.control
+        return VehicleReport(self.config.vehicle_id, control.coverage_radius_m, position, heading, t_s, self.hardware,
+                             probe_channel(control.wireless_interface), self.counters["frames"], self._in_flight(),
+                             self.latency_ms_last, self.y_last)
+
+    def _on_delta(self, msg: wire.DeltaMessage, arrival_ns: int) -> None:
+        delta, epoch = msg.delta, msg.epoch
         self.last_heard = time.monotonic()
         self.counters["deltas"] += 1
         for frame_id in delta.frames:  # the paper's L ends here for each of our frames the delta names
@@ -540,9 +543,8 @@ class VehicleAgent:
         self.buffered.append((epoch, delta))
         self.counters["deltas_buffered"] += 1
 
-    def _on_snapshot(self, msg: wire.Message, arrival_ns: int) -> None:
-        snapshot = wire.decode_snapshot(msg)
-        epoch = msg.header.get("epoch")
+    def _on_snapshot(self, msg: wire.SnapshotMessage, arrival_ns: int) -> None:
+        snapshot, epoch = msg.snapshot, msg.epoch
         self.last_heard = time.monotonic()
         if not self.sync_pending:
             self.counters["snapshots_unrequested"] += 1
@@ -588,8 +590,8 @@ class VehicleAgent:
 
     def _request_snapshot(self) -> None:
         self.sync_pending = True
-        header = {"vehicle_id": self.config.vehicle_id, "seq": next(self.snapshot_seq)}
-        sent = self._send(self.snapshots, wire.encode(wire.SNAPSHOT_REQUEST, header), "snapshot_request")
+        request = wire.SnapshotRequest(self.config.vehicle_id, next(self.snapshot_seq))
+        sent = self._send(self.snapshots, wire.encode(request), "snapshot_request")
         self.counters["snapshot_requests"] += int(sent)
         self.next_snapshot_request = time.monotonic() + (self.config.edge_timeout_s if sent else RETRY_S)
 
@@ -597,19 +599,15 @@ class VehicleAgent:
         """Heartbeats, control requests, liveness, result and delta timeouts, the systemd watchdog."""
         cfg, now = self.config, time.monotonic()
         if now >= self.next_heartbeat:
-            header = {"vehicle_id": cfg.vehicle_id, "seq": next(self.heartbeat_seq)}
-            sent = self._send(self.upload, wire.encode(wire.HEARTBEAT, header), "heartbeat")
+            heartbeat = wire.Heartbeat(next(self.heartbeat_seq), cfg.vehicle_id)
+            sent = self._send(self.upload, wire.encode(heartbeat), "heartbeat")
             self.counters["heartbeats_sent"] += int(sent)
             self.next_heartbeat = now + (cfg.heartbeat_s if sent else min(cfg.heartbeat_s, RETRY_S))
         if cfg.partition is None and now >= self.next_control:
-            seq = next(self.control_seq)
-            state = {"vehicle_id": cfg.vehicle_id, "frames": self.counters["frames"],
-                     "latency_ms_last": self.latency_ms_last, "in_flight": self._in_flight()}
-            sent = self._send(self.upload, wire.encode(wire.CONTROL_REQUEST, {"vehicle_id": cfg.vehicle_id,
-                                                                              "seq": seq, "state": state}),
-                              "control_request")
+            request = wire.ControlRequest(next(self.control_seq), self.report())
+            sent = self._send(self.upload, wire.encode(request), "control_request")
             self.counters["control_requests"] += int(sent)
-            self.next_control = now + (CONTROL_INTERVAL_S if sent else RETRY_S)
+            self.next_control = now + (cfg.control.interval_s if sent else RETRY_S)
         if self.state != DOWN:
             oldest = next((r for r in self.pending.values() if r.result is None), None)
             if now - self.last_heard > cfg.edge_timeout_s:
@@ -652,6 +650,8 @@ class VehicleAgent:
         """The frame's fate is known: write its one record."""
         self.pending.pop(record.frame_id, None)
         self.counters[status] += 1
+        if record.y is not None:
+            self.y_last = record.y
         if record.mode is not None:
             self.counters[f"mode_{record.mode}"] += 1
         if record.latency_ms is not None and record.mode is not None:

@@ -1,0 +1,67 @@
+"""The edge's side of the control seam: every vehicle's latest report, the policy's decisions for the fleet,
+and the answer to one control request. No sockets here (the daemon decodes and replies)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+
+from livemap.control import Decision, Policy, VehicleReport
+
+log = logging.getLogger("livemap.edge.control")
+
+# What a vehicle is told when the policy fails or leaves it out: process every stage itself (always possible).
+FALLBACK_DECISION = Decision(0, 3)
+
+
+@dataclass
+class Reported:
+    report: VehicleReport
+    received_s: float  # the edge's monotonic clock
+
+
+class ControlPlane:
+    """Reports in, decisions out. The fleet's decisions are remade every ``interval_s`` (HEAD's outer layer) and
+    at once for a vehicle the policy has not decided for yet; a vehicle silent for ``vehicle_timeout_s`` leaves
+    the fleet the policy sees."""
+
+    def __init__(self, policy: Policy, interval_s: float, vehicle_timeout_s: float):
+        self.policy = policy
+        self.interval_s = interval_s
+        self.vehicle_timeout_s = vehicle_timeout_s
+        self.reports: dict[str, Reported] = {}
+        self.decisions: dict[str, Decision] = {}
+        self.next_decide_s = float("-inf")
+        self.counters = {"control_requests": 0, "control_decisions": 0, "control_policy_errors": 0}
+
+    def on_request(self, report: VehicleReport, now_s: float) -> Decision:
+        """The decision to answer ``report``'s vehicle with."""
+        self.counters["control_requests"] += 1
+        self.reports[report.vehicle_id] = Reported(report, now_s)
+        if now_s >= self.next_decide_s or report.vehicle_id not in self.decisions:
+            self.decide(now_s)
+        return self.decisions.get(report.vehicle_id, FALLBACK_DECISION)
+
+    def decide(self, now_s: float) -> None:
+        for vehicle_id in [v for v, r in self.reports.items() if now_s - r.received_s > self.vehicle_timeout_s]:
+            del self.reports[vehicle_id]
+        fleet = {vehicle_id: r.report for vehicle_id, r in self.reports.items()}
+        self.next_decide_s = now_s + self.interval_s
+        try:
+            decisions = self.policy.decide(fleet, now_s)
+            missing = set(fleet) - set(decisions)
+            if missing or not all(isinstance(d, Decision) for d in decisions.values()):
+                raise ValueError(f"no decision for {sorted(missing)[:4]}" if missing else "not a Decision")
+        except Exception:  # noqa: BLE001 -- a policy bug must not take the map down: vehicles process locally
+            self.counters["control_policy_errors"] += 1
+            log.exception("the control policy %s failed: every vehicle processes locally until it decides again",
+                          type(self.policy).__name__)
+            decisions = {vehicle_id: FALLBACK_DECISION for vehicle_id in fleet}
+        self.counters["control_decisions"] += 1
+        self.decisions = {vehicle_id: decisions[vehicle_id] for vehicle_id in fleet}
+
+    def as_dict(self) -> dict:
+        """For ``GET /stats``: what each vehicle reported last and what it was told."""
+        return {vehicle_id: {"decision": asdict(self.decisions[vehicle_id]) if vehicle_id in self.decisions else None,
+                             "report": asdict(r.report), "received_s": r.received_s}
+                for vehicle_id, r in self.reports.items()}

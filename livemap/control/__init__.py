@@ -1,0 +1,9 @@
+"""The control plane (docs/design.md, "The control seam"): who offloads (``x``) and where each frame is split
+(``y``). ``Policy`` decides for the fleet on the edge from every vehicle's latest ``VehicleReport``; a vehicle's
+``Chooser`` may decide for itself (D-HEAD) and falls back to the edge's answer."""
+
+from livemap.control.policy import (ChannelQuality, Chooser, Decision, EdgeChooser, Hardware, Policy,
+                                    StaticPolicy, VehicleReport, build_chooser, build_policy)
+
+__all__ = ["ChannelQuality", "Chooser", "Decision", "EdgeChooser", "Hardware", "Policy", "StaticPolicy",
+           "VehicleReport", "build_chooser", "build_policy"]
