@@ -27,7 +27,7 @@ import yaml
 
 from livemap import wire
 from livemap.detection import OracleDetector
-from livemap.pipeline import DataPlane, oracle_detect
+from livemap.pipeline import DataPlane, Intermediate, oracle_detect
 from livemap.trace import open_trace
 from tools.demo import ensure_trace, free_ports, run_demo
 
@@ -105,7 +105,7 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
                 arrays["positions"] = inter.arrays["positions"] + np.float32([offsets[k], 0.0, 0.0])
                 header = {**inter.header, "vehicle_id": f"bench_{k}", "frame_id": f"bench_{k}:{seq[k]}",
                           "index": seq[k], "t_s": seq[k] * 0.1}
-                sockets[k].send_multipart(wire.encode(wire.UPLOAD, {**header, "seq": seq[k]}, arrays))
+                sockets[k].send_multipart(wire.encode(wire.Upload(seq[k], Intermediate(header, arrays))))
                 seq[k] += 1
                 outstanding[k] += 1
 
@@ -123,7 +123,7 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
                             msg = wire.decode(s.recv_multipart(zmq.NOBLOCK))
                         except zmq.Again:
                             break
-                        if msg.type == wire.RESULT:
+                        if isinstance(msg, wire.Result):
                             outstanding[k] -= 1
                             send(k)
             elapsed = time.monotonic() - t0

@@ -7,9 +7,12 @@ endpoints:
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
-policy:                       # the control plane's answer until HEAD/D-HEAD land
-  x: 1
-  y: 3
+control:
+  policy:                     # who offloads (x) and where frames are split (y); livemap.control
+    type: static              # every vehicle: x=1 (scheduled), y=3 (the vehicle detects, projects, extracts)
+    x: 1
+    y: 3
+  interval_s: 2.0             # the fleet's decisions are remade this often
 data_plane:
   detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
   detection:

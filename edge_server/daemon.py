@@ -351,6 +351,7 @@ class EdgeDaemon:
         self.stats.seen(vehicle_id, now)
         self.stats.count("control_requests")
         decision = self.control.on_request(msg.report, now)
+        self.stats.set_section("control", self.control.as_dict())
         self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch)))
 
     def serve_snapshots(self) -> None:

@@ -38,6 +38,7 @@ class Stats:
         self.queue_length = 0
         self.map_version = 0
         self.map_objects = 0
+        self.sections: dict[str, dict] = {}  # published whole by the main loop (control, data plane counters)
 
     # -- writers (main loop) -----------------------------------------------------------------------
 
@@ -73,6 +74,11 @@ class Stats:
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self.counters[name] += n
+
+    def set_section(self, name: str, value: dict) -> None:
+        """A section of ``/stats`` the main loop owns, replaced whole (the HTTP thread never sees it half-made)."""
+        with self._lock:
+            self.sections[name] = value
 
     def set_queue(self, length: int) -> None:
         self.queue_length = length  # a single int store: no lock needed
@@ -114,6 +120,7 @@ class Stats:
                             for i, w in sorted(self.workers.items())},
                 "counters": dict(self.counters),
                 "uptime_s": round(now_s - self.started_s, 3),
+                **self.sections,
             }
 
     def status_line(self) -> str:

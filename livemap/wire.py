@@ -352,7 +352,10 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray], allowed_extra: tup
 
 
 def _epoch_and_version(h: dict) -> tuple[int, float, str | None]:
-    return _int(h, "version"), _float(h, "t_s"), _str(h, "epoch", optional=True)
+    t_s = h.get("t_s")
+    if t_s != -math.inf:  # the time of a map that has seen no frame yet
+        t_s = _float(h, "t_s")
+    return _int(h, "version"), float(t_s), _str(h, "epoch", optional=True)
 
 
 @dataclass(frozen=True)

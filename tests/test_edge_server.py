@@ -17,6 +17,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,10 +28,11 @@ import yaml
 import zmq
 
 from livemap import wire
+from livemap.control import ChannelQuality, Decision, VehicleReport
 from tools.demo import free_ports
 from livemap.detection import Detections
 from livemap.geometry import Intrinsics
-from livemap.pipeline import DataPlane
+from livemap.pipeline import DataPlane, Intermediate
 from livemap.trace import Frame, ObjectTruth, TraceWriter
 
 WAIT_S = 15.0  # the longest any single wait may take before the test fails
@@ -186,18 +188,18 @@ class Client:
     def upload(self, dealer: zmq.Socket, frame: Frame, y: int, plane: DataPlane | None = None) -> tuple[str, int]:
         self.seq += 1
         inter = (plane or fixed_plane()).vehicle_stages(frame, y)
-        dealer.send_multipart(wire.encode_upload(inter, self.seq))
+        dealer.send_multipart(wire.encode(wire.Upload(self.seq, inter)))
         return frame.frame_id, self.seq
 
 
-def recv_msg(sock: zmq.Socket, msg_type: int, timeout_s: float = WAIT_S) -> wire.Message:
+def recv_msg(sock: zmq.Socket, record: type, timeout_s: float = WAIT_S):
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
         if sock.poll(int(left * 1000) + 1):
             msg = wire.decode(sock.recv_multipart())
-            if msg.type == msg_type:
+            if isinstance(msg, record):
                 return msg
-    raise AssertionError(f"no {wire.TYPE_NAMES[msg_type]} within {timeout_s} s")
+    raise AssertionError(f"no {record.__name__} within {timeout_s} s")
 
 
 def recv_results(sock: zmq.Socket, n: int, timeout_s: float = WAIT_S) -> dict[str, dict]:
@@ -208,16 +210,16 @@ def recv_results(sock: zmq.Socket, n: int, timeout_s: float = WAIT_S) -> dict[st
         left = deadline - time.monotonic()
         if left <= 0:
             raise AssertionError(f"{len(results)} of {n} RESULTs within {timeout_s} s: {results}")
-        msg = recv_msg(sock, wire.RESULT, left)
-        results[msg.header["frame_id"]] = msg.header
+        msg = recv_msg(sock, wire.Result, left)
+        results[msg.frame_id] = dataclasses.asdict(msg)
     return results
 
 
-def wait_delta(sub: zmq.Socket, frame_id: str, timeout_s: float = WAIT_S) -> wire.Message:
+def wait_delta(sub: zmq.Socket, frame_id: str, timeout_s: float = WAIT_S) -> wire.DeltaMessage:
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
-        msg = recv_msg(sub, wire.DELTA, left)
-        if frame_id in msg.header["frames"]:
+        msg = recv_msg(sub, wire.DeltaMessage, left)
+        if frame_id in msg.delta.frames:
             return msg
     raise AssertionError(f"no DELTA naming {frame_id} within {timeout_s} s")
 
@@ -229,7 +231,7 @@ def wait_delta(sub: zmq.Socket, frame_id: str, timeout_s: float = WAIT_S) -> wir
 def edge(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("edge")
     trace = write_oracle_trace(workdir / "trace", frames=4)
-    e = start_edge(workdir, workers=2, deadline_s=10.0, policy={"x": 1, "y": 1},
+    e = start_edge(workdir, workers=2, deadline_s=10.0, control={"policy": {"type": "static", "x": 1, "y": 1}},
                    data_plane={"detector": "oracle", "oracle_trace": str(trace)})
     try:
         yield e
@@ -300,27 +302,30 @@ def test_y3_upload_is_applied_and_published(edge, client):
     assert result["status"] == "applied" and result["reason"] is None and result["seq"] == seq
     assert result["epoch"] == epoch and isinstance(result["version"], int)
     delta_msg = wait_delta(client.sub, frame_id)
-    delta = wire.decode_delta(delta_msg)
-    assert delta_msg.header["epoch"] == epoch and delta.version == result["version"]
+    delta = delta_msg.delta
+    assert delta_msg.epoch == epoch and delta.version == result["version"]
     assert [s.cls for s in delta.changed] == [CAR] and VEHICLE in delta.changed[0].vehicles
 
 
 def test_heartbeat_control_and_snapshot(edge, client):
-    client.dealer.send_multipart(wire.encode(wire.HEARTBEAT, {"vehicle_id": VEHICLE, "seq": 5}))
-    beat = recv_msg(client.dealer, wire.HEARTBEAT).header
+    client.dealer.send_multipart(wire.encode(wire.Heartbeat(5, VEHICLE)))
+    beat = recv_msg(client.dealer, wire.Heartbeat)
     stats = edge.stats()
-    assert beat["epoch"] == stats["map"]["epoch"] and beat["seq"] == 5 and beat["version"] >= 1
+    assert beat.epoch == stats["map"]["epoch"] and beat.seq == 5 and beat.version >= 1
 
-    client.dealer.send_multipart(wire.encode(wire.CONTROL_REQUEST, {"vehicle_id": VEHICLE, "seq": 9,
-                                                                    "state": {"snr_db": 20.0}}))
-    control = recv_msg(client.dealer, wire.CONTROL_RESPONSE).header
-    assert (control["seq"], control["x"], control["y"]) == (9, 1, 1)  # the configured static policy
+    report = VehicleReport(VEHICLE, 50.0, (1.0, 2.0), 0.5, channel=ChannelQuality(rssi_dbm=-60.0))
+    client.dealer.send_multipart(wire.encode(wire.ControlRequest(9, report)))
+    control = recv_msg(client.dealer, wire.ControlResponse)
+    assert (control.seq, control.decision) == (9, Decision(1, 1))  # the configured static policy
+    told = edge.stats()["control"][VEHICLE]
+    assert told["decision"] == {"x": 1, "y": 1} and told["report"]["position_m"] == [1.0, 2.0]
+    assert told["report"]["channel"]["rssi_dbm"] == -60.0
 
     snap_sock = client.socket(zmq.DEALER, edge.snapshots, b"snap-v0")
-    snap_sock.send_multipart(wire.encode(wire.SNAPSHOT_REQUEST, {"vehicle_id": VEHICLE, "seq": 1}))
-    msg = recv_msg(snap_sock, wire.SNAPSHOT)
-    snapshot = wire.decode_snapshot(msg)
-    assert msg.header["epoch"] == stats["map"]["epoch"] and snapshot.version >= beat["version"]
+    snap_sock.send_multipart(wire.encode(wire.SnapshotRequest(VEHICLE, 1)))
+    msg = recv_msg(snap_sock, wire.SnapshotMessage)
+    snapshot = msg.snapshot
+    assert msg.epoch == stats["map"]["epoch"] and msg.seq == 1 and snapshot.version >= beat.version
     assert len(snapshot.objects) >= 1 and all(o.cls == CAR for o in snapshot.objects)
 
 
@@ -335,7 +340,7 @@ def test_y0_and_y1_uploads_go_through_the_workers(edge, client):
     assert results[y1_id]["status"] == "applied", edge.log()
     assert results[y0_id]["status"] == "applied", edge.log()
     assert (results[unknown_id]["status"], results[unknown_id]["reason"]) == ("dropped", "stage_error")
-    delta = wire.decode_delta(wait_delta(client.sub, y0_id))
+    delta = wait_delta(client.sub, y0_id).delta
     assert [s.cls for s in delta.changed] == [CAR]  # the oracle found the car at the edge
     after = edge.wait_stats(lambda s: processed(s) >= processed(before) + 3, "3 frames processed by workers")
     assert after["frames_dropped"].get("stage_error", 0) == before["frames_dropped"].get("stage_error", 0) + 1
@@ -364,8 +369,8 @@ def _malformed_uploads() -> list[tuple[str, list[bytes]]]:
     plane = fixed_plane()
     frame = make_frame(900)
     y3 = plane.vehicle_stages(frame, 3)
-    good = wire.encode_upload(y3, 1)
-    y0 = wire.encode_upload(plane.vehicle_stages(frame, 0), 2)
+    good = wire.encode(wire.Upload(1, y3))
+    y0 = wire.encode(wire.Upload(2, plane.vehicle_stages(frame, 0)))
     specs = msgpack.unpackb(y0[2])["arrays"]
     color = 3 + [s[0] for s in specs].index("color")
     assert specs[color - 3][3] == "lz4"
@@ -384,12 +389,17 @@ def _malformed_uploads() -> list[tuple[str, list[bytes]]]:
         ("truncated", good[:-1]),
         ("bad_lz4", bad_lz4),
         ("oversized", [wire.PROTOCOL, b"\x01", good[2], b"a" * 150_000, b"b" * 150_000]),
-        ("bad_dtype", wire.encode(wire.UPLOAD, {**y3.header, "seq": 3}, wrong_dtype)),
+        ("bad_dtype", wire.encode(wire.Upload(3, Intermediate(y3.header, wrong_dtype)))),
         ("bad_dtype", [wire.PROTOCOL, b"\x01", foreign_dtype, b"\x00" * 32]),
-        ("bad_shape", wire.encode(wire.UPLOAD, {**y3.header, "seq": 4}, wrong_shape)),
+        ("bad_shape", wire.encode(wire.Upload(4, Intermediate(y3.header, wrong_shape)))),
+        # The ~100-byte uploads that crashed the edge (a shape multiplying past int64; a boolean dimension):
+        ("oversized", [wire.PROTOCOL, b"\x01", msgpack.packb({"arrays": [["color", "uint8", [2 ** 24, 2 ** 24, 2 ** 16],
+                                                                        "raw"]]}), b""]),
+        ("bad_shape", [wire.PROTOCOL, b"\x01", msgpack.packb({"arrays": [["color", "uint8", [True, 3], "raw"]]}),
+                       b"\x00" * 3]),
         ("bad_header", [wire.PROTOCOL, b"\x01", noise(64)]),
         ("bad_protocol", [noise(9), noise(1), noise(80)]),
-        ("unexpected_type", wire.encode(wire.DELTA, {})),
+        ("unexpected_type", wire.encode(wire.SnapshotRequest(VEHICLE))),  # belongs on the snapshot socket
         ("identity_mismatch", good),  # a valid upload, but from a DEALER that is not v0
     ]
 
@@ -408,12 +418,12 @@ def test_malformed_messages_are_counted_while_a_good_client_goes_on(edge, client
         bad.send_multipart(frames)
         if i % 4 == 0:
             good_ids.append(client.upload(client.dealer, next_frame(client), 3)[0])
-    anonymous.send_multipart(wire.encode(wire.HEARTBEAT, {}))
+    anonymous.send_multipart(wire.encode(wire.Heartbeat()))
     results = recv_results(client.dealer, len(good_ids))
     assert all(results[f]["status"] == "applied" for f in good_ids), results
     # Uploads whose header names a frame are answered: the sender learns the frame will never be applied.
-    replies = [recv_msg(bad, wire.RESULT).header for _ in range(3)]
-    assert {(r["status"], r["reason"]) for r in replies} == \
+    replies = [recv_msg(bad, wire.Result) for _ in range(3)]
+    assert {(r.status, r.reason) for r in replies} == \
         {("rejected", "bad_dtype"), ("rejected", "bad_shape"), ("rejected", "identity_mismatch")}
 
     def counted(stats):
@@ -458,7 +468,7 @@ def test_queue_full_and_deadline_drops_are_reported(tmp_path):
         heavy = fixed_plane(n_boxes=50)  # each frame keeps the single worker busy for ~20 ms
         inters = [heavy.vehicle_stages(make_frame(k), 1) for k in range(60)]
         for k, inter in enumerate(inters):
-            dealer.send_multipart(wire.encode_upload(inter, k))
+            dealer.send_multipart(wire.encode(wire.Upload(k, inter)))
         results = recv_results(dealer, len(inters))
         reasons = {r["reason"] for r in results.values() if r["status"] == "dropped"}
         assert {"queue_full", "deadline"} <= reasons, (reasons, edge.log())

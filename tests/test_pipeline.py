@@ -12,9 +12,15 @@ from livemap.classes import CLASS_INDEX, class_group_ids
 from livemap.detection import Detections, OracleDetector
 from livemap.features import OrbExtractor, VaeEncoder
 from livemap.map import FEATURE_LATENT, LiveMap, LocalMapReplica, unique_by_footprint
-from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, PipelineError, oracle_detect
+from livemap import wire
+from livemap.pipeline import PARTITIONS, DataPlane, Extraction, Intermediate, oracle_detect
 from livemap.trace import ObjectTruth, open_trace
 from tests.onnx_encoder_fixture import build_encoder
+
+
+def through_wire(inter: Intermediate, seq: int = 1) -> Intermediate:
+    """What the edge receives: the daemons' encoder, then the edge's decoder and checks."""
+    return wire.decode(wire.encode(wire.Upload(seq, inter)), expect=(wire.Upload,)).intermediate
 
 
 def run(trace, plane_factory, y, frames):
@@ -25,7 +31,7 @@ def run(trace, plane_factory, y, frames):
     tracks = []
     for frame in frames:
         inter = plane.vehicle_stages(frame, y, replicas[frame.vehicle_id])
-        obs, proposals, version = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+        obs, proposals, version = plane.edge_stages(through_wire(inter))
         delta = live.apply(obs, proposals, version)
         for r in replicas.values():
             assert r.apply(delta)
@@ -129,7 +135,7 @@ def test_nonfinite_features_make_no_object(trace_frames):
     for y in (0, 3):
         live = LiveMap(feature_kind=FEATURE_LATENT, latent_dim=4)
         inter = plane.vehicle_stages(frame, y)
-        obs, _, _ = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+        obs, _, _ = plane.edge_stages(through_wire(inter))
         delta = live.apply(obs)
         n = len(OracleDetector().detect_frame(frame)) - plane.counters["invalid_depth"]
         assert len(delta.changed) == n - ((n + 1) // 2 + len(range(1, n, 4)))
@@ -140,7 +146,7 @@ def _mutate(inter, header=None, drop=None, arrays=None):
     h = {**inter.header, **(header or {})}
     a = {k: v for k, v in inter.arrays.items() if k != drop}
     a.update(arrays or {})
-    return Intermediate(h, a).to_wire()
+    return wire.encode(wire.Upload(1, Intermediate(h, a)))
 
 
 @pytest.mark.parametrize("y, change, reason", [
@@ -166,8 +172,8 @@ def test_malformed_intermediates_are_rejected(trace_frames, y, change, reason):
                                              np.zeros(3, np.int32), np.full(3, 0.9, np.float32)),
                       duplicate_width_fraction=0.0)  # three rows on the wire, whatever they overlap
     inter = plane.vehicle_stages(frame, y)
-    with pytest.raises(PipelineError) as err:
-        Intermediate.from_wire(_mutate(inter, **change))
+    with pytest.raises(wire.WireError) as err:
+        wire.decode(_mutate(inter, **change))
     assert err.value.reason == reason
 
 
@@ -197,7 +203,7 @@ def test_data_plane_drops_duplicates_with_their_crops_and_counts_them(trace_fram
 
     def observe(detections):
         plane = DataPlane(lambda acq: detections, Extraction.vae(VaeEncoder(encoder_path)))
-        obs, _, _ = plane.edge_stages(Intermediate.from_wire(plane.vehicle_stages(frame, 3).to_wire()))
+        obs, _, _ = plane.edge_stages(through_wire(plane.vehicle_stages(frame, 3)))
         return obs, plane.counters["duplicate_detections"]
 
     (once, dropped_once), (doubled, dropped_doubled) = observe(dets), observe(twice)
@@ -210,10 +216,12 @@ def test_data_plane_drops_duplicates_with_their_crops_and_counts_them(trace_fram
 def test_wire_limits_reject_truncated_and_random(trace_frames):
     trace, frames = trace_frames
     plane = DataPlane(oracle_detect(OracleDetector()))
-    wire = plane.vehicle_stages(frames[0], 1).to_wire()
-    for bad in (wire[:-1], [b"\x93\x01\x02"], [np.random.default_rng(0).bytes(200)] * 3):
-        with pytest.raises(PipelineError):
-            Intermediate.from_wire(bad)
+    good = wire.encode(wire.Upload(1, plane.vehicle_stages(frames[0], 1)))
+    for bad, reason in ((good[:-1], "truncated"), (good[:2] + [b"\x93\x01\x02"], "bad_header"),
+                        (good[:2] + [np.random.default_rng(0).bytes(200)] * 3, "bad_header")):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode(bad)
+        assert err.value.reason == reason
 
 
 def test_nonfinite_positions_from_the_wire_make_no_object(trace_frames):
@@ -227,7 +235,7 @@ def test_nonfinite_positions_from_the_wire_make_no_object(trace_frames):
     positions[0, 1] = np.nan
     positions[1, 2] = np.inf
     inter.arrays["positions"] = positions
-    obs, _, _ = plane.edge_stages(Intermediate.from_wire(inter.to_wire()))
+    obs, _, _ = plane.edge_stages(through_wire(inter))
     assert len(obs) == n - 2 and plane.counters["nonfinite_positions"] == 2
     assert len(LiveMap().apply(obs).changed) == n - 2
 
@@ -238,5 +246,5 @@ def test_a_frame_without_detections_with_latent_features(trace_frames, encoder_p
     plane = DataPlane(lambda acq: Detections.empty(), Extraction.vae(VaeEncoder(encoder_path)))
     live = LiveMap(feature_kind=FEATURE_LATENT, latent_dim=plane.extraction.latent_dim)
     inter = plane.vehicle_stages(frames[0], y, LocalMapReplica(feature_kind=FEATURE_LATENT, latent_dim=25))
-    delta = live.apply(*plane.edge_stages(Intermediate.from_wire(inter.to_wire())))
+    delta = live.apply(*plane.edge_stages(through_wire(inter)))
     assert delta.changed == () and delta.version == 1

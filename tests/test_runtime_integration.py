@@ -188,7 +188,7 @@ def test_malformed_messages_are_counted_while_a_good_vehicle_goes_on(tmp_path, l
         frame = next(open_trace(long_trace).frames("cav_0"))
         inter = DataPlane(oracle_detect(OracleDetector())).vehicle_stages(frame, 3)
         inter.header["vehicle_id"] = "intruder"
-        good = wire.encode_upload(inter, seq=1)
+        good = wire.encode(wire.Upload(1, inter))
         time.sleep(1.0)
         sent = Counter()
         for name, frames in _malformed(good, max_bytes).items():

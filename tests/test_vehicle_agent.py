@@ -26,6 +26,8 @@ import zmq
 
 from livemap import wire
 from livemap.config import DataPlaneConfig
+from livemap.control import Decision
+from livemap.geometry import camera_ground_pose
 from livemap.map import LiveMap
 from livemap.pipeline import data_plane_from_config
 from livemap.trace import open_trace
@@ -112,9 +114,9 @@ class FakeEdge:
                     self._on_upload_socket(router, pub, identity, wire.decode(frames))
                 if snaps in events:
                     identity, *frames = snaps.recv_multipart()
-                    msg = wire.decode(frames)
-                    self.received.append((wire.TYPE_NAMES[msg.type], msg.header))
-                    reply = wire.encode_snapshot(self.map.snapshot(), 0, {"epoch": self.epoch})
+                    msg = wire.decode(frames, expect=(wire.SnapshotRequest,))
+                    self.received.append((wire.TYPE_NAMES[msg.TYPE], msg))
+                    reply = wire.encode(wire.SnapshotMessage(self.map.snapshot(), 0, str(self.epoch), msg.seq))
                     snaps.send_multipart([identity, *reply])
         except Exception as exc:  # surfaced by the test, not swallowed
             self.errors.append(repr(exc))
@@ -124,17 +126,15 @@ class FakeEdge:
                 s.close(linger=0)
             ctx.term()
 
-    def _on_upload_socket(self, router, pub, identity: bytes, msg: wire.Message) -> None:
-        name = wire.TYPE_NAMES[msg.type]
-        self.received.append((name, msg.header))
-        if msg.type == wire.HEARTBEAT:
-            router.send_multipart([identity, *wire.encode(wire.HEARTBEAT, {"epoch": self.epoch,
-                                                                           "version": self.map.version})])
-        elif msg.type == wire.CONTROL_REQUEST:
-            header = {"seq": msg.header["seq"], "x": self.x, "y": self.y}
-            router.send_multipart([identity, *wire.encode(wire.CONTROL_RESPONSE, header)])
-        elif msg.type == wire.UPLOAD:
-            inter, seq = wire.decode_upload(msg)
+    def _on_upload_socket(self, router, pub, identity: bytes, msg) -> None:
+        self.received.append((wire.TYPE_NAMES[msg.TYPE], msg))
+        if isinstance(msg, wire.Heartbeat):
+            reply = wire.Heartbeat(msg.seq, epoch=str(self.epoch), version=self.map.version)
+            router.send_multipart([identity, *wire.encode(reply)])
+        elif isinstance(msg, wire.ControlRequest):
+            router.send_multipart([identity, *wire.encode(wire.ControlResponse(msg.seq, Decision(self.x, self.y)))])
+        elif isinstance(msg, wire.Upload):
+            inter, seq = msg.intermediate, msg.seq
             self.uploaded_y.append(inter.y)
             if not self.answer_uploads:
                 return
@@ -142,19 +142,19 @@ class FakeEdge:
                 self.map, self.epoch = LiveMap(), self.epoch + 1  # this upload dies with the old edge
                 return
             if inter.header["index"] in self.drop:
-                result = {"frame_id": inter.header["frame_id"], "seq": seq, "status": "dropped",
-                          "reason": "too_old", "version": self.map.version, "epoch": self.epoch}
-                router.send_multipart([identity, *wire.encode(wire.RESULT, result)])
+                # "deadline": a reason the real edge gives (edge_server.daemon)
+                result = wire.Result(inter.header["frame_id"], seq, "dropped", "deadline", self.map.version,
+                                     str(self.epoch))
+                router.send_multipart([identity, *wire.encode(result)])
                 return
             obs, proposals, version = self.plane.edge_stages(inter)
             if self.gap_after is not None and len(self.uploaded_y) == self.gap_after + 1:
                 self.map.version += 1  # a delta the vehicle never sees
             delta = self.map.apply(obs, proposals, version)
             if self.mute_after is None or len(self.uploaded_y) <= self.mute_after:
-                pub.send_multipart(wire.encode_delta(delta, 0, {"epoch": self.epoch}))
-            result = {"frame_id": inter.header["frame_id"], "seq": seq, "status": "applied", "reason": None,
-                      "version": delta.version, "epoch": self.epoch}
-            router.send_multipart([identity, *wire.encode(wire.RESULT, result)])
+                pub.send_multipart(wire.encode(wire.DeltaMessage(delta, 0, str(self.epoch))))
+            result = wire.Result(inter.header["frame_id"], seq, "applied", None, delta.version, str(self.epoch))
+            router.send_multipart([identity, *wire.encode(result)])
 
 
 @contextlib.contextmanager
@@ -239,15 +239,22 @@ def test_configured_partition_uploads_every_frame_once(small_trace, tmp_path):
 @pytest.mark.parametrize("x, y", [(1, 4), (1, 0), (0, 1)])
 def test_partition_from_the_control_response(small_trace, tmp_path, x, y):
     with FakeEdge(small_trace, x=x, y=y) as edge:
-        config = write_config(tmp_path, small_trace, edge.endpoints())
+        config = write_config(tmp_path, small_trace, edge.endpoints(), control={"interval_s": 0.01})
         rc, err, _ = run_vehicle(config)
         assert rc == 0, err
         assert not edge.errors
     records = read_records(config)
     assert_one_record_per_frame(records)
-    requests = [h for name, h in edge.received if name == "control_request"]
-    assert requests and requests[0]["vehicle_id"] == "cav_0" and isinstance(requests[0]["seq"], int)
-    assert set(requests[0]["state"]) == {"vehicle_id", "frames", "latency_ms_last", "in_flight"}
+    requests = [m for name, m in edge.received if name == "control_request"]
+    assert requests and requests[0].vehicle_id == "cav_0" and requests[0].seq == 1
+    first = requests[0].report
+    assert first.coverage_radius_m == 50.0 and first.hardware.cpu_cores == len(os.sched_getaffinity(0))
+    assert (first.position_m, first.frames, first.y_last) == (None, 0, None)  # before its first frame
+    # Later reports carry the pose of a frame it processed: its camera's ground position and heading.
+    poses = {f.t_s: camera_ground_pose(f.cam_to_world) for f in open_trace(small_trace).frames("cav_0")}
+    later = [m.report for m in requests if m.report.position_m is not None]
+    assert later, [m.report for m in requests]
+    assert all((r.position_m, r.heading_rad) == poses[r.t_s] and r.frames >= 1 for r in later)
     later = records[1:]  # the very first frame may still use the default y=3
     if x == 1:
         assert all((r["mode"], r["status"], r["y"]) == ("edge", "applied", y) for r in later), later
@@ -264,7 +271,7 @@ def test_gap_in_the_deltas_asks_for_a_snapshot_and_drops_are_recorded(small_trac
         assert rc == 0, err
     records = {r["index"]: r for r in read_records(config)}
     assert_one_record_per_frame(list(records.values()))
-    assert (records[6]["status"], records[6]["reason"], records[6]["latency_ms"]) == ("dropped", "too_old", None)
+    assert (records[6]["status"], records[6]["reason"], records[6]["latency_ms"]) == ("dropped", "deadline", None)
     assert all(r["status"] == "applied" and r["latency_ms"] > 0 for i, r in records.items() if i != 6)
     assert edge.count("snapshot_request") >= 2, edge.received  # the start, and the gap
     assert "gaps=1" in err

@@ -94,20 +94,18 @@ class MapObserver(threading.Thread):
             for sock, _ in poller.poll(100):
                 frames = sock.recv_multipart()
                 try:
-                    msg = wire.decode(frames)
-                    if msg.type == wire.SNAPSHOT:
-                        self.replica.load_snapshot(wire.decode_snapshot(msg))
+                    msg = wire.decode(frames, expect=(wire.SnapshotMessage, wire.DeltaMessage))
+                    if isinstance(msg, wire.SnapshotMessage):
+                        self.replica.load_snapshot(msg.snapshot)
                         continue
-                    if msg.type != wire.DELTA:
-                        continue
-                    delta = wire.decode_delta(msg)
+                    delta = msg.delta
                 except wire.WireError as exc:
                     print(f"demo observer: bad message from the edge: {exc}", file=sys.stderr)
                     continue
                 self.deltas += 1
                 if not self.replica.apply(delta):
                     self.gaps += 1
-                    self.snap.send_multipart(wire.encode(wire.SNAPSHOT_REQUEST, {"vehicle_id": "demo-observer"}))
+                    self.snap.send_multipart(wire.encode(wire.SnapshotRequest("demo-observer")))
                     continue
                 self.states_by_t[delta.t_s] = list(self.replica.states.values())
 
@@ -150,7 +148,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
         data_plane["vae"] = str(SHIPPED_VAE)
     edge_config = {"endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
                                  "snapshots": f"tcp://127.0.0.1:{snapshots}", "stats_http": f"127.0.0.1:{http}"},
-                   "workers": 2, "policy": {"x": 1, "y": 3 if partition is None else partition},
+                   "workers": 2,
+                   "control": {"policy": {"type": "static", "x": 1, "y": 3 if partition is None else partition}},
                    "data_plane": data_plane}
     (run_dir / "edge.yaml").write_text(yaml.safe_dump(edge_config))
     stats_url = f"http://127.0.0.1:{http}/stats"
