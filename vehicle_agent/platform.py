@@ -25,8 +25,8 @@ def cpu_model() -> str | None:
             name, sep, value = line.partition(":")
             if sep and name.strip() == key and value.strip():
                 return value.strip()[:128]
-    model = _read("/proc/device-tree/model")
-    return model.strip("\0\n ")[:128] or None if model else None
+    model = (_read("/proc/device-tree/model") or "").strip("\0\n ")
+    return model[:128] or None
 
 
 def cpu_max_mhz() -> float | None:
