@@ -150,7 +150,7 @@ def memory(seconds: float) -> dict:
     trace_dir = ensure_trace(4, 10.0, progress=False)
     upload, deltas, snapshots = free_ports(3)
     with tempfile.TemporaryDirectory() as tmp:
-        config = {"vehicle_id": "cav_0", "source": str(trace_dir.resolve()), "replay": "realtime",
+        config = {"vehicle_id": "cav_0", "source": {"type": "trace", "path": str(trace_dir.resolve())}, "replay": "realtime",
                   "partition": 3, "max_frames": max(1, int(seconds * 10)), "edge_timeout_s": 1.0,
                   "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
                                 "snapshots": f"tcp://127.0.0.1:{snapshots}"}}

@@ -1,6 +1,9 @@
 # livemap-vehicle --config config/vehicle.yaml   (installed as /etc/livemap/vehicle.yaml)
 vehicle_id: cav_0
-source: realsense            # or a trace folder, or a .db3/.bag recording (poses: its sidecar)
+source:                      # where frames come from (livemap.config.SourceConfig), one of:
+  type: realsense            #   {type: realsense, serial: S}: a connected camera (default: the only one)
+                             #   {type: recording, path: drive.db3, poses: drive.poses.jsonl}: a RealSense recording
+                             #   {type: trace, path: DIR, vehicle: cav_0}: one vehicle of a trace folder
 replay: realtime
 partition: null              # null: ask the edge (control request); 0..4 to fix y
 max_in_flight: 4

@@ -8,11 +8,11 @@ parsed as YAML scalars) and validates: an unknown key, a wrong type or an out-of
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Sequence, TypeVar, get_args
+from typing import Annotated, Literal, Sequence, TypeVar, Union, get_args
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from livemap.classes import CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
 
@@ -94,13 +94,13 @@ class GeneratorConfig(StrictModel):
         return self
 
 
-def _set_path(data: dict, dotted: str, value, source: str) -> None:
+def _set_path(data: dict, dotted: str, value, origin: str) -> None:
     keys = dotted.split(".")
     node = data
     for key in keys[:-1]:
         child = node.setdefault(key, {})
         if not isinstance(child, dict):
-            raise ConfigError(f"{source}: {dotted}: {key} is not a section")
+            raise ConfigError(f"{origin}: {key} is not a section")
         node = child
     node[keys[-1]] = value
 
@@ -120,27 +120,94 @@ def parse_override(text: str) -> tuple[str, object]:
     return key, value
 
 
-def _format_errors(source: str, exc: ValidationError) -> str:
+def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
+    """A pydantic error location as the configuration's keys: without the tag a discriminated union puts in
+    (``source.trace.path`` is the key ``source.path``) and without ``[key]`` (a bad dictionary key)."""
+    parts: list[str] = []
+    node: object = model
+    skip_tag = False
+    for item in loc:
+        if skip_tag:
+            skip_tag = False
+            node = _union_member(node, item)
+            continue
+        if item == "[key]":
+            continue
+        parts.append(str(item))
+        field = node.model_fields.get(item) if isinstance(node, type) and issubclass(node, BaseModel) else None
+        if field is None:
+            node = None
+        elif field.discriminator is not None:
+            node, skip_tag = field.annotation, True
+        else:
+            node = field.annotation
+    return parts
+
+
+def _union_member(union: object, tag: object) -> object:
+    for member in get_args(union):
+        if isinstance(member, type) and issubclass(member, BaseModel):
+            annotation = member.model_fields["type"].annotation
+            if tag in get_args(annotation):
+                return member
+    return None
+
+
+def _message(err: dict) -> str:
+    kind, value = err["type"], err.get("input")
+    if kind == "missing":
+        return "required"
+    if kind == "union_tag_invalid":
+        return f"must be one of {err['ctx']['expected_tags']} (got {err['ctx']['tag']!r})"
+    if kind == "union_tag_not_found":
+        return "required"
+    if kind == "model_attributes_type":
+        return f"must be a section of keys and values (got {value!r})"
+    text = err["msg"].removeprefix("Value error, ")
+    return text if isinstance(value, dict) else f"{text} (got {value!r})"  # a section's own check: no dump
+
+
+def _format_errors(source: str, exc: ValidationError, model: type[BaseModel] | None = None,
+                   origins: dict[str, str] | None = None) -> str:
+    """One line per error: ``ORIGIN: key.sub: what is wrong``. The origin is the ``--set`` (or other
+    override, from ``origins``: dotted key -> who set it) that set the key or a section above it, else
+    ``source`` (the file, or ``<defaults>``); an error about a whole section that overrides reach into names
+    them too."""
+    origins = origins or {}
     lines = []
     for err in exc.errors():
-        key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        parts = _key_parts(model, err["loc"]) if model is not None else \
+            [str(p) for p in err["loc"] if p != "[key]"]
+        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):  # the error is the tag's
+            parts.append(err["ctx"]["discriminator"].strip("'"))
+        key = ".".join(parts) or "(top level)"
+        prefixes = [".".join(parts[:n]) for n in range(len(parts), 0, -1)]
+        origin = next((origins[p] for p in prefixes if p in origins), None)
+        if origin is None:
+            inside = [o for k, o in origins.items() if not parts or k.startswith(key + ".")]
+            origin = source + (f" (with {', '.join(inside)})" if inside else "")
         if err["type"] == "extra_forbidden":
-            lines.append(f"{source}: unknown key '{key}'")
+            lines.append(f"{origin}: unknown key '{key}'")
+        elif origin == f"--set {key}":
+            lines.append(f"{origin}: {_message(err)}")
         else:
-            lines.append(f"{source}: {key}: {err['msg']} (got {err.get('input')!r})")
+            lines.append(f"{origin}: {key}: {_message(err)}")
     return "\n".join(lines)
 
 
-def validate_config(model: type[M], data: dict, source: str) -> M:
+def validate_config(model: type[M], data: dict, source: str, origins: dict[str, str] | None = None) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(source, exc)) from None
+        raise ConfigError(_format_errors(source, exc, model, origins)) from None
 
 
 def load_config(path: Path | str | None, model: type[M], overrides: Sequence[str] = (),
                 values: dict | None = None) -> M:
-    """Read, override and validate. ``values`` (e.g. from CLI flags) apply after the file and before ``--set``."""
+    """Read, override and validate. ``values`` (e.g. from CLI flags) apply after the file and before ``--set``.
+
+    An error names where the bad value came from: ``--set KEY`` for an override, ``command line (KEY)`` for
+    ``values``, else the file (``<defaults>`` without one)."""
     data: dict = {}
     source = "<defaults>"
     if path is not None:
@@ -161,12 +228,20 @@ def load_config(path: Path | str | None, model: type[M], overrides: Sequence[str
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: the top level must be a mapping of keys to values")
         data = loaded
+    origins: dict[str, str] = {}  # dotted key -> the override that set it last
+
+    def apply(key: str, value, origin: str) -> None:
+        _set_path(data, key, value, origin)
+        for earlier in [k for k in origins if k.startswith(key + ".")]:  # replaced with the section
+            del origins[earlier]
+        origins[key] = origin
+
     for key, value in (values or {}).items():
-        _set_path(data, key, value, source)
+        apply(key, value, f"command line ({key})")
     for text in overrides:
         key, value = parse_override(text)
-        _set_path(data, key, value, f"{source} (--set {key})")
-    return validate_config(model, data, source)
+        apply(key, value, f"--set {key}")
+    return validate_config(model, data, source, origins)
 
 
 def dump_config(config: BaseModel) -> str:
@@ -309,13 +384,46 @@ class EdgeEndpoints(StrictModel):
     stats_http: str = Field("127.0.0.1:8088", description="host:port of GET /stats ('' to disable)")
 
 
+class TraceSourceConfig(StrictModel):
+    """One vehicle of a trace folder (``docs/trace-format.md``), replayed."""
+
+    type: Literal["trace"]
+    path: Path = Field(..., description="the trace folder")
+    vehicle: str | None = Field(None, min_length=1, description="which vehicle of the trace (default: vehicle_id)")
+
+
+class RecordingSourceConfig(StrictModel):
+    """A RealSense recording (``.db3``, or an older SDK's ``.bag``) with a camera-to-world pose sidecar."""
+
+    type: Literal["recording"]
+    path: Path = Field(..., description="the .db3/.bag recording")
+    poses: Path | None = Field(None, description="the JSON-lines pose sidecar (default: beside it, "
+                                                 "drive.db3 -> drive.poses.jsonl)")
+
+
+class RealSenseSourceConfig(StrictModel):
+    """A connected RealSense camera (it paces itself); its pose is the identity until a pose provider is wired."""
+
+    type: Literal["realsense"]
+    serial: str | None = Field(None, min_length=1, description="the camera's serial number (default: the only one)")
+
+    @field_validator("serial", mode="before")
+    @classmethod
+    def _serial_as_text(cls, value):  # YAML reads an unquoted serial number as an integer
+        return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+# Where a vehicle's frames come from, chosen by ``type``; each type has its class in livemap.sources' registry.
+SourceConfig = Annotated[Union[TraceSourceConfig, RecordingSourceConfig, RealSenseSourceConfig],
+                         Field(discriminator="type")]
+
+
 class VehicleConfig(StrictModel):
     """``livemap-vehicle``: one connected vehicle."""
 
     vehicle_id: str = Field(..., min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
-    source: str = Field(..., description="a trace folder, a .db3/.bag recording, or realsense[:SERIAL]")
-    source_vehicle: str | None = Field(None, description="which vehicle of a trace (default: vehicle_id)")
-    poses: Path | None = Field(None, description="pose sidecar of a recording (default: beside it)")
+    source: SourceConfig = Field(..., description="{type: trace, path: DIR, vehicle: ID}, "
+                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}")
     replay: Literal["realtime", "fast"] = "realtime"
     replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")

@@ -255,8 +255,10 @@ class RealSenseRecordingSource:
     ``default_poses_path(path)``): the nearest within ``pose_tolerance_s``, else ``PoseNotFoundError``, or the
     frame is skipped when ``on_missing_pose="skip"``. ``align``: ``True`` always aligns depth to colour,
     ``"auto"`` skips aligning an already registered recording, ``False`` never aligns.
-    Each iteration plays the file from its start.
+    Each iteration plays the file from its start; ``close()`` ends a playback in progress.
     """
+
+    live = False  # played as fast as it is read; the vehicle paces it like a trace
 
     def __init__(self, path, poses_path=None, vehicle_id: str = "rs0", align: Align = "auto",
                  pose_tolerance_s: float = DEFAULT_POSE_TOLERANCE_S,
@@ -291,10 +293,24 @@ class RealSenseRecordingSource:
                              f"colour {self.intrinsics.width}x{self.intrinsics.height}: it needs align=True")
         del device
         self.poses = PoseTable.from_file(self.poses_path)
+        self._playbacks: "weakref.WeakSet[_Playback]" = weakref.WeakSet()
+
+    @classmethod
+    def from_config(cls, config, vehicle_id: str | None = None) -> "RealSenseRecordingSource":
+        """From a ``livemap.config.RecordingSourceConfig``; the frames carry ``vehicle_id`` (default: the
+        recording's name)."""
+        return cls(config.path, poses_path=config.poses, vehicle_id=vehicle_id or Path(config.path).stem)
+
+    def close(self) -> None:
+        """Stop the playbacks in progress (an iteration then ends); the source can be iterated again."""
+        for playback in list(self._playbacks):
+            playback.stop()
 
     # -- opening
 
     def _load(self) -> "rs.playback":
+        if self.path.is_dir():
+            raise TraceError(f"{self.path}: a folder, not a recording (a trace is source type 'trace')")
         if not self.path.is_file():
             raise TraceError(f"{self.path}: missing (no such recording)")
         try:
@@ -334,6 +350,7 @@ class RealSenseRecordingSource:
     def __iter__(self) -> Iterator[Frame]:
         device = self._load()
         playback = _Playback(device, self._pick_profiles(device)[0], self.queue_size)
+        self._playbacks.add(playback)
         try:
             playback.start()
             yield from self._frames(self._pairs(playback.arrivals(self.stall_timeout_s, self.path)))
@@ -446,9 +463,9 @@ class _Playback:
         self.resumer.start()
 
     def arrivals(self, stall_timeout_s: float, path: Path) -> Iterator["rs.frame"]:
-        """Frames in arrival order until the playback has stopped and the queue is empty."""
+        """Frames in arrival order until the playback has stopped and the queue is empty, or ``stop()``."""
         last_s = time.monotonic()
-        while True:
+        while not self.closing.is_set():  # stop() (the source's close()) ends the pass
             try:
                 frame = self.queue.get(timeout=0.05)
             except queue.Empty:
@@ -523,6 +540,8 @@ class RealSenseLiveSource:
     to stop the camera on exit. Raises ``RealSenseError`` when no (matching) camera is connected.
     """
 
+    live = True  # the camera paces itself
+
     def __init__(self, poses: PoseProvider | np.ndarray | Sequence | None = None, width: int = 640,
                  height: int = 480, fps: int = 30, vehicle_id: str = "rs0", serial: str | None = None,
                  timeout_ms: int = 5000):
@@ -534,6 +553,13 @@ class RealSenseLiveSource:
         self.width, self.height, self.fps = int(width), int(height), int(fps)
         self.vehicle_id, self.serial, self.timeout_ms = vehicle_id, serial, int(timeout_ms)
         self._pipeline: rs.pipeline | None = None
+
+    @classmethod
+    def from_config(cls, config, vehicle_id: str | None = None) -> "RealSenseLiveSource":
+        """From a ``livemap.config.RealSenseSourceConfig``: the camera with ``serial`` (default: any), frames
+        carrying ``vehicle_id`` (default ``rs_SERIAL`` or ``rs0``), the identity pose."""
+        serial = config.serial
+        return cls(poses=np.eye(4), serial=serial, vehicle_id=vehicle_id or (f"rs_{serial}" if serial else "rs0"))
 
     def start(self) -> None:
         """Start the camera (no-op when started)."""

@@ -1,67 +1,86 @@
 """Frame sources: everything a vehicle can read frames from yields ``livemap.trace.Frame``.
 
-* ``TraceSource``: one vehicle of a trace folder (``docs/trace-format.md``).
-* ``livemap.realsense.RealSenseRecordingSource``: a RealSense recording (``.db3``, or an older ``.bag``),
-  with poses from a sidecar file.
-* ``livemap.realsense.RealSenseLiveSource``: a connected RealSense camera, depth aligned to colour.
+Each source is a class with ``vehicle_id``, ``live`` (a live camera paces itself: the vehicle does not
+replay it in real time), iteration (frames in order) and ``close()``, built by its
+``from_config(config, vehicle_id)`` from its typed section of the vehicle's configuration
+(``livemap.config.SourceConfig``, chosen by ``type``):
 
-``open_frame_source(spec)`` picks one from a string, as a daemon's configuration would give it: a trace
-folder, a recording file, or ``realsense`` / ``realsense:SERIAL``. pyrealsense2 is imported only for
-the RealSense sources, so trace replay works without it.
+* ``trace`` -> ``TraceSource``: one vehicle of a trace folder (``docs/trace-format.md``).
+* ``recording`` -> ``livemap.realsense.RealSenseRecordingSource``: a RealSense recording (``.db3``, or an
+  older ``.bag``), with poses from a sidecar file.
+* ``realsense`` -> ``livemap.realsense.RealSenseLiveSource``: a connected RealSense camera, depth aligned to
+  colour.
+
+``SOURCES`` maps each ``type`` to its class by name, so pyrealsense2 is imported only for the RealSense
+sources and trace replay works without it. A new source is a class here or in its own module, a config
+variant in ``livemap.config.SourceConfig``, and one line in ``SOURCES``.
 """
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import Iterator, Protocol, runtime_checkable
 
-import numpy as np
-
+from livemap.config import SourceConfig, TraceSourceConfig
 from livemap.trace import Frame, TraceError, open_trace
 
-RECORDING_SUFFIXES = (".db3", ".bag")
 
-
+@runtime_checkable
 class FrameSource(Protocol):
     vehicle_id: str
+    live: bool  # True: frames come at the camera's pace (no replay pacing)
 
     def __iter__(self) -> Iterator[Frame]: ...
+
+    def close(self) -> None: ...
 
 
 class TraceSource:
     """The frames of one vehicle of a trace, in order, images checked as they are read."""
 
+    live = False
+
     def __init__(self, trace_dir, vehicle_id: str | None = None):
-        self.trace = open_trace(trace_dir)
+        path = Path(trace_dir)
+        if not path.exists():
+            raise TraceError(f"{path}: trace folder does not exist")
+        if not path.is_dir():
+            raise TraceError(f"{path}: not a trace folder (a RealSense recording is source type 'recording')")
+        self.trace = open_trace(path)
         if not self.trace.vehicles:
             raise TraceError(f"{self.trace.path}: the trace has no vehicles")
         self.vehicle_id = vehicle_id if vehicle_id is not None else self.trace.vehicles[0]
         self.intrinsics = self.trace.intrinsics(self.vehicle_id)  # checks the vehicle exists
         self.fps = self.trace.fps
 
+    @classmethod
+    def from_config(cls, config: TraceSourceConfig, vehicle_id: str | None = None) -> "TraceSource":
+        return cls(config.path, config.vehicle if config.vehicle is not None else vehicle_id)
+
     def __iter__(self) -> Iterator[Frame]:
         return self.trace.frames(self.vehicle_id)
 
+    def close(self) -> None:
+        """Nothing to release: each frame's files are opened and closed as it is read."""
 
-def open_frame_source(spec: str, vehicle_id: str | None = None, poses=None) -> FrameSource:
-    """A frame source from a string: a trace folder, a ``.db3``/``.bag`` recording (``poses``: the sidecar
-    path, default beside the recording), or ``realsense[:SERIAL]`` (``poses``: a 4x4 matrix or a callable
-    ``t_s -> 4x4``; default identity)."""
-    if spec == "realsense" or spec.startswith("realsense:"):
-        from livemap.realsense import RealSenseLiveSource
 
-        serial = spec.partition(":")[2] or None
-        return RealSenseLiveSource(poses=np.eye(4) if poses is None else poses, serial=serial,
-                                   vehicle_id=vehicle_id or (f"rs_{serial}" if serial else "rs0"))
-    path = Path(spec)
-    if path.suffix.lower() in RECORDING_SUFFIXES:
-        from livemap.realsense import RealSenseRecordingSource
+# type -> "module:class"; the class has ``from_config(config, vehicle_id)``.
+SOURCES: dict[str, str] = {
+    "trace": "livemap.sources:TraceSource",
+    "recording": "livemap.realsense:RealSenseRecordingSource",
+    "realsense": "livemap.realsense:RealSenseLiveSource",
+}
 
-        return RealSenseRecordingSource(path, poses_path=poses, vehicle_id=vehicle_id or path.stem)
-    if path.is_dir():
-        return TraceSource(path, vehicle_id)
-    if not path.exists():
-        raise TraceError(f"{path}: frame source does not exist (expected a trace folder, a .db3/.bag recording "
-                         "or 'realsense[:SERIAL]')")
-    raise TraceError(f"{path}: not a frame source (expected a trace folder, a .db3/.bag recording or "
-                     "'realsense[:SERIAL]')")
+
+def source_class(kind: str) -> type:
+    """The class registered for a source ``type`` (imports its module)."""
+    module, _, name = SOURCES[kind].partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def open_frame_source(config: SourceConfig, vehicle_id: str | None = None) -> FrameSource:
+    """The frame source a typed ``source:`` section names. ``vehicle_id``: the vehicle the frames are for
+    (a trace's vehicle when the section names none; a recording's or camera's frames carry it). Raises
+    ``TraceError`` for a missing or unreadable trace or recording, ``ImportError`` without pyrealsense2."""
+    return source_class(config.type).from_config(config, vehicle_id)

@@ -1,6 +1,18 @@
+from pathlib import Path
+
 import pytest
 
-from livemap.config import ConfigError, GeneratorConfig, dump_config, load_config, parse_override
+from livemap.config import (
+    ConfigError,
+    GeneratorConfig,
+    RealSenseSourceConfig,
+    RecordingSourceConfig,
+    TraceSourceConfig,
+    VehicleConfig,
+    dump_config,
+    load_config,
+    parse_override,
+)
 
 
 def write(tmp_path, text):
@@ -62,3 +74,94 @@ def test_override_syntax():
 def test_routes_need_a_network():
     with pytest.raises(ConfigError, match="sumo_routes needs sumo_net"):
         load_config(None, GeneratorConfig, ["sumo_routes=/tmp/r.rou.xml"])
+
+
+# ------------------------------------------------------------------------------------------- blame and keys
+
+
+def test_a_bad_set_value_is_blamed_on_the_set(tmp_path):
+    path = write(tmp_path, "seed: 3\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path, GeneratorConfig, ["camera.height_m=-1"])
+    assert str(err.value) == "--set camera.height_m: Input should be greater than 0 (got -1)"
+    with pytest.raises(ConfigError) as err:
+        load_config(None, GeneratorConfig, ["camera={height_m: -1}"])  # a whole section from --set
+    assert str(err.value) == "--set camera: camera.height_m: Input should be greater than 0 (got -1)"
+    with pytest.raises(ConfigError) as err:
+        load_config(path, GeneratorConfig, ["camera.zoom=2"])
+    assert str(err.value) == "--set camera.zoom: unknown key 'camera.zoom'"
+    with pytest.raises(ConfigError) as err:  # a later --set of the section replaces an earlier key's blame
+        load_config(path, GeneratorConfig, ["camera.height_m=-1", "camera={pitch_deg: 90}"])
+    assert str(err.value) == "--set camera: camera.pitch_deg: Input should be less than or equal to 45 (got 90)"
+    with pytest.raises(ConfigError) as err:  # the file's value is the file's
+        load_config(write(tmp_path, "camera:\n  height_m: -1\n"), GeneratorConfig, ["seed=1"])
+    assert str(err.value) == f"{tmp_path / 'gen.yaml'}: camera.height_m: Input should be greater than 0 (got -1)"
+    with pytest.raises(ConfigError) as err:
+        load_config(None, GeneratorConfig, values={"vehicles": 100})
+    assert str(err.value) == "command line (vehicles): vehicles: Input should be less than or equal to 64 (got 100)"
+
+
+def test_a_section_check_names_the_sets_inside_it(tmp_path):
+    with pytest.raises(ConfigError) as err:
+        load_config(None, GeneratorConfig, ["traffic_mix.bus=0.8", "traffic_mix.car=0.5"])
+    assert str(err.value) == ("<defaults> (with --set traffic_mix.bus, --set traffic_mix.car): (top level): "
+                              "traffic_mix: shares add up to 1.3; they must add up to at most 1 (exactly 1 when "
+                              "every class is named)")
+
+
+def test_a_dictionary_key_reads_as_a_dotted_key():
+    with pytest.raises(ConfigError) as err:
+        load_config(None, GeneratorConfig, ["traffic_mix.tram=0.1"])
+    message = str(err.value)
+    assert "[key]" not in message
+    assert message == ("--set traffic_mix.tram: Input should be 'car', 'bus', 'truck', 'motorcycle' or 'bicycle' "
+                       "(got 'tram')")
+
+
+# ------------------------------------------------------------------------------------------- vehicle source
+
+
+def vehicle(tmp_path, text):
+    path = tmp_path / "vehicle.yaml"
+    path.write_text("vehicle_id: cav_0\n" + text)
+    return path
+
+
+def test_source_variants(tmp_path):
+    trace = load_config(vehicle(tmp_path, "source: {type: trace, path: /data/t, vehicle: cav_2}\n"), VehicleConfig)
+    assert isinstance(trace.source, TraceSourceConfig)
+    assert (trace.source.path, trace.source.vehicle) == (Path("/data/t"), "cav_2")
+    rec = load_config(vehicle(tmp_path, "source:\n  type: recording\n  path: d.db3\n  poses: p.jsonl\n"), VehicleConfig)
+    assert isinstance(rec.source, RecordingSourceConfig) and (rec.source.path, rec.source.poses) == \
+        (Path("d.db3"), Path("p.jsonl"))
+    assert load_config(vehicle(tmp_path, "source: {type: recording, path: d.db3}\n"), VehicleConfig).source.poses is None
+    cam = load_config(vehicle(tmp_path, "source: {type: realsense, serial: 844212070123}\n"), VehicleConfig)
+    assert isinstance(cam.source, RealSenseSourceConfig) and cam.source.serial == "844212070123"
+    assert load_config(vehicle(tmp_path, "source: {type: realsense}\n"), VehicleConfig).source.serial is None
+    assert "type: realsense" in dump_config(cam)
+    over = load_config(vehicle(tmp_path, "source: {type: trace, path: /t}\n"), VehicleConfig,
+                       ["source.vehicle=cav_1"])
+    assert over.source.vehicle == "cav_1"
+
+
+@pytest.mark.parametrize("text, override, message", [
+    ("source: {type: trace, path: /t, poses: p.jsonl}\n", None, "{file}: unknown key 'source.poses'"),
+    ("source: {type: realsense, path: /t}\n", None, "{file}: unknown key 'source.path'"),
+    ("source: {type: recording}\n", None, "{file}: source.path: required"),
+    ("source: {path: /t}\n", None, "{file}: source.type: required"),
+    ("source: {type: lidar}\n", None,
+     "{file}: source.type: must be one of 'trace', 'recording', 'realsense' (got 'lidar')"),
+    ("source: /data/trace\n", None, "{file}: source: must be a section of keys and values (got '/data/trace')"),
+    ("source: {type: trace, path: [1]}\n", None, "{file}: source.path: Input is not a valid path for <class 'pathlib.Path'> (got [1])"),
+    ("source: {type: trace, path: /t}\n", "source.vehicle=[1]", "--set source.vehicle: Input should be a valid "
+                                                                "string (got [1])"),
+    ("source: {type: trace, path: /t}\n", "source.type=moon",
+     "--set source.type: must be one of 'trace', 'recording', 'realsense' (got 'moon')"),
+    ("source: {type: trace, path: /t}\n", "source_vehicle=cav_1", "--set source_vehicle: unknown key 'source_vehicle'"),
+    ("", None, "{file}: source: required"),
+])
+def test_bad_source_sections_name_the_key(tmp_path, text, override, message):
+    path = vehicle(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path, VehicleConfig, [override] if override else [])
+    assert str(err.value) == message.format(file=path)

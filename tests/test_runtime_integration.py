@@ -58,7 +58,7 @@ class Runtime:
 
     def start_vehicle(self, vid: str, **extra) -> Path:
         records = self.root / f"{vid}.jsonl"
-        config = {"vehicle_id": vid, "source": str(self.trace), "records": str(records),
+        config = {"vehicle_id": vid, "source": {"type": "trace", "path": str(self.trace)}, "records": str(records),
                   "endpoints": self.endpoints(), "data_plane": {"detector": "oracle", "features": self.features},
                   **extra}
         path = self.root / f"{vid}.yaml"

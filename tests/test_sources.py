@@ -1,27 +1,79 @@
+from typing import get_args
+
 import numpy as np
 import pytest
+from pydantic import TypeAdapter
 
-from livemap.sources import TraceSource, open_frame_source
+from livemap.config import SourceConfig, TraceSourceConfig
+from livemap.sources import SOURCES, FrameSource, TraceSource, open_frame_source, source_class
 from livemap.trace import Frame, TraceError, open_trace
+
+SOURCE = TypeAdapter(SourceConfig)
+
+
+def trace_config(path, **extra) -> TraceSourceConfig:
+    return SOURCE.validate_python({"type": "trace", "path": str(path), **extra})
 
 
 def test_trace_source_yields_frames_of_one_vehicle(small_trace):
-    source = open_frame_source(str(small_trace), vehicle_id="cav_1")
-    assert isinstance(source, TraceSource) and source.vehicle_id == "cav_1"
+    source = open_frame_source(trace_config(small_trace, vehicle="cav_1"), vehicle_id="veh-a")
+    assert isinstance(source, TraceSource) and isinstance(source, FrameSource)
+    assert source.vehicle_id == "cav_1" and source.live is False  # the section's vehicle wins over vehicle_id
     frames = list(source)
     assert frames and all(isinstance(f, Frame) and f.vehicle_id == "cav_1" for f in frames)
     expected = list(open_trace(small_trace).frames("cav_1"))
     assert [f.index for f in frames] == [f.index for f in expected]
     assert np.array_equal(frames[-1].color, expected[-1].color)
-    assert open_frame_source(str(small_trace)).vehicle_id == "cav_0"  # first vehicle by default
+    source.close()
+    assert open_frame_source(trace_config(small_trace), vehicle_id="cav_1").vehicle_id == "cav_1"
+    assert open_frame_source(trace_config(small_trace)).vehicle_id == "cav_0"  # first vehicle by default
 
 
-def test_unknown_vehicle_and_bad_specs(small_trace, tmp_path):
+def test_missing_or_wrong_trace_is_one_clear_error(small_trace, tmp_path):
     with pytest.raises(TraceError, match="no vehicle 'cav_9'"):
-        open_frame_source(str(small_trace), vehicle_id="cav_9")
-    with pytest.raises(TraceError, match="does not exist"):
-        open_frame_source(str(tmp_path / "nowhere"))
-    stray = tmp_path / "frames.txt"
+        open_frame_source(trace_config(small_trace), vehicle_id="cav_9")
+    with pytest.raises(TraceError, match=f"{tmp_path / 'nowhere'}: trace folder does not exist"):
+        open_frame_source(trace_config(tmp_path / "nowhere"))
+    stray = tmp_path / "drive.db3"
     stray.write_text("x")
-    with pytest.raises(TraceError, match="not a frame source"):
-        open_frame_source(str(stray))
+    with pytest.raises(TraceError, match="not a trace folder .*type 'recording'"):
+        open_frame_source(trace_config(stray))
+
+
+def test_every_source_type_has_exactly_one_registered_class():
+    """A config variant without a class (or a class without a variant) fails here, not in the field."""
+    tags = {get_args(variant.model_fields["type"].annotation)[0] for variant in get_args(get_args(SourceConfig)[0])}
+    assert tags == set(SOURCES) == {"trace", "recording", "realsense"}
+    assert source_class("trace") is TraceSource
+
+
+def test_recording_and_live_sources_from_config(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    from livemap.realsense import RealSenseLiveSource, RealSenseRecordingSource, record_frames_to_file
+    from tests.test_realsense import assert_same_frames, synthetic_frames
+
+    frames = synthetic_frames(32, 24, 3)
+    path = tmp_path / "drive.db3"
+    record_frames_to_file(path, frames, poses_path=tmp_path / "poses.jsonl")
+    config = SOURCE.validate_python({"type": "recording", "path": str(path), "poses": str(tmp_path / "poses.jsonl")})
+    source = open_frame_source(config, vehicle_id="car7")
+    assert isinstance(source, RealSenseRecordingSource) and isinstance(source, FrameSource)
+    assert source.live is False and source.poses_path == tmp_path / "poses.jsonl"
+    assert_same_frames(frames, list(source), vehicle_id="car7")
+    it = iter(source)
+    assert next(it).index == 0
+    source.close()  # ends the playback in progress: the loop stops without waiting for a stall
+    assert list(it) == []
+    assert [f.index for f in source] == [0, 1, 2]  # and the source plays again from the start
+    with pytest.raises(TraceError, match=r"drive\.poses\.jsonl: missing \(no poses sidecar\)"):
+        open_frame_source(SOURCE.validate_python({"type": "recording", "path": str(path)}))  # none beside it
+    with pytest.raises(TraceError, match="a folder, not a recording .*type 'trace'"):
+        open_frame_source(SOURCE.validate_python({"type": "recording", "path": str(tmp_path)}))
+    with pytest.raises(TraceError, match="no such recording"):
+        open_frame_source(SOURCE.validate_python({"type": "recording", "path": str(tmp_path / "none.db3")}))
+
+    live = open_frame_source(SOURCE.validate_python({"type": "realsense", "serial": 123}))
+    assert isinstance(live, RealSenseLiveSource) and isinstance(live, FrameSource)
+    assert (live.live, live.serial, live.vehicle_id) == (True, "123", "rs_123")  # YAML's integer serial is text
+    assert np.array_equal(live.pose_provider(0.0), np.eye(4))
+    live.close()

@@ -171,7 +171,7 @@ def unused_endpoints():
 
 
 def write_config(tmp_path: Path, trace: Path, endpoints: dict, **values) -> Path:
-    config = {"vehicle_id": "cav_0", "source": str(trace), "replay": "fast",
+    config = {"vehicle_id": "cav_0", "source": {"type": "trace", "path": str(trace)}, "replay": "fast",
               "heartbeat_s": 0.1, "edge_timeout_s": 0.5, "records": str(tmp_path / "records.jsonl"),
               "endpoints": endpoints, **values}
     path = tmp_path / "vehicle.yaml"
@@ -219,7 +219,8 @@ def assert_one_record_per_frame(records: list[dict], frames: int = FRAMES, vehic
 def test_configured_partition_uploads_every_frame_once(small_trace, tmp_path):
     """A trace's vehicle replayed under another id: the frames are that vehicle's (the edge checks)."""
     with FakeEdge(small_trace, y=0) as edge:
-        config = write_config(tmp_path, small_trace, edge.endpoints(), vehicle_id="veh-a", source_vehicle="cav_0",
+        config = write_config(tmp_path, small_trace, edge.endpoints(), vehicle_id="veh-a",
+                              source={"type": "trace", "path": str(small_trace), "vehicle": "cav_0"},
                               partition=2, max_in_flight=2)
         rc, err, _ = run_vehicle(config)
         assert rc == 0, err
@@ -390,19 +391,23 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
 @pytest.mark.parametrize("setting, key", [("max_in_flight=0", "max_in_flight"), ("bogus_key=1", "bogus_key"),
                                           ("partition=5", "partition"), ("endpoints.upload=nowhere", "endpoints.upload"),
                                           ("heartbeat_s=1.0", "heartbeat_s")])
-def test_bad_config_exits_2_naming_file_and_key(small_trace, tmp_path, setting, key):
+def test_bad_config_exits_2_naming_the_set_and_key(small_trace, tmp_path, setting, key):
     config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
     rc, err, _ = run_vehicle(config, "--set", setting)
     assert rc == 2
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and str(config) in lines[0] and key in lines[0], err
+    # a value the configuration check rejects is blamed on its --set; what the daemon finds wrong at start
+    # (an endpoint zmq refuses, heartbeat_s against edge_timeout_s) names the file and the key
+    blamed = str(config) if key in ("heartbeat_s", "endpoints.upload") else f"--set {key}"
+    assert len(lines) == 1 and lines[0].startswith("livemap-vehicle: error: ") and blamed in lines[0], err
+    assert key in lines[0], err
 
 
 def test_missing_source_and_print_config(small_trace, tmp_path):
     config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
-    rc, err, _ = run_vehicle(config, "--set", f"source={tmp_path / 'nowhere'}")
+    rc, err, _ = run_vehicle(config, "--set", f"source.path={tmp_path / 'nowhere'}")
     assert rc == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1, err
-    rc, err, _ = run_vehicle(config, "--set", "source_vehicle=cav_9")
+    rc, err, _ = run_vehicle(config, "--set", "source.vehicle=cav_9")
     assert rc == 2 and "cav_9" in err, err
     proc = start(config, "--print-config", "--set", "partition=1")
     try:

@@ -177,7 +177,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
         time.sleep(0.3)  # let the subscription reach the publisher before the first delta
         start_unix_s = time.time() + 4.0 + 0.5 * len(vehicle_ids)  # all vehicles replay the trace in step
         for vid in vehicle_ids:
-            config = {"vehicle_id": vid, "source": str(trace_dir.resolve()), "replay": "realtime",
+            config = {"vehicle_id": vid, "source": {"type": "trace", "path": str(trace_dir.resolve())}, "replay": "realtime",
                       "replay_start_unix_s": start_unix_s,
                       "partition": partition, "records": str(run_dir / f"{vid}.jsonl"),
                       "endpoints": {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",

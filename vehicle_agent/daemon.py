@@ -707,20 +707,12 @@ class VehicleAgent:
 # ------------------------------------------------------------------------------------------- entry points
 
 
-def _is_live(spec: str) -> bool:
-    return spec == "realsense" or spec.startswith("realsense:")
-
-
 def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
     """The frame source the configuration names; a clear ``SetupError`` when it cannot be opened."""
-    live = _is_live(config.source)
-    if live and config.poses is not None:
-        raise SetupError(f"{source_file}: poses: a pose sidecar belongs to a recording, not a live camera")
-    vehicle = config.source_vehicle or config.vehicle_id
     try:
-        return open_frame_source(config.source, vehicle_id=vehicle, poses=None if live else config.poses)
+        return open_frame_source(config.source, vehicle_id=config.vehicle_id)
     except (TraceError, OSError, ImportError, RuntimeError) as exc:
-        raise SetupError(f"{source_file}: source {config.source!r}: {exc}") from None
+        raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
 
 
 def run(config: VehicleConfig, source_file: str = "<config>") -> int:
@@ -744,7 +736,7 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=_is_live(config.source))
+            agent = VehicleAgent(config, source, plane, live_source=source.live)
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:
