@@ -54,7 +54,7 @@ SLIM_ARGS = --test $(MODEL_DATA)/test.yaml --base $(RUNS)/base/best.pt \
   --channel-multiple 8 --min-fraction 0.15 $(TRAINER_OPTIONS)
 
 models: setup
-	$(PY) -m models.training_data --out $(MODEL_DATA) --heldout-seeds 4 --mix-seeds 4,4 \
+	$(PY) -m tools.training_data --out $(MODEL_DATA) --heldout-seeds 4 --mix-seeds 4,4 \
 	  --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
 	$(PY) -m models.train_detector --data $(MODEL_DATA)/data-mix2.yaml --out $(RUNS)/base --epochs 10 --batch 16 \
 	  --imgsz 320 --canvas 640x480 --sparsity-l1 5e-4 --seed 0 $(TRAINER_OPTIONS) --no-progress $(call resume_if,$(RUNS)/base)

@@ -547,8 +547,8 @@ def main(argv: list[str] | None = None) -> int:
         if config.endpoints.stats_http:
             parse_host_port(config.endpoints.stats_http)
     except ConfigError as exc:
-        where = "" if str(exc).startswith(source) else f"{source}: "
-        print(f"{PROG}: {where}{exc}", file=sys.stderr)
+        where = "" if str(exc).startswith((source, "--set")) else f"{source}: "
+        print(f"{PROG}: error: {where}" + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
     if args.print_config:
         print(dump_config(config), end="")
@@ -556,7 +556,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         plane = data_plane_from_config(config.data_plane)
     except (ValueError, OSError) as exc:  # a model or trace the configuration names is missing or wrong
-        print(f"{PROG}: {source}: data_plane: {exc}", file=sys.stderr)
+        print(f"{PROG}: error: {source}: data_plane: {exc}", file=sys.stderr)
         return 2
     daemon = EdgeDaemon(config, plane, log_level=args.log_level)
     signal.signal(signal.SIGTERM, daemon.stop)

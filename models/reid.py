@@ -47,7 +47,7 @@ from tqdm import tqdm
 from livemap.classes import CLASS_NAMES
 from livemap.features import OrbExtractor, VaeEncoder, orb_distance
 from livemap.trace import write_json_atomic
-from tools.export import CROPS_CSV, CROPS_CSV_COLUMNS
+from models.crops import CROPS_CSV, CROPS_CSV_COLUMNS
 
 _log = logging.getLogger("livemap.models.reid")
 

@@ -12,7 +12,7 @@ threshold on the batch-norm scales ``|gamma|``, the largest that keeps the model
 finds small scales again). ``--final-epochs N`` then continues the last round's fine-tune to ``N`` epochs in
 all (``train_detector``'s resume: the cosine schedule restarts for the longer run, from where it stopped),
 which the most heavily pruned model needs most; a continuation may be given another ``--data`` (the same
-classes and val split with more training images: ``models.training_data``'s ``data-mix.yaml``), and each
+classes and val split with more training images: ``tools.training_data``'s ``data-mix.yaml``), and each
 row of the report names the file its stage used. ``DIR/round<r>/`` holds that round's training run; a rerun
 skips finished rounds and resumes an interrupted fine-tune.
 

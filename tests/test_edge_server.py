@@ -285,10 +285,14 @@ def test_print_config_and_bad_configs_exit_2_naming_the_key(tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and "wrokers" in lines[0], out.stderr
 
-    for override, key in (("workers=0", "workers"), ("endpoints.stats_http=nowhere", "endpoints.stats_http"),
-                          ("deadline_s=fast", "deadline_s")):
+    assert lines[0].startswith("livemap-edge: error: "), out.stderr
+    # the configuration check blames a --set; stats_http is checked after it, naming the file and the key
+    for override, blamed in (("workers=0", "--set workers"), ("endpoints.stats_http=nowhere",
+                                                              f"{good}: endpoints.stats_http"),
+                             ("deadline_s=fast", "--set deadline_s")):
         out = run("--config", str(good), "--set", override)
-        assert out.returncode == 2 and key in out.stderr and str(good) in out.stderr, (override, out.stderr)
+        assert out.returncode == 2 and out.stderr.startswith(f"livemap-edge: error: {blamed}: "), \
+            (override, out.stderr)
     out = run("--config", str(tmp_path / "missing.yaml"))
     assert out.returncode == 2 and "missing.yaml" in out.stderr
 

@@ -16,7 +16,8 @@ import yaml
 from livemap.classes import CLASS_NAMES, CLASS_INDEX
 from livemap.geometry import Intrinsics, camera_pose
 from livemap.trace import ObjectTruth, TraceError, TraceWriter
-from tools.export import export_crops, export_yolo
+from tools.cli import main as livemap_main
+from tools.export import ExportError, export_crops, export_yolo
 
 W_PX, H_PX = 64, 48
 N_FRAMES = 5
@@ -192,11 +193,23 @@ def test_existing_output_refused_unless_overwrite(trace_dir, tmp_path):
 
 
 def test_output_inside_trace_refused(trace_dir):
-    with pytest.raises(ValueError, match="outside the trace"):
+    with pytest.raises(ExportError, match="outside the trace"):
         export_yolo(trace_dir, trace_dir, overwrite=True, progress=False)
-    with pytest.raises(ValueError, match="outside the trace"):
+    with pytest.raises(ExportError, match="outside the trace"):
         export_crops(trace_dir, trace_dir.parent, overwrite=True, progress=False)
     assert (trace_dir / "trace.json").exists()
+
+
+@pytest.mark.parametrize("command, extra", [("export-yolo", []), ("export-crops", []),
+                                            ("export-crops", ["--resize", "0"])])
+def test_cli_refusal_is_one_line_and_exit_2(trace_dir, capsys, command, extra):
+    inside = trace_dir / "x" if not extra else trace_dir.parent / "crops-out"
+    assert livemap_main(["trace", command, str(trace_dir), str(inside), "--no-progress", *extra]) == 2
+    err = capsys.readouterr().err
+    expected = (f"livemap: error: {inside}: the output folder must be outside the trace folder {trace_dir}\n"
+                if not extra else "livemap: error: resize_px must be a positive size or None, got 0\n")
+    assert err == expected
+    assert not inside.exists()
 
 
 def test_missing_trace_raises_trace_error(tmp_path):

@@ -34,7 +34,7 @@ from models.vae import (
     vae_loss,
 )
 from models.vae import main as vae_main
-from tools.export import CROPS_CSV_COLUMNS
+from models.crops import CROPS_CSV_COLUMNS
 
 # object id -> (class, base RGB, stripe RGB, stripe period in px, vertical stripes)
 OBJECTS = {

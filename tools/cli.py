@@ -80,21 +80,27 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_trace_export_yolo(args: argparse.Namespace) -> int:
-    from tools.export import export_yolo
+    from tools.export import ExportError, export_yolo
 
-    summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
-                          min_visible_fraction=args.min_visible, min_box_px=args.min_box_px, overwrite=args.force,
-                          progress=not args.no_progress)
+    try:
+        summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
+                              min_visible_fraction=args.min_visible, min_box_px=args.min_box_px,
+                              overwrite=args.force, progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_trace_export_crops(args: argparse.Namespace) -> int:
-    from tools.export import export_crops
+    from tools.export import ExportError, export_crops
 
-    summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
-                           min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
-                           progress=not args.no_progress)
+    try:
+        summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
+                               min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
+                               progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -256,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"livemap: error: {exc}", file=sys.stderr)
+        print("livemap: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("livemap: interrupted", file=sys.stderr)

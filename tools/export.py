@@ -1,7 +1,8 @@
 """Export a trace's ground truth as training data: a YOLO detection dataset, or identity-labelled crops.
 
 ``export_yolo`` writes ``images/{train,val}``, ``labels/{train,val}`` and ``data.yaml`` (Ultralytics layout);
-``export_crops`` writes ``crops/<object_id>/<vehicle>_<index>.png`` and ``crops.csv`` for re-identification.
+``export_crops`` writes ``crops/<object_id>/<vehicle>_<index>.png`` and ``crops.csv`` (``models.crops``) for
+re-identification.
 Both read the trace with ``livemap.trace`` (so a missing or corrupt file raises its ``TraceError``), keep
 the objects that pass the same visibility and size filter (``kept_objects``), write into a temporary folder
 renamed into place at the end (``AtomicDir``) and put a ``summary.json`` beside the data.
@@ -25,13 +26,17 @@ from tqdm import tqdm
 
 from livemap.classes import CLASS_NAMES, class_index
 from livemap.trace import AtomicDir, Frame, ObjectTruth, Trace, open_trace, read_color, write_json_atomic
+from models.crops import CROPS_CSV, CROPS_CSV_COLUMNS
 
 SPLITS = ("train", "val")
 SUMMARY_FILE = "summary.json"
 DATA_YAML = "data.yaml"
-CROPS_CSV = "crops.csv"
-CROPS_CSV_COLUMNS = ("file", "object_id", "cls", "vehicle_id", "frame_index", "t_s", "u0", "v0", "u1", "v1",
-                     "visible_fraction", "distance_m")
+
+
+
+class ExportError(ValueError):
+    """A request the exporter refuses (an output folder inside the trace, a setting out of range)."""
+
 
 Box = tuple[float, float, float, float]  # u0, v0, u1, v1 in pixels, inclusive
 
@@ -99,7 +104,7 @@ def _check_paths(trace_dir: Path, out_dir: Path) -> None:
     """Refuse an output folder that is, contains or lies inside the trace (overwriting would destroy it)."""
     trace_abs, out_abs = trace_dir.resolve(), out_dir.resolve()
     if out_abs == trace_abs or out_abs in trace_abs.parents or trace_abs in out_abs.parents:
-        raise ValueError(f"{out_dir}: the output folder must be outside the trace folder {trace_dir}")
+        raise ExportError(f"{out_dir}: the output folder must be outside the trace folder {trace_dir}")
 
 
 def _export(trace_dir, out_dir, overwrite: bool, write: Callable[[Trace, Path, Path], dict]) -> dict:
@@ -170,10 +175,10 @@ def export_yolo(
     class index is the position in ``classes``. Frames without kept objects get an empty label file.
     """
     if not 0.0 <= val_fraction <= 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
+        raise ExportError(f"val_fraction must be in [0, 1], got {val_fraction}")
     names = [CLASS_NAMES[class_index(name)] for name in classes]
     if not names or len(set(names)) != len(names):
-        raise ValueError(f"classes must be distinct and non-empty, got {list(classes)}")
+        raise ExportError(f"classes must be distinct and non-empty, got {list(classes)}")
     index_of = {name: i for i, name in enumerate(names)}
 
     def write(trace: Trace, root: Path, final_root: Path) -> dict:
@@ -245,9 +250,9 @@ def export_crops(
     ``resize_px`` x ``resize_px`` (``cv2.INTER_AREA``) when given. Returns the summary.
     """
     if pad_fraction < 0:
-        raise ValueError(f"pad_fraction must be >= 0, got {pad_fraction}")
+        raise ExportError(f"pad_fraction must be >= 0, got {pad_fraction}")
     if resize_px is not None and resize_px < 1:
-        raise ValueError(f"resize_px must be a positive size or None, got {resize_px}")
+        raise ExportError(f"resize_px must be a positive size or None, got {resize_px}")
 
     def write(trace: Trace, root: Path, final_root: Path) -> dict:
         (root / "crops").mkdir()

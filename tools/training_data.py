@@ -1,6 +1,6 @@
 """Build the shipped models' training and held-out data from freshly generated traces.
 
-``python -m models.training_data --out .cache/model-data``
+``python -m tools.training_data --out .cache/model-data``
 
 Writes, under ``OUT`` (each step skipped when its output already exists, so an interrupted build resumes):
 
@@ -45,7 +45,7 @@ from livemap.trace import write_json_atomic
 from tools.citygen.generate import generate_trace
 from tools.export import export_crops, export_yolo
 
-log = logging.getLogger("models.training_data")
+log = logging.getLogger("tools.training_data")
 
 DEFAULT_TRAIN_SCENARIOS = ("grid", "highway")
 DEFAULT_HELDOUT_SCENARIOS = ("intersection",)
@@ -175,7 +175,7 @@ def _mix_arg(text: str) -> tuple[tuple[str, float], ...]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m models.training_data", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.training_data", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--train-scenarios", default=",".join(DEFAULT_TRAIN_SCENARIOS))
     parser.add_argument("--heldout-scenarios", default=",".join(DEFAULT_HELDOUT_SCENARIOS))

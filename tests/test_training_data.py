@@ -1,4 +1,4 @@
-"""models.training_data: which traces train, which select, which only report (no generation here: the
+"""tools.training_data: which traces train, which select, which only report (no generation here: the
 generator and the exports have their own tests; this checks the plan and the dataset files)."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from models import training_data
-from models.training_data import build, main, plan
+from tools import training_data
+from tools.training_data import build, main, plan
 
 
 def test_plan_keeps_held_out_scenarios_and_seeds_apart():
