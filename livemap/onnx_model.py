@@ -60,7 +60,9 @@ def session_options(intra_op_threads: int = 0, allow_spinning: bool = False) -> 
 def open_session(path, wanted: Sequence[Any], log: logging.Logger, session_options: Any = None):
     """An ``InferenceSession`` on the first available of ``wanted``; returns ``(session, metadata)``.
 
-    Logs one line: info when every wanted provider is used, a warning naming the missing ones otherwise.
+    Logs one line: info when every wanted provider is used, or when ``wanted`` is the default preference
+    (``GPU_PROVIDERS``: a CPU-only machine lacks the GPU ones, which is no fault); a warning naming the missing
+    ones when the caller asked for its own providers.
     """
     path = Path(path)
     if not path.exists():
@@ -78,9 +80,11 @@ def open_session(path, wanted: Sequence[Any], log: logging.Logger, session_optio
         raise ModelError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
     used = session.get_providers()
     missing = [_name(p) for p in wanted if _name(p) not in used]
-    if missing:
+    if missing and tuple(_name(p) for p in wanted) != GPU_PROVIDERS:
         log.warning("%s: wanted providers %s; %s unavailable; using %s", path.name, [_name(p) for p in wanted],
                     missing, used)
+    elif missing:
+        log.info("%s: using providers %s (%s not in this onnxruntime build)", path.name, used, ", ".join(missing))
     else:
         log.info("%s: using providers %s", path.name, used)
     return session, dict(session.get_modelmeta().custom_metadata_map)

@@ -165,3 +165,4 @@ def test_bad_source_sections_name_the_key(tmp_path, text, override, message):
     with pytest.raises(ConfigError) as err:
         load_config(path, VehicleConfig, [override] if override else [])
     assert str(err.value) == message.format(file=path)
+

@@ -275,7 +275,9 @@ def test_default_providers_always_include_the_cpu(tmp_path, caplog):
     with caplog.at_level(logging.INFO, logger="livemap.detection"):
         det = OnnxDetector(_model_file(tmp_path))
     assert "CPUExecutionProvider" in det.providers
-    assert len([r for r in caplog.records if r.name == "livemap.detection"]) == 1
+    records = [r for r in caplog.records if r.name == "livemap.detection"]
+    # the default preference falls back quietly: a CPU-only machine lacking the GPU providers is no fault
+    assert len(records) == 1 and records[0].levelno == logging.INFO
 
 
 # ---------------------------------------------------------------------------------------------- Detections

@@ -34,8 +34,13 @@ def test_partitions_export_identical_tracks(small_trace, tmp_path):
         assert "detected ratio" in result.stdout
         exported.append(out.read_text())
     assert all(text == exported[0] for text in exported[1:])
-    sizes = [json.loads((tmp_path / f"{y}.json").read_text())["bytes_per_frame"] for y in range(5)]
+    results = [json.loads((tmp_path / f"{y}.json").read_text()) for y in range(5)]
+    sizes = [r["bytes_per_frame"] for r in results]
     assert sizes[0] > 50 * sizes[3]  # raw images against features
+    # raw: the same messages uncompressed, header included; the codec keeps an array raw where lz4 does not
+    # shrink it, so raw is never below shipped
+    for r in results:
+        assert r["raw_bytes_per_frame"] >= r["bytes_per_frame"] > 0, r
 
 
 @pytest.mark.parametrize("args, message", [

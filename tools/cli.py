@@ -64,6 +64,10 @@ def cmd_trace_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f} m"  # None: no object had valid depth
+
+
 def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
     from tools.geometry_check import check_projection
 
@@ -71,7 +75,7 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
                               tolerance_m=args.tolerance_m)
     print(f"{result['objects_checked']} mostly visible objects within {args.range_m:g} m: "
           f"{100 * result['within_tolerance_fraction']:.1f}% lifted within {args.tolerance_m:g} m of their box "
-          f"(median error {result['error_m_median']} m, p95 {result['error_m_p95']} m, "
+          f"(median error {_metres(result['error_m_median'])}, p95 {_metres(result['error_m_p95'])}, "
           f"{result['invalid_depth']} without valid depth)")
     for cls, row in result["per_class"].items():
         print(f"  {cls:<14} {row['objects']:>6} {100 * row['within_tolerance_fraction']:6.1f}%")

@@ -201,7 +201,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
         t1 = time.perf_counter()
         wire = inter.to_wire()
         bytes_shipped += sum(len(b) for b in wire)
-        bytes_raw += inter.nbytes_raw()
+        bytes_raw += sum(len(b) for b in inter.to_wire(compress=False))  # like with like: header included
         obs, proposals, version = plane.edge_stages(Intermediate.from_wire(wire))
         t2 = time.perf_counter()
         delta = live.apply(obs, proposals, version)
