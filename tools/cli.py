@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
-    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge decides)")
+    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge's control answer)")
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
