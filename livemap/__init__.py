@@ -1,3 +1,3 @@
-"""LiveMap core: trace format and frame sources, geometry, configuration (DESIGN.md, "Layout")."""
+"""LiveMap core: trace format and frame sources, geometry, configuration (docs/design.md, "Layout")."""
 
 __version__ = "0.1.0"

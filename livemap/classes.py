@@ -1,4 +1,4 @@
-"""The ten COCO transport classes LiveMap detects, tracks and maps (DESIGN.md, "Frames and traces")."""
+"""The ten COCO transport classes LiveMap detects, tracks and maps (docs/design.md, "Frames, traces and sources")."""
 
 from __future__ import annotations
 

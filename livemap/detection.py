@@ -6,7 +6,7 @@ Two detectors share one method, ``detect_frame(frame) -> Detections``:
   The model file describes itself in its ``metadata_props`` (below), so a vehicle needs nothing but the file.
 * ``OracleDetector``: boxes from a frame's ground truth, optionally degraded (noise, misses, false
   positives), seeded from the frame's identity so a frame gives the same detections on a vehicle and on the
-  edge (DESIGN.md, "partition invariance").
+  edge (docs/design.md, "The partition table").
 
 Box convention
 --------------

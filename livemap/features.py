@@ -1,7 +1,7 @@
 """Feature extraction, the data-plane stage between projection and matching (paper, "Feature Extraction").
 
 Three pieces, each a pure function of its inputs so that the stage gives the same result on the vehicle
-and on the edge (DESIGN.md, "Partition invariance"):
+and on the edge (docs/design.md, "The partition table"):
 
 * :func:`crop_boxes` cuts each detected box out of the colour image. That exact crop is what a vehicle
   ships at partition points 1 and 2 and what the edge extracts from, so every extractor below depends on

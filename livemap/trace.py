@@ -269,7 +269,7 @@ class Trace:
 
 
 def open_trace(path) -> Trace:
-    """Open and check a trace folder (DESIGN.md's stable name)."""
+    """Open and check a trace folder (the name every tool relies on)."""
     return Trace(Path(path))
 
 
