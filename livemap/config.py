@@ -125,31 +125,27 @@ def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
     (``source.trace.path`` is the key ``source.path``) and without ``[key]`` (a bad dictionary key)."""
     parts: list[str] = []
     node: object = model
-    skip_tag = False
+    tag_key: str | None = None  # set: the next item is a discriminated union's tag
     for item in loc:
-        if skip_tag:
-            skip_tag = False
-            node = _union_member(node, item)
+        if tag_key is not None:
+            node, tag_key = _union_member(node, tag_key, item), None
             continue
         if item == "[key]":
             continue
         parts.append(str(item))
         field = node.model_fields.get(item) if isinstance(node, type) and issubclass(node, BaseModel) else None
-        if field is None:
-            node = None
-        elif field.discriminator is not None:
-            node, skip_tag = field.annotation, True
-        else:
-            node = field.annotation
+        node = None if field is None else field.annotation
+        if field is not None and isinstance(field.discriminator, str):
+            tag_key = field.discriminator
     return parts
 
 
-def _union_member(union: object, tag: object) -> object:
+def _union_member(union: object, tag_key: str, tag: object) -> object:
+    """The member of a discriminated union whose ``tag_key`` literal is ``tag`` (None if none is)."""
     for member in get_args(union):
-        if isinstance(member, type) and issubclass(member, BaseModel):
-            annotation = member.model_fields["type"].annotation
-            if tag in get_args(annotation):
-                return member
+        if isinstance(member, type) and issubclass(member, BaseModel) and tag_key in member.model_fields \
+                and tag in get_args(member.model_fields[tag_key].annotation):
+            return member
     return None
 
 
@@ -167,7 +163,7 @@ def _message(err: dict) -> str:
     return text if isinstance(value, dict) else f"{text} (got {value!r})"  # a section's own check: no dump
 
 
-def _format_errors(source: str, exc: ValidationError, model: type[BaseModel] | None = None,
+def _format_errors(source: str, exc: ValidationError, model: type[BaseModel],
                    origins: dict[str, str] | None = None) -> str:
     """One line per error: ``ORIGIN: key.sub: what is wrong``. The origin is the ``--set`` (or other
     override, from ``origins``: dotted key -> who set it) that set the key or a section above it, else
@@ -176,8 +172,7 @@ def _format_errors(source: str, exc: ValidationError, model: type[BaseModel] | N
     origins = origins or {}
     lines = []
     for err in exc.errors():
-        parts = _key_parts(model, err["loc"]) if model is not None else \
-            [str(p) for p in err["loc"] if p != "[key]"]
+        parts = _key_parts(model, err["loc"])
         if err["type"] in ("union_tag_invalid", "union_tag_not_found"):  # the error is the tag's
             parts.append(err["ctx"]["discriminator"].strip("'"))
         key = ".".join(parts) or "(top level)"
