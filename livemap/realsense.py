@@ -56,7 +56,7 @@ import time
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Literal, Sequence, Union
+from typing import TYPE_CHECKING, Callable, Iterable, Iterator, Literal, Sequence, Union
 
 import cv2
 import numpy as np
@@ -64,6 +64,9 @@ import pyrealsense2 as rs
 
 from livemap.geometry import Intrinsics
 from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m, read_jsonl
+
+if TYPE_CHECKING:
+    from livemap.config import RealSenseSourceConfig, RecordingSourceConfig
 
 DEFAULT_POSE_TOLERANCE_S = 0.05
 POSES_SUFFIX = ".poses.jsonl"
@@ -296,8 +299,9 @@ class RealSenseRecordingSource:
         self._playbacks: "weakref.WeakSet[_Playback]" = weakref.WeakSet()
 
     @classmethod
-    def from_config(cls, config, vehicle_id: str | None = None) -> "RealSenseRecordingSource":
-        """From a ``livemap.config.RecordingSourceConfig``; the frames carry ``vehicle_id`` (default: the
+    def from_config(cls, config: RecordingSourceConfig,
+                    vehicle_id: str | None = None) -> "RealSenseRecordingSource":
+        """From its ``source:`` section; the frames carry ``vehicle_id`` (default: the
         recording's name)."""
         return cls(config.path, poses_path=config.poses, vehicle_id=vehicle_id or Path(config.path).stem)
 
@@ -555,8 +559,8 @@ class RealSenseLiveSource:
         self._pipeline: rs.pipeline | None = None
 
     @classmethod
-    def from_config(cls, config, vehicle_id: str | None = None) -> "RealSenseLiveSource":
-        """From a ``livemap.config.RealSenseSourceConfig``: the camera with ``serial`` (default: any), frames
+    def from_config(cls, config: RealSenseSourceConfig, vehicle_id: str | None = None) -> "RealSenseLiveSource":
+        """From its ``source:`` section: the camera with ``serial`` (default: any), frames
         carrying ``vehicle_id`` (default ``rs_SERIAL`` or ``rs0``), the identity pose."""
         serial = config.serial
         return cls(poses=np.eye(4), serial=serial, vehicle_id=vehicle_id or (f"rs_{serial}" if serial else "rs0"))
