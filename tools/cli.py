@@ -64,6 +64,10 @@ def cmd_trace_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f} m"  # None: no object had valid depth
+
+
 def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
     from tools.geometry_check import check_projection
 
@@ -71,7 +75,7 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
                               tolerance_m=args.tolerance_m)
     print(f"{result['objects_checked']} mostly visible objects within {args.range_m:g} m: "
           f"{100 * result['within_tolerance_fraction']:.1f}% lifted within {args.tolerance_m:g} m of their box "
-          f"(median error {result['error_m_median']} m, p95 {result['error_m_p95']} m, "
+          f"(median error {_metres(result['error_m_median'])}, p95 {_metres(result['error_m_p95'])}, "
           f"{result['invalid_depth']} without valid depth)")
     for cls, row in result["per_class"].items():
         print(f"  {cls:<14} {row['objects']:>6} {100 * row['within_tolerance_fraction']:6.1f}%")
@@ -80,21 +84,27 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_trace_export_yolo(args: argparse.Namespace) -> int:
-    from tools.export import export_yolo
+    from tools.export import ExportError, export_yolo
 
-    summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
-                          min_visible_fraction=args.min_visible, min_box_px=args.min_box_px, overwrite=args.force,
-                          progress=not args.no_progress)
+    try:
+        summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
+                              min_visible_fraction=args.min_visible, min_box_px=args.min_box_px,
+                              overwrite=args.force, progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_trace_export_crops(args: argparse.Namespace) -> int:
-    from tools.export import export_crops
+    from tools.export import ExportError, export_crops
 
-    summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
-                           min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
-                           progress=not args.no_progress)
+    try:
+        summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
+                               min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
+                               progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -243,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
-    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge decides)")
+    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge's control answer)")
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
@@ -256,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"livemap: error: {exc}", file=sys.stderr)
+        print("livemap: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("livemap: interrupted", file=sys.stderr)
