@@ -1,4 +1,4 @@
-"""Arrays on the wire: a small msgpack header plus raw LZ4 buffers (DESIGN.md, "Wire").
+"""Arrays on the wire: a small msgpack header plus raw LZ4 buffers (docs/design.md, "Wire").
 
 ``encode_arrays(header, arrays)`` returns ZeroMQ-ready frames: ``[header, buffer, buffer, ...]``; the header
 lists each array's name, dtype, shape and codec. 16-bit arrays are byte-shuffled before LZ4 (the high and
