@@ -1,7 +1,7 @@
 """The partition table (docs/design.md, "The partition table"): for each partition point ``y``, which stages
 a vehicle runs, what it ships, and what the edge runs. This is the one declaration: validation of uploads
-(``livemap.pipeline.validate_intermediate``), the shipped arrays (``livemap.pipeline``), the edge's routing of
-frames that need no worker, and the simulator's task shapes are all derived from it.
+(``livemap.pipeline.validate_intermediate``), the shipped arrays (``livemap.pipeline``) and the edge's routing of
+frames that need no worker are derived from it (``table_rows`` gives it to tools and documents).
 
 Acquisition always runs on the vehicle and combination always on the edge; the four stages between them run
 in order, the first ``y`` on the vehicle. Matching runs inside the map (``LiveMap.apply``) on the edge; at
