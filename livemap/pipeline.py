@@ -122,9 +122,15 @@ def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], r
     return positions, valid
 
 
-def onnx_detect(detector) -> Callable[[Acquired], Detections]:
-    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``)."""
-    return lambda acq: detector.detect(acq.color)
+class onnx_detect:  # noqa: N801 -- used like the function it replaced: a detect stage from a detector
+    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``); ``detector`` stays reachable
+    (its providers and counters)."""
+
+    def __init__(self, detector):
+        self.detector = detector
+
+    def __call__(self, acq: Acquired) -> Detections:
+        return self.detector.detect(acq.color)
 
 
 def oracle_detect(oracle, trace=None) -> Callable[[Acquired], Detections]:

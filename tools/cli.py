@@ -144,6 +144,36 @@ def cmd_model_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    from livemap.onnx_model import ModelError
+    from tools.profile import format_profile, profile_trace
+    from tools.sim.profile import load_profile, save_profile
+
+    if args.vehicle_scale <= 0 or args.edge_scale <= 0:
+        raise ConfigError("--vehicle-scale and --edge-scale must be > 0")
+    if args.from_profile:
+        if args.trace:
+            raise ConfigError("give --trace (measure) or --from PROFILE (derive), not both")
+        profile = load_profile(args.from_profile)
+    elif args.trace:
+        try:
+            profile = profile_trace(args.trace, detector=args.detector, features=args.features, vae_path=args.vae,
+                                    max_frames=args.max_frames, progress=not args.no_progress)
+        except ModelError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        raise ConfigError("--trace DIR (measure a profile) or --from PROFILE (derive one) is required")
+    profile = profile.scaled(args.vehicle_scale, args.edge_scale)
+    if args.from_profile:
+        import shlex
+
+        profile = profile.model_copy(update={"command": profile.command + " && " + shlex.join(["livemap", *sys.argv[1:]])})
+    save_profile(profile, args.out)
+    print(format_profile(profile))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tools.demo import format_summary, run_demo
 
@@ -243,6 +273,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--export-tracks", metavar="PATH", help="CSV of every map object at every time step")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    prof = top.add_parser("profile", help="measure what an offloading costs at each y (the simulator's tasks)")
+    prof.add_argument("--trace", help="trace folder to run the data plane over")
+    prof.add_argument("--from", dest="from_profile", metavar="PROFILE",
+                      help="derive from a measured profile instead (with --vehicle-scale / --edge-scale)")
+    prof.add_argument("--out", required=True, help="the profile (YAML)")
+    prof.add_argument("--detector", help="'oracle' or a detector .onnx (default: the shipped one, else oracle)")
+    prof.add_argument("--features", choices=("vae", "orb", "none"), help="default: vae when shipped, else none")
+    prof.add_argument("--vae", help="VAE encoder .onnx (default: the shipped one)")
+    prof.add_argument("--max-frames", type=_positive_int, default=None, help="frames per y (default: all)")
+    prof.add_argument("--vehicle-scale", "--hardware-scale", type=float, default=1.0, metavar="X",
+                      help="the vehicle's compute times x X (e.g. 3: a vehicle three times slower)")
+    prof.add_argument("--edge-scale", type=float, default=1.0, metavar="X", help="the edge's compute times x X")
+    prof.add_argument("--no-progress", action="store_true")
+    prof.set_defaults(func=cmd_profile)
 
     model = top.add_parser("model", help="inspect models").add_subparsers(dest="model_command", required=True)
     minfo = model.add_parser("info", help="a model's LiveMap metadata and parameter count")
