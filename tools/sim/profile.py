@@ -123,6 +123,7 @@ def save_profile(profile: Profile, path: Path | str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp-profile")
-    tmp.write_text(f"# {profile.command}\n" + yaml.safe_dump(profile.model_dump(mode="json"), sort_keys=False,
-                                                              width=120), encoding="utf-8")
+    # Each series on one line (flow style for the leaves): a profile is read by people too.
+    text = yaml.safe_dump(profile.model_dump(mode="json"), sort_keys=False, width=160, default_flow_style=None)
+    tmp.write_text(f"# {profile.command}\n" + text, encoding="utf-8")
     tmp.replace(path)
