@@ -8,13 +8,14 @@ parsed as YAML scalars) and validates: an unknown key, a wrong type or an out-of
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Sequence, TypeVar, get_args
+from typing import Annotated, Literal, Sequence, TypeVar, Union, get_args
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from livemap.classes import CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
+from livemap.limits import MAX_MESSAGE_BYTES, VEHICLE_ID_PATTERN
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -94,13 +95,13 @@ class GeneratorConfig(StrictModel):
         return self
 
 
-def _set_path(data: dict, dotted: str, value, source: str) -> None:
+def _set_path(data: dict, dotted: str, value, origin: str) -> None:
     keys = dotted.split(".")
     node = data
     for key in keys[:-1]:
         child = node.setdefault(key, {})
         if not isinstance(child, dict):
-            raise ConfigError(f"{source}: {dotted}: {key} is not a section")
+            raise ConfigError(f"{origin}: {key} is not a section")
         node = child
     node[keys[-1]] = value
 
@@ -120,27 +121,89 @@ def parse_override(text: str) -> tuple[str, object]:
     return key, value
 
 
-def _format_errors(source: str, exc: ValidationError) -> str:
+def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
+    """A pydantic error location as the configuration's keys: without the tag a discriminated union puts in
+    (``source.trace.path`` is the key ``source.path``) and without ``[key]`` (a bad dictionary key)."""
+    parts: list[str] = []
+    node: object = model
+    tag_key: str | None = None  # set: the next item is a discriminated union's tag
+    for item in loc:
+        if tag_key is not None:
+            node, tag_key = _union_member(node, tag_key, item), None
+            continue
+        if item == "[key]":
+            continue
+        parts.append(str(item))
+        field = node.model_fields.get(item) if isinstance(node, type) and issubclass(node, BaseModel) else None
+        node = None if field is None else field.annotation
+        if field is not None and isinstance(field.discriminator, str):
+            tag_key = field.discriminator
+    return parts
+
+
+def _union_member(union: object, tag_key: str, tag: object) -> object:
+    """The member of a discriminated union whose ``tag_key`` literal is ``tag`` (None if none is)."""
+    for member in get_args(union):
+        if isinstance(member, type) and issubclass(member, BaseModel) and tag_key in member.model_fields \
+                and tag in get_args(member.model_fields[tag_key].annotation):
+            return member
+    return None
+
+
+def _message(err: dict) -> str:
+    kind, value = err["type"], err.get("input")
+    if kind == "missing":
+        return "required"
+    if kind == "union_tag_invalid":
+        return f"must be one of {err['ctx']['expected_tags']} (got {err['ctx']['tag']!r})"
+    if kind == "union_tag_not_found":
+        return "required"
+    if kind == "model_attributes_type":
+        return f"must be a section of keys and values (got {value!r})"
+    text = err["msg"].removeprefix("Value error, ")
+    return text if isinstance(value, dict) else f"{text} (got {value!r})"  # a section's own check: no dump
+
+
+def _format_errors(source: str, exc: ValidationError, model: type[BaseModel],
+                   origins: dict[str, str] | None = None) -> str:
+    """One line per error: ``ORIGIN: key.sub: what is wrong``. The origin is the ``--set`` (or other
+    override, from ``origins``: dotted key -> who set it) that set the key or a section above it, else
+    ``source`` (the file, or ``<defaults>``); an error about a whole section that overrides reach into names
+    them too."""
+    origins = origins or {}
     lines = []
     for err in exc.errors():
-        key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        parts = _key_parts(model, err["loc"])
+        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):  # the error is the tag's
+            parts.append(err["ctx"]["discriminator"].strip("'"))
+        key = ".".join(parts) or "(top level)"
+        prefixes = [".".join(parts[:n]) for n in range(len(parts), 0, -1)]
+        origin = next((origins[p] for p in prefixes if p in origins), None)
+        if origin is None:
+            inside = [o for k, o in origins.items() if not parts or k.startswith(key + ".")]
+            origin = source + (f" (with {', '.join(inside)})" if inside else "")
         if err["type"] == "extra_forbidden":
-            lines.append(f"{source}: unknown key '{key}'")
+            lines.append(f"{origin}: unknown key '{key}'")
+        elif origin == f"--set {key}":
+            lines.append(f"{origin}: {_message(err)}")
         else:
-            lines.append(f"{source}: {key}: {err['msg']} (got {err.get('input')!r})")
+            lines.append(f"{origin}: {key}: {_message(err)}")
     return "\n".join(lines)
 
 
-def validate_config(model: type[M], data: dict, source: str) -> M:
+def validate_config(model: type[M], data: dict, source: str, origins: dict[str, str] | None = None) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(source, exc)) from None
+        raise ConfigError(_format_errors(source, exc, model, origins)) from None
 
 
 def load_config(path: Path | str | None, model: type[M], overrides: Sequence[str] = (),
                 values: dict | None = None) -> M:
-    """Read, override and validate. ``values`` (e.g. from CLI flags) apply after the file and before ``--set``."""
+    """Read, override and validate. ``values`` (e.g. from CLI flags) apply after the file and before ``--set``.
+
+    An error names where the bad value came from: ``--set KEY`` for an override, ``command line (KEY)`` for
+    ``values``, else the file (``<defaults>`` without one)."""
     data: dict = {}
     source = "<defaults>"
     if path is not None:
@@ -161,12 +224,20 @@ def load_config(path: Path | str | None, model: type[M], overrides: Sequence[str
         if not isinstance(loaded, dict):
             raise ConfigError(f"{path}: the top level must be a mapping of keys to values")
         data = loaded
+    origins: dict[str, str] = {}  # dotted key -> the override that set it last
+
+    def apply(key: str, value, origin: str) -> None:
+        _set_path(data, key, value, origin)
+        for earlier in [k for k in origins if k.startswith(key + ".")]:  # replaced with the section
+            del origins[earlier]
+        origins[key] = origin
+
     for key, value in (values or {}).items():
-        _set_path(data, key, value, source)
+        apply(key, value, f"command line ({key})")
     for text in overrides:
         key, value = parse_override(text)
-        _set_path(data, key, value, f"{source} (--set {key})")
-    return validate_config(model, data, source)
+        apply(key, value, f"--set {key}")
+    return validate_config(model, data, source, origins)
 
 
 def dump_config(config: BaseModel) -> str:
@@ -296,6 +367,53 @@ class DataPlaneConfig(StrictModel):
                                                             "cores); 1 when processes share a machine's cores")
 
 
+# ------------------------------------------------------------------------------------------- control plane
+# A policy (edge) or chooser (vehicle) is one configuration type here, a member of its union, and one class in
+# livemap.control (docs/design.md, "Where to add what").
+
+
+class StaticPolicyConfig(StrictModel):
+    """Every vehicle gets the same decision."""
+
+    type: Literal["static"] = "static"
+    x: int = Field(1, ge=0, le=1, description="scheduled (1: offloads at y) or not (0: every stage on the vehicle)")
+    y: int = Field(3, ge=0, le=4, description="partition point")
+
+
+PolicyConfig = Annotated[Union[StaticPolicyConfig], Field(discriminator="type")]
+
+
+class EdgeControlConfig(StrictModel):
+    """The edge's control plane: the policy, and how often it decides for the fleet."""
+
+    policy: PolicyConfig = StaticPolicyConfig()
+    interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="the fleet's decisions are remade this often "
+                                                                   "(HEAD's outer layer); a new vehicle at once")
+
+
+class EdgeChooserConfig(StrictModel):
+    """The vehicle acts on the edge's decisions."""
+
+    type: Literal["edge"] = "edge"
+
+
+ChooserConfig = Annotated[Union[EdgeChooserConfig], Field(discriminator="type")]
+
+
+class VehicleControlConfig(StrictModel):
+    """What the vehicle reports to the control plane, how often, and who decides."""
+
+    interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="a control request (the vehicle's report) "
+                                                                   "this often, while no fixed partition is set")
+    coverage_radius_m: float = Field(50.0, gt=0.0, le=10_000.0, description="the circle the camera covers "
+                                                                             "(the paper's 50 m perception range)")
+    chooser: ChooserConfig = EdgeChooserConfig()
+    gpu_model: str | None = Field(None, max_length=128, description="reported hardware: the GPU (not probed)")
+    gpu_max_mhz: float | None = Field(None, gt=0.0, le=1e5)
+    wireless_interface: str | None = Field(None, max_length=32, pattern=r"^[A-Za-z0-9_.-]+$",
+                                           description="read RSSI from /proc/net/wireless for this interface")
+
+
 class VehicleEndpoints(StrictModel):
     upload: str = Field("tcp://127.0.0.1:5555", description="edge ROUTER: uploads, control, heartbeats")
     deltas: str = Field("tcp://127.0.0.1:5556", description="edge PUB: map deltas")
@@ -309,13 +427,46 @@ class EdgeEndpoints(StrictModel):
     stats_http: str = Field("127.0.0.1:8088", description="host:port of GET /stats ('' to disable)")
 
 
+class TraceSourceConfig(StrictModel):
+    """One vehicle of a trace folder (``docs/trace-format.md``), replayed."""
+
+    type: Literal["trace"]
+    path: Path = Field(..., description="the trace folder")
+    vehicle: str | None = Field(None, min_length=1, description="which vehicle of the trace (default: vehicle_id)")
+
+
+class RecordingSourceConfig(StrictModel):
+    """A RealSense recording (``.db3``, or an older SDK's ``.bag``) with a camera-to-world pose sidecar."""
+
+    type: Literal["recording"]
+    path: Path = Field(..., description="the .db3/.bag recording")
+    poses: Path | None = Field(None, description="the JSON-lines pose sidecar (default: beside it, "
+                                                 "drive.db3 -> drive.poses.jsonl)")
+
+
+class RealSenseSourceConfig(StrictModel):
+    """A connected RealSense camera (it paces itself); its pose is the identity until a pose provider is wired."""
+
+    type: Literal["realsense"]
+    serial: str | None = Field(None, min_length=1, description="the camera's serial number (default: the only one)")
+
+    @field_validator("serial", mode="before")
+    @classmethod
+    def _serial_as_text(cls, value):  # YAML reads an unquoted serial number as an integer
+        return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+# Where a vehicle's frames come from, chosen by ``type``; each type has its class in livemap.sources' registry.
+SourceConfig = Annotated[Union[TraceSourceConfig, RecordingSourceConfig, RealSenseSourceConfig],
+                         Field(discriminator="type")]
+
+
 class VehicleConfig(StrictModel):
     """``livemap-vehicle``: one connected vehicle."""
 
-    vehicle_id: str = Field(..., min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
-    source: str = Field(..., description="a trace folder, a .db3/.bag recording, or realsense[:SERIAL]")
-    source_vehicle: str | None = Field(None, description="which vehicle of a trace (default: vehicle_id)")
-    poses: Path | None = Field(None, description="pose sidecar of a recording (default: beside it)")
+    vehicle_id: str = Field(..., pattern=VEHICLE_ID_PATTERN, description="letters, digits, _.:- (at most 64)")
+    source: SourceConfig = Field(..., description="{type: trace, path: DIR, vehicle: ID}, "
+                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}")
     replay: Literal["realtime", "fast"] = "realtime"
     replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
@@ -327,13 +478,7 @@ class VehicleConfig(StrictModel):
     endpoints: VehicleEndpoints = VehicleEndpoints()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
-
-
-class StaticPolicy(StrictModel):
-    """What the edge answers a control request with until the control plane lands."""
-
-    x: int = Field(1, ge=0, le=1, description="scheduled (1) or not (0)")
-    y: int = Field(3, ge=0, le=4)
+    control: VehicleControlConfig = VehicleControlConfig()
 
 
 class EdgeConfig(StrictModel):
@@ -343,8 +488,8 @@ class EdgeConfig(StrictModel):
     workers: int = Field(2, ge=1, le=64, description="parallel server queues for the stages vehicles did not run")
     queue_size: int = Field(512, ge=1, le=100_000)
     deadline_s: float = Field(1.0, gt=0.0, le=60.0, description="frames waiting longer are dropped")
-    max_message_bytes: int = Field(32 * 1024 * 1024, ge=1024, le=1 << 30)
+    max_message_bytes: int = Field(MAX_MESSAGE_BYTES, ge=1024, le=1 << 30)
     vehicle_timeout_s: float = Field(10.0, gt=0.0)
-    policy: StaticPolicy = StaticPolicy()
+    control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()

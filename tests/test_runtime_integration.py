@@ -283,7 +283,7 @@ def test_malformed_messages_are_counted_while_a_good_vehicle_goes_on(tmp_path, l
         frame = next(open_trace(long_trace).frames("cav_0"))
         inter = DataPlane(oracle_detect(OracleDetector())).vehicle_stages(frame, 3)
         inter.header["vehicle_id"] = "intruder"
-        good = wire.encode_upload(inter, seq=1)
+        good = wire.encode(wire.Upload(1, inter))
         rt.vehicles["cav_0"].wait_for(lambda: any(r["status"] == "applied" for r in records_so_far(out)), WAIT_S,
                                       "the good vehicle's first frame applied")
         recorded_before_attack = len(records_so_far(out))

@@ -64,6 +64,10 @@ def cmd_trace_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f} m"  # None: no object had valid depth
+
+
 def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
     from tools.geometry_check import check_projection
 
@@ -71,7 +75,7 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
                               tolerance_m=args.tolerance_m)
     print(f"{result['objects_checked']} mostly visible objects within {args.range_m:g} m: "
           f"{100 * result['within_tolerance_fraction']:.1f}% lifted within {args.tolerance_m:g} m of their box "
-          f"(median error {result['error_m_median']} m, p95 {result['error_m_p95']} m, "
+          f"(median error {_metres(result['error_m_median'])}, p95 {_metres(result['error_m_p95'])}, "
           f"{result['invalid_depth']} without valid depth)")
     for cls, row in result["per_class"].items():
         print(f"  {cls:<14} {row['objects']:>6} {100 * row['within_tolerance_fraction']:6.1f}%")
@@ -80,21 +84,27 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_trace_export_yolo(args: argparse.Namespace) -> int:
-    from tools.export import export_yolo
+    from tools.export import ExportError, export_yolo
 
-    summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
-                          min_visible_fraction=args.min_visible, min_box_px=args.min_box_px, overwrite=args.force,
-                          progress=not args.no_progress)
+    try:
+        summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
+                              min_visible_fraction=args.min_visible, min_box_px=args.min_box_px,
+                              overwrite=args.force, progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_trace_export_crops(args: argparse.Namespace) -> int:
-    from tools.export import export_crops
+    from tools.export import ExportError, export_crops
 
-    summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
-                           min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
-                           progress=not args.no_progress)
+    try:
+        summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
+                               min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
+                               progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -131,6 +141,36 @@ def cmd_model_info(args: argparse.Namespace) -> int:
     if args.json:
         _write_json(args.json, info)
     print(json.dumps(info, indent=2))
+    return 0
+
+
+def cmd_profile(args: argparse.Namespace) -> int:
+    from livemap.onnx_model import ModelError
+    from tools.profile import format_profile, profile_trace
+    from tools.sim.profile import load_profile, save_profile
+
+    if args.vehicle_scale <= 0 or args.edge_scale <= 0:
+        raise ConfigError("--vehicle-scale and --edge-scale must be > 0")
+    if args.from_profile:
+        if args.trace:
+            raise ConfigError("give --trace (measure) or --from PROFILE (derive), not both")
+        profile = load_profile(args.from_profile)
+    elif args.trace:
+        try:
+            profile = profile_trace(args.trace, detector=args.detector, features=args.features, vae_path=args.vae,
+                                    max_frames=args.max_frames, progress=not args.no_progress)
+        except ModelError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        raise ConfigError("--trace DIR (measure a profile) or --from PROFILE (derive one) is required")
+    profile = profile.scaled(args.vehicle_scale, args.edge_scale)
+    if args.from_profile:
+        import shlex
+
+        profile = profile.model_copy(update={"command": profile.command + " && " + shlex.join(["livemap", *sys.argv[1:]])})
+    save_profile(profile, args.out)
+    print(format_profile(profile))
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -234,6 +274,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
 
+    prof = top.add_parser("profile", help="measure what an offloading costs at each y (the simulator's tasks)")
+    prof.add_argument("--trace", help="trace folder to run the data plane over")
+    prof.add_argument("--from", dest="from_profile", metavar="PROFILE",
+                      help="derive from a measured profile instead (with --vehicle-scale / --edge-scale)")
+    prof.add_argument("--out", required=True, help="the profile (YAML)")
+    prof.add_argument("--detector", help="'oracle' or a detector .onnx (default: the shipped one, else oracle)")
+    prof.add_argument("--features", choices=("vae", "orb", "none"), help="default: vae when shipped, else none")
+    prof.add_argument("--vae", help="VAE encoder .onnx (default: the shipped one)")
+    prof.add_argument("--max-frames", type=_positive_int, default=None, help="frames per y (default: all)")
+    prof.add_argument("--vehicle-scale", "--hardware-scale", type=float, default=1.0, metavar="X",
+                      help="the vehicle's compute times x X (e.g. 3: a vehicle three times slower)")
+    prof.add_argument("--edge-scale", type=float, default=1.0, metavar="X", help="the edge's compute times x X")
+    prof.add_argument("--no-progress", action="store_true")
+    prof.set_defaults(func=cmd_profile)
+
     model = top.add_parser("model", help="inspect models").add_subparsers(dest="model_command", required=True)
     minfo = model.add_parser("info", help="a model's LiveMap metadata and parameter count")
     minfo.add_argument("model", help="an .onnx file")
@@ -243,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
-    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge decides)")
+    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge's control answer)")
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
@@ -256,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"livemap: error: {exc}", file=sys.stderr)
+        print("livemap: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("livemap: interrupted", file=sys.stderr)

@@ -84,9 +84,10 @@ def trace_source(trace_dir: Path | str, vehicle: str | None = None, replay: str 
     """The vehicle configuration's keys that make a trace its frame source: the one place that spells them.
     ``vehicle``: which of the trace's vehicles (default: the vehicle's own id); ``replay``: ``realtime`` or
     ``fast``; ``replay_start_unix_s``: the wall-clock time of trace t = 0 (vehicles replaying in step)."""
-    keys: dict = {"source": str(Path(trace_dir).resolve())}
+    source: dict = {"type": "trace", "path": str(Path(trace_dir).resolve())}
     if vehicle is not None:
-        keys["source_vehicle"] = vehicle
+        source["vehicle"] = vehicle
+    keys: dict = {"source": source}
     if replay is not None:
         keys["replay"] = replay
     if replay_start_unix_s is not None:
