@@ -31,7 +31,7 @@ from tools.processes import VEHICLE, Daemon, Supervisor, trace_source
 from tools.processes import write_config as write_daemon_config
 
 FRAMES = 8  # cav_0 of the session's small trace: 1.6 s at 5 fps
-RUN_TIMEOUT_S = 20.0
+RUN_TIMEOUT_S = 60.0  # a bound for a hang: a vehicle run took 20 s with the load average at 20 on 2 cores
 # For runs that stop before connecting (bad configuration or source): port 9 on loopback, never contacted.
 NO_ENDPOINTS = {name: "tcp://127.0.0.1:9" for name in ("upload", "deltas", "snapshots")}
 
