@@ -26,7 +26,9 @@ from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step
 from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
 
 DEFAULT_TRACE = Path(".cache/traces/default")
-STARTUP_MARGIN_S = 4.0  # the vehicles' common replay start: this long after they are launched, plus 0.5 s each
+# The vehicles' common replay start: at least this long after they are launched, or twice what the edge took
+# to start (they load the same models; on a loaded CPU that takes far longer), plus 0.5 s each.
+STARTUP_MARGIN_S = 4.0
 
 
 def ensure_trace(vehicles: int, seconds: float, progress: bool = True) -> Path:
@@ -138,7 +140,9 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     observer = None
     with Supervisor(run_dir) as supervisor:  # stops the daemons however this block ends (Ctrl-C included)
         try:
+            launched_s = time.monotonic()
             supervisor.start(EDGE, edge_config).wait_ready()
+            edge_startup_s = time.monotonic() - launched_s
             latent_dim = 0
             if data_plane["features"] == "vae":
                 from livemap.features import VaeEncoder
@@ -149,7 +153,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
             if not observer.wait_connected(10.0):
                 raise RuntimeError(f"the demo's observer could not connect to the edge's deltas at {endpoints['deltas']}")
             observer.start()
-            start_unix_s = time.time() + STARTUP_MARGIN_S + 0.5 * len(vehicle_ids)  # all replay the trace in step
+            margin_s = max(STARTUP_MARGIN_S, 2.0 * edge_startup_s) + 0.5 * len(vehicle_ids)
+            start_unix_s = time.time() + margin_s  # all replay the trace in step
             vehicles = []
             for vid in vehicle_ids:
                 config = {"vehicle_id": vid, **trace_source(trace_dir, replay="realtime",
@@ -162,6 +167,12 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                 if seconds < trace.meta.get("seconds", seconds):
                     config["max_frames"] = max(1, int(round(seconds * trace.fps)))
                 vehicles.append(supervisor.start(VEHICLE, config, name=vid))
+            start_s = time.monotonic() + (start_unix_s - time.time())
+            for vehicle in vehicles:
+                late_s = vehicle.wait_ready().ready_at_s - start_s
+                if late_s > 0:
+                    print(f"livemap demo: {vehicle.name} was ready {late_s:.1f} s after the common replay start: "
+                          f"it skips the frames before", file=sys.stderr)
             limit = time.monotonic() + seconds * 3 + 60
             for vehicle in vehicles:
                 vehicle.wait(max(1.0, limit - time.monotonic()))
