@@ -10,8 +10,8 @@ send. The frame goes to the edge (the vehicle's stages up to ``y``, then an uplo
 syncing, does not schedule this vehicle or cannot be sent to, through every stage into the local map
 (``local``). Every wait (pacing, room in flight, shutdown) receives while it waits. A small thread
 (``receiver``) owns the SUB socket only to stamp each delta with its arrival time, so a frame being processed
-does not inflate the measured latency. This module holds the sockets, signals and sd_notify; the logic is in
-``link``, ``sync``, ``ledger``, ``control`` and ``pacing``, with no socket or clock of its own.
+does not inflate the measured latency. This module holds the sockets and the signals (``notify`` sd_notify);
+the logic (``link``, ``sync``, ``ledger``, ``control``, ``pacing``) has no socket or clock of its own.
 
 The daemon starts DOWN and waits up to ``edge_timeout_s`` for the edge to come UP before its first frame.
 Frames carry this vehicle's id (a trace vehicle replayed under another ``vehicle_id`` is renamed): the edge
@@ -27,13 +27,11 @@ import dataclasses
 import itertools
 import logging
 import math
-import os
 import signal
 import sys
 import time
 from collections.abc import Iterable, Iterator
 
-import sdnotify
 import zmq
 
 from livemap import wire
@@ -47,6 +45,7 @@ from vehicle_agent.core import EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, Vehicl
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, UP
 from vehicle_agent.local import LocalFallback
+from vehicle_agent.notify import Notifier
 from vehicle_agent.pacing import Pacer
 from vehicle_agent.platform import probe_channel, probe_hardware
 from vehicle_agent.receiver import POLL_MAX_S, RECV_BATCH, DeltaReceiver
@@ -86,13 +85,7 @@ class VehicleAgent:
         self.counters = self.core.counters
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
         self.fallback = LocalFallback(plane, self.local_map, self.core.replica)
-        self.notifier = sdnotify.SystemdNotifier()
-        if self.notifier.socket is not None:  # a busy systemd must not stall the loop: a ping is dropped instead
-            self.notifier.socket.setblocking(False)
-        watchdog_usec, watchdog_pid = os.environ.get("WATCHDOG_USEC", ""), os.environ.get("WATCHDOG_PID", "")
-        ours = not watchdog_pid or watchdog_pid == str(os.getpid())
-        self.watchdog_s = int(watchdog_usec) / 2e6 if ours and watchdog_usec.isdigit() and int(watchdog_usec) else None
-        self.next_watchdog = time.monotonic()
+        self.notifier = Notifier(time.monotonic())
         self.ctx = zmq.Context()
         endpoints = config.endpoints
         identity = config.vehicle_id.encode()
@@ -130,8 +123,8 @@ class VehicleAgent:
 
     def run(self) -> int:
         self.receiver.start()
-        self._notify("READY=1")
-        self._notify(f"STATUS=waiting for the edge at {self.config.endpoints.upload}")
+        self.notifier.notify("READY=1")
+        self.notifier.notify(f"STATUS=waiting for the edge at {self.config.endpoints.upload}")
         reason = "error"  # an exception part-way: outstanding frames are lost to it
         try:
             self._wait_for_edge()
@@ -144,7 +137,7 @@ class VehicleAgent:
             self._drain(self.config.edge_timeout_s)
             reason = "no_result"
         finally:
-            self._notify("STOPPING=1")
+            self.notifier.notify("STOPPING=1")
             self.core.ledger.abandon("shutdown" if self.stopping else reason)
             self.close()
             print(self.summary(), file=sys.stderr, flush=True)
@@ -247,9 +240,7 @@ class VehicleAgent:
             if sock in events:
                 self._receive(sock, expected)
         self._publish(self.core.tick(time.monotonic_ns()))
-        if self.watchdog_s is not None and time.monotonic() >= self.next_watchdog:
-            self._notify("WATCHDOG=1")
-            self.next_watchdog = time.monotonic() + self.watchdog_s
+        self.notifier.watchdog(time.monotonic())
 
     def _receive(self, sock: zmq.Socket, expected: tuple[type, ...]) -> None:
         for _ in range(RECV_BATCH):
@@ -283,7 +274,7 @@ class VehicleAgent:
     def _publish(self, actions: list) -> None:
         for action in actions:
             if isinstance(action, Notify):
-                self._notify(action.state)
+                self.notifier.notify(action.state)
             else:
                 self.core.sent(action, self._send(self.channels[action.channel], wire.encode(action.record)),
                                time.monotonic_ns())
@@ -295,9 +286,6 @@ class VehicleAgent:
         except zmq.Again:  # no connection to the edge (IMMEDIATE), or its queue is full
             return False
         return True
-
-    def _notify(self, state: str) -> None:
-        self.notifier.notify(state)
 
     # -- the end ---------------------------------------------------------------------------------------
 
