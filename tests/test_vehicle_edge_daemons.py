@@ -81,13 +81,16 @@ def test_y4_proposals_are_accepted_by_the_real_edge(small_trace, tmp_path):
                 proc.wait(timeout=10)
     frames = len(open_trace(small_trace).frame_records("cav_0"))
     rows = [json.loads(line) for line in (tmp_path / "cav_0.jsonl").read_text().splitlines()]
-    assert [(r["index"], r["y"], r["mode"], r["status"]) for r in rows] == \
-        [(i, 4, "edge", "applied") for i in range(frames)]
-    assert final["frames_applied"] == frames, final
+    assert sorted(r["index"] for r in rows) == list(range(frames))
+    # A loaded machine may start a realtime frame a whole frame late: it is skipped, never sent.
+    applied = [r["index"] for r in rows if (r["y"], r["mode"], r["status"]) == (4, "edge", "applied")]
+    assert all((r["status"], r["reason"]) == ("skipped", "late") for r in rows if r["index"] not in applied), rows
+    assert len(applied) >= 2 and final["frames_applied"] == len(applied), final
     counters = final["map"].get("counters")
     assert counters is not None, f"the edge's GET /stats has no map counters (issue 17, item 7): {final['map']}"
-    # Every frame carried proposals; one vehicle at 5 fps has its replica at the edge's version when it matches
-    # (the delta of its previous frame arrives within the 200 ms between frames): all accepted. One may be
-    # re-matched where a loaded machine delays a delta past the next frame.
-    assert counters["proposals_accepted"] + counters["proposals_rematched"] == frames, counters
-    assert counters["proposals_accepted"] >= frames - 1, counters
+    # Every frame carried proposals. One vehicle at 5 fps has its replica at the edge's version when it matches
+    # (the delta of its previous frame arrives within the 200 ms between frames): all accepted (measured: 8 of 8
+    # idle; 3 of 3 with two busy processes on the two cores, 5 frames skipped late); one may be re-matched where
+    # a delta comes late.
+    assert counters["proposals_accepted"] + counters["proposals_rematched"] == len(applied), counters
+    assert counters["proposals_accepted"] >= len(applied) - 1, counters
