@@ -159,7 +159,8 @@ def test_covers_needs_the_same_epoch_a_reached_version_and_no_pending_snapshot()
 
 
 LATENT_DIM = 8
-# Four objects 12 m apart (classes car, person, car, bicycle) moving at known velocities; the bicycle is last seen at t = 1.2 s.
+# Four objects 12 m apart (classes car, person, car, bicycle) moving at known velocities; the bicycle is last
+# seen at t = 1.2 s.
 OBJECTS = [(2, (0.0, 0.0), (5.0, 0.0)), (0, (12.0, 3.0), (0.0, 1.2)), (2, (24.0, -4.0), (-3.0, 2.0)),
            (1, (36.0, 6.0), (0.0, -4.0))]
 

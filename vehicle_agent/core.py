@@ -28,7 +28,7 @@ from vehicle_agent.sync import ReplicaSync
 
 log = logging.getLogger("livemap.vehicle")
 
-UPLOAD, SNAPSHOTS = "upload", "snapshots"  # the connections a Send goes out on
+UPLOAD, DELTAS, SNAPSHOTS = "upload", "deltas", "snapshots"  # the connections; a Send goes out on the 1st or 3rd
 
 # Every counter the core keeps (the summary line prints the non-zero ones; send_failed_*, rejected_* by kind).
 COUNTERS = (
@@ -41,7 +41,7 @@ COUNTERS = (
 )
 
 # The records each connection takes (anything else there is an ``unexpected_type`` rejection).
-EXPECTED = {UPLOAD: (wire.Result, wire.Heartbeat, wire.ControlResponse), "deltas": (wire.DeltaMessage,),
+EXPECTED = {UPLOAD: (wire.Result, wire.Heartbeat, wire.ControlResponse), DELTAS: (wire.DeltaMessage,),
             SNAPSHOTS: (wire.SnapshotMessage,)}
 
 

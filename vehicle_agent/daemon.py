@@ -41,7 +41,7 @@ from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
-from vehicle_agent.core import EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
+from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, UP
 from vehicle_agent.local import LocalFallback
@@ -94,7 +94,7 @@ class VehicleAgent:
         self.deltas = self.receiver.loop_end
         self.snapshots = self._socket(zmq.DEALER, endpoints.snapshots, "endpoints.snapshots", identity)
         self.channels = {UPLOAD: self.upload, SNAPSHOTS: self.snapshots}
-        self.expected = {self.upload: EXPECTED[UPLOAD], self.deltas: EXPECTED["deltas"],
+        self.expected = {self.upload: EXPECTED[UPLOAD], self.deltas: EXPECTED[DELTAS],
                          self.snapshots: EXPECTED[SNAPSHOTS]}
         self.poller = zmq.Poller()
         for sock in self.expected:
