@@ -380,7 +380,35 @@ class StaticPolicyConfig(StrictModel):
     y: int = Field(3, ge=0, le=4, description="partition point")
 
 
-PolicyConfig = Annotated[Union[StaticPolicyConfig], Field(discriminator="type")]
+class EdgeOffloadingPolicyConfig(StrictModel):
+    """EO (the paper's baseline): every vehicle scheduled, every frame offloaded raw (y = 0)."""
+
+    type: Literal["eo"] = "eo"
+
+
+class LocalProcessingPolicyConfig(StrictModel):
+    """LP (the paper's baseline): every vehicle scheduled, every stage it can on the vehicle (y = 4)."""
+
+    type: Literal["lp"] = "lp"
+
+
+class RandomOffloadingPolicyConfig(StrictModel):
+    """RO (the paper's baseline): every vehicle scheduled, a random y at every decision."""
+
+    type: Literal["ro"] = "ro"
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="None: unseeded (the simulator gives its seed)")
+    choices: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="the partition points drawn from")
+
+    @field_validator("choices")
+    @classmethod
+    def _partition_points(cls, choices: list[int]) -> list[int]:
+        if any(not 0 <= y <= 4 for y in choices):
+            raise ValueError("every choice must be a partition point 0..4")
+        return choices
+
+
+PolicyConfig = Annotated[Union[StaticPolicyConfig, EdgeOffloadingPolicyConfig, LocalProcessingPolicyConfig,
+                               RandomOffloadingPolicyConfig], Field(discriminator="type")]
 
 
 class EdgeControlConfig(StrictModel):

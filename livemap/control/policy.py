@@ -110,7 +110,11 @@ class EdgeChooser:
         return edge
 
 
-POLICIES = {"static": StaticPolicy}  # PolicyConfig's `type` -> the class
+from livemap.control.baselines import (EdgeOffloadingPolicy, LocalProcessingPolicy,  # noqa: E402 (they
+                                       RandomOffloadingPolicy)  # import Decision from here)
+
+POLICIES = {"static": StaticPolicy, "eo": EdgeOffloadingPolicy, "lp": LocalProcessingPolicy,
+            "ro": RandomOffloadingPolicy}  # PolicyConfig's `type` -> the class
 CHOOSERS = {"edge": EdgeChooser}  # ChooserConfig's `type` -> the class
 
 
