@@ -35,6 +35,8 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Mapping
+from heapq import heapify, heappop, heappush
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -169,6 +171,7 @@ class Simulation:
         n = config.vehicles
         self.n = n
         self.ids = vehicle_ids or [f"v{i}" for i in range(n)]
+        self.index = {v: i for i, v in enumerate(self.ids)}
         self.rng = np.random.default_rng(config.seed)
         self.step_ms = config.step_ms
         self.step_s = config.step_ms / 1000.0
@@ -188,36 +191,43 @@ class Simulation:
         self.up_hz_step = config.uplink_bandwidth_mhz * 1e6 * self.step_s  # Hz x one step's seconds
         self.down_hz_step = config.downlink_bandwidth_mhz * 1e6 * self.step_s
 
-        # task state, one entry per vehicle
-        self.stage = np.full(n, ONBOARD, np.int8)
-        self.fixed_end = np.full(n, np.inf)  # the step an onboard or edge compute ends (inf: in neither)
-        self.up_tag = np.full(n, np.inf)  # the uplink virtual clock at which the transfer ends (inf: not sending)
-        self.down_tag = np.full(n, np.inf)
+        # Task state, one entry per vehicle: what transfers need in bulk (channel syncs) in numpy arrays, what one
+        # event reads or writes in lists (a list item is several times cheaper to touch than an array's).
+        self.stage = [ONBOARD] * n
+        self.task_x = [0] * n
+        self.task_y = [0] * n
+        self.t_start = [0] * n  # steps
+        self.t_onboard_end = [0] * n
+        self.t_up_end = [0] * n
+        self.t_edge_start = [0] * n
+        self.t_edge_end = [0] * n
+        self.task_up_bits = [0.0] * n
+        self.task_edge_steps = [0] * n
+        self.task_down_bits = [0.0] * n
         self.up_bits = np.zeros(n)  # bits left at the last sync
         self.down_bits = np.zeros(n)
-        self.up_vsync = np.zeros(n)  # the virtual clock at that sync
+        self.up_vsync = np.zeros(n)  # the link's virtual clock at that sync
         self.down_vsync = np.zeros(n)
-        self.task_x = np.zeros(n, np.int8)
-        self.task_y = np.zeros(n, np.int8)
-        self.t_start = np.zeros(n, np.int64)  # steps
-        self.t_onboard_end = np.zeros(n, np.int64)
-        self.t_up_end = np.zeros(n, np.int64)
-        self.t_edge_start = np.zeros(n, np.int64)
-        self.t_edge_end = np.zeros(n, np.int64)
-        self.task_up_bits = np.zeros(n)
-        self.task_edge_steps = np.zeros(n, np.int64)
-        self.task_down_bits = np.zeros(n)
+        # The next events: (step, vehicle) of onboard and edge compute ends; (virtual clock, vehicle) of transfer
+        # ends. Every entry is live (a stage is never cut short); a channel sync rebuilds the transfer heaps.
+        self.fixed_heap: list[tuple[int, int]] = []
+        self.up_heap: list[tuple[float, int]] = []
+        self.down_heap: list[tuple[float, int]] = []
         self.dec_x = np.ones(n, np.int8)  # the decision in force for each vehicle's next task
         self.dec_y = np.full(n, LOCAL_PARTITION, np.int8)
+        self._dec_x = self.dec_x.tolist()
+        self._dec_y = self.dec_y.tolist()
         self.frames = [0] * n
         self.latency_last_ms: list[float | None] = [None] * n
         self.y_last: list[int | None] = [None] * n
         self.server_free = [0] * config.servers  # the step each server's queue is worked off
-        self.v_up = 0.0  # virtual clocks (Hz s per transmitting vehicle since the last channel sync)
+        self.v_up = 0.0  # virtual clocks: Hz s each transmitting vehicle was given since the last channel sync
         self.v_down = 0.0
-        self.n_up = self.n_down = self.n_edge = 0
+        self.n_edge = 0
         self.se_up = np.zeros(n)
         self.se_down = np.zeros(n)
+        self._se_up: list[float] = [0.0] * n
+        self._se_down: list[float] = [0.0] * n
         self.rssi_dbm = np.zeros(n)
         self.pending: deque[int] = deque()  # vehicles waiting for their next y (external_y)
         self.completed_since: list[tuple[int, float]] = []  # (vehicle, latency_ms) since the last take_completed
@@ -232,7 +242,7 @@ class Simulation:
         self.coverage_samples: list[float] = []
         self.scheduled_samples: list[float] = []
         self.macro_steps = 0
-        self._u = np.empty(0)  # pre-drawn uniforms for sampling profile rows
+        self._u: list[float] = []  # pre-drawn uniforms for sampling profile rows
         self._u_next = 0
         self.wall_s = 0.0
         self._started = False
@@ -257,21 +267,27 @@ class Simulation:
     def done(self) -> bool:
         return self.now >= self.end_step and not self.pending
 
+    @property
+    def n_up(self) -> int:
+        return len(self.up_heap)
+
+    @property
+    def n_down(self) -> int:
+        return len(self.down_heap)
+
     def advance(self, until_s: float | None = None) -> bool:
         """Run to ``until_s`` (default: the end). False if it stopped early for a pending decision."""
         t0 = time.perf_counter()
         end = self.end_step if until_s is None else min(self.end_step, _steps(until_s * 1000.0, self.step_ms))
-        with np.errstate(divide="ignore", invalid="ignore"):  # a channel of SE 0: a transfer that never ends
-            self.start()
-            reached = self._run_to(end)
+        self.start()
+        reached = self._run_to(end)
         self.wall_s += time.perf_counter() - t0
         return reached
 
     def decide_pending(self, y: int) -> int:
         """Start the first pending vehicle's next task at ``y`` (external_y); returns the vehicle."""
         i = self.pending.popleft()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self._start_task(i, 1, int(y))
+        self._start_task(i, 1, int(y))
         return i
 
     def run(self, progress: bool = False) -> SimResult:
@@ -286,7 +302,7 @@ class Simulation:
         return self.result()
 
     def _run_to(self, end: int) -> bool:
-        fixed_end, up_tag, down_tag = self.fixed_end, self.up_tag, self.down_tag
+        fixed_heap, up_heap, down_heap = self.fixed_heap, self.up_heap, self.down_heap
         while True:
             if self.pending:
                 return False
@@ -294,18 +310,17 @@ class Simulation:
             if now >= end:
                 return True
             nxt = min(end, self.next_decision, self.next_channel, self.next_coverage)
-            kf = fixed_end.min()
-            if kf < nxt:
-                nxt = int(kf)
+            if fixed_heap and fixed_heap[0][0] < nxt:
+                nxt = fixed_heap[0][0]
             share_up = share_down = 0.0
-            if self.n_up:
-                share_up = self.up_hz_step / self.n_up
-                gap = (up_tag.min() - self.v_up - TOL) / share_up
+            if up_heap:
+                share_up = self.up_hz_step / len(up_heap)
+                gap = (up_heap[0][0] - self.v_up - TOL) / share_up
                 if gap < nxt - now:
                     nxt = now + max(1, math.ceil(gap))
-            if self.n_down:
-                share_down = self.down_hz_step / self.n_down
-                gap = (down_tag.min() - self.v_down - TOL) / share_down
+            if down_heap:
+                share_down = self.down_hz_step / len(down_heap)
+                gap = (down_heap[0][0] - self.v_down - TOL) / share_down
                 if gap < nxt - now:
                     nxt = now + max(1, math.ceil(gap))
             dk = nxt - now
@@ -326,16 +341,24 @@ class Simulation:
 
     # ------------------------------------------------------------------ stages
 
+    @staticmethod
+    def _due(heap: list, limit) -> list[int]:
+        """The vehicles whose entries are at or below ``limit``, taken off the heap, in vehicle order."""
+        out = []
+        while heap and heap[0][0] <= limit:
+            out.append(heappop(heap)[1])
+        out.sort()
+        return out
+
     def _transitions(self) -> None:
-        """Every stage that ends at this step, in order (a zero-length stage hands on within the step)."""
+        """Every stage that ends at this step, in order (a zero-length stage hands on within the step); events
+        of one step are taken in vehicle order."""
         now = self.now
-        fixed_end, up_tag, down_tag = self.fixed_end, self.up_tag, self.down_tag
         again = True
         while again:
             again = False
-            if fixed_end.min() <= now:
-                for i in np.flatnonzero(fixed_end <= now).tolist():
-                    fixed_end[i] = np.inf
+            if self.fixed_heap and self.fixed_heap[0][0] <= now:
+                for i in self._due(self.fixed_heap, now):
                     if self.stage[i] == ONBOARD:
                         self.t_onboard_end[i] = now
                         if self.task_x[i] == 0:
@@ -346,25 +369,21 @@ class Simulation:
                         self.n_edge -= 1
                         self.t_edge_end[i] = now
                         self._enter_downlink(i)
-            if self.n_up and up_tag.min() <= self.v_up + TOL:
-                for i in np.flatnonzero(up_tag <= self.v_up + TOL).tolist():
-                    up_tag[i] = np.inf
-                    self.n_up -= 1
+            if self.up_heap and self.up_heap[0][0] <= self.v_up + TOL:
+                for i in self._due(self.up_heap, self.v_up + TOL):
                     self.t_up_end[i] = now
                     again |= self._enter_edge(i)
-            if self.n_down and down_tag.min() <= self.v_down + TOL:
-                for i in np.flatnonzero(down_tag <= self.v_down + TOL).tolist():
-                    down_tag[i] = np.inf
-                    self.n_down -= 1
+            if self.down_heap and self.down_heap[0][0] <= self.v_down + TOL:
+                for i in self._due(self.down_heap, self.v_down + TOL):
                     self._complete(i)
 
     def _enter_uplink(self, i: int) -> None:
         self.stage[i] = UPLINK
-        self.n_up += 1
         bits = self.task_up_bits[i]
         self.up_bits[i] = bits
         self.up_vsync[i] = self.v_up
-        self.up_tag[i] = self.v_up + (bits / self.se_up[i] if bits > 0 else 0.0)
+        se = self._se_up[i]
+        heappush(self.up_heap, (self.v_up + (bits / se if se > 0 else math.inf) if bits > 0 else self.v_up, i))
 
     def _enter_edge(self, i: int) -> bool:
         """Min-load assignment; True if the task's edge work is already done (zero compute, idle server)."""
@@ -372,55 +391,55 @@ class Simulation:
         free = self.server_free
         s = min(range(len(free)), key=lambda k: max(free[k], now))  # least queued work; ties: lowest index
         start = max(free[s], now)
-        end = start + int(self.task_edge_steps[i])
+        end = start + self.task_edge_steps[i]
         free[s] = end
         self.stage[i] = EDGE
         self.n_edge += 1
         self.t_edge_start[i] = start
-        self.fixed_end[i] = end
+        heappush(self.fixed_heap, (end, i))
         return end <= now
 
     def _enter_downlink(self, i: int) -> None:
         self.stage[i] = DOWNLINK
-        self.n_down += 1
         bits = self.task_down_bits[i]
         self.down_bits[i] = bits
         self.down_vsync[i] = self.v_down
-        self.down_tag[i] = self.v_down + (bits / self.se_down[i] if bits > 0 else 0.0)  # 0 bits: done now
+        se = self._se_down[i]
+        heappush(self.down_heap,
+                 (self.v_down + (bits / se if se > 0 else math.inf) if bits > 0 else self.v_down, i))
 
     def _complete(self, i: int) -> None:
         now, ms = self.now, self.step_ms
-        start, x = int(self.t_start[i]), int(self.task_x[i])
+        start, x, y = self.t_start[i], self.task_x[i], self.task_y[i]
         latency_ms = (now - start) * ms
         if x:
-            onboard_end, up_end = int(self.t_onboard_end[i]), int(self.t_up_end[i])
-            edge_start, edge_end = int(self.t_edge_start[i]), int(self.t_edge_end[i])
-            self.records.append((i, 1, int(self.task_y[i]), start * ms, latency_ms, (onboard_end - start) * ms,
+            onboard_end, up_end = self.t_onboard_end[i], self.t_up_end[i]
+            edge_start, edge_end = self.t_edge_start[i], self.t_edge_end[i]
+            self.records.append((i, 1, y, start * ms, latency_ms, (onboard_end - start) * ms,
                                  (up_end - onboard_end) * ms, (edge_start - up_end) * ms,
                                  (edge_end - edge_start) * ms, (now - edge_end) * ms))
         else:
-            self.records.append((i, 0, int(self.task_y[i]), start * ms, latency_ms, latency_ms, 0.0, 0.0, 0.0, 0.0))
+            self.records.append((i, 0, y, start * ms, latency_ms, latency_ms, 0.0, 0.0, 0.0, 0.0))
         self.frames[i] += 1
         self.latency_last_ms[i] = latency_ms
-        self.y_last[i] = int(self.task_y[i])
+        self.y_last[i] = y
         self.completed_since.append((i, latency_ms))
         self._next_task(i)
 
     def _next_task(self, i: int) -> None:
-        x = int(self.dec_x[i])
+        x = self._dec_x[i]
         if x and self.external_y:
             self.stage[i] = AWAIT
             self.pending.append(i)
         else:
-            self._start_task(i, x, int(self.dec_y[i]))
+            self._start_task(i, x, self._dec_y[i])
 
     def _uniform(self) -> float:
         if self._u_next >= len(self._u):
-            self._u = self.rng.random(4096)
+            self._u = self.rng.random(4096).tolist()
             self._u_next = 0
-        u = self._u[self._u_next]
         self._u_next += 1
-        return float(u)
+        return self._u[self._u_next - 1]
 
     def _start_task(self, i: int, x: int, y: int) -> None:
         now, ms = self.now, self.step_ms
@@ -437,7 +456,7 @@ class Simulation:
         else:  # every component on the vehicle; the paper's "maximum" y
             onboard_ms = self.local_ms[int(self._uniform() * len(self.local_ms))]
             self.task_y[i] = PARTITIONS[-1]
-        self.fixed_end[i] = now + max(1, _steps(onboard_ms, ms))  # acquisition is never free
+        heappush(self.fixed_heap, (now + max(1, _steps(onboard_ms, ms)), i))  # acquisition is never free
 
     # ------------------------------------------------------------------ periodic
 
@@ -448,37 +467,42 @@ class Simulation:
         se_up = np.maximum(np.asarray(self.channel.uplink_se_bps_hz(), np.float64), 0.0)
         se_down = np.maximum(np.asarray(self.channel.downlink_se_bps_hz(), np.float64), 0.0)
         self.rssi_dbm = np.asarray(self.channel.uplink_rssi_dbm(), np.float64)
-        for stage, bits, vsync, tag, v, se_old, se_new in (
-                (UPLINK, self.up_bits, self.up_vsync, self.up_tag, self.v_up, self.se_up, se_up),
-                (DOWNLINK, self.down_bits, self.down_vsync, self.down_tag, self.v_down, self.se_down, se_down)):
-            m = self.stage == stage
-            if m.any():
-                bits[m] = np.maximum(bits[m] - (v - vsync[m]) * se_old[m], 0.0)
-                vsync[m] = 0.0
-                tag[m] = np.where(bits[m] > 0, bits[m] / se_new[m], 0.0)
+        self._resync(self.up_heap, self.up_bits, self.up_vsync, self.v_up, self.se_up, se_up)
+        self._resync(self.down_heap, self.down_bits, self.down_vsync, self.v_down, self.se_down, se_down)
         self.v_up = self.v_down = 0.0  # rebased: the clocks stay small, so TOL stays meaningful
         self.se_up, self.se_down = se_up, se_down
+        self._se_up, self._se_down = se_up.tolist(), se_down.tolist()
 
-    def reports(self) -> dict[str, VehicleReport]:
-        """Every vehicle's state as its control request would carry it."""
-        t_s = self.now * self.step_s
-        pos = np.asarray(self.mobility.positions_m(t_s), np.float64)
-        heading = np.asarray(self.mobility.heading_rad(t_s), np.float64)
-        in_flight = (self.stage != ONBOARD) & (self.stage != AWAIT) & (self.task_x == 1)
-        return {self.ids[i]: VehicleReport(
-            vehicle_id=self.ids[i], coverage_radius_m=float(self.radii_m[i]),
-            position_m=(float(pos[i, 0]), float(pos[i, 1])), heading_rad=float(heading[i]), t_s=t_s,
-            hardware=self.hardware, channel=ChannelQuality(rssi_dbm=float(self.rssi_dbm[i])),
-            frames=self.frames[i], frames_in_flight=int(in_flight[i]), latency_ms_last=self.latency_last_ms[i],
-            y_last=self.y_last[i]) for i in range(self.n)}
+    @staticmethod
+    def _resync(heap, bits, vsync, v, se_old, se_new) -> None:
+        """A link's transfers re-timed for new SEs, its clock rebased to 0 (the heap in place)."""
+        if not heap:
+            return
+        idx = np.fromiter((i for _, i in heap), np.int64, len(heap))
+        left = np.maximum(bits[idx] - (v - vsync[idx]) * se_old[idx], 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):  # SE 0: a transfer that waits for a better channel
+            tags = np.where(left > 0, left / se_new[idx], 0.0)
+        bits[idx] = left
+        vsync[idx] = 0.0
+        heap[:] = zip(tags.tolist(), idx.tolist())
+        heapify(heap)
+
+    def reports(self) -> "FleetReports":
+        """Every vehicle's state now, as its control request would carry it."""
+        return FleetReports(self)
 
     def _decide(self) -> None:
         decisions = self.policy.decide(self.reports(), self.now * self.step_s)
-        missing = [v for v in self.ids if not isinstance(decisions.get(v), Decision)]
-        if missing:
-            raise ValueError(f"{type(self.policy).__name__} gave no decision for {missing[:4]}")
-        self.dec_x[:] = [decisions[v].x for v in self.ids]
-        self.dec_y[:] = [decisions[v].y for v in self.ids]
+        try:
+            chosen = [decisions[v] for v in self.ids]
+        except KeyError as exc:
+            raise ValueError(f"{type(self.policy).__name__} gave no decision for {exc.args[0]}") from None
+        if not all(isinstance(d, Decision) for d in chosen):
+            raise ValueError(f"{type(self.policy).__name__} answered something other than a Decision")
+        self._dec_x = [d.x for d in chosen]
+        self._dec_y = [d.y for d in chosen]
+        self.dec_x[:] = self._dec_x
+        self.dec_y[:] = self._dec_y
         self.scheduled_samples.append(float(self.dec_x.mean()))
 
     def _sample_coverage(self) -> None:
@@ -494,8 +518,39 @@ class Simulation:
 
     def result(self) -> SimResult:
         tasks = np.array(self.records, dtype=_TASK_DTYPE) if self.records else np.zeros(0, _TASK_DTYPE)
-        offloading = (self.task_x == 1) & (self.stage != AWAIT)
-        ages = (self.now - self.t_start[offloading]) * self.step_ms
+        ages = np.array([(self.now - t) * self.step_ms for t, x, stage in zip(self.t_start, self.task_x, self.stage)
+                         if x == 1 and stage != AWAIT], np.float64)
         return SimResult(config=self.config, tasks=tasks, coverage=np.asarray(self.coverage_samples),
-                         scheduled_ratio=np.asarray(self.scheduled_samples), unfinished_age_ms=ages.astype(float),
+                         scheduled_ratio=np.asarray(self.scheduled_samples), unfinished_age_ms=ages,
                          sim_s=self.now * self.step_s, wall_s=self.wall_s, macro_steps=self.macro_steps)
+
+
+class FleetReports(Mapping):
+    """Every vehicle's ``VehicleReport`` at one moment, built when a policy reads it (the baselines read only
+    the ids, and a thousand reports every decision would cost more than the rest of the simulation)."""
+
+    def __init__(self, sim: Simulation):
+        self.t_s = sim.now * sim.step_s
+        self.pos = np.asarray(sim.mobility.positions_m(self.t_s), np.float64).tolist()
+        self.heading = np.asarray(sim.mobility.heading_rad(self.t_s), np.float64).tolist()
+        self.rssi = sim.rssi_dbm.tolist()
+        self.radii = sim.radii_m.tolist()
+        self.in_flight = [int(x == 1 and stage not in (ONBOARD, AWAIT)) for x, stage in zip(sim.task_x, sim.stage)]
+        self.frames, self.latency, self.y_last = list(sim.frames), list(sim.latency_last_ms), list(sim.y_last)
+        self.hardware = sim.hardware
+        self.ids = sim.ids
+        self.index = sim.index
+
+    def __getitem__(self, vehicle_id: str) -> VehicleReport:
+        i = self.index[vehicle_id]
+        return VehicleReport(vehicle_id=vehicle_id, coverage_radius_m=self.radii[i],
+                             position_m=(self.pos[i][0], self.pos[i][1]), heading_rad=self.heading[i], t_s=self.t_s,
+                             hardware=self.hardware, channel=ChannelQuality(rssi_dbm=self.rssi[i]),
+                             frames=self.frames[i], frames_in_flight=self.in_flight[i],
+                             latency_ms_last=self.latency[i], y_last=self.y_last[i])
+
+    def __iter__(self):
+        return iter(self.ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
