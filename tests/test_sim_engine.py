@@ -238,7 +238,7 @@ def test_coverage_is_the_scheduled_union_over_the_whole():
     # two equal circles a radius apart: the lens is (2 pi / 3 - sqrt(3) / 2) r^2 of each
     lens = 2 * math.pi / 3 - math.sqrt(3) / 2
     ratio = coverage_ratio(np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([1.0, 1.0]), np.array([True, False]))
-    assert ratio == pytest.approx(math.pi / (2 * math.pi - lens), rel=2e-3)  # 64-gons: 0.16% short each
+    assert ratio == pytest.approx(math.pi / (2 * math.pi - lens), rel=1e-12)
     assert coverage_ratio(pos, r, np.array([True] * 3)) == 1.0
     assert coverage_ratio(pos, r, np.array([False] * 3)) == 0.0
 

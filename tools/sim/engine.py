@@ -20,7 +20,8 @@ What it models:
 * **Latency** of a task: from the start of its onboard work to the end of its downlink, with its components
   (onboard, uplink, edge queue, edge compute, downlink). The uplink has no queue: sharing makes it slower, and a
   transfer starts at once.
-* **Coverage** per time slot: the area of the union of the scheduled vehicles' circles over that of all vehicles'.
+* **Coverage** per time slot: the area of the union of the scheduled vehicles' circles over that of all vehicles'
+  (exact, with the scheduler's geometry, ``livemap.control.coverage``).
 
 Every state change happens on a multiple of ``step_ms`` (the paper's 1 ms: a stage that ends within a step ends at
 that step's end), and the rates change only at step boundaries. The engine computes the step at which the next
@@ -42,6 +43,7 @@ from typing import Protocol
 
 import numpy as np
 
+from livemap.control.coverage import union_area_m2
 from livemap.control.policy import ChannelQuality, Decision, Hardware, Policy, VehicleReport
 from livemap.partition import LOCAL_PARTITION, PARTITIONS
 from tools.sim.config import SimConfig
@@ -77,21 +79,14 @@ def _steps(ms: float, step_ms: float) -> int:
 
 
 def coverage_ratio(positions_m: np.ndarray, radii_m: np.ndarray, scheduled: np.ndarray) -> float:
-    """Area of the union of the scheduled vehicles' circles over the area of the union of all circles.
-
-    shapely (GEOS) unions the circles as 64-gons: a robust union of many overlapping shapes from a well-kept
-    library; the polygon's area is 0.16% short of the circle's, on both sides of the ratio alike. All or none
-    scheduled is exact (1 or 0) without a union."""
-    import shapely
-
+    """Area of the union of the scheduled vehicles' circles over the area of the union of all circles (exact:
+    ``livemap.control.coverage``, the scheduler's own geometry). All or none scheduled: 1 or 0 without a union."""
     n_scheduled = int(np.count_nonzero(scheduled))
     if n_scheduled == len(scheduled):
         return 1.0
     if n_scheduled == 0:
         return 0.0
-    circles = shapely.buffer(shapely.points(positions_m), radii_m, quad_segs=16)
-    total = shapely.union_all(circles).area
-    return float(shapely.union_all(circles[scheduled]).area / total)
+    return float(union_area_m2(positions_m[scheduled], radii_m[scheduled]) / union_area_m2(positions_m, radii_m))
 
 
 @dataclass
