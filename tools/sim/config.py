@@ -18,6 +18,17 @@ from livemap.config import PolicyConfig, StaticPolicyConfig, StrictModel
 DEFAULT_PROFILE = Path(__file__).parent / "profiles" / "default.yaml"
 
 
+class SimMobilityConfig(StrictModel):
+    """Where the vehicles drive (``tools.sim.mobility``): SUMO traffic on a trace generator's scenario, or a SUMO
+    FCD file replayed."""
+
+    scenario: Literal["intersection", "highway", "grid"] = "intersection"
+    background_vehicles: int = Field(30, ge=0, le=5000, description="other SUMO traffic among the connected ones")
+    step_s: float = Field(0.1, gt=0.0, le=10.0, description="SUMO's step: positions sampled this often")
+    warmup_s: float = Field(20.0, ge=0.0, le=3600.0, description="SUMO time before the simulation's t = 0")
+    fcd: Path | None = Field(None, description="a SUMO --fcd-output file to replay instead (its first vehicles)")
+
+
 class SimConfig(StrictModel):
     """One simulated automotive edge network: vehicles, servers, radio, the control policy and the run."""
 
@@ -40,8 +51,7 @@ class SimConfig(StrictModel):
                                                                                "this often")
     coverage_interval_s: float = Field(1.0, gt=0.0, le=3600.0, description="a coverage time slot")
     profile: Path | None = Field(None, description="task profile (livemap profile); default: the committed one")
-    scenario: Literal["intersection", "highway", "grid"] = Field("intersection",
-                                                                 description="SUMO scenario of the mobility")
+    mobility: SimMobilityConfig = SimMobilityConfig()
     policy: PolicyConfig = StaticPolicyConfig()
 
     @model_validator(mode="after")

@@ -120,8 +120,10 @@ class SimResult:
             out["latency_cdf"] = []
             out["components_ms"] = None
             out["tasks_per_y"] = {int(y): 0 for y in PARTITIONS}
-        out["local_latency_ms_mean"] = _r(local["latency_ms"].mean()) if len(local) else None
         ages = self.unfinished_age_ms
+        out["local_latency_ms_mean"] = _r(local["latency_ms"].mean()) if len(local) else None
+        everything = np.concatenate([lat, ages])  # an unfinished task's latency is at least its age
+        out["latency_ms_mean_at_least"] = _r(everything.mean()) if len(everything) else None
         out["unfinished"] = {"tasks": int(len(ages)), "age_ms_mean": _r(ages.mean()) if len(ages) else None,
                              "age_ms_max": _r(ages.max()) if len(ages) else None}
         cov = self.coverage
@@ -225,7 +227,7 @@ class Simulation:
         self._se_down: list[float] = [0.0] * n
         self.rssi_dbm = np.zeros(n)
         self.pending: deque[int] = deque()  # vehicles waiting for their next y (external_y)
-        self.completed_since: list[tuple[int, float]] = []  # (vehicle, latency_ms) since the last take_completed
+        self.completed_since: list[tuple[int, int, float]] = []  # (vehicle, x, latency_ms): take_completed()
 
         self.now = 0  # steps
         self.end_step = _steps(config.seconds * 1000.0, self.step_ms)
@@ -418,7 +420,8 @@ class Simulation:
         self.frames[i] += 1
         self.latency_last_ms[i] = latency_ms
         self.y_last[i] = y
-        self.completed_since.append((i, latency_ms))
+        if self.external_y:  # the Env reads them; a plain run keeps only the records
+            self.completed_since.append((i, x, latency_ms))
         self._next_task(i)
 
     def _next_task(self, i: int) -> None:
@@ -504,8 +507,8 @@ class Simulation:
         pos = np.asarray(self.mobility.positions_m(self.now * self.step_s), np.float64)
         self.coverage_samples.append(coverage_ratio(pos, self.radii_m, self.dec_x == 1))
 
-    def take_completed(self) -> list[tuple[int, float]]:
-        """(vehicle, latency_ms) of the tasks completed since the last call."""
+    def take_completed(self) -> list[tuple[int, int, float]]:
+        """(vehicle, x, latency_ms) of the tasks completed since the last call."""
         out, self.completed_since = self.completed_since, []
         return out
 
