@@ -188,6 +188,62 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------- sim
+
+# `livemap sim` flags -> the SimConfig keys they set
+_SIM_FLAGS = {"vehicles": ("vehicles",), "servers": ("servers",), "radius_m": ("radius_m",), "beta": ("beta",),
+              "seconds": ("seconds",), "seed": ("seed",), "step_ms": ("step_ms",), "profile": ("profile",),
+              "bandwidth_mhz": ("uplink_bandwidth_mhz", "downlink_bandwidth_mhz"),
+              "scenario": ("mobility.scenario",), "fcd": ("mobility.fcd",)}
+
+
+def _sim_config(args: argparse.Namespace):
+    from tools.sim.config import SimConfig
+
+    values: dict = {}
+    for flag, keys in _SIM_FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            values.update({key: str(value) if isinstance(value, Path) else value for key in keys})
+    if getattr(args, "algo", None):
+        values["policy"] = {"type": args.algo}  # the whole section: another policy's keys do not carry over
+    return load_config(args.config, SimConfig, args.set, values=values)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from tools.sim.run import format_summary, run_config
+
+    config = _sim_config(args)
+    if args.sim_command == "sweep":
+        return _cmd_sim_sweep(args, config)
+    summary = run_config(config, progress=not args.no_progress)
+    print(format_summary(summary))
+    _write_json(args.json, summary)
+    return 0
+
+
+def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
+    from livemap.control.policy import POLICIES
+    from tools.sim.run import sweep, write_sweep
+
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    unknown = [a for a in algos if a not in POLICIES]
+    if not algos or unknown:
+        raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(POLICIES)}, got {args.algos!r}")
+    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress)
+    stem = Path(args.out) / f"sweep-{args.param}"
+    csv_path, png_path = stem.with_suffix(".csv"), stem.with_suffix(".png")
+    write_sweep(rows, csv_path, png_path,
+                title=f"{config.vehicles} vehicles, {config.servers} servers, {config.uplink_bandwidth_mhz:g} MHz, "
+                      f"{config.seconds:g} s, seed {config.seed} (the swept one varies)")
+    for r in rows:
+        mean = "n/a" if r["latency_mean_ms"] is None else f"{r['latency_mean_ms']:.1f}"
+        print(f"{args.param}={r['value']:g} {r['algo']}: mean latency {mean} ms over {r['tasks']} tasks"
+              f" ({r['unfinished']} unfinished), coverage {r['coverage_mean']:.3f}")
+    print(f"wrote {csv_path} and {png_path}")
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- parser
 
 
@@ -294,6 +350,36 @@ def build_parser() -> argparse.ArgumentParser:
     minfo.add_argument("model", help="an .onnx file")
     minfo.add_argument("--json", metavar="PATH", help="also write it as JSON")
     minfo.set_defaults(func=cmd_model_info)
+
+    from livemap.control.policy import POLICIES
+
+    sim_common = argparse.ArgumentParser(add_help=False)  # the flags of `sim` and of `sim sweep` (after `sweep`)
+    sim_common.add_argument("--config", help="YAML simulator settings (tools.sim.config.SimConfig)")
+    sim_common.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                            help="override a setting, e.g. decision_interval_s=1 (repeatable)")
+    sim_common.add_argument("--vehicles", type=int, help="connected vehicles (default 50)")
+    sim_common.add_argument("--servers", type=int, help="edge servers (default 5)")
+    sim_common.add_argument("--bandwidth-mhz", type=float, help="uplink and downlink bandwidth each (default 0.1)")
+    sim_common.add_argument("--radius-m", type=float, help="coverage radius of every vehicle (default 50)")
+    sim_common.add_argument("--beta", type=float, help="coverage constraint (default 0.8)")
+    sim_common.add_argument("--seconds", type=float, help="simulated seconds (default 60)")
+    sim_common.add_argument("--seed", type=_positive_int)
+    sim_common.add_argument("--step-ms", type=float, help="simulation step (default 1)")
+    sim_common.add_argument("--profile", type=Path, help="task profile (default: tools/sim/profiles/default.yaml)")
+    sim_common.add_argument("--scenario", choices=("intersection", "highway", "grid"), help="SUMO scenario")
+    sim_common.add_argument("--fcd", type=Path, help="replay a SUMO FCD file instead of running SUMO")
+    sim_common.add_argument("--no-progress", action="store_true")
+    sim = top.add_parser("sim", parents=[sim_common],
+                         help="the paper's network simulator: latency and coverage of a control policy")
+    sim.add_argument("--algo", choices=sorted(POLICIES), help="the control policy (default: the configuration's)")
+    sim.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    sim.set_defaults(func=cmd_sim, sim_command=None)
+    sim_sub = sim.add_subparsers(dest="sim_command")
+    sw = sim_sub.add_parser("sweep", parents=[sim_common], help="one parameter over values, per algorithm: CSV and plot")
+    sw.add_argument("--param", required=True, choices=("vehicles", "bandwidth-mhz", "servers"))
+    sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
+    sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
+    sw.add_argument("--out", default="out/sim", help="folder for sweep-PARAM.csv and .png (default out/sim)")
 
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
