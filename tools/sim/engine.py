@@ -386,8 +386,9 @@ class Simulation:
         """Min-load assignment; True if the task's edge work is already done (zero compute, idle server)."""
         now = self.now
         free = self.server_free
-        s = min(range(len(free)), key=lambda k: max(free[k], now))  # least queued work; ties: lowest index
-        start = max(free[s], now)
+        least = min(free)  # the least queued work: the earliest free; among idle servers (no work), the first
+        s = free.index(least) if least > now else next(k for k, f in enumerate(free) if f <= now)
+        start = max(least, now)
         end = start + self.task_edge_steps[i]
         free[s] = end
         self.stage[i] = EDGE
