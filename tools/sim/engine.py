@@ -338,40 +338,45 @@ class Simulation:
 
     # ------------------------------------------------------------------ stages
 
-    @staticmethod
-    def _due(heap: list, limit) -> list[int]:
-        """The vehicles whose entries are at or below ``limit``, taken off the heap, in vehicle order."""
-        out = []
-        while heap and heap[0][0] <= limit:
-            out.append(heappop(heap)[1])
-        out.sort()
-        return out
-
     def _transitions(self) -> None:
         """Every stage that ends at this step, in order (a zero-length stage hands on within the step); events
-        of one step are taken in vehicle order."""
+        of one step are taken in vehicle order (a compute heap pops equal steps by vehicle already)."""
         now = self.now
+        fixed, up, down = self.fixed_heap, self.up_heap, self.down_heap
+        stage, task_x = self.stage, self.task_x
         again = True
         while again:
             again = False
-            if self.fixed_heap and self.fixed_heap[0][0] <= now:
-                for i in self._due(self.fixed_heap, now):
-                    if self.stage[i] == ONBOARD:
-                        self.t_onboard_end[i] = now
-                        if self.task_x[i] == 0:
-                            self._complete(i)
-                        else:
-                            self._enter_uplink(i)
-                    else:  # EDGE
-                        self.n_edge -= 1
-                        self.t_edge_end[i] = now
-                        self._enter_downlink(i)
-            if self.up_heap and self.up_heap[0][0] <= self.v_up + TOL:
-                for i in self._due(self.up_heap, self.v_up + TOL):
+            while fixed and fixed[0][0] <= now:
+                i = heappop(fixed)[1]
+                if stage[i] == ONBOARD:
+                    self.t_onboard_end[i] = now
+                    if task_x[i] == 0:
+                        self._complete(i)
+                    else:
+                        self._enter_uplink(i)
+                else:  # EDGE
+                    self.n_edge -= 1
+                    self.t_edge_end[i] = now
+                    self._enter_downlink(i)
+            if up and up[0][0] <= self.v_up + TOL:
+                limit = self.v_up + TOL
+                due = [heappop(up)[1]]
+                while up and up[0][0] <= limit:
+                    due.append(heappop(up)[1])
+                if len(due) > 1:
+                    due.sort()
+                for i in due:
                     self.t_up_end[i] = now
                     again |= self._enter_edge(i)
-            if self.down_heap and self.down_heap[0][0] <= self.v_down + TOL:
-                for i in self._due(self.down_heap, self.v_down + TOL):
+            if down and down[0][0] <= self.v_down + TOL:
+                limit = self.v_down + TOL
+                due = [heappop(down)[1]]
+                while down and down[0][0] <= limit:
+                    due.append(heappop(down)[1])
+                if len(due) > 1:
+                    due.sort()
+                for i in due:
                     self._complete(i)
 
     def _enter_uplink(self, i: int) -> None:
@@ -477,7 +482,7 @@ class Simulation:
         """A link's transfers re-timed for new SEs, its clock rebased to 0 (the heap in place)."""
         if not heap:
             return
-        idx = np.fromiter((i for _, i in heap), np.int64, len(heap))
+        idx = np.array([i for _, i in heap], np.int64)
         left = np.maximum(bits[idx] - (v - vsync[idx]) * se_old[idx], 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):  # SE 0: a transfer that waits for a better channel
             tags = np.where(left > 0, left / se_new[idx], 0.0)
