@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from livemap.config import ConfigError
+from livemap.config import ConfigError, validate_config
 from livemap.control.policy import build_policy
 from tools.sim.config import SimConfig
 from tools.sim.engine import Simulation
@@ -105,10 +105,7 @@ def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], pr
     for value, algo in tqdm(runs, desc=f"sweep {param}", disable=not progress):
         update = {key: (int(value) if key in ("vehicles", "servers") else float(value)) for key in SWEEP_PARAMS[param]}
         data = {**base.model_dump(), **update, "policy": {"type": algo}}
-        try:
-            config = SimConfig.model_validate(data)
-        except ValueError as exc:
-            raise ConfigError(f"--param {param}={value:g}: {exc}") from None
+        config = validate_config(SimConfig, data, f"--param {param}={value:g}")
         s = run_config(config)
         lat = s["latency_ms"] or {}
         rows.append({"param": param, "value": value, "algo": algo, "seed": base.seed, "tasks": s["tasks"],
