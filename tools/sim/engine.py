@@ -51,6 +51,7 @@ from tools.sim.profile import EDGE_COMBINE, Profile
 
 ONBOARD, UPLINK, EDGE, DOWNLINK, AWAIT = 0, 1, 2, 3, 4  # a vehicle's task stage (AWAIT: waiting for its y)
 TOL = 1e-7  # virtual-clock slack (Hz s): a transfer within it of done is done (float rounding, not physics)
+REBASE_HZ_S = 1e6  # a link's clock is rebased before it grows past this, so that TOL stays above its rounding
 COMPONENTS = ("onboard_ms", "uplink_ms", "edge_queue_ms", "edge_compute_ms", "downlink_ms")
 
 
@@ -188,8 +189,8 @@ class Simulation:
         self.up_hz_step = config.uplink_bandwidth_mhz * 1e6 * self.step_s  # Hz x one step's seconds
         self.down_hz_step = config.downlink_bandwidth_mhz * 1e6 * self.step_s
 
-        # Task state, one entry per vehicle: what transfers need in bulk (channel syncs) in numpy arrays, what one
-        # event reads or writes in lists (a list item is several times cheaper to touch than an array's).
+        # Task state, one entry per vehicle, in lists: an event touches a few entries, and a list item is several
+        # times cheaper to read or write than an array's.
         self.stage = [ONBOARD] * n
         self.task_x = [0] * n
         self.task_y = [0] * n
@@ -201,10 +202,10 @@ class Simulation:
         self.task_up_bits = [0.0] * n
         self.task_edge_steps = [0] * n
         self.task_down_bits = [0.0] * n
-        self.up_bits = np.zeros(n)  # bits left at the last sync
-        self.down_bits = np.zeros(n)
-        self.up_vsync = np.zeros(n)  # the link's virtual clock at that sync
-        self.down_vsync = np.zeros(n)
+        self.up_bits = [0.0] * n  # bits left at the last sync
+        self.down_bits = [0.0] * n
+        self.up_vsync = [0.0] * n  # the link's virtual clock at that sync
+        self.down_vsync = [0.0] * n
         # The next events: (step, vehicle) of onboard and edge compute ends; (virtual clock, vehicle) of transfer
         # ends. Every entry is live (a stage is never cut short); a channel sync rebuilds the transfer heaps.
         self.fixed_heap: list[tuple[int, int]] = []
@@ -471,25 +472,32 @@ class Simulation:
         se_up = np.maximum(np.asarray(self.channel.uplink_se_bps_hz(), np.float64), 0.0)
         se_down = np.maximum(np.asarray(self.channel.downlink_se_bps_hz(), np.float64), 0.0)
         self.rssi_dbm = np.asarray(self.channel.uplink_rssi_dbm(), np.float64)
-        self._resync(self.up_heap, self.up_bits, self.up_vsync, self.v_up, self.se_up, se_up)
-        self._resync(self.down_heap, self.down_bits, self.down_vsync, self.v_down, self.se_down, se_down)
-        self.v_up = self.v_down = 0.0  # rebased: the clocks stay small, so TOL stays meaningful
+        se_up_list, se_down_list = se_up.tolist(), se_down.tolist()
+        self.v_up = self._resync(self.up_heap, self.up_bits, self.up_vsync, self.v_up, self._se_up, se_up_list)
+        self.v_down = self._resync(self.down_heap, self.down_bits, self.down_vsync, self.v_down, self._se_down,
+                                   se_down_list)
         self.se_up, self.se_down = se_up, se_down
-        self._se_up, self._se_down = se_up.tolist(), se_down.tolist()
+        self._se_up, self._se_down = se_up_list, se_down_list
 
     @staticmethod
-    def _resync(heap, bits, vsync, v, se_old, se_new) -> None:
-        """A link's transfers re-timed for new SEs, its clock rebased to 0 (the heap in place)."""
+    def _resync(heap: list, bits: list, vsync: list, v: float, se_old: list, se_new: list) -> float:
+        """A link's transfers re-timed for new SEs (each keeps the bits it has sent); returns the link's clock,
+        rebased to 0 when the heap is rebuilt. With nothing changed (the CQI table's SE moves in steps) nothing
+        is done until the clock grows past ``REBASE_HZ_S``."""
         if not heap:
-            return
-        idx = np.array([i for _, i in heap], np.int64)
-        left = np.maximum(bits[idx] - (v - vsync[idx]) * se_old[idx], 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):  # SE 0: a transfer that waits for a better channel
-            tags = np.where(left > 0, left / se_new[idx], 0.0)
-        bits[idx] = left
-        vsync[idx] = 0.0
-        heap[:] = zip(tags.tolist(), idx.tolist())
+            return 0.0
+        if v < REBASE_HZ_S and all(se_old[i] == se_new[i] for _, i in heap):
+            return v
+        rebuilt = []
+        for tag, i in heap:
+            left = bits[i] - (v - vsync[i]) * se_old[i]
+            bits[i] = left if left > 0.0 else 0.0
+            vsync[i] = 0.0
+            se = se_new[i]
+            rebuilt.append(((bits[i] / se if se > 0.0 else math.inf) if bits[i] > 0.0 else 0.0, i))
+        heap[:] = rebuilt
         heapify(heap)
+        return 0.0
 
     def reports(self) -> "FleetReports":
         """Every vehicle's state now, as its control request would carry it."""
