@@ -224,7 +224,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
     from livemap.control.policy import POLICIES
-    from tools.sim.run import sweep, write_sweep
+    from tools.sim.run import sweep, sweep_title, write_sweep
 
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     unknown = [a for a in algos if a not in POLICIES]
@@ -233,9 +233,7 @@ def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
     rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress)
     stem = Path(args.out) / f"sweep-{args.param}"
     csv_path, png_path = stem.with_suffix(".csv"), stem.with_suffix(".png")
-    write_sweep(rows, csv_path, png_path,
-                title=f"{config.vehicles} vehicles, {config.servers} servers, {config.uplink_bandwidth_mhz:g} MHz, "
-                      f"{config.seconds:g} s, seed {config.seed} (the swept one varies)")
+    write_sweep(rows, csv_path, png_path, title=sweep_title(config, args.param))
     for r in rows:
         mean = "n/a" if r["latency_mean_ms"] is None else f"{r['latency_mean_ms']:.1f}"
         print(f"{args.param}={r['value']:g} {r['algo']}: mean latency {mean} ms over {r['tasks']} tasks"

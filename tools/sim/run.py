@@ -117,11 +117,23 @@ def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], pr
     return rows
 
 
+def sweep_title(base: SimConfig, param: str) -> str:
+    """What a sweep held fixed."""
+    fixed = {"vehicles": f"{base.vehicles} vehicles", "servers": f"{base.servers} servers",
+             "bandwidth-mhz": f"{base.uplink_bandwidth_mhz:g}/{base.downlink_bandwidth_mhz:g} MHz up/down"}
+    fixed.pop(param)
+    return ", ".join([*fixed.values(), f"{base.seconds:g} s simulated", f"seed {base.seed}"])
+
+
 def write_sweep(rows: list[dict], csv_path: Path, png_path: Path, title: str = "") -> None:
+    """The rows as CSV, and mean latency against the swept value per algorithm as a PNG. Where tasks still
+    running at the end had run longer than the finished ones took (the finished mean understates), a hollow
+    triangle marks the lower bound (``latency_mean_at_least_ms``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     with csv_path.open("w", newline="", encoding="utf-8") as f:
@@ -130,20 +142,30 @@ def write_sweep(rows: list[dict], csv_path: Path, png_path: Path, title: str = "
         writer.writerows(rows)
     param = rows[0]["param"]
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    censored = False
     for algo in dict.fromkeys(r["algo"] for r in rows):
         mine = [r for r in rows if r["algo"] == algo]
         done = [r for r in mine if r["latency_mean_ms"] is not None]
         line, = ax.plot([r["value"] for r in done], [r["latency_mean_ms"] for r in done], "o-", label=algo.upper())
-        bound = [r for r in mine if r["unfinished"] and r["latency_mean_at_least_ms"] is not None]
-        if bound:  # tasks still running at the end: the mean is at least this
-            ax.plot([r["value"] for r in bound], [r["latency_mean_at_least_ms"] for r in bound], "^", mfc="none",
-                    color=line.get_color(), label=f"{algo.upper()}: at least (unfinished tasks)")
+        bound = [r for r in mine if r["latency_mean_at_least_ms"] is not None
+                 and (r["latency_mean_ms"] is None or r["latency_mean_at_least_ms"] > r["latency_mean_ms"])]
+        if bound:
+            censored = True
+            ax.plot([r["value"] for r in bound], [r["latency_mean_at_least_ms"] for r in bound], "^", ms=8,
+                    mfc="none", color=line.get_color())
+    values = [r["value"] for r in rows]
+    if min(values) > 0 and max(values) / min(values) >= 10:
+        ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel({"vehicles": "connected vehicles", "servers": "edge servers",
                    "bandwidth-mhz": "bandwidth (MHz, uplink and downlink each)"}[param])
     ax.set_ylabel("mean latency (ms)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    handles, _ = ax.get_legend_handles_labels()
+    if censored:
+        handles.append(Line2D([], [], marker="^", ms=8, mfc="none", color="grey", ls="none",
+                              label="at least (tasks still running)"))
+    ax.legend(handles=handles, fontsize=8)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     png_path.parent.mkdir(parents=True, exist_ok=True)
