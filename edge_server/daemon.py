@@ -8,9 +8,12 @@
     vehicles <--SUB-- PUB deltas <---------------------------------------- DELTA (with the epoch)
     vehicles --DEALER--> ROUTER snapshots: SNAPSHOT_REQUEST -> SNAPSHOT
 
-The main loop has one shape: ``recv -> validate -> compute -> publish``. Every valid upload is a received
-frame and ends applied or dropped with a reason (``queue_full``, ``deadline``, ``worker_failed``, a stage's
-``PipelineError`` reason, ``stage_error``, ``shutdown``), and the vehicle is told with a ``RESULT``. Invalid
+The main loop has one shape: ``recv -> validate -> compute -> publish``. The compute has no sockets:
+``edge_server.owner.MapOwner`` (the map, the owner's own stages) around ``edge_server.frames.FrameQueue``
+(FIFO, deadline, hand-off, reorder buffer); this file receives, validates and sends what they return. Every
+valid upload is a received frame and ends applied or dropped with a reason (``queue_full``, ``deadline``,
+``worker_failed``, a stage's ``PipelineError`` reason, ``stage_error``, ``bad_feature_dim``, ``shutdown``),
+and the vehicle is told with a ``RESULT``. Invalid
 messages are counted by ``WireError.reason`` in ``messages_rejected``, logged (rate-limited) and dropped;
 the daemon carries on. A random epoch chosen at start rides in every DELTA, SNAPSHOT, HEARTBEAT and RESULT,
 so a vehicle notices a restarted edge.
@@ -21,36 +24,29 @@ Usage: ``livemap-edge --config FILE [--set key=value ...] [--print-config]`` (or
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
 import secrets
 import shutil
 import signal
 import sys
 import tempfile
-import threading
 import time
-from collections import deque
-from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import numpy as np
-import sdnotify
 import zmq
 from zmq.utils.monitor import recv_monitor_message
 
 from edge_server.control import ControlPlane
+from edge_server.notify import Notifier
+from edge_server.owner import MapOwner, Outgoing, Reply
 from edge_server.stats import LogLimiter, Stats
-from edge_server.workers import WorkerOutcome, WorkerPool
+from edge_server.stats_http import StatsServer, parse_host_port
+from edge_server.workers import WorkerPool
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS
 from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
 from livemap.control import build_policy
 from livemap.limits import is_vehicle_id
-from livemap.map import FEATURE_LATENT, LiveMap
-from livemap.partition import partition
-from livemap.pipeline import DataPlane, Intermediate, PipelineError, data_plane_from_config
+from livemap.pipeline import DataPlane, data_plane_from_config
 
 log = logging.getLogger("livemap.edge")
 
@@ -59,94 +55,11 @@ POLL_MS = 50  # the loop wakes at least this often (deadlines, worker health, si
 MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the queue is served
 WORKER_START_TIMEOUT_S = 120.0
 STATUS_EVERY_S = 5.0
+SHUTDOWN_LINGER_MS = 1000  # how long the last RESULTs (``shutdown``) and DELTAs may take to leave at exit
 
 
 class StartupError(RuntimeError):
     """The daemon could not start (a socket would not bind, a worker would not start)."""
-
-
-@dataclass
-class Pending:
-    """A received frame, from the FIFO until its RESULT is sent."""
-
-    seq: int  # arrival order: the map applies frames strictly in this order
-    identity: bytes
-    vehicle_id: str
-    frame_id: str
-    upload_seq: int  # the vehicle's own sequence number, echoed in the RESULT
-    y: int
-    received_s: float  # monotonic, at receipt
-    inter: Intermediate | None
-
-
-class Notifier:
-    """systemd's sd_notify: READY=1, STATUS= lines, STOPPING=1, and WATCHDOG=1 every third of WATCHDOG_USEC
-    (so within half of it even when a loop turn runs late) where systemd asks for it."""
-
-    def __init__(self):
-        self._notifier = sdnotify.SystemdNotifier()
-        self.enabled = bool(os.environ.get("NOTIFY_SOCKET"))
-        usec = os.environ.get("WATCHDOG_USEC", "")
-        pid = os.environ.get("WATCHDOG_PID", "")
-        self.watchdog_s = None
-        if usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
-            self.watchdog_s = int(usec) / 3e6
-        self._next_watchdog = 0.0
-
-    def notify(self, line: str) -> None:
-        if self.enabled:
-            self._notifier.notify(line)
-
-    def tick(self, now: float) -> None:
-        if self.watchdog_s is not None and now >= self._next_watchdog:
-            self.notify("WATCHDOG=1")
-            self._next_watchdog = now + self.watchdog_s
-
-
-def parse_host_port(text: str, key: str = "endpoints.stats_http") -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ConfigError(f"{key}: expected host:port (or '' to disable), got {text!r}")
-    return host, int(port)
-
-
-class _StatsHandler(BaseHTTPRequestHandler):
-    server_version = "livemap-edge"
-
-    def do_GET(self) -> None:
-        if self.path.split("?", 1)[0] != "/stats":
-            self.send_error(404, "only GET /stats is served")
-            return
-        body = json.dumps(self.server.stats.as_dict()).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def log_message(self, fmt: str, *args) -> None:
-        log.debug("stats http: " + fmt, *args)
-
-
-class StatsServer:
-    """``GET /stats`` on a ThreadingHTTPServer in a daemon thread."""
-
-    def __init__(self, host: str, port: int, stats: Stats):
-        self.httpd = ThreadingHTTPServer((host, port), _StatsHandler)
-        self.httpd.daemon_threads = True
-        self.httpd.stats = stats
-        self.address = self.httpd.server_address[:2]
-        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                       name="stats-http", daemon=True)
-
-    def start(self) -> None:
-        self.thread.start()
-
-    def stop(self) -> None:
-        self.httpd.shutdown()
-        self.httpd.server_close()
-        self.thread.join(2.0)
 
 
 class EdgeDaemon:
@@ -154,21 +67,16 @@ class EdgeDaemon:
 
     def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO"):
         self.config = config
-        self.plane = plane  # the owner's own stages: y >= 3 frames (unpacking, cleaning) need no worker
-        self.kind, self.latent_dim = plane.extraction.kind, int(plane.extraction.latent_dim)
-        self.live = LiveMap(config.map, self.kind, self.latent_dim)
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
+        self.owner = MapOwner(config, plane, self.epoch, self.stats)
+        self.live = self.owner.live
+        self.kind, self.latent_dim = self.owner.kind, self.owner.latent_dim
         self.control = ControlPlane(build_policy(config.control.policy), config.control.interval_s,
                                     config.vehicle_timeout_s)
         self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
         self.log_level = log_level
         self.stop_requested = False  # set by SIGTERM/SIGINT; the loop ends at its next turn
-        self.fifo: deque[Pending] = deque()
-        self.in_progress: dict[int, Pending] = {}  # arrival seq -> frame, dispatched or processed, not answered
-        self.finished: dict[int, WorkerOutcome] = {}  # the reorder buffer: outcomes waiting for their turn
-        self.next_seq = 1  # the next arrival sequence number to hand out
-        self.next_apply = 1  # the next arrival sequence number to apply (or answer as dropped)
         self.limiter = LogLimiter(log)
         self.notifier = Notifier()
         self.ctx = zmq.Context()
@@ -205,7 +113,7 @@ class EdgeDaemon:
         self.monitor = self.upload.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         self._tmpdir = tempfile.mkdtemp(prefix="livemap-edge-")
         self.pool = WorkerPool(self.ctx, f"ipc://{self._tmpdir}/workers", self.config.workers,
-                               self.config.data_plane.model_dump_json(), self._finish, self.stats,
+                               self.config.data_plane.model_dump_json(), self.owner.worker_done, self.stats,
                                stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level)
         self.pool.start_all()
         self._wait_for_workers()
@@ -260,8 +168,8 @@ class EdgeDaemon:
             if now >= self._next_health_s:
                 self.pool.check(now)  # crashed or stalled workers: their frames dropped, restarted
                 self._next_health_s = now + 0.1
-            self.dispatch()  # compute: FIFO -> least-loaded worker, or the owner's own stages for y >= 3
-            self.apply_in_order()  # compute + publish: map, DELTA, RESULT, strictly in arrival order
+            # compute: FIFO -> least-loaded worker or the owner's own stages; map -> DELTA, RESULT in arrival order
+            self.send(self.owner.step(time.monotonic(), self.pool))
             self.housekeeping(now)
         self.shutdown()
         return 0
@@ -331,19 +239,10 @@ class EdgeDaemon:
             self._send_result(identity, frame_id, seq, "rejected", exc.reason)
 
     def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float) -> None:
-        inter, upload_seq, frame_id = msg.intermediate, msg.seq, msg.frame_id
         if msg.vehicle_id != vehicle_id:
-            self._send_result(identity, frame_id, upload_seq, "rejected", "identity_mismatch")
+            self._send_result(identity, msg.frame_id, msg.seq, "rejected", "identity_mismatch")
             raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
-        self.stats.seen(vehicle_id, now)
-        self.stats.received(vehicle_id)
-        if len(self.fifo) >= self.config.queue_size:
-            self.stats.dropped(vehicle_id, "queue_full")
-            self.limiter.warning("drop:queue_full", "queue full (%d): frame %s dropped", len(self.fifo), frame_id)
-            self._send_result(identity, frame_id, upload_seq, "dropped", "queue_full")
-            return
-        self.fifo.append(Pending(self.next_seq, identity, vehicle_id, frame_id, upload_seq, inter.y, now, inter))
-        self.next_seq += 1
+        self.send(self.owner.upload(identity, vehicle_id, msg, now))
 
     def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
         if msg.vehicle_id != vehicle_id:
@@ -385,82 +284,18 @@ class EdgeDaemon:
                 # Also how a frame over ZMQ_MAXMSGSIZE shows: libzmq cuts that peer's connection.
                 self.stats.count("connections_dropped")
 
-    # -------------------------------------------------------------------------------- compute
-
-    def dispatch(self) -> None:
-        """FIFO head first: too old -> dropped; y >= 3 -> the owner's stages now; y < 3 -> a worker."""
-        deadline_s = self.config.deadline_s
-        while self.fifo:
-            head = self.fifo[0]
-            if time.monotonic() - head.received_s > deadline_s:
-                self.fifo.popleft()
-                self.in_progress[head.seq] = head
-                self._finish(head.seq, WorkerOutcome(head.seq, "deadline"))
-                continue
-            if not partition(head.y).edge_plane_stages:  # y >= 3: nothing for a worker to run
-                self.fifo.popleft()
-                self.in_progress[head.seq] = head
-                self._finish(head.seq, self.owner_stages(head))
-                continue
-            worker = self.pool.least_loaded()
-            if worker is None:
-                break  # every worker is busy: the frame waits in the FIFO
-            self.fifo.popleft()
-            self.in_progress[head.seq] = head
-            inter, head.inter = head.inter, None
-            if not self.pool.submit(worker, head.seq, head.received_s, deadline_s, inter):
-                self._finish(head.seq, WorkerOutcome(head.seq, "worker_failed"))
-        self.stats.set_queue(len(self.fifo))
-
-    def owner_stages(self, p: Pending) -> WorkerOutcome:
-        inter, p.inter = p.inter, None
-        t0 = time.perf_counter()
-        try:
-            obs, proposals, version = self.plane.edge_stages(inter)
-        except PipelineError as exc:
-            return WorkerOutcome(p.seq, exc.reason)
-        return WorkerOutcome(p.seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version)
-
-    def _finish(self, seq: int, outcome: WorkerOutcome) -> None:
-        if seq in self.finished or seq not in self.in_progress:
-            log.error("frame %d finished twice or never started; outcome %s ignored", seq, outcome.reason)
-            return
-        self.finished[seq] = outcome
-
-    def apply_in_order(self) -> None:
-        while self.next_apply in self.finished:
-            seq = self.next_apply
-            self.next_apply += 1
-            outcome = self.finished.pop(seq)
-            p = self.in_progress.pop(seq)
-            reason = outcome.reason if outcome.reason is not None else self._check_observations(outcome)
-            if reason is None:
-                # Not guarded: the observations are checked, so a failure here is a bug that may have left
-                # the map half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles
-                # then reload a snapshot) rather than publishing deltas that no longer describe its map.
-                delta = self.live.apply(outcome.obs, outcome.proposals, outcome.proposals_version)
-                self.deltas.send_multipart(wire.encode(wire.DeltaMessage(delta, self.latent_dim, self.epoch)),
-                                           copy=False)
-                self.stats.count("deltas_published")
-                self.stats.applied(p.vehicle_id, self.live.version, len(self.live))
-                self._send_result(p.identity, p.frame_id, p.upload_seq, "applied", None)
-                continue
-            self.stats.dropped(p.vehicle_id, reason)
-            self.limiter.warning(f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id, reason)
-            self._send_result(p.identity, p.frame_id, p.upload_seq, "dropped", reason)
-
-    def _check_observations(self, outcome: WorkerOutcome) -> str | None:
-        """What the map needs that the wire checks cannot know: the latent size this edge's map uses."""
-        feats = outcome.obs.features
-        if self.kind == FEATURE_LATENT and feats is not None and np.shape(feats)[1:] != (self.latent_dim,):
-            return "bad_feature_dim"
-        return None
-
     # -------------------------------------------------------------------------------- publish
 
+    def send(self, outgoing: list[Outgoing]) -> None:
+        for out in outgoing:
+            if isinstance(out, Reply):
+                self.reply(out.identity, wire.encode(out.record))
+            else:
+                self.deltas.send_multipart(wire.encode(out), copy=False)
+
     def _send_result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> None:
-        self.reply(identity, wire.encode(wire.Result(frame_id, upload_seq, status, reason, self.live.version,
-                                                     self.epoch)))
+        out = self.owner.result(identity, frame_id, upload_seq, status, reason)
+        self.reply(identity, wire.encode(out.record))
 
     def reply(self, identity: bytes, frames: list[bytes], sock: zmq.Socket | None = None) -> None:
         try:
@@ -483,18 +318,11 @@ class EdgeDaemon:
     def shutdown(self) -> None:
         """Answer every frame still here (dropped: ``shutdown``), stop the workers, close everything."""
         self.notifier.notify("STOPPING=1")
-        for p in self.fifo:
-            self.in_progress[p.seq] = p
-        self.fifo.clear()
-        for seq in sorted(self.in_progress):
-            self.finished.setdefault(seq, WorkerOutcome(seq, "shutdown"))
-        if self.in_progress:
-            log.info("%d frame(s) in progress at shutdown", len(self.in_progress))
-        self.apply_in_order()
-        self.close()
+        self.send(self.owner.shutdown())
+        self.close(linger_ms=SHUTDOWN_LINGER_MS)
         log.info("edge stopped: %s", self.stats.status_line())
 
-    def close(self) -> None:
+    def close(self, linger_ms: int = 0) -> None:
         if self.http is not None:
             self.http.stop()
             self.http = None
@@ -505,8 +333,9 @@ class EdgeDaemon:
             self.upload.disable_monitor()
             self.monitor.close(linger=0)
             self.monitor = None
+        lingering = (self.upload, self.deltas) if linger_ms else ()  # only the sockets with answers to deliver
         for sock in self.sockets:
-            sock.close(linger=0)
+            sock.close(linger=linger_ms if sock in lingering else 0)
         self.sockets.clear()
         if not self.ctx.closed:
             self.ctx.term()

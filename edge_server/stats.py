@@ -3,6 +3,11 @@
 The main loop writes; the HTTP thread reads ``as_dict()``. One lock guards both (the writes are a few
 increments per frame). Every received frame ends applied or dropped with a reason, so
 ``frames_received == frames_applied + sum(frames_dropped) + frames_in_progress`` at any moment.
+
+The stages' counters (``edge_server.counters``) appear as sections ``data_plane``, ``detector`` (an ONNX
+detector's) and ``features`` (a VAE encoder's), each ``{"owner": ..., "workers": ...}``: the map owner's own
+and the sum over the workers; ``workers.<i>.counters`` holds each worker slot's. The map's counters
+(``LiveMap.counters``) are ``map.counters``.
 """
 
 from __future__ import annotations
@@ -12,6 +17,8 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+
+WORKER_FIELDS = {"outstanding": 0, "processed": 0, "failed": 0, "pid": None, "ready": False}
 
 
 @dataclass
@@ -38,7 +45,9 @@ class Stats:
         self.queue_length = 0
         self.map_version = 0
         self.map_objects = 0
-        self.sections: dict[str, dict] = {}  # published whole by the main loop (control, data plane counters)
+        self.map_counters: dict[str, int] = {}
+        self.owner_counters: dict[str, dict[str, int]] = {}  # the owner's stage counters by section
+        self.sections: dict[str, dict] = {}  # published whole by the main loop (control)
 
     # -- writers (main loop) -----------------------------------------------------------------------
 
@@ -54,10 +63,10 @@ class Stats:
             self.frames_received += 1
             self.vehicles[vehicle_id].frames += 1
 
-    def applied(self, vehicle_id: str, map_version: int, map_objects: int) -> None:
+    def applied(self, vehicle_id: str, map_version: int, map_objects: int, map_counters: dict[str, int]) -> None:
         with self._lock:
             self.frames_applied += 1
-            self.map_version, self.map_objects = map_version, map_objects
+            self.map_version, self.map_objects, self.map_counters = map_version, map_objects, dict(map_counters)
             if vehicle_id in self.vehicles:
                 self.vehicles[vehicle_id].applied += 1
 
@@ -79,6 +88,10 @@ class Stats:
         """A section of ``/stats`` the main loop owns, replaced whole (the HTTP thread never sees it half-made)."""
         with self._lock:
             self.sections[name] = value
+
+    def set_owner_counters(self, sections: dict[str, dict[str, int]]) -> None:
+        with self._lock:
+            self.owner_counters = {name: dict(values) for name, values in sections.items()}
 
     def set_queue(self, length: int) -> None:
         self.queue_length = length  # a single int store: no lock needed
@@ -113,15 +126,30 @@ class Stats:
                 "vehicles": {vid: {"frames": v.frames, "applied": v.applied, "dropped": v.dropped,
                                    "last_seen_s_ago": round(now_s - v.last_seen_s, 3), "alive": v.alive}
                              for vid, v in sorted(self.vehicles.items())},
-                "map": {"version": self.map_version, "objects": self.map_objects, "epoch": self.epoch},
-                "workers": {str(i): {"outstanding": w.get("outstanding", 0), "processed": w.get("processed", 0),
-                                     "failed": w.get("failed", 0), "restarts": max(w.get("generation", 1) - 1, 0),
-                                     "pid": w.get("pid"), "ready": w.get("ready", False)}
+                "map": {"version": self.map_version, "objects": self.map_objects, "epoch": self.epoch,
+                        "counters": dict(self.map_counters)},
+                "workers": {str(i): {**{k: w.get(k, default) for k, default in WORKER_FIELDS.items()},
+                                     "restarts": max(w.get("generation", 1) - 1, 0),
+                                     "counters": {name: dict(v) for name, v in w.get("counters", {}).items()}}
                             for i, w in sorted(self.workers.items())},
                 "counters": dict(self.counters),
                 "uptime_s": round(now_s - self.started_s, 3),
+                **self._stage_sections(),
                 **self.sections,
             }
+
+    def _stage_sections(self) -> dict[str, dict]:
+        """``{section: {"owner": ..., "workers": ...}}``; the workers' sums start from the owner's names at 0 (the
+        workers build the same data plane), so the keys are there before the first worker result."""
+        out: dict[str, dict] = {}
+        for name, values in self.owner_counters.items():
+            out[name] = {"owner": dict(values), "workers": dict.fromkeys(values, 0)}
+        for w in self.workers.values():
+            for name, values in w.get("counters", {}).items():
+                section = out.setdefault(name, {"owner": {}, "workers": {}})
+                for key, value in values.items():
+                    section["workers"][key] = section["workers"].get(key, 0) + value
+        return out
 
     def status_line(self) -> str:
         """A short systemd STATUS= line."""

@@ -10,7 +10,8 @@ recognised and ignored.
 Internal messages are ``livemap.wire`` records under their own protocol frame (``wire.WORKER_PROTOCOL``),
 never pickled, arrays uncompressed on the loopback: owner -> worker ``WorkerJob`` (a frame's intermediate with
 its arrival seq, receipt time and deadline); worker -> owner ``WorkerReady`` (once its data plane is built) and
-``WorkerResult`` (observations, or why the frame is dropped).
+``WorkerResult`` (observations, or why the frame is dropped, with what the worker's counters gained since its
+previous result: ``edge_server.counters``).
 
 ``WorkerPool`` is the owner's side: it starts the workers, assigns each frame to the ready worker with the
 fewest outstanding frames, notices a crash (or a stall), drops that worker's outstanding frames as
@@ -31,6 +32,8 @@ from dataclasses import dataclass, field
 
 import zmq
 
+from edge_server.counters import CounterTotals, Increments
+from edge_server.frames import WorkerOutcome
 from edge_server.stats import LogLimiter
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS, Limits
@@ -46,9 +49,6 @@ STABLE_AFTER_S = 5.0  # a worker that ran this long before dying restarts withou
 INTERNAL_LIMITS = Limits(max_header_bytes=DEFAULT_LIMITS.max_header_bytes + 4096)
 INTERNAL_MAX_FRAME_BYTES = max(INTERNAL_LIMITS.max_array_bytes, INTERNAL_LIMITS.max_header_bytes)
 EXIT_PROTOCOL_ERROR = 3  # a worker that cannot read its owner's job exits: the owner sees a crash
-
-
-WorkerOutcome = wire.WorkerResult  # what the owner receives for each frame (processed, or dropped with a reason)
 
 
 # ------------------------------------------------------------------------------------- the worker
@@ -78,6 +78,11 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
     sock.send_multipart(wire.encode(wire.WorkerReady(os.getpid(), plane.extraction.kind,
                                                      int(plane.extraction.latent_dim))))
     log.info("worker %s ready (pid %d)", identity, os.getpid())
+    gained = Increments(plane)  # each result carries what this worker's counters gained since the last
+
+    def send(outcome: WorkerOutcome) -> None:
+        sock.send_multipart(wire.encode(outcome, compress=False))
+
     try:
         while not stop["now"]:
             if not sock.poll(500):
@@ -93,23 +98,20 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
                 return EXIT_PROTOCOL_ERROR
             seq, inter = job.seq, job.intermediate
             if time.monotonic() - job.received_s > job.deadline_s:
-                sock.send_multipart(wire.encode(WorkerOutcome(seq, "deadline"), compress=False))
+                send(WorkerOutcome(seq, "deadline", counters=gained.take()))
                 continue
             t0 = time.perf_counter()
             try:
                 obs, proposals, version = plane.edge_stages(inter)
             except PipelineError as exc:
-                sock.send_multipart(wire.encode(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3),
-                                                compress=False))
+                send(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
             except Exception:  # noqa: BLE001 -- a stage failing on one frame (e.g. the oracle without its ground truth)
                 limiter.log(logging.ERROR, "stage_error", "worker %s: edge stages failed on frame %r", identity,
                             inter.header.get("frame_id"), exc_info=True)
-                sock.send_multipart(wire.encode(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3),
-                                                compress=False))
+                send(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
-            sock.send_multipart(wire.encode(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals,
-                                                          version), compress=False))
+            send(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version, gained.take()))
     finally:
         sock.close(linger=0)
         ctx.term()
@@ -150,6 +152,7 @@ class Worker:
     backoff_s: float = RESTART_BACKOFF_S[0]
     feature_kind: str | None = None
     latent_dim: int | None = None
+    counters: CounterTotals = field(default_factory=CounterTotals)  # every generation's, added up
 
     @property
     def identity(self) -> bytes:
@@ -284,8 +287,10 @@ class WorkerPool:
             if isinstance(message, wire.WorkerReady):
                 self._on_ready(w, message)
                 continue
+            w.counters.add(message.counters)  # the worker did the work whether or not the frame is still wanted
             if w.outstanding.pop(message.seq, None) is None:
                 log.warning("worker %d answered frame %d it was not given", w.index, message.seq)
+                self._publish(w)
                 continue
             w.processed += 1
             self._publish(w)
@@ -338,7 +343,8 @@ class WorkerPool:
 
     def _publish(self, w: Worker) -> None:
         self.stats.set_worker(w.index, pid=w.pid, ready=w.ready, generation=w.generation,
-                              outstanding=len(w.outstanding), processed=w.processed, failed=w.failed)
+                              outstanding=len(w.outstanding), processed=w.processed, failed=w.failed,
+                              counters=w.counters.sections())
 
 
 if __name__ == "__main__":

@@ -123,8 +123,13 @@ def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], r
 
 
 def onnx_detect(detector) -> Callable[[Acquired], Detections]:
-    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``)."""
-    return lambda acq: detector.detect(acq.color)
+    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``); the function carries the
+    detector's ``counters`` (the edge's ``GET /stats`` reads them)."""
+    def run(acq: Acquired) -> Detections:
+        return detector.detect(acq.color)
+
+    run.counters = getattr(detector, "counters", None)
+    return run
 
 
 def oracle_detect(oracle, trace=None) -> Callable[[Acquired], Detections]:

@@ -528,9 +528,26 @@ class WorkerReady:
         return cls(_int(h, "pid"), _str(h, "feature_kind"), _int(h, "latent_dim"))
 
 
+MAX_COUNTERS = 64  # entries in a WorkerResult's counters
+
+
+def _counters(h: dict) -> dict[str, int] | None:
+    value = h.get("counters")
+    if value is None:
+        return None
+    if not isinstance(value, dict) or len(value) > MAX_COUNTERS:
+        raise WireError("bad_header", f"'counters' must be a map of at most {MAX_COUNTERS} entries")
+    for key in value:
+        if not isinstance(key, str) or not 0 < len(key) <= MAX_REASON_CHARS:
+            raise WireError("bad_header", f"counter names must be strings of 1..{MAX_REASON_CHARS} characters")
+        _int(value, key)
+    return dict(value)
+
+
 @dataclass(frozen=True)
 class WorkerResult:
-    """worker -> owner: ``reason`` None: processed into ``obs``; else why the frame is dropped."""
+    """worker -> owner: ``reason`` None: processed into ``obs``; else why the frame is dropped. ``counters``: what
+    the worker's counters gained since its previous result (``section.name`` -> increment)."""
 
     TYPE: ClassVar[int] = WORKER_RESULT
     seq: int
@@ -539,9 +556,12 @@ class WorkerResult:
     obs: FrameObservations | None = None
     proposals: list | None = None
     proposals_version: int | None = None
+    counters: dict[str, int] | None = None
 
     def to_wire(self):
         header: dict = {"seq": int(self.seq), "reason": self.reason, "stage_ms": float(self.stage_ms)}
+        if self.counters:
+            header["counters"] = {str(k): int(v) for k, v in self.counters.items()}
         arrays: dict[str, np.ndarray] = {}
         if self.obs is not None:
             header["obs"], arrays = _observations_to_wire(self.obs)
@@ -553,15 +573,15 @@ class WorkerResult:
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "WorkerResult":
         seq, reason = _int(h, "seq"), _str(h, "reason", optional=True, max_chars=MAX_REASON_CHARS)
-        stage_ms = _float(h, "stage_ms", lo=0.0)
+        stage_ms, counters = _float(h, "stage_ms", lo=0.0), _counters(h)
         if reason is not None:
-            return cls(seq, reason, stage_ms)
+            return cls(seq, reason, stage_ms, counters=counters)
         proposals = h.get("proposals")
         if proposals is not None and not (isinstance(proposals, list)
                                           and all(p is None or type(p) is int for p in proposals)):
             raise WireError("bad_header", "proposals must be a list of ids")
         return cls(seq, None, stage_ms, _observations_from_wire(_map(h, "obs"), arrays), proposals,
-                   _int(h, "proposals_version", optional=True))
+                   _int(h, "proposals_version", optional=True), counters)
 
 
 WORKER_MESSAGES = {cls.TYPE: cls for cls in (WorkerJob, WorkerReady, WorkerResult)}
