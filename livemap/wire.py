@@ -541,7 +541,7 @@ def _counters(h: dict) -> dict[str, int] | None:
         if not isinstance(key, str) or not 0 < len(key) <= MAX_REASON_CHARS:
             raise WireError("bad_header", f"counter names must be strings of 1..{MAX_REASON_CHARS} characters")
         _int(value, key)
-    return dict(value)
+    return dict(value) or None
 
 
 @dataclass(frozen=True)
