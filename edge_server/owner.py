@@ -94,6 +94,10 @@ class MapOwner:
             obs, proposals, version = self.plane.edge_stages(inter)
         except PipelineError as exc:
             return WorkerOutcome(p.seq, exc.reason)
+        except Exception:  # noqa: BLE001 -- as in a worker: one frame's failure is its drop, never the edge's end
+            self.limiter.log(logging.ERROR, "stage_error", "the owner's stages failed on frame %s", p.frame_id,
+                             exc_info=True)
+            return WorkerOutcome(p.seq, "stage_error")
         return WorkerOutcome(p.seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version)
 
     def _checked(self, outcome: WorkerOutcome) -> WorkerOutcome:

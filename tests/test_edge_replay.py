@@ -6,12 +6,15 @@ results and deltas produced are compared, record by record, with the expected on
 
 from __future__ import annotations
 
-from livemap import wire
-from livemap.config import EdgeConfig
+import numpy as np
+
 from edge_server.owner import MapOwner, Reply
 from edge_server.stats import Stats
 from edge_server.workers import INTERNAL_LIMITS
-from livemap.pipeline import DataPlane
+from livemap import wire
+from livemap.config import EdgeConfig
+from livemap.map import FrameObservations
+from livemap.pipeline import DataPlane, Extraction
 from tests.test_edge_server import fixed_plane, make_frame
 
 EPOCH = "e" * 16
@@ -43,7 +46,8 @@ class ScriptedWorkers:
 
 def upload(vehicle: str, index: int, y: int) -> tuple[str, list[bytes]]:
     """A vehicle's upload as it arrives on the wire (the car 10 m ahead of every vehicle's camera)."""
-    return ("upload", vehicle, wire.encode(wire.Upload(index, fixed_plane().vehicle_stages(make_frame(index, vehicle=vehicle), y))))
+    inter = fixed_plane().vehicle_stages(make_frame(index, vehicle=vehicle), y)
+    return ("upload", vehicle, wire.encode(wire.Upload(index, inter)))
 
 
 # (arrival time on the edge's clock, event). Frame ids are "<vehicle>:<index>"; the workers take one frame each.
@@ -139,3 +143,42 @@ def test_replay_is_the_same_whichever_worker_finishes_first():
     swapped[11], swapped[12] = (0.80, ("done", 4)), (0.80, ("done", 5))
     out, *_ = replay(swapped)
     assert [summary(r) for r in out] == EXPECTED
+
+
+def test_a_failure_in_the_owners_own_stages_drops_that_frame_only():
+    script = [(0.0, upload("v0", 1, 3)), (0.1, upload("v0", 2, 3)), (0.2, upload("v0", 3, 3))]
+    plane = fixed_plane()
+    real = plane.edge_stages
+
+    def flaky(inter):  # a bug that one frame's contents trigger
+        if inter.header["index"] == 2:
+            raise IndexError("boom")
+        return real(inter)
+
+    plane.edge_stages = flaky
+    owner = MapOwner(EdgeConfig(), plane, EPOCH, Stats(EPOCH, now_s=0.0))
+    out = []
+    for t_s, (_, vehicle, frames) in script:
+        out += owner.upload(vehicle.encode(), vehicle, wire.decode(frames), t_s)
+        out += owner.step(t_s, ScriptedWorkers(plane, owner))
+    assert [summary(r) for r in out] == [
+        ("delta", 1, ("v0:1",)), ("result", "v0", "v0:1", 1, "applied", None, 1),
+        ("result", "v0", "v0:2", 2, "dropped", "stage_error", 1),
+        ("delta", 2, ("v0:3",)), ("result", "v0", "v0:3", 3, "applied", None, 2)]
+
+
+def test_a_worker_outcome_with_the_wrong_latent_size_is_dropped_not_applied():
+    encoder = type("Encoder", (), {"latent_dim": 2, "extract": lambda self, crops: None})()
+    plane = DataPlane(lambda acq: None, Extraction.vae(encoder))
+    owner = MapOwner(EdgeConfig(), plane, EPOCH, Stats(EPOCH, now_s=0.0))
+    workers = ScriptedWorkers(plane, owner)
+    for t_s, (_, vehicle, frames) in [(0.0, upload("v0", 1, 1)), (0.0, upload("v0", 2, 1))]:
+        owner.upload(vehicle.encode(), vehicle, wire.decode(frames), t_s)
+    assert owner.step(0.0, workers) == [] and workers.submitted == [1, 2]
+    obs = lambda n, d: FrameObservations(f"v0:{n}", "v0", 0.1, np.array([2], np.int32), np.ones((1, 3), np.float32),
+                                         np.array([0.9], np.float32), np.zeros((1, d), np.float32))
+    owner.worker_done(1, wire.WorkerResult(1, None, 1.0, obs(1, 3)))
+    owner.worker_done(2, wire.WorkerResult(2, None, 1.0, obs(2, 2)))
+    assert [summary(r) for r in owner.step(0.0, workers)] == [
+        ("result", "v0", "v0:1", 1, "dropped", "bad_feature_dim", 0),
+        ("delta", 1, ("v0:2",)), ("result", "v0", "v0:2", 2, "applied", None, 1)]
