@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -101,7 +101,7 @@ class Mobility:
 
     def __init__(self, net_path: Path, work_dir: Path, step_s: float, seed: int, n_connected: int,
                  n_background: int, n_pedestrians: int, routes_path: Path | None = None,
-                 traffic_mix: Mapping[str, float] | None = None):
+                 traffic_mix: Mapping[str, float] | None = None, extra_args: Sequence[str] = ()):
         import libsumo
 
         self._sumo = libsumo
@@ -114,7 +114,7 @@ class Mobility:
         args = [_sumo_binary(), "-n", str(net_path), "-r", route_files, "--step-length", f"{step_s:.6f}",
                 "--seed", str(seed % 2**31), "--time-to-teleport", "-1", "--no-step-log", "true",
                 "--no-warnings", "true", "--collision.action", "none", "--pedestrian.model", "striping",
-                "--ignore-route-errors", "true"]
+                "--ignore-route-errors", "true", *extra_args]
         try:
             libsumo.start(args)
         except Exception as exc:  # libsumo raises its own error types; report them as ours
@@ -206,8 +206,9 @@ class Mobility:
 
     # -- public -------------------------------------------------------------------------------------
 
-    def step(self) -> list[MobileObject]:
-        """Advance one step and return every vehicle and pedestrian in the simulation."""
+    def advance(self) -> tuple[set[str], tuple[str, ...]]:
+        """Advance one step and keep the connected vehicles driving and the traffic level; the vehicles and
+        the pedestrians in the simulation at this step."""
         sumo = self._sumo
         sumo.simulationStep()
         vehicles = set(sumo.vehicle.getIDList())
@@ -222,7 +223,12 @@ class Mobility:
         persons = sumo.person.getIDList()
         for _ in range(self.n_pedestrians - len(persons)):
             self._add_person()
+        return vehicles, tuple(persons)
 
+    def step(self) -> list[MobileObject]:
+        """Advance one step and return every vehicle and pedestrian in the simulation."""
+        sumo = self._sumo
+        vehicles, persons = self.advance()
         objects = []
         for vid in vehicles:
             type_id = sumo.vehicle.getTypeID(vid)
