@@ -124,7 +124,8 @@ def cqi_index(sinr_db):
     return np.searchsorted(CQI_SINR_THRESHOLD_DB, np.asarray(sinr_db, dtype=np.float64), side="right")
 
 
-def spectral_efficiency_bps_hz(sinr_db, rate_model: str = "cqi", shannon_cap_bps_hz: float = 5.5547):
+def spectral_efficiency_bps_hz(sinr_db, rate_model: str = "cqi",
+                               shannon_cap_bps_hz: float = float(CQI_SPECTRAL_EFFICIENCY_BPS_HZ[-1])):
     """Bit/s/Hz at an SINR: the CQI table's efficiency (0 below CQI 1), or min(log2(1 + SINR), cap)."""
     sinr_db = np.asarray(sinr_db, dtype=np.float64)
     if rate_model == "cqi":
@@ -153,7 +154,8 @@ class ChannelConfig(StrictModel):
     ue_noise_figure_db: float = Field(9.0, ge=0.0, le=30.0, description="the vehicle's receiver (downlink)")
     bs_noise_figure_db: float = Field(7.0, ge=0.0, le=30.0, description="the base station's receiver (uplink)")
     rate_model: Literal["cqi", "shannon"] = "cqi"
-    shannon_cap_bps_hz: float = Field(5.5547, gt=0.0, le=100.0, description="the CQI table's top by default")
+    shannon_cap_bps_hz: float = Field(float(CQI_SPECTRAL_EFFICIENCY_BPS_HZ[-1]), gt=0.0, le=100.0,
+                                      description="the CQI table's top (64QAM, 948/1024) by default")
     shadowing: bool = True
     los_state: Literal["random", "los", "nlos"] = Field(
         "random", description="random: drawn from the LOS probability, spatially consistent; or fixed")

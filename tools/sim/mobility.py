@@ -168,13 +168,17 @@ class SumoMobility(ArrayMobility):
     elsewhere (its next sample then jumps there). ``start_sumo_s`` is time 0 on SUMO's clock, as SUMO's
     outputs stamp it (an FCD file of the same run has time 0's positions at that time).
     ``extra_sumo_args`` go to SUMO as they are (e.g. ``--fcd-output``).
+
+    The built-in scenarios are small: about 150 connected vehicles fit on ``intersection`` and 200 on
+    ``grid`` or ``highway`` (measured: all on the road within a minute); larger fleets need a larger
+    ``sumo_net``, or positions from elsewhere as an ``ArrayMobility``.
     """
 
     def __init__(self, n_vehicles: int, seconds: float, seed: int, scenario: str = "intersection",
                  sumo_net: Path | None = None, sumo_routes: Path | None = None, background_vehicles: int = 30,
                  pedestrians: int = 0, step_s: float = 0.1, warmup_s: float = 20.0,
                  traffic_mix: Mapping[str, float] | None = None, extra_sumo_args: Sequence[str] = (),
-                 max_insert_s: float = 120.0):
+                 max_insert_s: float = 60.0):
         from tools.citygen.mobility import Mobility as SumoTraffic
         from tools.citygen.network import build_network, check_user_network
 
