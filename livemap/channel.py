@@ -32,8 +32,7 @@ from livemap.config import StrictModel
 
 SPEED_OF_LIGHT_M_S = 3.0e8  # TR 38.901 Table 7.4.1-1 Note 1: c = 3.0e8 m/s
 UMI_EFFECTIVE_ENV_HEIGHT_M = 1.0  # Table 7.4.1-1 Note 1: h_E = 1 m for UMi
-UMI_MIN_D2D_M = 10.0  # Table 7.4.1-1: the UMi formulas hold for 10 m <= d2D <= 5 km
-UMI_MAX_D2D_M = 5000.0
+UMI_MIN_D2D_M = 10.0  # Table 7.4.1-1: the UMi formulas hold for 10 m <= d2D <= 5 km (beyond: extrapolated)
 UMI_FC_RANGE_GHZ = (0.5, 100.0)  # TR 38.901 clause 7.4.1: 0.5 GHz to 100 GHz
 UMI_UT_HEIGHT_RANGE_M = (1.5, 22.5)  # Table 7.4.1-1: 1.5 m <= h_UT <= 22.5 m
 UMI_SF_SIGMA_LOS_DB = 4.0  # Table 7.4.1-1, UMi street canyon LOS
@@ -44,8 +43,9 @@ UMI_LOS_STATE_DECORRELATION_M = 50.0  # Table 7.6.3.1-2, LOS/NLOS state, UMi
 THERMAL_NOISE_DBM_PER_HZ = -174.0  # kT at 290 K
 
 # TS 38.214 Table 5.2.2.1-2 (CQI table 1: QPSK, 16QAM, 64QAM): spectral efficiency of CQI 1..15 in bit/s/Hz,
-# and the lowest SINR at which each CQI keeps its block error rate at 10 % (SISO AWGN switching points, the
-# lookup table of pysim5g, the simulator the paper builds on). Below CQI 1's threshold nothing is sent.
+# and the lowest SINR at which each CQI keeps its block error rate at 10 %: the switching points commonly used
+# with this table (from LTE link-level curves; pysim5g, the simulator the paper builds on, uses these). Below
+# CQI 1's threshold nothing is sent.
 CQI_SPECTRAL_EFFICIENCY_BPS_HZ = np.array([
     0.1523, 0.2344, 0.3770, 0.6016, 0.8770, 1.1758, 1.4766, 1.9141, 2.4063, 2.7305, 3.3223, 3.9023, 4.5234,
     5.1152, 5.5547])
@@ -148,7 +148,8 @@ class ChannelConfig(StrictModel):
         default_factory=lambda: [(0.0, 0.0)], min_length=1, max_length=1000,
         description="[x, y] of each base station in the world frame")
     ue_tx_power_dbm: float = Field(23.0, ge=-40.0, le=40.0, description="uplink: 23 dBm, power class 3")
-    bs_tx_power_dbm: float = Field(30.0, ge=-40.0, le=60.0, description="downlink, over the whole carrier")
+    bs_tx_power_dbm: float = Field(30.0, ge=-40.0, le=60.0, description="downlink, over the whole carrier "
+                                   "(an assumption, 1 W, a small cell's: the paper gives none)")
     ue_antenna_gain_dbi: float = Field(0.0, ge=-30.0, le=30.0)
     bs_antenna_gain_dbi: float = Field(0.0, ge=-30.0, le=40.0)
     ue_noise_figure_db: float = Field(9.0, ge=0.0, le=30.0, description="the vehicle's receiver (downlink)")
