@@ -261,6 +261,10 @@ def test_configuration_errors_name_the_key():
         validate_config(SimConfig, {"bandwidth": 1.0}, "sim.yaml")
     with pytest.raises(ConfigError, match="channel_interval_ms: shorter than one step"):
         validate_config(SimConfig, {"step_ms": 10.0, "channel_interval_ms": 5.0}, "sim.yaml")
+    with pytest.raises(ConfigError, match="channel.bandwidth_mhz: set uplink_bandwidth_mhz"):
+        validate_config(SimConfig, {"channel": {"bandwidth_mhz": 5.0}}, "sim.yaml")
+    with pytest.raises(ConfigError, match="unknown key 'channel.carrier'"):
+        validate_config(SimConfig, {"channel": {"carrier": 5.0}}, "sim.yaml")
     assert SimConfig() == Simulation.default_config()
     d = SimConfig()
     assert (d.vehicles, d.servers, d.uplink_bandwidth_mhz, d.downlink_bandwidth_mhz, d.radius_m, d.beta,

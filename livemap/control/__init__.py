@@ -2,8 +2,13 @@
 (``y``). ``Policy`` decides for the fleet on the edge from every vehicle's latest ``VehicleReport``; a vehicle's
 ``Chooser`` may decide for itself (D-HEAD) and falls back to the edge's answer."""
 
-from livemap.control.policy import (ChannelQuality, Chooser, Decision, EdgeChooser, Hardware, Policy,
+from livemap.control.baselines import EdgeOffloadingPolicy, LocalProcessingPolicy, RandomOffloadingPolicy
+from livemap.control.policy import (POLICIES, ChannelQuality, Chooser, Decision, EdgeChooser, Hardware, Policy,
                                     StaticPolicy, VehicleReport, build_chooser, build_policy)
+
+# The paper's baselines join the registry here: they import Decision from livemap.control.policy, which therefore
+# cannot import them.
+POLICIES.update(eo=EdgeOffloadingPolicy, lp=LocalProcessingPolicy, ro=RandomOffloadingPolicy)
 
 __all__ = ["ChannelQuality", "Chooser", "Decision", "EdgeChooser", "Hardware", "Policy", "StaticPolicy",
            "VehicleReport", "build_chooser", "build_policy"]

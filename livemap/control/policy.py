@@ -110,11 +110,9 @@ class EdgeChooser:
         return edge
 
 
-from livemap.control.baselines import (EdgeOffloadingPolicy, LocalProcessingPolicy,  # noqa: E402 (they
-                                       RandomOffloadingPolicy)  # import Decision from here)
-
-POLICIES = {"static": StaticPolicy, "eo": EdgeOffloadingPolicy, "lp": LocalProcessingPolicy,
-            "ro": RandomOffloadingPolicy}  # PolicyConfig's `type` -> the class
+# PolicyConfig's `type` -> the class. The paper's baselines (livemap.control.baselines: eo, lp, ro) are added by
+# the package's __init__: they import Decision from here, so this module cannot import them.
+POLICIES = {"static": StaticPolicy}
 CHOOSERS = {"edge": EdgeChooser}  # ChooserConfig's `type` -> the class
 
 

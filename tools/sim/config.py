@@ -13,6 +13,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from livemap.channel import ChannelConfig
 from livemap.config import PolicyConfig, StaticPolicyConfig, StrictModel
 
 DEFAULT_PROFILE = Path(__file__).parent / "profiles" / "default.yaml"
@@ -34,8 +35,8 @@ class SimConfig(StrictModel):
 
     vehicles: int = Field(50, ge=1, le=10_000, description="connected vehicles")
     servers: int = Field(5, ge=1, le=1024, description="parallel edge server queues (min-load assignment)")
-    uplink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=10_000.0, description="shared by the transmitting vehicles")
-    downlink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=10_000.0, description="shared by the receiving vehicles")
+    uplink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="shared by the transmitting vehicles")
+    downlink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="shared by the receiving vehicles")
     radius_m: float | list[float] = Field(
         50.0, description="each vehicle's coverage circle (the paper's C_i): one radius, or one per vehicle")
     radius_range_m: tuple[float, float] | None = Field(
@@ -52,6 +53,8 @@ class SimConfig(StrictModel):
     coverage_interval_s: float = Field(1.0, gt=0.0, le=3600.0, description="a coverage time slot")
     profile: Path | None = Field(None, description="task profile (livemap profile); default: the committed one")
     mobility: SimMobilityConfig = SimMobilityConfig()
+    channel: ChannelConfig = Field(ChannelConfig(), description="the radio (livemap.channel); its bandwidth_mhz is "
+                                   "the uplink's, set by uplink_bandwidth_mhz")
     policy: PolicyConfig = StaticPolicyConfig()
 
     @model_validator(mode="after")
@@ -70,6 +73,8 @@ class SimConfig(StrictModel):
                 raise ValueError(f"{key}: shorter than one step ({self.step_ms} ms)")
         if self.channel_interval_ms < self.step_ms:
             raise ValueError(f"channel_interval_ms: shorter than one step ({self.step_ms} ms)")
+        if "bandwidth_mhz" in self.channel.model_fields_set:
+            raise ValueError("channel.bandwidth_mhz: set uplink_bandwidth_mhz (and downlink_bandwidth_mhz) instead")
         if self.seconds * 1000.0 < self.step_ms:
             raise ValueError(f"seconds: shorter than one step ({self.step_ms} ms)")
         return self

@@ -23,7 +23,7 @@ SWEEP_PARAMS = {"vehicles": ("vehicles",), "servers": ("servers",),
 def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulation:
     """The simulation a configuration describes. SUMO runs here, once, for the whole duration (its cost is not
     the simulation's: ``Simulation.wall_s`` counts only the run)."""
-    from livemap.channel import Channel, ChannelConfig
+    from livemap.channel import Channel
     from tools.sim.mobility import FcdMobility, MobilityError, SumoMobility
 
     profile = load_profile(config.profile_path)
@@ -44,8 +44,8 @@ def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulati
         raise ConfigError(f"mobility.fcd: {m.fcd} has {mobility.n} vehicles, the configuration {config.vehicles}")
     # The carrier is the uplink's (its noise and the spread of each transmitter's power); the downlink's SE is
     # computed over the same carrier.
-    channel = Channel(ChannelConfig(bandwidth_mhz=config.uplink_bandwidth_mhz), config.vehicles,
-                      np.random.default_rng([config.seed, 1]))
+    channel = Channel(config.channel.model_copy(update={"bandwidth_mhz": config.uplink_bandwidth_mhz}),
+                      config.vehicles, np.random.default_rng([config.seed, 1]))
     try:
         return Simulation(config, profile, policy, channel, mobility, external_y=external_y,
                           vehicle_ids=list(mobility.vehicle_ids))
@@ -104,7 +104,7 @@ def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], pr
     runs = [(v, a) for v in values for a in algos]
     for value, algo in tqdm(runs, desc=f"sweep {param}", disable=not progress):
         update = {key: (int(value) if key in ("vehicles", "servers") else float(value)) for key in SWEEP_PARAMS[param]}
-        data = {**base.model_dump(), **update, "policy": {"type": algo}}
+        data = {**base.model_dump(exclude_unset=True), **update, "policy": {"type": algo}}
         config = validate_config(SimConfig, data, f"--param {param}={value:g}")
         s = run_config(config)
         lat = s["latency_ms"] or {}
