@@ -269,3 +269,31 @@ def test_configuration_errors_name_the_key():
     d = SimConfig()
     assert (d.vehicles, d.servers, d.uplink_bandwidth_mhz, d.downlink_bandwidth_mhz, d.radius_m, d.beta,
             d.step_ms) == (50, 5, 0.1, 0.1, 50.0, 0.8, 1.0)
+
+
+def test_the_policy_sees_each_vehicles_report():
+    class Recording(StaticPolicy):
+        def __init__(self):
+            super().__init__(1, 3)
+            self.seen = []
+
+        def decide(self, reports, now_s):
+            self.seen.append((now_s, reports["v0"]))
+            return super().decide(reports, now_s)
+
+    policy = Recording()
+    s = sim(policy=policy, seconds=0.5, decision_interval_s=0.5, positions=[[3.0, 4.0]])
+    s.advance()
+    (t0, first), (t1, later) = policy.seen
+    assert (t0, first.frames, first.y_last, first.latency_ms_last, first.frames_in_flight) == (0.0, 0, None, None, 0)
+    assert first.position_m == (3.0, 4.0) and first.coverage_radius_m == 50.0 and first.channel.rssi_dbm == -70.0
+    assert first.hardware.cpu_cores == 4 and first.hardware.cpu_max_mhz == 2000.0
+    # tasks of 81 ms end at 81, 162, ..., 486; the seventh is in its uplink at 500 ms (onboard to 497)
+    assert (t1, later.frames, later.y_last, later.latency_ms_last, later.frames_in_flight) == (0.5, 6, 3, 81.0, 1)
+
+
+def test_radii_drawn_per_vehicle_repeat_with_the_seed():
+    a = sim(n=4, servers=2, radius_range_m=(25.0, 75.0), seed=9)
+    assert np.array_equal(a.radii_m, np.random.default_rng(9).uniform(25.0, 75.0, 4))
+    b = sim(n=4, servers=2, radius_m=[10.0, 20.0, 30.0, 40.0])
+    assert b.radii_m.tolist() == [10.0, 20.0, 30.0, 40.0]
