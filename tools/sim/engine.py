@@ -301,39 +301,48 @@ class Simulation:
 
     def _run_to(self, end: int) -> bool:
         fixed_heap, up_heap, down_heap = self.fixed_heap, self.up_heap, self.down_heap
+        up_hz_step, down_hz_step, ceil = self.up_hz_step, self.down_hz_step, math.ceil
         while True:
             if self.pending:
                 return False
-            now = self.now
-            if now >= end:
+            if self.now >= end:
                 return True
-            nxt = min(end, self.next_decision, self.next_channel, self.next_coverage)
-            if fixed_heap and fixed_heap[0][0] < nxt:
-                nxt = fixed_heap[0][0]
-            share_up = share_down = 0.0
-            if up_heap:
-                share_up = self.up_hz_step / len(up_heap)
-                gap = (up_heap[0][0] - self.v_up - TOL) / share_up
-                if gap < nxt - now:
-                    nxt = now + max(1, math.ceil(gap))
-            if down_heap:
-                share_down = self.down_hz_step / len(down_heap)
-                gap = (down_heap[0][0] - self.v_down - TOL) / share_down
-                if gap < nxt - now:
-                    nxt = now + max(1, math.ceil(gap))
-            dk = nxt - now
-            self.v_up += share_up * dk
-            self.v_down += share_down * dk
-            self.now = nxt
-            self.macro_steps += 1
-            if nxt == self.next_decision:
+            periodic = min(end, self.next_decision, self.next_channel, self.next_coverage)
+            # the changes before the next periodic step (decision, coverage slot, channel refresh, the end)
+            while True:
+                now = self.now
+                nxt = periodic
+                if fixed_heap and fixed_heap[0][0] < nxt:
+                    nxt = fixed_heap[0][0]
+                share_up = share_down = 0.0
+                if up_heap:
+                    share_up = up_hz_step / len(up_heap)
+                    gap = (up_heap[0][0] - self.v_up - TOL) / share_up
+                    if gap < nxt - now:
+                        nxt = now + (ceil(gap) if gap > 1.0 else 1)
+                if down_heap:
+                    share_down = down_hz_step / len(down_heap)
+                    gap = (down_heap[0][0] - self.v_down - TOL) / share_down
+                    if gap < nxt - now:
+                        nxt = now + (ceil(gap) if gap > 1.0 else 1)
+                dk = nxt - now
+                self.v_up += share_up * dk
+                self.v_down += share_down * dk
+                self.now = nxt
+                self.macro_steps += 1
+                if nxt == periodic:
+                    break
+                self._transitions()
+                if self.pending:
+                    return False
+            if periodic == self.next_decision:
                 self._decide()
                 self.next_decision += self.decision_steps
-            if nxt == self.next_coverage:
+            if periodic == self.next_coverage:
                 self._sample_coverage()
                 self.next_coverage += self.coverage_steps
             self._transitions()
-            if nxt == self.next_channel:
+            if periodic == self.next_channel:
                 self._channel_update()
                 self.next_channel += self.channel_steps
 
