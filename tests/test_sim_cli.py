@@ -7,9 +7,7 @@ import json
 
 import pytest
 
-pytest.importorskip("livemap.channel")  # the channel branch; on main both are there
-
-from tools.cli import main  # noqa: E402
+from tools.cli import main
 
 FCD = """<?xml version="1.0" encoding="UTF-8"?>
 <fcd-export>

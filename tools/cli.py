@@ -373,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", metavar="PATH", help="write the results as JSON")
     sim.set_defaults(func=cmd_sim, sim_command=None)
     sim_sub = sim.add_subparsers(dest="sim_command")
-    sw = sim_sub.add_parser("sweep", parents=[sim_common], help="one parameter over values, per algorithm: CSV and plot")
+    sw = sim_sub.add_parser("sweep", parents=[sim_common],
+                            help="one parameter over values, per algorithm: CSV and plot")
     sw.add_argument("--param", required=True, choices=("vehicles", "bandwidth-mhz", "servers"))
     sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
     sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
