@@ -40,6 +40,8 @@ bench: setup
 	$(PY) bench/bench_matching.py
 	$(PY) bench/bench_runtime.py
 	$(PY) bench/bench_detector.py
+	$(PY) bench/bench_coverage.py
+	$(PY) bench/bench_sim.py
 
 # Rebuild the shipped models from freshly generated traces (about 3 h 15 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.

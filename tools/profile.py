@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import datetime as dt
 import heapq
-import os
 import platform
 import shlex
 import sys
@@ -103,7 +102,7 @@ def profile_trace(trace_dir, detector: str | None = None, features: str | None =
     partitions = {y: profile_partition(trace, plane, y, max_frames)
                   for y in tqdm(PARTITIONS, desc="profile", disable=not progress)}
     machine = this_machine(_providers(plane))
-    return Profile(command=command or shlex.join([os.path.basename(sys.argv[0]), *sys.argv[1:]]),
+    return Profile(command=command or shlex.join(["livemap", *sys.argv[1:]]),  # as a user types it
                    measured_utc=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
                    trace=str(trace_dir), detector=str(detector), features=features, vehicle_hardware=machine,
                    edge_hardware=machine, partitions=partitions)
