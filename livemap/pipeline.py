@@ -122,9 +122,20 @@ def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], r
     return positions, valid
 
 
-def onnx_detect(detector) -> Callable[[Acquired], Detections]:
-    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``)."""
-    return lambda acq: detector.detect(acq.color)
+class onnx_detect:  # noqa: N801 -- used like the function it replaced: a detect stage from a detector
+    """Detection with an ``OnnxDetector`` (or anything with ``detect(color_rgb)``); ``detector`` stays reachable
+    (its providers and counters)."""
+
+    def __init__(self, detector):
+        self.detector = detector
+
+    def __call__(self, acq: Acquired) -> Detections:
+        return self.detector.detect(acq.color)
+
+    @property
+    def counters(self) -> dict | None:
+        """The detector's own counters, if it keeps any (the edge's ``GET /stats`` reads them)."""
+        return getattr(self.detector, "counters", None)
 
 
 def oracle_detect(oracle, trace=None) -> Callable[[Acquired], Detections]:

@@ -64,6 +64,10 @@ def cmd_trace_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f} m"  # None: no object had valid depth
+
+
 def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
     from tools.geometry_check import check_projection
 
@@ -71,7 +75,7 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
                               tolerance_m=args.tolerance_m)
     print(f"{result['objects_checked']} mostly visible objects within {args.range_m:g} m: "
           f"{100 * result['within_tolerance_fraction']:.1f}% lifted within {args.tolerance_m:g} m of their box "
-          f"(median error {result['error_m_median']} m, p95 {result['error_m_p95']} m, "
+          f"(median error {_metres(result['error_m_median'])}, p95 {_metres(result['error_m_p95'])}, "
           f"{result['invalid_depth']} without valid depth)")
     for cls, row in result["per_class"].items():
         print(f"  {cls:<14} {row['objects']:>6} {100 * row['within_tolerance_fraction']:6.1f}%")
@@ -80,21 +84,27 @@ def cmd_trace_check_geometry(args: argparse.Namespace) -> int:
 
 
 def cmd_trace_export_yolo(args: argparse.Namespace) -> int:
-    from tools.export import export_yolo
+    from tools.export import ExportError, export_yolo
 
-    summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
-                          min_visible_fraction=args.min_visible, min_box_px=args.min_box_px, overwrite=args.force,
-                          progress=not args.no_progress)
+    try:
+        summary = export_yolo(args.trace, Path(args.out), val_fraction=args.val_fraction,
+                              min_visible_fraction=args.min_visible, min_box_px=args.min_box_px,
+                              overwrite=args.force, progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_trace_export_crops(args: argparse.Namespace) -> int:
-    from tools.export import export_crops
+    from tools.export import ExportError, export_crops
 
-    summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
-                           min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
-                           progress=not args.no_progress)
+    try:
+        summary = export_crops(args.trace, Path(args.out), min_visible_fraction=args.min_visible,
+                               min_box_px=args.min_box_px, resize_px=args.resize, overwrite=args.force,
+                               progress=not args.no_progress)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
     print(json.dumps(summary, indent=2))
     return 0
 
@@ -134,6 +144,36 @@ def cmd_model_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    from livemap.onnx_model import ModelError
+    from tools.profile import format_profile, profile_trace
+    from tools.sim.profile import load_profile, save_profile
+
+    if args.vehicle_scale <= 0 or args.edge_scale <= 0:
+        raise ConfigError("--vehicle-scale and --edge-scale must be > 0")
+    if args.from_profile:
+        if args.trace:
+            raise ConfigError("give --trace (measure) or --from PROFILE (derive), not both")
+        profile = load_profile(args.from_profile)
+    elif args.trace:
+        try:
+            profile = profile_trace(args.trace, detector=args.detector, features=args.features, vae_path=args.vae,
+                                    max_frames=args.max_frames, progress=not args.no_progress)
+        except ModelError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        raise ConfigError("--trace DIR (measure a profile) or --from PROFILE (derive one) is required")
+    profile = profile.scaled(args.vehicle_scale, args.edge_scale)
+    if args.from_profile:
+        import shlex
+
+        profile = profile.model_copy(update={"command": profile.command + " && " + shlex.join(["livemap", *sys.argv[1:]])})
+    save_profile(profile, args.out)
+    print(format_profile(profile))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tools.demo import format_summary, run_demo
 
@@ -145,6 +185,60 @@ def cmd_demo(args: argparse.Namespace) -> int:
                       out_dir=Path(args.out), progress=not args.no_progress)
     print(format_summary(result))
     print(f"plots: {Path(args.out) / 'latency_cdf.png'}, {Path(args.out) / 'top_view.png'}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- sim
+
+# `livemap sim` flags -> the SimConfig keys they set
+_SIM_FLAGS = {"vehicles": ("vehicles",), "servers": ("servers",), "radius_m": ("radius_m",), "beta": ("beta",),
+              "seconds": ("seconds",), "seed": ("seed",), "step_ms": ("step_ms",), "profile": ("profile",),
+              "bandwidth_mhz": ("uplink_bandwidth_mhz", "downlink_bandwidth_mhz"),
+              "scenario": ("mobility.scenario",), "fcd": ("mobility.fcd",)}
+
+
+def _sim_config(args: argparse.Namespace):
+    from tools.sim.config import SimConfig
+
+    values: dict = {}
+    for flag, keys in _SIM_FLAGS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            values.update({key: str(value) if isinstance(value, Path) else value for key in keys})
+    if getattr(args, "algo", None):
+        values["policy"] = {"type": args.algo}  # the whole section: another policy's keys do not carry over
+    return load_config(args.config, SimConfig, args.set, values=values)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from tools.sim.run import format_summary, run_config
+
+    config = _sim_config(args)
+    if args.sim_command == "sweep":
+        return _cmd_sim_sweep(args, config)
+    summary = run_config(config, progress=not args.no_progress)
+    print(format_summary(summary))
+    _write_json(args.json, summary)
+    return 0
+
+
+def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
+    from livemap.control.policy import POLICIES
+    from tools.sim.run import sweep, sweep_title, write_sweep
+
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    unknown = [a for a in algos if a not in POLICIES]
+    if not algos or unknown:
+        raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(POLICIES)}, got {args.algos!r}")
+    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress)
+    stem = Path(args.out) / f"sweep-{args.param}"
+    csv_path, png_path = stem.with_suffix(".csv"), stem.with_suffix(".png")
+    write_sweep(rows, csv_path, png_path, title=sweep_title(config, args.param))
+    for r in rows:
+        mean = "n/a" if r["latency_mean_ms"] is None else f"{r['latency_mean_ms']:.1f}"
+        print(f"{args.param}={r['value']:g} {r['algo']}: mean latency {mean} ms over {r['tasks']} tasks"
+              f" ({r['unfinished']} unfinished), coverage {r['coverage_mean']:.3f}")
+    print(f"wrote {csv_path} and {png_path}")
     return 0
 
 
@@ -234,16 +328,62 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
 
+    prof = top.add_parser("profile", help="measure what an offloading costs at each y (the simulator's tasks)")
+    prof.add_argument("--trace", help="trace folder to run the data plane over")
+    prof.add_argument("--from", dest="from_profile", metavar="PROFILE",
+                      help="derive from a measured profile instead (with --vehicle-scale / --edge-scale)")
+    prof.add_argument("--out", required=True, help="the profile (YAML)")
+    prof.add_argument("--detector", help="'oracle' or a detector .onnx (default: the shipped one, else oracle)")
+    prof.add_argument("--features", choices=("vae", "orb", "none"), help="default: vae when shipped, else none")
+    prof.add_argument("--vae", help="VAE encoder .onnx (default: the shipped one)")
+    prof.add_argument("--max-frames", type=_positive_int, default=None, help="frames per y (default: all)")
+    prof.add_argument("--vehicle-scale", "--hardware-scale", type=float, default=1.0, metavar="X",
+                      help="the vehicle's compute times x X (e.g. 3: a vehicle three times slower)")
+    prof.add_argument("--edge-scale", type=float, default=1.0, metavar="X", help="the edge's compute times x X")
+    prof.add_argument("--no-progress", action="store_true")
+    prof.set_defaults(func=cmd_profile)
+
     model = top.add_parser("model", help="inspect models").add_subparsers(dest="model_command", required=True)
     minfo = model.add_parser("info", help="a model's LiveMap metadata and parameter count")
     minfo.add_argument("model", help="an .onnx file")
     minfo.add_argument("--json", metavar="PATH", help="also write it as JSON")
     minfo.set_defaults(func=cmd_model_info)
 
+    from livemap.control.policy import POLICIES
+
+    sim_common = argparse.ArgumentParser(add_help=False)  # the flags of `sim` and of `sim sweep` (after `sweep`)
+    sim_common.add_argument("--config", help="YAML simulator settings (tools.sim.config.SimConfig)")
+    sim_common.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                            help="override a setting, e.g. decision_interval_s=1 (repeatable)")
+    sim_common.add_argument("--vehicles", type=int, help="connected vehicles (default 50)")
+    sim_common.add_argument("--servers", type=int, help="edge servers (default 5)")
+    sim_common.add_argument("--bandwidth-mhz", type=float, help="uplink and downlink bandwidth each (default 0.1)")
+    sim_common.add_argument("--radius-m", type=float, help="coverage radius of every vehicle (default 50)")
+    sim_common.add_argument("--beta", type=float, help="coverage constraint (default 0.8)")
+    sim_common.add_argument("--seconds", type=float, help="simulated seconds (default 60)")
+    sim_common.add_argument("--seed", type=_positive_int)
+    sim_common.add_argument("--step-ms", type=float, help="simulation step (default 1)")
+    sim_common.add_argument("--profile", type=Path, help="task profile (default: tools/sim/profiles/default.yaml)")
+    sim_common.add_argument("--scenario", choices=("intersection", "highway", "grid"), help="SUMO scenario")
+    sim_common.add_argument("--fcd", type=Path, help="replay a SUMO FCD file instead of running SUMO")
+    sim_common.add_argument("--no-progress", action="store_true")
+    sim = top.add_parser("sim", parents=[sim_common],
+                         help="the paper's network simulator: latency and coverage of a control policy")
+    sim.add_argument("--algo", choices=sorted(POLICIES), help="the control policy (default: the configuration's)")
+    sim.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    sim.set_defaults(func=cmd_sim, sim_command=None)
+    sim_sub = sim.add_subparsers(dest="sim_command")
+    sw = sim_sub.add_parser("sweep", parents=[sim_common],
+                            help="one parameter over values, per algorithm: CSV and plot")
+    sw.add_argument("--param", required=True, choices=("vehicles", "bandwidth-mhz", "servers"))
+    sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
+    sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
+    sw.add_argument("--out", default="out/sim", help="folder for sweep-PARAM.csv and .png (default out/sim)")
+
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
-    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge decides)")
+    demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge's control answer)")
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
@@ -256,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"livemap: error: {exc}", file=sys.stderr)
+        print("livemap: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("livemap: interrupted", file=sys.stderr)

@@ -110,7 +110,9 @@ class EdgeChooser:
         return edge
 
 
-POLICIES = {"static": StaticPolicy}  # PolicyConfig's `type` -> the class
+# PolicyConfig's `type` -> the class. The paper's baselines (livemap.control.baselines: eo, lp, ro) are added by
+# the package's __init__: they import Decision from here, so this module cannot import them.
+POLICIES = {"static": StaticPolicy}
 CHOOSERS = {"edge": EdgeChooser}  # ChooserConfig's `type` -> the class
 
 
