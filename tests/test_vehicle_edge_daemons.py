@@ -65,7 +65,8 @@ def test_y4_proposals_are_accepted_by_the_real_edge(small_trace, tmp_path):
         processes.append(edge)
         wait_for(lambda: edge.poll() is not None or stats(http), "the edge's GET /stats")
         assert edge.poll() is None, (tmp_path / "edge.log").read_text()
-        vehicle = daemon("vehicle_agent", {"vehicle_id": "cav_0", "source": str(small_trace), "partition": 4,
+        source = {"type": "trace", "path": str(small_trace)}
+        vehicle = daemon("vehicle_agent", {"vehicle_id": "cav_0", "source": source, "partition": 4,
                                            "replay": "realtime", "max_in_flight": 1, "endpoints": endpoints,
                                            "records": str(tmp_path / "cav_0.jsonl"), "data_plane": data_plane},
                          tmp_path, "cav_0")

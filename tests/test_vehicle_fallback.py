@@ -23,8 +23,8 @@ FRAMES = 8  # cav_0 of the small trace
 
 
 def agent_for(small_trace, tmp_path, endpoints, **values) -> daemon.VehicleAgent:
-    config = VehicleConfig(vehicle_id="cav_0", source=str(small_trace), replay="fast", heartbeat_s=0.1,
-                           records=tmp_path / "records.jsonl", endpoints=endpoints, **values)
+    config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": str(small_trace)}, replay="fast",
+                           heartbeat_s=0.1, records=tmp_path / "records.jsonl", endpoints=endpoints, **values)
     return daemon.VehicleAgent(config, daemon.open_source(config, "<test>"), data_plane_from_config(config.data_plane))
 
 

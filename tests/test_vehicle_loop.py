@@ -23,7 +23,8 @@ def test_bad_messages_are_counted_rejections_and_the_loop_goes_on(small_trace, t
     from test_vehicle_agent import unused_endpoints
 
     with unused_endpoints() as endpoints:
-        config = VehicleConfig(vehicle_id="cav_0", source=str(small_trace), endpoints=endpoints)
+        config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": str(small_trace)},
+                               endpoints=endpoints)
         agent = daemon.VehicleAgent(config, daemon.open_source(config, "<test>"),
                                     data_plane_from_config(config.data_plane))
         try:

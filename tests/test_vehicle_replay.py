@@ -50,8 +50,8 @@ class Replay:
     """Drives a core as the daemon's loop does, at given times; collects what it sends and writes."""
 
     def __init__(self, **config):
-        self.config = VehicleConfig(vehicle_id="cav_0", source="unused", heartbeat_s=0.1, edge_timeout_s=0.5,
-                                    max_in_flight=2, control={"interval_s": 0.3}, **config)
+        self.config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": "unused"}, heartbeat_s=0.1,
+                                    edge_timeout_s=0.5, max_in_flight=2, control={"interval_s": 0.3}, **config)
         self.records: list[dict] = []
         self.sent: list = []  # records sent, and systemd notifications
         self.core = VehicleCore(self.config, LocalMapReplica(), T0_NS, self.records.append,
@@ -220,8 +220,8 @@ def test_a_recording_of_the_daemon_replays_to_the_same_records(small_trace, tmp_
     monkeypatch.setattr(daemon, "VehicleCore", RecordingCore)
     RecordingCore.made.clear()
     with FakeEdge(small_trace, y=4, gap_after=3, drop=(6,)) as edge:
-        config = VehicleConfig(vehicle_id="cav_0", source=str(small_trace), replay="fast", heartbeat_s=0.1,
-                               edge_timeout_s=0.5, max_in_flight=2, records=tmp_path / "records.jsonl",
+        config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": str(small_trace)}, replay="fast",
+                               heartbeat_s=0.1, edge_timeout_s=0.5, max_in_flight=2, records=tmp_path / "records.jsonl",
                                endpoints=edge.endpoints(), control={"interval_s": 0.05})
         agent = daemon.VehicleAgent(config, daemon.open_source(config, "<test>"),
                                     data_plane_from_config(config.data_plane))
