@@ -132,6 +132,11 @@ class onnx_detect:  # noqa: N801 -- used like the function it replaced: a detect
     def __call__(self, acq: Acquired) -> Detections:
         return self.detector.detect(acq.color)
 
+    @property
+    def counters(self) -> dict | None:
+        """The detector's own counters, if it keeps any (the edge's ``GET /stats`` reads them)."""
+        return getattr(self.detector, "counters", None)
+
 
 def oracle_detect(oracle, trace=None) -> Callable[[Acquired], Detections]:
     """Detection from ground truth with an ``OracleDetector``. On the edge (y = 0) the frame's ground truth is
