@@ -2,84 +2,36 @@
 
 Issue 25: at y = 4 the vehicle matches its frames against its replica and ships the proposals; the real edge
 accepts them when they were made against its current map version (``proposals_accepted`` in its map counters).
-Every wait is bounded and every process is killed in a finaliser.
+Every wait is bounded, and ``tools.processes`` stops every daemon the test started.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
-import time
-import urllib.request
-from pathlib import Path
-
-import yaml
 
 from livemap.trace import open_trace
-from tools.demo import free_ports
+from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source
 
-ROOT = Path(__file__).resolve().parents[1]
 WAIT_S = 60.0
 
 
-def stats(port: int) -> dict | None:
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/stats", timeout=1) as reply:
-            return json.loads(reply.read())
-    except OSError:
-        return None
-
-
-def daemon(module: str, config: dict, root: Path, name: str) -> subprocess.Popen:
-    path = root / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    env = {**{k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")},
-           "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", module, "--config", str(path)], cwd=ROOT, env=env,
-                            stdout=open(root / f"{name}.log", "w"), stderr=subprocess.STDOUT)
-
-
-def wait_for(condition, what: str, timeout_s: float = WAIT_S, every_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"gave up after {timeout_s:g} s waiting for {what}"
-        time.sleep(every_s)
-
-
 def test_y4_proposals_are_accepted_by_the_real_edge(small_trace, tmp_path):
-    upload, deltas, snapshots, http = free_ports(4)
-    endpoints = {"upload": f"tcp://127.0.0.1:{upload}", "deltas": f"tcp://127.0.0.1:{deltas}",
-                 "snapshots": f"tcp://127.0.0.1:{snapshots}"}
+    ports = LoopbackPorts.allocate()
     data_plane = {"detector": "oracle", "features": "orb"}
-    processes: list[subprocess.Popen] = []
-    try:
-        edge = daemon("edge_server", {"endpoints": {**endpoints, "stats_http": f"127.0.0.1:{http}"}, "workers": 1,
-                                      "data_plane": {**data_plane, "oracle_trace": str(small_trace)}},
-                      tmp_path, "edge")
-        processes.append(edge)
-        wait_for(lambda: edge.poll() is not None or stats(http), "the edge's GET /stats")
-        assert edge.poll() is None, (tmp_path / "edge.log").read_text()
-        source = {"type": "trace", "path": str(small_trace)}
-        vehicle = daemon("vehicle_agent", {"vehicle_id": "cav_0", "source": source, "partition": 4,
-                                           "replay": "realtime", "max_in_flight": 1, "endpoints": endpoints,
-                                           "records": str(tmp_path / "cav_0.jsonl"), "data_plane": data_plane},
-                         tmp_path, "cav_0")
-        processes.append(vehicle)
-        assert vehicle.wait(timeout=WAIT_S) == 0, (tmp_path / "cav_0.log").read_text()[-3000:]
-        final = stats(http)
+    with Supervisor(tmp_path) as supervisor:
+        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,
+                                       "data_plane": {**data_plane, "oracle_trace": str(small_trace)}})
+        edge.wait_ready(WAIT_S)
+        vehicle = supervisor.start(VEHICLE, {"vehicle_id": "cav_0", **trace_source(small_trace, replay="realtime"),
+                                             "partition": 4, "max_in_flight": 1,
+                                             "endpoints": ports.vehicle_endpoints(),
+                                             "records": str(tmp_path / "cav_0.jsonl"), "data_plane": data_plane},
+                                   name="cav_0")
+        assert vehicle.wait(WAIT_S) == 0, vehicle.log(3000)
+        final = edge_stats(ports.stats_url)
         edge.send_signal(signal.SIGTERM)
-        assert edge.wait(timeout=WAIT_S) == 0, (tmp_path / "edge.log").read_text()[-3000:]
-    finally:
-        for proc in processes:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(timeout=10)
+        assert edge.wait(WAIT_S) == 0, edge.log(3000)
     frames = len(open_trace(small_trace).frame_records("cav_0"))
     rows = [json.loads(line) for line in (tmp_path / "cav_0.jsonl").read_text().splitlines()]
     assert sorted(r["index"] for r in rows) == list(range(frames))
