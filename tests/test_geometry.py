@@ -190,3 +190,164 @@ def test_surface_angle_needs_depth_on_both_sides():
     assert math.isnan(surface_angle_rad(window, (300, 200), INTR, pose))
     assert math.isnan(surface_angle_rad(np.full((10, 2), 10.0), (300, 200), INTR, pose))
     assert surface_angle_rad(np.full((10, 12), 10.0), (364, 200), INTR, pose) == pytest.approx(0.0, abs=0.01)
+
+
+# ------------------------------------------------------------------ exact, hand-computed expectations
+
+# fx = 100, fy = 200 (non-square pixels, so that a swapped fx/fy shows), principal point off the centre.
+SIMPLE = Intrinsics(fx=100.0, fy=200.0, cx=50.0, cy=40.0, width=101, height=81)
+
+
+def test_pixel_to_camera_on_hand_computed_points():
+    # (u, v) = (70, 20) at d = 10: X = -10 (20 - 40) / 200 = 1 (up), Y = 10 (70 - 50) / 100 = 2 (right).
+    assert pixel_to_camera(70.0, 20.0, 10.0, SIMPLE).tolist() == [1.0, 2.0, 10.0]
+    # The principal point is on the optical axis; below and left of it is down and left.
+    assert pixel_to_camera(50.0, 40.0, 7.0, SIMPLE).tolist() == [0.0, 0.0, 7.0]
+    assert pixel_to_camera(30.0, 80.0, 5.0, SIMPLE).tolist() == [-1.0, -1.0, 5.0]
+    u, v, d = camera_to_pixel([1.0, 2.0, 10.0], SIMPLE)
+    assert (float(u), float(v), float(d)) == (70.0, 20.0, 10.0)
+    assert float(camera_to_pixel([0.0, 1.0, -2.0], SIMPLE)[2]) == -2.0  # behind the camera: depth <= 0
+
+
+def test_camera_to_world_on_hand_computed_poses():
+    p_cam = [1.0, 2.0, 10.0]  # 1 m up, 2 m right, 10 m ahead
+    # Heading east (yaw 0): forward +x, right -y (south), up +z.
+    east = camera_pose((5.0, -3.0, 1.5), 0.0)
+    assert east[:3, :3].tolist() == [[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]
+    assert camera_to_world(p_cam, east) == pytest.approx([15.0, -5.0, 2.5], abs=1e-12)
+    # Heading north (yaw 90 degrees): forward +y, right +x (east).
+    north = camera_pose((5.0, -3.0, 1.5), math.pi / 2)
+    assert camera_to_world(p_cam, north) == pytest.approx([7.0, 7.0, 2.5], abs=1e-12)
+    # Heading east tilted up 30 degrees: forward (cos 30, 0, sin 30), up (-sin 30, 0, cos 30).
+    tilted = camera_pose((5.0, -3.0, 1.5), 0.0, math.radians(30.0))
+    s3 = math.sqrt(3.0)
+    expected = [5.0 - 0.5 + 10.0 * s3 / 2, -3.0 - 2.0, 1.5 + s3 / 2 + 10.0 * 0.5]
+    assert camera_to_world(p_cam, tilted) == pytest.approx(expected, abs=1e-12)
+    assert world_to_camera(expected, tilted) == pytest.approx(p_cam, abs=1e-12)
+    # A pixel all the way to the world: (70, 20) at 10 m from the northbound camera.
+    assert camera_to_world(pixel_to_camera(70.0, 20.0, 10.0, SIMPLE), north) == pytest.approx([7.0, 7.0, 2.5])
+
+
+def test_intrinsics_from_a_ninety_degree_field_of_view():
+    intr = Intrinsics.from_horizontal_fov(200, 100, 90.0)
+    assert (intr.fx, intr.fy, intr.cx, intr.cy) == pytest.approx((100.0, 100.0, 99.5, 49.5))
+
+
+class _PlacedSquares(np.random.Generator):
+    """A generator whose draws are chosen square centres, so that a test decides where ``robust_depth``'s
+    squares fall and computes the answer by hand. ``robust_depth`` draws the centres' u and v, each with one
+    ``uniform(low, high, n)`` over a range centred on the box's centre; the range's centre says which axis
+    is asked for (the box is not square about its centre, so u and v differ), and every centre must lie in
+    the range the sampler allows."""
+
+    def __init__(self, box, centres):
+        super().__init__(np.random.PCG64(0))
+        u0, v0, u1, v1 = box
+        self.box_centre = ((u0 + u1) / 2.0, (v0 + v1) / 2.0)
+        assert self.box_centre[0] != self.box_centre[1]
+        self.centres = np.asarray(centres, np.float64).reshape(-1, 2)
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        axis = self.box_centre.index((low + high) / 2.0)
+        values = self.centres[:, axis].copy()
+        assert size == len(values) and np.all((values >= low) & (values <= high)), (low, high, values)
+        return values
+
+
+# Box (10, 20)-(50, 60): centre (30, 40); with spread 1 the centres may lie anywhere in the box, and a
+# 4-pixel square centred on integer (u, v) covers columns u-2..u+1 and rows v-2..v+1.
+BOX = (10, 20, 50, 60)
+
+
+def _paint(depth, centre, values):
+    """Set the 4x4 square around ``centre`` to ``values`` (row-major, 16 of them, or one for all)."""
+    u, v = centre
+    depth[v - 2:v + 2, u - 2:u + 2] = np.asarray(values, np.float32).reshape(-1, 4) if np.size(values) > 1 \
+        else values
+
+
+def _depth_of_squares(depth, centres, **kwargs):
+    return robust_depth(depth, BOX, seed=_PlacedSquares(BOX, centres), n_squares=len(centres), spread=1.0,
+                        **kwargs)
+
+
+def test_robust_depth_drops_the_largest_and_smallest_square():
+    depth = np.full((80, 80), 50.0, np.float32)
+    centres = [(14, 24), (22, 24), (30, 24), (38, 24), (46, 24)]
+    for centre, d in zip(centres, [3.0, 10.0, 11.0, 12.0, 40.0]):  # a near occluder and a see-through
+        _paint(depth, centre, d)
+    # Sorted 3, 10, 11, 12, 40: the mean of 10, 11, 12 (all five: 15.2).
+    assert _depth_of_squares(depth, centres) == 11.0
+    # Two squares are too few to trim: their mean.
+    assert _depth_of_squares(depth, centres[:2]) == (3.0 + 10.0) / 2
+
+
+def test_robust_depth_takes_each_squares_lower_median():
+    depth = np.full((80, 80), 50.0, np.float32)
+    checker = np.where((np.arange(16) // 4 + np.arange(16)) % 2 == 0, 6.0, 30.0)  # 8 at 6 m, 8 at 30 m
+    _paint(depth, (30, 40), checker)
+    # The lower median of 8 x 6 m and 8 x 30 m is the nearer surface, 6 m (the mean and the median: 18 m).
+    assert _depth_of_squares(depth, [(30, 40)]) == 6.0
+    # 7 at 6 m, 9 at 30 m: the 8th smallest of 16 is 30 m (a median, not the minimum).
+    _paint(depth, (30, 40), [6.0] * 7 + [30.0] * 9)
+    assert _depth_of_squares(depth, [(30, 40)]) == 30.0
+    # Invalid pixels (0, NaN, inf) are left out: the lower median of the 10 valid ones, the 5th smallest.
+    values = [0.0] * 4 + [math.nan, math.inf] + [100.0, 4.0, 100.0, 5.0, 6.0, 100.0, 7.0, 8.0, 9.0, 100.0]
+    _paint(depth, (30, 40), values)
+    assert _depth_of_squares(depth, [(30, 40)]) == 8.0  # 4 5 6 7 [8] 9 100 100 100 100
+
+
+def test_robust_depth_trims_the_lower_medians_of_the_valid_squares():
+    depth = np.full((80, 80), 50.0, np.float32)
+    centres = [(14, 30), (22, 30), (30, 30), (38, 30)]
+    _paint(depth, centres[0], np.where(np.arange(16) % 2 == 0, 6.0, 30.0))  # lower median 6 (mean 18)
+    _paint(depth, centres[1], 9.0)
+    _paint(depth, centres[2], [7.0] * 9 + [45.0] * 7)  # lower median 7 (mean 23.625)
+    _paint(depth, centres[3], 0.0)  # no valid pixel: left out, not a zero
+    # Square depths 6, 9, 7 (the fourth left out): sorted 6, 7, 9, trimmed to 7. With means instead of
+    # lower medians: 9, 18, 23.625 -> 18; untrimmed: 7.33; the empty square as 0: 0, 6, 7, 9 -> 6.5.
+    assert _depth_of_squares(depth, centres) == 7.0
+
+
+def test_robust_depth_squares_shrink_to_a_quarter_of_a_small_box():
+    # A box 7 px wide (8 columns) gets 2-pixel squares: a 4-pixel one would reach the background around
+    # the object's 2x2 core.
+    box = (30, 30, 37, 36)  # centre (33.5, 33); spread 0.25 -> centres within 1 px of it
+    depth = np.full((60, 60), 40.0, np.float32)
+    depth[31:35, 32:36] = 20.0
+    depth[32:34, 33:35] = 5.0  # the 2x2 square centred on (34, 33): columns 33, 34 and rows 32, 33
+    assert robust_depth(depth, box, seed=_PlacedSquares(box, [(34.0, 33.0)]), n_squares=1) == 5.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(u0=st.floats(0, 700), v0=st.floats(0, 500), w=st.floats(12, 200), h=st.floats(12, 200),
+       seed=st.integers(0, 2**31 - 1))
+def test_robust_depth_ignores_see_through_pixels_wherever_the_squares_fall(u0, v0, w, h, seed):
+    """A surface at 5 m with a 100 m see-through pixel every 3 px in both directions: every 4x4 square
+    holds 1 to 4 of them, fewer than half its 16 pixels, so each square's lower median is the surface (a
+    square's mean would be at least 5 + 95/16 m). Boxes at least 12 px a side get the full 4 px squares."""
+    depth = np.full((540, 741), 5.0, np.float32)
+    depth[::3, ::3] = 100.0
+    assert robust_depth(depth, (u0, v0, min(u0 + w, 740), min(v0 + h, 539)), seed=seed) == 5.0
+
+
+def test_centre_offset_of_a_wall_seen_square_on_is_half_its_thickness():
+    # A 12 m x 0.1 m wall, all of it in the box, its surface square to the ray: the ray crosses the
+    # thickness square-on, so the centre lies 0.05 m behind the surface. The angle's spread (0.1 rad) lets
+    # in angles up to ~0.2 rad off square, where the ray crosses 0.05 / cos(0.2) = 0.051 m.
+    assert centre_offset_m(12.0, 0.1, 12.0, surface_angle_rad=0.0) == pytest.approx(0.05, abs=0.0011)
+    # A 1 m square pillar face-on: half its side.
+    assert centre_offset_m(1.0, 1.0, 1.0, surface_angle_rad=0.0) == pytest.approx(0.5, abs=0.011)
+
+
+def test_surface_angle_of_a_plane_square_to_the_optical_axis_seen_off_axis():
+    """A constant axial depth is a plane square to the optical axis; seen off-axis, the ray to it is
+    ``atan(Y / Z)`` off the axis, and that is the angle between the plane and the plane square to the ray.
+
+    Window columns 80..91 (thirds of 4): the left third's centre at u = 81.5, the right's at 89.5; at
+    10 m, Y = 10 (u - 50) / 100 = 3.15 and 3.95 m, so the ray to their midpoint has Y / Z = 3.55 / 10."""
+    pose = camera_pose((2.0, 1.0, 1.5), math.radians(25.0))
+    window = np.full((6, 12), 10.0)
+    window[:, 0] = 0.0  # invalid pixels in a third are left out of its median
+    window[2, 10] = 30.0  # so is one outlier
+    assert surface_angle_rad(window, (80, 37), SIMPLE, pose) == pytest.approx(math.atan(0.355), abs=1e-9)
