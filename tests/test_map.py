@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -263,3 +265,334 @@ def test_unique_by_footprint_is_the_greedy_rule(seed, n, width_fraction):
 def test_report_coast_longer_than_the_ttl_is_refused():
     with pytest.raises(ValueError, match="report_coast_s"):
         MapConfig(ttl_s=0.5, report_coast_s=1.0)
+
+
+# ------------------------------------------------------------------ matching: the cost terms of eq. 5
+# D = feature term (min over the object's stored features) + w d^2 / s^2, with s the detection's class scale;
+# a pair costing more than new_object_cost (4 by default, w = 1) leaves the detection a new object.
+
+
+def _one_object(live, cls=PERSON, x=0.0, features=None, t=0.0, vehicle="v0"):
+    return live.apply(obs(t, [[x, 0.0, 1.0]], classes=[cls], features=features, vehicle=vehicle)).changed[0].id
+
+
+@pytest.mark.parametrize("cls, scale_m", [("person", 1.0), ("car", 1.0), ("truck", 1.5), ("bus", 2.0),
+                                          ("train", 2.0)])
+def test_new_object_threshold_is_measured_in_the_class_scale(cls, scale_m):
+    # d^2 / s^2 <= 4 joins: up to d = 2 s. At 0.99 of that the cost is 3.92, at 1.01 it is 4.08.
+    live = LiveMap()
+    obj_id = _one_object(live, CLASS_INDEX[cls])
+    for factor, expected in ((0.99, [obj_id]), (1.01, [None])):
+        probe = obs(0.1, [[factor * 2.0 * scale_m, 0.0, 1.0]], classes=[CLASS_INDEX[cls]])
+        assert live.match(probe).object_ids == expected, factor
+    # A cost of exactly the threshold (d = 2 s, exact in float32) still joins: only above it is new.
+    assert live.match(obs(0.1, [[2.0 * scale_m, 0.0, 1.0]], classes=[CLASS_INDEX[cls]])).object_ids == [obj_id]
+
+
+def test_geo_weight_and_new_object_cost_set_the_threshold_distance():
+    # w = 0.25 per m^2, threshold 1: joins up to d = sqrt(1 / 0.25) = 2 m.
+    live = LiveMap(MapConfig(matching=MatchingConfig(geo_weight_per_m2=0.25, new_object_cost=1.0)))
+    obj_id = _one_object(live)
+    assert live.match(obs(0.1, [[1.98, 0.0, 1.0]])).object_ids == [obj_id]
+    assert live.match(obs(0.1, [[2.02, 0.0, 1.0]])).object_ids == [None]
+
+
+def test_latent_term_is_the_min_over_the_objects_stored_features_plus_the_geo_term():
+    config = MapConfig(matching=MatchingConfig(vae_weight=1.0, new_object_cost=4.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    first, second = np.array([[0.0, 0.0]], np.float32), np.array([[1.9, 0.0]], np.float32)
+    obj_id = _one_object(live, features=first)
+    assert _one_object(live, features=second, t=0.1) == obj_id  # the same place (3.61): two stored features
+
+    def match(x, feature):
+        return live.match(obs(0.2, [[x, 0.0, 1.0]], features=np.array([feature], np.float32))).object_ids[0]
+
+    # 1.5 m away (geo 2.25): the first feature 1.44 away -> 3.69 joins; the mean over both (3.245) or the
+    # latest alone (5.05) would not.
+    assert match(1.5, [0.0, 1.2]) == obj_id
+    assert match(1.5, [1.9, 1.2]) == obj_id  # as near the second: 1.44 + 2.25
+    assert match(1.5, [0.0, 1.4]) is None  # 1.96 + 2.25 = 4.21: both terms count
+    assert match(1.9, [math.nan, math.nan]) == obj_id  # no feature: geo alone, 3.61
+    assert match(2.1, [math.nan, math.nan]) is None  # 4.41
+    # vae_weight scales the feature term: at 0.5, 1.5 m and 1.8 away cost 0.5 * 3.24 + 2.25 = 3.87.
+    half = LiveMap(MapConfig(matching=MatchingConfig(vae_weight=0.5)), FEATURE_LATENT, latent_dim=2)
+    obj_id = _one_object(half, features=first)
+    assert half.match(obs(0.1, [[1.5, 0, 1]], features=np.array([[0.0, 1.8]], np.float32))).object_ids == [obj_id]
+    assert half.match(obs(0.1, [[1.5, 0, 1]], features=np.array([[0.0, 1.95]], np.float32))).object_ids == [None]
+
+
+def test_orb_term_is_orb_weight_times_the_min_over_the_stored_views():
+    from livemap.map import FEATURE_ORB
+
+    # Single descriptors cross-check with each other, so orb_distance is their Hamming distance / 256.
+    zeros, ones = np.zeros((1, 32), np.uint8), np.full((1, 32), 255, np.uint8)
+    query = np.zeros((1, 32), np.uint8)
+    query[0, :8] = 255  # 64 bits from zeros (0.25), 192 from ones (0.75)
+    live = LiveMap(feature_kind=FEATURE_ORB)  # orb_weight 2
+    obj_id = _one_object(live, features=[zeros])
+    assert _one_object(live, features=[ones], t=0.1) == obj_id
+
+    def match(x):
+        return live.match(obs(0.2, [[x, 0.0, 1.0]], features=[query])).object_ids[0]
+
+    assert match(1.8) == obj_id  # 3.24 + 2 * 0.25 = 3.74 (the mean view, 2 * 0.5, would give 4.24)
+    assert match(1.9) is None  # 3.61 + 0.5 = 4.11
+
+
+def test_the_gate_bounds_candidates_when_appearance_alone_decides():
+    # w = 0: no geo term, so only gate_m keeps a far look-alike out.
+    config = MapConfig(matching=MatchingConfig(geo_weight_per_m2=0.0, gate_m=10.0, vae_weight=1.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    feature = np.array([[1.0, 2.0]], np.float32)
+    obj_id = _one_object(live, features=feature)
+    assert live.match(obs(0.1, [[9.9, 0.0, 1.0]], features=feature)).object_ids == [obj_id]
+    assert live.match(obs(0.1, [[10.1, 0.0, 1.0]], features=feature)).object_ids == [None]
+
+
+@pytest.mark.parametrize("object_cls, detection_cls, joins", [
+    ("car", "truck", True), ("bus", "car", True), ("bicycle", "motorcycle", True),
+    ("person", "bicycle", False), ("car", "person", False), ("motorcycle", "car", False),
+    ("traffic light", "stop sign", False)])
+def test_class_groups_decide_which_classes_may_match(object_cls, detection_cls, joins):
+    live = LiveMap()
+    obj_id = _one_object(live, CLASS_INDEX[object_cls])
+    probe = obs(0.1, [[0.1, 0.0, 1.0]], classes=[CLASS_INDEX[detection_cls]])
+    assert live.match(probe).object_ids == [obj_id if joins else None]
+
+
+def test_hungarian_assignment_on_a_chain_that_greedy_gets_wrong():
+    # Objects at x = 0, 1.6, 3.2; detections at 1.0, 2.6, 3.9. Squared distances:
+    #   d1: A 1.00, B 0.36      d2: B 1.00, C 0.36      d3: C 0.49, B 5.29
+    # Nearest-first takes d1-B and d2-C and leaves d3 only A (15.2: new). The minimum total is
+    # d1-A + d2-B + d3-C = 2.49.
+    live = LiveMap()
+    a, b, c = (s.id for s in live.apply(obs(0.0, [[0.0, 0, 1], [1.6, 0, 1], [3.2, 0, 1]])).changed)
+    assert live.match(obs(0.1, [[1.0, 0, 1], [2.6, 0, 1], [3.9, 0, 1]])).object_ids == [a, b, c]
+
+
+def test_matching_compares_with_each_objects_prediction_for_the_frame_time():
+    live = LiveMap()
+    for k in range(3):  # 10 m/s along x
+        obj_id = _one_object(live, CAR, x=1.0 * k, t=0.1 * k)
+    assert live.objects()[0].velocity_mps[0] == pytest.approx(10.0)
+    # Predicted for t = 0.5: x = 2 + 10 * 0.3 = 5.
+    slots, predicted, _ = live.store.candidates(np.array([[5.0, 0.0, 1.0]]), 0.5, 2.0)
+    assert slots.tolist() == [live.store.slot_of[obj_id]] and predicted[0] == pytest.approx([5.0, 0.0, 1.0])
+    assert live.match(obs(0.5, [[5.0, 0, 1]], classes=[CAR])).object_ids == [obj_id]
+    assert live.match(obs(0.5, [[2.0, 0, 1]], classes=[CAR])).object_ids == [None]  # where it was: 3 m off
+
+
+# ------------------------------------------------------------------ combination (eq. 6) across time
+
+
+def test_views_of_several_vehicles_are_moved_to_the_frame_time_and_weighted_by_confidence():
+    """P-weighted mean over each vehicle's latest view within combine_window_s (0.3 s), every view moved
+    along the object's velocity to the frame's time."""
+    live = LiveMap()
+    for k in range(3):  # vehicle a: a car at x = 10 t, conf 1: velocity 10 m/s from t = 0.2
+        live.apply(obs(0.1 * k, [[1.0 * k, 0.0, 1.0]], classes=[CAR], conf=[1.0], vehicle="a"))
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((2.0, 0.0, 1.0)) and state.velocity_mps[0] == pytest.approx(10.0)
+
+    def seen(t, x, conf, vehicle):
+        (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CAR], conf=[conf], vehicle=vehicle)).changed
+        return s
+
+    # b at 0.25 s, x = 2.5, P 0.5; a's view (0.2 s, x = 2) moves 10 * 0.05 = 0.5 m:
+    #   (1.0 * 2.5 + 0.5 * 2.5) / 1.5 = 2.5   (unmoved: (1.0 * 2 + 0.5 * 2.5) / 1.5 = 2.17)
+    s = seen(0.25, 2.5, 0.5, "b")
+    assert s.position_m == pytest.approx((2.5, 0.0, 1.0), abs=1e-6)
+    assert s.velocity_mps == pytest.approx((10.0, 0.0, 0.0))  # the history stays on the line
+    # c at 0.3 s, x = 3.1, P 0.5: a's view moves 1.0 m to 3.0, b's 0.5 m to 3.0:
+    #   (1.0 * 3.0 + 0.5 * 3.0 + 0.5 * 3.1) / 2.0 = 3.025
+    s = seen(0.3, 3.1, 0.5, "c")
+    assert s.position_m == pytest.approx((3.025, 0.0, 1.0), abs=1e-6)
+    assert s.confidence == pytest.approx(1.0) and s.vehicles == ("a", "b", "c") and s.observations == 5
+    # b again at 0.52 s, x = 5.2: a's view (0.2 s) is older than 0.52 - 0.3 and drops out, b's new view
+    # replaces its old one, c's (0.3 s) moves 0.22 s along the velocity fitted to the history
+    # (0, 0) (0.1, 1) (0.2, 2) (0.25, 2.5) (0.3, 3.025): least squares 0.58325 / 0.058 = 10.056 m/s.
+    velocity = np.polyfit([0.0, 0.1, 0.2, 0.25, 0.3], [0.0, 1.0, 2.0, 2.5, 3.025], 1)[0]
+    assert velocity == pytest.approx(0.58325 / 0.058)
+    s = seen(0.52, 5.2, 0.5, "b")
+    assert s.position_m[0] == pytest.approx((0.5 * (3.1 + velocity * 0.22) + 0.5 * 5.2) / 1.0, abs=1e-5)
+    assert s.confidence == pytest.approx(0.5)  # the best view left in the window: a's 1.0 dropped out
+    assert s.first_seen_s == 0.0 and s.last_seen_s == 0.52
+
+
+def test_a_single_vehicles_new_view_replaces_its_old_one():
+    live = LiveMap()
+    _one_object(live, x=0.0, t=0.0)
+    (s,) = live.apply(obs(0.05, [[0.4, 0.0, 1.0]], conf=[0.2])).changed
+    assert s.position_m == pytest.approx((0.4, 0.0, 1.0))  # not (0.9 * 0 + 0.2 * 0.4) / 1.1
+    assert s.confidence == pytest.approx(0.2)
+
+
+def test_velocity_is_zero_until_the_history_spans_the_minimum():
+    live = LiveMap()  # trajectory_min_span_s 0.15
+    for t, x in ((0.0, 0.0), (0.1, 1.0)):
+        (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CAR])).changed
+    assert s.velocity_mps == (0.0, 0.0, 0.0)
+    (s,) = live.apply(obs(0.15, [[1.5, 0.0, 1.0]], classes=[CAR])).changed
+    assert s.velocity_mps == pytest.approx((10.0, 0.0, 0.0))
+
+
+def test_velocity_is_clamped_to_the_maximum_speed():
+    from livemap.map import MAX_SPEED_MPS
+
+    live = LiveMap(MapConfig(matching=MatchingConfig(geo_weight_per_m2=0.0001)))  # joins 200 m jumps
+    for k in range(3):  # 1000 m/s along (3, 4) / 5
+        (s,) = live.apply(obs(0.1 * k, [[60.0 * k, 80.0 * k, 1.0]], classes=[CAR])).changed
+    assert s.velocity_mps == pytest.approx((0.6 * MAX_SPEED_MPS, 0.8 * MAX_SPEED_MPS, 0.0))
+
+
+# ------------------------------------------------------------------ expiry, deltas, replica
+
+
+def test_expiry_is_strictly_after_the_ttl_and_a_new_sighting_renews_it():
+    live = LiveMap(MapConfig(ttl_s=0.5))
+    kept = _one_object(live, x=0.0)
+    renewed = _one_object(live, x=50.0)
+    assert live.apply(obs(0.4, [[50.0, 0.0, 1.0]])).changed[0].id == renewed
+    assert live.apply(obs(0.5, [])).removed == ()  # seen 0.5 s ago: not yet expired
+    assert live.apply(obs(0.5001, [])).removed == (kept,)
+    assert live.apply(obs(0.9, [])).removed == ()  # renewed at 0.4: its stale 0.0 s entry is skipped
+    assert live.apply(obs(0.9002, [])).removed == (renewed,) and len(live) == 0
+    assert live.counters["objects_expired"] == 2
+
+
+def test_matching_ignores_objects_past_the_ttl_before_they_are_removed():
+    live = LiveMap(MapConfig(ttl_s=0.5))
+    _one_object(live)
+    replica = LocalMapReplica(MapConfig(ttl_s=0.5))
+    replica.load_snapshot(live.snapshot())
+    probe = obs(0.6, [[0.0, 0.0, 1.0]])
+    assert live.match(probe).object_ids == replica.match(probe).object_ids == [None]
+    assert len(live) == 1 and len(replica.states) == 1  # still held: removal comes with the next delta
+
+
+def test_delta_names_its_frame_and_carries_changes_in_detection_order_and_removals():
+    live = LiveMap(MapConfig(ttl_s=0.5))
+    d1 = live.apply(obs(0.0, [[0, 0, 1], [10, 0, 1], [20, 0, 1]], frame="f1"))
+    assert (d1.version, d1.t_s, d1.frames, d1.removed) == (1, 0.0, ("f1",), ())
+    assert [s.id for s in d1.changed] == [1, 2, 3] and [s.observations for s in d1.changed] == [1, 1, 1]
+    d2 = live.apply(obs(0.4, [[20.1, 0, 1], [0.1, 0, 1]], frame="f2"))
+    assert [s.id for s in d2.changed] == [3, 1] and [s.observations for s in d2.changed] == [2, 2]
+    d3 = live.apply(obs(0.6, [[30, 0, 1]], frame="f3"))  # 2 (seen at 0.0) expires
+    assert (d3.version, d3.removed, [s.id for s in d3.changed]) == (3, (2,), [4])
+    d4 = live.apply(obs(1.0, [], frame="f4"))
+    assert (d4.version, d4.removed, d4.changed) == (4, (1, 3), ())
+    snap = live.snapshot()
+    assert (snap.version, snap.t_s, [s.id for s in snap.objects]) == (4, 1.0, [4])
+
+
+def _states_without_features(states):
+    from dataclasses import replace
+
+    return {s.id: replace(s, new_feature=None) for s in states}
+
+
+def test_replica_ignores_duplicates_and_refuses_gaps_unchanged():
+    live, replica = LiveMap(), LocalMapReplica()
+    deltas = [live.apply(obs(0.1 * k, [[0.1 * k, 0.0, 1.0]])) for k in range(4)]
+    assert replica.apply(deltas[0]) and replica.apply(deltas[1])
+    before = dict(replica.states)
+    assert replica.apply(deltas[1]) is True and replica.apply(deltas[0]) is True  # already applied
+    assert replica.version == 2 and replica.states == before and replica.gaps == 0
+    assert replica.apply(deltas[3]) is False and replica.apply(deltas[3]) is False
+    assert replica.version == 2 and replica.states == before and replica.gaps == 2
+    assert replica.apply(deltas[2]) and replica.apply(deltas[3]) and replica.version == 4
+    assert replica.states == _states_without_features(live.objects())
+
+
+def test_replica_from_a_snapshot_then_the_deltas_after_it_equals_the_map():
+    """A vehicle that missed deltas loads a snapshot, then applies the deltas that arrived meanwhile (those
+    after the snapshot's version; older ones are already in it): it must hold the edge's map."""
+    live = LiveMap(MapConfig(ttl_s=0.3))
+    deltas = [live.apply(obs(0.1 * k, [[0.2 * k, 0.0, 1.0], [5.0 + 3 * k, 0.0, 1.0]])) for k in range(8)]
+    replica = LocalMapReplica(MapConfig(ttl_s=0.3))
+    assert replica.apply(deltas[0]) and replica.apply(deltas[3]) is False
+    later = LiveMap(MapConfig(ttl_s=0.3))  # the map as it was at version 5, rebuilt from the same frames
+    for k in range(5):
+        later.apply(obs(0.1 * k, [[0.2 * k, 0.0, 1.0], [5.0 + 3 * k, 0.0, 1.0]]))
+    replica.load_snapshot(later.snapshot())
+    assert replica.version == 5
+    for d in deltas[2:]:  # the buffered deltas 3..8; 3..5 are in the snapshot
+        assert replica.apply(d)
+    assert replica.version == 8 and replica.states == _states_without_features(live.objects())
+    assert set(replica.store.slot_of) == {s.id for s in live.objects()}
+    probe = obs(0.8, [[1.6, 0.0, 1.0], [26.0, 0.0, 1.0], [50.0, 0.0, 1.0]])
+    assert replica.match(probe).object_ids == live.match(probe).object_ids
+
+
+def test_snapshot_carries_each_objects_features_oldest_first():
+    config = MapConfig(max_features_per_object=2, matching=MatchingConfig(vae_weight=0.1))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    features = [np.array([[float(k), 0.0]], np.float32) for k in range(4)]
+    for k in range(3):
+        obj_id = _one_object(live, features=features[k] * 3, t=0.05 * k)
+    snap = live.snapshot()
+    assert [f.tolist() for f in snap.features[obj_id]] == [[3.0, 0.0], [6.0, 0.0]]  # 0 is gone: 2 kept
+    replica = LocalMapReplica(config, FEATURE_LATENT, latent_dim=2)
+    replica.load_snapshot(snap)
+    slot = replica.store.slot_of[obj_id]
+    assert replica.store.latents(slot).tolist() == [[3.0, 0.0], [6.0, 0.0]]
+    # The next feature replaces the oldest, in the replica as in the map.
+    assert replica.apply(live.apply(obs(0.15, [[0.0, 0.0, 1.0]], features=features[3] * 3)))
+    assert replica.store.latents(slot).tolist() == [[6.0, 0.0], [9.0, 0.0]]
+    assert live.store.latents(live.store.slot_of[obj_id]).tolist() == [[6.0, 0.0], [9.0, 0.0]]
+    # 1.8 m away (3.24) with the evicted feature 3: 0.1 x 3^2 from 6 makes 4.14, new, in both (with 3 still
+    # stored it would join, and so it would without any stored feature: geo alone).
+    probe = obs(0.2, [[1.8, 0.0, 1.0]], features=np.array([[3.0, 0.0]], np.float32))
+    assert replica.match(probe).object_ids == live.match(probe).object_ids == [None]
+
+
+# ------------------------------------------------------------------ what is reported
+
+
+def _state(obj_id, cls, x, observations=3, last_seen_s=1.0, velocity=(0.0, 0.0, 0.0), y=0.0):
+    from livemap.map import ObjectState
+
+    return ObjectState(obj_id, CLASS_INDEX[cls], (x, y, 1.0), velocity, 0.9, 0.0, last_seen_s, ("a",), observations)
+
+
+def test_reported_view_boundaries_of_confirmation_and_coasting():
+    from livemap.map import reported_view
+
+    config = MapConfig(report_min_observations=3, report_coast_s=0.1)
+    states = [_state(1, "car", 0.0, observations=3, velocity=(10.0, -2.0, 0.0)), _state(2, "car", 20.0, 2)]
+    assert [s.id for s in reported_view(states, 1.0, config)] == [1]  # 3 confirms, 2 does not
+    (coasted,) = reported_view(states, 1.1, config)  # exactly report_coast_s unseen: still reported
+    assert coasted.position_m == pytest.approx((1.0, -0.2, 1.0))  # moved 0.1 s along its velocity
+    assert reported_view(states, 1.1001, config) == []
+    # A state from the future (another vehicle's clock) is not moved backwards.
+    assert reported_view(states, 0.9, config)[0].position_m == (0.0, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("a, b, gap_m, one", [
+    ("person", "person", 0.54, True), ("person", "person", 0.56, False),  # person footprint width 0.55 m
+    ("car", "truck", 2.39, True), ("car", "truck", 2.41, False),  # one group: the wider width, truck 2.4
+    ("car", "person", 0.1, False),  # other groups: both
+])
+def test_reported_view_duplicate_rule_at_the_footprint_width(a, b, gap_m, one):
+    from livemap.map import reported_view
+
+    config = MapConfig(report_duplicate_width_fraction=1.0)
+    states = [_state(1, a, 0.0, observations=3), _state(2, b, gap_m, observations=4)]
+    assert [s.id for s in reported_view(states, 1.0, config)] == ([2] if one else [1, 2])  # more detections win
+
+
+def test_unique_by_footprint_keeps_what_only_a_dropped_item_overlapped():
+    from livemap.map import unique_by_footprint
+
+    car = CLASS_INDEX["car"]  # 1.8 m wide
+    positions = np.array([[0.0, 0, 0], [1.5, 0, 0], [3.0, 0, 0], [3.0, 1.0, 0]])
+    # A (priority 3) drops B (1.5 m); C is 1.5 m from B, which is not kept, and 3 m from A: kept; D is 1 m
+    # from C, which has the higher priority: dropped.
+    keep = unique_by_footprint(positions, np.full(4, car), np.array([3.0, 2.0, 1.0, 0.5]), 1.0)
+    assert keep.tolist() == [True, False, True, False]
+    # Equal priorities: input order.
+    assert unique_by_footprint(positions[:2], np.full(2, car), np.ones(2), 1.0).tolist() == [True, False]
+    assert unique_by_footprint(positions[:2][::-1], np.full(2, car), np.ones(2), 1.0).tolist() == [True, False]
+    # A smaller fraction, 0.8 x 1.8 = 1.44 m: A, B and C, 1.5 m apart, are all kept; D, 1 m from C, is not.
+    assert unique_by_footprint(positions, np.full(4, car), np.array([3.0, 2.0, 1.0, 0.5]), 0.8).tolist() == \
+        [True, True, True, False]
