@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -271,15 +272,34 @@ def test_missing_and_non_onnx_files_are_refused(tmp_path):
 def test_orb_on_a_textured_crop_gives_descriptors():
     (desc,) = OrbExtractor().extract([textured(1)])
     assert desc.dtype == np.uint8 and desc.ndim == 2 and desc.shape[1] == 32
-    assert 10 <= len(desc) <= 64
+    # Measured with OpenCV 5.1.0: 57 of the 64 asked for (the keypoints that fall in the mirrored padding are
+    # dropped); another count means ORB's settings, the padding rule or OpenCV changed.
+    assert len(desc) == 57
 
 
 def test_orb_identical_crops_are_close_unrelated_far():
     orb = OrbExtractor()
     a, a2, b = orb.extract([textured(1), textured(1), textured(2)])
     assert orb_distance(a, a2) == pytest.approx(0.0, abs=1e-9)
-    far = orb_distance(a, b)
-    assert 0.1 < far <= 1.0
+    # Measured with OpenCV 5.1.0: 0.3098 (unrelated textures; cross-checking keeps the better matches, so
+    # under random bits' 0.5).
+    assert orb_distance(a, b) == pytest.approx(0.3098, abs=0.02)
+
+
+def test_orb_distance_is_the_mean_hamming_distance_of_cross_checked_matches_over_256_bits():
+    zeros, ones = np.zeros(32, np.uint8), np.full(32, 255, np.uint8)
+    eight_bits, sixteen_off = zeros.copy(), ones.copy()
+    eight_bits[0] = 255  # 8 bits from zeros
+    sixteen_off[:2] = 0  # 16 bits from ones
+    # Each descriptor's nearest in the other set is the one it is near, both ways: matches at 8 and 16 bits.
+    assert orb_distance(np.stack([zeros, ones]), np.stack([sixteen_off, eight_bits])) == (8 + 16) / 2 / 256
+    assert orb_distance(zeros[None], ones[None]) == 1.0
+    assert orb_distance(zeros[None], eight_bits[None]) == 8 / 256
+    # Nothing to compare: as far as it gets.
+    assert orb_distance(np.zeros((0, 32), np.uint8), ones[None]) == 1.0
+    # The matrix form: the min over each object's views (an object without views: inf).
+    got = orb_distance_matrix([eight_bits[None]], [[ones[None], zeros[None]], []])
+    assert got.tolist() == [[8 / 256, math.inf]]
 
 
 def test_orb_small_crops_are_upscaled_and_padded():
