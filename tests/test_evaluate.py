@@ -1,75 +1,22 @@
 import json
 import subprocess
 import sys
-from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
 
-from tools.evaluate import EvalConfig, evaluate
+from tests.oracle_expectation import oracle_expectation, updated_track_errors_m
+from tools.evaluate import evaluate
 
 
 def livemap(*args):
     return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, timeout=300)
 
 
-def _oracle_expectation(trace_dir, config=None):
-    """What the oracle map must score, computed from the trace's ground truth alone (not from the map or the
-    scoring): the oracle detects exactly the objects ``observable`` counts, each vehicle's detection of an
-    object joins that object's map object, and the map reports an object once it has combined
-    ``report_min_observations`` detections. So at each step every visible object is a hit or, while it has
-    fewer detections so far, a miss; nothing else is reported (no false positives, no identity switches)."""
-    from livemap.trace import observable, open_trace
-
-    config = config or EvalConfig()
-    trace = open_trace(trace_dir)
-    seen_by: dict[float, dict[int, int]] = defaultdict(Counter)  # step -> object -> vehicles that see it
-    cls_of = {}
-    for vehicle in trace.vehicles:
-        for frame in trace.frames(vehicle, load_images=False):
-            for o in frame.objects:
-                if observable(o, frame.cam_to_world[:3, 3], config.min_visible_fraction, config.min_box_px,
-                              config.range_m):
-                    seen_by[frame.t_s][o.id] += 1
-                    cls_of[o.id] = o.cls
-    map_config = config.map
-    detections, last_seen = Counter(), {}
-    truth, misses, rows = Counter(), Counter(), 0
-    for t in sorted(seen_by):
-        for obj_id, n in seen_by[t].items():
-            detections[obj_id] += n
-            last_seen[obj_id] = t
-        for obj_id in seen_by[t]:
-            truth[cls_of[obj_id]] += 1
-            misses[cls_of[obj_id]] += detections[obj_id] < map_config.report_min_observations
-        rows += sum(1 for seen in last_seen.values() if seen >= t - map_config.ttl_s)  # held until the TTL
-    return {"truth": truth, "misses": misses, "objects": len(detections), "track_rows": rows}
-
-
-def _updated_track_errors_m(trace_dir, tracks_csv: str) -> list[float]:
-    """Per exported row of an object updated at its step: the distance to the nearest ground-truth box of its
-    class at that step (livemap.geometry's box distance, not the evaluation's)."""
-    import csv
-    import io
-
-    from livemap.geometry import point_to_box_distance_m
-    from livemap.trace import open_trace
-
-    steps = {round(s["t_s"], 3): s["objects"] for s in open_trace(trace_dir).steps()}
-    errors = []
-    for row in csv.DictReader(io.StringIO(tracks_csv)):
-        if row["last_seen_s"] != row["t_s"]:
-            continue
-        point = [float(row[k]) for k in ("x_m", "y_m", "z_m")]
-        errors.append(min(point_to_box_distance_m(point, o.center_m, o.size_m, o.yaw_rad)
-                          for o in steps[float(row["t_s"])].values() if o.cls == row["cls"]))
-    return errors
-
-
 def test_oracle_map_scores(small_trace, tmp_path):
     result = evaluate(small_trace, detector="oracle", features="none", partition=3,
                       export_tracks=str(tmp_path / "tracks.csv"))
-    expected = _oracle_expectation(small_trace)
+    expected = oracle_expectation(small_trace)
     truth, misses = sum(expected["truth"].values()), sum(expected["misses"].values())
     assert (truth, misses, expected["objects"]) == (39, 11, 6)  # the small trace, as measured once
     assert (result["frames"], result["steps"]) == (16, 8)  # 2 vehicles, 1.6 s at 5 fps
@@ -90,7 +37,7 @@ def test_oracle_map_scores(small_trace, tmp_path):
     text = (tmp_path / "tracks.csv").read_text()
     rows = text.splitlines()
     assert rows[0] == "t_s,id,cls,x_m,y_m,z_m,last_seen_s" and len(rows) == 1 + expected["track_rows"]
-    errors = _updated_track_errors_m(small_trace, text)
+    errors = updated_track_errors_m(small_trace, text)
     assert len(errors) == truth and max(errors) < 0.05  # measured: at most 0.0146 m
 
 
@@ -106,7 +53,7 @@ def test_partitions_export_identical_tracks(small_trace, tmp_path):
         exported.append(out.read_text())
     assert all(text == exported[0] for text in exported[1:])
     # ...and what they all export is right, not only alike: every updated row on its object's box.
-    errors = _updated_track_errors_m(small_trace, exported[0])
+    errors = updated_track_errors_m(small_trace, exported[0])
     assert len(errors) == 39 and max(errors) < 0.05  # 39: the trace's visible objects over its steps
     sizes = [json.loads((tmp_path / f"{y}.json").read_text())["bytes_per_frame"] for y in range(5)]
     assert sizes[0] > 50 * sizes[3]  # raw images against features
