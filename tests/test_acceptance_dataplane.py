@@ -1,11 +1,17 @@
 """The data plane's acceptance checks on a full-size trace the default tests do not use (slow, minutes).
 
     .venv/bin/python -m pytest -m slow tests/test_acceptance_dataplane.py
+
+Measured values below: on 2026-12-16 with ``evaluate(trace, detector, features, partition)`` on this trace
+(the shipped models on the CPU); margins allow another machine's renderer or ONNX runtime, not a different
+answer.
 """
 
+import numpy as np
 import pytest
 
 from livemap.config import GeneratorConfig
+from tests.oracle_expectation import oracle_expectation, updated_track_errors_m
 from tools.evaluate import evaluate
 
 
@@ -21,17 +27,41 @@ def intersection(tmp_path_factory):
 @pytest.mark.slow
 def test_oracle_map_accuracy(intersection):
     result = evaluate(intersection, detector="oracle", features="none", partition=3)
-    assert result["detected_ratio"] >= 0.9 and result["mota"] >= 0.8, result
+    ideal = oracle_expectation(intersection)  # every detection joined to its object: 85 misses, 43 objects
+    assert result["ground_truth"] == sum(ideal["truth"].values()) == 1336
+    # Matching splits a few objects (53 created against the ideal 43), each split costing misses until the
+    # new object is confirmed: measured 95 misses, 4 false positives, 6 identity switches, MOTA 0.9214.
+    assert result["misses"] >= sum(ideal["misses"].values())
+    assert result["map_objects_created"] == pytest.approx(53, abs=6), result
+    assert result["misses"] == pytest.approx(95, abs=10), result
+    assert result["false_positives"] == pytest.approx(4, abs=6) and result["id_switches"] == pytest.approx(6, abs=5)
+    assert result["mota"] == pytest.approx(0.9214, abs=0.015), result  # the paper's bar: 0.8
+    assert result["detected"] == pytest.approx(1332, abs=6), result  # detected ratio 0.997
+    assert result["idf1"] == pytest.approx(0.9198, abs=0.02) and result["rmse_m"] == pytest.approx(0.0265, abs=0.01)
+
+
+# (detector, features) -> measured at every y: MOTA, detected ratio, map objects created
+MEASURED = {("oracle", "orb"): (0.9177, 0.997, 55), (None, None): (0.7478, 0.884, 84)}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("detector, features", [("oracle", "orb"), (None, None)])  # None: the shipped models
 def test_every_partition_exports_the_same_tracks(intersection, tmp_path, detector, features):
     """With the shipped detector too: its duplicates, class groups and class votes must not depend on y (a
-    reused index slot once made y=4 differ there and nowhere with the oracle)."""
+    reused index slot once made y=4 differ there and nowhere with the oracle). Alike is not enough: each y
+    must also score what was measured."""
+    mota, detected_ratio, created = MEASURED[(detector, features)]
     texts = []
     for y in range(5):
         path = tmp_path / f"{y}.csv"
-        evaluate(intersection, detector=detector, features=features, partition=y, export_tracks=str(path))
+        result = evaluate(intersection, detector=detector, features=features, partition=y, export_tracks=str(path))
         texts.append(path.read_text())
+        assert result["mota"] == pytest.approx(mota, abs=0.03), (y, result)
+        assert result["detected_ratio"] == pytest.approx(detected_ratio, abs=0.02), (y, result)
+        assert result["map_objects_created"] == pytest.approx(created, rel=0.15), (y, result)
     assert all(t == texts[0] for t in texts[1:])
+    if detector == "oracle":
+        # Every object updated at a step is on a ground-truth box of its class: measured 98.5% within 5 cm
+        # (the rest are objects matching joined with a neighbour).
+        errors = np.array(updated_track_errors_m(intersection, texts[0]))
+        assert len(errors) == 1336 and (errors < 0.05).mean() == pytest.approx(0.985, abs=0.01)
