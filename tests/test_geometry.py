@@ -180,7 +180,9 @@ def test_surface_angle_of_a_plane_against_the_square_to_the_ray(yaw_deg, plane_d
     box = (350, 255, 391, 285)
     window = _plane_depth_window(pose, INTR, centre, along, box)
     angle = surface_angle_rad(window, box[:2], INTR, pose)
-    assert math.degrees(angle) == pytest.approx(plane_deg, abs=1.5)
+    # Measured: within 0.12 degrees (the angle is taken against the ray to the two thirds' midpoint, a little
+    # off the optical axis where the plane is placed).
+    assert math.degrees(angle) == pytest.approx(plane_deg, abs=0.2)
 
 
 def test_surface_angle_needs_depth_on_both_sides():

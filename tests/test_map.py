@@ -213,7 +213,7 @@ def test_reported_view_confirms_coasts_and_predicts():
     view = reported_view(live.objects(), 0.2, config)
     assert [(s.id, s.observations) for s in view] == [(1, 2)]
     velocity_x = live.objects()[0].velocity_mps[0]
-    assert velocity_x == pytest.approx(10.0, rel=0.05)
+    assert velocity_x == pytest.approx(10.0)  # (2 - 0) m over (0.2 - 0) s
     ahead = reported_view(live.objects(), 0.4, config)  # 0.2 s unseen: moved along its velocity
     assert ahead[0].position_m[0] == pytest.approx(live.objects()[0].position_m[0] + 0.2 * velocity_x)
     assert reported_view(live.objects(), 0.5, config) == []  # 0.3 s unseen: beyond report_coast_s
