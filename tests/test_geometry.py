@@ -239,25 +239,29 @@ class _PlacedSquares(np.random.Generator):
     """A generator whose draws are chosen square centres, so that a test decides where ``robust_depth``'s
     squares fall and computes the answer by hand. ``robust_depth`` draws the centres' u and v, each with one
     ``uniform(low, high, n)`` over a range centred on the box's centre; the range's centre says which axis
-    is asked for (the box is not square about its centre, so u and v differ), and every centre must lie in
-    the range the sampler allows."""
+    is asked for (the box is not square about its centre, so u and v differ). The ranges must be the
+    documented ones, ``spread`` times the box's half-size (at least 1 px) either side of its centre, given
+    here as ``half_px`` (u, v), and every centre must lie in them."""
 
-    def __init__(self, box, centres):
+    def __init__(self, box, centres, half_px):
         super().__init__(np.random.PCG64(0))
         u0, v0, u1, v1 = box
         self.box_centre = ((u0 + u1) / 2.0, (v0 + v1) / 2.0)
         assert self.box_centre[0] != self.box_centre[1]
         self.centres = np.asarray(centres, np.float64).reshape(-1, 2)
+        self.half_px = half_px
 
     def uniform(self, low=0.0, high=1.0, size=None):
         axis = self.box_centre.index((low + high) / 2.0)
+        centre, half = self.box_centre[axis], self.half_px[axis]
+        assert (low, high) == (centre - half, centre + half), (axis, low, high)
         values = self.centres[:, axis].copy()
         assert size == len(values) and np.all((values >= low) & (values <= high)), (low, high, values)
         return values
 
 
-# Box (10, 20)-(50, 60): centre (30, 40); with spread 1 the centres may lie anywhere in the box, and a
-# 4-pixel square centred on integer (u, v) covers columns u-2..u+1 and rows v-2..v+1.
+# Box (10, 20)-(50, 60): centre (30, 40), half-size 20 px; with spread 1 the centres may lie anywhere in the
+# box, and a 4-pixel square centred on integer (u, v) covers columns u-2..u+1 and rows v-2..v+1.
 BOX = (10, 20, 50, 60)
 
 
@@ -269,8 +273,8 @@ def _paint(depth, centre, values):
 
 
 def _depth_of_squares(depth, centres, **kwargs):
-    return robust_depth(depth, BOX, seed=_PlacedSquares(BOX, centres), n_squares=len(centres), spread=1.0,
-                        **kwargs)
+    return robust_depth(depth, BOX, seed=_PlacedSquares(BOX, centres, (20.0, 20.0)), n_squares=len(centres),
+                        spread=1.0, **kwargs)
 
 
 def test_robust_depth_drops_the_largest_and_smallest_square():
@@ -314,11 +318,14 @@ def test_robust_depth_trims_the_lower_medians_of_the_valid_squares():
 def test_robust_depth_squares_shrink_to_a_quarter_of_a_small_box():
     # A box 7 px wide (8 columns) gets 2-pixel squares: a 4-pixel one would reach the background around
     # the object's 2x2 core.
-    box = (30, 30, 37, 36)  # centre (33.5, 33); spread 0.25 -> centres within 1 px of it
+    box = (30, 30, 37, 36)  # centre (33.5, 33); spread 0.25 of 3.5 and 3 px is under 1 px: 1 px either side
     depth = np.full((60, 60), 40.0, np.float32)
     depth[31:35, 32:36] = 20.0
     depth[32:34, 33:35] = 5.0  # the 2x2 square centred on (34, 33): columns 33, 34 and rows 32, 33
-    assert robust_depth(depth, box, seed=_PlacedSquares(box, [(34.0, 33.0)]), n_squares=1) == 5.0
+    assert robust_depth(depth, box, seed=_PlacedSquares(box, [(34.0, 33.0)], (1.0, 1.0)), n_squares=1) == 5.0
+    # spread 0.5: 1.75 and 1.5 px either side.
+    assert robust_depth(depth, box, seed=_PlacedSquares(box, [(34.0, 33.0)], (1.75, 1.5)), n_squares=1,
+                        spread=0.5) == 5.0
 
 
 @settings(max_examples=40, deadline=None)
