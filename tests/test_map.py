@@ -596,3 +596,36 @@ def test_unique_by_footprint_keeps_what_only_a_dropped_item_overlapped():
     # A smaller fraction, 0.8 x 1.8 = 1.44 m: A, B and C, 1.5 m apart, are all kept; D, 1 m from C, is not.
     assert unique_by_footprint(positions, np.full(4, car), np.array([3.0, 2.0, 1.0, 0.5]), 0.8).tolist() == \
         [True, True, True, False]
+
+
+@pytest.mark.parametrize("config", [MapConfig(history_len=3), MapConfig(trajectory_window_s=0.25)],
+                         ids=["history_len", "trajectory_window_s"])
+def test_velocity_is_fitted_to_the_recent_history_only(config):
+    # x = 0, 1, 2, 4 at t = 0, 0.1, 0.2, 0.3. The last three points (the three the history holds, or those
+    # within 0.25 s) fit 15 m/s: ((-0.1)(-4/3) + 0.1 (5/3)) / 0.02; all four would fit 13 m/s.
+    live = LiveMap(config)
+    for t, x in ((0.0, 0.0), (0.1, 1.0), (0.2, 2.0), (0.3, 4.0)):
+        (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CAR])).changed
+    assert s.velocity_mps == pytest.approx((15.0, 0.0, 0.0))
+    assert np.polyfit([0.0, 0.1, 0.2, 0.3], [0.0, 1.0, 2.0, 4.0], 1)[0] == pytest.approx(13.0)
+
+
+def test_proposals_at_the_same_version_are_taken_as_given_and_invalid_ones_rematched():
+    car = CLASS_INDEX["car"]
+    live = LiveMap()
+    a, b = (s.id for s in live.apply(obs(0.0, [[0, 0, 1], [5, 0, 1]], classes=[car, PERSON])).changed)
+    # Valid proposals are the vehicle's matching and are used as they are, even where the edge would differ.
+    probe = obs(0.1, [[0.1, 0, 1]], classes=[car])
+    assert live.match(probe).object_ids == [a]
+    (s,) = live.apply(probe, [None], proposals_version=live.version).changed
+    assert s.id not in (a, b) and live.counters["proposals_accepted"] == 1 and len(live) == 3
+    # The same object proposed twice, or an object of another class group: re-matched here.
+    two = obs(0.2, [[0.0, 0, 1], [5.1, 0, 1]], classes=[car, PERSON])
+    live.apply(two, [a, a], proposals_version=live.version)
+    assert live.counters["proposals_rematched"] == 1 and len(live) == 3
+    wrong_group = obs(0.3, [[5.2, 0, 1]], classes=[PERSON])
+    (s,) = live.apply(wrong_group, [a], proposals_version=live.version).changed  # a is a car
+    assert s.id == b and live.counters["proposals_rematched"] == 2
+    wrong_length = obs(0.4, [[5.3, 0, 1]], classes=[PERSON])
+    live.apply(wrong_length, [b, None], proposals_version=live.version)
+    assert live.counters["proposals_rematched"] == 3 and live.counters["proposals_accepted"] == 1
