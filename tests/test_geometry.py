@@ -149,8 +149,11 @@ def test_centre_offset_keeps_half_a_bus_seen_side_on_inside_the_bus():
     # Half a bus side-on (occluded, at the image border, or a detector's box on half of it) shows 6 m, as a
     # whole bus at a slant does; its surface, square to the ray, is what says it is the side: the point must
     # stay within the bus's 2.55 m width (it was moved 6 m, through the bus and beyond, before the angle).
-    assert centre_offset_m(12.0, 2.55, 6.0, surface_angle_rad=0.0) < 2.55
-    assert centre_offset_m(12.0, 2.55, 6.0) > 2.55
+    # Measured: 2.372 m with the angle, within the 2.55 m width; 2.750 m without it. (The geometry alone says
+    # 1.275 m for the side seen square-on and 4.29 m for a whole bus at the 17.3 degrees that shows 6 m; the
+    # weighing over angles blends the two.)
+    assert centre_offset_m(12.0, 2.55, 6.0, surface_angle_rad=0.0) == pytest.approx(2.372, abs=0.01)
+    assert centre_offset_m(12.0, 2.55, 6.0) == pytest.approx(2.750, abs=0.01)
     assert centre_offset_m(12.0, 2.55, 2.55, surface_angle_rad=0.0) == pytest.approx(6.0, abs=0.5)  # end-on
 
 
