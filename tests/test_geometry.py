@@ -363,3 +363,19 @@ def test_surface_angle_of_a_plane_square_to_the_optical_axis_seen_off_axis():
     window[:, 0] = 0.0  # invalid pixels in a third are left out of its median
     window[2, 10] = 30.0  # so is one outlier
     assert surface_angle_rad(window, (80, 37), SIMPLE, pose) == pytest.approx(math.atan(0.355), abs=1e-9)
+
+
+def test_robust_depth_window_on_hand_computed_boxes():
+    from livemap.geometry import robust_depth_window
+
+    # Box (10, 20)-(50, 60), spread 0.25: centres within 5 px of (30, 40); 4 px squares start at
+    # round(centre - 2), so columns 23..36 and rows 33..46 (end-exclusive 37, 47).
+    assert robust_depth_window(BOX, (80, 80)) == (23, 33, 37, 47)
+    # Off the image's top-left corner: a 12 px box gets 3 px squares (13 / 4), clipped to the image.
+    assert robust_depth_window((-10, -10, 2, 2), (60, 50)) == (0, 0, 3, 3)
+    # A 5 px box gets 1 px squares, centres within 1 px of (57, 47): floor(57 - 1 - 0.5) = 55 to
+    # ceil(57 + 1 - 0.5) = 58, end-exclusive 59.
+    assert robust_depth_window((55, 45, 59, 49), (60, 50)) == (55, 45, 59, 49)
+    # Over the bottom-right corner: centres within 2.5 px of (60, 50), 4 px squares, clipped to the image.
+    assert robust_depth_window((50, 40, 70, 60), (60, 50)) == (55, 45, 60, 50)
+    assert robust_depth_window((30, 10, 10, 30), (60, 50)) == (0, 0, 0, 0)  # not a box
