@@ -321,6 +321,20 @@ def test_latent_term_is_the_min_over_the_objects_stored_features_plus_the_geo_te
     assert half.match(obs(0.1, [[1.5, 0, 1]], features=np.array([[0.0, 1.95]], np.float32))).object_ids == [None]
 
 
+def test_only_stored_latents_count_not_the_banks_empty_or_stale_slots():
+    # One stored feature (5, 5): a detection looking like (0, 0), the bank's unwritten slots, must not join.
+    config = MapConfig(ttl_s=0.5, matching=MatchingConfig(vae_weight=1.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    far_look = np.array([[5.0, 5.0]], np.float32)
+    obj_id = _one_object(live, features=far_look)
+    zero_look = np.zeros((1, 2), np.float32)
+    assert live.match(obs(0.1, [[0.0, 0.0, 1.0]], features=zero_look)).object_ids == [None]  # 50: new
+    # An object in a reused slot starts with no stored feature: the slot's old one (5, 5) is not its own.
+    (new,) = live.apply(obs(1.0, [[0.0, 0.0, 1.0]], features=np.full((1, 2), math.nan, np.float32))).changed
+    assert new.id != obj_id and live.store.slot_of[new.id] == 0  # obj_id expired; its slot 0 reused
+    assert live.match(obs(1.1, [[1.0, 0.0, 1.0]], features=zero_look)).object_ids == [new.id]  # geo alone: 1
+
+
 def test_orb_term_is_orb_weight_times_the_min_over_the_stored_views():
     from livemap.map import FEATURE_ORB
 
@@ -337,6 +351,9 @@ def test_orb_term_is_orb_weight_times_the_min_over_the_stored_views():
 
     assert match(1.8) == obj_id  # 3.24 + 2 * 0.25 = 3.74 (the mean view, 2 * 0.5, would give 4.24)
     assert match(1.9) is None  # 3.61 + 0.5 = 4.11
+    # A detection without descriptors (a small crop) or without a feature: geo alone, 3.61 (not + 2 * 1.0).
+    for none in (np.zeros((0, 32), np.uint8), None):
+        assert live.match(obs(0.2, [[1.9, 0.0, 1.0]], features=[none])).object_ids == [obj_id]
 
 
 def test_the_gate_bounds_candidates_when_appearance_alone_decides():
