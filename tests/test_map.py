@@ -646,3 +646,13 @@ def test_proposals_at_the_same_version_are_taken_as_given_and_invalid_ones_remat
     wrong_length = obs(0.4, [[5.3, 0, 1]], classes=[PERSON])
     live.apply(wrong_length, [b, None], proposals_version=live.version)
     assert live.counters["proposals_rematched"] == 3 and live.counters["proposals_accepted"] == 1
+
+
+def test_unique_by_footprint_at_exactly_the_distance_keeps_both():
+    from livemap.map import unique_by_footprint
+
+    # 2.5 x the car's 1.8 m is 4.5 m, exactly, and so is the distance: "closer than" it is not.
+    car = CLASS_INDEX["car"]
+    at = np.array([[0.0, 0.0, 0.0], [4.5, 0.0, 0.0]])
+    assert unique_by_footprint(at, np.full(2, car), np.ones(2), 2.5).tolist() == [True, True]
+    assert unique_by_footprint(at * 0.999, np.full(2, car), np.ones(2), 2.5).tolist() == [True, False]
