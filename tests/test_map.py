@@ -444,22 +444,23 @@ def test_a_single_vehicles_new_view_replaces_its_old_one():
     assert s.confidence == pytest.approx(0.2)
 
 
-def test_velocity_is_zero_until_the_history_spans_the_minimum():
+@pytest.mark.parametrize("t0", [0.0, 7.0])
+def test_velocity_is_zero_until_the_history_spans_the_minimum(t0):
     live = LiveMap()  # trajectory_min_span_s 0.15
-    for t, x in ((0.0, 0.0), (0.1, 1.0)):
+    for t, x in ((t0, 0.0), (t0 + 0.1, 1.0)):
         (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CAR])).changed
-    assert s.velocity_mps == (0.0, 0.0, 0.0)
-    (s,) = live.apply(obs(0.15, [[1.5, 0.0, 1.0]], classes=[CAR])).changed
+    assert s.velocity_mps == (0.0, 0.0, 0.0)  # 0.1 s of history
+    (s,) = live.apply(obs(t0 + 0.15, [[1.5, 0.0, 1.0]], classes=[CAR])).changed
     assert s.velocity_mps == pytest.approx((10.0, 0.0, 0.0))
 
 
 def test_velocity_is_clamped_to_the_maximum_speed():
     from livemap.map import MAX_SPEED_MPS
 
-    live = LiveMap(MapConfig(matching=MatchingConfig(geo_weight_per_m2=0.0001)))  # joins 200 m jumps
-    for k in range(3):  # 1000 m/s along (3, 4) / 5
-        (s,) = live.apply(obs(0.1 * k, [[60.0 * k, 80.0 * k, 1.0]], classes=[CAR])).changed
-    assert s.velocity_mps == pytest.approx((0.6 * MAX_SPEED_MPS, 0.8 * MAX_SPEED_MPS, 0.0))
+    live = LiveMap(MapConfig(matching=MatchingConfig(geo_weight_per_m2=0.0001)))  # joins 70 m jumps
+    for k in range(3):  # 700 m/s along (2, 3, 6) / 7
+        (s,) = live.apply(obs(0.1 * k, [[20.0 * k, 30.0 * k, 1.0 + 60.0 * k]], classes=[CAR])).changed
+    assert s.velocity_mps == pytest.approx(tuple(MAX_SPEED_MPS * np.array([2.0, 3.0, 6.0]) / 7.0))
 
 
 # ------------------------------------------------------------------ expiry, deltas, replica
