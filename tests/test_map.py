@@ -332,6 +332,7 @@ def test_only_stored_latents_count_not_the_banks_empty_or_stale_slots():
     # An object in a reused slot starts with no stored feature: the slot's old one (5, 5) is not its own.
     (new,) = live.apply(obs(1.0, [[0.0, 0.0, 1.0]], features=np.full((1, 2), math.nan, np.float32))).changed
     assert new.id != obj_id and live.store.slot_of[new.id] == 0  # obj_id expired; its slot 0 reused
+    assert new.new_feature is None and live.store.bank_count[0] == 0  # a NaN feature is not stored
     assert live.match(obs(1.1, [[1.0, 0.0, 1.0]], features=zero_look)).object_ids == [new.id]  # geo alone: 1
 
 
@@ -342,9 +343,11 @@ def test_orb_term_is_orb_weight_times_the_min_over_the_stored_views():
     zeros, ones = np.zeros((1, 32), np.uint8), np.full((1, 32), 255, np.uint8)
     query = np.zeros((1, 32), np.uint8)
     query[0, :8] = 255  # 64 bits from zeros (0.25), 192 from ones (0.75)
-    live = LiveMap(feature_kind=FEATURE_ORB)  # orb_weight 2
-    obj_id = _one_object(live, features=[zeros])
+    live = LiveMap(MapConfig(max_features_per_object=2), feature_kind=FEATURE_ORB)  # orb_weight 2
+    obj_id = _one_object(live, features=[query], t=-0.1)  # pushed out by the two below
+    assert _one_object(live, features=[zeros]) == obj_id
     assert _one_object(live, features=[ones], t=0.1) == obj_id
+    assert [v.tolist() for v in live.store.views(live.store.slot_of[obj_id])] == [zeros.tolist(), ones.tolist()]
 
     def match(x):
         return live.match(obs(0.2, [[x, 0.0, 1.0]], features=[query])).object_ids[0]
@@ -472,6 +475,7 @@ def test_expiry_is_strictly_after_the_ttl_and_a_new_sighting_renews_it():
     renewed = _one_object(live, x=50.0)
     assert live.apply(obs(0.4, [[50.0, 0.0, 1.0]])).changed[0].id == renewed
     assert live.apply(obs(0.5, [])).removed == ()  # seen 0.5 s ago: not yet expired
+    assert live.match(obs(0.5, [[0.0, 0.0, 1.0]])).object_ids == [kept]  # and still matched
     assert live.apply(obs(0.5001, [])).removed == (kept,)
     assert live.apply(obs(0.9, [])).removed == ()  # renewed at 0.4: its stale 0.0 s entry is skipped
     assert live.apply(obs(0.9002, [])).removed == (renewed,) and len(live) == 0
@@ -499,6 +503,8 @@ def test_delta_names_its_frame_and_carries_changes_in_detection_order_and_remova
     assert (d3.version, d3.removed, [s.id for s in d3.changed]) == (3, (2,), [4])
     d4 = live.apply(obs(1.0, [], frame="f4"))
     assert (d4.version, d4.removed, d4.changed) == (4, (1, 3), ())
+    assert {k: live.counters[k] for k in ("frames_applied", "objects_created", "objects_expired")} == \
+        {"frames_applied": 4, "objects_created": 4, "objects_expired": 3}
     snap = live.snapshot()
     assert (snap.version, snap.t_s, [s.id for s in snap.objects]) == (4, 1.0, [4])
 
@@ -657,3 +663,16 @@ def test_unique_by_footprint_at_exactly_the_distance_keeps_both():
     at = np.array([[0.0, 0.0, 0.0], [4.5, 0.0, 0.0]])
     assert unique_by_footprint(at, np.full(2, car), np.ones(2), 2.5).tolist() == [True, True]
     assert unique_by_footprint(at * 0.999, np.full(2, car), np.ones(2), 2.5).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("direction", [(1.0, 1.0, 0.0), (1.0, 0.0, 1.0), (0.0, 1.0, 1.0)])
+def test_index_keeps_an_object_that_walks_away_from_where_it_was_indexed(direction):
+    """Steps of 1.9 m (inside the 2 m gate) in quick succession take an object further from its indexed
+    position than the gate; the index must widen its query by that drift (in every axis) or rebuild, and
+    give brute force's answer: one object all along."""
+    step = 1.9 * np.asarray(direction) / np.linalg.norm(direction)
+    indexed, brute = LiveMap(), LiveMap()
+    for k in range(8):
+        probe = obs(0.01 * k, [np.array([0.0, 0.0, 1.0]) + k * step])
+        assert [s.id for s in indexed.apply(probe, use_index=True).changed] == [1], k
+        assert [s.id for s in brute.apply(probe, use_index=False).changed] == [1], k
