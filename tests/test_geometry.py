@@ -379,3 +379,20 @@ def test_robust_depth_window_on_hand_computed_boxes():
     # Over the bottom-right corner: centres within 2.5 px of (60, 50), 4 px squares, clipped to the image.
     assert robust_depth_window((50, 40, 70, 60), (60, 50)) == (55, 45, 60, 50)
     assert robust_depth_window((30, 10, 10, 30), (60, 50)) == (0, 0, 0, 0)  # not a box
+
+
+@pytest.mark.parametrize("box, centre, half_px, expected_m", [
+    # 10 x 20 px: squares of round(11 / 4) = 3 px; centred on (35.5, 40.5) they start at column
+    # round(35.5 - 1.5) = 34 and row 39: pixels rows 39..41 x columns 34..36, the 5th of 9 is (row 40, col 35).
+    ((30, 30, 40, 50), (35.5, 40.5), (1.25, 2.5), 10.0 + 0.1 * 40 + 0.001 * 35),
+    # 20 x 10 px: the same by rows: rows 34..36 x columns 39..41, the 5th is (row 35, col 40).
+    ((30, 30, 50, 40), (40.5, 35.5), (2.5, 1.25), 10.0 + 0.1 * 35 + 0.001 * 40),
+])
+def test_robust_depth_square_side_is_a_quarter_of_the_boxs_smaller_side(box, centre, half_px, expected_m):
+    # Depth 10 + 0.1 row + 0.001 column m: every pixel differs and row-major order is depth order, so the
+    # lower median says which pixels the square covered (2 px squares would give the 2nd of 4, 4 px the
+    # 8th of 16).
+    rows, cols = np.mgrid[0:80, 0:80]
+    depth = 10.0 + 0.1 * rows + 0.001 * cols
+    got = robust_depth(depth, box, seed=_PlacedSquares(box, [centre], half_px), n_squares=1)
+    assert got == pytest.approx(expected_m, abs=1e-9)

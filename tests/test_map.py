@@ -676,3 +676,25 @@ def test_index_keeps_an_object_that_walks_away_from_where_it_was_indexed(directi
         probe = obs(0.01 * k, [np.array([0.0, 0.0, 1.0]) + k * step])
         assert [s.id for s in indexed.apply(probe, use_index=True).changed] == [1], k
         assert [s.id for s in brute.apply(probe, use_index=False).changed] == [1], k
+
+
+def test_class_vote_keeps_the_first_class_on_a_tie():
+    live = LiveMap()
+    obj_id = _one_object(live, CAR)
+    (s,) = live.apply(obs(0.1, [[0.1, 0.0, 1.0]], classes=[CLASS_INDEX["truck"]], conf=[0.9])).changed
+    assert s.id == obj_id and s.cls == CAR  # 0.9 against 0.9: not more support, no change
+
+
+def test_window_boundaries_are_inclusive():
+    """Times and windows exact in binary, so the boundary is hit exactly: a view exactly combine_window_s
+    old still combines, a history point exactly trajectory_window_s old is still fitted."""
+    live = LiveMap(MapConfig(combine_window_s=0.25))
+    live.apply(obs(0.25, [[0.0, 0.0, 1.0]], conf=[1.0], vehicle="a"))
+    (s,) = live.apply(obs(0.5, [[0.5, 0.0, 1.0]], conf=[1.0], vehicle="b")).changed
+    assert s.position_m == pytest.approx((0.25, 0.0, 1.0))  # (0 + 0.5) / 2; without a's view: 0.5
+    # A truck (3 m threshold) at x = 0, 2.5, 5, 10 at t = 0, 0.25, 0.5, 0.75 with a 0.5 s window: the fit
+    # is over the last three, ((-0.25)(-10/3) + 0.25 (25/6)) / 0.125 = 15 m/s (the last two: 20).
+    live = LiveMap(MapConfig(trajectory_window_s=0.5))
+    for t, x in ((0.0, 0.0), (0.25, 2.5), (0.5, 5.0), (0.75, 10.0)):
+        (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CLASS_INDEX["truck"]])).changed
+    assert s.id == 1 and s.velocity_mps == pytest.approx((15.0, 0.0, 0.0))

@@ -24,14 +24,14 @@ def frame(t, positions, vehicle, conf=None, classes=None, features=None, frame_i
 
 
 @settings(max_examples=60, deadline=None)
-@given(speed=st.floats(2.0, 25.0), heading=st.floats(-math.pi, math.pi),
+@given(speed=st.floats(2.0, 25.0), heading=st.floats(-math.pi, math.pi), climb_mps=st.floats(-1.0, 1.0),
        views=st.lists(st.tuples(st.sampled_from("abcd"), st.floats(0.01, 0.1), st.floats(0.1, 1.0)),
                       min_size=1, max_size=8))
-def test_views_on_a_constant_motion_combine_to_the_true_position(speed, heading, views):
+def test_views_on_a_constant_motion_combine_to_the_true_position(speed, heading, climb_mps, views):
     """Every vehicle's view lies on the object's true trajectory, at its own time, with any confidence:
     moved to the frame's time along the velocity, they all agree, so the combined position is the true
     one at that time whatever the weights (left where they were taken, older views would pull it back)."""
-    velocity = np.array([speed * math.cos(heading), speed * math.sin(heading), 0.0])
+    velocity = np.array([speed * math.cos(heading), speed * math.sin(heading), climb_mps])  # a ramp, too
     start = np.array([3.0, -4.0, 0.8])
     live = LiveMap()
     for k in range(4):  # vehicle a establishes the track (steps of at most 1.25 m) and its velocity
