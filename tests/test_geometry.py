@@ -396,3 +396,20 @@ def test_robust_depth_square_side_is_a_quarter_of_the_boxs_smaller_side(box, cen
     depth = 10.0 + 0.1 * rows + 0.001 * cols
     got = robust_depth(depth, box, seed=_PlacedSquares(box, [centre], half_px), n_squares=1)
     assert got == pytest.approx(expected_m, abs=1e-9)
+
+
+def test_robust_depth_at_the_far_edges_and_on_a_one_pixel_box():
+    depth = np.full((50, 60), 3.0, np.float32)
+    depth[:, 59] = 4.0  # the last column
+    # A box hanging over the right edge: its squares are pushed back onto the last columns, not dropped.
+    assert robust_depth(depth, (58, 10, 70, 30), seed=0) == 4.0  # 3 px squares clipped to column 59
+    assert robust_depth(depth, (10, 48, 30, 60), seed=0) == 3.0  # over the bottom edge
+    assert robust_depth(depth, (20, 20, 20, 20), seed=0) == 3.0  # one pixel is a box, u1 = u0
+
+
+def test_robust_depth_on_a_window_without_an_image_size_ends_the_image_at_the_window():
+    rng = np.random.default_rng(4)
+    whole = rng.uniform(1.0, 30.0, (50, 60))
+    box = (35, 30, 59, 49)  # reaching the bottom-right corner
+    expected = robust_depth(whole, box, seed=9)
+    assert robust_depth(whole[20:, 10:], box, seed=9, origin_px=(10, 20)) == expected
