@@ -194,6 +194,8 @@ def test_surface_angle_needs_depth_on_both_sides():
     window[:, :4] = 0.0  # no valid depth in the left third
     assert math.isnan(surface_angle_rad(window, (300, 200), INTR, pose))
     assert math.isnan(surface_angle_rad(np.full((10, 2), 10.0), (300, 200), INTR, pose))
+    assert math.isnan(surface_angle_rad(np.full(12, 10.0), (300, 200), INTR, pose))  # not a 2-D window
+    assert math.isnan(surface_angle_rad(np.zeros((0, 12)), (300, 200), INTR, pose))
     assert surface_angle_rad(np.full((10, 12), 10.0), (364, 200), INTR, pose) == pytest.approx(0.0, abs=0.01)
 
 
