@@ -415,3 +415,14 @@ def test_robust_depth_on_a_window_without_an_image_size_ends_the_image_at_the_wi
     box = (35, 30, 59, 49)  # reaching the bottom-right corner
     expected = robust_depth(whole, box, seed=9)
     assert robust_depth(whole[20:, 10:], box, seed=9, origin_px=(10, 20)) == expected
+
+
+def test_surface_angle_of_the_narrowest_window_and_from_a_pitched_camera():
+    # One row, three columns: thirds of one pixel at u = 80 and 82, their midpoint at Y / Z = 0.31.
+    level = camera_pose((0.0, 0.0, 1.5), 0.0)
+    assert surface_angle_rad(np.full((1, 3), 10.0), (80, 40), SIMPLE, level) == pytest.approx(math.atan(0.31))
+    # Pitched up 0.3 rad, a window centred on the principal row (rows 37..43: v = 40 = cy, so X = 0): the
+    # points lie Z cos(0.3) ahead horizontally, the ray to their midpoint atan(3.55 / (10 cos 0.3)) off.
+    pitched = camera_pose((0.0, 0.0, 1.5), 0.4, 0.3)
+    got = surface_angle_rad(np.full((7, 12), 10.0), (80, 37), SIMPLE, pitched)
+    assert got == pytest.approx(math.atan(3.55 / (10.0 * math.cos(0.3))), abs=1e-9)

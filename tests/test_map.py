@@ -698,3 +698,23 @@ def test_window_boundaries_are_inclusive():
     for t, x in ((0.0, 0.0), (0.25, 2.5), (0.5, 5.0), (0.75, 10.0)):
         (s,) = live.apply(obs(t, [[x, 0.0, 1.0]], classes=[CLASS_INDEX["truck"]])).changed
     assert s.id == 1 and s.velocity_mps == pytest.approx((15.0, 0.0, 0.0))
+
+
+def test_class_scale_divides_the_geo_term_and_the_feature_term_adds_to_it():
+    # A truck (scale 1.5 m), vae_weight 1, a stored feature 1 away from the detection's: inside the 3 m gate
+    # the cost is d^2 / 2.25 + 1, so 2.4 m joins (3.56) and 2.7 m does not (4.24).
+    truck = CLASS_INDEX["truck"]
+    live = LiveMap(MapConfig(matching=MatchingConfig(vae_weight=1.0)), FEATURE_LATENT, latent_dim=2)
+    obj_id = _one_object(live, truck, features=np.zeros((1, 2), np.float32))
+    look = np.array([[1.0, 0.0]], np.float32)
+    assert live.match(obs(0.1, [[2.4, 0, 1]], classes=[truck], features=look)).object_ids == [obj_id]
+    assert live.match(obs(0.1, [[2.7, 0, 1]], classes=[truck], features=look)).object_ids == [None]
+
+
+def test_match_reports_how_many_candidates_it_weighed():
+    live = LiveMap()
+    assert live.match(obs(0.0, [[0.0, 0.0, 1.0]])).candidates == 0  # an empty map
+    live.apply(obs(0.0, [[0.0, 0, 1], [1.5, 0, 1], [30.0, 0, 1]]))
+    result = live.match(obs(0.1, [[0.7, 0.0, 1.0]]))  # within the 2 m gate of the first two only
+    assert result.candidates == 2 and result.object_ids == [1]
+    assert live.match(obs(0.1, [[60.0, 0.0, 1.0]])).candidates == 0
