@@ -62,6 +62,8 @@ def summarise_ms(times: Sequence[float]) -> dict[str, float]:
 
 
 def profile(model: YoloV3Tiny, onnx_path: Path | str, input_size_wh: tuple[int, int], runs: int = 30) -> dict:
-    """Parameters, FLOPs and CPU latency of ``model`` and its exported ``onnx_path``."""
+    """Parameters, FLOPs and CPU latency of ``model`` and its exported ``onnx_path`` (onnxruntime on as many
+    threads as torch is set to use: a build limited to one thread, ``--threads 1``, stays on one)."""
+    session = onnx_session(onnx_path, torch.get_num_threads())
     return {"parameters": count_parameters(model), "gflops": count_flops(model, input_size_wh) / 1e9,
-            "input_size": list(input_size_wh), **summarise_ms(session_latency_ms(onnx_session(onnx_path), runs))}
+            "input_size": list(input_size_wh), **summarise_ms(session_latency_ms(session, runs))}

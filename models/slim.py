@@ -41,7 +41,7 @@ from models.export import export_checkpoint, export_detector
 from models.profile import profile
 from models.slimming import abs_gammas, prune
 from models.train_detector import (BEST, LAST, load_checkpoint, model_checkpoint, parse_size, repeat_threshold_arg,
-                                   save_checkpoint, train)
+                                   save_checkpoint, set_threads, train)
 from models.yolo import YoloV3Tiny, count_parameters
 
 log = logging.getLogger("models.slim")
@@ -95,13 +95,15 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
          min_fraction: float = 0.0, latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
-         cache_images: bool = False, repeat_threshold: float | None = None) -> dict[str, Any]:
+         cache_images: bool = False, repeat_threshold: float | None = None,
+         distill_from: Path | None = None, distill_weight: float = 1.0) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
     out.mkdir(parents=True, exist_ok=True)
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
-                           cache_images=cache_images, repeat_threshold=repeat_threshold)  # every fine-tune alike
+                           cache_images=cache_images, repeat_threshold=repeat_threshold,
+                           distill_from=distill_from, distill_weight=distill_weight)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -217,6 +219,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="fine-tune with repeat-factor sampling (models.train_detector --repeat-threshold)")
     parser.add_argument("--cache-images", action="store_true", help="keep the training images in memory")
+    parser.add_argument("--distill", type=Path, default=None, metavar="TEACHER.pt",
+                        help="fine-tune with knowledge distillation from this checkpoint (models.distill)")
+    parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not 0.0 <= args.min_fraction <= 1.0:
@@ -224,7 +230,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.channel_multiple < 1 or args.min_channels < 1:
         parser.error(f"--channel-multiple {args.channel_multiple} and --min-channels {args.min_channels} must be "
                      "at least 1")
-    for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test)):
+    set_threads(parser, args.threads)
+    if not args.distill_weight > 0:
+        parser.error(f"--distill-weight {args.distill_weight} must be positive")
+    for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test),
+                       ("--distill", args.distill)):
         if path is not None and not path.is_file():
             parser.error(f"{flag} {path}: file does not exist")
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
@@ -232,7 +242,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
                   channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
-                  cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
+                  cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
+                  distill_from=args.distill, distill_weight=args.distill_weight)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -210,7 +210,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           weight_decay: float = 5e-4, warmup_epochs: float = 1.0, augment: Augment | None = None,
           workers: int | None = None, progress: bool = True,
           canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
-          cache_images: bool = False, repeat_threshold: float | None = None) -> dict[str, Any]:
+          cache_images: bool = False, repeat_threshold: float | None = None,
+          distill_from: Path | str | None = None, distill_weight: float = 1.0) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -225,6 +226,9 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     most of the loading; ``models.dataset.YoloDataset``); needs ``workers`` 0, whose process keeps them.
     ``repeat_threshold``: draw each epoch's images with replacement, images of classes present in fewer than
     this fraction of the images more often (``models.dataset.repeat_factors``); None: a plain shuffle.
+    ``distill_from``: a checkpoint of this trainer (same classes and anchors) whose head maps the model also
+    learns, ``distill_weight`` times ``models.distill.distillation_loss``, on every training image: how a
+    model pruned from the COCO-trained one keeps what COCO taught it while it learns the synthetic city.
     """
     size_wh = as_size_wh(input_size)
     canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
@@ -232,9 +236,9 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if any(s % MAX_STRIDE or s <= 0 for s in (*size_wh, *infer_wh)):
         raise ValueError(f"input size {list(size_wh)} and canvas {list(infer_wh)} must be positive multiples "
                          f"of {MAX_STRIDE}")
-    if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0:
-        raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0; got {epochs}, "
-                         f"{batch_size}, {lr}, {sparsity_l1}")
+    if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0 or not distill_weight > 0:
+        raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0, distill_weight > 0; got "
+                         f"{epochs}, {batch_size}, {lr}, {sparsity_l1}, {distill_weight}")
     penalty = _bn_l1_penalty() if sparsity_l1 > 0 else None
     out = Path(out_dir)
     if not resume and (out / LAST).exists():
@@ -277,6 +281,13 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if resume:
         opt.load_state_dict(checkpoint["optimizer"])
     criterion = YoloLoss(model.anchors, model.strides, model.num_classes)
+    teacher = None
+    if distill_from is not None:
+        from models.distill import check_teacher, distillation_loss
+
+        teacher, teacher_ckpt = load_checkpoint(distill_from)
+        check_teacher(teacher, model, teacher_ckpt["names"], config.names, str(distill_from))
+        teacher.to(dev, memory_format=memory_format).eval().requires_grad_(False)
 
     steps_per_epoch = math.ceil(len(train_set) / batch_size)
     total_steps = epochs * steps_per_epoch
@@ -290,6 +301,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
                 "warmup_epochs": warmup_epochs, "init_weights": None if init_weights is None else str(init_weights),
                 "channels_last": channels_last, "cache_images": cache_images, "repeat_threshold": repeat_threshold,
+                "distill_from": None if distill_from is None else str(distill_from),
+                "distill_weight": distill_weight if distill_from is not None else None,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs)
@@ -312,8 +325,15 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             step = epoch * steps_per_epoch + i
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, total_steps, warmup_steps, lr)
-            loss, parts = criterion(model(images.to(dev, non_blocking=True, memory_format=memory_format)),
-                                    targets.to(dev))
+            images = images.to(dev, non_blocking=True, memory_format=memory_format)
+            heads = model(images)
+            loss, parts = criterion(heads, targets.to(dev))
+            if teacher is not None:
+                with torch.no_grad():
+                    teacher_heads = teacher(images)
+                kd, kd_parts = distillation_loss(heads, teacher_heads, model.anchors, model.num_classes)
+                loss = loss + distill_weight * kd
+                parts.update(kd_parts)
             if penalty is not None:
                 l1 = penalty(model)
                 loss = loss + sparsity_l1 * l1
@@ -391,6 +411,15 @@ def repeat_threshold_arg(text: str) -> float:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def set_threads(parser: argparse.ArgumentParser, threads: int | None) -> None:
+    """``--threads`` (here and in ``models.slim``): torch's intra-op threads, for a build sharing its cores."""
+    if threads is None:
+        return
+    if threads < 1:
+        parser.error(f"--threads {threads} must be at least 1")
+    torch.set_num_threads(threads)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m models.train_detector", description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True, help="data.yaml (livemap trace export-yolo)")
@@ -419,15 +448,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="repeat-factor sampling: images of classes in fewer than this fraction of the images "
                              "are drawn more often (LVIS; e.g. 0.3)")
+    parser.add_argument("--distill", type=Path, default=None, metavar="TEACHER.pt",
+                        help="also learn this checkpoint's head maps (knowledge distillation, models.distill)")
+    parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (logs: one line per epoch)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.distill is not None and not args.distill.is_file():
+        parser.error(f"--distill {args.distill}: file does not exist")
+    if not args.distill_weight > 0:
+        parser.error(f"--distill-weight {args.distill_weight} must be positive")
+    set_threads(parser, args.threads)
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
                     cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight)
     print(json.dumps(summary, indent=2))
     return 0
 
