@@ -182,30 +182,57 @@ def _xywh_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return box_iou(corners(a), corners(b)).numpy()
 
 
+def _matches(gt: ImageBoxes, det: ImageBoxes, conf_threshold: float, iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """One image's one-to-one assignment of detections scoring at least ``conf_threshold`` to ground truth of
+    their class with IoU at least ``iou_threshold`` (the assignment of most total overlap, scipy's
+    ``linear_sum_assignment``): the matched truth rows, and the kept detections' mask."""
+    from scipy.optimize import linear_sum_assignment
+
+    keep = det.scores >= conf_threshold
+    if not keep.any() or not len(gt.classes):
+        return np.zeros(0, np.int64), keep
+    iou = _xywh_iou(gt.boxes_xywh, det.boxes_xywh[keep])
+    iou[gt.classes[:, None] != det.classes[keep][None, :]] = 0.0
+    rows, cols = linear_sum_assignment(-iou)
+    return rows[iou[rows, cols] >= iou_threshold], keep
+
+
 def recall_by_height(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], conf_threshold: float,
                      iou_threshold: float = 0.5, bands_px: Sequence[int] = HEIGHT_BANDS_PX) -> dict[str, dict]:
     """Recall at one confidence threshold (the data plane's, where mAP integrates over all), by the truth
-    boxes' height: in each image, detections scoring at least ``conf_threshold`` are assigned one-to-one to
-    ground truth of their class with IoU at least ``iou_threshold`` (the assignment of most total overlap,
-    scipy's ``linear_sum_assignment``). Returns ``{band: {"objects": n, "recall": r}}``, bands like ``"16-32"``."""
-    from scipy.optimize import linear_sum_assignment
-
+    boxes' height, detections matched one-to-one as in ``precision_recall_by_class``. Returns
+    ``{band: {"objects": n, "recall": r}}``, bands like ``"16-32"``."""
     names = ([f"<{bands_px[0]}"] + [f"{lo}-{hi}" for lo, hi in zip(bands_px, bands_px[1:])]
              + [f">={bands_px[-1]}"])
     found, total = np.zeros(len(names), int), np.zeros(len(names), int)
     for gt, det in zip(truth, detections, strict=True):
         band = np.searchsorted(np.asarray(bands_px), gt.boxes_xywh[:, 3], side="right")
         np.add.at(total, band, 1)
-        keep = det.scores >= conf_threshold
-        if not keep.any() or not len(gt.classes):
-            continue
-        iou = _xywh_iou(gt.boxes_xywh, det.boxes_xywh[keep])
-        iou[gt.classes[:, None] != det.classes[keep][None, :]] = 0.0
-        rows, cols = linear_sum_assignment(-iou)
-        hit = rows[iou[rows, cols] >= iou_threshold]
+        hit, _ = _matches(gt, det, conf_threshold, iou_threshold)
         np.add.at(found, band[hit], 1)
     return {name: {"objects": int(n), "recall": float(f / n) if n else None}
             for name, f, n in zip(names, found, total)}
+
+
+def precision_recall_by_class(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_classes: int,
+                              conf_threshold: float, iou_threshold: float = 0.5) -> dict[int, dict]:
+    """Per dataset class (and ``-1`` for all together), at one confidence threshold: ground-truth objects,
+    detections, true positives (detections matched one-to-one to truth of their class at IoU
+    ``iou_threshold``, per image), recall and precision (None where undefined)."""
+    objects, dets, hits = (np.zeros(num_classes, int) for _ in range(3))
+    for gt, det in zip(truth, detections, strict=True):
+        np.add.at(objects, gt.classes, 1)
+        hit, keep = _matches(gt, det, conf_threshold, iou_threshold)
+        np.add.at(dets, det.classes[keep], 1)
+        np.add.at(hits, gt.classes[hit], 1)
+
+    def row(n: int, d: int, h: int) -> dict:
+        return {"objects": int(n), "detections": int(d), "true_positives": int(h),
+                "recall": float(h / n) if n else None, "precision": float(h / d) if d else None}
+
+    out = {c: row(objects[c], dets[c], hits[c]) for c in range(num_classes) if objects[c] or dets[c]}
+    out[-1] = row(objects.sum(), dets.sum(), hits.sum())
+    return out
 
 
 def truth_boxes(labels: np.ndarray, width_px: int, height_px: int) -> ImageBoxes:
@@ -261,7 +288,8 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
              recall_conf_threshold: float | None = None) -> dict[str, Any]:
     """mAP@0.5, mAP@0.5:0.95 and the median per-image latency (``detect``: letterbox to boxes) of a model
     on a split; with ``recall_conf_threshold``, also ``recall_by_height`` at it (of the boxes the mAP run
-    keeps: its NMS, not the data plane's class groups). ``model``: a torch ``YoloV3Tiny`` (needs
+    keeps: its NMS, not the data plane's class groups) and recall and precision by class at it (``at_conf``,
+    ``precision_recall_by_class``). ``model``: a torch ``YoloV3Tiny`` (needs
     ``input_size``; 416 if not given), a ``.pt`` checkpoint or ``.onnx`` path (their own input size), or an
     ``OnnxDetector``. Latency is measured where
     the model runs (``providers`` in the result says where)."""
@@ -297,9 +325,12 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
     map50, map50_95 = coco_map(truth, found, config.num_classes, per_class, per_area)
     objects_per_class = np.bincount(np.concatenate([t.classes for t in truth]).astype(np.int64),
                                     minlength=config.num_classes) if truth else np.zeros(config.num_classes, int)
-    recall = {} if recall_conf_threshold is None else {
-        "recall_by_height": recall_by_height(truth, found, recall_conf_threshold),
-        "recall_conf_threshold": recall_conf_threshold}
+    recall: dict[str, Any] = {}
+    if recall_conf_threshold is not None:
+        by_class = precision_recall_by_class(truth, found, config.num_classes, recall_conf_threshold)
+        recall = {"recall_by_height": recall_by_height(truth, found, recall_conf_threshold),
+                  "recall_conf_threshold": recall_conf_threshold,
+                  "at_conf": {("all" if k < 0 else config.names[k]): v for k, v in by_class.items()}}
     return {"split": split, "images": len(truth), "objects": int(sum(len(t.classes) for t in truth)),
             "detections": int(sum(len(d.classes) for d in found)), "map50": map50, "map50_95": map50_95,
             "per_class": {config.names[k]: {"ap50": ap, "objects": int(objects_per_class[k])}
@@ -320,7 +351,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--iou", type=float, default=DEFAULT_IOU_THRESHOLD)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--recall-at", type=float, default=None, metavar="CONF",
-                        help="also report recall by box height at this confidence (the data plane's: 0.45)")
+                        help="also report recall by box height, and recall and precision by class, at this "
+                             "confidence (the data plane's: 0.45)")
     args = parser.parse_args(argv)
     if args.recall_at is not None and not 0.0 <= args.recall_at <= 1.0:
         parser.error(f"--recall-at must be in [0, 1], got {args.recall_at}")
