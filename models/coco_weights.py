@@ -280,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"weights: {weights} (SHA-256 {WEIGHTS_SHA256[:12]}... checked)")
     if not args.fetch_only:
         for path in build(args.out, weights, cfg, args.input_size):
-            print(f"wrote {path}")
+            print(f"ready: {path}")
     return 0
 
 

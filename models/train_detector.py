@@ -47,6 +47,7 @@ LAST, BEST, METRICS = "last.pt", "best.pt", "metrics.jsonl"
 FINAL_LR_FRACTION = 0.01
 GRAD_CLIP_NORM = 10.0
 CALIBRATION_IMAGES = 256  # batch-norm statistics of a model imported from ONNX (models.onnx_import)
+LOG_EVERY_STEPS = 50  # without progress bars, a log line this often within an epoch (a CPU epoch takes an hour)
 OBJECTS_PER_IMAGE_PRIOR = 8  # objectness bias init: about this many objects per image and head (Ultralytics)
 
 
@@ -347,6 +348,9 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             for k, v in {"loss": loss.detach(), **parts}.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
             bar.set_postfix(loss=f"{sums['loss'] / images_seen:.3f}")
+            if not progress and (i + 1) % LOG_EVERY_STEPS == 0:
+                log.info("epoch %d/%d step %d/%d: loss %.4f, %.2f images/s", epoch + 1, epochs, i + 1,
+                         steps_per_epoch, sums["loss"] / images_seen, images_seen / (time.perf_counter() - epoch_start))
         train_s = time.perf_counter() - epoch_start
 
         val = evaluate(model, config, "val", infer_wh)
