@@ -353,6 +353,9 @@ class YoloDataset(Dataset):
         # of the loading time); given up, with a warning, when the whole split would not fit in half the
         # memory available
         self._cache: dict[int, tuple[np.ndarray, Letterbox, int, int]] | None = {} if cache_images else None
+        # set by the trainer while it passes over the batches before a mid-epoch checkpoint: items are empty
+        # placeholders, so the sampler's draws happen as in an uninterrupted epoch without loading any image
+        self.skip_loading = False
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -419,6 +422,8 @@ class YoloDataset(Dataset):
         self._cache[index] = (image, fit, w0, h0)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, ImageInfo]:
+        if self.skip_loading:
+            return torch.zeros(0), torch.zeros((0, 5)), None  # type: ignore[return-value]
         image, targets, info = self.load(index)
         tensor = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().mul_(INPUT_SCALE)
         return tensor, torch.from_numpy(targets), info

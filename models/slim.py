@@ -96,14 +96,16 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          min_fraction: float = 0.0, latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
          cache_images: bool = False, repeat_threshold: float | None = None,
-         distill_from: Path | None = None, distill_weight: float = 1.0) -> dict[str, Any]:
+         distill_from: Path | None = None, distill_weight: float = 1.0,
+         checkpoint_steps: int = 0) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
     out.mkdir(parents=True, exist_ok=True)
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
                            cache_images=cache_images, repeat_threshold=repeat_threshold,
-                           distill_from=distill_from, distill_weight=distill_weight)  # every fine-tune alike
+                           distill_from=distill_from, distill_weight=distill_weight,
+                           checkpoint_steps=checkpoint_steps)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -223,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="fine-tune with knowledge distillation from this checkpoint (models.distill)")
     parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
+                        help="fine-tunes also write last.pt every N steps within an epoch (train_detector)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not 0.0 <= args.min_fraction <= 1.0:
@@ -243,7 +247,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
                   cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
-                  distill_from=args.distill, distill_weight=args.distill_weight)
+                  distill_from=args.distill, distill_weight=args.distill_weight,
+                  checkpoint_steps=args.checkpoint_steps)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -212,7 +212,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           workers: int | None = None, progress: bool = True,
           canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
           cache_images: bool = False, repeat_threshold: float | None = None,
-          distill_from: Path | str | None = None, distill_weight: float = 1.0) -> dict[str, Any]:
+          distill_from: Path | str | None = None, distill_weight: float = 1.0,
+          checkpoint_steps: int = 0) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -230,6 +231,11 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     ``distill_from``: a checkpoint of this trainer (same classes and anchors) whose head maps the model also
     learns, ``distill_weight`` times ``models.distill.distillation_loss``, on every training image: how a
     model pruned from the COCO-trained one keeps what COCO taught it while it learns the synthetic city.
+    ``checkpoint_steps``: also write ``last.pt`` every this many steps within an epoch (0: at epoch ends only);
+    a resume then continues from that step, the epoch's batches and augmentation as an uninterrupted run
+    has them (the steps before it are drawn without loading their images), so an hour-long CPU epoch cut
+    short by a build session's end loses minutes, not the epoch. Needs ``workers`` 0 to continue mid-epoch
+    (loader processes would load the skipped images); with workers the epoch starts again.
     """
     size_wh = as_size_wh(input_size)
     canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
@@ -237,6 +243,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if any(s % MAX_STRIDE or s <= 0 for s in (*size_wh, *infer_wh)):
         raise ValueError(f"input size {list(size_wh)} and canvas {list(infer_wh)} must be positive multiples "
                          f"of {MAX_STRIDE}")
+    if checkpoint_steps < 0:
+        raise ValueError(f"checkpoint_steps must be >= 0, got {checkpoint_steps}")
     if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0 or not distill_weight > 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0, distill_weight > 0; got "
                          f"{epochs}, {batch_size}, {lr}, {sparsity_l1}, {distill_weight}")
@@ -259,6 +267,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                  sample_weights.min(), sample_weights.max(), sample_weights.mean())
 
     start_epoch, best_map50, best_epoch = 0, None, None
+    resume_step, partial = 0, None  # a checkpoint written within an epoch: its step and the epoch's sums so far
     if resume:
         if not (out / LAST).exists():
             raise FileNotFoundError(f"{out / LAST}: nothing to resume")
@@ -267,6 +276,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             log.warning("%s was trained on other data (hash %s..., now %s...)", out / LAST,
                         checkpoint["data_hash"][:12], digest[:12])
         start_epoch, best_map50, best_epoch = checkpoint["epoch"], checkpoint["best_map50"], checkpoint["best_epoch"]
+        resume_step, partial = checkpoint.get("step_in_epoch", 0), checkpoint.get("partial")
         _keep_metrics_up_to(out / METRICS, start_epoch)
     else:
         model = initial_model(config.names, widths, init_weights)
@@ -297,6 +307,10 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if cache_images and workers:
         raise ValueError(f"cache_images needs workers=0 (got {workers}): loader processes start anew each epoch "
                          "and would keep nothing")
+    if resume_step and workers:
+        log.warning("%s was written at step %d of epoch %d; with %d loader workers the epoch starts again",
+                    out / LAST, resume_step, start_epoch + 1, workers)
+        resume_step, partial = 0, None
     settings = {"epochs": epochs, "batch_size": batch_size, "input_size": list(size_wh), "lr": lr, "seed": seed,
                 "canvas_size": None if canvas_wh is None else list(canvas_wh),
                 "device": str(dev), "sparsity_l1": sparsity_l1, "optimizer": optimizer, "weight_decay": weight_decay,
@@ -305,8 +319,9 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "distill_from": None if distill_from is None else str(distill_from),
                 "distill_weight": distill_weight if distill_from is not None else None,
                 "data": str(config.yaml_path)}
-    log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d", model.num_classes,
-             config.yaml_path, len(train_set), dev, start_epoch + 1, epochs)
+    log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d%s", model.num_classes,
+             config.yaml_path, len(train_set), dev, start_epoch + 1, epochs,
+             f", from step {resume_step + 1} of epoch {start_epoch + 1}" if resume_step else "")
 
     run_start = time.perf_counter()
     for epoch in range(start_epoch, epochs):
@@ -320,9 +335,17 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         loader = DataLoader(train_set, batch_size=batch_size, generator=order, collate_fn=collate,
                             num_workers=workers, pin_memory=dev.type == "cuda", **draw)
         sums: dict[str, float] = {}
-        images_seen = 0
+        images_seen, earlier_s = 0, 0.0
+        skip = resume_step if epoch == start_epoch else 0
+        if skip and partial is not None:
+            sums, images_seen, earlier_s = dict(partial["sums"]), partial["images_seen"], partial["train_s"]
+        resumed_images = images_seen
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress)
+        train_set.skip_loading = skip > 0  # the same draws from the sampler and generator, no images loaded
         for i, (images, targets, _) in enumerate(bar):
+            if i < skip:
+                train_set.skip_loading = i + 1 < skip
+                continue
             step = epoch * steps_per_epoch + i
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, total_steps, warmup_steps, lr)
@@ -350,8 +373,16 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
             bar.set_postfix(loss=f"{sums['loss'] / images_seen:.3f}")
             if not progress and (i + 1) % LOG_EVERY_STEPS == 0:
                 log.info("epoch %d/%d step %d/%d: loss %.4f, %.2f images/s", epoch + 1, epochs, i + 1,
-                         steps_per_epoch, sums["loss"] / images_seen, images_seen / (time.perf_counter() - epoch_start))
-        train_s = time.perf_counter() - epoch_start
+                         steps_per_epoch, sums["loss"] / images_seen,
+                         (images_seen - resumed_images) / (time.perf_counter() - epoch_start))
+            if checkpoint_steps and (i + 1) % checkpoint_steps == 0 and i + 1 < steps_per_epoch:
+                at = {"sums": sums, "images_seen": images_seen, "train_s": earlier_s + time.perf_counter() - epoch_start}
+                save_checkpoint(out / LAST, {**model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch,
+                                                                best_map50=best_map50, best_epoch=best_epoch,
+                                                                settings=settings, step_in_epoch=i + 1, partial=at),
+                                             "optimizer": opt.state_dict()})
+        train_set.skip_loading = False
+        train_s = earlier_s + time.perf_counter() - epoch_start
 
         val = evaluate(model, config, "val", infer_wh)
         improved = best_map50 is None or (not math.isnan(val["map50"]) and val["map50"] > best_map50)
@@ -360,7 +391,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         record = {"epoch": epoch + 1, **{k: v / max(images_seen, 1) for k, v in sums.items()},
                   "lr": opt.param_groups[0]["lr"], "val_map50": val["map50"], "val_map50_95": val["map50_95"],
                   "val_detections": val["detections"], "train_images_per_s": images_seen / train_s,
-                  "epoch_s": time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start}
+                  "epoch_s": earlier_s + time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start}
         common = model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch + 1, best_map50=best_map50,
                                   best_epoch=best_epoch, metrics=record, settings=settings)
         save_checkpoint(out / LAST, {**common, "optimizer": opt.state_dict()})
@@ -456,6 +487,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="also learn this checkpoint's head maps (knowledge distillation, models.distill)")
     parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
+                        help="also write last.pt every N steps within an epoch; --resume continues from there")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (logs: one line per epoch)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -464,12 +497,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     set_threads(parser, args.threads)
+    if args.checkpoint_steps < 0:
+        parser.error(f"--checkpoint-steps {args.checkpoint_steps} must be >= 0")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
                     cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
-                    progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight)
+                    progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
+                    checkpoint_steps=args.checkpoint_steps)
     print(json.dumps(summary, indent=2))
     return 0
 

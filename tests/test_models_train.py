@@ -445,3 +445,38 @@ def test_the_command_line_trains_without_progress_bars(data_yaml, tmp_path, caps
     captured = capsys.readouterr()
     assert json.loads(captured.out)["epochs"] == 1 and (out / "last.pt").exists()
     assert "batch/s" not in captured.err and "s/batch" not in captured.err  # no tqdm bar
+
+
+def test_a_run_cut_within_an_epoch_resumes_at_its_step_to_the_same_weights(tmp_path, monkeypatch):
+    data = write_dataset(tmp_path / "ds", n_train=12)  # batch 4: three steps per epoch
+    whole = train(data, tmp_path / "whole", 2, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False)
+
+    real_save = train_detector.save_checkpoint
+    saves = []
+
+    def save_then_stop(path, checkpoint):
+        real_save(path, checkpoint)
+        saves.append(checkpoint.get("step_in_epoch", 0))
+        if checkpoint.get("step_in_epoch") == 2 and checkpoint["epoch"] == 1:  # epoch 2, after its second step
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_detector, "save_checkpoint", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train(data, tmp_path / "cut", 2, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False, checkpoint_steps=1)
+    assert saves == [1, 2, 0, 0, 1, 2]  # epoch 1: steps 1, 2, its end (last and best); epoch 2: steps 1, 2
+    monkeypatch.setattr(train_detector, "save_checkpoint", real_save)
+    loaded = []
+    real_load = YoloDataset.load
+    monkeypatch.setattr(YoloDataset, "load", lambda self, i: loaded.append(i) or real_load(self, i))
+    train(data, tmp_path / "cut", 2, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False, resume=True, checkpoint_steps=1)
+    assert len(loaded) == 4  # the third step's four images: the two steps passed over loaded nothing
+
+    a, _ = load_checkpoint(tmp_path / "whole" / "last.pt")
+    b, ckpt = load_checkpoint(tmp_path / "cut" / "last.pt")
+    assert ckpt["epoch"] == 2 and ckpt.get("step_in_epoch", 0) == 0
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(x, y), name
+    whole_metrics = [json.loads(ln) for ln in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    cut_metrics = [json.loads(ln) for ln in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["loss"] for m in cut_metrics] == pytest.approx([m["loss"] for m in whole_metrics], rel=1e-6)
+    assert whole["best_epoch"] is not None
