@@ -110,3 +110,21 @@ def test_cli_refuses_bad_values(tmp_path, capsys, flags, named):
     with pytest.raises(SystemExit) as exc:
         main(["--data", str(tmp_path / "d.yaml"), "--base", str(tmp_path / "b.pt"), "--out", str(tmp_path), *flags])
     assert exc.value.code == 2 and named in capsys.readouterr().err
+
+
+def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(tmp_path):
+    from models.slim import main
+
+    data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
+    train(data, tmp_path / "base", epochs=1, batch_size=4, input_size=IMGSZ, seed=0, device="cpu",
+          sparsity_l1=1e-3, widths=SMALL_WIDTHS, progress=False)
+    teacher = tmp_path / "base" / "last.pt"
+    assert main(["--data", str(data), "--base", str(teacher), "--out", str(tmp_path / "slim"), "--target-fraction",
+                 "0.25", "--rounds", "2", "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--distill",
+                 str(teacher), "--distill-weight", "0.5", "--threads", "1", "--checkpoint-steps", "1",
+                 "--no-progress"]) == 0
+    for r in (1, 2):
+        _, ckpt = load_checkpoint(tmp_path / "slim" / f"round{r}" / "last.pt")
+        assert ckpt["settings"]["distill_from"] == str(teacher) and ckpt["settings"]["distill_weight"] == 0.5
+        record = json.loads((tmp_path / "slim" / f"round{r}" / "metrics.jsonl").read_text().splitlines()[-1])
+        assert record["kd_obj"] > 0 and ("l1" in record) == (r == 1)  # the penalty in every round but the last
