@@ -1,0 +1,32 @@
+#!/bin/bash
+# The pruning chain from the COCO-trained YOLOv3-tiny (issue 20; models/MODEL_CARD.md, "Work in progress"):
+# data, the checked COCO weights cut to ten classes, sparsity training distilled from them, two slimming
+# rounds distilled from them, export. Seeded and resumable: run it again and every step continues where it
+# stopped (last.pt every 25 steps). One thread at the lowest priority: the build machine's cores are shared.
+#
+#   nohup setsid bash models/coco_chain.sh >> .cache/runs/coco-chain.log 2>&1 < /dev/null &
+#
+# PY (default .venv/bin/python), DATA, COCO and RUNS (default .cache/...) may be set in the environment.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export PYTHONPATH=$PWD OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
+PY="nice -n 19 ${PY:-.venv/bin/python}"
+DATA=${DATA:-.cache/model-data}
+COCO=${COCO:-.cache/coco}
+RUNS=${RUNS:-.cache/runs}
+TEACHER=$COCO/yolov3-tiny-coco10.pt
+resume_if() { if [ -e "$1/last.pt" ]; then echo --resume; fi; }
+echo "== $(date -u +%FT%TZ) coco chain (re)started"
+$PY -m models.training_data --out "$DATA" --heldout-seeds 4 --mix-seeds 4,4 \
+  --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
+$PY -m models.coco_weights --out "$COCO"
+$PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse" --weights "$TEACHER" \
+  --distill "$TEACHER" --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 5e-4 --sparsity-l1 5e-4 --seed 0 \
+  --channels-last --threads 1 --checkpoint-steps 25 --no-progress $(resume_if "$RUNS/coco-sparse")
+$PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse/last.pt" \
+  --out "$RUNS/coco-slim" --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
+  --sparsity-l1 5e-4 --channel-multiple 8 --min-fraction 0.15 --channels-last --distill "$TEACHER" --threads 1 \
+  --final-epochs 12 --checkpoint-steps 25 --no-progress
+$PY -m models.export --checkpoint "$RUNS/coco-slim/round2/last.pt" --out "$RUNS/coco-slim/detector-coco.onnx" \
+  --pad-channels 16 --version 2.0-coco-wip
+echo "== $(date -u +%FT%TZ) coco chain done"
