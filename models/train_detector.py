@@ -109,7 +109,7 @@ def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int
     file ``models.export`` wrote (``models.onnx_import``; ``train`` then calibrates its batch norms), at its
     widths (a pruned model fine-tunes as it is) with its classes cut to ``names`` by name when they differ;
     or a darknet ``.weights`` file (``names`` classes, or COCO's 80 cut to ``names``, which must be LiveMap
-    classes)."""
+    classes, with the anchors of darknet's COCO yolov3-tiny: ``models.coco_weights.coco_anchors``)."""
     if init_weights is None:
         return YoloV3Tiny(len(names), widths)
     path = Path(init_weights)
@@ -125,7 +125,9 @@ def initial_model(names: Sequence[str], widths: Mapping[int, int] | Sequence[int
             if unknown:
                 raise ValueError(f"{path}: does not fit a {len(names)}-class model, and the classes {unknown} "
                                  "are not COCO classes LiveMap knows, so COCO's 80 cannot be cut to them") from None
-            coco = YoloV3Tiny(80, widths)
+            from models.coco_weights import coco_anchors
+
+            coco = YoloV3Tiny(80, widths, coco_anchors())  # the anchors COCO's weights were trained with
             load_weights(coco, path)
             return slice_classes(coco, [COCO_IDS[CLASS_INDEX[n]] for n in names])
     if path.suffix == ".onnx":

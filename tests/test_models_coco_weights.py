@@ -162,3 +162,12 @@ def test_the_import_uses_the_anchors_the_coco_weights_were_trained_with(tmp_path
     head = reference.layers[15].conv.weight.view(3, 85, -1)
     assert torch.equal(model.layers[15].conv.weight.view(3, 15, -1)[:, 5], head[:, 5 + 0])
     assert torch.equal(model.layers[15].conv.weight.view(3, 15, -1)[:, 14], head[:, 5 + 11])
+
+
+def test_the_trainer_starts_from_coco_weights_with_their_anchors(tmp_path):
+    from models.train_detector import initial_model
+
+    weights = tmp_path / "yolov3-tiny.weights"
+    _write_darknet_weights(weights, YoloV3Tiny(80))
+    model = initial_model(["person", "car"], None, weights)
+    assert model.num_classes == 2 and model.anchors == coco_weights.coco_anchors()
