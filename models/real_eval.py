@@ -168,7 +168,13 @@ def fetch(out: Path, archives: Path | None = None, manifest: Path = MANIFEST, la
     image_dir, label_dir = out / "images" / "val", out / "labels" / "val"
     image_dir.mkdir(parents=True, exist_ok=True)
     label_dir.mkdir(parents=True, exist_ok=True)
-    missing = [i for i in images if not (image_dir / image_filename(i)).is_file()]
+    def present(image: Image) -> bool:  # a photo already there is checked again; a decoded frame cannot be
+        path = image_dir / image_filename(image)
+        if not path.is_file():
+            return False
+        return image.frame is not None or hashlib.sha256(path.read_bytes()).hexdigest() == image.sha256
+
+    missing = [i for i in images if not present(i)]
     with tempfile.TemporaryDirectory(prefix="livemap-real-eval-") as tmp:
         paths: dict[str, Path] = {}
         cache: dict[tuple[str, str], bytes] = {}

@@ -76,6 +76,15 @@ def test_fetch_writes_checked_images_frames_and_a_data_yaml(tmp_path, fake_set):
     assert list(config.names)[:3] == ["person", "bicycle", "car"]
 
 
+def test_a_photo_changed_after_fetching_is_fetched_again(tmp_path, fake_set):
+    fetch(tmp_path / "out", fake_set["archives"], fake_set["manifest"], fake_set["labels"])
+    photo = tmp_path / "out" / "images" / "val" / "street.jpg"
+    original = photo.read_bytes()
+    photo.write_bytes(b"edited")
+    fetch(tmp_path / "out", fake_set["archives"], fake_set["manifest"], fake_set["labels"])
+    assert photo.read_bytes() == original
+
+
 def test_an_archive_whose_file_changed_is_refused(tmp_path, fake_set):
     with zipfile.ZipFile(fake_set["archives"] / "pkg-1.0-py3-none-any.whl", "w") as zf:
         zf.writestr("pkg/assets/street.jpg", b"another picture")
