@@ -63,4 +63,5 @@ def check_teacher(teacher: YoloV3Tiny, student: YoloV3Tiny, teacher_names: Seque
         raise ValueError(f"{where}: the teacher's classes {list(teacher_names)} differ from the student's "
                          f"{list(student_names)}")
     if teacher.anchors != student.anchors or tuple(teacher.strides) != tuple(student.strides):
-        raise ValueError(f"{where}: the teacher's anchors {teacher.anchors} differ from the student's {student.anchors}")
+        raise ValueError(f"{where}: the teacher's anchors {teacher.anchors} differ from the student's "
+                         f"{student.anchors}")

@@ -182,7 +182,8 @@ def _xywh_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return box_iou(corners(a), corners(b)).numpy()
 
 
-def _matches(gt: ImageBoxes, det: ImageBoxes, conf_threshold: float, iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+def _matches(gt: ImageBoxes, det: ImageBoxes, conf_threshold: float,
+             iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """One image's one-to-one assignment of detections scoring at least ``conf_threshold`` to ground truth of
     their class with IoU at least ``iou_threshold`` (the assignment of most total overlap, scipy's
     ``linear_sum_assignment``): the matched truth rows, and the kept detections' mask."""

@@ -378,7 +378,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                          steps_per_epoch, sums["loss"] / images_seen,
                          (images_seen - resumed_images) / (time.perf_counter() - epoch_start))
             if checkpoint_steps and (i + 1) % checkpoint_steps == 0 and i + 1 < steps_per_epoch:
-                at = {"sums": sums, "images_seen": images_seen, "train_s": earlier_s + time.perf_counter() - epoch_start}
+                at = {"sums": sums, "images_seen": images_seen,
+                      "train_s": earlier_s + time.perf_counter() - epoch_start}
                 save_checkpoint(out / LAST, {**model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch,
                                                                 best_map50=best_map50, best_epoch=best_epoch,
                                                                 settings=settings, step_in_epoch=i + 1, partial=at),
