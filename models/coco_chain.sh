@@ -29,7 +29,7 @@ $PY -m $TRAINING_DATA --out "$DATA" --heldout-seeds 4 --mix-seeds 4,4 \
   --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
 $PY -m models.coco_weights --out "$COCO"
 $PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse" --weights "$TEACHER" \
-  --distill "$TEACHER" --distill-weight 10 --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 5e-4 \
+  --distill "$TEACHER" --distill-weight 10 --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 \
   --sparsity-l1 5e-4 --seed 0 --channels-last --threads 1 --checkpoint-steps 25 --no-progress \
   $(resume_if "$RUNS/coco-sparse")
 $PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse/last.pt" \
