@@ -6,7 +6,8 @@
 #
 #   nohup setsid bash models/coco_chain.sh >> .cache/runs/coco-chain.log 2>&1 < /dev/null &
 #
-# PY (default .venv/bin/python), DATA, COCO and RUNS (default .cache/...) may be set in the environment.
+# PY (default .venv/bin/python), DATA, COCO, REAL and RUNS (default .cache/...) may be set in the environment.
+# Every epoch and stage also records the real-image set's mAP (also_map50 in metrics.jsonl and slimming.json).
 set -euo pipefail
 if [ -z "${COCO_CHAIN_ROOT:-}" ]; then
   # bash reads a script as it runs it: run a copy, so that this file may change while a chain is running
@@ -20,6 +21,7 @@ PY="nice -n 19 ${PY:-.venv/bin/python}"
 DATA=${DATA:-.cache/model-data}
 COCO=${COCO:-.cache/coco}
 RUNS=${RUNS:-.cache/runs}
+REAL=${REAL:-.cache/real-eval}
 TEACHER=$COCO/yolov3-tiny-coco10.pt
 resume_if() { if [ -e "$1/last.pt" ]; then echo --resume; fi; }
 echo "== $(date -u +%FT%TZ) coco chain (re)started"
@@ -28,14 +30,16 @@ if [ -f tools/training_data.py ]; then TRAINING_DATA=tools.training_data; else T
 $PY -m $TRAINING_DATA --out "$DATA" --heldout-seeds 4 --mix-seeds 4,4 \
   --mix bus=0.2,motorcycle=0.2,bicycle=0.2 --mix bicycle=0.25,motorcycle=0.25,truck=0.15 --no-progress
 $PY -m models.coco_weights --out "$COCO"
+$PY -m models.real_eval fetch --out "$REAL"
 $PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse" --weights "$TEACHER" \
   --distill "$TEACHER" --distill-weight 10 --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 \
-  --sparsity-l1 5e-4 --seed 0 --channels-last --threads 1 --checkpoint-steps 25 --no-progress \
+  --sparsity-l1 5e-4 --seed 0 --channels-last --threads 1 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" \
+  --no-progress \
   $(resume_if "$RUNS/coco-sparse")
 $PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse/last.pt" \
   --out "$RUNS/coco-slim" --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
   --sparsity-l1 5e-4 --channel-multiple 8 --min-fraction 0.15 --channels-last --distill "$TEACHER" \
-  --distill-weight 10 --threads 1 --final-epochs 12 --checkpoint-steps 25 --no-progress
+  --distill-weight 10 --threads 1 --final-epochs 12 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress
 $PY -m models.export --checkpoint "$RUNS/coco-slim/round2/last.pt" --out "$RUNS/coco-slim/detector-coco.onnx" \
   --pad-channels 16 --version 2.0-coco-wip
 echo "== $(date -u +%FT%TZ) coco chain done"

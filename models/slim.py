@@ -72,7 +72,8 @@ def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: i
 
 
 def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple[int, int], data: Path,
-            test: Path | None, base_parameters: int, data_hash: str, latency_runs: int) -> dict[str, Any]:
+            test: Path | None, base_parameters: int, data_hash: str, latency_runs: int,
+            also_eval: Path | None = None) -> dict[str, Any]:
     model = model.eval()
     row: dict[str, Any] = {"stage": stage}
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,6 +86,9 @@ def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple
     if test is not None:
         held = evaluate(model, test, "val", infer_wh)
         row.update(test_map50=held["map50"], test_map50_95=held["map50_95"])
+    if also_eval is not None:
+        also = evaluate(model, also_eval, "val", infer_wh)
+        row.update(also_map50=also["map50"], also_map50_95=also["map50_95"])
     row["widths"] = list(model.widths.values())
     log.info("%s: %s", stage, json.dumps({k: v for k, v in row.items() if k != "widths"}))
     return row
@@ -97,7 +101,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
          cache_images: bool = False, repeat_threshold: float | None = None,
          distill_from: Path | None = None, distill_weight: float = 1.0,
-         checkpoint_steps: int = 0) -> dict[str, Any]:
+         checkpoint_steps: int = 0, also_eval: Path | None = None) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -105,7 +109,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
                            cache_images=cache_images, repeat_threshold=repeat_threshold,
                            distill_from=distill_from, distill_weight=distill_weight,
-                           checkpoint_steps=checkpoint_steps)  # every fine-tune alike
+                           checkpoint_steps=checkpoint_steps, also_eval=also_eval)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -126,7 +130,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
 
     if "unpruned" not in done:
-        record(measure("unpruned", base_model, names, infer_wh, data, test, base_parameters, digest, latency_runs))
+        record(measure("unpruned", base_model, names, infer_wh, data, test, base_parameters, digest, latency_runs,
+                       also_eval))
     current = base
     for r in range(1, rounds + 1):
         round_dir = out / f"round{r}"
@@ -150,12 +155,12 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         pruned, pruned_ckpt = load_checkpoint(pruned_path)
         if f"round {r} pruned" not in done:
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
-                           latency_runs) | {"threshold": pruned_ckpt["threshold"]})
+                           latency_runs, also_eval) | {"threshold": pruned_ckpt["threshold"]})
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
               resume=(round_dir / LAST).exists(), init_weights=pruned_path, **trainer_options)
         tuned, _ = load_checkpoint(round_dir / BEST)
         record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
-                       latency_runs))
+                       latency_runs, also_eval))
         (round_dir / ROUND_DONE).write_text(json.dumps({"round": r, "budget": budget}), encoding="utf-8")
         current = round_dir / BEST
     if final_epochs is not None and final_epochs > epochs:
@@ -166,7 +171,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             train(data, round_dir, final_epochs, batch, imgsz, lr, seed, "auto", 0.0, resume=True,
                   init_weights=round_dir / "pruned.pt", **trainer_options)
             tuned, _ = load_checkpoint(round_dir / BEST)
-            record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs))
+            record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs,
+                           also_eval))
     report["final"] = str(current)
     report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
     return report
@@ -225,6 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="fine-tune with knowledge distillation from this checkpoint (models.distill)")
     parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--also-eval", type=Path, default=None, metavar="DATA.yaml",
+                        help="also measure this data.yaml's val split at every stage and epoch (the real images)")
     parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
                         help="fine-tunes also write last.pt every N steps within an epoch (train_detector)")
     args = parser.parse_args(argv)
@@ -238,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test),
-                       ("--distill", args.distill)):
+                       ("--distill", args.distill), ("--also-eval", args.also_eval)):
         if path is not None and not path.is_file():
             parser.error(f"{flag} {path}: file does not exist")
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
@@ -248,7 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
                   cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                   distill_from=args.distill, distill_weight=args.distill_weight,
-                  checkpoint_steps=args.checkpoint_steps)
+                  checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -215,7 +215,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
           cache_images: bool = False, repeat_threshold: float | None = None,
           distill_from: Path | str | None = None, distill_weight: float = 1.0,
-          checkpoint_steps: int = 0) -> dict[str, Any]:
+          checkpoint_steps: int = 0, also_eval: Path | str | None = None) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -238,6 +238,9 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     has them (the steps before it are drawn without loading their images), so an hour-long CPU epoch cut
     short by a build session's end loses minutes, not the epoch. Needs ``workers`` 0 to continue mid-epoch
     (loader processes would load the skipped images); with workers the epoch starts again.
+    ``also_eval``: another data.yaml whose val split is also measured after every epoch and recorded
+    (``also_map50``, ``also_map50_95``), never used to choose an epoch: the real-image set
+    (``models.real_eval``) while training on the synthetic city.
     """
     size_wh = as_size_wh(input_size)
     canvas_wh = None if canvas_size is None else as_size_wh(canvas_size)
@@ -388,13 +391,15 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         train_s = earlier_s + time.perf_counter() - epoch_start
 
         val = evaluate(model, config, "val", infer_wh)
+        also = {} if also_eval is None else evaluate(model, also_eval, "val", infer_wh)
         improved = best_map50 is None or (not math.isnan(val["map50"]) and val["map50"] > best_map50)
         if improved:
             best_map50, best_epoch = val["map50"], epoch + 1
         record = {"epoch": epoch + 1, **{k: v / max(images_seen, 1) for k, v in sums.items()},
                   "lr": opt.param_groups[0]["lr"], "val_map50": val["map50"], "val_map50_95": val["map50_95"],
                   "val_detections": val["detections"], "train_images_per_s": images_seen / train_s,
-                  "epoch_s": earlier_s + time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start}
+                  "epoch_s": earlier_s + time.perf_counter() - epoch_start, "wall_s": time.perf_counter() - run_start,
+                  **({"also_map50": also["map50"], "also_map50_95": also["map50_95"]} if also else {})}
         common = model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch + 1, best_map50=best_map50,
                                   best_epoch=best_epoch, metrics=record, settings=settings)
         save_checkpoint(out / LAST, {**common, "optimizer": opt.state_dict()})
@@ -492,6 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
                         help="also write last.pt every N steps within an epoch; --resume continues from there")
+    parser.add_argument("--also-eval", type=Path, default=None, metavar="DATA.yaml",
+                        help="also measure this data.yaml's val split after every epoch (recorded, never chosen on)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (logs: one line per epoch)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -500,6 +507,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     set_threads(parser, args.threads)
+    if args.also_eval is not None and not args.also_eval.is_file():
+        parser.error(f"--also-eval {args.also_eval}: file does not exist")
     if args.checkpoint_steps < 0:
         parser.error(f"--checkpoint-steps {args.checkpoint_steps} must be >= 0")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
@@ -508,7 +517,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
                     cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                     progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
-                    checkpoint_steps=args.checkpoint_steps)
+                    checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -122,9 +122,12 @@ def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(t
     assert main(["--data", str(data), "--base", str(teacher), "--out", str(tmp_path / "slim"), "--target-fraction",
                  "0.25", "--rounds", "2", "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--distill",
                  str(teacher), "--distill-weight", "0.5", "--threads", "1", "--checkpoint-steps", "1",
-                 "--no-progress"]) == 0
+                 "--also-eval", str(data), "--no-progress"]) == 0
+    rows = json.loads((tmp_path / "slim" / "slimming.json").read_text())["rows"]
+    assert [r["also_map50"] for r in rows] == [r["val_map50"] for r in rows]  # the same split, measured twice
     for r in (1, 2):
         _, ckpt = load_checkpoint(tmp_path / "slim" / f"round{r}" / "last.pt")
         assert ckpt["settings"]["distill_from"] == str(teacher) and ckpt["settings"]["distill_weight"] == 0.5
         record = json.loads((tmp_path / "slim" / f"round{r}" / "metrics.jsonl").read_text().splitlines()[-1])
         assert record["kd_obj"] > 0 and ("l1" in record) == (r == 1)  # the penalty in every round but the last
+        assert record["also_map50"] == record["val_map50"]
