@@ -34,8 +34,7 @@ $PY -m models.real_eval fetch --out "$REAL"
 $PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse" --weights "$TEACHER" \
   --distill "$TEACHER" --distill-weight 10 --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 \
   --sparsity-l1 5e-4 --seed 0 --channels-last --threads 1 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" \
-  --no-progress \
-  $(resume_if "$RUNS/coco-sparse")
+  --no-progress $(resume_if "$RUNS/coco-sparse")
 $PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse/last.pt" \
   --out "$RUNS/coco-slim" --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
   --sparsity-l1 5e-4 --channel-multiple 8 --min-fraction 0.15 --channels-last --distill "$TEACHER" \
