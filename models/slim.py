@@ -41,7 +41,7 @@ from models.export import export_checkpoint, export_detector
 from models.profile import profile
 from models.slimming import abs_gammas, prune
 from models.train_detector import (BEST, LAST, load_checkpoint, model_checkpoint, parse_size, repeat_threshold_arg,
-                                   save_checkpoint, train)
+                                   save_checkpoint, set_threads, train)
 from models.yolo import YoloV3Tiny, count_parameters
 
 log = logging.getLogger("models.slim")
@@ -72,7 +72,8 @@ def threshold_for_budget(model: YoloV3Tiny, max_parameters: int, min_channels: i
 
 
 def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple[int, int], data: Path,
-            test: Path | None, base_parameters: int, data_hash: str, latency_runs: int) -> dict[str, Any]:
+            test: Path | None, base_parameters: int, data_hash: str, latency_runs: int,
+            also_eval: Path | None = None) -> dict[str, Any]:
     model = model.eval()
     row: dict[str, Any] = {"stage": stage}
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,6 +86,9 @@ def measure(stage: str, model: YoloV3Tiny, names: Sequence[str], infer_wh: tuple
     if test is not None:
         held = evaluate(model, test, "val", infer_wh)
         row.update(test_map50=held["map50"], test_map50_95=held["map50_95"])
+    if also_eval is not None:
+        also = evaluate(model, also_eval, "val", infer_wh)
+        row.update(also_map50=also["map50"], also_map50_95=also["map50_95"])
     row["widths"] = list(model.widths.values())
     log.info("%s: %s", stage, json.dumps({k: v for k, v in row.items() if k != "widths"}))
     return row
@@ -95,13 +99,17 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          sparsity_l1: float = 5e-4, seed: int = 0, min_channels: int = 4, channel_multiple: int = 1,
          min_fraction: float = 0.0, latency_runs: int = 30,
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
-         cache_images: bool = False, repeat_threshold: float | None = None) -> dict[str, Any]:
+         cache_images: bool = False, repeat_threshold: float | None = None,
+         distill_from: Path | None = None, distill_weight: float = 1.0,
+         checkpoint_steps: int = 0, also_eval: Path | None = None) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
     out.mkdir(parents=True, exist_ok=True)
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
-                           cache_images=cache_images, repeat_threshold=repeat_threshold)  # every fine-tune alike
+                           cache_images=cache_images, repeat_threshold=repeat_threshold,
+                           distill_from=distill_from, distill_weight=distill_weight,
+                           checkpoint_steps=checkpoint_steps, also_eval=also_eval)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -122,7 +130,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
 
     if "unpruned" not in done:
-        record(measure("unpruned", base_model, names, infer_wh, data, test, base_parameters, digest, latency_runs))
+        record(measure("unpruned", base_model, names, infer_wh, data, test, base_parameters, digest, latency_runs,
+                       also_eval))
     current = base
     for r in range(1, rounds + 1):
         round_dir = out / f"round{r}"
@@ -146,12 +155,12 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
         pruned, pruned_ckpt = load_checkpoint(pruned_path)
         if f"round {r} pruned" not in done:
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
-                           latency_runs) | {"threshold": pruned_ckpt["threshold"]})
+                           latency_runs, also_eval) | {"threshold": pruned_ckpt["threshold"]})
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
               resume=(round_dir / LAST).exists(), init_weights=pruned_path, **trainer_options)
         tuned, _ = load_checkpoint(round_dir / BEST)
         record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
-                       latency_runs))
+                       latency_runs, also_eval))
         (round_dir / ROUND_DONE).write_text(json.dumps({"round": r, "budget": budget}), encoding="utf-8")
         current = round_dir / BEST
     if final_epochs is not None and final_epochs > epochs:
@@ -162,7 +171,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             train(data, round_dir, final_epochs, batch, imgsz, lr, seed, "auto", 0.0, resume=True,
                   init_weights=round_dir / "pruned.pt", **trainer_options)
             tuned, _ = load_checkpoint(round_dir / BEST)
-            record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs))
+            record(measure(stage, tuned, names, infer_wh, data, test, base_parameters, digest, latency_runs,
+                           also_eval))
     report["final"] = str(current)
     report_path.write_text(json.dumps(report, indent=2), encoding="utf-8")
     return report
@@ -217,6 +227,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeat-threshold", type=repeat_threshold_arg, default=None,
                         help="fine-tune with repeat-factor sampling (models.train_detector --repeat-threshold)")
     parser.add_argument("--cache-images", action="store_true", help="keep the training images in memory")
+    parser.add_argument("--distill", type=Path, default=None, metavar="TEACHER.pt",
+                        help="fine-tune with knowledge distillation from this checkpoint (models.distill)")
+    parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--also-eval", type=Path, default=None, metavar="DATA.yaml",
+                        help="also measure this data.yaml's val split at every stage and epoch (the real images)")
+    parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
+                        help="fine-tunes also write last.pt every N steps within an epoch (train_detector)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not 0.0 <= args.min_fraction <= 1.0:
@@ -224,7 +242,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.channel_multiple < 1 or args.min_channels < 1:
         parser.error(f"--channel-multiple {args.channel_multiple} and --min-channels {args.min_channels} must be "
                      "at least 1")
-    for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test)):
+    set_threads(parser, args.threads)
+    if not args.distill_weight > 0:
+        parser.error(f"--distill-weight {args.distill_weight} must be positive")
+    for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test),
+                       ("--distill", args.distill), ("--also-eval", args.also_eval)):
         if path is not None and not path.is_file():
             parser.error(f"{flag} {path}: file does not exist")
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
@@ -232,7 +254,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                   lr=args.lr, sparsity_l1=args.sparsity_l1, seed=args.seed, min_channels=args.min_channels,
                   channel_multiple=args.channel_multiple, min_fraction=args.min_fraction,
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
-                  cache_images=args.cache_images, repeat_threshold=args.repeat_threshold)
+                  cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
+                  distill_from=args.distill, distill_weight=args.distill_weight,
+                  checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)
