@@ -42,7 +42,7 @@ def test_rewards_are_the_finished_tasks_latencies_and_sum_to_the_objective():
     e = env()
     obs, info = e.reset(seed=3)
     assert obs.shape == (len(OBSERVATION),) and info["vehicle"] == "v0"
-    assert obs[OBSERVATION.index("uplink_se_bps_hz")] == 1.0 and obs[OBSERVATION.index("edge_servers")] == 2
+    assert obs[OBSERVATION.index("uplink_rssi_dbm")] == -70.0 and obs[OBSERVATION.index("edge_servers")] == 2
     assert obs[OBSERVATION.index("connected_vehicles")] == 3 and obs[OBSERVATION.index("y_last")] == -1
     total, steps, truncated = 0.0, 0, False
     rng = np.random.default_rng(0)

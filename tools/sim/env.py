@@ -5,11 +5,11 @@ start").
 * **When**: a scheduled vehicle's task completes and its next one is to start; the simulation stands still until
   ``step(y)`` answers. The configured policy still decides who is scheduled (``x``; the default schedules every
   vehicle), every ``decision_interval_s``; unscheduled vehicles process locally without asking.
-* **Observation** (the paper's state, ``OBSERVATION``): the deciding vehicle's channel (uplink RSSI, uplink and
-  downlink spectral efficiency) and hardware (CPU cores and frequency from the profile, its compute speed
-  relative to the profile's); the system's: the edge's capability (servers, their speed relative to the
-  profile's), the connected (scheduled) and queued (at the edge) vehicles, the total bandwidth; and, as D-HEAD's
-  state has them, the vehicle's last ``y`` and last latency.
+* **Observation**: the policy's state, ``livemap.control.state`` (``STATE_NAMES``; the same layout HEAD and
+  D-HEAD build from a vehicle's report): the deciding vehicle's uplink RSSI and hardware (from its
+  ``VehicleReport``, as ``Simulation.reports()`` gives it); the system's: the edge's servers and speed relative to
+  the profile's, the connected (scheduled) vehicles, the queued ones (a frame in flight), the bandwidths; the
+  vehicle's last ``y`` and last latency. Hardware the profile lacks (the default profile has no CPU frequency) is 0.
 * **Action**: ``y`` (``Discrete(5)``, the partition table's points).
 * **Reward**: minus the latencies, in seconds, of the offloaded tasks that completed since the previous decision.
   An episode's return is therefore minus the sum of every finished task's latency, the paper's objective; since a
@@ -27,17 +27,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from livemap.control.state import STATE_HIGH, STATE_LOW, STATE_NAMES, SystemState, queued_vehicles, state_vector
 from livemap.partition import PARTITIONS
 from tools.sim.config import SimConfig
 from tools.sim.engine import Simulation
 
-OBSERVATION = ("uplink_rssi_dbm", "uplink_se_bps_hz", "downlink_se_bps_hz", "cpu_cores", "cpu_max_ghz",
-               "vehicle_speed", "edge_servers", "edge_speed", "connected_vehicles", "queued_vehicles",
-               "uplink_bandwidth_mhz", "downlink_bandwidth_mhz", "y_last", "latency_last_s")
-# bounds wide enough for any configuration SimConfig accepts (y_last -1: none yet)
-_LOW = np.array([-300.0] + [0.0] * 11 + [-1.0, 0.0], np.float32)
-_HIGH = np.array([100.0, 20.0, 20.0, 4096, 100.0, 1000.0, 1024, 1000.0, 10_000, 10_000, 10_000, 10_000,
-                  max(PARTITIONS), 7 * 86_400.0], np.float32)
+OBSERVATION = STATE_NAMES
+_LOW, _HIGH = STATE_LOW, STATE_HIGH
 
 
 class OffloadingEnv(gym.Env):
@@ -94,14 +90,14 @@ class OffloadingEnv(gym.Env):
         if not sim.pending:  # no scheduled vehicle at all: nothing to decide until the end
             return self._last_obs, {"vehicle": None, "t_s": sim.now * sim.step_s}
         i = sim.pending[0]
-        hw = sim.profile.vehicle_hardware
         cfg = sim.config
-        y_last, lat = sim.y_last[i], sim.latency_last_ms[i]
-        obs = np.array([sim.rssi_dbm[i], sim.se_up[i], sim.se_down[i], hw.cpu_cores or 0.0,
-                        (hw.cpu_max_mhz or 0.0) / 1000.0, 1.0 / sim.profile.vehicle_scale, cfg.servers,
-                        1.0 / sim.profile.edge_scale, float(np.count_nonzero(sim.dec_x)), sim.n_edge,
-                        cfg.uplink_bandwidth_mhz, cfg.downlink_bandwidth_mhz, -1.0 if y_last is None else y_last,
-                        0.0 if lat is None else lat / 1000.0], np.float32)
+        reports = sim.reports()
+        system = SystemState(edge_servers=cfg.servers, edge_speed=1.0 / sim.profile.edge_scale,
+                             connected_vehicles=int(np.count_nonzero(sim.dec_x)),
+                             queued_vehicles=queued_vehicles(reports.values()),
+                             uplink_bandwidth_mhz=cfg.uplink_bandwidth_mhz,
+                             downlink_bandwidth_mhz=cfg.downlink_bandwidth_mhz)
+        obs = np.nan_to_num(state_vector(reports[sim.ids[i]], system), nan=0.0)
         obs = np.clip(obs, _LOW, _HIGH)  # an RSSI beyond the bounds is no different to a policy
         self._last_obs = obs
         return obs, {"vehicle": sim.ids[i], "t_s": sim.now * sim.step_s}
