@@ -407,8 +407,62 @@ class RandomOffloadingPolicyConfig(StrictModel):
         return choices
 
 
+class _LearnedPolicyConfig(StrictModel):
+    """What the learned inner layer needs: the policy file and the system's part of its state
+    (``livemap.control.state.SystemState``) that the reports do not carry."""
+
+    policy: Path = Field(Path("models/policy.onnx"), description="the learned policy (livemap train-policy)")
+    edge_servers: int = Field(5, ge=1, le=1024, description="the edge's parallel servers (state)")
+    edge_speed: float = Field(1.0, gt=0.0, le=1000.0, description="the edge's speed relative to the profile's (state)")
+    uplink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="the base station's total uplink (state)")
+    downlink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="its total downlink (state)")
+
+
+class HeadPolicyConfig(_LearnedPolicyConfig):
+    """HEAD: the coverage-constrained schedule every interval_s, the learned y for each scheduled vehicle."""
+
+    type: Literal["head"] = "head"
+    interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="the scheduling period (the outer layer)")
+    beta: float = Field(0.8, ge=0.0, le=1.0, description="scheduled union >= beta x the union of all circles")
+    stop_at_first_keep: bool = Field(False, description="stop pruning at the first vehicle kept (Algorithm 1)")
+
+
+class LitePolicyConfig(_LearnedPolicyConfig):
+    """LiveMap-Lite: every vehicle scheduled, the learned y."""
+
+    type: Literal["lite"] = "lite"
+
+
+class DHeadConfig(_LearnedPolicyConfig):
+    """D-HEAD (Algorithm 1) on a vehicle: its own schedule from its replica's vehicles, the learned y."""
+
+    beta: float = Field(0.8, ge=0.0, le=1.0, description="scheduled union >= beta x the union of all circles")
+    stop_at_first_keep: bool = Field(False, description="stop pruning at the first vehicle kept (Algorithm 1)")
+    vehicle_classes: list[str] = Field(["car", "motorcycle", "bus", "truck"], min_length=1,
+                                       description="the replica's objects taken for other vehicles")
+    max_age_s: float = Field(5.0, gt=0.0, le=3600.0, description="objects not seen for this long are left out")
+    self_exclusion_m: float = Field(3.0, ge=0.0, le=100.0,
+                                    description="an object this close to the vehicle's own position is itself")
+
+    @field_validator("vehicle_classes")
+    @classmethod
+    def _classes(cls, names: list[str]) -> list[str]:
+        unknown = [n for n in names if n not in CLASS_NAMES]
+        if unknown:
+            raise ValueError(f"unknown classes {unknown}; expected names from {list(CLASS_NAMES)}")
+        return names
+
+
+class DHeadPolicyConfig(DHeadConfig):
+    """Every vehicle's D-HEAD chooser run by one process (the simulator: each vehicle's replica holds the
+    fleet's positions)."""
+
+    type: Literal["dhead"] = "dhead"
+
+
 PolicyConfig = Annotated[Union[StaticPolicyConfig, EdgeOffloadingPolicyConfig, LocalProcessingPolicyConfig,
-                               RandomOffloadingPolicyConfig], Field(discriminator="type")]
+                               RandomOffloadingPolicyConfig, HeadPolicyConfig, LitePolicyConfig, DHeadPolicyConfig],
+                         Field(discriminator="type")]
 
 
 class EdgeControlConfig(StrictModel):
@@ -425,7 +479,13 @@ class EdgeChooserConfig(StrictModel):
     type: Literal["edge"] = "edge"
 
 
-ChooserConfig = Annotated[Union[EdgeChooserConfig], Field(discriminator="type")]
+class DHeadChooserConfig(DHeadConfig):
+    """The vehicle decides for itself with D-HEAD (``livemap.control.dhead``)."""
+
+    type: Literal["dhead"] = "dhead"
+
+
+ChooserConfig = Annotated[Union[EdgeChooserConfig, DHeadChooserConfig], Field(discriminator="type")]
 
 
 class VehicleControlConfig(StrictModel):
