@@ -207,7 +207,17 @@ def _sim_config(args: argparse.Namespace):
             values.update({key: str(value) if isinstance(value, Path) else value for key in keys})
     if getattr(args, "algo", None):
         values["policy"] = {"type": args.algo}  # the whole section: another policy's keys do not carry over
-    return load_config(args.config, SimConfig, args.set, values=values)
+    config = load_config(args.config, SimConfig, args.set, values=values)
+    if getattr(args, "algo", None) in LEARNED_ALGOS:  # the policy file, and the simulation's edge as its state
+        from tools.train_policy import sim_policy_config
+
+        config = config.model_copy(update={"policy": sim_policy_config(args.algo, config, args.policy)})
+    elif getattr(args, "policy", None) is not None:
+        raise ConfigError(f"--policy: only for --algo {', '.join(LEARNED_ALGOS)}")
+    return config
+
+
+LEARNED_ALGOS = ("head", "lite", "dhead")  # `livemap sim --algo A --policy FILE`
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -216,7 +226,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = _sim_config(args)
     if args.sim_command == "sweep":
         return _cmd_sim_sweep(args, config)
-    summary = run_config(config, progress=not args.no_progress)
+    from livemap.onnx_model import ModelError
+
+    try:
+        summary = run_config(config, progress=not args.no_progress)
+    except ModelError as exc:
+        raise ConfigError(f"--policy: {exc}") from None
     print(format_summary(summary))
     _write_json(args.json, summary)
     return 0
@@ -370,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim = top.add_parser("sim", parents=[sim_common],
                          help="the paper's network simulator: latency and coverage of a control policy")
     sim.add_argument("--algo", choices=sorted(POLICIES), help="the control policy (default: the configuration's)")
+    sim.add_argument("--policy", type=Path, help="the learned policy of --algo head|lite|dhead "
+                                                 "(default models/policy.onnx; livemap train-policy)")
     sim.add_argument("--json", metavar="PATH", help="write the results as JSON")
     sim.set_defaults(func=cmd_sim, sim_command=None)
     sim_sub = sim.add_subparsers(dest="sim_command")
@@ -379,6 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
     sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
     sw.add_argument("--out", default="out/sim", help="folder for sweep-PARAM.csv and .png (default out/sim)")
+
+    from tools.train_policy import add_arguments as train_policy_arguments, cmd as cmd_train_policy
+
+    train = top.add_parser("train-policy", help="train the offloading policy (DQN with PER) in the simulator")
+    train_policy_arguments(train)
+    train.set_defaults(func=cmd_train_policy)
 
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)

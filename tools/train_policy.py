@@ -273,7 +273,8 @@ def compare(agent, sim_config, used_seeds: list[int], seed: int, seconds: float,
     out = {"seed": seed, "seconds": seconds, "policy": str(run / "policy.onnx")}
     out["lite"] = evaluate_greedy(config, agent.greedy)
     for algo in ("head", "lp", "ro"):
-        out[algo] = run_config(config.model_copy(update={"policy": baseline_config(algo, config, run / "policy.onnx")}))
+        out[algo] = run_config(config.model_copy(update={"policy": sim_policy_config(algo, config,
+                                                                                      run / "policy.onnx")}))
     keep = ("tasks", "latency_ms", "unfinished", "latency_ms_mean_at_least", "tasks_per_y", "coverage",
             "scheduled_ratio")
     algos = ("head", "lite", "lp", "ro")
@@ -291,15 +292,19 @@ def compare(agent, sim_config, used_seeds: list[int], seed: int, seconds: float,
     return out
 
 
-def baseline_config(algo: str, sim_config, policy: Path):
-    """The policy section of ``algo`` for a simulation: a learned one gets the simulation's edge and bandwidths
-    as its state's system part."""
+def sim_policy_config(algo: str, sim_config, policy: Path | None = None):
+    """The policy section of ``algo`` for a simulation: a learned one (``policy``: its file, default
+    ``models/policy.onnx``) gets the simulation's servers, bandwidths and beta as its state's system part."""
     from livemap.config import (DHeadPolicyConfig, HeadPolicyConfig, LitePolicyConfig, LocalProcessingPolicyConfig,
                                 RandomOffloadingPolicyConfig)
 
+    from tools.sim.profile import load_profile
+
     learned = {"head": HeadPolicyConfig, "lite": LitePolicyConfig, "dhead": DHeadPolicyConfig}
     if algo in learned:
-        return learned[algo](policy=policy, edge_servers=sim_config.servers,
+        edge_speed = 1.0 / load_profile(sim_config.profile_path).edge_scale  # as the Env's state has it
+        return learned[algo](policy=policy or Path("models/policy.onnx"), edge_servers=sim_config.servers,
+                             edge_speed=edge_speed,
                              uplink_bandwidth_mhz=sim_config.uplink_bandwidth_mhz,
                              downlink_bandwidth_mhz=sim_config.downlink_bandwidth_mhz,
                              **({} if algo == "lite" else {"beta": sim_config.beta}))
