@@ -174,6 +174,15 @@ def write_curve(rows: list[dict], run: Path) -> None:
     plt.close(fig)
 
 
+def _sim_config_from(dumped: dict):
+    """A ``SimConfig`` from its JSON dump: the channel's carrier is the uplink's, which the dump repeats in
+    ``channel.bandwidth_mhz`` and validation refuses to be set."""
+    from tools.sim.config import SimConfig
+
+    channel = {k: v for k, v in dumped.get("channel", {}).items() if k != "bandwidth_mhz"}
+    return SimConfig.model_validate({**dumped, "channel": channel})
+
+
 def _save_checkpoint(run: Path, state: dict) -> None:
     import torch
 
@@ -197,19 +206,19 @@ def train(args: argparse.Namespace) -> dict:
             raise ConfigError(f"--resume {run}: no checkpoint.pt there")
         saved = torch.load(run / "checkpoint.pt", weights_only=False)
         settings = saved["settings"]
-        sim_config = SimConfig.model_validate(saved["sim_config"])
+        sim_config = _sim_config_from(saved["sim_config"])
         agent_config = DqnConfig(**{**saved["agent"]["config"], "hidden": tuple(saved["agent"]["config"]["hidden"])})
     else:
         run = Path(args.out or f".cache/runs/policy-{time.strftime('%Y%m%d-%H%M%S')}")
         if (run / "checkpoint.pt").exists():
             raise ConfigError(f"--out {run}: a run is there already (continue it with --resume {run})")
-        run.mkdir(parents=True, exist_ok=True)
         sim_config = load_config(args.config, SimConfig, args.set,
                                  values={"seconds": args.episode_seconds} if args.episode_seconds else None)
+        agent_config = _agent_config(args.dqn, args.seed)
+        run.mkdir(parents=True, exist_ok=True)
         settings = {"seed": args.seed, "norm_seconds": args.norm_seconds, "export_every": args.export_every,
                     "learn_every": args.learn_every,
                     "command": " ".join(sys.argv)}
-        agent_config = _agent_config(args.dqn, args.seed)
         saved = None
     env = OffloadingEnv(sim_config)
     if saved is None:
