@@ -46,7 +46,7 @@ def test_baseline_configuration_errors_name_the_key():
     with pytest.raises(ConfigError, match="unknown key 'control.policy.y'"):
         validate_config(EdgeConfig, {"control": {"policy": {"type": "eo", "y": 2}}}, "edge.yaml")
     with pytest.raises(ConfigError, match="control.policy.type: must be one of"):
-        validate_config(EdgeConfig, {"control": {"policy": {"type": "head"}}}, "edge.yaml")
+        validate_config(EdgeConfig, {"control": {"policy": {"type": "nope"}}}, "edge.yaml")
 
 
 def test_every_policy_type_has_a_class_and_a_configuration():

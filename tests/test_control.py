@@ -30,7 +30,7 @@ def test_the_static_policy_from_its_configuration_answers_every_vehicle_alike():
 
 
 @pytest.mark.parametrize("section, message", [
-    ({"policy": {"type": "head"}}, "control.policy"),
+    ({"policy": {"type": "nope"}}, "control.policy"),
     ({"policy": {"x": 1}}, "control.policy"),
     ({"policy": {"type": "static", "y": 7}}, "control.policy.y"),
     ({"interval_s": 0}, "control.interval_s"),

@@ -64,5 +64,5 @@ def test_sweep_writes_a_row_per_run_and_a_plot(fcd, tmp_path, capsys):
     rows = list(csv.DictReader((tmp_path / "sweep-servers.csv").open()))
     assert [(r["value"], r["algo"]) for r in rows] == [("1.0", "lp"), ("1.0", "ro"), ("2.0", "lp"), ("2.0", "ro")]
     assert (tmp_path / "sweep-servers.png").stat().st_size > 10_000
-    assert main(["sim", "sweep", "--param", "servers", "--values", "1", "--algos", "lp,head", "--fcd", str(fcd)]) == 2
+    assert main(["sim", "sweep", "--param", "servers", "--values", "1", "--algos", "lp,nope", "--fcd", str(fcd)]) == 2
     assert "--algos" in capsys.readouterr().err
