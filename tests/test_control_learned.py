@@ -80,3 +80,10 @@ def test_the_state_vector_from_a_report_and_the_system():
     assert np.isnan(fresh[:3]).all() and fresh[-2:].tolist() == [-1.0, 0.0]
     assert queued_vehicles([report, VehicleReport("v2", 50.0, frames_in_flight=2),
                             VehicleReport("v3", 50.0, frames_in_flight=1)]) == 2
+
+
+def test_the_shipped_policy_is_one_of_this_layout():
+    from pathlib import Path
+
+    policy = LearnedPolicy(Path(__file__).parent.parent / "models" / "policy.onnx")
+    assert policy.actions == [0, 1, 2, 3, 4] and policy.version.startswith("dqn-per-policy-20261216-b-ep24")

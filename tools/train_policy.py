@@ -16,6 +16,17 @@ exported as ``models/policy.onnx`` only if it beats both.
 * **Checkpoints** after every episode (``checkpoint.pt``: the agent, its replay, the curve, the seeds);
   ``--resume RUN`` continues exactly where the run stopped, to ``--episodes`` in all. ``curve.csv`` and
   ``curve.png`` are rewritten after each episode, ``policy.onnx`` every ``--export-every`` episodes.
+
+``models/policy.onnx`` is the policy of (24 episodes of 150 simulated s at the paper's default setting, one torch
+thread; 23 minutes on the shared 2-core development machine)::
+
+    nice -n 10 python -m tools.train_policy --out .cache/runs/policy-20261216-b --episodes 24 \
+        --episode-seconds 150 --seed 0 --learn-every 4 --dqn epsilon_start=0.3 --dqn epsilon_decay_steps=8000 \
+        --dqn learn_start=500 --eval-seed 0 --eval-seconds 300
+
+At seed 0 (300 s; training used none of seed 0's simulations), latency of the offloaded tasks, mean / p95 / p99
+ms: HEAD 218.5 / 324 / 389 (18% of the vehicles scheduled, coverage 0.824 on average), LiveMap-Lite 695.2 /
+1,127 / 1,366, LP 699.6 / 1,155 / 1,442, RO 29,356 / 148,728 / 257,929.
 """
 
 from __future__ import annotations
