@@ -499,6 +499,8 @@ class VehicleAgent:
             self.counters["control_stale"] += 1
             return
         self.control_seq_applied = msg.seq
+        if hasattr(self.chooser, "observe") and self.pose is not None:  # D-HEAD: its replica, one slot a response
+            self.chooser.observe(self.replica.states.values(), self.pose[0])
         self._apply_decision(self.chooser.choose(self.report(), msg.decision))
 
     def _apply_decision(self, decision: Decision | None) -> None:

@@ -13,6 +13,9 @@ A vehicle's inputs are explicit, so the algorithm runs without sockets:
   own coverage radius, and runs HEAD's pruning (``aor_schedule``) over them and itself. Scheduled: ``y`` from
   the shared learned policy on its local state; otherwise ``x = 0``.
 
+Without observations a vehicle is alone in its estimate and offloads. ``vehicle_agent`` observes the replica
+at each control response, so the prediction's slot is the control interval (``control.interval_s``).
+
 Its local state lacks the global part the edge has (the paper: "the lack of timely global states"): the
 connected vehicles are those its own estimate schedules, and the queued ones are taken to be as many (at the
 paper's 0.1 MHz the scheduled vehicles' links are saturated, so nearly all have a frame in flight).
