@@ -61,13 +61,17 @@ class ControlClient:
         self.counters["control_requests"] += int(ok)
         self.next_request_s = now_s + (self.interval_s if ok else RETRY_S)
 
-    def on_response(self, msg: wire.ControlResponse, report: Callable[[], VehicleReport]) -> Decision | None:
-        """The decision now in force if it changed (None: unchanged, stale, or a fixed partition)."""
+    def on_response(self, msg: wire.ControlResponse, report: Callable[[], VehicleReport],
+                    replica=None) -> Decision | None:
+        """The decision now in force if it changed (None: unchanged, stale, or a fixed partition). A chooser that
+        observes the map (D-HEAD) sees the replica at each response: its prediction's slot is the interval."""
         self.counters["control_responses"] += 1
         if msg.seq < self.seq_applied:
             self.counters["control_stale"] += 1
             return None
         self.seq_applied = msg.seq
+        if replica is not None and self.pose is not None and hasattr(self.chooser, "observe"):
+            self.chooser.observe(replica.states.values(), self.pose[0])
         decision = self.chooser.choose(report(), msg.decision)
         if self.partition is not None or decision is None or (decision.x, decision.y) == (self.x, self.y):
             return None

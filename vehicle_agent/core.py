@@ -97,7 +97,7 @@ class VehicleCore:
         elif isinstance(msg, wire.Heartbeat):
             actions += self._snapshot(self.sync.on_heartbeat(msg, self.link.up))
         elif isinstance(msg, wire.ControlResponse):
-            self.control.on_response(msg, self.report)
+            self.control.on_response(msg, self.report, self.replica)
         else:
             raise TypeError(f"{type(msg).__name__} is not a message for a vehicle")
         return actions
