@@ -3,7 +3,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from livemap.codec import CodecError, Limits, decode_arrays, encode_arrays
+from livemap.codec import CodecError, Limits, decode_arrays, encode_arrays, pack_ragged, ragged_sizes, unpack_ragged
 
 
 def sample_arrays():
@@ -81,3 +81,178 @@ def test_random_bytes_never_crash():
             decode_arrays(frames)
         except CodecError:
             pass
+
+
+# ------------------------------------------------------------------ every check, at its boundary (issue 25)
+
+
+def spec_frames(specs, buffers, header=None):
+    return [msgpack.packb({**(header or {}), "arrays": specs}), *buffers]
+
+
+def reason_of(frames, limits=Limits()):
+    with pytest.raises(CodecError) as err:
+        decode_arrays(frames, limits)
+    return err.value.reason
+
+
+def test_each_array_gets_the_codec_that_makes_it_smaller():
+    zeros16, zeros32 = np.zeros(100, np.uint16), np.zeros(100, np.int32)
+    noise = np.random.default_rng(3).integers(0, 256, 100, dtype=np.uint8)  # does not compress
+    arrays = {"z16": zeros16, "z32": zeros32, "noise": noise, "none": np.zeros((0, 3), np.uint16)}
+    frames = encode_arrays({"k": 1}, arrays)
+    assert msgpack.unpackb(frames[0]) == {"k": 1, "arrays": [["z16", "uint16", [100], "lz4s"],
+                                                             ["z32", "int32", [100], "lz4"],
+                                                             ["noise", "uint8", [100], "raw"],
+                                                             ["none", "uint16", [0, 3], "raw"]]}
+    assert frames[1] == lz4.block.compress(bytes(200), store_size=False)
+    assert frames[2] == lz4.block.compress(bytes(400), store_size=False)
+    assert frames[3] == noise.tobytes() and frames[4] == b""
+    plain = encode_arrays({}, arrays, compress=False)
+    assert [spec[3] for spec in msgpack.unpackb(plain[0])["arrays"]] == ["raw"] * 4
+    assert plain[1:] == [a.tobytes() for a in arrays.values()]
+
+
+def test_16_bit_arrays_travel_high_and_low_bytes_apart():
+    depth = np.array([0x0102, 0x0304, 0x0506], np.uint16).repeat(50)  # repeats: it compresses
+    frames = encode_arrays({}, {"d": depth})
+    shuffled = lz4.block.decompress(frames[1], uncompressed_size=300)
+    assert shuffled == bytes([2] * 50 + [4] * 50 + [6] * 50 + [1] * 50 + [3] * 50 + [5] * 50)  # little-endian
+    _, back = decode_arrays(frames)
+    assert back["d"].tolist() == depth.tolist()
+
+
+def test_the_encoder_refuses_what_the_decoder_would():
+    with pytest.raises(ValueError, match="the header key 'arrays' is reserved"):
+        encode_arrays({"arrays": 1}, {})
+    with pytest.raises(ValueError, match="array 'c' has dtype complex128, not one the wire allows"):
+        encode_arrays({}, {"c": np.zeros(2, complex)})
+    # a header value that is bytes travels as msgpack bin, which the decoder refuses in a header
+    assert reason_of(encode_arrays({"k": b"ab"}, {})) == "bad_header"
+
+
+@pytest.mark.parametrize("header", [
+    b"\x81\x01\xa1x",  # {1: "x"}: a map key that is not a string
+    b"\x81\xa1k\xc4\x02ab",  # {"k": bin}
+    b"\x81\xa1k\xd4\x01\x00",  # {"k": ext}
+    msgpack.packb({"arrays": "a"}),
+    msgpack.packb({"other": 1}),
+])
+def test_a_header_outside_plain_maps_is_bad(header):
+    assert reason_of([header]) == "bad_header"
+
+
+def test_the_header_size_limit_is_inclusive():
+    frames = encode_arrays({"pad": "x" * 100}, {})
+    assert decode_arrays(frames, Limits(max_header_bytes=len(frames[0])))[0] == {"pad": "x" * 100}
+    with pytest.raises(CodecError, match=f"^oversized: header of {len(frames[0])} bytes$"):
+        decode_arrays(frames, Limits(max_header_bytes=len(frames[0]) - 1))
+
+
+def test_the_array_count_limit_is_inclusive():
+    frames = encode_arrays({}, {"a": np.zeros(1, np.uint8), "b": np.zeros(1, np.uint8)})
+    assert sorted(decode_arrays(frames, Limits(max_arrays=2))[1]) == ["a", "b"]
+    with pytest.raises(CodecError, match="^bad_header: missing or too many array specs$"):
+        decode_arrays(frames, Limits(max_arrays=1))
+
+
+def test_buffers_and_specs_must_pair_up():
+    frames = encode_arrays({}, {"a": np.zeros(1, np.uint8)})
+    with pytest.raises(CodecError, match="^truncated: 1 arrays announced, 2 buffers received$"):
+        decode_arrays([*frames, b""])
+    with pytest.raises(CodecError, match="^truncated: 1 arrays announced, 0 buffers received$"):
+        decode_arrays(frames[:1])
+
+
+@pytest.mark.parametrize("spec", [
+    "a", ["a", "uint8", [1]], ["a", "uint8", [1], "raw", 0], [1, "uint8", [1], "raw"], ["a", 8, [1], "raw"],
+    ["a", "uint8", 1, "raw"], ["a", "uint8", [1], None],
+])
+def test_a_malformed_array_spec_is_bad(spec):
+    with pytest.raises(CodecError) as err:
+        decode_arrays(spec_frames([spec], [b"\0"]))
+    assert err.value.reason == "bad_header" and str(err.value).startswith("bad_header: bad array spec ")
+
+
+def test_an_array_named_twice_is_bad():
+    with pytest.raises(CodecError, match="^bad_header: array 'a' twice$"):
+        decode_arrays(spec_frames([["a", "uint8", [1], "raw"], ["a", "uint8", [1], "raw"]], [b"\0", b"\0"]))
+
+
+def test_dimensions_are_checked_as_python_integers_up_to_the_limits():
+    one = [b"\0"]
+    assert decode_arrays(spec_frames([["a", "uint8", [1, 1, 1, 1], "raw"]], one))[1]["a"].shape == (1, 1, 1, 1)
+    assert reason_of(spec_frames([["a", "uint8", [1, 1, 1, 1, 1], "raw"]], one)) == "bad_shape"  # max_ndim 4
+    assert decode_arrays(spec_frames([["a", "uint8", [1, 1], "raw"]], one), Limits(max_ndim=2))[1]["a"].shape \
+        == (1, 1)
+    assert reason_of(spec_frames([["a", "uint8", [1, 1, 1], "raw"]], one), Limits(max_ndim=2)) == "bad_shape"
+    for dim in (True, 1.0, -1, (1 << 24) + 1):
+        with pytest.raises(CodecError, match=r"^bad_shape: array 'a' has shape \["):
+            decode_arrays(spec_frames([["a", "uint8", [dim], "raw"]], one))
+    # the longest axis allowed passes the shape check (the buffer is then too short, not the shape bad)
+    assert reason_of(spec_frames([["a", "uint8", [1 << 24], "raw"]], one)) == "bad_size"
+    assert decode_arrays(spec_frames([["a", "uint8", [0], "raw"]], [b""]))[1]["a"].shape == (0,)
+
+
+def test_the_array_and_total_byte_limits_are_inclusive():
+    arrays = {"a": np.zeros(10, np.int32), "b": np.zeros(5, np.float64)}  # 40 and 40 bytes
+    frames = encode_arrays({}, arrays)
+    assert sorted(decode_arrays(frames, Limits(max_array_bytes=40, max_total_bytes=80))[1]) == ["a", "b"]
+    with pytest.raises(CodecError, match=r"^oversized: array 'a' of 40 bytes \(total 40\)$"):
+        decode_arrays(frames, Limits(max_array_bytes=39))
+    with pytest.raises(CodecError, match=r"^oversized: array 'b' of 40 bytes \(total 80\)$"):
+        decode_arrays(frames, Limits(max_total_bytes=79))
+    # the sizes are announced ones: checked before anything is decompressed
+    assert reason_of(spec_frames([["a", "float64", [(1 << 21) + 1], "lz4"]], [b"\0"])) == "oversized"  # 16 MiB + 8
+    assert reason_of(spec_frames([["a", "float64", [1 << 21], "lz4"]], [b"\0"])) == "bad_size"  # 16 MiB: allowed
+
+
+def test_compressed_buffers_are_checked():
+    with pytest.raises(CodecError, match="^bad_lz4: array 'a': compressed but empty$"):
+        decode_arrays(spec_frames([["a", "uint8", [0], "lz4"]], [b""]))
+    with pytest.raises(CodecError, match="^bad_header: array 'a': shuffle needs a 16-bit dtype$"):
+        decode_arrays(spec_frames([["a", "uint8", [2], "lz4s"]], [b"\0\0"]))
+    ok = lz4.block.compress(bytes(8), store_size=False)
+    assert decode_arrays(spec_frames([["a", "float16", [4], "lz4s"]], [ok]))[1]["a"].tolist() == [0.0] * 4
+    # LZ4 stops at the end of its data: 8 bytes inside, 9 announced
+    with pytest.raises(CodecError, match=r"^bad_size: array 'a': 8 bytes for shape \[9\] uint8$"):
+        decode_arrays(spec_frames([["a", "uint8", [9], "lz4"]], [ok]))
+    with pytest.raises(CodecError, match=r"^bad_size: array 'a': 3 bytes for shape \[2\] uint16$"):
+        decode_arrays(spec_frames([["a", "uint16", [2], "raw"]], [b"abc"]))
+
+
+# ------------------------------------------------------------------------------------------ ragged arrays
+
+
+def test_ragged_parts_pack_into_one_buffer_and_a_shape_table():
+    parts = [np.arange(6).reshape(2, 3), np.arange(3).reshape(1, 3) + 10, np.zeros((0, 3))]
+    flat, shapes = pack_ragged(parts, 1, np.uint8)
+    assert flat.dtype == np.uint8 and flat.tolist() == [0, 1, 2, 3, 4, 5, 10, 11, 12]
+    assert shapes.dtype == np.int32 and shapes.tolist() == [[2], [1], [0]]
+    assert ragged_sizes(shapes, (3,)) == [6, 3, 0]
+    back = unpack_ragged(flat, shapes, (3,))
+    assert [p.shape for p in back] == [(2, 3), (1, 3), (0, 3)]
+    assert [p.tolist() for p in back] == [[[0, 1, 2], [3, 4, 5]], [[10, 11, 12]], []]
+    flat2, shapes2 = pack_ragged([np.ones((2, 2)), np.ones((1, 3))], 2, np.float32)
+    assert flat2.dtype == np.float32 and flat2.tolist() == [1.0] * 7 and shapes2.tolist() == [[2, 2], [1, 3]]
+    assert [p.shape for p in unpack_ragged(flat2, shapes2)] == [(2, 2), (1, 3)]
+    empty, no_shapes = pack_ragged([], 2, np.uint8)
+    assert empty.dtype == np.uint8 and empty.shape == (0,) and no_shapes.shape == (0, 2)
+    assert no_shapes.dtype == np.int32 and unpack_ragged(empty, no_shapes) == []
+
+
+def test_ragged_sizes_do_not_wrap():
+    assert ragged_sizes(np.array([[1 << 31 - 1, 1 << 31 - 1]], np.int64), (32,)) == [(1 << 30) ** 2 * 32]
+    assert ragged_sizes(np.array([[2, 3], [0, 5]], np.int32)) == [6, 0]
+
+
+@pytest.mark.parametrize("flat, shapes, message", [
+    (np.zeros(4), np.array([4]), r"\(N, k\) non-negative with a flat buffer, got \(1,\) and \(4,\)"),
+    (np.zeros((2, 2)), np.array([[4]]), r"got \(1, 1\) and \(2, 2\)"),
+    (np.zeros(4), np.array([[5], [-1]]), r"got \(2, 1\) and \(4,\)"),
+    (np.zeros(4), np.array([[3]]), r"^ragged parts add up to 3 elements, the buffer has 4$"),
+    (np.zeros(4), np.array([[5]]), r"^ragged parts add up to 5 elements, the buffer has 4$"),
+])
+def test_a_ragged_table_that_does_not_fit_its_buffer_is_refused(flat, shapes, message):
+    with pytest.raises(ValueError, match=message):
+        unpack_ragged(flat, shapes)
