@@ -6,7 +6,7 @@ EXTRAS ?= vehicle,edge,sim,train,dev
 # pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
 
-.PHONY: setup system-packages demo test bench models clean
+.PHONY: setup system-packages demo test bench models mutation clean
 
 setup: $(VENV)/.installed
 
@@ -71,6 +71,12 @@ models: setup
 	$(PY) -m models.vae train --crops $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/grid-s$(s)) \
 	  $(foreach s,$(VAE_SEEDS),$(MODEL_DATA)/crops/highway-s$(s)) --out $(RUNS)/vae --epochs 12 --seed 0 --no-progress
 	$(PY) -m models.vae export --checkpoint $(RUNS)/vae/last.pt --out models/vae_encoder.onnx
+
+# Mutation testing (docs/mutation-testing.md): hours on two cores, so not part of `make test`. It resumes: run it
+# again and it tries only the mutants it has no result for (and those whose code or tests changed).
+mutation: setup
+	nice -n 10 $(VENV)/bin/mutmut run --max-children 2
+	$(PY) -m tools.mutation_scores
 
 clean:
 	rm -rf $(VENV) .cache out

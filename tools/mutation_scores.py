@@ -1,0 +1,57 @@
+"""Per-module mutation scores from mutmut's state in ``mutants/`` (docs/mutation-testing.md).
+
+``python -m tools.mutation_scores`` prints one table row per mutated module; ``--survivors`` also lists each
+surviving mutant's name (``mutmut show NAME`` gives its diff). It reads mutmut's ``.meta`` files, so it also
+works while a run is going on (mutants not yet tried count as ``pending``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+from mutmut.stats import status_by_exit_code
+
+
+def module_counts(meta_path: Path) -> tuple[Counter, list[str]]:
+    exit_codes = json.loads(meta_path.read_text())["exit_code_by_key"]
+    counts = Counter("pending" if code is None else status_by_exit_code[code] for code in exit_codes.values())
+    survivors = sorted(name for name, code in exit_codes.items() if code is not None
+                       and status_by_exit_code[code] in ("survived", "no tests"))
+    return counts, survivors
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mutants-dir", type=Path, default=Path("mutants"))
+    parser.add_argument("--survivors", action="store_true", help="list the surviving mutants' names")
+    args = parser.parse_args(argv)
+    metas = sorted(args.mutants_dir.glob("**/*.py.meta"))
+    if not metas:
+        print(f"no mutmut results under {args.mutants_dir}/ (run `make mutation` first)", file=sys.stderr)
+        return 2
+    print("| module | mutants | killed | timeout | survived | no tests | pending | score |")
+    print("|---|---|---|---|---|---|---|---|")
+    listed = []
+    for meta in metas:
+        counts, survivors = module_counts(meta)
+        total = sum(counts.values())
+        if not total:
+            continue
+        tried = total - counts["pending"] - counts["skipped"]
+        caught = counts["killed"] + counts["timeout"]
+        score = f"{100 * caught / tried:.1f}%" if tried else "-"
+        module = meta.relative_to(args.mutants_dir).as_posix().removesuffix(".meta")
+        print(f"| {module} | {total} | {counts['killed']} | {counts['timeout']} | {counts['survived']} | "
+              f"{counts['no tests']} | {counts['pending']} | {score} |")
+        listed += survivors
+    if args.survivors:
+        print("\n".join(["", *listed]) if listed else "\nno survivors")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
