@@ -236,6 +236,11 @@ def test_ragged_parts_pack_into_one_buffer_and_a_shape_table():
     flat2, shapes2 = pack_ragged([np.ones((2, 2)), np.ones((1, 3))], 2, np.float32)
     assert flat2.dtype == np.float32 and flat2.tolist() == [1.0] * 7 and shapes2.tolist() == [[2, 2], [1, 3]]
     assert [p.shape for p in unpack_ragged(flat2, shapes2)] == [(2, 2), (1, 3)]
+    three = unpack_ragged(np.arange(6, dtype=np.int32), np.array([[1], [2], [3]], np.int32))
+    assert [p.tolist() for p in three] == [[0], [1, 2], [3, 4, 5]]
+    # each part is converted on its own: an int64 beyond float64's precision next to a float part keeps its value
+    big, _ = pack_ragged([np.array([2**53 + 1], np.int64), np.array([0.5])], 1, np.int64)
+    assert big.dtype == np.int64 and big.tolist() == [2**53 + 1, 0]
     empty, no_shapes = pack_ragged([], 2, np.uint8)
     assert empty.dtype == np.uint8 and empty.shape == (0,) and no_shapes.shape == (0, 2)
     assert no_shapes.dtype == np.int32 and unpack_ragged(empty, no_shapes) == []
