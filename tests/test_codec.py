@@ -69,6 +69,9 @@ def test_decompression_bomb_is_bounded():
     with pytest.raises(CodecError) as err:
         decode_arrays(frames)
     assert err.value.reason == "bad_lz4"
+    with pytest.raises(lz4.block.LZ4BlockError) as lz4_error:
+        lz4.block.decompress(bomb, uncompressed_size=16)
+    assert str(err.value) == f"bad_lz4: array 'a': {lz4_error.value}"
     with pytest.raises(CodecError, match="oversized"):
         decode_arrays(encode_arrays({}, {"a": np.zeros(1000, np.uint8)}), Limits(max_array_bytes=100))
 
@@ -132,14 +135,35 @@ def test_the_encoder_refuses_what_the_decoder_would():
 
 
 @pytest.mark.parametrize("header", [
-    b"\x81\x01\xa1x",  # {1: "x"}: a map key that is not a string
-    b"\x81\xa1k\xc4\x02ab",  # {"k": bin}
-    b"\x81\xa1k\xd4\x01\x00",  # {"k": ext}
+    b"\x82\xa6arrays\x90\x01\xa1x",  # {"arrays": [], 1: "x"}: a map key that is not a string
+    b"\x82\xa6arrays\x90\xa1k\xc4\x01a",  # {"arrays": [], "k": bin of one byte}
+    b"\x82\xa6arrays\x90\xa1k\xd4\x01\x00",  # {"arrays": [], "k": ext of one byte}
     msgpack.packb({"arrays": "a"}),
     msgpack.packb({"other": 1}),
 ])
 def test_a_header_outside_plain_maps_is_bad(header):
     assert reason_of([header]) == "bad_header"
+
+
+@pytest.mark.parametrize("frames, message", [
+    ([], "empty: no frames"),
+    ([b"\xc1"], "bad_header: not msgpack (FormatError)"),
+    ([msgpack.packb({"arrays": []}) + b"\x00"], "bad_header: not msgpack (ExtraData)"),
+    ([msgpack.packb([1])], "bad_header: header is not a map"),
+    ([msgpack.packb({"arrays": [["a", "int8", [1], "raw"]]}), b"\0"], "bad_dtype: array 'a' has dtype 'int8'"),
+])
+def test_a_rejection_says_what_is_wrong(frames, message):
+    with pytest.raises(CodecError) as err:
+        decode_arrays(frames)
+    assert str(err.value) == message
+
+
+def test_an_array_that_lz4_does_not_shrink_is_sent_raw():
+    # found by search: LZ4 makes these 13 bytes exactly 13 bytes long, which gains nothing
+    same = np.frombuffer(bytes(5) + np.random.default_rng(0).integers(0, 256, 8, dtype=np.uint8).tobytes(), np.uint8)
+    assert len(lz4.block.compress(same.tobytes(), store_size=False)) == 13
+    frames = encode_arrays({}, {"a": same})
+    assert msgpack.unpackb(frames[0])["arrays"] == [["a", "uint8", [13], "raw"]] and frames[1] == same.tobytes()
 
 
 def test_the_header_size_limit_is_inclusive():
