@@ -10,14 +10,24 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
 from mutmut.stats import status_by_exit_code
 
 
+def _read_meta(meta_path: Path, tries: int = 5) -> dict:
+    for _ in range(tries - 1):  # a running mutmut rewrites the file: read it again until it is whole
+        try:
+            return json.loads(meta_path.read_text())
+        except json.JSONDecodeError:
+            time.sleep(0.5)
+    return json.loads(meta_path.read_text())
+
+
 def module_counts(meta_path: Path) -> tuple[Counter, list[str]]:
-    exit_codes = json.loads(meta_path.read_text())["exit_code_by_key"]
+    exit_codes = _read_meta(meta_path)["exit_code_by_key"]
     counts = Counter("pending" if code is None else status_by_exit_code[code] for code in exit_codes.values())
     survivors = sorted(name for name, code in exit_codes.items() if code is not None
                        and status_by_exit_code[code] in ("survived", "no tests"))
