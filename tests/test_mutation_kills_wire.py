@@ -1,0 +1,109 @@
+"""Tests that kill the mutants of ``livemap.wire`` that tests/test_wire.py let survive (docs/mutation-testing.md):
+the edge's owner <-> worker records, each field check at its boundary, and the exact rejection texts."""
+
+import numpy as np
+import pytest
+
+from livemap import wire
+from livemap.codec import encode_arrays
+from livemap.map import FrameObservations
+
+
+def worker_frames(msg_type, header, arrays=None):
+    return [wire.WORKER_PROTOCOL, bytes([msg_type]), *encode_arrays(header, arrays or {})]
+
+
+def worker_round_trip(record):
+    return wire.decode_worker(wire.encode(record), wire.DEFAULT_LIMITS)
+
+
+def rejection(frames, decode=None):
+    with pytest.raises(wire.WireError) as err:
+        (decode or (lambda f: wire.decode_worker(f, wire.DEFAULT_LIMITS)))(frames)
+    return str(err.value)
+
+
+def observations(features=None, n=2, frame_id="v0:7"):
+    return FrameObservations(frame_id, "v0", 0.7, np.arange(n, dtype=np.int32), np.full((n, 3), 2.5, np.float32),
+                             np.full(n, 0.5, np.float32), features)
+
+
+def result_wire(obs):
+    return wire.WorkerResult(4, None, 1.5, obs, None, None).to_wire()
+
+
+# ------------------------------------------------------------------------------------- worker results
+
+
+def test_a_worker_result_keeps_each_kind_of_feature_exactly():
+    latent = np.array([[1.0, 2.0], [3.0, 4.0]], np.float32)
+    back = worker_round_trip(wire.WorkerResult(4, None, 1.5, observations(latent), [3, None], 2)).obs
+    assert back.features.dtype == np.float32 and back.features.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    none = worker_round_trip(wire.WorkerResult(4, None, 0.0, observations(None))).obs
+    assert none.features is None and none.frame_id == "v0:7" and none.vehicle_id == "v0" and none.t_s == 0.7
+    assert none.class_ids.tolist() == [0, 1] and none.positions_m.tolist() == [[2.5] * 3] * 2
+    assert none.confidences.tolist() == [0.5, 0.5]
+    orb = worker_round_trip(wire.WorkerResult(4, None, 0.0, observations([np.full((1, 32), 9, np.uint8),
+                                                                           np.full((2, 32), 7, np.uint8)]))).obs
+    assert [d.dtype for d in orb.features] == [np.uint8, np.uint8]
+    assert [d.tolist() for d in orb.features] == [[[9] * 32], [[7] * 32] * 2]
+
+
+def test_a_frame_id_as_long_as_the_limit_travels_between_owner_and_worker():
+    long_id = "v0:" + "7" * 253  # 256 characters: MAX_FRAME_ID_CHARS
+    assert worker_round_trip(wire.WorkerResult(1, None, 0.0, observations(frame_id=long_id))).obs.frame_id == long_id
+    header, arrays = result_wire(observations())
+    header["obs"]["frame_id"] = long_id + "7"
+    assert rejection(worker_frames(wire.WORKER_RESULT, header, arrays)) == \
+        "bad_header: 'frame_id' must be a string of 1..256 characters"
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda h, a: a.pop("class_ids"), "bad_shape: observations lack 'class_ids'"),
+    (lambda h, a: a.pop("positions_m"), "bad_shape: observations lack 'positions_m'"),
+    (lambda h, a: a.pop("confidences"), "bad_shape: observations lack 'confidences'"),
+    (lambda h, a: a.update(class_ids=np.zeros((2, 1), np.int32)), "bad_shape: observations' arrays disagree in length"),
+    (lambda h, a: a.update(class_ids=np.zeros((1, 1), np.int32), positions_m=np.zeros((1, 3), np.float32),
+                           confidences=np.zeros(1, np.float32)), "bad_shape: observations' arrays disagree in length"),
+    (lambda h, a: a.update(positions_m=np.zeros((1, 3), np.float32)),
+     "bad_shape: observations' arrays disagree in length"),
+    (lambda h, a: a.update(confidences=np.zeros(3, np.float32)), "bad_shape: observations' arrays disagree in length"),
+    (lambda h, a: h["obs"].update(features="latent"), "bad_shape: latent features must be (N, D)"),
+    (lambda h, a: (h["obs"].update(features="latent"), a.update(features=np.zeros(2, np.float32))),
+     "bad_shape: latent features must be (N, D)"),
+    (lambda h, a: (h["obs"].update(features="latent"), a.update(features=np.zeros((3, 2), np.float32))),
+     "bad_shape: latent features must be (N, D)"),
+    (lambda h, a: (h["obs"].update(features="orb"), a.update(orb_counts=np.ones((2, 1), np.int32))),
+     "bad_shape: ORB descriptors need (N, 1) counts"),
+    (lambda h, a: (h["obs"].update(features="orb"), a.update(orb=np.zeros(64, np.uint8))),
+     "bad_shape: ORB descriptors need (N, 1) counts"),
+    (lambda h, a: (h["obs"].update(features="orb"), a.update(orb=np.zeros(64, np.uint8),
+                                                             orb_counts=np.ones(2, np.int32))),
+     "bad_shape: ORB descriptors need (N, 1) counts"),
+    (lambda h, a: (h["obs"].update(features="orb"), a.update(orb=np.zeros(63, np.uint8),
+                                                             orb_counts=np.ones((2, 1), np.int32))),
+     "bad_shape: orb: ragged parts add up to 64 elements, the buffer has 63"),
+    (lambda h, a: h["obs"].update(features="sift"), "bad_header: unknown feature kind 'sift'"),
+])
+def test_a_malformed_worker_result_is_rejected_naming_what_is_wrong(change, message):
+    header, arrays = result_wire(observations())
+    change(header, arrays)
+    assert rejection(worker_frames(wire.WORKER_RESULT, header, arrays)) == message
+
+
+# ------------------------------------------------------------------------------------ worker readiness
+
+
+def test_a_worker_announces_its_data_plane():
+    assert worker_round_trip(wire.WorkerReady(123, "latent", 16)) == wire.WorkerReady(123, "latent", 16)
+    assert worker_round_trip(wire.WorkerReady(0, "none", 0)) == wire.WorkerReady(0, "none", 0)
+    for header, message in [
+        ({"pid": -1, "feature_kind": "none", "latent_dim": 0}, "bad_header: 'pid' must be an integer >= 0, got -1"),
+        ({"pid": True, "feature_kind": "none", "latent_dim": 0},
+         "bad_header: 'pid' must be an integer >= 0, got True"),
+        ({"pid": 1, "feature_kind": "", "latent_dim": 0},
+         "bad_header: 'feature_kind' must be a string of 1..128 characters"),
+        ({"pid": 1, "latent_dim": 0}, "bad_header: 'feature_kind' must be a string of 1..128 characters"),
+        ({"pid": 1, "feature_kind": "none"}, "bad_header: 'latent_dim' must be an integer >= 0, got None"),
+    ]:
+        assert rejection(worker_frames(wire.WORKER_READY, header)) == message
