@@ -107,3 +107,29 @@ def test_a_worker_announces_its_data_plane():
         ({"pid": 1, "feature_kind": "none"}, "bad_header: 'latent_dim' must be an integer >= 0, got None"),
     ]:
         assert rejection(worker_frames(wire.WORKER_READY, header)) == message
+
+
+def test_a_dropped_frame_travels_with_its_reason_and_time():
+    assert worker_round_trip(wire.WorkerResult(4, "deadline", 2.5)) == wire.WorkerResult(4, "deadline", 2.5)
+    assert worker_round_trip(wire.WorkerResult(4, "r" * 128, 0.5)).reason == "r" * 128  # MAX_REASON_CHARS
+    header, _ = wire.WorkerResult(4, "r" * 129, 0.5).to_wire()
+    assert rejection(worker_frames(wire.WORKER_RESULT, header)) == \
+        "bad_header: 'reason' must be a string of 1..128 characters"
+    header, _ = wire.WorkerResult(4, "deadline", -0.5).to_wire()
+    assert rejection(worker_frames(wire.WORKER_RESULT, header)) == \
+        "bad_header: 'stage_ms' must be a finite number in [0, inf], got -0.5"
+    processed = worker_round_trip(wire.WorkerResult(4, None, 0.0, observations(), None, None))
+    assert (processed.seq, processed.reason, processed.stage_ms, processed.proposals) == (4, None, 0.0, None)
+
+
+def test_a_worker_job_carries_the_intermediate_and_its_times():
+    from livemap.pipeline import Intermediate
+
+    inter = Intermediate({"frame_id": "v0:1", "y": 3}, {"boxes": np.ones((1, 4), np.float32)})
+    job = worker_round_trip(wire.WorkerJob(9, 12.5, 0.0, inter))
+    assert (job.seq, job.received_s, job.deadline_s) == (9, 12.5, 0.0)
+    assert job.intermediate.header == {"frame_id": "v0:1", "y": 3}
+    assert list(job.intermediate.arrays) == ["boxes"] and job.intermediate.arrays["boxes"].tolist() == [[1.0] * 4]
+    header, arrays = wire.WorkerJob(9, 12.5, -0.25, inter).to_wire()
+    assert rejection(worker_frames(wire.WORKER_JOB, header, arrays)) == \
+        "bad_header: 'deadline_s' must be a finite number in [0, inf], got -0.25"
