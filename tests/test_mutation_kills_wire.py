@@ -133,3 +133,33 @@ def test_a_worker_job_carries_the_intermediate_and_its_times():
     header, arrays = wire.WorkerJob(9, 12.5, -0.25, inter).to_wire()
     assert rejection(worker_frames(wire.WORKER_JOB, header, arrays)) == \
         "bad_header: 'deadline_s' must be a finite number in [0, inf], got -0.25"
+
+
+# ------------------------------------------------------------------------------- envelopes, both protocols
+
+
+def test_a_record_without_arrays_refuses_one():
+    header, _ = wire.Heartbeat(3, "v0").to_wire()
+    frames = [wire.PROTOCOL, bytes([wire.HEARTBEAT]), *encode_arrays(header, {"x": np.zeros(1, np.uint8)})]
+    assert rejection(frames, wire.decode) == "unexpected_array: this message carries no arrays, got ['x']"
+
+
+@pytest.mark.parametrize("decode, protocol", [
+    (wire.decode, wire.PROTOCOL), (lambda f, **kw: wire.decode_worker(f, wire.DEFAULT_LIMITS, **kw),
+                                   wire.WORKER_PROTOCOL)])
+def test_each_envelope_rejection_names_what_is_wrong(decode, protocol):
+    def text(frames, **kw):
+        with pytest.raises(wire.WireError) as err:
+            decode(frames, **kw)
+        return str(err.value), err.value.record, err.value.header
+
+    assert text([protocol, b"\x01"]) == ("truncated: 2 frames", None, None)
+    assert text([b"LMAP/0", b"\x01", b"\x80"]) == ("bad_protocol: protocol frame b'LMAP/0'", None, None)
+    assert text([protocol, b"\x01\x01", b"\x80"]) == ("bad_type: message type b'\\x01\\x01'", None, None)
+    assert text([protocol, b"\x63", b"\x80"]) == ("bad_type: message type b'c'", None, None)
+    assert text([protocol, b"\x01", "x"]) == ("malformed: TypeError: string argument without an encoding", None, None)
+    # the codec's reason is repeated in front of its own text
+    assert text([protocol, b"\x01", b"\xc1"]) == ("bad_header: bad_header: not msgpack (FormatError)", None, None)
+    other, first = (wire.SnapshotRequest, "Upload") if protocol == wire.PROTOCOL else (wire.WorkerReady, "WorkerJob")
+    assert text([protocol, b"\x01", b"\x80"], expect=(other,)) == \
+        (f"unexpected_type: {first} is not expected here", None, None)
