@@ -163,3 +163,53 @@ def test_each_envelope_rejection_names_what_is_wrong(decode, protocol):
     other, first = (wire.SnapshotRequest, "Upload") if protocol == wire.PROTOCOL else (wire.WorkerReady, "WorkerJob")
     assert text([protocol, b"\x01", b"\x80"], expect=(other,)) == \
         (f"unexpected_type: {first} is not expected here", None, None)
+
+
+# ------------------------------------------------------------------------------------- the small records
+
+
+def small_records():
+    from livemap.control import Decision
+
+    from tests.test_wire import report
+    return [wire.Result("v0:1", 1, "applied"), wire.Result("v0:" + "1" * 253, 0, "rejected", "r" * 128, 0, "e" * 128),
+            wire.Heartbeat(), wire.Heartbeat(0, "v0", "e", 0), wire.SnapshotRequest("v0"),
+            wire.SnapshotRequest("v0", 0), wire.ControlResponse(0, Decision(0, 0)),
+            wire.ControlResponse(7, Decision(1, 4), "e"), wire.ControlRequest(0, report())]
+
+
+@pytest.mark.parametrize("record", small_records(), ids=lambda r: type(r).__name__)
+def test_small_records_with_optional_fields_left_out_or_at_their_limits_round_trip(record):
+    assert wire.decode(wire.encode(record)) == record
+
+
+@pytest.mark.parametrize("record", small_records(), ids=lambda r: type(r).__name__)
+def test_small_records_carry_no_arrays(record):
+    header, _ = record.to_wire()
+    frames = [wire.PROTOCOL, bytes([record.TYPE]), *encode_arrays(header, {"a": np.zeros(1, np.uint8)})]
+    assert rejection(frames, wire.decode) == "unexpected_array: this message carries no arrays, got ['a']"
+
+
+@pytest.mark.parametrize("record, field, value, message", [
+    (wire.Result("v0:1", 1, "applied"), "status", "done",
+     "bad_header: status must be one of ('applied', 'dropped', 'rejected')"),
+    (wire.Result("v0:1", 1, "applied"), "frame_id", "v" * 257,
+     "bad_header: 'frame_id' must be a string of 1..256 characters"),
+    (wire.Result("v0:1", 1, "applied"), "reason", "r" * 129,
+     "bad_header: 'reason' must be a string of 1..128 characters"),
+    (wire.Result("v0:1", 1, "applied"), "epoch", "e" * 129,
+     "bad_header: 'epoch' must be a string of 1..128 characters"),
+    (wire.Result("v0:1", 1, "applied"), "version", -1, "bad_header: 'version' must be an integer >= 0, got -1"),
+    (wire.SnapshotRequest("v0"), "seq", -1, "bad_header: 'seq' must be an integer >= 0, got -1"),
+    (wire.SnapshotRequest("v0"), "vehicle_id", "v 0",
+     "bad_header: 'vehicle_id' must be a vehicle id (letters, digits, _.:-, at most 64)"),
+    (wire.Heartbeat(1), "vehicle_id", "",
+     "bad_header: 'vehicle_id' must be a vehicle id (letters, digits, _.:-, at most 64)"),
+    (wire.Heartbeat(1), "seq", "1", "bad_header: 'seq' must be an integer >= 0, got '1'"),
+    (wire.Heartbeat(1), "version", 1.0, "bad_header: 'version' must be an integer >= 0, got 1.0"),
+    (wire.Heartbeat(1), "epoch", 5, "bad_header: 'epoch' must be a string of 1..128 characters"),
+])
+def test_a_small_record_field_out_of_range_is_named(record, field, value, message):
+    header, _ = record.to_wire()
+    header[field] = value
+    assert rejection([wire.PROTOCOL, bytes([record.TYPE]), *encode_arrays(header, {})], wire.decode) == message
