@@ -213,3 +213,87 @@ def test_a_small_record_field_out_of_range_is_named(record, field, value, messag
     header, _ = record.to_wire()
     header[field] = value
     assert rejection([wire.PROTOCOL, bytes([record.TYPE]), *encode_arrays(header, {})], wire.decode) == message
+
+
+# ----------------------------------------------------------------------------------- the vehicle's report
+
+# (where, field, lowest allowed, highest allowed, optional): where is the report itself, or its hardware or channel
+REPORT_NUMBERS = [
+    (None, "coverage_radius_m", 0.0, 10_000.0, False), (None, "heading_rad", -10.0, 10.0, True),
+    (None, "t_s", -1e12, 1e12, True), (None, "latency_ms_last", 0.0, 1e9, True),
+    ("hardware", "cpu_max_mhz", 0.0, 1e5, True), ("hardware", "gpu_max_mhz", 0.0, 1e5, True),
+    ("channel", "rssi_dbm", -200.0, 50.0, True), ("channel", "tx_power_dbm", -100.0, 100.0, True),
+    ("channel", "link_rate_mbps", 0.0, 1e6, True),
+    (None, "frames", 0, 1 << 62, False), (None, "frames_in_flight", 0, 1 << 20, False),
+    ("hardware", "cpu_cores", 1, 4096, True),
+]
+
+
+def report_frames(change):
+    from tests.test_wire import report
+
+    header, _ = wire.ControlRequest(4, report()).to_wire()
+    change(header["report"])
+    return [wire.PROTOCOL, bytes([wire.CONTROL_REQUEST]), *encode_arrays(header, {})]
+
+
+def decoded_report(change):
+    return wire.decode(report_frames(change)).report
+
+
+def set_field(where, name, value):
+    return lambda r: (r[where] if where else r).__setitem__(name, value)
+
+
+def field_of(report, where, name):
+    return getattr(getattr(report, where) if where else report, name)
+
+
+@pytest.mark.parametrize("where, name, lo, hi, optional", REPORT_NUMBERS, ids=[r[1] for r in REPORT_NUMBERS])
+def test_each_report_number_is_allowed_up_to_its_limits_and_not_past(where, name, lo, hi, optional):
+    step = 1 if isinstance(lo, int) else 0.5
+    for value in (lo, hi):
+        assert field_of(decoded_report(set_field(where, name, value)), where, name) == value
+    for value in (lo - step, hi + step):
+        with pytest.raises(wire.WireError) as err:
+            wire.decode(report_frames(set_field(where, name, value)))
+        assert err.value.reason == "bad_header" and str(err.value).startswith(f"bad_header: {name!r} must be ")
+    if optional:
+        assert field_of(decoded_report(set_field(where, name, None)), where, name) is None
+    else:
+        with pytest.raises(wire.WireError, match=f"^bad_header: {name!r} must be "):
+            wire.decode(report_frames(set_field(where, name, None)))
+
+
+def test_report_positions_texts_and_partition_points_at_their_limits():
+    assert decoded_report(set_field(None, "position_m", [-1e7, 1e7])).position_m == (-1e7, 1e7)
+    assert decoded_report(set_field(None, "position_m", [1e7, -1e7])).position_m == (1e7, -1e7)
+    for position, key in [([-1e7 - 0.5, 0.0], "x"), ([1e7 + 0.5, 0.0], "x"), ([0.0, -1e7 - 0.5], "y"),
+                          ([0.0, 1e7 + 0.5], "y")]:
+        assert rejection(report_frames(set_field(None, "position_m", position)), wire.decode) == \
+            f"bad_header: {key!r} must be a finite number in [-1e+07, 1e+07], got {position[0 if key == 'x' else 1]!r}"
+    assert rejection(report_frames(set_field(None, "position_m", [1.0, 2.0, 3.0])), wire.decode) == \
+        "bad_header: 'position_m' must be [x, y]"
+    assert rejection(report_frames(set_field(None, "position_m", "here")), wire.decode) == \
+        "bad_header: 'position_m' must be [x, y]"
+    for where, name in (("hardware", "cpu_model"), ("hardware", "gpu_model")):
+        assert field_of(decoded_report(set_field(where, name, "m" * 128)), where, name) == "m" * 128
+        assert field_of(decoded_report(set_field(where, name, None)), where, name) is None
+        assert rejection(report_frames(set_field(where, name, "m" * 129)), wire.decode) == \
+            f"bad_header: {name!r} must be a string of 1..128 characters"
+    assert decoded_report(set_field(None, "y_last", None)).y_last is None
+    assert decoded_report(set_field(None, "y_last", 4)).y_last == 4
+    assert rejection(report_frames(set_field(None, "y_last", 5)), wire.decode) == \
+        "bad_header: 'y_last' must be one of (0, 1, 2, 3, 4)"
+    fields = {f"f{i}": 0 for i in range(5)}
+    assert rejection(report_frames(lambda r: r.update(fields)), wire.decode) == \
+        "bad_header: unknown report field(s) ['f0', 'f1', 'f2', 'f3']"
+    assert rejection(report_frames(set_field(None, "vehicle_id", "v 0")), wire.decode) == \
+        "bad_header: 'vehicle_id' must be a vehicle id (letters, digits, _.:-, at most 64)"
+
+
+def test_a_report_with_nothing_known_round_trips():
+    from livemap.control import VehicleReport
+
+    bare = VehicleReport("v0", 0.0)
+    assert wire.decode(wire.encode(wire.ControlRequest(0, bare))).report == bare
