@@ -297,3 +297,19 @@ def test_a_report_with_nothing_known_round_trips():
 
     bare = VehicleReport("v0", 0.0)
     assert wire.decode(wire.encode(wire.ControlRequest(0, bare))).report == bare
+
+
+def test_a_nested_field_that_is_not_a_map_is_named():
+    from tests.test_wire import report
+
+    header, _ = wire.ControlRequest(4, report()).to_wire()
+    assert rejection([wire.PROTOCOL, bytes([wire.CONTROL_REQUEST]), *encode_arrays({**header, "report": "x"}, {})],
+                     wire.decode) == "bad_header: 'report' must be a map"
+    assert rejection(report_frames(set_field(None, "hardware", 1)), wire.decode) == \
+        "bad_header: 'hardware' must be a map"
+    assert rejection(report_frames(set_field(None, "channel", None)), wire.decode) == \
+        "bad_header: 'channel' must be a map"
+    assert rejection(worker_frames(wire.WORKER_JOB, {"job": [], "inter": {}})) == "bad_header: 'job' must be a map"
+    assert rejection(worker_frames(wire.WORKER_JOB, {"job": {}, "inter": 3})) == "bad_header: 'inter' must be a map"
+    assert rejection(worker_frames(wire.WORKER_RESULT, {"seq": 1, "reason": None, "stage_ms": 0.0})) == \
+        "bad_header: 'obs' must be a map"
