@@ -313,3 +313,112 @@ def test_a_nested_field_that_is_not_a_map_is_named():
     assert rejection(worker_frames(wire.WORKER_JOB, {"job": {}, "inter": 3})) == "bad_header: 'inter' must be a map"
     assert rejection(worker_frames(wire.WORKER_RESULT, {"seq": 1, "reason": None, "stage_ms": 0.0})) == \
         "bad_header: 'obs' must be a map"
+
+
+# ----------------------------------------------------------------------------------- deltas and snapshots
+
+
+def object_state(i, **changes):
+    from livemap.map import ObjectState
+
+    fields = dict(id=i, cls=2, position_m=(1.5, -2.0, 0.25), velocity_mps=(0.5, 0.0, -0.125), confidence=0.75,
+                  first_seen_s=1.0, last_seen_s=2.5, vehicles=("v0", "v1"), observations=3)
+    return ObjectState(**{**fields, **changes})
+
+
+def a_delta(*states, removed=(4, 9)):
+    from livemap.map import Delta
+
+    return Delta(7, 2.5, ("v0:1", "v1:1"), tuple(states) or (object_state(1), object_state(2, cls=0)), removed)
+
+
+def test_a_delta_keeps_every_field_of_every_state():
+    delta = a_delta(object_state(1), object_state(2, cls=0, confidence=0.5, first_seen_s=0.0, last_seen_s=0.5,
+                                                  vehicles=("v1",), observations=1))
+    back = wire.decode(wire.encode(wire.DeltaMessage(delta, 0, "e")))
+    assert back == wire.DeltaMessage(delta, 0, "e")
+    # integer coordinates and times still travel as the float64 the wire checks for
+    whole = a_delta(object_state(3, position_m=(1, 2, 3), velocity_mps=(0, 0, 1), first_seen_s=1, last_seen_s=2))
+    state = wire.decode(wire.encode(wire.DeltaMessage(whole))).delta.changed[0]
+    assert (state.position_m, state.velocity_mps, state.first_seen_s, state.last_seen_s) == \
+        ((1.0, 2.0, 3.0), (0.0, 0.0, 1.0), 1.0, 2.0)
+
+
+def test_a_delta_carries_each_new_feature_and_the_latent_size():
+    latent = a_delta(object_state(1, new_feature=np.array([0.5, 1.5], np.float32)), object_state(2))
+    back = wire.decode(wire.encode(wire.DeltaMessage(latent, 2))).delta.changed
+    assert back[0].new_feature.dtype == np.float32 and back[0].new_feature.tolist() == [0.5, 1.5]
+    assert back[1].new_feature is None
+    assert wire.decode(wire.encode(wire.DeltaMessage(a_delta(), 3))).latent_dim == 3  # no new feature this time
+    orb = a_delta(object_state(1), object_state(2, new_feature=np.full((2, 32), 5, np.uint8)))
+    back = wire.decode(wire.encode(wire.DeltaMessage(orb, 0))).delta.changed
+    assert back[0].new_feature is None and back[1].new_feature.dtype == np.uint8
+    assert back[1].new_feature.tolist() == [[5] * 32] * 2
+
+
+def test_a_snapshot_keeps_its_version_time_and_each_object_s_features():
+    from livemap.map import Snapshot
+
+    snap = Snapshot(12, 4.5, (object_state(1), object_state(2)), {1: [np.array([1.0, 2.0], np.float32),
+                                                                     np.array([3.0, 4.0], np.float32)]})
+    back = wire.decode(wire.encode(wire.SnapshotMessage(snap, 2, "e", 5)))
+    assert (back.snapshot.version, back.snapshot.t_s, back.latent_dim, back.epoch, back.seq) == (12, 4.5, 2, "e", 5)
+    assert back.snapshot.objects == snap.objects
+    assert {k: [f.tolist() for f in v] for k, v in back.snapshot.features.items()} == {1: [[1.0, 2.0], [3.0, 4.0]]}
+    empty = wire.decode(wire.encode(wire.SnapshotMessage(Snapshot(0, -np.inf, (), {}))))
+    assert (empty.snapshot.version, empty.snapshot.t_s, empty.snapshot.objects, empty.latent_dim) == \
+        (0, -np.inf, (), 0)
+
+
+def delta_rejection(header=None, arrays=None, drop=()):
+    from tests.test_wire import reencode
+
+    return rejection(reencode(wire.DeltaMessage(a_delta(), 2), header, arrays, drop), wire.decode)
+
+
+@pytest.mark.parametrize("header, arrays, drop, message", [
+    ({}, {f"a{i}": np.zeros(1, np.uint8) for i in range(1, 6)}, (), "unexpected_array: ['a1', 'a2', 'a3', 'a4']"),
+    ({}, {}, ("ids",), "bad_shape: ids must be int64 (-1,)"),
+    ({}, {"ids": np.array([[1], [2]], np.int64)}, (), "bad_shape: ids must be int64 (-1,)"),
+    ({}, {"pos": np.zeros((2, 3), np.float32)}, (), "bad_shape: pos must be float64 (2, 3)"),
+    ({"vehicles": [["v0"]]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
+    ({"vehicles": ["v0", "v1"]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
+    ({"vehicles": [["v0"], ["v 1"]]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
+    ({}, {"conf": np.array([0.5, np.nan], np.float32)}, (), "bad_value: conf not finite"),
+    ({}, {"seen": np.array([[0.0, 1.0], [np.inf, 1.0]])}, (), "bad_value: seen not finite"),
+    ({}, {"obs": np.array([1, 0], np.int32)}, (), "bad_value: obs (observations per object) must be at least 1"),
+    ({}, {"cls": np.array([0, -1], np.int32)}, (), "bad_value: class ids must be non-negative"),
+    ({}, {"ids": np.array([3, 3], np.int64)}, (), "bad_value: object ids must be unique within a message"),
+    ({}, {"feat_rows": np.array([0], np.int64), "feat": np.zeros((1, 2), np.float32)}, (),
+     "bad_shape: feat_rows and feat must pair up"),
+    ({}, {"feat_rows": np.array([0], np.int32), "feat": np.zeros((1, 2), np.float64)}, (),
+     "bad_shape: feat_rows and feat must pair up"),
+    ({}, {"feat_rows": np.array([0, 1], np.int32), "feat": np.zeros(2, np.float32)}, (),
+     "bad_shape: feat_rows and feat must pair up"),
+    ({}, {"feat_rows": np.array([[0]], np.int32), "feat": np.zeros((1, 2), np.float32)}, (),
+     "bad_shape: feat_rows and feat must pair up"),
+    ({}, {"feat_rows": np.array([2], np.int32), "feat": np.zeros((1, 2), np.float32)}, (),
+     "bad_shape: feat_rows and feat must pair up"),  # row 2 of 2 objects
+    ({}, {"feat_rows": np.array([-1], np.int32), "feat": np.zeros((1, 2), np.float32)}, (),
+     "bad_shape: feat_rows and feat must pair up"),
+    ({}, {"feat_rows": np.array([0], np.int32)}, ("feat",), "bad_shape: feat_rows and feat must pair up"),
+])
+def test_a_malformed_delta_is_rejected_naming_what_is_wrong(header, arrays, drop, message):
+    assert delta_rejection(header, arrays, drop) == message
+
+
+def test_a_message_may_carry_up_to_the_object_limit():
+    from livemap.codec import Limits
+    from livemap.limits import MAX_OBJECTS_PER_MESSAGE
+
+    def frames(n):
+        arrays = {"ids": np.arange(n, dtype=np.int64), "cls": np.zeros(n, np.int32), "pos": np.zeros((n, 3)),
+                  "vel": np.zeros((n, 3)), "conf": np.ones(n, np.float32), "seen": np.zeros((n, 2)),
+                  "obs": np.ones(n, np.int32), "removed": np.zeros(0, np.int64)}
+        header = {"version": 1, "t_s": 0.0, "frames": [], "vehicles": [[]] * n}
+        return [wire.PROTOCOL, bytes([wire.DELTA]), *encode_arrays(header, arrays)]
+
+    roomy = Limits(max_header_bytes=1 << 20)
+    assert len(wire.decode(frames(MAX_OBJECTS_PER_MESSAGE), roomy).delta.changed) == MAX_OBJECTS_PER_MESSAGE
+    with pytest.raises(wire.WireError, match=r"^oversized: 100001 objects in one message$"):
+        wire.decode(frames(MAX_OBJECTS_PER_MESSAGE + 1), roomy)
