@@ -422,3 +422,26 @@ def test_a_message_may_carry_up_to_the_object_limit():
     assert len(wire.decode(frames(MAX_OBJECTS_PER_MESSAGE), roomy).delta.changed) == MAX_OBJECTS_PER_MESSAGE
     with pytest.raises(wire.WireError, match=r"^oversized: 100001 objects in one message$"):
         wire.decode(frames(MAX_OBJECTS_PER_MESSAGE + 1), roomy)
+
+
+@pytest.mark.parametrize("header, arrays, drop, message", [
+    ({"frames": "v0:1"}, {}, (), "bad_header: frames must be a list of frame ids"),
+    ({"frames": [5]}, {}, (), "bad_header: frames must be a list of frame ids"),
+    ({"frames": ["f" * 257]}, {}, (), "bad_header: frames must be a list of frame ids"),
+    ({}, {}, ("removed",), "bad_shape: removed must be int64 (R,)"),
+    ({}, {"removed": np.zeros(2, np.int32)}, (), "bad_shape: removed must be int64 (R,)"),
+    ({}, {"removed": np.zeros((2, 1), np.int64)}, (), "bad_shape: removed must be int64 (R,)"),
+    ({"t_s": None}, {}, (), "bad_header: 't_s' must be a finite number in [-inf, inf], got None"),
+    ({"t_s": np.inf}, {}, (), "bad_header: 't_s' must be a finite number in [-inf, inf], got inf"),
+    ({"version": -1}, {}, (), "bad_header: 'version' must be an integer >= 0, got -1"),
+    ({"epoch": ""}, {}, (), "bad_header: 'epoch' must be a string of 1..128 characters"),
+])
+def test_a_malformed_delta_header_is_rejected_naming_what_is_wrong(header, arrays, drop, message):
+    assert delta_rejection(header, arrays, drop) == message
+
+
+def test_a_delta_of_frames_with_ids_as_long_as_the_limit_is_taken():
+    from livemap.map import Delta
+
+    delta = Delta(1, -np.inf, ("f" * 256,), (), ())
+    assert wire.decode(wire.encode(wire.DeltaMessage(delta))).delta == delta
