@@ -445,3 +445,70 @@ def test_a_delta_of_frames_with_ids_as_long_as_the_limit_is_taken():
 
     delta = Delta(1, -np.inf, ("f" * 256,), (), ())
     assert wire.decode(wire.encode(wire.DeltaMessage(delta))).delta == delta
+
+
+# ------------------------------------------------------------------------------ encode, decode, uploads
+
+
+def test_an_integer_with_an_upper_limit_says_both():
+    from livemap.control import Decision
+
+    header, _ = wire.ControlResponse(1, Decision(1, 3)).to_wire()
+    frames = [wire.PROTOCOL, bytes([wire.CONTROL_RESPONSE]), *encode_arrays({**header, "x": 2}, {})]
+    assert rejection(frames, wire.decode) == "bad_header: 'x' must be an integer >= 0 <= 1, got 2"
+
+
+def test_records_are_compressed_unless_asked_not_to():
+    from tests.test_wire import upload_y3
+
+    def codecs(frames):
+        import msgpack
+        return [spec[3] for spec in msgpack.unpackb(frames[2])["arrays"]]
+
+    record = upload_y3(50)  # repeated boxes: they compress
+    assert codecs(wire.encode(record))[0] == "lz4" and set(codecs(wire.encode(record, compress=False))) == {"raw"}
+
+
+def test_decode_applies_the_limits_it_is_given():
+    from livemap.codec import Limits
+    from tests.test_wire import upload_y3
+
+    frames = wire.encode(upload_y3())
+    assert wire.decode(frames, Limits(max_array_bytes=32)).seq == 5  # boxes and features: 32 bytes each, the largest
+    # the codec's reason is repeated in front of its own text
+    assert rejection(frames, lambda f: wire.decode(f, Limits(max_array_bytes=31))) == \
+        "oversized: oversized: array 'boxes' of 32 bytes (total 32)"
+
+
+def test_long_protocol_and_type_frames_are_cut_in_the_rejection():
+    assert rejection([b"P" * 20, b"\x01", b"\x80"], wire.decode) == f"bad_protocol: protocol frame {b'P' * 16!r}"
+    assert rejection([wire.PROTOCOL, b"\x01" * 6, b"\x80"], wire.decode) == \
+        f"bad_type: message type {bytes([1] * 4)!r}"
+
+
+def test_an_upload_the_pipeline_refuses_keeps_the_pipeline_s_text():
+    from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
+    from tests.test_wire import reencode, upload_y3
+
+    bad = upload_y3()
+    header = {**bad.intermediate.header, "y": 9}
+    with pytest.raises(PipelineError) as pipeline_error:
+        validate_intermediate(Intermediate(header, bad.intermediate.arrays))
+    assert rejection(reencode(bad, {"y": 9}), wire.decode) == f"bad_partition: {pipeline_error.value}"
+    assert rejection(reencode(bad, {"vehicle_id": "v 0"}), wire.decode) == \
+        "bad_header: vehicle_id must be a vehicle id"
+
+
+def test_a_check_that_misses_is_still_one_counted_rejection(monkeypatch):
+    class Broken:
+        TYPE = wire.HEARTBEAT
+
+        @classmethod
+        def from_wire(cls, header, arrays):
+            raise KeyError("x")
+
+    monkeypatch.setitem(wire.MESSAGES, wire.HEARTBEAT, Broken)
+    with pytest.raises(wire.WireError) as err:
+        wire.decode([wire.PROTOCOL, bytes([wire.HEARTBEAT]), *encode_arrays({"seq": 1}, {})])
+    assert str(err.value) == "malformed: Broken: KeyError: 'x'"
+    assert (err.value.reason, err.value.record, err.value.header) == ("malformed", Broken, {"seq": 1})
