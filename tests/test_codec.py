@@ -126,9 +126,9 @@ def test_16_bit_arrays_travel_high_and_low_bytes_apart():
 
 
 def test_the_encoder_refuses_what_the_decoder_would():
-    with pytest.raises(ValueError, match="the header key 'arrays' is reserved"):
+    with pytest.raises(ValueError, match="^the header key 'arrays' is reserved$"):
         encode_arrays({"arrays": 1}, {})
-    with pytest.raises(ValueError, match="array 'c' has dtype complex128, not one the wire allows"):
+    with pytest.raises(ValueError, match="^array 'c' has dtype complex128, not one the wire allows$"):
         encode_arrays({}, {"c": np.zeros(2, complex)})
     # a header value that is bytes travels as msgpack bin, which the decoder refuses in a header
     assert reason_of(encode_arrays({"k": b"ab"}, {})) == "bad_header"
