@@ -512,3 +512,10 @@ def test_a_check_that_misses_is_still_one_counted_rejection(monkeypatch):
         wire.decode([wire.PROTOCOL, bytes([wire.HEARTBEAT]), *encode_arrays({"seq": 1}, {})])
     assert str(err.value) == "malformed: Broken: KeyError: 'x'"
     assert (err.value.reason, err.value.record, err.value.header) == ("malformed", Broken, {"seq": 1})
+
+
+@pytest.mark.parametrize("proposals", ["7", [1, "2"], [True], [1.0]])
+def test_worker_proposals_are_object_ids_or_none(proposals):
+    header, arrays = result_wire(observations())
+    header["proposals"] = proposals
+    assert rejection(worker_frames(wire.WORKER_RESULT, header, arrays)) == "bad_header: proposals must be a list of ids"
