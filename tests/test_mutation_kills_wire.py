@@ -519,3 +519,43 @@ def test_worker_proposals_are_object_ids_or_none(proposals):
     header, arrays = result_wire(observations())
     header["proposals"] = proposals
     assert rejection(worker_frames(wire.WORKER_RESULT, header, arrays)) == "bad_header: proposals must be a list of ids"
+
+
+def test_a_record_without_arrays_names_only_the_first_four_it_got():
+    header, _ = wire.Heartbeat(3, "v0").to_wire()
+    arrays = {name: np.zeros(1, np.uint8) for name in "edcba"}
+    frames = [wire.PROTOCOL, bytes([wire.HEARTBEAT]), *encode_arrays(header, arrays)]
+    assert rejection(frames, wire.decode) == "unexpected_array: this message carries no arrays, got ['a', 'b', 'c', 'd']"
+
+
+ORB_OK = {"orb_rows": np.array([0, 1], np.int32), "orb_counts": np.array([[1], [2]], np.int32),
+          "orb": np.zeros(96, np.uint8)}
+
+
+def test_orb_sets_of_one_descriptor_travel_in_a_delta():
+    from tests.test_wire import reencode
+
+    delta = wire.decode(reencode(wire.DeltaMessage(a_delta(), 0), arrays=ORB_OK)).delta
+    assert [s.new_feature.shape for s in delta.changed] == [(1, 32), (2, 32)]
+
+
+@pytest.mark.parametrize("arrays, drop", [
+    ({"orb_counts": ORB_OK["orb_counts"]}, ()), ({"orb_rows": ORB_OK["orb_rows"]}, ()), ({"orb": ORB_OK["orb"]}, ()),
+    ({**ORB_OK}, ("orb",)), ({**ORB_OK}, ("orb_counts",)), ({**ORB_OK}, ("orb_rows",)),
+    ({**ORB_OK, "orb_rows": np.array([0, 1], np.int64)}, ()),
+    ({**ORB_OK, "orb_counts": np.array([[1], [2]], np.int64)}, ()),
+    ({**ORB_OK, "orb": np.zeros(96, np.int32)}, ()),
+    ({**ORB_OK, "orb_rows": np.array([[0, 1]], np.int32)}, ()),
+    ({**ORB_OK, "orb_counts": np.array([1, 2], np.int32)}, ()),
+    ({**ORB_OK, "orb_counts": np.array([[0], [3]], np.int32)}, ()),
+    ({**ORB_OK, "orb_rows": np.array([-1, 1], np.int32)}, ()),
+    ({**ORB_OK, "orb_rows": np.array([0, 2], np.int32)}, ()),  # row 2 of 2 objects
+])
+def test_orb_arrays_of_a_delta_must_pair_up(arrays, drop):
+    assert delta_rejection({}, arrays, ("feat_rows", "feat", *drop)) == \
+        "bad_shape: orb_rows, orb_counts and orb must pair up"
+
+
+def test_orb_descriptors_that_do_not_fill_their_counts_are_refused():
+    assert delta_rejection({}, {**ORB_OK, "orb": np.zeros(95, np.uint8)}, ("feat_rows", "feat")) == \
+        "bad_shape: orb: ragged parts add up to 96 elements, the buffer has 95"
