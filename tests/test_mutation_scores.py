@@ -1,0 +1,23 @@
+"""tools.mutation_scores reads mutmut's state (docs/mutation-testing.md) into one row per module."""
+
+import json
+
+from tools.mutation_scores import main
+
+
+def test_each_module_gets_its_counts_and_score(tmp_path, capsys):
+    meta = tmp_path / "mutants" / "livemap" / "x.py.meta"
+    meta.parent.mkdir(parents=True)
+    codes = {"livemap.x.f__mutmut_1": 1, "livemap.x.f__mutmut_2": 0, "livemap.x.f__mutmut_3": None,
+             "livemap.x.f__mutmut_4": -24, "livemap.x.g__mutmut_1": 33}  # killed, survived, pending, timeout, no tests
+    meta.write_text(json.dumps({"exit_code_by_key": codes}))
+    assert main(["--mutants-dir", str(tmp_path / "mutants"), "--survivors"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    # score: (killed + timeout) / tried, where the pending one is not tried yet: 2 / 4
+    assert lines[2] == "| livemap/x.py | 5 | 1 | 1 | 1 | 1 | 1 | 50.0% |"
+    assert lines[4:] == ["livemap.x.f__mutmut_2", "livemap.x.g__mutmut_1"]
+
+
+def test_no_results_is_one_line_and_exit_2(tmp_path, capsys):
+    assert main(["--mutants-dir", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == f"no mutmut results under {tmp_path}/ (run `make mutation` first)\n"
