@@ -383,21 +383,23 @@ def test_robust_depth_window_on_hand_computed_boxes():
     assert robust_depth_window((30, 10, 10, 30), (60, 50)) == (0, 0, 0, 0)  # not a box
 
 
-@pytest.mark.parametrize("box, centre, half_px, expected_m", [
-    # 10 x 20 px: squares of round(11 / 4) = 3 px; centred on (35.5, 40.5) they start at column
-    # round(35.5 - 1.5) = 34 and row 39: pixels rows 39..41 x columns 34..36, the 5th of 9 is (row 40, col 35).
-    ((30, 30, 40, 50), (35.5, 40.5), (1.25, 2.5), 10.0 + 0.1 * 40 + 0.001 * 35),
-    # 20 x 10 px: the same by rows: rows 34..36 x columns 39..41, the 5th is (row 35, col 40).
-    ((30, 30, 50, 40), (40.5, 35.5), (2.5, 1.25), 10.0 + 0.1 * 35 + 0.001 * 40),
+@pytest.mark.parametrize("box, centre, half_px, squares", [
+    # 10 x 20 px: squares of round(11 / 4) = 3 px; centred on (35.5, 40.5) one starts at column
+    # round(35.5 - 1.5) = 34 and row 39. (Row, column) of a 2 px square there: (40, 34); of a 4 px: (38, 34).
+    ((30, 30, 40, 50), (35.5, 40.5), (1.25, 2.5), {3: (39, 34), 2: (40, 34), 4: (38, 34)}),
+    # 20 x 10 px: the same with rows and columns swapped.
+    ((30, 30, 50, 40), (40.5, 35.5), (2.5, 1.25), {3: (34, 39), 2: (34, 40), 4: (34, 38)}),
 ])
-def test_robust_depth_square_side_is_a_quarter_of_the_boxs_smaller_side(box, centre, half_px, expected_m):
-    # Depth 10 + 0.1 row + 0.001 column m: every pixel differs and row-major order is depth order, so the
-    # lower median says which pixels the square covered (2 px squares would give the 2nd of 4, 4 px the
-    # 8th of 16).
-    rows, cols = np.mgrid[0:80, 0:80]
-    depth = 10.0 + 0.1 * rows + 0.001 * cols
-    got = robust_depth(depth, box, seed=_PlacedSquares(box, [centre], half_px), n_squares=1)
-    assert got == pytest.approx(expected_m, abs=1e-9)
+def test_robust_depth_square_side_is_a_quarter_of_the_boxs_smaller_side(box, centre, half_px, squares):
+    # Every pixel a different depth, so the lower median says which pixels the square covered.
+    depth = np.random.default_rng(6).permutation(80 * 80).reshape(80, 80) + 1.0
+
+    def lower_median(side):
+        r0, c0 = squares[side]
+        return np.sort(depth[r0:r0 + side, c0:c0 + side].ravel())[(side * side - 1) // 2]
+
+    assert lower_median(3) not in (lower_median(2), lower_median(4))  # so the answer tells the sides apart
+    assert robust_depth(depth, box, seed=_PlacedSquares(box, [centre], half_px), n_squares=1) == lower_median(3)
 
 
 def test_robust_depth_at_the_far_edges_and_on_a_one_pixel_box():
