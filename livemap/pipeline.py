@@ -198,8 +198,8 @@ class Detected:
 
 
 @dataclass
-class Located:
-    """After ``project``: world positions of the detections that had depth (and were not duplicates)."""
+class _Placed:
+    """Detections with world positions: what ``project`` gives and every later stage keeps."""
 
     frame_id: str
     vehicle_id: str
@@ -209,22 +209,20 @@ class Located:
     confidences: np.ndarray
     positions: np.ndarray  # (N, 3) float32 world metres
     invalid_depth: int  # detections dropped for want of depth
-    crops: list[np.ndarray] | None
 
 
 @dataclass
-class Described:
+class Located(_Placed):
+    """After ``project``: world positions of the detections that had depth (and were not duplicates)."""
+
+    crops: list[np.ndarray] | None = None
+
+
+@dataclass
+class Described(_Placed):
     """After ``extract``: what matching needs (features: (N, D) latents, a list of ORB arrays, or None)."""
 
-    frame_id: str
-    vehicle_id: str
-    t_s: float
-    boxes: np.ndarray
-    class_ids: np.ndarray
-    confidences: np.ndarray
-    positions: np.ndarray
-    invalid_depth: int
-    features: object
+    features: object = None
 
     def observations(self) -> FrameObservations:
         return FrameObservations(self.frame_id, self.vehicle_id, self.t_s, self.class_ids, self.positions,
@@ -448,7 +446,7 @@ class DataPlane:
                 [intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height], np.float64))
         if isinstance(value, Detected):
             available.update(depth_patches=value.patches, patch_rects=value.rects)
-        if isinstance(value, (Located, Described)):
+        if isinstance(value, _Placed):
             available["positions"] = value.positions
         if isinstance(value, Proposed):
             available["proposals"] = value.proposals
