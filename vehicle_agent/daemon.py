@@ -290,7 +290,10 @@ class VehicleAgent:
     # -- the end ---------------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Sockets (LINGER 0), the receiver thread, the records file; safe to call twice."""
+        """Sockets (LINGER 0), the receiver thread, the records file, the frame source; safe to call twice."""
+        source, self.source = getattr(self, "source", None), None
+        if source is not None:
+            source.close()  # a recording's playback or a camera's pipeline stops here, not at exit
         receiver, self.receiver = getattr(self, "receiver", None), None
         if receiver is not None:
             receiver.close()
