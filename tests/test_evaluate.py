@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 
+from tests.oracle_expectation import oracle_expectation, updated_track_errors_m
 from tools.evaluate import evaluate
 
 
@@ -15,12 +16,29 @@ def livemap(*args):
 def test_oracle_map_scores(small_trace, tmp_path):
     result = evaluate(small_trace, detector="oracle", features="none", partition=3,
                       export_tracks=str(tmp_path / "tracks.csv"))
-    assert result["frames"] == 16 and result["steps"] == 8 and result["ground_truth"] > 20
-    assert result["detected_ratio"] >= 0.8 and result["mota"] >= 0.6
-    assert 0.0 <= result["motp_m"] < 1.0 and result["rmse_m"] < 1.0
-    assert "person" in result["per_class"] and len(result["per_class"]) >= 3
-    rows = (tmp_path / "tracks.csv").read_text().splitlines()
-    assert rows[0] == "t_s,id,cls,x_m,y_m,z_m,last_seen_s" and len(rows) > 20
+    expected = oracle_expectation(small_trace)
+    truth, misses = sum(expected["truth"].values()), sum(expected["misses"].values())
+    assert (truth, misses, expected["objects"]) == (39, 11, 6)  # the small trace, as measured once
+    assert (result["frames"], result["steps"]) == (16, 8)  # 2 vehicles, 1.6 s at 5 fps
+    assert (result["ground_truth"], result["detected"], result["detected_ratio"]) == (truth, truth, 1.0)
+    assert (result["misses"], result["false_positives"], result["id_switches"]) == (misses, 0, 0)
+    assert result["mota"] == round(1.0 - misses / truth, 4)
+    # IDF1 with every identity right: 2 IDTP / (2 IDTP + IDFP + IDFN), IDTP the hits and IDFN the misses.
+    assert result["idf1"] == round(2 * (truth - misses) / (2 * (truth - misses) + misses), 4)
+    assert result["map_objects_created"] == expected["objects"]
+    assert {c: (r["ground_truth"], r["misses"], r["detected_ratio"]) for c, r in result["per_class"].items()} == \
+        {c: (n, expected["misses"][c], 1.0) for c, n in expected["truth"].items()}
+    # Position errors, measured (this trace, this machine: RMSE to the box 0.0024 m, MOTP 0.0005 m, to the
+    # box's centre 0.1607 m), with a margin for another renderer's depth. Without robust_depth's trim the
+    # RMSE was 0.159 m.
+    assert result["rmse_m"] == pytest.approx(0.0024, abs=0.005)
+    assert result["motp_m"] == pytest.approx(0.0005, abs=0.005)
+    assert result["rmse_centre_m"] == pytest.approx(0.16, abs=0.03)
+    text = (tmp_path / "tracks.csv").read_text()
+    rows = text.splitlines()
+    assert rows[0] == "t_s,id,cls,x_m,y_m,z_m,last_seen_s" and len(rows) == 1 + expected["track_rows"]
+    errors = updated_track_errors_m(small_trace, text)
+    assert len(errors) == truth and max(errors) < 0.05  # measured: at most 0.0146 m
 
 
 def test_partitions_export_identical_tracks(small_trace, tmp_path):
@@ -34,6 +52,9 @@ def test_partitions_export_identical_tracks(small_trace, tmp_path):
         assert "detected ratio" in result.stdout
         exported.append(out.read_text())
     assert all(text == exported[0] for text in exported[1:])
+    # ...and what they all export is right, not only alike: every updated row on its object's box.
+    errors = updated_track_errors_m(small_trace, exported[0])
+    assert len(errors) == 39 and max(errors) < 0.05  # 39: the trace's visible objects over its steps
     results = [json.loads((tmp_path / f"{y}.json").read_text()) for y in range(5)]
     sizes = [r["bytes_per_frame"] for r in results]
     assert sizes[0] > 50 * sizes[3]  # raw images against features

@@ -2,7 +2,7 @@
 
 The fake edge is real ZeroMQ on random 127.0.0.1 ports: it answers uploads with RESULT applied (after
 running the edge stages into a ``LiveMap``), publishes the deltas, answers heartbeats, control requests and
-snapshot requests. Every wait is bounded and every process is killed in ``finally``.
+snapshot requests. Every wait is bounded, and ``tools.processes`` stops every daemon a test started.
 """
 
 from __future__ import annotations
@@ -10,12 +10,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import signal
 import socket
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -31,10 +27,11 @@ from livemap.geometry import camera_ground_pose
 from livemap.map import LiveMap
 from livemap.pipeline import data_plane_from_config
 from livemap.trace import open_trace
+from tools.processes import VEHICLE, Daemon, Supervisor, trace_source
+from tools.processes import write_config as write_daemon_config
 
-ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 8  # cav_0 of the session's small trace: 1.6 s at 5 fps
-RUN_TIMEOUT_S = 20.0
+RUN_TIMEOUT_S = 60.0  # a bound for a hang: a vehicle run took 20 s with the load average at 20 on 2 cores
 # For runs that stop before connecting (bad configuration or source): port 9 on loopback, never contacted.
 NO_ENDPOINTS = {name: "tcp://127.0.0.1:9" for name in ("upload", "deltas", "snapshots")}
 
@@ -63,6 +60,7 @@ class FakeEdge:
         self.uploaded_y: list[int] = []
         self.identities: set[bytes] = set()
         self.errors: list[str] = []
+        self.on_upload = None  # called with the number of uploads so far, in the edge's thread, as each arrives
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -136,6 +134,8 @@ class FakeEdge:
         elif isinstance(msg, wire.Upload):
             inter, seq = msg.intermediate, msg.seq
             self.uploaded_y.append(inter.y)
+            if self.on_upload is not None:
+                self.on_upload(len(self.uploaded_y))
             if not self.answer_uploads:
                 return
             if self.restart_after is not None and len(self.uploaded_y) == self.restart_after + 1:
@@ -171,32 +171,27 @@ def unused_endpoints():
 
 
 def write_config(tmp_path: Path, trace: Path, endpoints: dict, **values) -> Path:
-    config = {"vehicle_id": "cav_0", "source": {"type": "trace", "path": str(trace)}, "replay": "fast",
-              "heartbeat_s": 0.1, "edge_timeout_s": 0.5, "records": str(tmp_path / "records.jsonl"),
+    """A vehicle on ``trace``; its edge is down after 2 s of silence (a loaded CPU can keep a responsive edge
+    quiet for half a second; the tests about an edge that goes away set their own, shorter, timeout)."""
+    config = {"vehicle_id": "cav_0", **trace_source(trace, replay="fast"),
+              "heartbeat_s": 0.1, "edge_timeout_s": 2.0, "records": str(tmp_path / "records.jsonl"),
               "endpoints": endpoints, **values}
-    path = tmp_path / "vehicle.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_daemon_config(VEHICLE, config, tmp_path / "vehicle.yaml")
 
 
-def start(config: Path, *extra: str, python_flags: tuple[str, ...] = (), env: dict | None = None) -> subprocess.Popen:
-    env = {**{k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")},
-           "PYTHONPATH": str(ROOT), **(env or {})}
-    return subprocess.Popen([sys.executable, *python_flags, "-m", "vehicle_agent", "--config", str(config), *extra],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def run_daemon(config: Path, *extra: str, python_flags: tuple[str, ...] = (), env: dict | None = None) -> Daemon:
+    """The vehicle daemon run to its end (at most RUN_TIMEOUT_S), its log and notifications kept."""
+    with Supervisor(config.parent) as supervisor:
+        vehicle = supervisor.start(VEHICLE, config, extra_args=extra, python_flags=python_flags, env=env)
+        vehicle.wait(RUN_TIMEOUT_S)
+    return vehicle
 
 
 def run_vehicle(config: Path, *extra: str, python_flags: tuple[str, ...] = (),
                 env: dict | None = None) -> tuple[int, str, float]:
     t0 = time.monotonic()
-    proc = start(config, *extra, python_flags=python_flags, env=env)
-    try:
-        _, err = proc.communicate(timeout=RUN_TIMEOUT_S)
-        return proc.returncode, err, time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=5)
+    vehicle = run_daemon(config, *extra, python_flags=python_flags, env=env)
+    return vehicle.returncode, vehicle.log(), time.monotonic() - t0
 
 
 def read_records(config: Path) -> list[dict]:
@@ -247,10 +242,11 @@ def test_partition_from_the_control_response(small_trace, tmp_path, x, y):
     records = read_records(config)
     assert_one_record_per_frame(records)
     requests = [m for name, m in edge.received if name == "control_request"]
-    assert requests and requests[0].vehicle_id == "cav_0" and requests[0].seq == 1
+    # (A request sent before the connection is up is lost: the first one received need not be seq 1.)
+    assert requests and all(m.vehicle_id == "cav_0" for m in requests)
     first = requests[0].report
     assert first.coverage_radius_m == 50.0 and first.hardware.cpu_cores == len(os.sched_getaffinity(0))
-    assert (first.position_m, first.frames, first.y_last) == (None, 0, None)  # before its first frame
+    assert all((r.position_m, r.y_last) == (None, None) for r in (m.report for m in requests) if r.frames == 0)
     # Later reports carry the pose of a frame it processed: its camera's ground position and heading.
     poses = {f.t_s: camera_ground_pose(f.cam_to_world) for f in open_trace(small_trace).frames("cav_0")}
     later = [m.report for m in requests if m.report.position_m is not None]
@@ -292,32 +288,11 @@ def test_missed_deltas_of_a_quiet_edge_are_caught_by_the_heartbeat(small_trace, 
 
 def test_without_an_edge_everything_runs_locally(small_trace, tmp_path):
     """Also: systemd READY/WATCHDOG notifications, and no torch import (``-X importtime`` lists every module)."""
-    notify_dir = Path(tempfile.mkdtemp(prefix="lmv-"))  # short: AF_UNIX paths are limited to 108 bytes
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notifications: list[str] = []
-    done = threading.Event()
-
-    def collect():  # like systemd: read the notifications as they come
-        while not done.is_set():
-            try:
-                notifications.append(notify.recv(4096).decode())
-            except TimeoutError:
-                continue
-
-    collector = threading.Thread(target=collect, daemon=True)
-    try:
-        notify.bind(str(notify_dir / "notify"))
-        notify.settimeout(0.05)
-        collector.start()
-        with unused_endpoints() as endpoints:
-            config = write_config(tmp_path, small_trace, endpoints, edge_timeout_s=0.3)
-            rc, err, _ = run_vehicle(config, python_flags=("-X", "importtime"),
-                                     env={"NOTIFY_SOCKET": str(notify_dir / "notify"), "WATCHDOG_USEC": "100000"})
-    finally:
-        done.set()
-        collector.join(5)
-        notify.close()
-        shutil.rmtree(notify_dir, ignore_errors=True)
+    with unused_endpoints() as endpoints:
+        config = write_config(tmp_path, small_trace, endpoints, edge_timeout_s=0.3)
+        vehicle = run_daemon(config, python_flags=("-X", "importtime"), env={"WATCHDOG_USEC": "100000"})
+    rc, err = vehicle.returncode, vehicle.log()
+    notifications = [n.text for n in vehicle.notes]  # like systemd: read as they came, on the daemon's NOTIFY_SOCKET
     assert rc == 0, err
     assert "READY=1" in notifications and "WATCHDOG=1" in notifications and "STOPPING=1" in notifications
     records = read_records(config)
@@ -354,7 +329,7 @@ def test_late_edge_goes_local_then_resynchronises(small_trace, tmp_path):
 def test_edge_restart_loses_the_frame_in_flight_then_resynchronises(small_trace, tmp_path):
     with FakeEdge(small_trace, restart_after=2) as edge:
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
-                              max_in_flight=1)
+                              max_in_flight=1, edge_timeout_s=0.5)
         rc, err, _ = run_vehicle(config)
         assert rc == 0, err
         assert not edge.errors
@@ -370,21 +345,21 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
     with FakeEdge(small_trace, answer_uploads=False) as edge:
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
                               edge_timeout_s=5.0, max_in_flight=8)
-        proc = start(config)
-        try:
-            deadline = time.monotonic() + RUN_TIMEOUT_S
-            while len(edge.uploaded_y) < 3 and time.monotonic() < deadline and proc.poll() is None:
-                time.sleep(0.02)
-            assert len(edge.uploaded_y) >= 3, "the vehicle never uploaded"
-            t0 = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
-            _, err = proc.communicate(timeout=10)
-            stop_s = time.monotonic() - t0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate(timeout=5)
-    assert proc.returncode == 0, err
+        with Supervisor(tmp_path) as supervisor:
+            signalled_s = []
+
+            def sigterm_at_the_third_upload(uploads: int) -> None:  # at once: a loaded CPU may be slow to poll
+                if uploads == 3:
+                    signalled_s.append(time.monotonic())
+                    vehicle.send_signal(signal.SIGTERM)
+
+            edge.on_upload = sigterm_at_the_third_upload
+            vehicle = supervisor.start(VEHICLE, config)
+            vehicle.wait_for(lambda: signalled_s, RUN_TIMEOUT_S, "the vehicle's first 3 uploads")
+            vehicle.wait(10)
+            stop_s = time.monotonic() - signalled_s[0]
+    err = vehicle.log()
+    assert vehicle.returncode == 0, err
     assert stop_s < 3.0, stop_s  # waits at most 1 s for results
     records = read_records(config)
     ids = [r["frame_id"] for r in records]
@@ -397,7 +372,7 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
 
 @pytest.mark.parametrize("setting, key", [("max_in_flight=0", "max_in_flight"), ("bogus_key=1", "bogus_key"),
                                           ("partition=5", "partition"), ("endpoints.upload=nowhere", "endpoints.upload"),
-                                          ("heartbeat_s=1.0", "heartbeat_s")])
+                                          ("heartbeat_s=2.0", "heartbeat_s")])
 def test_bad_config_exits_2_naming_the_set_and_key(small_trace, tmp_path, setting, key):
     config = write_config(tmp_path, small_trace, NO_ENDPOINTS)
     rc, err, _ = run_vehicle(config, "--set", setting)
@@ -416,13 +391,11 @@ def test_missing_source_and_print_config(small_trace, tmp_path):
     assert rc == 2 and "does not exist" in err and len(err.strip().splitlines()) == 1, err
     rc, err, _ = run_vehicle(config, "--set", "source.vehicle=cav_9")
     assert rc == 2 and "cav_9" in err, err
-    proc = start(config, "--print-config", "--set", "partition=1")
-    try:
-        out, err = proc.communicate(timeout=RUN_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=5)
-    assert proc.returncode == 0, err
+    with Supervisor(tmp_path) as supervisor:
+        vehicle = supervisor.start(VEHICLE, config, name="print-config", split_stdout=True,
+                                   extra_args=("--print-config", "--set", "partition=1"))
+        vehicle.wait(RUN_TIMEOUT_S)
+    out, err = vehicle.stdout(), vehicle.log()
+    assert vehicle.returncode == 0, err
     printed = yaml.safe_load(out)
     assert printed["vehicle_id"] == "cav_0" and printed["partition"] == 1 and printed["replay"] == "fast"
