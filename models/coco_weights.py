@@ -74,16 +74,23 @@ def check_weights(path: Path) -> None:
     """Refuse anything but the COCO ``yolov3-tiny.weights`` (size first, so a wrong file is cheap)."""
     try:
         size = path.stat().st_size
-        if size != WEIGHTS_BYTES:
-            raise WeightsError(f"{path}: {size:,} bytes, but the COCO yolov3-tiny.weights has {WEIGHTS_BYTES:,}; "
-                               "refusing it")
-        with open(path, "rb") as fh:
-            digest = sha256_of(fh)
     except OSError as exc:
         raise WeightsError(f"{path}: cannot read weights ({exc.strerror or exc})") from None
+    if size != WEIGHTS_BYTES:
+        raise WeightsError(f"{path}: {size:,} bytes, but the COCO yolov3-tiny.weights has {WEIGHTS_BYTES:,}; "
+                           "refusing it")
+    digest = _file_sha256(path, "weights")
     if digest != WEIGHTS_SHA256:
         raise WeightsError(f"{path}: SHA-256 {digest}, not the COCO yolov3-tiny.weights' {WEIGHTS_SHA256}; "
                            "refusing it")
+
+
+def _file_sha256(path: Path, what: str) -> str:
+    try:
+        with open(path, "rb") as fh:
+            return sha256_of(fh)
+    except OSError as exc:
+        raise WeightsError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
 
 
 def check_cfg(path: Path, expected_sha256: str | None = None) -> None:
@@ -93,11 +100,7 @@ def check_cfg(path: Path, expected_sha256: str | None = None) -> None:
     from models.yolo import DEFAULT_ANCHORS, DEFAULT_WIDTHS
 
     if expected_sha256 is not None:
-        try:
-            with open(path, "rb") as fh:
-                digest = sha256_of(fh)
-        except OSError as exc:
-            raise WeightsError(f"{path}: cannot read cfg ({exc.strerror or exc})") from None
+        digest = _file_sha256(path, "cfg")
         if digest != expected_sha256:
             raise WeightsError(f"{path}: SHA-256 {digest}, not {SDIST_REQUIREMENT}'s yolov3-tiny.cfg "
                                f"{expected_sha256}; refusing it")
