@@ -28,6 +28,7 @@ import collections
 import json
 import random
 import signal
+import socket
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,13 +182,13 @@ class TcpRelay:
         for w in (client_w, server_w):
             sock = w.get_extra_info("socket")
             if sock is not None:
-                import socket as _socket
-
-                sock.setsockopt(_socket.IPPROTO_TCP, _socket.TCP_NODELAY, 1)  # the relay's delay, not Nagle's
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # the relay's delay, not Nagle's
         up = SegmentSchedule(self.up, self.rng, self.counters.up)
         down = SegmentSchedule(self.down, self.rng, self.counters.down)
         try:
             await asyncio.gather(_pump(client_r, server_w, up), _pump(server_r, client_w, down))
+        except asyncio.CancelledError:
+            pass  # the relay is stopping: its connections close with it
         finally:
             for w in (client_w, server_w):
                 w.close()
