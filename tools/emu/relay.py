@@ -35,6 +35,7 @@ from pathlib import Path
 
 QUEUE_LIMIT_BYTES = 4 << 20  # per direction of a connection: reading pauses past it (the link's backpressure)
 READ_BYTES = 65536
+UDP_BUFFER_BYTES = 4 << 20
 
 
 @dataclass(frozen=True)
@@ -262,6 +263,8 @@ async def serve(maps: list[tuple[tuple[str, int], tuple[str, int]]], up: Impairm
         if udp:
             transport, _ = await loop.create_datagram_endpoint(
                 lambda target=target: UdpRelay(target, up, down, counters, rng), local_addr=listen)
+            # room for a burst while the loop is busy: a datagram the kernel drops here is no loss of ours
+            transport.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_BUFFER_BYTES)
             transports.append(transport)
         else:
             relay = TcpRelay(target, up, down, counters, rng)
