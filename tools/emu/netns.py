@@ -29,6 +29,20 @@ def require_root(what: str) -> None:
                        f"run it with sudo")
 
 
+CAP_NET_ADMIN = 12  # <linux/capability.h>
+
+
+def require_net_admin(what: str) -> None:
+    """Refuse without CAP_NET_ADMIN (root has it; a systemd unit can grant just it: AmbientCapabilities)."""
+    try:
+        with open("/proc/self/status") as f:
+            effective = next(int(l.split()[1], 16) for l in f if l.startswith("CapEff:"))
+    except (OSError, StopIteration, ValueError):
+        effective = ~0 if os.geteuid() == 0 else 0
+    if not effective >> CAP_NET_ADMIN & 1:
+        raise EmuError(f"{what} needs CAP_NET_ADMIN: run it as root (sudo) or grant the capability")
+
+
 def require_tool(name: str, package: str) -> str:
     path = shutil.which(name)
     if path is None:

@@ -176,7 +176,7 @@ def show_link(link: Link) -> dict:
     classes = run(link.tc("class", "show", "dev", link.dev)).stdout
     match = re.search(rf"class htb {CLASS_ID} .*?\brate (\d+(?:\.\d+)?)([KMGT]?bit)", classes)
     if match:
-        info["rate_mbit"] = float(match.group(1)) * _UNITS[match.group(2)]
+        info["rate_mbit"] = round(float(match.group(1)) * _UNITS[match.group(2)], 6)
     for q in json.loads(run(link.tc("-j", "qdisc", "show", "dev", link.dev)).stdout or "[]"):
         if q["kind"] == "netem":
             opts = q.get("options", {})

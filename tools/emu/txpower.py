@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -32,7 +31,7 @@ from pydantic import Field, model_validator
 
 from livemap.channel import UMI_FC_RANGE_GHZ, Channel, ChannelConfig
 from livemap.config import StrictModel, load_config
-from tools.emu.netns import EmuError, run
+from tools.emu.netns import EmuError, require_net_admin, require_tool, run
 
 IW_DBM_RANGE = (-100.0, 100.0)  # what `iw ... txpower fixed` takes is the driver's business; this only catches typos
 
@@ -125,11 +124,8 @@ def step_radio(dev: str, schedule: TxPowerSchedule, dry_run: bool = False, out=s
             print("(then again, forever)", file=out)
         return 0
     check_wireless(dev)
-    if shutil.which("iw") is None:
-        raise EmuError("`iw` is not installed (Debian: apt-get install iw)")
-    from tools.emu.netns import require_root
-
-    require_root("txpower")
+    require_tool("iw", "iw")
+    require_net_admin("txpower")
     _follow(schedule, lambda step: run(iw_command(dev, step.dbm)), sleep)
     return 0
 
