@@ -181,6 +181,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--partition must be 0..4, got {args.partition}")
     if args.vehicles < 1 or args.seconds <= 0:
         raise ConfigError("--vehicles must be >= 1 and --seconds > 0")
+    if args.testbed:
+        from tools.emu.demo import cmd_demo_testbed
+
+        return cmd_demo_testbed(args)
     result = run_demo(vehicles=args.vehicles, seconds=args.seconds, partition=args.partition, json_path=args.json,
                       out_dir=Path(args.out), progress=not args.no_progress)
     print(format_summary(result))
@@ -410,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
+    from tools.emu.demo import add_arguments as testbed_demo_arguments
+
+    testbed_demo_arguments(demo)
     demo.set_defaults(func=cmd_demo)
     return parser
 

@@ -8,6 +8,7 @@ replica of the map, and scores that replica against the trace's ground truth wit
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import threading
@@ -118,7 +119,11 @@ def _percentiles(values: list[float]) -> dict:
 
 
 def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = None, json_path: str | None = None,
-             out_dir: Path = Path("out/demo"), progress: bool = True) -> dict:
+             out_dir: Path = Path("out/demo"), progress: bool = True, ports=None, vehicle_context=None,
+             on_start=None) -> dict:
+    """``ports``: the edge's and the vehicles' endpoints (default: free ports on loopback); ``vehicle_context(i,
+    vid)``: a context manager each vehicle is started in; ``on_start(unix_s)``: told the common replay start
+    (the testbed demo, tools/emu/demo.py, runs the vehicles in network namespaces with these)."""
     trace_dir = ensure_trace(vehicles, seconds, progress)
     trace = open_trace(trace_dir)
     vehicle_ids = trace.vehicles[:vehicles]
@@ -126,7 +131,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     run_dir.mkdir(parents=True, exist_ok=True)
     for old in run_dir.glob("*.jsonl"):  # vehicles append their records: start each demo afresh
         old.unlink()
-    ports = LoopbackPorts.allocate()
+    ports = ports or LoopbackPorts.allocate()
     endpoints = ports.vehicle_endpoints()
     shipped = SHIPPED_DETECTOR.exists()
     data_plane = {"detector": str(SHIPPED_DETECTOR) if shipped else "oracle",
@@ -155,8 +160,10 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
             observer.start()
             margin_s = max(STARTUP_MARGIN_S, 2.0 * edge_startup_s) + 0.5 * len(vehicle_ids)
             start_unix_s = time.time() + margin_s  # all replay the trace in step
+            if on_start is not None:
+                on_start(start_unix_s)
             vehicles = []
-            for vid in vehicle_ids:
+            for index, vid in enumerate(vehicle_ids):
                 config = {"vehicle_id": vid, **trace_source(trace_dir, replay="realtime",
                                                             replay_start_unix_s=start_unix_s),
                           "partition": partition, "records": str(run_dir / f"{vid}.jsonl"), "endpoints": endpoints,
@@ -166,7 +173,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                                          "onnx_threads": 1}}
                 if seconds < trace.meta.get("seconds", seconds):
                     config["max_frames"] = max(1, int(round(seconds * trace.fps)))
-                vehicles.append(supervisor.start(VEHICLE, config, name=vid))
+                with vehicle_context(index, vid) if vehicle_context else contextlib.nullcontext():
+                    vehicles.append(supervisor.start(VEHICLE, config, name=vid))
             start_s = time.monotonic() + (start_unix_s - time.time())
             for vehicle in vehicles:
                 late_s = vehicle.wait_ready().ready_at_s - start_s

@@ -17,6 +17,7 @@ import functools
 import json
 import os
 import re
+import subprocess
 from dataclasses import dataclass
 
 from tools.emu.netns import EmuError, require_root, run
@@ -141,11 +142,32 @@ def set_links(links: list[Link], rate_mbit: float | None = None, delay_ms: float
     return commands
 
 
-def change_rate(link: Link, rate_mbit: float) -> str:
-    """Change the rate of a link already shaped by ``set_links`` in place (no packet of the queue dropped)."""
+def _change_args(link: Link, rate_mbit: float) -> list[str]:
     kbit = str(max(1, round(rate_mbit * 1000)))
-    return _apply(link, ["class", "change", "dev", link.dev, "parent", HANDLE, "classid", CLASS_ID, "htb",
-                         "rate", f"{kbit}kbit", "ceil", f"{kbit}kbit"])
+    return link.tc("class", "change", "dev", link.dev, "parent", HANDLE, "classid", CLASS_ID, "htb",
+                   "rate", f"{kbit}kbit", "ceil", f"{kbit}kbit")
+
+
+def change_rates(changes: list[tuple[Link, float]]) -> None:
+    """Change the rates of links already shaped by ``set_links`` in place (nothing queued is dropped), all at
+    once: one tc process per link, run side by side (a schedule steps every vehicle's link at the same time)."""
+    procs = [(link, subprocess.Popen(_change_args(link, rate), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     text=True)) for link, rate in changes]
+    failed = [(link, proc.communicate()[1].strip()) for link, proc in procs if proc.wait() != 0]
+    if failed:
+        raise EmuError("; ".join(f"{link.label}: tc class change failed: {err}" for link, err in failed))
+
+
+def read_rates(links: list[Link]) -> list[float | None]:
+    """The rate tc holds on each link (None: not shaped by us), read side by side."""
+    procs = [subprocess.Popen(link.tc("class", "show", "dev", link.dev), stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True) for link in links]
+    return [_parse_rate(proc.communicate()[0]) for proc in procs]
+
+
+def _parse_rate(classes: str) -> float | None:
+    match = re.search(rf"class htb {CLASS_ID} .*?\brate (\d+(?:\.\d+)?)([KMGT]?bit)", classes)
+    return round(float(match.group(1)) * _UNITS[match.group(2)], 6) if match else None
 
 
 def _apply(link: Link, args: list[str]) -> str:
@@ -173,10 +195,7 @@ def show_link(link: Link) -> dict:
             "rate_mbit": None, "delay_ms": None, "loss_pct": None}
     if not info["ours"]:
         return info
-    classes = run(link.tc("class", "show", "dev", link.dev)).stdout
-    match = re.search(rf"class htb {CLASS_ID} .*?\brate (\d+(?:\.\d+)?)([KMGT]?bit)", classes)
-    if match:
-        info["rate_mbit"] = round(float(match.group(1)) * _UNITS[match.group(2)], 6)
+    info["rate_mbit"] = _parse_rate(run(link.tc("class", "show", "dev", link.dev)).stdout)
     for q in json.loads(run(link.tc("-j", "qdisc", "show", "dev", link.dev)).stdout or "[]"):
         if q["kind"] == "netem":
             opts = q.get("options", {})

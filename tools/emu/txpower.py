@@ -207,26 +207,29 @@ def emulate(prefix: str, vehicles: list[int], schedule: TxPowerSchedule, config:
     log = open(log_path, "a") if log_path else None
     start = time.time()
 
+    links = {k: shaping.testbed_links(testbed, k, "both") for k in vehicles}
+
     def apply(step: Step) -> None:
         up, down = emulated_rates_mbit(config, step.dbm)
-        for k in vehicles:
-            up_link, down_link = shaping.testbed_links(testbed, k, "both")
-            if k not in shaped:
+        new = [k for k in vehicles if k not in shaped]
+        for k in new:  # the first step: shape what is not shaped yet (a rate set before is changed in place)
+            up_link, down_link = links[k]
+            if shaping.show_link(up_link)["rate_mbit"] is None or shaping.show_link(down_link)["rate_mbit"] is None:
                 shaping.set_links([up_link], rate_mbit=up)
                 shaping.set_links([down_link], rate_mbit=down)
-                shaped.add(k)
-            else:
-                shaping.change_rate(up_link, up)
-                shaping.change_rate(down_link, down)
-            record = {"unix_s": round(time.time(), 4), "t_s": round(time.time() - start, 4), "vehicle": k,
+            shaped.add(k)
+        applied_s = time.time()
+        shaping.change_rates([(link, rate) for k in vehicles for link, rate in zip(links[k], (up, down))])
+        applied = shaping.read_rates([link for k in vehicles for link in links[k]])
+        for i, k in enumerate(vehicles):
+            record = {"unix_s": round(applied_s, 4), "t_s": round(applied_s - start, 4), "vehicle": k,
                       "dbm": step.dbm, "up_mbit": round(up, 4), "down_mbit": round(down, 4),
-                      "applied_up_mbit": shaping.show_link(up_link)["rate_mbit"],
-                      "applied_down_mbit": shaping.show_link(down_link)["rate_mbit"]}
+                      "applied_up_mbit": applied[2 * i], "applied_down_mbit": applied[2 * i + 1]}
             records.append(record)
             if log:
                 log.write(json.dumps(record) + "\n")
                 log.flush()
-        print(f"+{records[-1]['t_s']:.2f}s {step.dbm:g} dBm: up {up:.2f} Mbit/s, down {down:.2f} Mbit/s "
+        print(f"+{applied_s - start:.2f}s {step.dbm:g} dBm: up {up:.2f} Mbit/s, down {down:.2f} Mbit/s "
               f"on {prefix} v{','.join(map(str, vehicles))}", file=out, flush=True)
 
     try:
