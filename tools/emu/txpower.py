@@ -191,6 +191,10 @@ def emulated_rates_mbit(config: EmulationConfig, dbm: float) -> tuple[float, flo
     return max(up, config.min_rate_mbit), max(down, config.min_rate_mbit)
 
 
+def _pairs(values: list) -> list[tuple]:
+    return list(zip(values[0::2], values[1::2]))
+
+
 def emulate(prefix: str, vehicles: list[int], schedule: TxPowerSchedule, config: EmulationConfig,
             log_path: Path | None = None, out=sys.stdout, should_stop: Callable[[], bool] = lambda: False,
             sleep: Callable[[float], None] = time.sleep) -> list[dict]:
@@ -208,19 +212,19 @@ def emulate(prefix: str, vehicles: list[int], schedule: TxPowerSchedule, config:
     start = time.time()
 
     links = {k: shaping.testbed_links(testbed, k, "both") for k in vehicles}
+    all_links = [link for k in vehicles for link in links[k]]  # v1 up, v1 down, v2 up, ...
 
     def apply(step: Step) -> None:
         up, down = emulated_rates_mbit(config, step.dbm)
-        new = [k for k in vehicles if k not in shaped]
-        for k in new:  # the first step: shape what is not shaped yet (a rate set before is changed in place)
-            up_link, down_link = links[k]
-            if shaping.show_link(up_link)["rate_mbit"] is None or shaping.show_link(down_link)["rate_mbit"] is None:
-                shaping.set_links([up_link], rate_mbit=up)
-                shaping.set_links([down_link], rate_mbit=down)
-            shaped.add(k)
+        if not shaped:  # the first step: shape what is not shaped yet (a rate set before is changed in place)
+            unshaped = [k for k, (u, d) in zip(vehicles, _pairs(shaping.read_rates(all_links))) if u is None or d is None]
+            for k in unshaped:
+                shaping.set_links([links[k][0]], rate_mbit=up)
+                shaping.set_links([links[k][1]], rate_mbit=down)
+            shaped.update(vehicles)
         applied_s = time.time()
         shaping.change_rates([(link, rate) for k in vehicles for link, rate in zip(links[k], (up, down))])
-        applied = shaping.read_rates([link for k in vehicles for link in links[k]])
+        applied = shaping.read_rates(all_links)
         for i, k in enumerate(vehicles):
             record = {"unix_s": round(applied_s, 4), "t_s": round(applied_s - start, 4), "vehicle": k,
                       "dbm": step.dbm, "up_mbit": round(up, 4), "down_mbit": round(down, 4),
