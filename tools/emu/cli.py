@@ -196,6 +196,24 @@ def cmd_txpower(args) -> int:
     return txpower.step_radio(args.dev, schedule, dry_run=args.dry_run)
 
 
+def cmd_experiment(args) -> int:
+    from tools.emu import txpower
+    from tools.emu.experiment import format_table, run_experiment
+
+    try:
+        powers = [float(p) for p in args.powers.split(",")]
+        partitions = [int(y) for y in args.partitions.split(",")]
+    except ValueError:
+        raise EmuError("--powers and --partitions take comma-separated numbers") from None
+    if not all(0 <= y <= 4 for y in partitions):
+        raise EmuError(f"--partitions {args.partitions}: y is 0..4")
+    result = run_experiment(powers, partitions, vehicles=args.vehicles, frames=args.frames, out_dir=args.out,
+                            emulation=txpower.load_emulation(args.emulation_config, args.set))
+    print(format_table(result))
+    print(f"wrote {args.out / 'experiment.json'}, {args.out / 'table.md'}, {args.out / 'latency_vs_power.png'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="LiveMap's testbed: network namespaces, tc shaping, a "
                                      "delay/loss relay, transmit-power schedules (README, 'Testbed')")
@@ -276,6 +294,16 @@ def build_parser() -> argparse.ArgumentParser:
     tx.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="emulation key, e.g. distance_m=80")
     tx.add_argument("--log", type=Path, help="append the applied rates as JSON lines")
     tx.set_defaults(func=cmd_txpower)
+
+    exp = top.add_parser("experiment", help="the paper's testbed experiment: latency per y at emulated powers")
+    exp.add_argument("--powers", default="1,7,13,22", help="dBm, comma-separated")
+    exp.add_argument("--partitions", default="0,1,2,3,4")
+    exp.add_argument("--vehicles", type=int, default=4)
+    exp.add_argument("--frames", type=int, default=20, help="per vehicle and run")
+    exp.add_argument("--out", type=Path, default=Path("out/testbed-experiment"))
+    exp.add_argument("--emulation-config", type=Path)
+    exp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    exp.set_defaults(func=cmd_experiment)
     return parser
 
 

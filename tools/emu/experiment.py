@@ -1,0 +1,150 @@
+"""The paper's testbed experiment on the emulated testbed: latency per partition point ``y`` at several transmit
+powers, the edge and each vehicle in their own namespaces over links at the channel model's rate for the power.
+
+For each power the vehicles' links are set to ``tools.emu.txpower.emulated_rates_mbit``; for each ``y`` a fresh
+edge (its map starts empty: the vehicles replay the same frames each time) and the vehicles, each fixed at that
+``y``, replay the first ``frames`` frames of the default trace as fast as their results come back, one frame in
+flight each (``max_in_flight: 1``), so that a frame's latency is its own (the stages, the link at that rate, the
+edge's queue shared by the vehicles) and not the wait behind earlier frames; realtime replay on a loaded
+machine skips most frames. The latency is the vehicles' own (frame start to the delta naming it).
+
+    livemap-emu experiment --powers 1,7,13,22 --partitions 0,1,2,3,4 --frames 20 --out out/testbed-experiment
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from livemap.trace import write_json_atomic
+from tools.emu import shaping, txpower
+from tools.emu.netns import in_netns, require_root
+from tools.emu.testbed import Testbed, down
+
+
+def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int = 4, frames: int = 20,
+                   out_dir: Path = Path("out/testbed-experiment"), emulation: txpower.EmulationConfig | None = None,
+                   prefix: str | None = None) -> dict:
+    from tools.demo import ensure_trace
+    from tools.evaluate import SHIPPED_DETECTOR, SHIPPED_VAE
+    from tools.processes import EDGE, VEHICLE, Supervisor, trace_source
+
+    require_root("experiment")
+    emulation = emulation or txpower.load_emulation(None)
+    trace_dir = ensure_trace(vehicles, 10.0, progress=False)
+    data_plane = {"detector": str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle",
+                  "features": "vae" if SHIPPED_VAE.exists() else "none", "oracle_trace": str(trace_dir.resolve())}
+    if SHIPPED_VAE.exists():
+        data_plane["vae"] = str(SHIPPED_VAE)
+    testbed = Testbed(prefix or f"lmx{os.getpid() % 100000}", vehicles)
+    edge_addr = testbed.address("edge")
+    ports = {"upload": 5555, "deltas": 5556, "snapshots": 5557}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    testbed.up()
+    try:
+        links = [link for k in range(1, vehicles + 1) for link in shaping.testbed_links(testbed, k, "both")]
+        for link in links:
+            shaping.set_links([link], rate_mbit=100.0)
+        for dbm in powers_dbm:
+            up, dn = txpower.emulated_rates_mbit(emulation, dbm)
+            shaping.change_rates([(link, up if i % 2 == 0 else dn) for i, link in enumerate(links)])
+            for y in partitions:
+                run_dir = out_dir / f"dbm{dbm:g}-y{y}"
+                run_dir.mkdir(parents=True, exist_ok=True)
+                for old in run_dir.glob("*.jsonl"):
+                    old.unlink()
+                started = time.monotonic()
+                with in_netns(testbed.ns("edge")), Supervisor(run_dir) as sup:
+                    edge_config = {"endpoints": {k: f"tcp://*:{p}" for k, p in ports.items()} |
+                                   {"stats_http": "127.0.0.1:8088"}, "workers": 2,
+                                   "control": {"policy": {"type": "static", "x": 1, "y": y}},
+                                   "data_plane": data_plane}
+                    sup.start(EDGE, edge_config).wait_ready()
+                    cars = []
+                    for k in range(1, vehicles + 1):
+                        vid = f"cav_{k - 1}"
+                        config = {"vehicle_id": vid, **trace_source(trace_dir, replay="fast"), "partition": y,
+                                  "max_frames": frames, "max_in_flight": 1, "records": str(run_dir / f"{vid}.jsonl"),
+                                  "endpoints": {k2: f"tcp://{edge_addr}:{p}" for k2, p in ports.items()},
+                                  "data_plane": {**{k2: v for k2, v in data_plane.items() if k2 != "oracle_trace"},
+                                                 "onnx_threads": 1}}
+                        with in_netns(testbed.ns(f"v{k}")):
+                            cars.append(sup.start(VEHICLE, config, name=vid))
+                    for car in cars:
+                        car.wait(600.0)
+                records = [json.loads(l) for k in range(vehicles)
+                           for l in (run_dir / f"cav_{k}.jsonl").read_text().splitlines() if l.strip()]
+                latency = [r["latency_ms"] for r in records if r.get("latency_ms") is not None]
+                row = {"dbm": dbm, "y": y, "up_mbit": round(up, 2), "down_mbit": round(dn, 2), "frames": len(records),
+                       "with_latency": len(latency), "status": _count(r["status"] for r in records),
+                       "bytes_mean": round(float(np.mean([r["bytes"] for r in records])), 0) if records else None,
+                       "latency_ms_mean": round(float(np.mean(latency)), 1) if latency else None,
+                       "latency_ms_p50": round(float(np.percentile(latency, 50)), 1) if latency else None,
+                       "latency_ms_p95": round(float(np.percentile(latency, 95)), 1) if latency else None,
+                       "wall_s": round(time.monotonic() - started, 1)}
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
+    finally:
+        down(testbed.prefix, quiet=True)
+    result = {"vehicles": vehicles, "frames_per_vehicle": frames, "trace": str(trace_dir),
+              "detector": data_plane["detector"], "features": data_plane["features"],
+              "emulation": emulation.model_dump(mode="json"), "rows": rows,
+              "load_average": os.getloadavg()}
+    write_json_atomic(out_dir / "experiment.json", result)
+    (out_dir / "table.md").write_text(format_table(result) + "\n")
+    _plot(out_dir / "latency_vs_power.png", result)
+    return result
+
+
+def _count(values) -> dict:
+    out: dict = {}
+    for v in values:
+        out[v] = out.get(v, 0) + 1
+    return out
+
+
+def format_table(result: dict) -> str:
+    powers = sorted({r["dbm"] for r in result["rows"]})
+    ys = sorted({r["y"] for r in result["rows"]})
+    cell = {(r["dbm"], r["y"]): r for r in result["rows"]}
+    rates = {r["dbm"]: (r["up_mbit"], r["down_mbit"]) for r in result["rows"]}
+    head = "| y | " + " | ".join(f"{p:g} dBm ({rates[p][0]:.1f}/{rates[p][1]:.1f} Mbit/s)" for p in powers) + " |"
+    lines = [head, "|---|" + "---|" * len(powers)]
+    for y in ys:
+        cells = []
+        for p in powers:
+            r = cell.get((p, y))
+            cells.append("-" if r is None or r["latency_ms_p50"] is None else
+                         f"{r['latency_ms_p50']:.0f} / {r['latency_ms_p95']:.0f} (n={r['with_latency']})")
+        lines.append(f"| {y} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _plot(path: Path, result: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for y in sorted({r["y"] for r in result["rows"]}):
+        rows = sorted((r for r in result["rows"] if r["y"] == y and r["latency_ms_p50"] is not None),
+                      key=lambda r: r["dbm"])
+        ax.errorbar([r["dbm"] for r in rows], [r["latency_ms_p50"] for r in rows],
+                    yerr=[[0] * len(rows), [r["latency_ms_p95"] - r["latency_ms_p50"] for r in rows]],
+                    marker="o", capsize=3, label=f"y={y}")
+    ax.set_xlabel("emulated transmit power (dBm)")
+    ax.set_ylabel("latency (ms): median, bar to p95")
+    ax.set_yscale("log")
+    ax.set_title(f"LiveMap in the testbed: {result['vehicles']} vehicles, one edge")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
