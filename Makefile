@@ -3,8 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,train,dev
-# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
-DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
+# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); the
+# testbed (livemap-emu) needs iproute2's ip and tc, and iw for a real radio's transmit power.
+DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri iproute2 iw
 
 .PHONY: setup system-packages demo test bench models mutation clean
 
