@@ -147,7 +147,10 @@ def cmd_relay(args) -> int:
         raise EmuError("relay: give --map LISTEN=TARGET or --testbed P --vehicle K --ports ...")
     up = imp if args.direction in ("up", "both") else Impairment()
     down = imp if args.direction in ("down", "both") else Impairment()
-    return run_relay(maps, up, down, udp=args.udp, seed=args.seed, stats_path=args.stats)
+    try:
+        return run_relay(maps, up, down, udp=args.udp, seed=args.seed, stats_path=args.stats)
+    except OSError as exc:  # a port in use, an address not of this namespace
+        raise EmuError(f"relay: cannot listen ({exc})") from None
 
 
 def _split_map(text: str) -> tuple[str, str]:
