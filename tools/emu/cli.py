@@ -211,7 +211,8 @@ def cmd_experiment(args) -> int:
     if not all(0 <= y <= 4 for y in partitions):
         raise EmuError(f"--partitions {args.partitions}: y is 0..4")
     result = run_experiment(powers, partitions, vehicles=args.vehicles, frames=args.frames, out_dir=args.out,
-                            emulation=txpower.load_emulation(args.emulation_config, args.set))
+                            emulation=txpower.load_emulation(args.emulation_config, args.set),
+                            detector=args.detector)
     print(format_table(result))
     print(f"wrote {args.out / 'experiment.json'}, {args.out / 'table.md'}, {args.out / 'latency_vs_power.png'}")
     return 0
@@ -304,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--vehicles", type=int, default=4)
     exp.add_argument("--frames", type=int, default=20, help="per vehicle and run")
     exp.add_argument("--out", type=Path, default=Path("out/testbed-experiment"))
+    exp.add_argument("--detector", help="oracle (ground-truth boxes, no detector CPU) or an ONNX file; default the "
+                     "shipped detector")
     exp.add_argument("--emulation-config", type=Path)
     exp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     exp.set_defaults(func=cmd_experiment)

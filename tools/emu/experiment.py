@@ -29,7 +29,9 @@ from tools.emu.testbed import Testbed, down
 
 def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int = 4, frames: int = 20,
                    out_dir: Path = Path("out/testbed-experiment"), emulation: txpower.EmulationConfig | None = None,
-                   prefix: str | None = None) -> dict:
+                   prefix: str | None = None, detector: str | None = None) -> dict:
+    """``detector``: ``oracle`` takes the boxes from the trace's ground truth on the vehicles and the edge (no
+    detector's CPU: on a loaded machine the link's share of the latency shows); default the shipped one."""
     from tools.demo import ensure_trace
     from tools.evaluate import SHIPPED_DETECTOR, SHIPPED_VAE
     from tools.processes import EDGE, VEHICLE, Supervisor, trace_source
@@ -37,7 +39,9 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
     require_root("experiment")
     emulation = emulation or txpower.load_emulation(None)
     trace_dir = ensure_trace(vehicles, 10.0, progress=False)
-    data_plane = {"detector": str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle",
+    if detector is None:
+        detector = str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle"
+    data_plane = {"detector": detector,
                   "features": "vae" if SHIPPED_VAE.exists() else "none", "oracle_trace": str(trace_dir.resolve())}
     if SHIPPED_VAE.exists():
         data_plane["vae"] = str(SHIPPED_VAE)
