@@ -68,6 +68,10 @@ def _pings(testbed, port: int, n: int) -> list[float]:
         stop(client)
 
 
+def _low(rtts: list[float]) -> float:
+    return statistics.quantiles(rtts, n=10)[0]
+
+
 def test_the_relay_adds_the_delay_it_is_set_to(make_testbed):
     testbed = make_testbed(1, "rd")
     delay_ms = 20.0
@@ -78,13 +82,16 @@ def test_the_relay_adds_the_delay_it_is_set_to(make_testbed):
         relays.append(start_relay(testbed, 1, [7201], "--delay-ms", "0"))
         relays.append(start_relay(testbed, 1, [7202], "--delay-ms", str(delay_ms)))
         relays.append(start_relay(testbed, 1, [7203], "--delay-ms", str(delay_ms), "--direction", "up"))
-        base = statistics.median(_pings(testbed, 7201, 100))
-        both = statistics.median(_pings(testbed, 7202, 100))
-        up_only = statistics.median(_pings(testbed, 7203, 100))
+        base = _low(_pings(testbed, 7201, 100))
+        both = _low(_pings(testbed, 7202, 100))
+        up_only = _low(_pings(testbed, 7203, 100))
     finally:
         for proc in [*relays, echo]:
             stop(proc)
-    # the relay's own forwarding (both paths have it) cancels out: what remains is the delay it adds
+    # the relay's own forwarding (both paths have it) cancels out: what remains is the delay it adds. The 10th
+    # percentile, not the median: a round trip that sleeps 20-40 ms waits for the CPU when it wakes (the client,
+    # the relay and the echo server each), and on a loaded machine that adds milliseconds the relay did not add;
+    # a relay that delivered early would show here as much as one that delivered late
     assert abs((both - base) / 2 - delay_ms) <= DELAY_TOLERANCE_MS, (base, both)
     assert abs((up_only - base) - delay_ms) <= DELAY_TOLERANCE_MS, (base, up_only)
 

@@ -36,6 +36,9 @@ from pathlib import Path
 QUEUE_LIMIT_BYTES = 4 << 20  # per direction of a connection: reading pauses past it (the link's backpressure)
 READ_BYTES = 65536
 UDP_BUFFER_BYTES = 4 << 20
+# asyncio's epoll waits whole milliseconds, rounded up: wake half of one early and send what is due within it, so
+# that the delay is centred on the one set instead of late by up to 1 ms
+TIMER_SLACK_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -136,13 +139,13 @@ async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, sche
             while not queue:
                 arrived.clear()
                 await arrived.wait()
-            wait_s = queue[0][0] - loop.time()
+            wait_s = queue[0][0] - loop.time() - TIMER_SLACK_S
             if wait_s > 0:
                 await asyncio.sleep(wait_s)
-            now = loop.time()
+            due = loop.time() + TIMER_SLACK_S
             chunk = []
             end = False
-            while queue and queue[0][0] <= now:  # everything due goes out in one write
+            while queue and queue[0][0] <= due:  # everything due goes out in one write
                 _, segment = queue.popleft()
                 if segment is None:
                     end = True
