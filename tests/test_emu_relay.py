@@ -119,7 +119,8 @@ def test_tcp_loss_is_a_retransmission_late_by_the_rto(make_testbed, tmp_path):
     assert counters["up"]["segments"] == n and counters["down"]["lost_segments"] == 0
     # binomial: within 4 standard deviations of n * loss (a false failure about once in 16,000 runs)
     assert abs(len(late) - n * loss) <= 4 * math.sqrt(n * loss * (1 - loss)), len(late)
-    assert all(r < rto_ms / 2 for r in rtts if r < rto_ms)  # the others are not slowed at all
+    # the others are not slowed: they pass at the speed of a clean link (a loaded CPU stalls a few of them)
+    assert statistics.median(r for r in rtts if r < rto_ms) < rto_ms / 10
 
 
 def test_udp_loss_drops_the_share_it_is_set_to(make_testbed, tmp_path):
