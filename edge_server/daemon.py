@@ -36,16 +36,19 @@ import zmq
 from zmq.utils.monitor import recv_monitor_message
 
 from edge_server.control import ControlPlane
+from edge_server.metrics import EdgeMetrics
 from edge_server.notify import Notifier
 from edge_server.owner import MapOwner, Outgoing, Reply
 from edge_server.stats import LogLimiter, Stats
-from edge_server.stats_http import StatsServer, parse_host_port
+from edge_server.stats_http import parse_host_port
+from edge_server.web import ManagementServer, MapFeed
 from edge_server.workers import WorkerPool
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS
 from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
 from livemap.control import build_policy
 from livemap.limits import is_vehicle_id
+from livemap.logs import add_logging_arguments, configure_logging, fields
 from livemap.pipeline import DataPlane, data_plane_from_config
 
 log = logging.getLogger("livemap.edge")
@@ -65,7 +68,7 @@ class StartupError(RuntimeError):
 class EdgeDaemon:
     """The edge server: front end, FIFO, worker pool, map owner, broadcast."""
 
-    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO"):
+    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO", log_format: str = "text"):
         self.config = config
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
@@ -75,13 +78,16 @@ class EdgeDaemon:
         self.control = ControlPlane(build_policy(config.control.policy), config.control.interval_s,
                                     config.vehicle_timeout_s)
         self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
-        self.log_level = log_level
+        self.log_level, self.log_format = log_level, log_format
+        self.metrics = EdgeMetrics(self.stats, config.control.policy.type)
+        self.feed = MapFeed(self.epoch)  # what the live map page and /map.geojson read
+        self.owner.metrics = self.metrics
         self.stop_requested = False  # set by SIGTERM/SIGINT; the loop ends at its next turn
         self.limiter = LogLimiter(log)
         self.notifier = Notifier()
         self.ctx = zmq.Context()
         self.sockets: list[zmq.Socket] = []
-        self.http: StatsServer | None = None
+        self.http: ManagementServer | None = None
         self.pool: WorkerPool | None = None
         self.monitor: zmq.Socket | None = None
         self._tmpdir: str | None = None
@@ -114,22 +120,27 @@ class EdgeDaemon:
         self._tmpdir = tempfile.mkdtemp(prefix="livemap-edge-")
         self.pool = WorkerPool(self.ctx, f"ipc://{self._tmpdir}/workers", self.config.workers,
                                self.config.data_plane.model_dump_json(), self.owner.worker_done, self.stats,
-                               stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level)
+                               stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level,
+                               log_format=self.log_format)
         self.pool.start_all()
         self._wait_for_workers()
         if self.config.endpoints.stats_http:
             host, port = parse_host_port(self.config.endpoints.stats_http)
+            web = self.config.web
+            self.http = ManagementServer(host, port, self.stats, self.metrics, self.feed, web.max_connections,
+                                         web.idle_timeout_s, web.origin_wgs84, web.tiles_url)
             try:
-                self.http = StatsServer(host, port, self.stats)
+                self.http.start()
             except OSError as exc:
-                raise StartupError(f"cannot serve /stats on {host}:{port}: {exc}") from None
-            self.http.start()
+                raise StartupError(f"cannot serve the management endpoint on {host}:{port}: {exc}") from None
         self.poller = zmq.Poller()
         for sock in (self.upload, self.snapshots, self.pool.socket, self.monitor):
             self.poller.register(sock, zmq.POLLIN)
-        stats_at = f", /stats on http://{self.http.address[0]}:{self.http.address[1]}" if self.http else ""
+        stats_at = f", map page and /stats, /metrics on http://{self.http.address[0]}:{self.http.address[1]}/" \
+            if self.http else ""
         log.info("edge ready: epoch %s, uploads %s, deltas %s, snapshots %s, %d workers, features %s%s",
-                 self.epoch, ep.upload, ep.deltas, ep.snapshots, self.config.workers, self.kind, stats_at)
+                 self.epoch, ep.upload, ep.deltas, ep.snapshots, self.config.workers, self.kind, stats_at,
+                 extra=fields(event="ready"))
         self.notifier.notify("READY=1")
         self.notifier.notify(f"STATUS=ready, epoch {self.epoch}")
 
@@ -199,7 +210,9 @@ class EdgeDaemon:
 
     def reject(self, identity: bytes, exc: wire.WireError) -> None:
         self.stats.rejected(exc.reason)
-        self.limiter.warning(f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64], exc)
+        self.limiter.log(logging.WARNING, f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64],
+                         exc, extra=fields(event="message_rejected", reason=exc.reason,
+                                           vehicle_id=identity[:64].decode("ascii", "replace")))
 
     def _vehicle_id(self, identity: bytes) -> str:
         try:
@@ -221,7 +234,7 @@ class EdgeDaemon:
             self._reject_upload(identity, exc)
             raise
         if isinstance(msg, wire.Upload):
-            self.handle_upload(identity, vehicle_id, msg, now)
+            self.handle_upload(identity, vehicle_id, msg, now, wire_bytes=size)
         elif isinstance(msg, wire.ControlRequest):
             self.handle_control(identity, vehicle_id, msg, now)
         else:
@@ -238,10 +251,13 @@ class EdgeDaemon:
         if isinstance(frame_id, str) and len(frame_id) <= 256 and type(seq) is int and seq >= 0:
             self._send_result(identity, frame_id, seq, "rejected", exc.reason)
 
-    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float) -> None:
+    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float,
+                      wire_bytes: int = 0) -> None:
         if msg.vehicle_id != vehicle_id:
             self._send_result(identity, msg.frame_id, msg.seq, "rejected", "identity_mismatch")
             raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
+        header = msg.intermediate.header
+        self.metrics.upload(header["y"], wire_bytes, header.get("stage_ms"))
         self.send(self.owner.upload(identity, vehicle_id, msg, now))
 
     def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
@@ -292,6 +308,7 @@ class EdgeDaemon:
                 self.reply(out.identity, wire.encode(out.record))
             else:
                 self.deltas.send_multipart(wire.encode(out), copy=False)
+                self.feed.apply(out.delta)
 
     def _send_result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> None:
         out = self.owner.result(identity, frame_id, upload_seq, status, reason)
@@ -311,7 +328,8 @@ class EdgeDaemon:
             self.notifier.notify("STATUS=" + self.stats.status_line())
             for vid, v in self.stats.expire_vehicles(now, self.config.vehicle_timeout_s):
                 log.info("vehicle %s silent for %.0f s: gone (%d frames, %d applied, %d dropped)", vid,
-                         now - v.last_seen_s, v.frames, v.applied, v.dropped)
+                         now - v.last_seen_s, v.frames, v.applied, v.dropped,
+                         extra=fields(event="vehicle_gone", vehicle_id=vid))
 
     # -------------------------------------------------------------------------------- shut down
 
@@ -353,14 +371,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                         help="override one configuration key (dotted, e.g. endpoints.upload=tcp://*:6000)")
     parser.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_logging_arguments(parser)
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    logging.basicConfig(level=args.log_level, stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(PROG, args.log_level, args.log_format)
     source = args.config or "<defaults>"
     try:
         config = load_config(args.config, EdgeConfig, args.set)
@@ -378,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:  # a model or trace the configuration names is missing or wrong
         print(f"{PROG}: error: {source}: data_plane: {exc}", file=sys.stderr)
         return 2
-    daemon = EdgeDaemon(config, plane, log_level=args.log_level)
+    daemon = EdgeDaemon(config, plane, log_level=args.log_level, log_format=args.log_format)
     signal.signal(signal.SIGTERM, daemon.stop)
     signal.signal(signal.SIGINT, daemon.stop)
     try:

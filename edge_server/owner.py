@@ -20,6 +20,7 @@ from edge_server.frames import Answer, FrameQueue, Pending, WorkerOutcome, Worke
 from edge_server.stats import LogLimiter, Stats
 from livemap import wire
 from livemap.config import EdgeConfig
+from livemap.logs import fields
 from livemap.map import FEATURE_LATENT, LiveMap
 from livemap.pipeline import DataPlane, PipelineError
 
@@ -47,6 +48,7 @@ class MapOwner:
         self.stats = stats
         self.limiter = LogLimiter(log)
         stats.set_owner_counters(plane_counters(plane))
+        self.metrics = None  # an EdgeMetrics: the daemon's (the owner's tests need none)
 
     def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
         return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch))
@@ -117,10 +119,13 @@ class MapOwner:
             delta = self.live.apply(o.obs, o.proposals, o.proposals_version)
             self.stats.count("deltas_published")
             self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters)
+            if self.metrics is not None:
+                self.metrics.applied(p.y, o.stage_ms, time.monotonic() - p.received_s)
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),
                     self.result(p.identity, p.frame_id, p.upload_seq, "applied", None)]
         self.stats.dropped(p.vehicle_id, answer.reason)
         if answer.reason != "queue_full":  # logged where it happens, with the queue's length
-            self.limiter.warning(f"drop:{answer.reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id,
-                                 answer.reason)
+            self.limiter.log(logging.WARNING, f"drop:{answer.reason}", "frame %s from %s dropped: %s", p.frame_id,
+                             p.vehicle_id, answer.reason, extra=fields(event="frame_dropped", vehicle_id=p.vehicle_id,
+                                                                       frame_id=p.frame_id, reason=answer.reason))
         return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", answer.reason)]

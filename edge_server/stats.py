@@ -169,14 +169,15 @@ class LogLimiter:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def log(self, level: int, key: str, msg: str, *args, exc_info: bool = False) -> None:
+    def log(self, level: int, key: str, msg: str, *args, exc_info: bool = False, extra: dict | None = None) -> None:
         now = time.monotonic()
         if now - self._last.get(key, -1e9) < self.every_s:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
             return
         self._last[key] = now
         more = self._suppressed.pop(key, 0)
-        self.logger.log(level, msg + (f" (and {more} more like it since)" if more else ""), *args, exc_info=exc_info)
+        self.logger.log(level, msg + (f" (and {more} more like it since)" if more else ""), *args, exc_info=exc_info,
+                        extra=extra)
 
     def warning(self, key: str, msg: str, *args) -> None:
         self.log(logging.WARNING, key, msg, *args)

@@ -37,6 +37,7 @@ from edge_server.frames import WorkerOutcome
 from edge_server.stats import LogLimiter
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS, Limits
+from livemap.logs import LOG_FORMATS, configure_logging
 from livemap.pipeline import Intermediate, PipelineError
 
 log = logging.getLogger("livemap.edge.workers")
@@ -127,9 +128,10 @@ def worker_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data-plane", required=True, help="DataPlaneConfig as JSON")
     parser.add_argument("--parent-pid", type=int, required=True)
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--log-format", default="text", choices=LOG_FORMATS)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format=f"%(asctime)s %(levelname)s worker {args.identity}: %(message)s")
+    configure_logging("livemap-edge", args.log_level.upper(), args.log_format,
+                      text_format=f"%(asctime)s %(levelname)s worker {args.identity}: %(message)s")
     return run_worker(args.connect, args.identity, args.data_plane, args.parent_pid)
 
 
@@ -172,13 +174,13 @@ class WorkerPool:
 
     def __init__(self, ctx: zmq.Context, endpoint: str, count: int, data_plane_json: str,
                  on_done: Callable[[int, WorkerOutcome], None], stats, stall_s: float,
-                 log_level: str = "INFO"):
+                 log_level: str = "INFO", log_format: str = "text"):
         self.endpoint = endpoint
         self.data_plane_json = data_plane_json
         self.on_done = on_done
         self.stats = stats
         self.stall_s = stall_s
-        self.log_level = log_level
+        self.log_level, self.log_format = log_level, log_format
         self.socket = ctx.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.LINGER, 0)
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a send to a vanished worker raises, never vanishes
@@ -199,7 +201,8 @@ class WorkerPool:
         w.ready, w.restart_at_s, w.started_s = False, None, time.monotonic()
         cmd = [sys.executable, "-m", "edge_server.workers", "--connect", self.endpoint,
                "--identity", w.identity.decode(), "--data-plane", self.data_plane_json,
-               "--parent-pid", str(os.getpid()), "--log-level", self.log_level]
+               "--parent-pid", str(os.getpid()), "--log-level", self.log_level,
+               "--log-format", self.log_format]
         try:
             w.process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
         except OSError as exc:

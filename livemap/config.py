@@ -506,13 +506,15 @@ class VehicleEndpoints(StrictModel):
     upload: str = Field("tcp://127.0.0.1:5555", description="edge ROUTER: uploads, control, heartbeats")
     deltas: str = Field("tcp://127.0.0.1:5556", description="edge PUB: map deltas")
     snapshots: str = Field("tcp://127.0.0.1:5557", description="edge ROUTER: snapshots")
+    metrics_http: str = Field("", description="host:port of this vehicle's Prometheus GET /metrics ('' off)")
 
 
 class EdgeEndpoints(StrictModel):
     upload: str = "tcp://*:5555"
     deltas: str = "tcp://*:5556"
     snapshots: str = "tcp://*:5557"
-    stats_http: str = Field("127.0.0.1:8088", description="host:port of GET /stats ('' to disable)")
+    stats_http: str = Field("127.0.0.1:8088", description="host:port of the management endpoint: the live map "
+                            "page /, /ws, /stats, /metrics, /map.geojson ('' to disable)")
 
 
 class TraceSourceConfig(StrictModel):
@@ -569,6 +571,25 @@ class VehicleConfig(StrictModel):
     control: VehicleControlConfig = VehicleControlConfig()
 
 
+class WebConfig(StrictModel):
+    """The edge's management endpoint (``endpoints.stats_http``; edge_server.web)."""
+
+    max_connections: int = Field(64, ge=1, le=10_000, description="open HTTP/WebSocket requests; more get 503")
+    idle_timeout_s: float = Field(15.0, gt=0.0, le=3600.0, description="idle keep-alive connections closed after")
+    origin_wgs84: tuple[float, float, float] | None = Field(
+        None, description="[latitude, longitude, altitude_m] of the map's local (east, north, up) origin: "
+        "/map.geojson in longitude/latitude; None: local metres")
+    tiles_url: str | None = Field(None, max_length=512, description="an optional map tile URL template the page "
+                                  "may show under the map (with origin_wgs84); nothing is fetched by the edge")
+
+    @field_validator("origin_wgs84")
+    @classmethod
+    def _origin_in_range(cls, value):
+        if value is not None and not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180 and -1e4 <= value[2] <= 1e5):
+            raise ValueError("latitude must be -90..90, longitude -180..180, altitude -1e4..1e5 m")
+        return value
+
+
 class EdgeConfig(StrictModel):
     """``livemap-edge``: the edge server."""
 
@@ -581,3 +602,4 @@ class EdgeConfig(StrictModel):
     control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
+    web: WebConfig = WebConfig()

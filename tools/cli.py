@@ -116,13 +116,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from livemap.onnx_model import ModelError
     from tools.evaluate import EvalConfig, evaluate, format_result
 
+    from livemap.exports import parse_origin
+
     config = load_config(args.config, EvalConfig, args.set)
     if args.partition not in range(5):
         raise ConfigError(f"--partition must be 0..4, got {args.partition}")
     try:
+        origin = parse_origin(args.origin) if args.origin else None
+    except ValueError as exc:
+        raise ConfigError(f"--origin: {exc}") from None
+    try:
         result = evaluate(args.trace, detector=args.detector, features=args.features, partition=args.partition,
                           vae_path=args.vae, config=config, export_tracks=args.export_tracks,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, tracks_format=args.tracks_format, origin=origin)
     except ModelError as exc:
         raise ConfigError(str(exc)) from None
     print(format_result(result))
@@ -339,7 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a setting, e.g. map.ttl_s=2 (repeatable)")
     ev.add_argument("--json", metavar="PATH", help="write the results as JSON")
-    ev.add_argument("--export-tracks", metavar="PATH", help="CSV of every map object at every time step")
+    ev.add_argument("--export-tracks", metavar="PATH", help="every map object at every time step (livemap.exports)")
+    ev.add_argument("--tracks-format", choices=("csv", "mot", "geojson"),
+                    help="csv (t_s, id, cls, x_m, ...), mot (MOTChallenge-style) or geojson; default by the "
+                         "path's suffix: .geojson/.json geojson, .txt mot, else csv")
+    ev.add_argument("--origin", metavar="LAT,LON[,ALT]",
+                    help="WGS84 origin of the map's local east-north-up metres: GeoJSON in longitude/latitude")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_eval)
 

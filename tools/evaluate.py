@@ -25,7 +25,6 @@ What is scored
 
 from __future__ import annotations
 
-import csv
 import heapq
 import math
 import time
@@ -41,6 +40,7 @@ from livemap import wire
 from livemap.classes import CLASS_NAMES
 from livemap.config import DataPlaneConfig, DetectionConfig, MapConfig, StrictModel
 from livemap.detection import OracleDetector
+from livemap.exports import TrackExport
 from livemap.map import LiveMap, LocalMapReplica, reported_view
 from livemap.pipeline import DataPlane, data_plane_from_config, oracle_detect
 from livemap.trace import observable, open_trace
@@ -152,19 +152,10 @@ def world_objects(trace) -> dict[float, Mapping]:
     return {s["t_s"]: s["objects"] for s in trace.steps()}
 
 
-def write_tracks_header(writer) -> None:
-    writer.writerow(["t_s", "id", "cls", "x_m", "y_m", "z_m", "last_seen_s"])
-
-
-def write_tracks(writer, t_s: float, states) -> None:
-    for s in states:
-        writer.writerow([f"{t_s:.3f}", s.id, CLASS_NAMES[s.cls], f"{s.position_m[0]:.3f}", f"{s.position_m[1]:.3f}",
-                         f"{s.position_m[2]:.3f}", f"{s.last_seen_s:.3f}"])
-
-
 def evaluate(trace_dir, detector: str | None = None, features: str | None = None, partition: int = 3,
              vae_path: str | None = None, config: EvalConfig | None = None, export_tracks: str | None = None,
-             progress: bool = False) -> dict:
+             progress: bool = False, tracks_format: str | None = None,
+             origin: tuple[float, float, float] | None = None) -> dict:
     from tqdm import tqdm
 
     config = config or EvalConfig()
@@ -180,17 +171,15 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     bytes_shipped = bytes_raw = frames = 0
     steps: list[_Step] = []
     stage_s = Counter()
-    tracks = open(export_tracks, "w", newline="") if export_tracks else None
-    writer = csv.writer(tracks) if tracks else None
-    if writer:
-        write_tracks_header(writer)
+    # livemap.exports: this project's CSV, MOTChallenge-style CSV or GeoJSON (by format or the path's suffix)
+    tracks = TrackExport(export_tracks, tracks_format, origin) if export_tracks else None
     started = time.perf_counter()
 
     def close_step(t_s: float) -> None:
         states = live.objects()
         steps.append(make_step(t_s, truth.get(t_s, []), states, world.get(t_s), config.map))
-        if writer:
-            write_tracks(writer, t_s, states)
+        if tracks:
+            tracks.add(t_s, states)
 
     current_t = None
     n_frames_total = sum(len(trace.frame_records(v)) for v in trace.vehicles)
