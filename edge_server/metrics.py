@@ -19,7 +19,7 @@ CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 class EdgeMetrics:
     def __init__(self, stats: Stats, policy: str):
         self.stats, self.policy = stats, policy
-        self.registry = CollectorRegistry(auto_describe=True)
+        self.registry = CollectorRegistry()  # no auto_describe: collect() needs the daemon built
         self.registry.register(CallbackCollector(self._families))
         self.vehicle = FrameMetrics(self.registry, "vehicle")  # stage times and bytes as uploads report them
         self.edge_stage_seconds = Histogram(f"{NAMESPACE}_edge_stage_seconds", "time the edge's stages took on an "

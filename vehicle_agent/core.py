@@ -20,6 +20,7 @@ import numpy as np
 from livemap import wire
 from livemap.config import VehicleConfig
 from livemap.control import ChannelQuality, Chooser, EdgeChooser, Hardware, VehicleReport
+from livemap.logs import fields
 from livemap.map import LocalMapReplica
 from vehicle_agent.control import ControlClient
 from vehicle_agent.ledger import FrameLedger, FrameRecord
@@ -105,7 +106,8 @@ class VehicleCore:
     def _heard_on_upload(self, epoch: str | None, now_ns: int) -> list:
         """An answer on the upload connection: the edge serves us. DOWN -> SYNCING; a new epoch -> resync."""
         if self.link.heard(_s(now_ns)):
-            log.info("edge heard at %s: resynchronising (snapshot requested)", self.config.endpoints.upload)
+            log.info("edge heard at %s: resynchronising (snapshot requested)", self.config.endpoints.upload,
+                     extra=fields(event="edge_heard"))
             self.control.reset(_s(now_ns))
             return [Notify("STATUS=edge heard: resynchronising"), *self._snapshot(self.sync.request())]
         return self._snapshot(self.sync.on_edge_epoch(epoch))
@@ -127,7 +129,7 @@ class VehicleCore:
         self.ledger.on_snapshot(arrival_ns, self.sync.covers)  # applied frames whose delta we missed
         if not self.sync.pending and self.link.synchronised():
             log.info("edge up: epoch %s, map version %d, %d objects", msg.epoch, self.replica.version,
-                     len(self.replica.states))
+                     len(self.replica.states), extra=fields(event="edge_up"))
             actions.append(Notify(f"STATUS=edge up (epoch {msg.epoch}); y={self.control.y}"))
         return actions
 
@@ -170,7 +172,8 @@ class VehicleCore:
             self.sync.request_sent(ok, _s(now_ns))
 
     def go_down(self, why: str) -> list:
-        log.warning("edge down (%s): processing locally; %d frames in flight lost", why, self.ledger.in_flight())
+        log.warning("edge down (%s): processing locally; %d frames in flight lost", why, self.ledger.in_flight(),
+                    extra=fields(event="edge_down", reason=why))
         self.link.go_down()
         self.sync.reset()
         self.ledger.abandon("edge_down")

@@ -37,6 +37,8 @@ import zmq
 from livemap import wire
 from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
 from livemap.control import build_chooser
+from livemap.logs import add_logging_arguments, configure_logging, fields
+from livemap.metrics import serve
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
 from livemap.sources import FrameSource, open_frame_source
@@ -45,6 +47,7 @@ from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, UP
 from vehicle_agent.local import LocalFallback
+from vehicle_agent.metrics import VehicleMetrics
 from vehicle_agent.notify import Notifier
 from vehicle_agent.pacing import Pacer
 from vehicle_agent.platform import probe_channel, probe_hardware
@@ -79,7 +82,9 @@ class VehicleAgent:
                 raise SetupError(f"records: cannot write {config.records} ({exc})") from None
         kind, dim = plane.extraction.kind, plane.extraction.latent_dim
         control = config.control
-        self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self.records,
+        self.metrics = VehicleMetrics(config.vehicle_id, lambda: dict(self.all_counters()), self._metrics_state)
+        self.metrics_server = None
+        self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self._record,
                                 build_chooser(control.chooser), probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
@@ -99,6 +104,27 @@ class VehicleAgent:
         self.poller = zmq.Poller()
         for sock in self.expected:
             self.poller.register(sock, zmq.POLLIN)
+
+    def _record(self, record: dict) -> None:
+        """A frame's record: to the records file (if any) and into the metrics."""
+        if self.records is not None:
+            self.records(record)
+        self.metrics.record(record)
+
+    def _metrics_state(self) -> dict:
+        core = self.core
+        return {"edge_up": core.link.up, "in_flight": core.ledger.in_flight(),
+                "replica_objects": len(core.replica.states), "replica_version": core.replica.version,
+                "x": core.control.x, "y": core.control.y}
+
+    def serve_metrics(self) -> None:
+        address = self.config.endpoints.metrics_http
+        if address:
+            try:
+                self.metrics_server, _ = serve(self.metrics.registry, address, f"vehicle {self.config.vehicle_id}")
+            except (OSError, ValueError) as exc:
+                self.close()
+                raise SetupError(f"endpoints.metrics_http: cannot serve /metrics on {address!r} ({exc})") from None
 
     def _socket(self, kind: int, endpoint: str, key: str, identity: bytes | None = None) -> zmq.Socket:
         sock = self.ctx.socket(kind)
@@ -269,7 +295,8 @@ class VehicleAgent:
         self.counters["rejected"] += 1
         self.counters[key] += 1
         if self.counters[key] % 100 == 1:
-            log.warning("rejected a message from the edge (%s; %d so far)", detail, self.counters[key])
+            log.warning("rejected a message from the edge (%s; %d so far)", detail, self.counters[key],
+                        extra=fields(event="message_rejected", reason=key))
 
     def _publish(self, actions: list) -> None:
         for action in actions:
@@ -311,6 +338,10 @@ class VehicleAgent:
         if self.records is not None:
             self.records.close()
             self.records = None
+        if self.metrics_server is not None:
+            self.metrics_server.shutdown()
+            self.metrics_server.server_close()
+            self.metrics_server = None
 
     def all_counters(self) -> dict[str, int]:
         """The daemon's counters with the data plane's and the local map's."""
@@ -353,6 +384,7 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
             agent = VehicleAgent(config, source, plane, live_source=source.live)
+            agent.serve_metrics()
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:
@@ -373,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a configuration key (repeatable), e.g. --set partition=2")
     parser.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    add_logging_arguments(parser)
     return parser
 
 
@@ -383,8 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.print_config:
             print(dump_config(config), end="")
             return 0
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format=f"{PROG} {config.vehicle_id}: %(levelname)s %(message)s")
+        configure_logging(PROG, args.log_level, args.log_format, vehicle_id=config.vehicle_id,
+                          text_format=f"{PROG} {config.vehicle_id}: %(levelname)s %(message)s")
         return run(config, args.config)
     except (ConfigError, SetupError) as exc:
         print(f"{PROG}: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
