@@ -3,8 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,train,dev
-# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
-DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
+# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); the live
+# map page's browser test drives Debian's headless Chromium.
+DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver
 
 .PHONY: setup system-packages demo test bench models mutation clean
 
