@@ -3,7 +3,7 @@ endpoints:
   upload: tcp://*:5555        # vehicles' DEALER sockets connect here
   deltas: tcp://*:5556        # map deltas are published here
   snapshots: tcp://*:5557
-  stats_http: 127.0.0.1:8088  # GET /stats
+  stats_http: 127.0.0.1:8088  # the live map page /, /stats, /metrics, /map.geojson (docs/operations.md)
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
@@ -22,3 +22,7 @@ data_plane:
   vae: /opt/livemap/models/vae_encoder.onnx
 map:
   ttl_s: 1.0
+web:                          # the management endpoint (edge_server.web)
+  max_connections: 64
+  idle_timeout_s: 15.0
+  origin_wgs84: null          # [lat, lon, alt_m] of the map's origin: /map.geojson in WGS84

@@ -14,6 +14,7 @@ endpoints:
   upload: tcp://edge.local:5555
   deltas: tcp://edge.local:5556
   snapshots: tcp://edge.local:5557
+  metrics_http: 127.0.0.1:9101  # Prometheus GET /metrics (docs/operations.md); '' off
 data_plane:
   detector: /opt/livemap/models/detector.onnx
   detection:

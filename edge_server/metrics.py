@@ -21,7 +21,9 @@ class EdgeMetrics:
         self.stats, self.policy = stats, policy
         self.registry = CollectorRegistry()  # no auto_describe: collect() needs the daemon built
         self.registry.register(CallbackCollector(self._families))
-        self.vehicle = FrameMetrics(self.registry, "vehicle")  # stage times and bytes as uploads report them
+        # the vehicles' stage times and the wire bytes as each upload reports them (a vehicle's own /metrics has
+        # the same by frame record, livemap_vehicle_*)
+        self.vehicle = FrameMetrics(self.registry, "edge_upload")
         self.edge_stage_seconds = Histogram(f"{NAMESPACE}_edge_stage_seconds", "time the edge's stages took on an "
                                             "applied frame (a worker's or the map owner's)", ["y"],
                                             buckets=LATENCY_BUCKETS_S, registry=self.registry)
@@ -62,7 +64,7 @@ class EdgeMetrics:
         yield gauge("vehicles_alive", "vehicles heard from within vehicle_timeout_s",
                     sum(1 for v in vehicles.values() if v["alive"]))
         for field, doc in (("frames", "valid uploads"), ("applied", "frames applied"), ("dropped", "frames dropped")):
-            yield counter(f"vehicle_{field}_total", f"{doc} per vehicle", labels={"vehicle_id": ""},
+            yield counter(f"edge_vehicle_{field}_total", f"{doc} per vehicle", labels={"vehicle_id": ""},
                           samples=(((vid,), v[field]) for vid, v in vehicles.items()))
         workers = s["workers"]
         yield counter("worker_restarts_total", "worker restarts, per worker slot", labels={"worker": ""},

@@ -10,7 +10,8 @@
 * MOTChallenge-style CSV (what tracking tools such as py-motmetrics and TrackEval read): one line per object per
   time step, ``frame, id, bb_left, bb_top, bb_width, bb_height, conf, x, y, z``; ``frame`` counts time steps from
   1, the "box" is the object's ground footprint in the map's x/y metres (its class's typical width and length,
-  axis-aligned), and ``x, y, z`` are its world position in metres (the MOT 3D fields).
+  axis-aligned; its corner written 1-based as MOT's are, so a MOT reader that subtracts 1 gets metres), and
+  ``x, y, z`` are its world position in metres (the MOT 3D fields).
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ class TrackExport:
                                        f"{s.last_seen_s:.3f}"])
             elif self.fmt == "mot":
                 length_m, width_m = CLASS_FOOTPRINT_M[CLASS_NAMES[s.cls]]
-                self._writer.writerow([self.steps, s.id, f"{x - width_m / 2:.3f}", f"{y - length_m / 2:.3f}",
+                # MOT boxes are 1-based (readers such as py-motmetrics subtract 1): + 1 so that they read metres
+                self._writer.writerow([self.steps, s.id, f"{x - width_m / 2 + 1:.3f}", f"{y - length_m / 2 + 1:.3f}",
                                        f"{width_m:.3f}", f"{length_m:.3f}", f"{s.confidence:.4f}", f"{x:.3f}",
                                        f"{y:.3f}", f"{z:.3f}"])
             else:

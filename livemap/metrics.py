@@ -11,11 +11,15 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterable, Mapping
 
-from prometheus_client import CollectorRegistry, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Histogram, disable_created_metrics, start_http_server
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 log = logging.getLogger("livemap.metrics")
+
+# No ``*_created`` series beside every counter and histogram: they double the output and dashboards do not use
+# them (the daemon's uptime is livemap_uptime_seconds).
+disable_created_metrics()
 
 NAMESPACE = "livemap"
 # Seconds: a stage takes milliseconds, a frame's end-to-end latency up to a few seconds (the 1 s deadline).
@@ -60,7 +64,7 @@ class FrameMetrics:
 
     def __init__(self, registry: CollectorRegistry, side: str):
         self.stage_seconds = Histogram(f"{NAMESPACE}_{side}_stage_seconds",
-                                       f"time the {side}'s pipeline stages took per frame", ["stage", "y"],
+                                       "time a frame's pipeline stages took (a vehicle's)", ["stage", "y"],
                                        buckets=LATENCY_BUCKETS_S, registry=registry)
         self.frame_bytes = Histogram(f"{NAMESPACE}_{side}_frame_bytes", "bytes of one frame's upload on the wire",
                                      ["y"], buckets=BYTES_BUCKETS, registry=registry)

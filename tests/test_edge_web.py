@@ -78,14 +78,14 @@ def test_metrics_agree_with_stats_and_count_each_upload(edge, client):
     for reason, n in stats["messages_rejected"].items():
         assert m[("livemap_messages_rejected_total", (("reason", reason),))] == n
     assert m[("livemap_map_objects", ())] == stats["map"]["objects"]
-    assert m[("livemap_vehicle_applied_total", (("vehicle_id", VEHICLE),))] == stats["vehicles"][VEHICLE]["applied"]
+    assert m[("livemap_edge_vehicle_applied_total", (("vehicle_id", VEHICLE),))] == stats["vehicles"][VEHICLE]["applied"]
     # the three y=3 uploads: three more bytes observations and three more residence observations
-    key = ("livemap_vehicle_frame_bytes_count", (("y", "3"),))
+    key = ("livemap_edge_upload_frame_bytes_count", (("y", "3"),))
     assert m[key] - before.get(key, 0) == 3
     key = ("livemap_edge_residence_seconds_count", (("y", "3"),))
     assert m[key] - before.get(key, 0) == 3
     # a y=3 upload carries the vehicle's stage times: detect, project, extract observed per stage
-    assert m[("livemap_vehicle_stage_seconds_count", (("stage", "detect"), ("y", "3")))] >= 3
+    assert m[("livemap_edge_upload_stage_seconds_count", (("stage", "detect"), ("y", "3")))] >= 3
 
 
 def test_map_geojson_is_valid_and_matches_a_snapshot(edge, client):

@@ -143,6 +143,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
             launched_s = time.monotonic()
             supervisor.start(EDGE, edge_config).wait_ready()
             edge_startup_s = time.monotonic() - launched_s
+            print(f"livemap demo: the live map is at http://127.0.0.1:{ports.http}/ while the demo runs",
+                  file=sys.stderr)
             latent_dim = 0
             if data_plane["features"] == "vae":
                 from livemap.features import VaeEncoder
