@@ -8,8 +8,15 @@ installs Debian's ``chromium`` and ``chromium-driver``: the Makefile's DEBIAN_PA
 
 from __future__ import annotations
 
+import math
+import re
 import shutil
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+
+import cv2
+import numpy as np
 
 import pytest
 import zmq
@@ -98,3 +105,53 @@ def test_the_page_shows_the_map_follows_deltas_and_survives_an_edge_restart(brow
         browser.save_screenshot(str(out / "page-after-restart.png"))
     client.close()
     assert Path(out / "page.png").stat().st_size > 10_000
+
+
+class _TileServer(BaseHTTPRequestHandler):
+    """A user's tile server: one grey 256 x 256 PNG for every /z/x/y.png, and the paths asked for."""
+
+    png = cv2.imencode(".png", np.full((256, 256, 3), 200, np.uint8))[1].tobytes()
+    asked: list[str] = []
+
+    def do_GET(self):
+        type(self).asked.append(self.path)
+        self.send_response(200)
+        self.send_header("Content-Type", "image/png")
+        self.send_header("Content-Length", str(len(self.png)))
+        self.end_headers()
+        self.wfile.write(self.png)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_the_page_draws_tiles_around_the_configured_origin(browser, tmp_path):
+    tile_server = ThreadingHTTPServer(("127.0.0.1", 0), _TileServer)
+    threading.Thread(target=tile_server.serve_forever, daemon=True).start()
+    lat0, lon0 = 48.137, 11.575
+    ports = LoopbackPorts.allocate()
+    config = {"endpoints": ports.edge_endpoints(), "workers": 1,
+              "web": {"origin_wgs84": [lat0, lon0, 520.0],
+                      "tiles_url": f"http://127.0.0.1:{tile_server.server_address[1]}/{{z}}/{{x}}/{{y}}.png"},
+              "data_plane": {"detector": "oracle", "oracle_trace": str(write_oracle_trace(tmp_path / "trace", 2))}}
+    client = Client()
+    try:
+        with Supervisor(tmp_path) as supervisor:
+            edge = supervisor.start(EDGE, config).wait_ready(60.0)
+            dealer = client.socket(zmq.DEALER, ports.vehicle_endpoints()["upload"], VEHICLE.encode())
+            client.index += 1
+            frame_id, _ = client.upload(dealer, make_frame(client.index), 3)
+            assert recv_results(dealer, 1)[frame_id]["status"] == "applied", edge.log(3000)
+            browser.get(f"http://127.0.0.1:{ports.http}/")
+            wait_until(lambda: page_state(browser) and page_state(browser)["objects"] >= 1, WAIT_S, "the map shown")
+            wait_until(lambda: _TileServer.asked, WAIT_S, "the page asking the tile server for tiles")
+    finally:
+        client.close()
+        tile_server.shutdown()
+    # every tile asked for is one around the origin at its zoom (the map here spans metres around it)
+    for path in _TileServer.asked:
+        z, x, y = (int(v) for v in re.fullmatch(r"/(\d+)/(\d+)/(\d+)\.png", path).groups())
+        n = 2 ** z
+        x0 = math.floor((lon0 + 180) / 360 * n)
+        y0 = math.floor((1 - math.asinh(math.tan(math.radians(lat0))) / math.pi) / 2 * n)
+        assert abs(x - x0) <= 2 and abs(y - y0) <= 2 and z >= 15, (path, x0, y0)

@@ -38,6 +38,7 @@ function setConnection(how) {
 function onMessage(msg) {
   if (msg.type === "hello") {
     state.epoch = msg.epoch; text("epoch", msg.epoch);
+    tiles.origin = msg.origin_wgs84; tiles.url = msg.tiles_url;
   } else if (msg.type === "snapshot") {
     state.objects = new Map(msg.objects.map((o) => [o.id, o]));
     state.version = msg.version; state.awaitingSnapshot = false; state.snapshots += 1;
@@ -81,8 +82,60 @@ function toScreen(x, y) {  // world x right, world y up
   return [canvas.width / 2 + (x - view.cx) * view.scale, canvas.height / 2 - (y - view.cy) * view.scale];
 }
 
+// Optional background tiles (web.tiles_url with web.origin_wgs84): slippy-map tiles in Web Mercator, placed
+// by a local equirectangular approximation around the origin (metres per degree at its latitude), which is
+// well within a pixel over a city-sized map.
+const tiles = { origin: null, url: null, cache: new Map(), requested: 0 };
+const EARTH_M = 6378137;
+state.tiles = tiles;
+
+function toLocal(lat, lon) {
+  const [lat0, lon0] = tiles.origin, k = Math.PI / 180 * EARTH_M;
+  return [(lon - lon0) * k * Math.cos(lat0 * Math.PI / 180), (lat - lat0) * k];
+}
+
+function toLatLon(x, y) {
+  const [lat0, lon0] = tiles.origin, k = Math.PI / 180 * EARTH_M;
+  return [lat0 + y / k, lon0 + x / (k * Math.cos(lat0 * Math.PI / 180))];
+}
+
+function tileLatLon(z, x, y) {  // the north-west corner of tile (x, y) at zoom z
+  const n = 2 ** z, lon = x / n * 360 - 180;
+  const lat = Math.atan(Math.sinh(Math.PI * (1 - 2 * y / n))) * 180 / Math.PI;
+  return [lat, lon];
+}
+
+function drawTiles() {
+  if (!tiles.origin || !tiles.url) return;
+  const metresPerPixel = 1 / view.scale, lat0 = tiles.origin[0];
+  const z = Math.max(0, Math.min(19, Math.round(Math.log2(156543.03 * Math.cos(lat0 * Math.PI / 180) / metresPerPixel))));
+  const n = 2 ** z;
+  const [north, west] = toLatLon(view.cx - canvas.width / 2 / view.scale, view.cy + canvas.height / 2 / view.scale);
+  const [south, east] = toLatLon(view.cx + canvas.width / 2 / view.scale, view.cy - canvas.height / 2 / view.scale);
+  const tx = (lon) => Math.floor((lon + 180) / 360 * n);
+  const ty = (lat) => Math.floor((1 - Math.asinh(Math.tan(lat * Math.PI / 180)) / Math.PI) / 2 * n);
+  for (let x = tx(west); x <= tx(east); x++) {
+    for (let y = ty(north); y <= ty(south); y++) {
+      if (x < 0 || y < 0 || x >= n || y >= n) continue;
+      const key = `${z}/${x}/${y}`;
+      let img = tiles.cache.get(key);
+      if (!img) {
+        img = new Image();
+        img.onload = () => draw();
+        img.src = tiles.url.replace("{z}", z).replace("{x}", x).replace("{y}", y);
+        tiles.cache.set(key, img); tiles.requested += 1;
+      }
+      if (!img.complete || !img.naturalWidth) continue;
+      const [sx0, sy0] = toScreen(...toLocal(...tileLatLon(z, x, y)));
+      const [sx1, sy1] = toScreen(...toLocal(...tileLatLon(z, x + 1, y + 1)));
+      ctx.drawImage(img, sx0, sy0, sx1 - sx0, sy1 - sy0);
+    }
+  }
+}
+
 function draw() {
   ctx.clearRect(0, 0, canvas.width, canvas.height);
+  drawTiles();
   drawGrid();
   for (const v of state.vehicles) drawVehicle(v);
   ctx.font = "11px system-ui, sans-serif";
