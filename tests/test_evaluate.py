@@ -28,12 +28,16 @@ def test_oracle_map_scores(small_trace, tmp_path):
     assert result["map_objects_created"] == expected["objects"]
     assert {c: (r["ground_truth"], r["misses"], r["detected_ratio"]) for c, r in result["per_class"].items()} == \
         {c: (n, expected["misses"][c], 1.0) for c, n in expected["truth"].items()}
-    # Position errors, measured (this trace, this machine: RMSE to the box 0.0024 m, MOTP 0.0005 m, to the
-    # box's centre 0.1607 m), with a margin for another renderer's depth. Without robust_depth's trim the
-    # RMSE was 0.159 m.
+    # Position errors, measured (this trace, this machine: RMSE to the box 0.0024 m, MOTP 0.126 m to the centre
+    # (the headline, the paper's criterion) and 0.0005 m to the box, RMSE to the centre 0.1607 m), with a margin
+    # for another renderer's depth. Without robust_depth's trim the RMSE to the box was 0.159 m.
+    assert result["criterion"] == "centre"
     assert result["rmse_m"] == pytest.approx(0.0024, abs=0.005)
-    assert result["motp_m"] == pytest.approx(0.0005, abs=0.005)
+    assert result["motp_m"] == pytest.approx(0.126, abs=0.03)
+    assert result["box"]["motp_m"] == pytest.approx(0.0005, abs=0.005)
     assert result["rmse_centre_m"] == pytest.approx(0.16, abs=0.03)
+    # every oracle object is within 1 m of its centre as well as of its box: both criteria count all of them
+    assert (result["box"]["detected"], result["box"]["mota"]) == (truth, result["mota"])
     text = (tmp_path / "tracks.csv").read_text()
     rows = text.splitlines()
     assert rows[0] == "t_s,id,cls,x_m,y_m,z_m,last_seen_s" and len(rows) == 1 + expected["track_rows"]
@@ -132,3 +136,27 @@ def test_mota_scores_the_reported_view_and_the_detected_ratio_what_the_map_holds
     assert coasted["misses"] == 0 and coasted["false_positives"] == 0 and coasted["mota"] == 1.0
     late = score_steps([make_step(0.3, [moved(0.3)], [car(0.3, 3, 0.1, 1.0)], None, config.map)], config)
     assert late["misses"] == 1  # beyond report_coast_s: not reported
+
+
+def test_the_headline_is_the_distance_to_the_centre_and_the_box_distance_is_reported_beside_it():
+    """A bus 12 m x 2.5 m at the origin: a map object on its front bumper (0.5 m beyond the box, 6.5 m from the
+    centre) is detected by the box distance and not by the paper's centre criterion; one 0.9 m from the centre
+    is detected by both."""
+    from types import SimpleNamespace
+
+    from tools.evaluate import EvalConfig, make_step, scores
+
+    bus = SimpleNamespace(id=1, cls="bus", center_m=(0.0, 0.0, 1.5), size_m=(12.0, 2.5, 3.0), yaw_rad=0.0)
+
+    def state(x):
+        return SimpleNamespace(id=5, cls=4, position_m=np.array([x, 0.0, 1.5]), velocity_mps=(0.0, 0.0, 0.0),
+                               last_seen_s=0.0, observations=5)
+
+    bumper = scores([make_step(0.0, [bus], [state(6.5)])], EvalConfig())
+    assert (bumper["criterion"], bumper["detected"], bumper["misses"], bumper["false_positives"]) == ("centre", 0, 1, 1)
+    assert (bumper["box"]["detected"], bumper["box"]["misses"], bumper["box"]["mota"]) == (1, 0, 1.0)
+    near = scores([make_step(0.0, [bus], [state(0.9)])], EvalConfig())
+    assert (near["detected"], near["mota"], near["box"]["detected"]) == (1, 1.0, 1)
+    assert near["motp_m"] == pytest.approx(0.9) and near["box"]["motp_m"] == 0.0  # inside the box
+    by_box = scores([make_step(0.0, [bus], [state(6.5)])], EvalConfig(criterion="box"))
+    assert (by_box["detected"], by_box["centre"]["detected"]) == (1, 0)

@@ -6,8 +6,10 @@ What is scored
 * The ground-truth set at a step: objects visible to at least one connected vehicle (a box, visible
   fraction >= ``min_visible_fraction``, box >= ``min_box_px`` on both sides, centre within ``range_m`` of the
   camera): what the map could know.
-* Position error: the distance from a map object's position to the object's ground-truth *box* (0 inside
-  it). A camera sees an object's surface, not its centre; the centre distance is reported beside it.
+* Position error: the distance from a map object's position to the object's ground-truth *centre*, the
+  paper's criterion (``criterion: centre``, the default). A camera sees an object's surface, not its centre, so
+  the distance to the ground-truth *box* (0 inside it) is reported beside it: every figure under ``box`` is the
+  same scoring with that distance (``criterion: box`` makes it the headline instead).
 * The paper's criterion ("detected"): the object's identity is matched and its position error is under
   ``match_radius_m`` (1 m). A map object's identity is the ground-truth object it was most often associated
   with over the whole trace (the same global assignment IDF1 uses); ``detected_ratio`` is detected over
@@ -30,7 +32,7 @@ import math
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Literal, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +60,8 @@ class EvalConfig(StrictModel):
     min_box_px: float = Field(6.0, ge=0.0)
     range_m: float = Field(50.0, gt=0.0)
     match_radius_m: float = Field(1.0, gt=0.0)
+    criterion: Literal["centre", "box"] = Field("centre", description="the headline's distance: to the object's "
+                                                "centre (the paper's) or to its box; the other is reported too")
     detection: DetectionConfig = DetectionConfig()  # an ONNX detector's thresholds
     map: MapConfig = MapConfig()
 
@@ -80,6 +84,14 @@ def build_data_plane(trace, detector: str, features: str, vae_path: str | None, 
         plane.detect = oracle_detect(OracleDetector(min_visible_fraction=config.min_visible_fraction,
                                                     min_box_px=config.min_box_px, max_range_m=config.range_m), trace)
     return plane
+
+
+def _distances(gt_boxes: list, points: np.ndarray, criterion: str) -> np.ndarray:
+    """(G, H) distances from points to the ground-truth objects: to their centres, or to their boxes."""
+    if criterion == "box":
+        return _box_distances(gt_boxes, points)
+    centres = np.array([c for c, _, _ in gt_boxes], float).reshape(-1, 3)
+    return np.linalg.norm(centres[:, None, :] - np.asarray(points, float).reshape(1, -1, 3), axis=2)
 
 
 def _box_distances(gt_boxes: list, points: np.ndarray) -> np.ndarray:
@@ -213,7 +225,7 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     wall_s = time.perf_counter() - started
     return {
         "trace": str(trace_dir), "detector": detector, "features": features, "partition": partition,
-        "frames": frames, **score_steps(steps, config),
+        "frames": frames, **scores(steps, config),
         "map_objects_created": live.counters["objects_created"],
         "counters": {**plane.counters, **live.counters},
         "bytes_per_frame": round(bytes_shipped / max(frames, 1)), "raw_bytes_per_frame": round(bytes_raw / max(frames, 1)),
@@ -222,8 +234,21 @@ def evaluate(trace_dir, detector: str | None = None, features: str | None = None
     }
 
 
-def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
-    """The map against ground truth over all steps: the paper's detected ratio, CLEAR-MOT, IDF1, RMSE."""
+def scores(steps: list[_Step], config: EvalConfig) -> dict:
+    """The headline scores by ``config.criterion``, and under its other name the same by the other distance."""
+    other = "box" if config.criterion == "centre" else "centre"
+    secondary = score_steps(steps, config, other)
+    keep = ("detected", "detected_ratio", "mota", "motp_m", "idf1", "id_switches", "misses", "false_positives")
+    return {**score_steps(steps, config, config.criterion), "criterion": config.criterion,
+            other: {k: secondary[k] for k in keep} | {"per_class": {c: {"detected_ratio": r["detected_ratio"],
+                                                                        "mota": r.get("mota")}
+                                                                    for c, r in secondary["per_class"].items()}}}
+
+
+def score_steps(steps: list[_Step], config: EvalConfig, criterion: str | None = None) -> dict:
+    """The map against ground truth over all steps by one distance (``criterion``: centre or box; default the
+    configuration's): the paper's detected ratio, CLEAR-MOT, IDF1, and the RMSE to the box and to the centre."""
+    criterion = criterion or config.criterion
     import motmetrics as mm
 
     # Identity of each map object: the ground truth it was most often associated with (global, like IDF1).
@@ -232,7 +257,7 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
         hyp = np.flatnonzero(st.updated)
         if not len(st.gt_ids) or not len(hyp):
             continue
-        dist = _box_distances(st.gt_boxes, st.map_pos[hyp])
+        dist = _distances(st.gt_boxes, st.map_pos[hyp], criterion)
         cls_ok = np.array([[CLASS_NAMES[st.map_cls[h]] == c for h in hyp] for c in st.gt_cls])
         cost = np.where((dist < config.match_radius_m) & cls_ok, dist, 1e9)
         for g, h in zip(*linear_sum_assignment(cost)):
@@ -258,17 +283,17 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
             ks = by_identity.get(gid)
             if not ks:
                 continue
-            d = _box_distances([st.gt_boxes[g]], st.map_pos[ks])[0]
+            d = _distances([st.gt_boxes[g]], st.map_pos[ks], criterion)[0]
             if d.min() < config.match_radius_m:
                 detected += 1
                 per_class_detected[st.gt_cls[g]] += 1
                 k = ks[int(np.argmin(d))]
-                errors_box.append(float(d.min()))
+                errors_box.append(float(_box_distances([st.gt_boxes[g]], st.map_pos[[k]])[0, 0]))
                 errors_centre.append(float(np.linalg.norm(st.map_pos[k] - st.gt_centres[g])))
         hyp = np.arange(len(st.hyp_ids))
         if len(hyp) and st.uncounted_boxes:  # on a real object the set leaves out: neither right nor wrong
-            on_uncounted = _box_distances(st.uncounted_boxes, st.hyp_pos).min(0) < config.match_radius_m
-            on_counted = (_box_distances(st.gt_boxes, st.hyp_pos).min(0) < config.match_radius_m
+            on_uncounted = _distances(st.uncounted_boxes, st.hyp_pos, criterion).min(0) < config.match_radius_m
+            on_counted = (_distances(st.gt_boxes, st.hyp_pos, criterion).min(0) < config.match_radius_m
                           if st.gt_boxes else np.zeros(len(hyp), bool))
             ignore = on_uncounted & ~on_counted
             ignored_hypotheses += int(ignore.sum())
@@ -278,7 +303,7 @@ def score_steps(steps: list[_Step], config: EvalConfig) -> dict:
             hsel = [h for h in hyp if name == "all" or CLASS_NAMES[st.hyp_cls[h]] == name]
             if name != "all" and not gsel and not hsel:
                 continue
-            dist = _box_distances([st.gt_boxes[g] for g in gsel], st.hyp_pos[hsel]) if gsel and hsel else \
+            dist = _distances([st.gt_boxes[g] for g in gsel], st.hyp_pos[hsel], criterion) if gsel and hsel else \
                 np.zeros((len(gsel), len(hsel)))
             if name == "all" and gsel and hsel:
                 cls_ok = np.array([[CLASS_NAMES[st.hyp_cls[h]] == st.gt_cls[g] for h in hsel] for g in gsel])
@@ -329,11 +354,14 @@ def format_result(r: dict) -> str:
     def f(x, spec=".3f"):
         return "-" if x is None else format(x, spec)
 
+    other = "box" if r["criterion"] == "centre" else "centre"
     lines = [f"{r['trace']}: {r['frames']} frames, {r['steps']} steps; detector {r['detector']}, features "
-             f"{r['features']}, partition y={r['partition']}",
+             f"{r['features']}, partition y={r['partition']}; an object is detected within "
+             f"{r['config']['match_radius_m']:g} m of its {r['criterion']}",
              f"detected ratio {f(r['detected_ratio'])} ({r['detected']}/{r['ground_truth']})  MOTA {f(r['mota'])}  "
              f"MOTP {f(r['motp_m'])} m  IDF1 {f(r['idf1'])}  ID switches {r['id_switches']}  "
-             f"RMSE {f(r['rmse_m'])} m (to the box; {f(r['rmse_centre_m'])} m to its centre)",
+             f"RMSE {f(r['rmse_centre_m'])} m to the centre, {f(r['rmse_m'])} m to the box; by the distance to the "
+             f"{other}: detected ratio {f(r[other]['detected_ratio'])}, MOTA {f(r[other]['mota'])}",
              f"MOTA's errors: {r['misses']} misses, {r['false_positives']} false positives, {r['id_switches']} ID "
              f"switches; {r['ignored_hypotheses']} hypotheses on uncounted objects ignored",
              f"{'class':<14} {'truth':>6} {'detected':>9} {'MOTA':>7} {'IDF1':>7} {'IDsw':>5} {'miss':>5} {'FP':>5}"]
