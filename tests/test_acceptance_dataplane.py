@@ -2,7 +2,7 @@
 
     .venv/bin/python -m pytest -m slow tests/test_acceptance_dataplane.py
 
-Measured values below: on 2026-12-16 with ``evaluate(trace, detector, features, partition)`` on this trace
+Measured values below: on 2026-12-16 (and by the centre criterion 2026-12-17) with ``evaluate(trace, detector, features, partition)`` on this trace
 (the shipped models on the CPU); margins allow another machine's renderer or ONNX runtime, not a different
 answer.
 """
@@ -30,18 +30,31 @@ def test_oracle_map_accuracy(intersection):
     ideal = oracle_expectation(intersection)  # every detection joined to its object: 85 misses, 43 objects
     assert result["ground_truth"] == sum(ideal["truth"].values()) == 1336
     # Matching splits a few objects (53 created against the ideal 43), each split costing misses until the
-    # new object is confirmed: measured 95 misses, 4 false positives, 6 identity switches, MOTA 0.9214.
-    assert result["misses"] >= sum(ideal["misses"].values())
+    # new object is confirmed. By the distance to the box: measured 95 misses, 4 false positives, 6 identity
+    # switches, MOTA 0.9214, detected 1332 (0.997).
+    box = result["box"]
+    assert box["misses"] >= sum(ideal["misses"].values())
     assert result["map_objects_created"] == pytest.approx(53, abs=6), result
-    assert result["misses"] == pytest.approx(95, abs=10), result
-    assert result["false_positives"] == pytest.approx(4, abs=6) and result["id_switches"] == pytest.approx(6, abs=5)
-    assert result["mota"] == pytest.approx(0.9214, abs=0.015), result  # the paper's bar: 0.8
-    assert result["detected"] == pytest.approx(1332, abs=6), result  # detected ratio 0.997
-    assert result["idf1"] == pytest.approx(0.9198, abs=0.02) and result["rmse_m"] == pytest.approx(0.0265, abs=0.01)
+    assert box["misses"] == pytest.approx(95, abs=10), result
+    assert box["false_positives"] == pytest.approx(4, abs=6) and box["id_switches"] == pytest.approx(6, abs=5)
+    assert box["mota"] == pytest.approx(0.9214, abs=0.015), result
+    assert box["detected"] == pytest.approx(1332, abs=6), result
+    assert box["idf1"] == pytest.approx(0.9198, abs=0.02) and result["rmse_m"] == pytest.approx(0.0265, abs=0.01)
+    # By the paper's criterion (ground-plane distance to the centre, the headline), measured 2026-12-17: the
+    # oracle's boxes are exact, so what is more than 1 m from its centre is the centre estimate's error on the
+    # longest objects (12 m buses: 0.875 detected): 107 misses, 20 false positives, 5 switches, MOTA 0.9012
+    # (the paper's bar: 0.8), detected 1319 (0.9873), RMSE to the centre 0.373 m.
+    assert result["criterion"] == "centre"
+    assert result["misses"] == pytest.approx(107, abs=10) and result["false_positives"] == pytest.approx(20, abs=8)
+    assert result["mota"] == pytest.approx(0.9012, abs=0.015), result
+    assert result["detected"] == pytest.approx(1319, abs=8), result
+    assert result["rmse_centre_m"] == pytest.approx(0.373, abs=0.05)
 
 
-# (detector, features) -> measured at every y: MOTA, detected ratio, map objects created
-MEASURED = {("oracle", "orb"): (0.9177, 0.997, 55), (None, None): (0.7478, 0.884, 84)}
+# (detector, features) -> measured at every y by the paper's criterion (2026-12-17): MOTA, detected ratio, map
+# objects created. (By the distance to the box: 0.9177, 0.997 and 0.7478, 0.884: the shipped detector's car
+# centres land more than 1 m off for a fifth of the cars, 0.786 detected against 0.998 to the box.)
+MEASURED = {("oracle", "orb"): (0.8975, 0.9873, 55), (None, None): (0.5756, 0.7972, 84)}
 
 
 @pytest.mark.slow

@@ -6,8 +6,8 @@ What is scored
 * The ground-truth set at a step: objects visible to at least one connected vehicle (a box, visible
   fraction >= ``min_visible_fraction``, box >= ``min_box_px`` on both sides, centre within ``range_m`` of the
   camera): what the map could know.
-* Position error: the distance from a map object's position to the object's ground-truth *centre*, the
-  paper's criterion (``criterion: centre``, the default). A camera sees an object's surface, not its centre, so
+* Position error: the distance on the ground plane (x, y) from a map object's position to the object's
+  ground-truth *centre*, the paper's criterion (``criterion: centre``, the default). A camera sees an object's surface, not its centre, so
   the distance to the ground-truth *box* (0 inside it) is reported beside it: every figure under ``box`` is the
   same scoring with that distance (``criterion: box`` makes it the headline instead).
 * The paper's criterion ("detected"): the object's identity is matched and its position error is under
@@ -87,11 +87,13 @@ def build_data_plane(trace, detector: str, features: str, vae_path: str | None, 
 
 
 def _distances(gt_boxes: list, points: np.ndarray, criterion: str) -> np.ndarray:
-    """(G, H) distances from points to the ground-truth objects: to their centres, or to their boxes."""
+    """(G, H) distances from points to the ground-truth objects: to their boxes, or on the ground plane to their
+    centres (a map's location is where on the road an object is; the height of a 3.5 m truck's centre is not
+    part of it, as in nuScenes' centre-distance criterion)."""
     if criterion == "box":
         return _box_distances(gt_boxes, points)
-    centres = np.array([c for c, _, _ in gt_boxes], float).reshape(-1, 3)
-    return np.linalg.norm(centres[:, None, :] - np.asarray(points, float).reshape(1, -1, 3), axis=2)
+    centres = np.array([c for c, _, _ in gt_boxes], float).reshape(-1, 3)[:, :2]
+    return np.linalg.norm(centres[:, None, :] - np.asarray(points, float).reshape(1, -1, 3)[:, :, :2], axis=2)
 
 
 def _box_distances(gt_boxes: list, points: np.ndarray) -> np.ndarray:
@@ -289,7 +291,7 @@ def score_steps(steps: list[_Step], config: EvalConfig, criterion: str | None = 
                 per_class_detected[st.gt_cls[g]] += 1
                 k = ks[int(np.argmin(d))]
                 errors_box.append(float(_box_distances([st.gt_boxes[g]], st.map_pos[[k]])[0, 0]))
-                errors_centre.append(float(np.linalg.norm(st.map_pos[k] - st.gt_centres[g])))
+                errors_centre.append(float(np.linalg.norm(st.map_pos[k, :2] - st.gt_centres[g, :2])))
         hyp = np.arange(len(st.hyp_ids))
         if len(hyp) and st.uncounted_boxes:  # on a real object the set leaves out: neither right nor wrong
             on_uncounted = _distances(st.uncounted_boxes, st.hyp_pos, criterion).min(0) < config.match_radius_m
