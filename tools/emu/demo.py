@@ -69,6 +69,11 @@ class TestbedPorts:
         return f"http://{self.edge.endpoints.stats_http}/stats"  # read from inside the edge's namespace
 
     @property
+    def http(self) -> int:
+        """The port of the edge's management endpoint (inside its namespace: `livemap-emu testbed exec`)."""
+        return int(self.edge.endpoints.stats_http.rpartition(":")[2] or 0)
+
+    @property
     def zmq_ports(self) -> list[int]:
         return [_port(getattr(self.edge.endpoints, k), k)[1] for k in ("upload", "deltas", "snapshots")]
 
