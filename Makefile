@@ -4,8 +4,9 @@ PY := $(VENV)/bin/python
 SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,train,dev
 # pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); the live
-# map page's browser test drives Debian's headless Chromium.
-DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver
+# map page's browser test drives Debian's headless Chromium; the testbed (livemap-emu) needs iproute2's ip and tc,
+# and iw for a real radio's transmit power.
+DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver iproute2 iw
 
 .PHONY: setup system-packages demo test bench models mutation clean
 
