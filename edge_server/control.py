@@ -1,9 +1,15 @@
 """The edge's side of the control seam: every vehicle's latest report, the policy's decisions for the fleet,
-and the answer to one control request. No sockets here (the daemon decodes and replies)."""
+and the answer to one control request. No sockets here (the daemon decodes and replies).
+
+``GET /stats`` shows it (``as_dict``, the ``control`` section): per vehicle the decision in force, the report it
+was decided on and the latest one, and a tally of every answer sent (``answers``: how many with ``x`` = 1 and
+0, and the ``y`` of the scheduled ones), so that each vehicle's decisions can be read off a running edge.
+"""
 
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import asdict, dataclass
 
 from livemap.control import Decision, Policy, VehicleReport
@@ -31,6 +37,9 @@ class ControlPlane:
         self.vehicle_timeout_s = vehicle_timeout_s
         self.reports: dict[str, Reported] = {}
         self.decisions: dict[str, Decision] = {}
+        self.decided_on: dict[str, VehicleReport] = {}  # the fleet's reports the decisions in force were made from
+        self.decided_s: float | None = None
+        self.answers: dict[str, Counter] = {}  # vehicle -> ("x", 0|1) and ("y", y of an x = 1 answer) -> count
         self.next_decide_s = float("-inf")
         self.counters = {"control_requests": 0, "control_decisions": 0, "control_policy_errors": 0}
 
@@ -40,11 +49,17 @@ class ControlPlane:
         self.reports[report.vehicle_id] = Reported(report, now_s)
         if now_s >= self.next_decide_s or report.vehicle_id not in self.decisions:
             self.decide(now_s)
-        return self.decisions.get(report.vehicle_id, FALLBACK_DECISION)
+        decision = self.decisions.get(report.vehicle_id, FALLBACK_DECISION)
+        tally = self.answers.setdefault(report.vehicle_id, Counter())
+        tally["x", decision.x] += 1
+        if decision.x == 1:
+            tally["y", decision.y] += 1
+        return decision
 
     def decide(self, now_s: float) -> None:
         for vehicle_id in [v for v, r in self.reports.items() if now_s - r.received_s > self.vehicle_timeout_s]:
             del self.reports[vehicle_id]
+            self.answers.pop(vehicle_id, None)
         fleet = {vehicle_id: r.report for vehicle_id, r in self.reports.items()}
         self.next_decide_s = now_s + self.interval_s
         try:
@@ -59,9 +74,19 @@ class ControlPlane:
             decisions = {vehicle_id: FALLBACK_DECISION for vehicle_id in fleet}
         self.counters["control_decisions"] += 1
         self.decisions = {vehicle_id: decisions[vehicle_id] for vehicle_id in fleet}
+        self.decided_on, self.decided_s = fleet, now_s
 
     def as_dict(self) -> dict:
-        """For ``GET /stats``: what each vehicle reported last and what it was told."""
-        return {vehicle_id: {"decision": asdict(self.decisions[vehicle_id]) if vehicle_id in self.decisions else None,
-                             "report": asdict(r.report), "received_s": r.received_s}
-                for vehicle_id, r in self.reports.items()}
+        """For ``GET /stats``: per vehicle what it reported last, what it was told, the report that decision was
+        made from (``decided_on``, at the edge's monotonic ``decided_s``), and the tally of its answers."""
+        out = {}
+        for vehicle_id, r in self.reports.items():
+            tally = self.answers.get(vehicle_id, Counter())
+            basis = self.decided_on.get(vehicle_id)
+            out[vehicle_id] = {
+                "decision": asdict(self.decisions[vehicle_id]) if vehicle_id in self.decisions else None,
+                "report": asdict(r.report), "received_s": r.received_s,
+                "decided_on": None if basis is None else asdict(basis), "decided_s": self.decided_s,
+                "answers": {"x": {str(x): tally["x", x] for x in (0, 1)},
+                            "y": {str(y): n for (kind, y), n in sorted(tally.items()) if kind == "y"}}}
+        return out

@@ -44,7 +44,7 @@ from edge_server.workers import WorkerPool
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS
 from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
-from livemap.control import build_policy
+from livemap.control import Policy, build_policy
 from livemap.limits import is_vehicle_id
 from livemap.pipeline import DataPlane, data_plane_from_config
 
@@ -65,14 +65,14 @@ class StartupError(RuntimeError):
 class EdgeDaemon:
     """The edge server: front end, FIFO, worker pool, map owner, broadcast."""
 
-    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO"):
+    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO", policy: Policy | None = None):
         self.config = config
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
         self.owner = MapOwner(config, plane, self.epoch, self.stats)
         self.live = self.owner.live
         self.kind, self.latent_dim = self.owner.kind, self.owner.latent_dim
-        self.control = ControlPlane(build_policy(config.control.policy), config.control.interval_s,
+        self.control = ControlPlane(policy or build_policy(config.control.policy), config.control.interval_s,
                                     config.vehicle_timeout_s)
         self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
         self.log_level = log_level
@@ -378,7 +378,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:  # a model or trace the configuration names is missing or wrong
         print(f"{PROG}: error: {source}: data_plane: {exc}", file=sys.stderr)
         return 2
-    daemon = EdgeDaemon(config, plane, log_level=args.log_level)
+    try:
+        policy = build_policy(config.control.policy)
+    except (ValueError, OSError) as exc:  # the policy file (HEAD's learned y) is missing or not a policy
+        print(f"{PROG}: error: {source}: control.policy: {exc}", file=sys.stderr)
+        return 2
+    daemon = EdgeDaemon(config, plane, log_level=args.log_level, policy=policy)
     signal.signal(signal.SIGTERM, daemon.stop)
     signal.signal(signal.SIGINT, daemon.stop)
     try:

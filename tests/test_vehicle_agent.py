@@ -203,7 +203,7 @@ def assert_one_record_per_frame(records: list[dict], frames: int = FRAMES, vehic
     ids = [r["frame_id"] for r in records]
     assert sorted(ids, key=lambda f: int(f.split(":")[1])) == [f"{vehicle}:{i}" for i in range(frames)], ids
     for r in records:
-        assert set(r) == {"vehicle_id", "frame_id", "index", "t_s", "y", "mode", "status", "reason", "stage_ms",
+        assert set(r) == {"vehicle_id", "frame_id", "index", "t_s", "x", "y", "mode", "status", "reason", "stage_ms",
                           "bytes", "latency_ms"}
         assert r["vehicle_id"] == vehicle
 

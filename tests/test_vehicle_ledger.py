@@ -22,7 +22,7 @@ def make_ledger():
 
 def upload(ledger: FrameLedger, k: int, start_ms: float, seq: int | None = None) -> FrameRecord:
     record = FrameRecord(f"cav_0:{k}", k, 0.2 * k, 3, "edge", int(start_ms * MS), k if seq is None else seq,
-                         {"detect_ms": 2.5}, 1000 + k, int((start_ms + 5) * MS))
+                         {"detect_ms": 2.5}, 1000 + k, int((start_ms + 5) * MS), x=1)
     ledger.track(record)
     return record
 
@@ -37,7 +37,7 @@ def never(version, epoch) -> bool:
 
 
 def edge_record(k: int, status: str, reason=None, latency_ms=None) -> dict:
-    return {"vehicle_id": "cav_0", "frame_id": f"cav_0:{k}", "index": k, "t_s": 0.2 * k, "y": 3, "mode": "edge",
+    return {"vehicle_id": "cav_0", "frame_id": f"cav_0:{k}", "index": k, "t_s": 0.2 * k, "x": 1, "y": 3, "mode": "edge",
             "status": status, "reason": reason, "stage_ms": {"detect_ms": 2.5}, "bytes": 1000 + k,
             "latency_ms": latency_ms}
 
@@ -127,13 +127,13 @@ def test_applied_frames_without_a_delta_expire_and_abandon_loses_the_unanswered(
 def test_local_and_skipped_records():
     ledger, records, counters = make_ledger()
     ledger.local("cav_0:4", 4, 0.8, 3, {"detect_ms": 1.23456, "combine_ms": 0.5}, 1000 * MS, 1012_345_678,
-                 "send_failed")
+                 "send_failed", 1)
     ledger.skipped("cav_0:5", 5, 1.0, "late")
     assert records == [
-        {"vehicle_id": "cav_0", "frame_id": "cav_0:4", "index": 4, "t_s": 0.8, "y": 3, "mode": "local",
+        {"vehicle_id": "cav_0", "frame_id": "cav_0:4", "index": 4, "t_s": 0.8, "x": 1, "y": 3, "mode": "local",
          "status": "local", "reason": "send_failed", "stage_ms": {"detect_ms": 1.235, "combine_ms": 0.5},
          "bytes": 0, "latency_ms": 12.346},
-        {"vehicle_id": "cav_0", "frame_id": "cav_0:5", "index": 5, "t_s": 1.0, "y": None, "mode": None,
+        {"vehicle_id": "cav_0", "frame_id": "cav_0:5", "index": 5, "t_s": 1.0, "x": None, "y": None, "mode": None,
          "status": "skipped", "reason": "late", "stage_ms": {}, "bytes": 0, "latency_ms": None}]
     assert ledger.latencies_ms["local"] == [12.345678] and ledger.latency_ms_last is None
     assert (counters["local"], counters["mode_local"], counters["skipped"]) == (1, 1, 1)

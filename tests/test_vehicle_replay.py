@@ -79,7 +79,7 @@ class Replay:
         now = T0_NS + int(t_ms * MS)
         core = self.core
         reason = core.local_reason()
-        core.begin_frame(0.2 * k, np.eye(4))
+        x = core.begin_frame(0.2 * k, np.eye(4))
         if reason is None:
             assert core.has_room()
             inter = Intermediate({"frame_id": f"cav_0:{k}", "vehicle_id": "cav_0", "index": k, "t_s": 0.2 * k,
@@ -90,12 +90,13 @@ class Replay:
             core.uploaded(upload, k, 0.2 * k, 500, now, now + MS)
         else:
             core.ledger.local(f"cav_0:{k}", k, 0.2 * k, 3, {"detect_ms": 1.0}, now, now + int(local_ms * MS),
-                              reason)
+                              reason, x)
         return reason
 
 
 def rec(k: int, y: int, mode: str, status: str, reason=None, latency_ms=None, size=500) -> dict:
-    return {"vehicle_id": "cav_0", "frame_id": f"cav_0:{k}", "index": k, "t_s": 0.2 * k, "y": y, "mode": mode,
+    x = 0 if reason == "not_scheduled" else 1  # the decision in force: only x = 0 keeps a frame off an edge that is up
+    return {"vehicle_id": "cav_0", "frame_id": f"cav_0:{k}", "index": k, "t_s": 0.2 * k, "x": x, "y": y, "mode": mode,
             "status": status, "reason": reason, "stage_ms": {"detect_ms": 1.0}, "bytes": size if mode == "edge" else 0,
             "latency_ms": latency_ms}
 

@@ -2,9 +2,12 @@
 
 Every ``control.interval_s`` (and at once when the edge is heard after being down) a ``ControlRequest`` carries
 this vehicle's ``VehicleReport``; each ``ControlResponse`` older than one already applied is stale and ignored.
-The chooser (``livemap.control.Chooser``) makes the decision from the report and the edge's answer: the vehicle's
-own (D-HEAD), falling back to the edge's. A configured ``partition`` fixes ``y``: nothing is asked, nothing
-changes. No clock: methods take ``now_s``.
+The chooser (``livemap.control.Chooser``) makes the decision from the report and the edge's latest answer: the
+vehicle's own (D-HEAD), falling back to the edge's. It is asked at each response and whenever an offloading
+completes with nothing else in flight (``offload_done``: D-HEAD reschedules "whenever its last offloading
+completes"); a chooser that observes the map (D-HEAD) sees the replica at each response, so its prediction's slot
+is the interval. A configured ``partition`` fixes ``y``: nothing is asked, nothing changes. No clock: methods
+take ``now_s``.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ class ControlClient:
             channel
         self.counters = counters
         self.x, self.y = 1, (partition if partition is not None else DEFAULT_Y)
+        self.edge_decision: Decision | None = None  # the edge's latest answer
         self.seq_applied = -1
         self.next_request_s = now_s
         self._seq = itertools.count(1)
@@ -63,18 +67,31 @@ class ControlClient:
 
     def on_response(self, msg: wire.ControlResponse, report: Callable[[], VehicleReport],
                     replica=None) -> Decision | None:
-        """The decision now in force if it changed (None: unchanged, stale, or a fixed partition). A chooser that
-        observes the map (D-HEAD) sees the replica at each response: its prediction's slot is the interval."""
+        """The decision now in force if it changed (None: unchanged, stale, or a fixed partition)."""
         self.counters["control_responses"] += 1
         if msg.seq < self.seq_applied:
             self.counters["control_stale"] += 1
             return None
         self.seq_applied = msg.seq
+        self.edge_decision = msg.decision
         if replica is not None and self.pose is not None and hasattr(self.chooser, "observe"):
             self.chooser.observe(replica.states.values(), self.pose[0])
-        decision = self.chooser.choose(report(), msg.decision)
+        return self._choose(report())
+
+    def offload_done(self, report: Callable[[], VehicleReport]) -> Decision | None:
+        """An offloaded frame's result came and none is in flight: the chooser may decide again (D-HEAD does; the
+        edge's chooser repeats the edge's answer). The decision now in force if it changed."""
+        if self.partition is not None or self.edge_decision is None:
+            return None  # before the edge's first answer the vehicle offloads at DEFAULT_Y, as it did
+        return self._choose(report())
+
+    def _choose(self, report: VehicleReport) -> Decision | None:
+        decision = self.chooser.choose(report, self.edge_decision)
         if self.partition is not None or decision is None or (decision.x, decision.y) == (self.x, self.y):
             return None
-        log.info("control plane: x=%d y=%d (was x=%d y=%d)", decision.x, decision.y, self.x, self.y)
+        own = "" if decision == self.edge_decision else f" (own; the edge's x={self.edge_decision.x} " \
+                                                        f"y={self.edge_decision.y})"
+        log.info("control plane: x=%d y=%d (was x=%d y=%d)%s", decision.x, decision.y, self.x, self.y, own)
+        self.counters["control_changes"] += 1
         self.x, self.y = decision.x, decision.y
         return decision

@@ -36,7 +36,7 @@ COUNTERS = (
     "uploaded_bytes", "send_failed", "results_late", "delta_missing",
     "deltas", "deltas_applied", "deltas_buffered", "deltas_dropped", "gaps", "epoch_changes",
     "snapshot_requests", "snapshots_loaded", "snapshots_unrequested",
-    "heartbeats_sent", "control_requests", "control_responses", "control_stale",
+    "heartbeats_sent", "control_requests", "control_responses", "control_stale", "control_changes",
     "edge_down", "edge_up", "rejected",
 )
 
@@ -94,6 +94,8 @@ class VehicleCore:
         actions = self._heard_on_upload(msg.epoch, now_ns)
         if isinstance(msg, wire.Result):
             self.ledger.on_result(msg, arrival_ns, self.sync.covers, self.sync.loaded_ns)
+            if self.ledger.in_flight() == 0:  # the last offloading completed: D-HEAD decides again
+                self.control.offload_done(self.report)
         elif isinstance(msg, wire.Heartbeat):
             actions += self._snapshot(self.sync.on_heartbeat(msg, self.link.up))
         elif isinstance(msg, wire.ControlResponse):
@@ -191,10 +193,12 @@ class VehicleCore:
     def has_room(self) -> bool:
         return self.ledger.in_flight() < self.config.max_in_flight
 
-    def begin_frame(self, t_s: float, cam_to_world) -> None:
-        """A frame is being processed (wherever it goes): counted, and its pose is the vehicle's."""
+    def begin_frame(self, t_s: float, cam_to_world) -> int:
+        """A frame is being processed (wherever it goes): counted, and its pose is the vehicle's. Returns the
+        control decision's ``x`` it is taken under (its record's)."""
         self.counters["frames"] += 1
         self.control.pose = (float(t_s), np.asarray(cam_to_world, np.float64))
+        return self.control.x
 
     def upload(self, intermediate) -> wire.Upload:
         """The next upload of this vehicle (``seq`` counts every one, sent or not)."""
@@ -205,7 +209,7 @@ class VehicleCore:
         inter = upload.intermediate
         self.counters["uploaded_bytes"] += size
         self.ledger.track(FrameRecord(upload.frame_id, index, float(t_s), inter.y, "edge", start_ns, upload.seq,
-                                      dict(inter.header.get("stage_ms", {})), size, sent_ns))
+                                      dict(inter.header.get("stage_ms", {})), size, sent_ns, x=1))
 
     def report(self) -> VehicleReport:
         ledger = self.ledger

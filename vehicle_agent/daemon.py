@@ -36,7 +36,7 @@ import zmq
 
 from livemap import wire
 from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
-from livemap.control import build_chooser
+from livemap.control import Chooser, build_chooser
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
 from livemap.sources import FrameSource, open_frame_source
@@ -64,7 +64,8 @@ class SetupError(RuntimeError):
 class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
-    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False):
+    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
+                 chooser: Chooser | None = None):
         self.config = config
         self.source = source
         self.plane = plane
@@ -80,7 +81,8 @@ class VehicleAgent:
         kind, dim = plane.extraction.kind, plane.extraction.latent_dim
         control = config.control
         self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self.records,
-                                build_chooser(control.chooser), probe_hardware(control.gpu_model, control.gpu_max_mhz),
+                                chooser or build_chooser(control.chooser),
+                                probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
@@ -181,7 +183,7 @@ class VehicleAgent:
                 return
             reason = core.local_reason() or "edge_down"
         start_ns = time.monotonic_ns()
-        core.begin_frame(frame.t_s, frame.cam_to_world)
+        x = core.begin_frame(frame.t_s, frame.cam_to_world)
         inter = None
         if reason is None:
             inter = self.plane.vehicle_stages(frame, core.control.y, core.replica)
@@ -195,7 +197,8 @@ class VehicleAgent:
                 return
             reason = "send_failed"
         y, stage_ms = self.fallback.run(frame, inter)
-        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason)
+        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason,
+                          x)
 
     def _wait_for_room(self) -> bool:
         """Receive until fewer than max_in_flight frames are outstanding. False if the edge went down
@@ -352,7 +355,12 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live)
+            chooser = build_chooser(config.control.chooser)
+        except (ValueError, OSError) as exc:  # D-HEAD's policy file is missing or not a policy
+            source.close()
+            raise SetupError(f"{source_file}: control.chooser: {exc}") from None
+        try:
+            agent = VehicleAgent(config, source, plane, live_source=source.live, chooser=chooser)
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:

@@ -14,15 +14,16 @@ once both its ``Result`` and its latency are known, or when the ledger gives up 
 
 Records (JSON lines, one per frame)::
 
-    vehicle_id, frame_id, index, t_s, y, mode ("edge" | "local" | null), status, reason, stage_ms, bytes,
+    vehicle_id, frame_id, index, t_s, x, y, mode ("edge" | "local" | null), status, reason, stage_ms, bytes,
     latency_ms
 
 ``status``: ``applied`` / ``dropped`` (the edge's RESULT; ``reason`` says why it dropped the frame),
 ``lost`` (the edge went down, or the daemon stopped, before the RESULT: ``reason`` edge_down, shutdown,
 no_result), ``local`` (every stage ran here; ``reason`` edge_down, syncing, not_scheduled or send_failed),
 ``skipped`` (never processed: realtime replay was a whole frame late, ``reason`` late, or the daemon stopped
-while the frame waited for room, ``reason`` shutdown). A local frame's ``y`` is 3: its vehicle stages ran
-to y=3, then the edge stages and combination ran here too.
+while the frame waited for room, ``reason`` shutdown). ``x``: the control plane's decision in force when the
+frame was taken (1 scheduled: it offloads at ``y``; 0 not: ``reason`` not_scheduled; null when skipped). A
+local frame's ``y`` is 3: its vehicle stages ran to y=3, then the edge stages and combination ran here too.
 
 The ledger holds no clock and no file of its own: every method takes the time, and records go to ``sink``.
 """
@@ -59,10 +60,11 @@ class FrameRecord:
     result_version: int | None = None
     result_epoch: object = None
     latency_ms: float | None = None
+    x: int | None = None  # the control decision in force when the frame was taken
 
     def to_json(self, vehicle_id: str, status: str, reason: str | None) -> dict:
         return {"vehicle_id": vehicle_id, "frame_id": self.frame_id, "index": self.index, "t_s": self.t_s,
-                "y": self.y, "mode": self.mode, "status": status, "reason": reason,
+                "x": self.x, "y": self.y, "mode": self.mode, "status": status, "reason": reason,
                 "stage_ms": {k: round(float(v), 3) for k, v in self.stage_ms.items()}, "bytes": self.bytes,
                 "latency_ms": None if self.latency_ms is None else round(self.latency_ms, 3)}
 
@@ -111,9 +113,10 @@ class FrameLedger:
         self.finish(FrameRecord(frame_id, index, float(t_s)), "skipped", reason)
 
     def local(self, frame_id: str, index: int, t_s: float, y: int, stage_ms: dict, start_ns: int, done_ns: int,
-              reason: str) -> None:
-        """A frame every stage of which ran here; its latency runs until the local map included it."""
-        record = FrameRecord(frame_id, index, float(t_s), y, "local", start_ns, stage_ms=stage_ms)
+              reason: str, x: int | None = None) -> None:
+        """A frame every stage of which ran here (``x``: the decision in force); its latency runs until the local
+        map included it."""
+        record = FrameRecord(frame_id, index, float(t_s), y, "local", start_ns, stage_ms=stage_ms, x=x)
         record.latency_ms = ms_between(start_ns, done_ns)
         self.finish(record, "local", reason)
 
