@@ -1,0 +1,148 @@
+"""The control plane live (issue 19, item 8): ``python -m edge_server`` answering control requests with HEAD, a
+vehicle running D-HEAD itself from its map replica, on loopback with the real daemons.
+
+The small trace's two vehicles are about 190 m apart (cav_0 drives north from (1.6, -199), cav_1 east from
+(24, -1.6)). With cav_0's coverage radius 300 m and cav_1's 50 m, cav_1's circle lies inside cav_0's
+(190 + 50 < 300): HEAD's pruning unschedules cav_1 at any beta and must keep cav_0, once both have reported a
+position. cav_0 sees one car, 42-45 m ahead, all along: a D-HEAD vehicle gives it its own radius; at 300 m
+one circle covers 91% of the pair's union (>= beta 0.8), the two tie on AoR and the vehicle itself (index 0)
+goes first: once its replica holds that car, it unschedules itself although the edge says x = 1.
+
+Every wait is bounded; ``tools.processes`` stops every daemon a test started.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import zmq
+
+from livemap import wire
+from livemap.config import DHeadChooserConfig, HeadPolicyConfig
+from livemap.control import ChannelQuality, Decision, Hardware, VehicleReport
+from livemap.control.dhead import DHeadChooser
+from livemap.control.head import HeadPolicy
+from livemap.control.learned import LearnedPolicy
+from livemap.map import LocalMapReplica
+from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
+
+POLICY = Path(__file__).parent.parent / "models" / "policy.onnx"
+WAIT_S = 60.0
+DATA_PLANE = {"detector": "oracle", "features": "none"}  # cheap and exact: the test is about control
+
+
+def report_from_stats(d: dict) -> VehicleReport:
+    """A ``VehicleReport`` back from its ``GET /stats`` form (``dataclasses.asdict``)."""
+    fields = {**d, "hardware": Hardware(**d["hardware"]), "channel": ChannelQuality(**d["channel"])}
+    fields["position_m"] = None if d["position_m"] is None else tuple(d["position_m"])
+    return VehicleReport(**fields)
+
+
+def read_records(path: Path) -> list[dict]:
+    return sorted((json.loads(line) for line in path.read_text().splitlines() if line.strip()),
+                  key=lambda r: r["index"])
+
+
+def test_the_edge_answers_with_head_and_the_vehicles_act_on_it(small_trace, tmp_path):
+    head = {"type": "head", "policy": str(POLICY), "interval_s": 0.3, "beta": 0.8}
+    ports = LoopbackPorts.allocate()
+    sections = []
+    with Supervisor(tmp_path) as supervisor:
+        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,
+                                       "control": {"interval_s": 0.3, "policy": head},
+                                       "data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)}})
+        edge.wait_ready(WAIT_S)
+        vehicles = [supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace, replay="realtime"),
+                                               "endpoints": ports.vehicle_endpoints(), "data_plane": DATA_PLANE,
+                                               "records": str(tmp_path / f"{vid}.jsonl"),
+                                               "control": {"interval_s": 0.1, "coverage_radius_m": radius_m}},
+                                    name=vid)
+                    for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0))]
+        deadline = time.monotonic() + WAIT_S
+        while any(v.running for v in vehicles) and time.monotonic() < deadline:  # the decisions as they are made
+            section = (edge_stats(ports.stats_url) or {}).get("control")
+            if section and (not sections or section != sections[-1]):
+                sections.append(section)
+            time.sleep(0.05)  # the sampling period, not a wait for a condition (the loop's is the daemons')
+        for v in vehicles:
+            assert v.wait(WAIT_S) == 0, v.log(3000)
+        sections.append(edge_stats(ports.stats_url)["control"])
+
+    # Every decision the edge made is HEAD's on the reports it was made from (a fresh HeadPolicy schedules on
+    # its first call, as the edge's does on each of its rounds: their periods are equal).
+    config = HeadPolicyConfig(**head)
+    for section in sections:
+        basis = {v: report_from_stats(s["decided_on"]) for v, s in section.items() if s["decided_on"] is not None}
+        told = {v: Decision(**s["decision"]) for v, s in section.items() if v in basis}
+        assert told == HeadPolicy.from_config(config).decide(basis, section[next(iter(basis))]["decided_s"]), section
+    placed = [s for s in sections if len(s) == 2 and all(s[v]["decided_on"] and s[v]["decided_on"]["position_m"]
+                                                         for v in ("cav_0", "cav_1"))]
+    assert placed, sections[-1]
+    assert all((s["cav_0"]["decision"]["x"], s["cav_1"]["decision"]["x"]) == (1, 0) for s in placed)
+
+    # The vehicles acted on it: cav_0 always offloaded, at a y the edge gave it; cav_1 offloaded until HEAD
+    # placed it inside cav_0's circle, then processed every frame itself.
+    final = sections[-1]
+    records = {vid: read_records(tmp_path / f"{vid}.jsonl") for vid in ("cav_0", "cav_1")}
+    taken = {vid: [r for r in rs if r["status"] != "skipped"] for vid, rs in records.items()}
+    assert taken["cav_0"] and all((r["x"], r["mode"]) == (1, "edge") for r in taken["cav_0"]), taken["cav_0"]
+    assert {r["y"] for r in taken["cav_0"]} <= {int(y) for y in final["cav_0"]["answers"]["y"]} | {3}
+    xs = [r["x"] for r in taken["cav_1"]]
+    assert 0 in xs and xs == sorted(xs, reverse=True), taken["cav_1"]  # once unscheduled, it stays so
+    assert all((r["mode"], r["reason"]) == ("local", "not_scheduled") for r in taken["cav_1"] if r["x"] == 0)
+    assert final["cav_1"]["answers"]["x"]["0"] >= 1 and final["cav_0"]["answers"]["x"]["0"] == 0, final
+
+
+def snapshot_of(endpoint: str, timeout_s: float = 10.0) -> LocalMapReplica:
+    """The edge's map now, through its snapshot socket as a vehicle would load it."""
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    try:
+        sock.send_multipart(wire.encode(wire.SnapshotRequest("test")))
+        assert sock.poll(int(timeout_s * 1000)), f"no snapshot from {endpoint} within {timeout_s} s"
+        msg = wire.decode(sock.recv_multipart(), expect=(wire.SnapshotMessage,))
+    finally:
+        sock.close()
+    replica = LocalMapReplica()
+    replica.load_snapshot(msg.snapshot)
+    return replica
+
+
+def test_a_vehicle_runs_dhead_from_its_replica(small_trace, tmp_path):
+    dhead = {"type": "dhead", "policy": str(POLICY), "beta": 0.8}
+    ports = LoopbackPorts.allocate()
+    with Supervisor(tmp_path) as supervisor:
+        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,  # the edge says x = 1
+                                       "control": {"policy": {"type": "static", "x": 1, "y": 3}},
+                                       "data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)}})
+        edge.wait_ready(WAIT_S)
+        vehicle = supervisor.start(VEHICLE, {"vehicle_id": "cav_0", **trace_source(small_trace, replay="realtime"),
+                                             "endpoints": ports.vehicle_endpoints(), "data_plane": DATA_PLANE,
+                                             "records": str(tmp_path / "cav_0.jsonl"),
+                                             "control": {"interval_s": 0.1, "coverage_radius_m": 300.0,
+                                                         "chooser": dhead}}, name="cav_0")
+        assert vehicle.wait(WAIT_S) == 0, vehicle.log(3000)
+        final = wait_until(lambda: edge_stats(ports.stats_url), 10.0, "the edge's GET /stats")
+        replica = snapshot_of(ports.vehicle_endpoints()["snapshots"])
+    log = vehicle.log()
+
+    taken = [r for r in read_records(tmp_path / "cav_0.jsonl") if r["status"] != "skipped"]
+    xs = [r["x"] for r in taken]
+    # Alone in its replica it offloads; the frames it offloaded put the car ahead into the map, and from then on
+    # it processes locally (its own map: the replica keeps the car, which its schedule keeps predicting).
+    assert xs[0] == 1 and 0 in xs and xs == sorted(xs, reverse=True), taken
+    assert all((r["mode"], r["reason"]) == ("local", "not_scheduled") for r in taken if r["x"] == 0)
+    assert "control plane: x=0 y=4 (was x=1" in log and "(own; the edge's x=1 y=3)" in log, log
+    assert final["control"]["cav_0"]["answers"]["x"] == {"0": 0, "1": final["control"]["cav_0"]["answers"]["x"]["1"]}
+
+    # The same chooser on the edge's map (what the vehicle's replica was built from) and the vehicle's last
+    # report decides x = 0: the car is in the map, 42-45 m from where the vehicle last was.
+    last = report_from_stats(final["control"]["cav_0"]["report"])
+    chooser = DHeadChooser(LearnedPolicy(POLICY), DHeadChooserConfig(**dhead))
+    chooser.observe(replica.states.values(), last.t_s)
+    assert len(chooser.history) == 1, replica.states
+    assert chooser.choose(last) == Decision(0, 4)
