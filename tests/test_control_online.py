@@ -146,3 +146,70 @@ def test_a_vehicle_runs_dhead_from_its_replica(small_trace, tmp_path):
     chooser.observe(replica.states.values(), last.t_s)
     assert len(chooser.history) == 1, replica.states
     assert chooser.choose(last) == Decision(0, 4)
+
+
+def head_decides(section: dict, config: HeadPolicyConfig) -> bool:
+    """Whether the decisions of a ``GET /stats`` control section are HEAD's on the reports they were made from."""
+    basis = {v: report_from_stats(s["decided_on"]) for v, s in section.items() if s["decided_on"] is not None}
+    told = {v: Decision(**s["decision"]) for v, s in section.items() if v in basis}
+    return bool(basis) and told == HeadPolicy.from_config(config).decide(basis, section[next(iter(basis))]["decided_s"])
+
+
+def test_the_demo_shows_each_vehicles_head_decisions(small_trace, tmp_path, capsys):
+    """``livemap demo --control head`` on the small trace: 50 m circles 190 m apart are both needed, so HEAD
+    schedules both vehicles for every frame; the summary and the JSON say so, with the y of each frame."""
+    from tools.demo import CONTROL_INTERVAL_S, SHIPPED_POLICY, format_summary, run_demo
+
+    result = run_demo(vehicles=2, seconds=1.6, json_path=str(tmp_path / "demo.json"), out_dir=tmp_path / "demo",
+                      progress=False, control="head", trace_dir=small_trace, data_plane=DATA_PLANE)
+    assert json.loads((tmp_path / "demo.json").read_text()) == json.loads(json.dumps(result))
+    assert result["control"] == {"mode": "head", "interval_s": CONTROL_INTERVAL_S, "policy": str(SHIPPED_POLICY)}
+    section = result["edge"]["control"]
+    assert set(section) == {"cav_0", "cav_1"} and head_decides(section, HeadPolicyConfig(policy=SHIPPED_POLICY,
+                                                                                         interval_s=CONTROL_INTERVAL_S))
+    for v in result["vehicles"]:
+        records = read_records(tmp_path / "demo" / "run" / f"{v['id']}.jsonl")
+        taken = [r for r in records if r["status"] != "skipped"]
+        assert taken, records
+        assert v["x"] == {"1": len(taken), "0": 0} and v["scheduled_share"] == 1.0, v
+        assert sum(v["y"].values()) == len(taken) and v["y"] == {str(y): sum(r["y"] == y for r in taken)
+                                                                 for y in sorted({r["y"] for r in taken})}
+        assert set(v["y"]) <= set(section[v["id"]]["answers"]["y"]) | {"3"}, (v, section[v["id"]])
+        assert section[v["id"]]["answers"]["x"]["0"] == 0
+    text = format_summary(result)
+    assert "control head (the edge runs HEAD)" in text, text
+    for v in result["vehicles"]:
+        ys = ",".join(f"{k}:{n}" for k, n in v["y"].items())
+        assert any(line.split()[:4] == [v["id"], str(v["frames"]), "100%", ys] for line in text.splitlines()), text
+
+
+def test_the_demo_refuses_a_fixed_partition_with_a_policy(capsys):
+    from tools.cli import main
+
+    assert main(["demo", "--control", "head", "--partition", "2"]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "livemap: error: --partition fixes y: it goes with --control static, not head"
+
+
+def test_a_missing_policy_file_is_one_line_at_startup(tmp_path, small_trace):
+    """Neither daemon starts without its policy file, and each says which key names it."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    missing = tmp_path / "nowhere.onnx"
+    edge_yaml = tmp_path / "edge.yaml"
+    edge_yaml.write_text(yaml.safe_dump({"data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)},
+                                         "control": {"policy": {"type": "head", "policy": str(missing)}}}))
+    vehicle_yaml = tmp_path / "vehicle.yaml"
+    vehicle_yaml.write_text(yaml.safe_dump({"vehicle_id": "cav_0", "data_plane": DATA_PLANE,
+                                            **trace_source(small_trace),
+                                            "control": {"chooser": {"type": "dhead", "policy": str(missing)}}}))
+    for module, path, key in (("edge_server", edge_yaml, "control.policy"),
+                              ("vehicle_agent", vehicle_yaml, "control.chooser")):
+        run = subprocess.run([sys.executable, "-m", module, "--config", str(path)], capture_output=True, text=True,
+                             timeout=WAIT_S)
+        lines = [line for line in run.stderr.splitlines() if "error" in line]
+        assert run.returncode == 2 and len(lines) == 1, run.stderr
+        assert f"{path}: {key}: " in lines[0] and str(missing) in lines[0], lines[0]

@@ -181,8 +181,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--partition must be 0..4, got {args.partition}")
     if args.vehicles < 1 or args.seconds <= 0:
         raise ConfigError("--vehicles must be >= 1 and --seconds > 0")
+    if args.partition is not None and args.control != "static":
+        raise ConfigError(f"--partition fixes y: it goes with --control static, not {args.control}")
     result = run_demo(vehicles=args.vehicles, seconds=args.seconds, partition=args.partition, json_path=args.json,
-                      out_dir=Path(args.out), progress=not args.no_progress)
+                      out_dir=Path(args.out), progress=not args.no_progress, control=args.control)
     print(format_summary(result))
     print(f"plots: {Path(args.out) / 'latency_cdf.png'}, {Path(args.out) / 'top_view.png'}")
     return 0
@@ -407,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
     demo.add_argument("--partition", type=int, default=None, help="fix y for every vehicle (default: the edge's control answer)")
+    demo.add_argument("--control", choices=["static", "head", "dhead"], default="static",
+                      help="who decides x and y: a fixed answer from the edge, HEAD on the edge, or D-HEAD on each "
+                           "vehicle (both with models/policy.onnx)")
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")

@@ -1,6 +1,18 @@
 """``livemap demo``: one edge server and N vehicle agents as real processes on loopback, replaying the
-default synthetic trace (generated and cached on first use), then a summary of latency, bytes and map
-accuracy, a JSON file and plots under ``out/demo/``.
+default synthetic trace (generated and cached on first use), then a summary of latency, bytes, map accuracy
+and each vehicle's control decisions, a JSON file and plots under ``out/demo/``.
+
+``control`` (``--control``) says who decides where each frame goes:
+
+* ``static``: the edge answers every vehicle x = 1, y = 3 (or ``--partition``'s y, fixed on the vehicles);
+* ``head``: the edge runs HEAD (``control.policy: {type: head}``) on the vehicles' reports, with the shipped
+  policy file (``models/policy.onnx``) for y;
+* ``dhead``: each vehicle runs D-HEAD itself (``control.chooser: {type: dhead}``) from its map replica, with the
+  same file; the edge's static answer is only its fallback.
+
+The control plane decides every ``CONTROL_INTERVAL_S`` (the vehicles report as often), so that a demo of a few
+seconds sees several rounds. Per vehicle the summary gives the share of frames taken scheduled (x = 1: the
+record's ``x``, the decision in force when the frame was taken) and how many of those went at each y.
 
 The demo itself is a third party on the wire: it subscribes to the edge's deltas like any vehicle, keeps a
 replica of the map, and scores that replica against the trace's ground truth with the evaluation's rules.
@@ -21,11 +33,14 @@ from livemap import wire
 from livemap.config import GeneratorConfig
 from livemap.map import LocalMapReplica, reported_view
 from livemap.trace import open_trace, write_json_atomic
-from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth,
-                            world_objects)
+from tools.evaluate import (EvalConfig, MODELS_DIR, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps,
+                            visible_truth, world_objects)
 from tools.processes import EDGE, VEHICLE, LoopbackPorts, Supervisor, edge_stats, trace_source, wait_until
 
 DEFAULT_TRACE = Path(".cache/traces/default")
+SHIPPED_POLICY = MODELS_DIR / "policy.onnx"
+CONTROLS = ("static", "head", "dhead")
+CONTROL_INTERVAL_S = 0.5  # HEAD's scheduling period, the edge's decisions and the vehicles' reports
 # The vehicles' common replay start: at least this long after they are launched, or twice what the edge took
 # to start (they load the same models; on a loaded CPU that takes far longer), plus 0.5 s each.
 STARTUP_MARGIN_S = 4.0
@@ -117,9 +132,32 @@ def _percentiles(values: list[float]) -> dict:
     return {f"p{q}": round(float(np.percentile(values, q)), 2) for q in (50, 95, 99)}
 
 
+def control_configs(control: str, partition: int | None, policy: Path = SHIPPED_POLICY) -> tuple[dict, dict]:
+    """The edge's ``control`` section and each vehicle's for one of ``CONTROLS``."""
+    if control not in CONTROLS:
+        raise ValueError(f"control must be one of {', '.join(CONTROLS)}, got {control!r}")
+    if partition is not None and control != "static":
+        raise ValueError(f"a fixed partition (y = {partition}) leaves nothing to decide: it goes with control "
+                         f"'static', not {control!r}")
+    if control != "static" and not Path(policy).exists():
+        raise ValueError(f"control {control!r} needs the policy file {policy} (livemap train-policy)")
+    static = {"type": "static", "x": 1, "y": 3 if partition is None else partition}
+    edge = {"interval_s": CONTROL_INTERVAL_S, "policy": static}
+    vehicle = {"interval_s": CONTROL_INTERVAL_S}
+    if control == "head":
+        edge["policy"] = {"type": "head", "policy": str(policy), "interval_s": CONTROL_INTERVAL_S}
+    elif control == "dhead":
+        vehicle["chooser"] = {"type": "dhead", "policy": str(policy)}
+    return edge, vehicle
+
+
 def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = None, json_path: str | None = None,
-             out_dir: Path = Path("out/demo"), progress: bool = True) -> dict:
-    trace_dir = ensure_trace(vehicles, seconds, progress)
+             out_dir: Path = Path("out/demo"), progress: bool = True, control: str = "static",
+             trace_dir: Path | None = None, data_plane: dict | None = None) -> dict:
+    """``trace_dir``: replay this trace rather than the default one; ``data_plane``: the daemons' (default: the
+    shipped detector and VAE where they exist, else the oracle)."""
+    edge_control, vehicle_control = control_configs(control, partition)
+    trace_dir = ensure_trace(vehicles, seconds, progress) if trace_dir is None else Path(trace_dir)
     trace = open_trace(trace_dir)
     vehicle_ids = trace.vehicles[:vehicles]
     run_dir = out_dir / "run"
@@ -128,14 +166,13 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
         old.unlink()
     ports = LoopbackPorts.allocate()
     endpoints = ports.vehicle_endpoints()
-    shipped = SHIPPED_DETECTOR.exists()
-    data_plane = {"detector": str(SHIPPED_DETECTOR) if shipped else "oracle",
-                  "features": "vae" if SHIPPED_VAE.exists() else "none",
-                  "oracle_trace": str(trace_dir.resolve())}
-    if SHIPPED_VAE.exists():
-        data_plane["vae"] = str(SHIPPED_VAE)
-    edge_config = {"endpoints": ports.edge_endpoints(), "workers": 2,
-                   "control": {"policy": {"type": "static", "x": 1, "y": 3 if partition is None else partition}},
+    if data_plane is None:
+        data_plane = {"detector": str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle",
+                      "features": "vae" if SHIPPED_VAE.exists() else "none"}
+        if SHIPPED_VAE.exists():
+            data_plane["vae"] = str(SHIPPED_VAE)
+    data_plane = {**data_plane, "oracle_trace": str(trace_dir.resolve())}
+    edge_config = {"endpoints": ports.edge_endpoints(), "workers": 2, "control": edge_control,
                    "data_plane": data_plane}
     observer = None
     with Supervisor(run_dir) as supervisor:  # stops the daemons however this block ends (Ctrl-C included)
@@ -160,6 +197,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                 config = {"vehicle_id": vid, **trace_source(trace_dir, replay="realtime",
                                                             replay_start_unix_s=start_unix_s),
                           "partition": partition, "records": str(run_dir / f"{vid}.jsonl"), "endpoints": endpoints,
+                          "control": vehicle_control,
                           # the vehicles share this machine's cores where each would have its own computer:
                           # one onnxruntime thread each, not all cores each
                           "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
@@ -193,8 +231,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
         records = [json.loads(line) for line in (run_dir / f"{vid}.jsonl").read_text().splitlines() if line.strip()]
         latency = [r["latency_ms"] for r in records if r.get("latency_ms") is not None]
         all_latency[vid] = latency
-        vehicles_out.append({"id": vid, "frames": len(records),
-                             "y": dict(Counter(str(r.get("y")) for r in records)),
+        vehicles_out.append({"id": vid, "frames": len(records), **decisions(records),
                              "modes": dict(Counter(r.get("mode") for r in records)),
                              "status": dict(Counter(r.get("status") for r in records)),
                              "latency_ms": _percentiles(latency),
@@ -202,7 +239,10 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                              if records else 0.0})
     config = EvalConfig()
     accuracy = score_map(trace, vehicle_ids, observer.states_by_t, config)
-    result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats_out,
+    result = {"trace": str(trace_dir), "partition": partition,
+              "control": {"mode": control, "interval_s": CONTROL_INTERVAL_S,
+                          "policy": None if control == "static" else str(SHIPPED_POLICY)},
+              "vehicles": vehicles_out, "edge": edge_stats_out,
               "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],
                            "idf1": accuracy["idf1"], "steps": accuracy["steps"],
                            "ground_truth": accuracy["ground_truth"]},
@@ -212,6 +252,15 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     if json_path:
         write_json_atomic(Path(json_path), result)
     return result
+
+
+def decisions(records: list[dict]) -> dict:
+    """One vehicle's control decisions from its frame records: how many frames were taken under x = 1 and
+    x = 0, the share scheduled (None when it took none), and the y of the scheduled ones (counts per y)."""
+    x = Counter(r["x"] for r in records if r.get("x") is not None)
+    taken = x[0] + x[1]
+    return {"x": {"1": x[1], "0": x[0]}, "scheduled_share": round(x[1] / taken, 4) if taken else None,
+            "y": {str(y): n for y, n in sorted(Counter(r["y"] for r in records if r.get("x") == 1).items())}}
 
 
 def score_map(trace, vehicle_ids: list[str], states_by_t: dict[float, list], config: EvalConfig) -> dict:
@@ -266,14 +315,20 @@ def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapO
 
 
 def format_summary(result: dict) -> str:
+    control = result["control"]["mode"]
+    who = {"static": "the edge answers a fixed decision", "head": "the edge runs HEAD",
+           "dhead": "each vehicle runs D-HEAD from its replica"}[control]
     lines = [f"LiveMap demo on {result['trace']}: {len(result['vehicles'])} vehicles, "
-             f"partition {result['partition'] if result['partition'] is not None else 'from the edge'}",
-             f"{'vehicle':<8} {'frames':>6} {'y':>10} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'bytes/frame':>12}"]
+             f"partition {result['partition'] if result['partition'] is not None else 'from the control plane'}, "
+             f"control {control} ({who})",
+             f"{'vehicle':<8} {'frames':>6} {'x=1':>6} {'y (x=1 frames)':>16} {'p50 ms':>8} {'p95 ms':>8} "
+             f"{'p99 ms':>8} {'bytes/frame':>12}"]
     for v in result["vehicles"]:
         lat = v["latency_ms"]
-        ys = ",".join(f"{k}:{n}" for k, n in sorted(v["y"].items()))
-        lines.append(f"{v['id']:<8} {v['frames']:>6} {ys:>10} {_fmt(lat['p50']):>8} {_fmt(lat['p95']):>8} "
-                     f"{_fmt(lat['p99']):>8} {v['bytes_per_frame']:>12.0f}")
+        ys = ",".join(f"{k}:{n}" for k, n in v["y"].items()) or "-"
+        share = "-" if v["scheduled_share"] is None else f"{100 * v['scheduled_share']:.0f}%"
+        lines.append(f"{v['id']:<8} {v['frames']:>6} {share:>6} {ys:>16} {_fmt(lat['p50']):>8} "
+                     f"{_fmt(lat['p95']):>8} {_fmt(lat['p99']):>8} {v['bytes_per_frame']:>12.0f}")
     edge = result["edge"]
     lines.append(f"edge: {edge.get('frames_received')} received, {edge.get('frames_applied')} applied, dropped "
                  f"{edge.get('frames_dropped')}, rejected {edge.get('messages_rejected')}")
