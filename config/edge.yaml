@@ -9,10 +9,16 @@ queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
 control:
   policy:                     # who offloads (x) and where frames are split (y); livemap.control
-    type: static              # every vehicle: x=1 (scheduled), y=3 (the vehicle detects, projects, extracts)
-    x: 1
-    y: 3
-  interval_s: 2.0             # the fleet's decisions are remade this often
+    type: head                # HEAD: the coverage-constrained schedule, the learned y for the scheduled
+    policy: /opt/livemap/models/policy.onnx   # the learned policy (models/POLICY_CARD.md)
+    interval_s: 2.0           # the schedule's period (the outer layer)
+    beta: 0.8                 # the scheduled circles cover at least this share of all vehicles' union
+    edge_servers: 5           # the system's part of the policy's state: this edge's servers, its speed
+    edge_speed: 1.0           #   relative to the training profile's, the base station's bandwidths
+    uplink_bandwidth_mhz: 0.1
+    downlink_bandwidth_mhz: 0.1
+                              # or {type: static, x: 1, y: 3}: every vehicle the same answer
+  interval_s: 2.0             # the fleet's decisions are remade this often (and at once for a new vehicle)
 data_plane:
   detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
   detection:

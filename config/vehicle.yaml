@@ -10,6 +10,13 @@ max_in_flight: 4
 heartbeat_s: 1.0
 edge_timeout_s: 3.0          # after this long without a word from the edge, run everything locally
 records: /var/log/livemap/frames.jsonl
+control:
+  interval_s: 2.0            # a control request (this vehicle's report: pose, hardware, channel, in flight) this often
+  coverage_radius_m: 50.0    # the circle the camera covers, for the schedule
+  wireless_interface: null   # e.g. wlan0: its RSSI (from /proc/net/wireless) goes into the report
+  chooser:
+    type: edge               # act on the edge's decision; or D-HEAD on this vehicle, from its replica:
+                             #   {type: dhead, policy: /opt/livemap/models/policy.onnx, beta: 0.8}
 endpoints:
   upload: tcp://edge.local:5555
   deltas: tcp://edge.local:5556

@@ -21,7 +21,7 @@ getent group plugdev >/dev/null && usermod -aG plugdev livemap || true
 "$python" -m venv "$prefix/venv"
 "$prefix/venv/bin/pip" install --quiet "$here[$extras]"
 install -d -m 0755 "$prefix/models"  # the shipped models, where config/<role>.yaml points
-for model in detector.onnx vae_encoder.onnx; do
+for model in detector.onnx vae_encoder.onnx policy.onnx; do
   if [ -e "$here/models/$model" ]; then install -m 0644 "$here/models/$model" "$prefix/models/$model"; fi
 done
 install -d -m 0755 /etc/livemap
