@@ -213,3 +213,48 @@ def test_a_missing_policy_file_is_one_line_at_startup(tmp_path, small_trace):
         lines = [line for line in run.stderr.splitlines() if "error" in line]
         assert run.returncode == 2 and len(lines) == 1, run.stderr
         assert f"{path}: {key}: " in lines[0] and str(missing) in lines[0], lines[0]
+
+
+class ScriptedChooser:
+    """A chooser that answers from a list and records what it was asked with."""
+
+    def __init__(self, *answers: Decision):
+        self.answers, self.asked = list(answers), []
+
+    def choose(self, report, edge):
+        self.asked.append((report.frames, report.frames_in_flight, edge))
+        return self.answers.pop(0)
+
+
+def test_the_chooser_decides_again_when_the_last_offloading_completes():
+    """D-HEAD's "whenever its last offloading completes": a result that leaves nothing in flight asks the
+    chooser again, between control responses; a skipped frame's pose still places the vehicle."""
+    import numpy as np
+
+    from livemap.config import VehicleConfig
+    from livemap.pipeline import Intermediate
+    from vehicle_agent.core import UPLOAD, Send, VehicleCore
+
+    ms = 1_000_000
+    config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": "unused"}, max_in_flight=2)
+    chooser = ScriptedChooser(Decision(1, 2), Decision(0, 4))
+    core = VehicleCore(config, LocalMapReplica(), 0, chooser=chooser)
+    core.on_message(wire.ControlResponse(1, Decision(1, 3), "e1"), ms, ms)
+    assert (core.control.x, core.control.y) == (1, 2) and chooser.asked == [(0, 0, Decision(1, 3))]
+    for k in (0, 1):
+        core.begin_frame(0.1 * k, np.eye(4))
+        upload = core.upload(Intermediate({"frame_id": f"cav_0:{k}", "vehicle_id": "cav_0", "index": k,
+                                           "t_s": 0.1 * k, "y": 2}, {}))
+        core.sent(Send(UPLOAD, upload, "upload"), True, (2 + k) * ms)
+        core.uploaded(upload, k, 0.1 * k, 100, (2 + k) * ms, (2 + k) * ms)
+    core.on_message(wire.Result("cav_0:0", 1, "applied", None, 1, "e1"), 5 * ms, 5 * ms)  # one still in flight
+    assert len(chooser.asked) == 1
+    core.on_message(wire.Result("cav_0:1", 2, "applied", None, 2, "e1"), 6 * ms, 6 * ms)
+    assert chooser.asked[1:] == [(2, 0, Decision(1, 3))] and (core.control.x, core.control.y) == (0, 4)
+    assert core.counters["control_changes"] == 2
+
+    pose = np.eye(4)
+    pose[:3, 3] = (7.0, -3.0, 1.5)
+    core.located(0.3, pose)  # a frame skipped late: not processed, not counted
+    report = core.report()
+    assert (report.position_m, report.t_s, report.frames) == ((7.0, -3.0), 0.3, 2)

@@ -193,11 +193,15 @@ class VehicleCore:
     def has_room(self) -> bool:
         return self.ledger.in_flight() < self.config.max_in_flight
 
+    def located(self, t_s: float, cam_to_world) -> None:
+        """The vehicle's pose at ``t_s`` (a frame's, processed or skipped): where its control reports place it."""
+        self.control.pose = (float(t_s), np.asarray(cam_to_world, np.float64))
+
     def begin_frame(self, t_s: float, cam_to_world) -> int:
         """A frame is being processed (wherever it goes): counted, and its pose is the vehicle's. Returns the
         control decision's ``x`` it is taken under (its record's)."""
         self.counters["frames"] += 1
-        self.control.pose = (float(t_s), np.asarray(cam_to_world, np.float64))
+        self.located(t_s, cam_to_world)
         return self.control.x
 
     def upload(self, intermediate) -> wire.Upload:

@@ -169,6 +169,7 @@ class VehicleAgent:
                     return
                 if self.pacer.late(None if upcoming is None else upcoming.t_s, time.monotonic()):
                     self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, "late")
+                    self.core.located(frame.t_s, frame.cam_to_world)  # not processed, but the vehicle is there
                     continue
             yield frame
 
