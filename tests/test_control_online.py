@@ -258,3 +258,19 @@ def test_the_chooser_decides_again_when_the_last_offloading_completes():
     core.located(0.3, pose)  # a frame skipped late: not processed, not counted
     report = core.report()
     assert (report.position_m, report.t_s, report.frames) == ((7.0, -3.0), 0.3, 2)
+
+
+def test_a_replay_running_late_still_runs_its_timers():
+    """Every frame of a late replay is due already: the wait before it still takes what arrived and runs the
+    timers (heartbeats, control reports) once, or a vehicle that skips frames would fall silent to the edge."""
+    import types
+
+    from vehicle_agent.daemon import VehicleAgent
+
+    waits: list[float] = []
+    stub = types.SimpleNamespace(stopping=None, _pump=waits.append)
+    VehicleAgent._pump_until(stub, time.monotonic() - 1.0)
+    assert waits == [0.0]
+    deadline = time.monotonic() + 0.02
+    VehicleAgent._pump_until(stub, deadline)  # not yet due: receives until it is
+    assert time.monotonic() >= deadline and waits[1] > 0.0

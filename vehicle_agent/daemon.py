@@ -229,11 +229,12 @@ class VehicleAgent:
             self._pump(min(POLL_MAX_S, remaining))
 
     def _pump_until(self, deadline: float) -> None:
+        """Receive (and run the timers) until ``deadline``; at least once, so that a replay running late, whose
+        frames are all due already, still hears the edge and sends its heartbeats and control reports."""
         while not self.stopping:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            self._pump(min(POLL_MAX_S, max(deadline - time.monotonic(), 0.0)))
+            if time.monotonic() >= deadline:
                 return
-            self._pump(min(POLL_MAX_S, remaining))
 
     # -- receive, validate, compute, publish -------------------------------------------------------------
 
