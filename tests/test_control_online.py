@@ -17,6 +17,7 @@ import json
 import time
 from pathlib import Path
 
+import pytest
 import zmq
 
 from livemap import wire
@@ -155,6 +156,27 @@ def head_decides(section: dict, config: HeadPolicyConfig) -> bool:
     return bool(basis) and told == HeadPolicy.from_config(config).decide(basis, section[next(iter(basis))]["decided_s"])
 
 
+def test_the_demo_counts_each_vehicles_decisions_from_its_records():
+    from tools.demo import decisions, format_summary
+
+    def rec(k, x, y, status="applied"):
+        return {"index": k, "x": x, "y": y, "status": status}
+
+    records = [rec(0, None, None, "skipped"), rec(1, 1, 4), rec(2, 1, 3), rec(3, 1, 4), rec(4, 0, 3, "local"),
+               rec(5, 1, 4, "lost")]
+    assert decisions(records) == {"x": {"1": 4, "0": 1}, "scheduled_share": 0.8, "y": {"3": 1, "4": 3}}
+    assert decisions([rec(0, None, None, "skipped")]) == {"x": {"1": 0, "0": 0}, "scheduled_share": None, "y": {}}
+    lat = {"p50": 10.0, "p95": 20.0, "p99": 30.0}
+    result = {"trace": "T", "partition": None, "control": {"mode": "dhead"},
+              "vehicles": [{"id": "cav_0", "frames": 6, **decisions(records), "latency_ms": lat,
+                            "bytes_per_frame": 100.0}],
+              "edge": {}, "accuracy": {"detected_ratio": None, "mota": None, "idf1": None, "steps": 0}}
+    lines = format_summary(result).splitlines()
+    assert lines[0].endswith("control dhead (each vehicle runs D-HEAD from its replica)"), lines[0]
+    assert lines[2].split() == ["cav_0", "6", "80%", "3:1,4:3", "10.0", "20.0", "30.0", "100"], lines[2]
+
+
+@pytest.mark.slow  # 64 s on the loaded 2-core machine: the common replay start waits for the daemons to load
 def test_the_demo_shows_each_vehicles_head_decisions(small_trace, tmp_path, capsys):
     """``livemap demo --control head`` on the small trace: 50 m circles 190 m apart are both needed, so HEAD
     schedules both vehicles for every frame; the summary and the JSON say so, with the y of each frame."""
