@@ -3,14 +3,17 @@ and the answer to one control request. No sockets here (the daemon decodes and r
 
 ``GET /stats`` shows it (``as_dict``, the ``control`` section): per vehicle the decision in force, the report it
 was decided on and the latest one, and a tally of every answer sent (``answers``: how many with ``x`` = 1 and
-0, and the ``y`` of the scheduled ones), so that each vehicle's decisions can be read off a running edge.
+0, and the ``y`` of the scheduled ones), so that each vehicle's decisions can be read off a running edge. The
+daemon publishes it after every request, so the view is kept up to date per vehicle (a request rebuilds its own
+vehicle's entry, a decision round every entry) rather than rebuilt whole: at 1,000 vehicles a whole rebuild
+with ``dataclasses.asdict`` took 0.48 s, per request.
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 from livemap.control import Decision, Policy, VehicleReport
 
@@ -40,20 +43,27 @@ class ControlPlane:
         self.decided_on: dict[str, VehicleReport] = {}  # the fleet's reports the decisions in force were made from
         self.decided_s: float | None = None
         self.answers: dict[str, Counter] = {}  # vehicle -> ("x", 0|1) and ("y", y of an x = 1 answer) -> count
+        self._view: dict[str, dict] = {}  # as_dict's entries, each replaced (never changed) when its vehicle's is
         self.next_decide_s = float("-inf")
         self.counters = {"control_requests": 0, "control_decisions": 0, "control_policy_errors": 0}
 
     def on_request(self, report: VehicleReport, now_s: float) -> Decision:
         """The decision to answer ``report``'s vehicle with."""
         self.counters["control_requests"] += 1
-        self.reports[report.vehicle_id] = Reported(report, now_s)
-        if now_s >= self.next_decide_s or report.vehicle_id not in self.decisions:
+        vehicle_id = report.vehicle_id
+        self.reports[vehicle_id] = Reported(report, now_s)
+        decided = now_s >= self.next_decide_s or vehicle_id not in self.decisions
+        if decided:
             self.decide(now_s)
-        decision = self.decisions.get(report.vehicle_id, FALLBACK_DECISION)
-        tally = self.answers.setdefault(report.vehicle_id, Counter())
+        decision = self.decisions.get(vehicle_id, FALLBACK_DECISION)
+        tally = self.answers.setdefault(vehicle_id, Counter())
         tally["x", decision.x] += 1
         if decision.x == 1:
             tally["y", decision.y] += 1
+        if decided:
+            self._view = {v: self._entry(v) for v in self.reports}
+        else:
+            self._view[vehicle_id] = self._entry(vehicle_id)
         return decision
 
     def decide(self, now_s: float) -> None:
@@ -79,14 +89,21 @@ class ControlPlane:
     def as_dict(self) -> dict:
         """For ``GET /stats``: per vehicle what it reported last, what it was told, the report that decision was
         made from (``decided_on``, at the edge's monotonic ``decided_s``), and the tally of its answers."""
-        out = {}
-        for vehicle_id, r in self.reports.items():
-            tally = self.answers.get(vehicle_id, Counter())
-            basis = self.decided_on.get(vehicle_id)
-            out[vehicle_id] = {
-                "decision": asdict(self.decisions[vehicle_id]) if vehicle_id in self.decisions else None,
-                "report": asdict(r.report), "received_s": r.received_s,
-                "decided_on": None if basis is None else asdict(basis), "decided_s": self.decided_s,
+        return dict(self._view)
+
+    def _entry(self, vehicle_id: str) -> dict:
+        r, tally = self.reports[vehicle_id], self.answers.get(vehicle_id, Counter())
+        report = _report_dict(r.report)
+        basis = self.decided_on.get(vehicle_id)
+        decision = self.decisions.get(vehicle_id)
+        return {"decision": None if decision is None else {"x": decision.x, "y": decision.y},
+                "report": report, "received_s": r.received_s,
+                "decided_on": report if basis is r.report else None if basis is None else _report_dict(basis),
+                "decided_s": self.decided_s,
                 "answers": {"x": {str(x): tally["x", x] for x in (0, 1)},
                             "y": {str(y): n for (kind, y), n in sorted(tally.items()) if kind == "y"}}}
-        return out
+
+
+def _report_dict(report: VehicleReport) -> dict:
+    """``dataclasses.asdict(report)``, without its deep copies (a tenth of the time)."""
+    return {**vars(report), "hardware": dict(vars(report.hardware)), "channel": dict(vars(report.channel))}

@@ -50,17 +50,31 @@ def test_the_edge_answers_with_head_and_the_vehicles_act_on_it(small_trace, tmp_
     head = {"type": "head", "policy": str(POLICY), "interval_s": 0.3, "beta": 0.8}
     ports = LoopbackPorts.allocate()
     sections = []
+    def has_position(vehicle_id: str) -> bool:
+        section = (edge_stats(ports.stats_url) or {}).get("control", {})
+        return vehicle_id in section and section[vehicle_id]["report"]["position_m"] is not None
+
     with Supervisor(tmp_path) as supervisor:
         edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,
+                                       "vehicle_timeout_s": 600.0,  # cav_0's last report stays in the fleet
                                        "control": {"interval_s": 0.3, "policy": head},
                                        "data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)}})
         edge.wait_ready(WAIT_S)
-        vehicles = [supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace, replay="realtime"),
-                                               "endpoints": ports.vehicle_endpoints(), "data_plane": DATA_PLANE,
-                                               "records": str(tmp_path / f"{vid}.jsonl"),
-                                               "control": {"interval_s": 0.1, "coverage_radius_m": radius_m}},
-                                    name=vid)
-                    for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0))]
+        vehicles = []
+        # cav_0 first, until the edge knows where it is: cav_1's frames (1.6 s of them) all come after that, and
+        # the first rounds that place cav_1 unschedule it (started together, a loaded machine can finish cav_1
+        # before cav_0 has sent a position).
+        for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0)):
+            if vehicles:
+                wait_until(lambda: has_position("cav_0"), WAIT_S, "the edge to have cav_0's position",
+                           context=lambda: vehicles[0].log(2000))
+            vehicles.append(supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace,
+                                                                                          replay="realtime"),
+                                                       "endpoints": ports.vehicle_endpoints(),
+                                                       "data_plane": DATA_PLANE,
+                                                       "records": str(tmp_path / f"{vid}.jsonl"),
+                                                       "control": {"interval_s": 0.1,
+                                                                   "coverage_radius_m": radius_m}}, name=vid))
         deadline = time.monotonic() + WAIT_S
         while any(v.running for v in vehicles) and time.monotonic() < deadline:  # the decisions as they are made
             section = (edge_stats(ports.stats_url) or {}).get("control")
