@@ -310,3 +310,33 @@ def test_a_replay_running_late_still_runs_its_timers():
     deadline = time.monotonic() + 0.02
     VehicleAgent._pump_until(stub, deadline)  # not yet due: receives until it is
     assert time.monotonic() >= deadline and waits[1] > 0.0
+
+
+def test_the_edge_view_of_each_vehicles_decisions():
+    """``GET /stats``' control section: the decision, the report it was made from (not a later one), the tally."""
+    import dataclasses
+
+    from edge_server.control import ControlPlane
+
+    class FirstOffloads:
+        def decide(self, reports, now_s):
+            return {v: Decision(1, 2) if v == min(reports) else Decision(0, 4) for v in reports}
+
+    plane = ControlPlane(FirstOffloads(), interval_s=2.0, vehicle_timeout_s=10.0)
+    a0, a1 = VehicleReport("a", 50.0, (0.0, 0.0), frames=0), VehicleReport("a", 50.0, (1.0, 0.0), frames=1)
+    b0 = VehicleReport("b", 80.0, None)
+    plane.on_request(a0, 0.0)
+    plane.on_request(a1, 0.5)  # within the interval: a's decision is still the one made from a0
+    view = plane.as_dict()
+    assert view["a"]["decided_on"] == dataclasses.asdict(a0) and view["a"]["report"] == dataclasses.asdict(a1)
+    plane.on_request(b0, 0.6)  # a new vehicle: a round over a1 and b0
+    plane.on_request(b0, 0.7)
+    view = plane.as_dict()
+    assert view == {
+        "a": {"decision": {"x": 1, "y": 2}, "report": dataclasses.asdict(a1), "received_s": 0.5,
+              "decided_on": dataclasses.asdict(a1), "decided_s": 0.6,
+              "answers": {"x": {"0": 0, "1": 2}, "y": {"2": 2}}},
+        "b": {"decision": {"x": 0, "y": 4}, "report": dataclasses.asdict(b0), "received_s": 0.7,
+              "decided_on": dataclasses.asdict(b0), "decided_s": 0.6,
+              "answers": {"x": {"0": 2, "1": 0}, "y": {}}}}
+    json.dumps(view)  # what GET /stats serves
