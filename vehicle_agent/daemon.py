@@ -36,7 +36,7 @@ import zmq
 
 from livemap import wire
 from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
-from livemap.control import build_chooser
+from livemap.control import Chooser, build_chooser
 from livemap.logs import add_logging_arguments, configure_logging, fields
 from livemap.metrics import serve
 from livemap.map import LiveMap, LocalMapReplica
@@ -67,7 +67,8 @@ class SetupError(RuntimeError):
 class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
-    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False):
+    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
+                 chooser: Chooser | None = None):
         self.config = config
         self.source = source
         self.plane = plane
@@ -85,7 +86,8 @@ class VehicleAgent:
         self.metrics = VehicleMetrics(config.vehicle_id, lambda: dict(self.all_counters()), self._metrics_state)
         self.metrics_server = None
         self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self._record,
-                                build_chooser(control.chooser), probe_hardware(control.gpu_model, control.gpu_max_mhz),
+                                chooser or build_chooser(control.chooser),
+                                probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
@@ -193,6 +195,7 @@ class VehicleAgent:
                     return
                 if self.pacer.late(None if upcoming is None else upcoming.t_s, time.monotonic()):
                     self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, "late")
+                    self.core.located(frame.t_s, frame.cam_to_world)  # not processed, but the vehicle is there
                     continue
             yield frame
 
@@ -207,7 +210,7 @@ class VehicleAgent:
                 return
             reason = core.local_reason() or "edge_down"
         start_ns = time.monotonic_ns()
-        core.begin_frame(frame.t_s, frame.cam_to_world)
+        x = core.begin_frame(frame.t_s, frame.cam_to_world)
         inter = None
         if reason is None:
             inter = self.plane.vehicle_stages(frame, core.control.y, core.replica)
@@ -221,7 +224,8 @@ class VehicleAgent:
                 return
             reason = "send_failed"
         y, stage_ms = self.fallback.run(frame, inter)
-        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason)
+        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason,
+                          x)
 
     def _wait_for_room(self) -> bool:
         """Receive until fewer than max_in_flight frames are outstanding. False if the edge went down
@@ -251,11 +255,12 @@ class VehicleAgent:
             self._pump(min(POLL_MAX_S, remaining))
 
     def _pump_until(self, deadline: float) -> None:
+        """Receive (and run the timers) until ``deadline``; at least once, so that a replay running late, whose
+        frames are all due already, still hears the edge and sends its heartbeats and control reports."""
         while not self.stopping:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            self._pump(min(POLL_MAX_S, max(deadline - time.monotonic(), 0.0)))
+            if time.monotonic() >= deadline:
                 return
-            self._pump(min(POLL_MAX_S, remaining))
 
     # -- receive, validate, compute, publish -------------------------------------------------------------
 
@@ -383,7 +388,12 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live)
+            chooser = build_chooser(config.control.chooser)
+        except (ValueError, OSError) as exc:  # D-HEAD's policy file is missing or not a policy
+            source.close()
+            raise SetupError(f"{source_file}: control.chooser: {exc}") from None
+        try:
+            agent = VehicleAgent(config, source, plane, live_source=source.live, chooser=chooser)
             agent.serve_metrics()
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
