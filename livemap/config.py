@@ -138,6 +138,11 @@ def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
         node = None if field is None else field.annotation
         if field is not None and isinstance(field.discriminator, str):
             tag_key = field.discriminator
+        elif field is not None:  # an optional discriminated union: Optional[Annotated[Union, Field(discriminator)]]
+            for arg in get_args(node):
+                tagged = [m for m in getattr(arg, "__metadata__", ()) if isinstance(getattr(m, "discriminator", None), str)]
+                if tagged:
+                    node, tag_key = get_args(arg)[0], tagged[0].discriminator
     return parts
 
 
@@ -354,17 +359,67 @@ class DetectionConfig(StrictModel):
         return self
 
 
+# The models shipped with the package: models/ beside livemap/ in a checkout and in site-packages alike
+# (pyproject.toml's package data), so ``shipped:detector.onnx`` names the same file either way.
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_PREFIX = "shipped:"
+
+
+def resolve_model_path(value):
+    """``shipped:NAME`` -> the shipped model's absolute path (other values unchanged)."""
+    if isinstance(value, (str, Path)) and str(value).startswith(SHIPPED_PREFIX):
+        name = str(value)[len(SHIPPED_PREFIX):]
+        if not name or Path(name).is_absolute() or ".." in Path(name).parts:
+            raise ValueError(f"{SHIPPED_PREFIX}NAME names a file of the shipped models/ folder, got {value!r}")
+        return str(SHIPPED_MODELS_DIR / name)
+    return value
+
+
+ExecutionProvider = Literal["tensorrt", "cuda", "cpu"]
+
+
+class ExecutionConfig(StrictModel):
+    """Where the ONNX models run: onnxruntime's execution providers in order of preference (those this
+    onnxruntime build lacks are skipped, with one log line at start; the CPU is always the last resort).
+    A GPU provider also makes ``systemd/install.sh`` let the unit reach the GPU's device nodes."""
+
+    providers: list[ExecutionProvider] = Field(["tensorrt", "cuda", "cpu"], min_length=1)
+    device_id: int = Field(0, ge=0, le=63, description="the CUDA device (TensorRT and CUDA)")
+    tensorrt_fp16: bool = Field(True, description="let TensorRT build FP16 kernels (Jetson, recent GPUs)")
+    tensorrt_engine_cache: Path | None = Field(
+        None, description="folder TensorRT keeps its built engines (and timing cache) in; without it every start "
+                          "rebuilds them (minutes on a Jetson)")
+
+    @field_validator("providers")
+    @classmethod
+    def _no_repeats(cls, providers: list[str]) -> list[str]:
+        if len(set(providers)) != len(providers):
+            raise ValueError(f"each provider at most once, got {providers}")
+        return providers
+
+    @property
+    def wants_gpu(self) -> bool:
+        return any(p != "cpu" for p in self.providers)
+
+
 class DataPlaneConfig(StrictModel):
     """The stages' models; a vehicle and its edge must agree on ``features``."""
 
-    detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only) or a .onnx path")
+    detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only), a .onnx path, or "
+                                                "shipped:detector.onnx (the package's own)")
     detection: DetectionConfig = DetectionConfig()
     features: Literal["vae", "orb", "none"] = "none"
-    vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae)")
+    vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae), or shipped:vae_encoder.onnx")
+    execution: ExecutionConfig = ExecutionConfig()
     oracle_trace: Path | None = Field(None, description="the trace an edge's oracle reads ground truth from (y=0)")
     centre_from_class: bool = True
     onnx_threads: int = Field(0, ge=0, le=256, description="onnxruntime threads per model; 0: its default (all "
                                                             "cores); 1 when processes share a machine's cores")
+
+    @field_validator("detector", "vae", mode="before")
+    @classmethod
+    def _shipped(cls, value):
+        return resolve_model_path(value)
 
 
 # ------------------------------------------------------------------------------------------- control plane
@@ -533,7 +588,7 @@ class RecordingSourceConfig(StrictModel):
 
 
 class RealSenseSourceConfig(StrictModel):
-    """A connected RealSense camera (it paces itself); its pose is the identity until a pose provider is wired."""
+    """A connected RealSense camera (it paces itself); where it is in the world comes from the vehicle's ``pose:``."""
 
     type: Literal["realsense"]
     serial: str | None = Field(None, min_length=1, description="the camera's serial number (default: the only one)")
@@ -547,6 +602,104 @@ class RealSenseSourceConfig(StrictModel):
 # Where a vehicle's frames come from, chosen by ``type``; each type has its class in livemap.sources' registry.
 SourceConfig = Annotated[Union[TraceSourceConfig, RecordingSourceConfig, RealSenseSourceConfig],
                          Field(discriminator="type")]
+RECORDING_SUFFIXES = (".db3", ".bag")
+
+
+def source_shorthand(value):
+    """``source: PATH`` (e.g. ``--set source=DIR``) is ``{type: recording, path: PATH}`` for a ``.db3``/``.bag``
+    file, else ``{type: trace, path: PATH}``."""
+    if isinstance(value, (str, Path)) and str(value).strip():
+        kind = "recording" if Path(str(value)).suffix.lower() in RECORDING_SUFFIXES else "trace"
+        return {"type": kind, "path": str(value)}
+    return value
+
+
+# ------------------------------------------------------------------------------------------- poses
+# Where the camera is in the world (livemap.pose): one type here, a member of PoseConfig, one class in
+# livemap.pose's POSE_SOURCES.
+
+
+class Wgs84Point(StrictModel):
+    """A point on the WGS84 ellipsoid."""
+
+    latitude_deg: float = Field(..., ge=-90.0, le=90.0)
+    longitude_deg: float = Field(..., ge=-180.0, le=180.0)
+    height_m: float = Field(0.0, ge=-1000.0, le=10_000.0, description="ellipsoidal height (not above sea level)")
+
+
+class MountConfig(StrictModel):
+    """Where the camera sits on the vehicle. The vehicle frame: x forward, y left, z up, its origin the point
+    the pose is of (the GNSS antenna; a fixed camera's post)."""
+
+    lever_arm_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the camera's optical centre in the vehicle frame (forward, left, up)")
+    yaw_deg: float = Field(0.0, ge=-180.0, le=180.0, description="the camera turned left of the vehicle's forward")
+    pitch_deg: float = Field(0.0, ge=-90.0, le=90.0, description="the camera tilted up (negative: down)")
+    roll_deg: float = Field(0.0, ge=-180.0, le=180.0, description="the camera turned clockwise about its view")
+
+
+class _GnssPoseConfig(StrictModel):
+    """What a GNSS receiver's fixes need to become camera poses."""
+
+    mount: MountConfig = MountConfig()
+    antenna_height_m: float | None = Field(
+        1.5, ge=-100.0, le=1000.0, description="the antenna's height above the origin's plane (the road); null: "
+                                               "the receiver's altitude (GGA; metres of vertical noise)")
+    heading: Literal["auto", "hdt", "course"] = Field(
+        "auto", description="auto: the receiver's true heading (HDT, a dual-antenna receiver) when it sends one, "
+                            "else the course over ground (RMC/VTG)")
+    min_course_speed_mps: float = Field(
+        1.0, ge=0.0, le=50.0, description="slower than this the course over ground is noise: the last heading holds")
+    max_age_s: float = Field(
+        0.3, gt=0.0, le=10.0, description="a frame later than the newest fix by more than this is not sent "
+                                          "(pose_stale): the receiver is late or unplugged")
+    max_gap_s: float = Field(1.0, gt=0.0, le=60.0, description="no pose is interpolated between fixes further apart")
+    reconnect_s: float = Field(1.0, gt=0.0, le=60.0, description="a lost receiver is looked for again this often")
+
+
+class NmeaPoseConfig(_GnssPoseConfig):
+    """A GNSS receiver speaking NMEA 0183 (RMC, GGA, VTG, HDT) on a serial port or USB serial device."""
+
+    type: Literal["nmea"]
+    port: Path = Field(..., description="the serial device, e.g. /dev/ttyACM0 or a udev symlink /dev/gnss0")
+    baud: int = Field(9600, ge=300, le=4_000_000)
+
+
+class GpsdPoseConfig(_GnssPoseConfig):
+    """A GNSS receiver shared through gpsd (its TPV reports; ATT's heading where the receiver gives one)."""
+
+    type: Literal["gpsd"]
+    host: str = Field("127.0.0.1", min_length=1, max_length=255)
+    port: int = Field(2947, ge=1, le=65535)
+
+
+class StaticPoseConfig(StrictModel):
+    """A fixed camera (a roadside unit): one pose, either a WGS84 position or local east-north-up metres."""
+
+    type: Literal["static"]
+    position: Wgs84Point | None = Field(None, description="where the mount's origin is (needs origin)")
+    enu_m: tuple[float, float, float] | None = Field(None, description="or: east, north, up from the origin")
+    heading_deg: float = Field(0.0, ge=0.0, lt=360.0, description="where the mount faces: degrees clockwise from "
+                                                                   "north, like a compass")
+    mount: MountConfig = MountConfig()
+
+    @model_validator(mode="after")
+    def _one_position(self) -> "StaticPoseConfig":
+        if (self.position is None) == (self.enu_m is None):
+            raise ValueError("a static pose needs exactly one of position (WGS84) and enu_m")
+        return self
+
+
+class SidecarPoseConfig(StrictModel):
+    """A recording's camera-to-world poses: the JSON-lines sidecar (``livemap.pose.PoseTable``)."""
+
+    type: Literal["sidecar"]
+    path: Path
+    tolerance_s: float = Field(0.05, gt=0.0, le=10.0, description="the nearest pose within this is the frame's")
+
+
+PoseConfig = Annotated[Union[NmeaPoseConfig, GpsdPoseConfig, StaticPoseConfig, SidecarPoseConfig],
+                       Field(discriminator="type")]
 
 
 class VehicleConfig(StrictModel):
@@ -554,7 +707,12 @@ class VehicleConfig(StrictModel):
 
     vehicle_id: str = Field(..., pattern=VEHICLE_ID_PATTERN, description="letters, digits, _.:- (at most 64)")
     source: SourceConfig = Field(..., description="{type: trace, path: DIR, vehicle: ID}, "
-                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}")
+                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}; "
+                                 "a bare path is a trace folder or (.db3, .bag) a recording")
+    origin: Wgs84Point | None = Field(None, description="the local east-north-up frame's origin: the same on the "
+                                                        "edge and every vehicle (GNSS and WGS84 poses need it)")
+    pose: PoseConfig | None = Field(None, description="where the camera is: {type: nmea|gpsd|static|sidecar, ...}; "
+                                                      "null: the source's own poses (a trace's, a recording's sidecar)")
     replay: Literal["realtime", "fast"] = "realtime"
     replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
@@ -568,6 +726,25 @@ class VehicleConfig(StrictModel):
     map: MapConfig = MapConfig()
     control: VehicleControlConfig = VehicleControlConfig()
 
+    @field_validator("source", mode="before")
+    @classmethod
+    def _source_shorthand(cls, value):
+        return source_shorthand(value)
+
+    @model_validator(mode="after")
+    def _pose_is_placed(self) -> "VehicleConfig":
+        if self.source.type == "realsense" and self.pose is None:
+            raise ValueError("pose: a live camera needs a pose source ({type: nmea, port: ...}, {type: gpsd}, or "
+                             "{type: static, ...} for a fixed camera): without one every object is placed around "
+                             "the origin")
+        needs_origin = isinstance(self.pose, (NmeaPoseConfig, GpsdPoseConfig)) or \
+            (isinstance(self.pose, StaticPoseConfig) and self.pose.position is not None)
+        if needs_origin and self.origin is None:
+            raise ValueError(f"origin: pose type {self.pose.type!r} gives WGS84 positions; the map's east-north-up "
+                             "frame needs its origin {latitude_deg: ..., longitude_deg: ..., height_m: ...} (the "
+                             "edge's)")
+        return self
+
 
 class EdgeConfig(StrictModel):
     """``livemap-edge``: the edge server."""
@@ -578,6 +755,8 @@ class EdgeConfig(StrictModel):
     deadline_s: float = Field(1.0, gt=0.0, le=60.0, description="frames waiting longer are dropped")
     max_message_bytes: int = Field(MAX_MESSAGE_BYTES, ge=1024, le=1 << 30)
     vehicle_timeout_s: float = Field(10.0, gt=0.0)
+    origin: Wgs84Point | None = Field(None, description="the map's east-north-up origin (WGS84), the vehicles' "
+                                                        "too: map x is east, y north, z up of it, in metres")
     control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()

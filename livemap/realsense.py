@@ -44,10 +44,8 @@ What pyrealsense2 2.59.1 does (found by experiment)
 from __future__ import annotations
 
 import atexit
-import bisect
 import itertools
 import json
-import math
 import os
 import queue
 import tempfile
@@ -63,12 +61,12 @@ import numpy as np
 import pyrealsense2 as rs
 
 from livemap.geometry import Intrinsics
-from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m, read_jsonl
+from livemap.pose import DEFAULT_POSE_TOLERANCE_S, PoseNotFoundError, PoseTable  # noqa: F401 (re-exported)
+from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m
 
 if TYPE_CHECKING:
     from livemap.config import RealSenseSourceConfig, RecordingSourceConfig
 
-DEFAULT_POSE_TOLERANCE_S = 0.05
 POSES_SUFFIX = ".poses.jsonl"
 RECORDING_SUFFIX = ".db3"  # the only format rs.recorder writes in 2.59
 SQLITE_MAGIC = b"SQLite format 3\x00"
@@ -81,58 +79,12 @@ class RealSenseError(RuntimeError):
     """A live RealSense camera is missing or failed."""
 
 
-class PoseNotFoundError(TraceError):
-    """No pose in the sidecar lies within the tolerance of a frame's time."""
-
-
 def default_poses_path(recording_path) -> Path:
     """The sidecar beside a recording: ``drive.db3`` -> ``drive.poses.jsonl``."""
     return Path(recording_path).with_suffix(POSES_SUFFIX)
 
 
 # ---------------------------------------------------------------------------------------------- poses
-
-
-class PoseTable:
-    """Camera-to-world poses by time, looked up by the nearest ``t_s``."""
-
-    def __init__(self, t_s: Sequence[float], cam_to_world: Sequence[np.ndarray], source: str = "poses"):
-        order = np.argsort(np.asarray(t_s, dtype=np.float64), kind="stable")
-        self.t_s = [float(t_s[i]) for i in order]
-        self.cam_to_world = [np.asarray(cam_to_world[i], dtype=np.float64) for i in order]
-        self.source = source
-
-    @classmethod
-    def from_file(cls, path) -> "PoseTable":
-        """Read a JSON-lines sidecar; errors name the file and line."""
-        path = Path(path)
-        times, matrices = [], []
-        for line_no, row in read_jsonl(path, "no poses sidecar"):
-            where = f"{path}:{line_no}"
-            try:
-                t_s = float(row["t_s"])
-            except (KeyError, TypeError, ValueError):
-                raise TraceError(f"{where}: pose needs a numeric t_s") from None
-            if not math.isfinite(t_s):
-                raise TraceError(f"{where}: t_s must be finite, got {t_s}")
-            if "cam_to_world" not in row:
-                raise TraceError(f"{where}: pose needs cam_to_world")
-            times.append(t_s)
-            matrices.append(_matrix4(row["cam_to_world"], where))
-        if not times:
-            raise TraceError(f"{path}: no poses")
-        return cls(times, matrices, source=str(path))
-
-    def at(self, t_s: float, tolerance_s: float = DEFAULT_POSE_TOLERANCE_S) -> np.ndarray:
-        """The pose nearest ``t_s``; ``PoseNotFoundError`` when none lies within ``tolerance_s``."""
-        i = bisect.bisect_left(self.t_s, t_s)
-        candidates = [j for j in (i - 1, i) if 0 <= j < len(self.t_s)]
-        best = min(candidates, key=lambda j: abs(self.t_s[j] - t_s))
-        gap_s = abs(self.t_s[best] - t_s)
-        if not gap_s <= tolerance_s:
-            raise PoseNotFoundError(f"{self.source}: no pose within {tolerance_s} s of t_s={t_s:.6f} "
-                                    f"(nearest at {self.t_s[best]:.6f}, {gap_s:.6f} s away)")
-        return self.cam_to_world[best].copy()
 
 
 def write_poses(path, t_s: Sequence[float], cam_to_world: Sequence[np.ndarray]) -> Path:
@@ -266,7 +218,7 @@ class RealSenseRecordingSource:
     def __init__(self, path, poses_path=None, vehicle_id: str = "rs0", align: Align = "auto",
                  pose_tolerance_s: float = DEFAULT_POSE_TOLERANCE_S,
                  on_missing_pose: Literal["raise", "skip"] = "raise", max_pair_gap_s: float | None = None,
-                 stall_timeout_s: float = 10.0, queue_size: int = 4):
+                 stall_timeout_s: float = 10.0, queue_size: int = 4, with_poses: bool = True):
         if align not in (True, False, "auto"):
             raise ValueError(f"align must be True, False or 'auto', got {align!r}")
         if on_missing_pose not in ("raise", "skip"):
@@ -295,15 +247,20 @@ class RealSenseRecordingSource:
             raise TraceError(f"{self.path}: depth is {self.depth_intrinsics.width}x{self.depth_intrinsics.height}, "
                              f"colour {self.intrinsics.width}x{self.intrinsics.height}: it needs align=True")
         del device
-        self.poses = PoseTable.from_file(self.poses_path)
+        # without poses (a pose source places the frames: the vehicle's pose:), frames carry the identity
+        self.poses = PoseTable.from_file(self.poses_path) if with_poses else None
         self._playbacks: "weakref.WeakSet[_Playback]" = weakref.WeakSet()
 
     @classmethod
-    def from_config(cls, config: RecordingSourceConfig,
-                    vehicle_id: str | None = None) -> "RealSenseRecordingSource":
+    def from_config(cls, config: RecordingSourceConfig, vehicle_id: str | None = None,
+                    own_poses: bool = True) -> "RealSenseRecordingSource":
         """From its ``source:`` section; the frames carry ``vehicle_id`` (default: the
-        recording's name)."""
-        return cls(config.path, poses_path=config.poses, vehicle_id=vehicle_id or Path(config.path).stem)
+        recording's name). ``own_poses`` False: no sidecar is read (the vehicle's ``pose:`` places the frames)."""
+        return cls(config.path, poses_path=config.poses, vehicle_id=vehicle_id or Path(config.path).stem,
+                   with_poses=own_poses)
+
+    def open(self) -> None:
+        """Nothing more to open: the recording and its sidecar were checked when the source was made."""
 
     def close(self) -> None:
         """Stop the playbacks in progress (an iteration then ends); the source can be iterated again."""
@@ -424,7 +381,7 @@ class RealSenseRecordingSource:
             yield frame
 
     def _pose_at(self, t_s: float) -> np.ndarray:
-        return self.poses.at(t_s, self.pose_tolerance_s)
+        return np.eye(4) if self.poses is None else self.poses.at(t_s, self.pose_tolerance_s)
 
 
 class _Playback:
@@ -559,14 +516,21 @@ class RealSenseLiveSource:
         self._pipeline: rs.pipeline | None = None
 
     @classmethod
-    def from_config(cls, config: RealSenseSourceConfig, vehicle_id: str | None = None) -> "RealSenseLiveSource":
+    def from_config(cls, config: RealSenseSourceConfig, vehicle_id: str | None = None,
+                    own_poses: bool = True) -> "RealSenseLiveSource":
         """From its ``source:`` section: the camera with ``serial`` (default: any), frames
-        carrying ``vehicle_id`` (default ``rs_SERIAL`` or ``rs0``), the identity pose."""
+        carrying ``vehicle_id`` (default ``rs_SERIAL`` or ``rs0``), the identity pose (the vehicle's ``pose:``
+        source places them)."""
         serial = config.serial
         return cls(poses=np.eye(4), serial=serial, vehicle_id=vehicle_id or (f"rs_{serial}" if serial else "rs0"))
 
+    def open(self) -> None:
+        """Start the camera now (the vehicle reports READY after it): ``RealSenseError`` when it is missing."""
+        self.start()
+
     def start(self) -> None:
-        """Start the camera (no-op when started)."""
+        """Start the camera (no-op when started). Its sensors' timestamps are put on the host's clock (global
+        time), the clock GNSS fixes are matched on."""
         if self._pipeline is not None:
             return
         serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
@@ -581,10 +545,13 @@ class RealSenseLiveSource:
         config.enable_stream(rs.stream.color, self.width, self.height, rs.format.rgb8, self.fps)
         pipeline = rs.pipeline()
         try:
-            pipeline.start(config)
+            profile = pipeline.start(config)
         except RuntimeError as exc:
             raise RealSenseError(f"could not start the camera at {self.width}x{self.height} @ {self.fps} fps "
                                  f"({exc})") from None
+        for sensor in profile.get_device().query_sensors():
+            if sensor.supports(rs.option.global_time_enabled):
+                sensor.set_option(rs.option.global_time_enabled, 1.0)
         self._pipeline = pipeline
 
     def close(self) -> None:

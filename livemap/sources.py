@@ -1,9 +1,10 @@
 """Frame sources: everything a vehicle can read frames from yields ``livemap.trace.Frame``.
 
 Each source is a class with ``vehicle_id``, ``live`` (a live camera paces itself: the vehicle does not
-replay it in real time), iteration (frames in order) and ``close()``, built by its
-``from_config(config, vehicle_id)`` from its typed section of the vehicle's configuration
-(``livemap.config.SourceConfig``, chosen by ``type``):
+replay it in real time), ``open()`` (a camera starts: the vehicle reports READY after it), iteration (frames in
+order) and ``close()``, built by its ``from_config(config, vehicle_id, own_poses)`` from its typed section of
+the vehicle's configuration (``livemap.config.SourceConfig``, chosen by ``type``). ``own_poses`` False: the
+vehicle's ``pose:`` source (``livemap.pose``) places the frames, so a recording needs no sidecar.
 
 * ``trace`` -> ``TraceSource``: one vehicle of a trace folder (``docs/trace-format.md``).
 * ``recording`` -> ``livemap.realsense.RealSenseRecordingSource``: a RealSense recording (``.db3``, or an
@@ -31,6 +32,8 @@ class FrameSource(Protocol):
     vehicle_id: str
     live: bool  # True: frames come at the camera's pace (no replay pacing)
 
+    def open(self) -> None: ...
+
     def __iter__(self) -> Iterator[Frame]: ...
 
     def close(self) -> None: ...
@@ -55,8 +58,13 @@ class TraceSource:
         self.fps = self.trace.fps
 
     @classmethod
-    def from_config(cls, config: TraceSourceConfig, vehicle_id: str | None = None) -> "TraceSource":
+    def from_config(cls, config: TraceSourceConfig, vehicle_id: str | None = None,
+                    own_poses: bool = True) -> "TraceSource":
+        """A trace always has its poses (ground truth); a ``pose:`` source replaces them frame by frame."""
         return cls(config.path, config.vehicle if config.vehicle is not None else vehicle_id)
+
+    def open(self) -> None:
+        """Nothing more to open: the trace was checked when the source was made."""
 
     def __iter__(self) -> Iterator[Frame]:
         return self.trace.frames(self.vehicle_id)
@@ -79,8 +87,9 @@ def source_class(kind: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
-def open_frame_source(config: SourceConfig, vehicle_id: str | None = None) -> FrameSource:
+def open_frame_source(config: SourceConfig, vehicle_id: str | None = None, own_poses: bool = True) -> FrameSource:
     """The frame source a typed ``source:`` section names. ``vehicle_id``: the vehicle the frames are for
-    (a trace's vehicle when the section names none; a recording's or camera's frames carry it). Raises
-    ``TraceError`` for a missing or unreadable trace or recording, ``ImportError`` without pyrealsense2."""
-    return source_class(config.type).from_config(config, vehicle_id)
+    (a trace's vehicle when the section names none; a recording's or camera's frames carry it); ``own_poses``
+    False when a ``pose:`` source places the frames. Raises ``TraceError`` for a missing or unreadable trace
+    or recording, ``ImportError`` without pyrealsense2. A camera starts at its ``open()``."""
+    return source_class(config.type).from_config(config, vehicle_id, own_poses)

@@ -135,9 +135,10 @@ def test_source_variants(tmp_path):
     assert isinstance(rec.source, RecordingSourceConfig) and (rec.source.path, rec.source.poses) == \
         (Path("d.db3"), Path("p.jsonl"))
     assert load_config(vehicle(tmp_path, "source: {type: recording, path: d.db3}\n"), VehicleConfig).source.poses is None
-    cam = load_config(vehicle(tmp_path, "source: {type: realsense, serial: 844212070123}\n"), VehicleConfig)
+    fixed = "pose: {type: static, enu_m: [1, 2, 3]}\n"  # a live camera needs a pose
+    cam = load_config(vehicle(tmp_path, "source: {type: realsense, serial: 844212070123}\n" + fixed), VehicleConfig)
     assert isinstance(cam.source, RealSenseSourceConfig) and cam.source.serial == "844212070123"
-    assert load_config(vehicle(tmp_path, "source: {type: realsense}\n"), VehicleConfig).source.serial is None
+    assert load_config(vehicle(tmp_path, "source: {type: realsense}\n" + fixed), VehicleConfig).source.serial is None
     assert "type: realsense" in dump_config(cam)
     over = load_config(vehicle(tmp_path, "source: {type: trace, path: /t}\n"), VehicleConfig,
                        ["source.vehicle=cav_1"])
@@ -151,7 +152,7 @@ def test_source_variants(tmp_path):
     ("source: {path: /t}\n", None, "{file}: source.type: required"),
     ("source: {type: lidar}\n", None,
      "{file}: source.type: must be one of 'trace', 'recording', 'realsense' (got 'lidar')"),
-    ("source: /data/trace\n", None, "{file}: source: must be a section of keys and values (got '/data/trace')"),
+    ("source: 3\n", None, "{file}: source: must be a section of keys and values (got 3)"),
     ("source: {type: trace, path: [1]}\n", None, "{file}: source.path: Input is not a valid path for <class 'pathlib.Path'> (got [1])"),
     ("source: {type: trace, path: /t}\n", "source.vehicle=[1]", "--set source.vehicle: Input should be a valid "
                                                                 "string (got [1])"),
@@ -166,3 +167,93 @@ def test_bad_source_sections_name_the_key(tmp_path, text, override, message):
         load_config(path, VehicleConfig, [override] if override else [])
     assert str(err.value) == message.format(file=path)
 
+
+
+def test_a_bare_source_path_is_a_trace_or_a_recording(tmp_path):
+    """``--set source=PATH`` (the shipped vehicle.yaml's camera replaced by a trace or a recording)."""
+    path = vehicle(tmp_path, "source: {type: realsense}\npose: {type: static, enu_m: [0, 0, 1]}\n")
+    trace = load_config(path, VehicleConfig, ["source=/data/trace"]).source
+    assert isinstance(trace, TraceSourceConfig) and (trace.path, trace.vehicle) == (Path("/data/trace"), None)
+    for name in ("drive.db3", "old.BAG"):
+        rec = load_config(path, VehicleConfig, [f"source=/data/{name}"]).source
+        assert isinstance(rec, RecordingSourceConfig) and rec.path == Path(f"/data/{name}") and rec.poses is None
+
+
+# ------------------------------------------------------------------------------------------- poses, models
+
+
+def test_a_live_camera_without_a_pose_is_refused(tmp_path):
+    with pytest.raises(ConfigError) as err:
+        load_config(vehicle(tmp_path, "source: {type: realsense}\n"), VehicleConfig)
+    assert str(err.value).startswith(f"{tmp_path / 'vehicle.yaml'}: (top level): pose: a live camera needs a pose "
+                                     "source")
+
+
+def test_pose_variants_and_the_origin_they_need(tmp_path):
+    from livemap.config import GpsdPoseConfig, NmeaPoseConfig, SidecarPoseConfig, StaticPoseConfig
+
+    origin = "origin: {latitude_deg: 48.1, longitude_deg: 11.5, height_m: 520}\n"
+    trace = "source: {type: trace, path: /t}\n"
+    nmea = load_config(vehicle(tmp_path, trace + origin + "pose: {type: nmea, port: /dev/gnss0, baud: 115200, "
+                                                          "mount: {lever_arm_m: [1.2, 0, -0.3], pitch_deg: -5}}\n"),
+                       VehicleConfig)
+    assert isinstance(nmea.pose, NmeaPoseConfig) and (nmea.pose.port, nmea.pose.baud) == (Path("/dev/gnss0"), 115200)
+    assert nmea.pose.mount.lever_arm_m == (1.2, 0.0, -0.3) and nmea.pose.mount.pitch_deg == -5.0
+    assert (nmea.pose.max_age_s, nmea.pose.max_gap_s, nmea.pose.heading) == (0.3, 1.0, "auto")
+    assert (nmea.origin.latitude_deg, nmea.origin.longitude_deg, nmea.origin.height_m) == (48.1, 11.5, 520.0)
+    gpsd = load_config(vehicle(tmp_path, trace + origin + "pose: {type: gpsd}\n"), VehicleConfig).pose
+    assert isinstance(gpsd, GpsdPoseConfig) and (gpsd.host, gpsd.port) == ("127.0.0.1", 2947)
+    side = load_config(vehicle(tmp_path, trace + "pose: {type: sidecar, path: p.jsonl}\n"), VehicleConfig).pose
+    assert isinstance(side, SidecarPoseConfig) and side.tolerance_s == 0.05
+    fixed = load_config(vehicle(tmp_path, trace + "pose: {type: static, enu_m: [1, 2, 3], heading_deg: 90}\n"),
+                        VehicleConfig).pose
+    assert isinstance(fixed, StaticPoseConfig) and fixed.enu_m == (1.0, 2.0, 3.0) and fixed.position is None
+
+
+@pytest.mark.parametrize("text, message", [
+    ("pose: {type: nmea, port: /dev/gnss0}\n", "{file}: (top level): origin: pose type 'nmea' gives WGS84 "
+                                                "positions; the map's east-north-up frame needs its origin"),
+    ("pose: {type: static, position: {latitude_deg: 1, longitude_deg: 2}}\n",
+     "{file}: (top level): origin: pose type 'static' gives WGS84 positions"),
+    ("pose: {type: static}\n", "{file}: pose: a static pose needs exactly one of position (WGS84) and enu_m"),
+    ("pose: {type: nmea}\n", "{file}: pose.port: required"),
+    ("pose: {type: compass}\n", "{file}: pose.type: must be one of 'nmea', 'gpsd', 'static', 'sidecar' (got "
+                                 "'compass')"),
+    ("origin: {latitude_deg: 91, longitude_deg: 0}\npose: {type: gpsd}\n",
+     "{file}: origin.latitude_deg: Input should be less than or equal to 90 (got 91)"),
+    ("pose: {type: gpsd, max_age_s: 0}\n", "{file}: pose.max_age_s: Input should be greater than 0 (got 0)"),
+])
+def test_bad_pose_sections_name_the_key(tmp_path, text, message):
+    path = vehicle(tmp_path, "source: {type: trace, path: /t}\n" + text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path, VehicleConfig)
+    assert str(err.value).startswith(message.format(file=path)), str(err.value)
+
+
+def test_shipped_model_paths_resolve_to_the_packages_models():
+    from livemap.config import SHIPPED_MODELS_DIR, DataPlaneConfig
+
+    root = Path(__file__).resolve().parent.parent
+    assert SHIPPED_MODELS_DIR == root / "models"  # a checkout; an installed package has models/ beside livemap/
+    plane = DataPlaneConfig(detector="shipped:detector.onnx", vae="shipped:vae_encoder.onnx")
+    assert plane.detector == str(root / "models" / "detector.onnx") and plane.vae == root / "models" / "vae_encoder.onnx"
+    assert DataPlaneConfig(detector="/opt/d.onnx").detector == "/opt/d.onnx"  # other paths are left alone
+    for bad in ("shipped:", "shipped:../secret.onnx", "shipped:/etc/passwd"):
+        with pytest.raises(ConfigError, match="shipped:NAME names a file of the shipped models/ folder"):
+            load_config(None, VehicleConfig, ["vehicle_id=a", "source=/t", f"data_plane.detector='{bad}'"])
+
+
+def test_execution_providers():
+    from livemap.config import DataPlaneConfig
+
+    default = DataPlaneConfig().execution
+    assert (default.providers, default.device_id, default.tensorrt_fp16, default.tensorrt_engine_cache) == \
+        (["tensorrt", "cuda", "cpu"], 0, True, None)
+    assert default.wants_gpu and not DataPlaneConfig(execution={"providers": ["cpu"]}).execution.wants_gpu
+    with pytest.raises(ConfigError) as err:
+        load_config(None, VehicleConfig, ["vehicle_id=a", "source=/t", "data_plane.execution.providers=[cuda, cuda]"])
+    assert str(err.value) == ("--set data_plane.execution.providers: each provider at most once, got ['cuda', 'cuda'] "
+                              "(got ['cuda', 'cuda'])")
+    with pytest.raises(ConfigError) as err:
+        load_config(None, VehicleConfig, ["vehicle_id=a", "source=/t", "data_plane.execution.providers=[rocm]"])
+    assert "data_plane.execution.providers.0" in str(err.value) and "'tensorrt', 'cuda' or 'cpu'" in str(err.value)

@@ -13,6 +13,12 @@ syncing, does not schedule this vehicle or cannot be sent to, through every stag
 does not inflate the measured latency. This module holds the sockets and the signals (``notify`` sd_notify);
 the logic (``link``, ``sync``, ``ledger``, ``control``, ``pacing``) has no socket or clock of its own.
 
+At start the frame source and the pose source (``pose:``, ``livemap.pose``) are opened, the camera started and
+the receiver connected, before READY; either failing is one line naming it and exit status 2, and so is a
+source failing part-way (a camera that stops sending). Each frame's pose is looked up at its timestamp when it
+is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither sent nor
+run locally, and is recorded ``skipped`` with that reason and counted under it.
+
 The daemon starts DOWN and waits up to ``edge_timeout_s`` for the edge to come UP before its first frame.
 Frames carry this vehicle's id (a trace vehicle replayed under another ``vehicle_id`` is renamed): the edge
 accepts uploads only for the vehicle a connection belongs to.
@@ -39,6 +45,7 @@ from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
 from livemap.control import build_chooser
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
+from livemap.pose import PoseSource, PoseSourceError, open_pose_source
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
 from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
@@ -58,15 +65,21 @@ RECONNECT_IVL_MS, RECONNECT_IVL_MAX_MS = 100, 2000  # zmq's reconnect backoff, d
 
 
 class SetupError(RuntimeError):
-    """The daemon cannot start (source, models, endpoints); the message names the key."""
+    """The daemon cannot start (source, models, endpoints), or its source failed; the message names the key."""
+
+
+POSE_REASONS = ("no_fix", "pose_stale", "no_heading", "no_pose")  # a frame without a pose: not sent, counted
 
 
 class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
-    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False):
+    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
+                 pose: PoseSource | None = None):
         self.config = config
         self.source = source
+        self.pose = pose  # None: the frames' own poses (a trace's, a recording's sidecar)
+        self.pose_counters = pose.counters if pose is not None else {}  # kept for the summary after close()
         self.plane = plane
         self.pacer = Pacer(config.replay == "realtime" and not live_source,  # a camera paces itself
                            config.replay_start_unix_s)
@@ -83,6 +96,8 @@ class VehicleAgent:
                                 build_chooser(control.chooser), probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
+        for reason in POSE_REASONS:
+            self.counters.setdefault(reason, 0)
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
         self.fallback = LocalFallback(plane, self.local_map, self.core.replica)
         self.notifier = Notifier(time.monotonic())
@@ -128,9 +143,11 @@ class VehicleAgent:
         reason = "error"  # an exception part-way: outstanding frames are lost to it
         try:
             self._wait_for_edge()
-            frames = (self._ours(f) for f in itertools.islice(self.source, self.config.max_frames))
+            frames = (self._ours(f) for f in itertools.islice(self._source_frames(), self.config.max_frames))
             for frame in self._paced(frames):
-                self._process(frame)
+                placed = self._placed(frame)
+                if placed is not None:
+                    self._process(placed)
             if self.stopping:
                 log.info("%s: stopping; waiting up to %g s for %d frames in flight", self.stopping,
                          SHUTDOWN_WAIT_S, self.core.ledger.in_flight())
@@ -142,6 +159,31 @@ class VehicleAgent:
             self.close()
             print(self.summary(), file=sys.stderr, flush=True)
         return 0
+
+    def _source_frames(self) -> Iterator[Frame]:
+        """The source's frames; its failure part-way (a camera that stops, a corrupt recording) is a
+        ``SetupError`` naming it: one line and exit status 2."""
+        frames = iter(self.source)
+        while True:
+            try:
+                frame = next(frames)
+            except StopIteration:
+                return
+            except (TraceError, RuntimeError, OSError) as exc:  # RealSenseError is a RuntimeError
+                raise SetupError(f"source ({self.config.source.type}): {exc}") from None
+            yield frame
+
+    def _placed(self, frame: Frame) -> Frame | None:
+        """The frame with its camera-to-world pose at its time, from the pose source; None (recorded skipped,
+        counted by reason) when there is none."""
+        if self.pose is None:
+            return frame
+        found = self.pose.pose_at(frame.t_s)
+        if found.cam_to_world is None:
+            self.counters[found.reason] += 1
+            self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, found.reason)
+            return None
+        return dataclasses.replace(frame, cam_to_world=found.cam_to_world)
 
     def _ours(self, frame: Frame) -> Frame:
         """A frame under this vehicle's id (a trace's vehicle replayed as another): the edge takes uploads only
@@ -290,10 +332,14 @@ class VehicleAgent:
     # -- the end ---------------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Sockets (LINGER 0), the receiver thread, the records file, the frame source; safe to call twice."""
+        """Sockets (LINGER 0), the receiver thread, the records file, the frame and pose sources; safe to call
+        twice."""
         source, self.source = getattr(self, "source", None), None
         if source is not None:
             source.close()  # a recording's playback or a camera's pipeline stops here, not at exit
+        pose, self.pose = getattr(self, "pose", None), None
+        if pose is not None:
+            pose.close()  # the receiver's reader thread
         receiver, self.receiver = getattr(self, "receiver", None), None
         if receiver is not None:
             receiver.close()
@@ -313,8 +359,9 @@ class VehicleAgent:
             self.records = None
 
     def all_counters(self) -> dict[str, int]:
-        """The daemon's counters with the data plane's and the local map's."""
-        return {**self.counters, **self.fallback.counters()}
+        """The daemon's counters with the data plane's, the local map's and the pose source's (a receiver's
+        fixes, disconnects and bad sentences)."""
+        return {**self.pose_counters, **self.counters, **self.fallback.counters()}
 
     def summary(self) -> str:
         return summary(PROG, self.config.vehicle_id, self.all_counters(), self.core.ledger.latencies_ms)
@@ -324,11 +371,30 @@ class VehicleAgent:
 
 
 def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
-    """The frame source the configuration names; a clear ``SetupError`` when it cannot be opened."""
+    """The frame source the configuration names (not started); a clear ``SetupError`` when it cannot be made."""
     try:
-        return open_frame_source(config.source, vehicle_id=config.vehicle_id)
+        return open_frame_source(config.source, vehicle_id=config.vehicle_id, own_poses=config.pose is None)
     except (TraceError, OSError, ImportError, RuntimeError) as exc:
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
+
+
+def start_sources(config: VehicleConfig, source: FrameSource, source_file: str) -> PoseSource | None:
+    """Connect the pose source and start the frame source (a camera streams from here on); a ``SetupError``
+    naming the one that failed (the camera, the receiver's device, gpsd, a sidecar)."""
+    pose = None
+    if config.pose is not None:
+        try:
+            pose = open_pose_source(config.pose, config.origin)
+        except (PoseSourceError, OSError, ImportError) as exc:
+            raise SetupError(f"{source_file}: pose ({config.pose.type}): {exc}") from None
+        log.info("pose: %s", getattr(pose, "describe", lambda: config.pose.type)())
+    try:
+        source.open()
+    except (TraceError, OSError, RuntimeError) as exc:  # RealSenseError: no camera, or it would not start
+        if pose is not None:
+            pose.close()
+        raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
+    return pose
 
 
 def run(config: VehicleConfig, source_file: str = "<config>") -> int:
@@ -345,14 +411,17 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
             agent.stop(stop_requested[0])
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    source: FrameSource | None = None
+    pose: PoseSource | None = None
     try:
         source = open_source(config, source_file)
         try:
             plane = data_plane_from_config(config.data_plane)
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
+        pose = start_sources(config, source, source_file)
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live)
+            agent = VehicleAgent(config, source, plane, live_source=source.live, pose=pose)
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:
@@ -361,6 +430,12 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
                  getattr(source, "vehicle_id", "?"), config.replay,
                  config.partition if config.partition is not None else "from the edge", config.endpoints.upload)
         return agent.run()
+    except BaseException:
+        if agent is None:  # set up part-way: what was opened is closed (the agent closes its own)
+            for opened in (pose, source):
+                if opened is not None:
+                    opened.close()
+        raise
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -389,9 +464,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, SetupError) as exc:
         print(f"{PROG}: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
-    except TraceError as exc:  # a corrupt frame part-way through the source
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":
