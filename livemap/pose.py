@@ -124,7 +124,7 @@ def mount_matrix(mount: MountConfig) -> np.ndarray:
         c, s = math.cos(math.radians(mount.roll_deg)), math.sin(math.radians(mount.roll_deg))
         # clockwise about the view (camera Z): up turns towards right
         roll = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        m[:3, :3] = m[:3, :3] @ roll.T
+        m[:3, :3] = m[:3, :3] @ roll
     return m
 
 
@@ -202,8 +202,9 @@ class Fix:
 
 class NmeaDecoder:
     """NMEA 0183 lines -> ``Fix`` per epoch. Sentences of one epoch share its time of day (RMC, GGA) or come
-    right after one (VTG, HDT carry no time); each RMC or GGA gives the epoch's fix as known so far (a later
-    sentence of the same epoch gives it again, more complete: ``PoseTrack.add`` replaces it). The date is
+    after one of them (VTG, HDT carry no time and join the epoch before them); each gives the epoch's fix as
+    known so far (a later sentence of the same epoch gives it again, more complete: ``PoseTrack.add``
+    replaces it). The date is
     the last RMC's, else the host's UTC date nearest the time of day. Counters: ``nmea_sentences``,
     ``nmea_bad`` (checksum or syntax), ``nmea_ignored`` (other sentence types)."""
 
@@ -233,11 +234,10 @@ class NmeaDecoder:
             if kind == "GGA":
                 return self._gga(msg)
             if kind == "VTG":
-                self._vtg(msg)
-            elif kind == "HDT":
-                self._hdt(msg)
-            else:
-                self.counters["nmea_ignored"] += 1
+                return self._vtg(msg)
+            if kind == "HDT":
+                return self._hdt(msg)
+            self.counters["nmea_ignored"] += 1
         except (ValueError, TypeError, AttributeError):  # a field pynmea2 parsed but cannot read as a number
             self.counters["nmea_bad"] += 1
         return None
@@ -276,16 +276,20 @@ class NmeaDecoder:
             epoch["height_m"] = float(msg.altitude) + float(msg.geo_sep or 0.0)
         return self._fix(epoch)
 
-    def _vtg(self, msg) -> None:
-        if self._epoch is not None:
-            if msg.true_track is not None:
-                self._epoch["course_deg"] = float(msg.true_track)
-            if msg.spd_over_grnd_kmph is not None:
-                self._epoch["speed_mps"] = float(msg.spd_over_grnd_kmph) / 3.6
+    def _vtg(self, msg) -> Fix | None:
+        if self._epoch is None:
+            return None
+        if msg.true_track is not None:
+            self._epoch["course_deg"] = float(msg.true_track)
+        if msg.spd_over_grnd_kmph is not None:
+            self._epoch["speed_mps"] = float(msg.spd_over_grnd_kmph) / 3.6
+        return self._fix(self._epoch)
 
-    def _hdt(self, msg) -> None:
-        if self._epoch is not None and msg.heading is not None and str(msg.heading).strip():
-            self._epoch["heading_deg"] = float(msg.heading)
+    def _hdt(self, msg) -> Fix | None:
+        if self._epoch is None or msg.heading is None or not str(msg.heading).strip():
+            return None
+        self._epoch["heading_deg"] = float(msg.heading)
+        return self._fix(self._epoch)
 
     @staticmethod
     def _position(epoch: dict, msg) -> None:
@@ -311,6 +315,36 @@ class NmeaDecoder:
 def _unix(date: dt.date, tod: dt.time) -> float:
     tz = tod.tzinfo or dt.timezone.utc
     return dt.datetime.combine(date, tod.replace(tzinfo=tz)).timestamp()
+
+
+def nmea_sentences(fix: Fix, talker: str = "GP") -> list[str]:
+    """A fix as a receiver would send it: RMC, GGA (with ``height_m`` as altitude, no geoid separation) and,
+    with a heading, HDT; checksummed by pynmea2. Positions to 1e-6 minutes (about 2 mm), time to 10 ms. For
+    replaying recorded drives and for tests."""
+    import pynmea2
+
+    when = dt.datetime.fromtimestamp(round(fix.t_s, 2), dt.timezone.utc)
+    hhmmss = when.strftime("%H%M%S") + f".{when.microsecond // 10000:02d}"
+
+    def angle(value: float, degree_digits: int, signs: str) -> tuple[str, str]:
+        minutes_total = round(abs(value) * 60.0, 6)
+        degrees, minutes = divmod(minutes_total, 60.0)
+        return f"{int(degrees):0{degree_digits}d}{minutes:09.6f}", signs[0] if value >= 0 else signs[1]
+
+    lat, ns = angle(fix.latitude_deg or 0.0, 2, "NS") if fix.latitude_deg is not None else ("", "")
+    lon, ew = angle(fix.longitude_deg or 0.0, 3, "EW") if fix.longitude_deg is not None else ("", "")
+    speed_kn = "" if fix.speed_mps is None else f"{fix.speed_mps / KNOTS_TO_MPS:.3f}"
+    course = "" if fix.course_deg is None else f"{fix.course_deg % 360.0:.3f}"
+    status, quality = ("A", "1") if fix.valid else ("V", "0")
+    sentences = [
+        pynmea2.RMC(talker, "RMC", (hhmmss, status, lat, ns, lon, ew, speed_kn, course, when.strftime("%d%m%y"),
+                                    "", "", "A" if fix.valid else "N")),
+        pynmea2.GGA(talker, "GGA", (hhmmss, lat, ns, lon, ew, quality, "12", "0.8",
+                                    "" if fix.height_m is None else f"{fix.height_m:.3f}", "M", "0.0", "M", "", "")),
+    ]
+    if fix.heading_deg is not None:
+        sentences.append(pynmea2.HDT(talker, "HDT", (f"{fix.heading_deg % 360.0:.3f}", "T")))
+    return [str(sentence) for sentence in sentences]
 
 
 def fix_from_tpv(report: dict) -> Fix | None:
@@ -380,19 +414,20 @@ class PoseTrack:
         i = bisect.bisect_right(times, t_s)
         before = samples[i - 1] if i > 0 else None
         after = samples[i] if i < len(samples) else None
+        if before is not None and before.t_s == t_s:  # at a fix: that fix alone
+            after = None
         if before is not None and after is not None and after.t_s - before.t_s <= self.max_gap_s:
             if not (before.valid and after.valid):
                 return "no_fix"
             if before.yaw_rad is None or after.yaw_rad is None:
                 return "no_heading"
-            w = (t_s - before.t_s) / (after.t_s - before.t_s) if after.t_s > before.t_s else 0.0
-            return _between(before, after, w)
+            return _between(before, after, (t_s - before.t_s) / (after.t_s - before.t_s))
         if before is not None and t_s - before.t_s <= self.max_age_s:
             if not before.valid:
                 return "no_fix"
             if before.yaw_rad is None:
                 return "no_heading"
-            earlier = samples[i - 2] if i > 1 else None
+            earlier = samples[i - 2] if i > 1 and before.t_s != t_s else None
             if earlier is not None and earlier.valid and earlier.yaw_rad is not None and \
                     0.0 < before.t_s - earlier.t_s <= self.max_gap_s:  # on at the last velocity
                 return _between(earlier, before, (t_s - earlier.t_s) / (before.t_s - earlier.t_s))
@@ -403,7 +438,7 @@ class PoseTrack:
 def _between(a: _Sample, b: _Sample, w: float) -> tuple[np.ndarray, float]:
     """Linear in position and in the shorter way round in yaw; ``w`` > 1 extrapolates."""
     turn = math.remainder(b.yaw_rad - a.yaw_rad, math.tau)
-    return a.position_m + w * (b.position_m - a.position_m), a.yaw_rad + w * turn
+    return a.position_m + w * (b.position_m - a.position_m), math.remainder(a.yaw_rad + w * turn, math.tau)
 
 
 # ---------------------------------------------------------------------------------------------- sources
@@ -526,7 +561,7 @@ class GnssPoseSource:
             if connection is None:
                 try:
                     connection = self._connect()
-                except (OSError, PoseSourceError):
+                except Exception:  # noqa: BLE001 -- not there yet: the thread must live on to look again
                     self._stop.wait(self.config.reconnect_s)
                     continue
                 self._connection = connection
@@ -537,7 +572,7 @@ class GnssPoseSource:
                     if self._stop.is_set():
                         break
                 reason = "ended"
-            except (OSError, ValueError, PoseSourceError) as exc:  # unplugged, gpsd gone, garbage on the line
+            except Exception as exc:  # noqa: BLE001 -- unplugged, gpsd gone: counted, and looked for again
                 reason = str(exc) or type(exc).__name__
             if self._stop.is_set():
                 break
@@ -621,8 +656,8 @@ class NmeaPoseSource(GnssPoseSource):
 
         try:
             return serial.Serial(str(self.config.port), self.config.baud, timeout=self.READ_TIMEOUT_S)
-        except (serial.SerialException, ValueError) as exc:
-            raise PoseSourceError(str(exc)) from None
+        except Exception as exc:  # noqa: BLE001 -- SerialException, and termios.error from a device going away
+            raise PoseSourceError(str(exc) or type(exc).__name__) from None
 
     def _fixes(self, connection) -> Iterable[Fix]:
         import serial
