@@ -7,6 +7,10 @@ endpoints:
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
+origin:                       # the map's east-north-up origin (WGS84): the vehicles' configurations name the same
+  latitude_deg: 48.137154
+  longitude_deg: 11.576124
+  height_m: 570.0             # ellipsoidal
 control:
   policy:                     # who offloads (x) and where frames are split (y); livemap.control
     type: static              # every vehicle: x=1 (scheduled), y=3 (the vehicle detects, projects, extracts)
@@ -14,11 +18,14 @@ control:
     y: 3
   interval_s: 2.0             # the fleet's decisions are remade this often
 data_plane:
-  detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
+  detector: shipped:detector.onnx   # the package's own models (a checkout's or the installed package's models/);
+  vae: shipped:vae_encoder.onnx     # or a path; 'oracle' with oracle_trace reads ground truth (testing only)
+  features: vae
   detection:
     conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
     iou_threshold: 0.45
-  features: vae
-  vae: /opt/livemap/models/vae_encoder.onnx
+  execution:
+    providers: [cpu]           # [tensorrt, cuda, cpu] on a GPU server: install.sh then lets the unit reach the GPU
+    tensorrt_engine_cache: /var/cache/livemap/tensorrt   # built engines kept across starts
 map:
   ttl_s: 1.0

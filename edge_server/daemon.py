@@ -69,6 +69,8 @@ class EdgeDaemon:
         self.config = config
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
+        # what map coordinates mean: east-north-up metres from this WGS84 point (the vehicles' configured origin)
+        self.stats.set_section("origin", config.origin.model_dump() if config.origin is not None else {})
         self.owner = MapOwner(config, plane, self.epoch, self.stats)
         self.live = self.owner.live
         self.kind, self.latent_dim = self.owner.kind, self.owner.latent_dim

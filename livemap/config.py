@@ -711,8 +711,9 @@ class VehicleConfig(StrictModel):
                                  "a bare path is a trace folder or (.db3, .bag) a recording")
     origin: Wgs84Point | None = Field(None, description="the local east-north-up frame's origin: the same on the "
                                                         "edge and every vehicle (GNSS and WGS84 poses need it)")
-    pose: PoseConfig | None = Field(None, description="where the camera is: {type: nmea|gpsd|static|sidecar, ...}; "
-                                                      "null: the source's own poses (a trace's, a recording's sidecar)")
+    pose: PoseConfig | None = Field(None, description="where the camera is: {type: nmea|gpsd|static|sidecar, ...}: "
+                                                      "it places a live camera's and a recording's frames (a trace "
+                                                      "keeps its ground truth); null: a recording's own sidecar")
     replay: Literal["realtime", "fast"] = "realtime"
     replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
@@ -730,6 +731,13 @@ class VehicleConfig(StrictModel):
     @classmethod
     def _source_shorthand(cls, value):
         return source_shorthand(value)
+
+    @property
+    def placing_pose(self) -> PoseConfig | None:
+        """The pose source that places the frames: ``pose`` for a camera or a recording; None for a trace,
+        whose frames keep their ground-truth poses (a synthetic drive has no receiver), so the shipped
+        configuration's camera and receiver can be swapped for a trace with ``--set source=DIR`` alone."""
+        return None if self.source.type == "trace" else self.pose
 
     @model_validator(mode="after")
     def _pose_is_placed(self) -> "VehicleConfig":

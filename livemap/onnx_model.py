@@ -24,8 +24,41 @@ class ModelNotFoundError(ModelError, FileNotFoundError):
     """The model file does not exist (catchable as either ``ModelError`` or ``FileNotFoundError``)."""
 
 
+PROVIDER_NAMES = {"tensorrt": "TensorrtExecutionProvider", "cuda": "CUDAExecutionProvider", "cpu": CPU_PROVIDER}
+
+
 def _name(entry: Any) -> str:
     return entry[0] if isinstance(entry, (tuple, list)) else entry
+
+
+def providers_from_config(execution) -> list[Any]:
+    """A ``livemap.config.ExecutionConfig`` as onnxruntime's providers with their options, in its order:
+    TensorRT with its device, FP16 and engine (and timing) cache folder, which it then reuses across starts
+    instead of building its engines again; CUDA with its device; the CPU."""
+    out: list[Any] = []
+    for kind in execution.providers:
+        if kind == "tensorrt":
+            options: dict[str, Any] = {"device_id": execution.device_id, "trt_fp16_enable": execution.tensorrt_fp16}
+            if execution.tensorrt_engine_cache is not None:
+                cache = str(execution.tensorrt_engine_cache)
+                options.update(trt_engine_cache_enable=True, trt_engine_cache_path=cache,
+                               trt_timing_cache_enable=True, trt_timing_cache_path=cache)
+            out.append((PROVIDER_NAMES[kind], options))
+        elif kind == "cuda":
+            out.append((PROVIDER_NAMES[kind], {"device_id": execution.device_id}))
+        else:
+            out.append(PROVIDER_NAMES[kind])
+    return out
+
+
+def describe_providers(entries: Sequence[Any]) -> str:
+    """``[TensorrtExecutionProvider {device_id: 0, ...}, CPUExecutionProvider]`` for the log."""
+    def one(entry: Any) -> str:
+        if isinstance(entry, (tuple, list)) and len(entry) > 1 and entry[1]:
+            return f"{entry[0]} {{{', '.join(f'{k}: {v}' for k, v in entry[1].items())}}}"
+        return _name(entry)
+
+    return "[" + ", ".join(one(e) for e in entries) + "]"
 
 
 def select_providers(wanted: Sequence[Any], available: Sequence[str]) -> list[Any]:
@@ -73,20 +106,30 @@ def open_session(path, wanted: Sequence[Any], log: logging.Logger, session_optio
 
     options = session_options or ort.SessionOptions()
     options.log_severity_level = 3  # errors only: our own line reports the providers
+    chosen = select_providers(wanted, ort.get_available_providers())
+    for entry in chosen:  # TensorRT writes its engines there: a folder it cannot create is named here
+        cache = entry[1].get("trt_engine_cache_path") if isinstance(entry, tuple) and len(entry) > 1 else None
+        if cache:
+            try:
+                Path(cache).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ModelError(f"{path}: TensorRT engine cache {cache}: cannot create it ({exc.strerror})") from None
     try:
-        session = ort.InferenceSession(str(path), sess_options=options,
-                                       providers=select_providers(wanted, ort.get_available_providers()))
+        session = ort.InferenceSession(str(path), sess_options=options, providers=[
+            (e[0], e[1]) if isinstance(e, tuple) else e for e in chosen])
     except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail, ...)
         raise ModelError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
     used = session.get_providers()
     missing = [_name(p) for p in wanted if _name(p) not in used]
+    with_options = [e for e in chosen if _name(e) in used]
     if missing and tuple(_name(p) for p in wanted) != GPU_PROVIDERS:
         log.warning("%s: wanted providers %s; %s unavailable; using %s", path.name, [_name(p) for p in wanted],
-                    missing, used)
+                    missing, describe_providers(with_options))
     elif missing:
-        log.info("%s: using providers %s (%s not in this onnxruntime build)", path.name, used, ", ".join(missing))
+        log.info("%s: using providers %s (%s not in this onnxruntime build)", path.name,
+                 describe_providers(with_options), ", ".join(missing))
     else:
-        log.info("%s: using providers %s", path.name, used)
+        log.info("%s: using providers %s", path.name, describe_providers(with_options))
     return session, dict(session.get_modelmeta().custom_metadata_map)
 
 

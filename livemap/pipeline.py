@@ -553,7 +553,7 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
     from the frames themselves on a vehicle, from ``trace`` (or ``config.oracle_trace``) on an edge."""
     from livemap.detection import OnnxDetector, OracleDetector
     from livemap.features import OrbExtractor, VaeEncoder
-    from livemap.onnx_model import session_options
+    from livemap.onnx_model import providers_from_config, session_options
     from livemap.trace import open_trace
 
     if config.detector == "oracle":
@@ -561,14 +561,16 @@ def data_plane_from_config(config, trace=None) -> DataPlane:
             trace = open_trace(config.oracle_trace)
         detect = oracle_detect(OracleDetector(), trace)
     else:
-        detect = onnx_detect(OnnxDetector(config.detector, conf_threshold=config.detection.conf_threshold,
+        detect = onnx_detect(OnnxDetector(config.detector, providers=providers_from_config(config.execution),
+                                          conf_threshold=config.detection.conf_threshold,
                                           iou_threshold=config.detection.iou_threshold,
                                           nms_class_groups=config.detection.nms_class_groups,
                                           session_options=session_options(config.onnx_threads)))
     if config.features == "vae":
         if config.vae is None:
             raise ValueError("features: vae needs data_plane.vae, the encoder's .onnx path")
-        extraction = Extraction.vae(VaeEncoder(config.vae, session_options=session_options(config.onnx_threads)))
+        extraction = Extraction.vae(VaeEncoder(config.vae, providers=providers_from_config(config.execution),
+                                               session_options=session_options(config.onnx_threads)))
     elif config.features == "orb":
         extraction = Extraction.orb(OrbExtractor())
     else:

@@ -373,27 +373,30 @@ class VehicleAgent:
 def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
     """The frame source the configuration names (not started); a clear ``SetupError`` when it cannot be made."""
     try:
-        return open_frame_source(config.source, vehicle_id=config.vehicle_id, own_poses=config.pose is None)
+        return open_frame_source(config.source, vehicle_id=config.vehicle_id,
+                                 own_poses=config.placing_pose is None)
     except (TraceError, OSError, ImportError, RuntimeError) as exc:
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
 
 
 def start_sources(config: VehicleConfig, source: FrameSource, source_file: str) -> PoseSource | None:
-    """Connect the pose source and start the frame source (a camera streams from here on); a ``SetupError``
-    naming the one that failed (the camera, the receiver's device, gpsd, a sidecar)."""
-    pose = None
-    if config.pose is not None:
-        try:
-            pose = open_pose_source(config.pose, config.origin)
-        except (PoseSourceError, OSError, ImportError) as exc:
-            raise SetupError(f"{source_file}: pose ({config.pose.type}): {exc}") from None
-        log.info("pose: %s", getattr(pose, "describe", lambda: config.pose.type)())
+    """Start the frame source (a camera streams from here on) and connect the pose source that places its
+    frames; a ``SetupError`` naming the one that failed (the camera, the receiver's device, gpsd, a sidecar)."""
     try:
         source.open()
     except (TraceError, OSError, RuntimeError) as exc:  # RealSenseError: no camera, or it would not start
-        if pose is not None:
-            pose.close()
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
+    placing = config.placing_pose
+    if placing is None:
+        if config.pose is not None:
+            log.info("pose (%s) not used: a trace's frames keep their own poses", config.pose.type)
+        return None
+    try:
+        pose = open_pose_source(placing, config.origin)
+    except (PoseSourceError, OSError, ImportError) as exc:
+        source.close()
+        raise SetupError(f"{source_file}: pose ({placing.type}): {exc}") from None
+    log.info("pose: %s", pose.describe() if hasattr(pose, "describe") else placing.type)
     return pose
 
 
@@ -415,11 +418,11 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
     pose: PoseSource | None = None
     try:
         source = open_source(config, source_file)
+        pose = start_sources(config, source, source_file)  # a missing camera or receiver fails before the models load
         try:
             plane = data_plane_from_config(config.data_plane)
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
-        pose = start_sources(config, source, source_file)
         try:
             agent = VehicleAgent(config, source, plane, live_source=source.live, pose=pose)
         except SetupError as exc:
