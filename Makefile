@@ -3,8 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,train,dev
-# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
-DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
+# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); systemd:
+# systemd-analyze verifies the unit files (tests/test_systemd.py).
+DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri systemd
 
 .PHONY: setup system-packages demo test bench models mutation clean
 
