@@ -77,3 +77,46 @@ def test_recording_and_live_sources_from_config(tmp_path):
     assert (live.live, live.serial, live.vehicle_id) == (True, "123", "rs_123")  # YAML's integer serial is text
     assert np.array_equal(live.pose_provider(0.0), np.eye(4))
     live.close()
+
+
+def test_a_recording_placed_by_a_pose_source_needs_no_sidecar(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    from livemap.realsense import record_frames_to_file
+    from tests.test_realsense import synthetic_frames
+
+    path = tmp_path / "drive.db3"
+    record_frames_to_file(path, synthetic_frames(32, 24, 2), poses_path=tmp_path / "elsewhere.jsonl")
+    config = SOURCE.validate_python({"type": "recording", "path": str(path)})
+    with pytest.raises(TraceError, match=r"drive\.poses\.jsonl: missing \(no poses sidecar\)"):
+        open_frame_source(config)
+    source = open_frame_source(config, own_poses=False)  # the vehicle's pose: places the frames
+    source.open()
+    assert [np.array_equal(f.cam_to_world, np.eye(4)) for f in source] == [True, True]
+    source.close()
+
+
+def test_a_live_camera_is_started_by_open(monkeypatch):
+    """The vehicle opens its source before READY: with no camera connected that is one clear error."""
+    rs = pytest.importorskip("pyrealsense2")
+    from livemap.realsense import RealSenseError
+
+    class NoDevices:
+        def query_devices(self):
+            return []
+
+    monkeypatch.setattr(rs, "context", NoDevices)
+    live = open_frame_source(SOURCE.validate_python({"type": "realsense"}), vehicle_id="car7")
+    with pytest.raises(RealSenseError, match="no RealSense camera connected"):
+        live.open()
+
+
+def test_every_pose_type_has_exactly_one_registered_class():
+    from livemap.config import PoseConfig
+    from livemap.pose import POSE_SOURCES, PoseSource, pose_source_class
+
+    tags = {get_args(v.model_fields["type"].annotation)[0] for v in get_args(get_args(PoseConfig)[0])}
+    assert tags == set(POSE_SOURCES) == {"nmea", "gpsd", "static", "sidecar"}
+    for tag in tags:
+        cls = pose_source_class(tag)
+        assert all(hasattr(cls, name) for name in ("from_config", "open", "pose_at", "close")), cls
+    assert isinstance(pose_source_class("static")(np.eye(4)), PoseSource)
