@@ -163,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
             result = run(frames, {"cpu": ExecutionConfig(providers=["cpu"]), **backends}, args.runs)
             result["not_run"] = why_not
             for kind, row in result["backends"].items():
-                line = f"{kind:9s} detector {row['detector_ms']['p50']:8.2f} ms  edge stages {row['edge_ms']['p50']:8.2f} ms"
+                line = (f"{kind:9s} detector {row['detector_ms']['p50']:8.2f} ms  "
+                        f"edge stages {row['edge_ms']['p50']:8.2f} ms")
                 if "agreement" in row:
                     line += "  within tolerance" if row["agreement"]["within_tolerance"] else "  OUT OF TOLERANCE"
                 print(line)
@@ -187,7 +188,8 @@ def run(frames, executions: dict[str, ExecutionConfig], runs: int) -> dict:
                       "edge_ms": summary_ms(edge_ms)}
         if kind != "cpu":
             rows[kind]["agreement"] = compare(kind, outputs["cpu"], outputs[kind])
-            rows[kind]["speedup_detector"] = round(rows["cpu"]["detector_ms"]["p50"] / rows[kind]["detector_ms"]["p50"], 2)
+            cpu_ms, gpu_ms = rows["cpu"]["detector_ms"]["p50"], rows[kind]["detector_ms"]["p50"]
+            rows[kind]["speedup_detector"] = round(cpu_ms / gpu_ms, 2)
     return {"frames": len(frames), "runs_per_frame": runs, "backends": rows}
 
 

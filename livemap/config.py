@@ -140,7 +140,8 @@ def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
             tag_key = field.discriminator
         elif field is not None:  # an optional discriminated union: Optional[Annotated[Union, Field(discriminator)]]
             for arg in get_args(node):
-                tagged = [m for m in getattr(arg, "__metadata__", ()) if isinstance(getattr(m, "discriminator", None), str)]
+                tagged = [m for m in getattr(arg, "__metadata__", ())
+                          if isinstance(getattr(m, "discriminator", None), str)]
                 if tagged:
                     node, tag_key = get_args(arg)[0], tagged[0].discriminator
     return parts

@@ -236,7 +236,8 @@ def test_shipped_model_paths_resolve_to_the_packages_models():
     root = Path(__file__).resolve().parent.parent
     assert SHIPPED_MODELS_DIR == root / "models"  # a checkout; an installed package has models/ beside livemap/
     plane = DataPlaneConfig(detector="shipped:detector.onnx", vae="shipped:vae_encoder.onnx")
-    assert plane.detector == str(root / "models" / "detector.onnx") and plane.vae == root / "models" / "vae_encoder.onnx"
+    assert plane.detector == str(root / "models" / "detector.onnx")
+    assert plane.vae == root / "models" / "vae_encoder.onnx"
     assert DataPlaneConfig(detector="/opt/d.onnx").detector == "/opt/d.onnx"  # other paths are left alone
     for bad in ("shipped:", "shipped:../secret.onnx", "shipped:/etc/passwd"):
         with pytest.raises(ConfigError, match="shipped:NAME names a file of the shipped models/ folder"):

@@ -114,7 +114,8 @@ def test_the_gpu_drop_in_only_where_the_configuration_asks(dry_runs, role):
                                        "DeviceAllow=/dev/nvhost-ctrl-gpu rw", "DeviceAllow=/dev/nvmap rw"]
     if role == "edge":
         nowhere = dry_runs["edge-gpu-no-nodes"]
-        assert "asks for a GPU but no GPU device nodes" in nowhere and not any("gpu.conf" in f for f in written(nowhere))
+        assert "asks for a GPU but no GPU device nodes" in nowhere
+        assert not any("gpu.conf" in f for f in written(nowhere))
 
 
 def test_the_script_refuses_what_it_cannot_do(tmp_path):
@@ -165,7 +166,8 @@ def test_example_configs_validate():
     edge = load_config(ROOT / "config" / "edge.yaml", EdgeConfig)
     vehicle = load_config(ROOT / "config" / "vehicle.yaml", VehicleConfig)
     for plane in (edge.data_plane, vehicle.data_plane):  # the package's own models, found from this checkout
-        assert Path(plane.detector) == ROOT / "models" / "detector.onnx" and plane.vae == ROOT / "models" / "vae_encoder.onnx"
+        assert Path(plane.detector) == ROOT / "models" / "detector.onnx"
+        assert plane.vae == ROOT / "models" / "vae_encoder.onnx"
     assert edge.origin == vehicle.origin  # one map frame
     assert vehicle.placing_pose is vehicle.pose and vehicle.pose.type == "nmea"
     assert load_config(ROOT / "config" / "vehicle.yaml", VehicleConfig, ["source=/some/trace"]).placing_pose is None
@@ -189,7 +191,8 @@ def test_shipped_vehicle_config_without_its_devices_is_one_line_and_exit_2():
     static = "pose={type: static, enu_m: [0, 0, 1.5]}"
     result = run_daemon("vehicle_agent.daemon", "--config", config, "--set", "source={type: realsense, serial: X1}",
                         "--set", static)
-    assert result.returncode == 2 and "source (realsense): no RealSense camera" in result.stderr.strip().splitlines()[-1]
+    last = result.stderr.strip().splitlines()[-1]
+    assert result.returncode == 2 and "source (realsense): no RealSense camera" in last, result.stderr
 
 
 def test_shipped_vehicle_config_names_a_missing_receiver_or_recording(small_trace, tmp_path):
