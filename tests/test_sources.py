@@ -120,3 +120,23 @@ def test_every_pose_type_has_exactly_one_registered_class():
         cls = pose_source_class(tag)
         assert all(hasattr(cls, name) for name in ("from_config", "open", "pose_at", "close")), cls
     assert isinstance(pose_source_class("static")(np.eye(4)), PoseSource)
+
+
+def test_a_source_failing_part_way_is_a_setup_error_naming_it():
+    """A camera that stops sending frames ends the vehicle with one line naming the source (exit 2), not a
+    traceback."""
+    from types import SimpleNamespace
+
+    from vehicle_agent.daemon import SetupError, VehicleAgent
+
+    class Stalls:
+        def __iter__(self):
+            yield "frame 0"
+            raise RuntimeError("camera stopped sending frames (Frame didn't arrive within 5000)")
+
+    agent = SimpleNamespace(source=Stalls(), config=SimpleNamespace(source=SimpleNamespace(type="realsense")))
+    frames = VehicleAgent._source_frames(agent)
+    assert next(frames) == "frame 0"
+    with pytest.raises(SetupError) as err:
+        next(frames)
+    assert str(err.value) == "source (realsense): camera stopped sending frames (Frame didn't arrive within 5000)"
