@@ -526,6 +526,7 @@ class GnssPoseSource:
         self.track = PoseTrack(config.max_age_s, config.max_gap_s)
         self.counters: collections.Counter = collections.Counter()
         self._yaw_rad: float | None = None  # the last heading, held while the vehicle stands
+        self._last_epoch: tuple[float | None, bool] = (None, False)  # (t_s, valid) of the newest epoch
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._connection = None
@@ -585,9 +586,12 @@ class GnssPoseSource:
             self._stop.wait(self.config.reconnect_s)
 
     def add_fix(self, fix: Fix) -> None:
-        """One epoch into the track: the antenna's local position and the vehicle's heading."""
+        """One epoch into the track: the antenna's local position and the vehicle's heading. The counters count
+        epochs (``gnss_fixes``; ``gnss_invalid`` those without a valid fix), not the sentences that made them."""
+        new_epoch = fix.t_s != self._last_epoch[0]
         if not fix.valid:
-            self.counters["gnss_invalid"] += 1
+            if new_epoch or self._last_epoch[1]:
+                self.counters["gnss_invalid"] += 1
             added = self.track.add(fix.t_s, False)
         else:
             if self.config.antenna_height_m is not None or fix.height_m is None:
@@ -597,10 +601,12 @@ class GnssPoseSource:
                 position = self.frame.to_enu(fix.latitude_deg, fix.longitude_deg, fix.height_m)
             self._update_heading(fix)
             added = self.track.add(fix.t_s, True, position, self._yaw_rad)
-        if added:
-            self.counters["gnss_fixes"] += 1
-        else:
+        if not added:
             self.counters["gnss_out_of_order"] += 1
+            return
+        if new_epoch:
+            self.counters["gnss_fixes"] += 1
+        self._last_epoch = (fix.t_s, fix.valid)
 
     def _update_heading(self, fix: Fix) -> None:
         mode = self.config.heading

@@ -254,7 +254,8 @@ def test_nmea_through_a_pseudo_terminal_unplugged_and_back(tmp_path):
         frame = EnuFrame(ORIGIN)
         t0 = 1.8e9
         receiver.send(fixes_along(frame, [t0 + k * 0.1 for k in range(5)], (0.0, 0.0), (0.0, 10.0)))  # north
-        wait_until(lambda: source.counters["gnss_fixes"] >= 10, WAIT_S, "the fixes read through the terminal")
+        wait_until(lambda: source.counters["gnss_fixes"] == 5 and source.counters["nmea_sentences"] == 10, WAIT_S,
+                   "the fixes read through the terminal")
         m = source.pose_at(t0 + 0.25).cam_to_world  # between the 3rd and 4th fix: 2.5 m north, 1 m lever arm
         assert np.allclose(m[:3, 3], [0.0, 3.5, 1.7], atol=0.005) and np.allclose(m[:3, 2], [0, 1, 0], atol=1e-6)
         assert source.pose_at(t0 + 0.75) == (None, "pose_stale")
