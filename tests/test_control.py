@@ -24,7 +24,7 @@ def test_the_static_policy_from_its_configuration_answers_every_vehicle_alike():
     assert isinstance(policy, StaticPolicy)
     assert policy.decide({"a": report("a"), "b": report("b")}, 0.0) == {"a": Decision(0, 2), "b": Decision(0, 2)}
     assert policy.decide({}, 0.0) == {}
-    assert isinstance(build_chooser(VehicleConfig(vehicle_id="a", source={"type": "realsense"}).control.chooser), EdgeChooser)
+    assert isinstance(build_chooser(VehicleConfig(vehicle_id="a", source={"type": "trace", "path": "/t"}).control.chooser), EdgeChooser)
     assert EdgeChooser().choose(report("a"), Decision(1, 4)) == Decision(1, 4)
     assert EdgeChooser().choose(report("a"), None) is None
 
