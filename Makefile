@@ -3,9 +3,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SYSTEM_PYTHON ?= python3
 EXTRAS ?= vehicle,edge,sim,train,dev
-# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); systemd:
-# systemd-analyze verifies the unit files (tests/test_systemd.py).
-DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri systemd
+# pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU); the live
+# map page's browser test drives Debian's headless Chromium; systemd-analyze verifies the unit files
+# (tests/test_systemd.py).
+DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver systemd
 
 .PHONY: setup system-packages demo test bench models mutation clean
 

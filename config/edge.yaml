@@ -3,14 +3,10 @@ endpoints:
   upload: tcp://*:5555        # vehicles' DEALER sockets connect here
   deltas: tcp://*:5556        # map deltas are published here
   snapshots: tcp://*:5557
-  stats_http: 127.0.0.1:8088  # GET /stats
+  stats_http: 127.0.0.1:8088  # the live map page /, /stats, /metrics, /map.geojson (docs/operations.md)
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
-origin:                       # the map's east-north-up origin (WGS84): the vehicles' configurations name the same
-  latitude_deg: 48.137154
-  longitude_deg: 11.576124
-  height_m: 570.0             # ellipsoidal
 control:
   policy:                     # who offloads (x) and where frames are split (y); livemap.control
     type: static              # every vehicle: x=1 (scheduled), y=3 (the vehicle detects, projects, extracts)
@@ -29,3 +25,7 @@ data_plane:
     tensorrt_engine_cache: /var/cache/livemap/tensorrt   # built engines kept across starts
 map:
   ttl_s: 1.0
+web:                          # the management endpoint (edge_server.web)
+  max_connections: 64
+  idle_timeout_s: 15.0
+  origin_wgs84: [48.137154, 11.576124, 570.0]  # the map's origin [lat, lon, ellipsoidal alt_m]: the vehicles' origin

@@ -5,7 +5,7 @@ source:                      # where frames come from (livemap.config.SourceConf
   type: realsense            #   {type: realsense, serial: S}: a connected camera (default: the only one)
                              #   {type: recording, path: drive.db3, poses: drive.poses.jsonl}: a RealSense recording
                              #   {type: trace, path: DIR, vehicle: cav_0}: one vehicle of a trace folder
-origin:                      # the map's east-north-up origin (WGS84): the edge's
+origin:                      # the map's east-north-up origin (WGS84): the edge's web.origin_wgs84
   latitude_deg: 48.137154
   longitude_deg: 11.576124
   height_m: 570.0
@@ -29,6 +29,7 @@ endpoints:
   upload: tcp://edge.local:5555
   deltas: tcp://edge.local:5556
   snapshots: tcp://edge.local:5557
+  metrics_http: 127.0.0.1:9101  # Prometheus GET /metrics (docs/operations.md); '' off
 data_plane:
   detector: shipped:detector.onnx    # the package's own models; or a path
   vae: shipped:vae_encoder.onnx

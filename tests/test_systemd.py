@@ -168,7 +168,8 @@ def test_example_configs_validate():
     for plane in (edge.data_plane, vehicle.data_plane):  # the package's own models, found from this checkout
         assert Path(plane.detector) == ROOT / "models" / "detector.onnx"
         assert plane.vae == ROOT / "models" / "vae_encoder.onnx"
-    assert edge.origin == vehicle.origin  # one map frame
+    o = vehicle.origin  # one map frame: the edge's and the vehicle's
+    assert edge.web.origin_wgs84 == (o.latitude_deg, o.longitude_deg, o.height_m)
     assert vehicle.placing_pose is vehicle.pose and vehicle.pose.type == "nmea"
     assert load_config(ROOT / "config" / "vehicle.yaml", VehicleConfig, ["source=/some/trace"]).placing_pose is None
 
