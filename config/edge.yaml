@@ -10,7 +10,7 @@ deadline_s: 1.0               # a frame that waited longer than this is dropped 
 control:
   policy:                     # who offloads (x) and where frames are split (y); livemap.control
     type: head                # HEAD: the coverage-constrained schedule, the learned y for the scheduled
-    policy: /opt/livemap/models/policy.onnx   # the learned policy (models/POLICY_CARD.md)
+    policy: shipped:policy.onnx   # the learned policy shipped in the package (models/POLICY_CARD.md)
     interval_s: 2.0           # the schedule's period (the outer layer)
     beta: 0.8                 # the scheduled circles cover at least this share of all vehicles' union
     edge_servers: 5           # the system's part of the policy's state: this edge's servers, its speed
@@ -20,15 +20,18 @@ control:
                               # or {type: static, x: 1, y: 3}: every vehicle the same answer
   interval_s: 2.0             # the fleet's decisions are remade this often (and at once for a new vehicle)
 data_plane:
-  detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
+  detector: shipped:detector.onnx   # the package's own models (a checkout's or the installed package's models/);
+  vae: shipped:vae_encoder.onnx     # or a path; 'oracle' with oracle_trace reads ground truth (testing only)
+  features: vae
   detection:
     conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
     iou_threshold: 0.45
-  features: vae
-  vae: /opt/livemap/models/vae_encoder.onnx
+  execution:
+    providers: [cpu]           # [tensorrt, cuda, cpu] on a GPU server: install.sh then lets the unit reach the GPU
+    tensorrt_engine_cache: /var/cache/livemap/tensorrt   # built engines kept across starts
 map:
   ttl_s: 1.0
 web:                          # the management endpoint (edge_server.web)
   max_connections: 64
   idle_timeout_s: 15.0
-  origin_wgs84: null          # [lat, lon, alt_m] of the map's origin: /map.geojson in WGS84
+  origin_wgs84: [48.137154, 11.576124, 570.0]  # the map's origin [lat, lon, ellipsoidal alt_m]: the vehicles' origin
