@@ -59,27 +59,23 @@ def lens_area_m2(d_m, r1_m, r2_m) -> np.ndarray:
     return out
 
 
-def _covered_intervals(i: int, others: np.ndarray, c: np.ndarray, r: np.ndarray) -> list[tuple[float, float]] | None:
-    """Angular intervals of circle ``i``'s boundary inside any of ``others``; None: it is wholly covered."""
-    intervals = []
-    for j in others:
-        delta = c[j] - c[i]
-        d = math.hypot(delta[0], delta[1])
-        if d <= r[j] - r[i]:  # i inside j (or equal to it: the lower index keeps its boundary)
-            if d == 0.0 and r[j] == r[i] and j > i:
-                continue
-            return None
-        if d >= r[i] + r[j] or d <= r[i] - r[j]:
-            continue  # apart, or j inside i: no part of i's boundary in j
-        phi = math.atan2(delta[1], delta[0])
-        half = math.acos(max(-1.0, min(1.0, (d * d + r[i] ** 2 - r[j] ** 2) / (2 * d * r[i]))))
-        start = (phi - half) % TWO_PI
-        end = start + 2 * half
-        if end > TWO_PI:
-            intervals += [(start, TWO_PI), (0.0, end - TWO_PI)]
-        else:
-            intervals.append((start, end))
-    return intervals
+INSIDE, SAME, APART = "inside", "same", "apart"  # how circle j bears on circle i's boundary (besides arcs)
+
+
+def _boundary_relation(ci, ri: float, cj, rj: float):
+    """What of circle i's boundary lies in circle j: ``INSIDE`` (all of it), ``SAME`` (j is i: the circle first
+    in a set keeps its boundary), ``APART`` (none: apart, or j inside i) or the angular intervals it covers."""
+    dx, dy = cj[0] - ci[0], cj[1] - ci[1]
+    d = math.hypot(dx, dy)
+    if d <= rj - ri:  # i inside j (or equal to it)
+        return SAME if d == 0.0 and rj == ri else INSIDE
+    if d >= ri + rj or d <= ri - rj:
+        return APART
+    phi = math.atan2(dy, dx)
+    half = math.acos(max(-1.0, min(1.0, (d * d + ri ** 2 - rj ** 2) / (2 * d * ri))))
+    start = (phi - half) % TWO_PI
+    end = start + 2 * half
+    return [(start, TWO_PI), (0.0, end - TWO_PI)] if end > TWO_PI else [(start, end)]
 
 
 def _free_arcs(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -97,26 +93,62 @@ def _free_arcs(intervals: list[tuple[float, float]]) -> list[tuple[float, float]
     return free
 
 
+class CircleSet:
+    """Circles whose pairwise geometry (which pairs touch, and the arcs of each one's boundary inside the other)
+    is computed once, for the exact area of the union of any subset: the pruning weighs many subsets of one
+    layout. ``neighbours[i]``: the circles that may overlap i."""
+
+    def __init__(self, centres_m, radii_m):
+        self.c, self.r = c, r = _as_circles(centres_m, radii_m)
+        self.neighbours: list[set[int]] = [set() for _ in range(len(c))]
+        self._relations: list[list[tuple[int, object]]] = [[] for _ in range(len(c))]
+        points, radii = c.tolist(), r.tolist()
+        for i, j in _neighbour_pairs(c, r).tolist():
+            self.neighbours[i].add(j)
+            self.neighbours[j].add(i)
+            for a, b in ((i, j), (j, i)):
+                relation = _boundary_relation(points[a], radii[a], points[b], radii[b]) if radii[a] > 0 else APART
+                if relation is not APART:
+                    self._relations[a].append((b, relation))
+
+    def __len__(self) -> int:
+        return len(self.c)
+
+    def area_m2(self, members=None) -> float:
+        """The union's area of ``members`` (indices; default all). Between identical circles the first in
+        ``members`` keeps its boundary."""
+        r = self.r
+        order = range(len(r)) if members is None else members
+        position = {}
+        for i in order:
+            if r[i] > 0 and i not in position:
+                position[i] = len(position)
+        area = 0.0
+        for i, at in position.items():
+            intervals: list[tuple[float, float]] = []
+            for j, relation in self._relations[i]:
+                pj = position.get(j)
+                if pj is None:
+                    continue
+                if relation is SAME:
+                    if pj > at:
+                        continue
+                    break
+                if relation is INSIDE:
+                    break
+                intervals += relation
+            else:
+                x, y, rad = self.c[i, 0], self.c[i, 1], r[i]
+                for a, b in _free_arcs(intervals):
+                    # (1/2) * integral over the arc of (x dy - y dx), x = cx + R cos t, y = cy + R sin t
+                    area += 0.5 * (rad * rad * (b - a) + x * rad * (math.sin(b) - math.sin(a))
+                                   + y * rad * (math.cos(a) - math.cos(b)))
+        return area
+
+
 def union_area_m2(centres_m, radii_m) -> float:
     """The exact area of the union of circles (m^2)."""
-    c, r = _as_circles(centres_m, radii_m)
-    keep = r > 0
-    c, r = c[keep], r[keep]
-    neighbours: list[list[int]] = [[] for _ in range(len(c))]
-    for i, j in _neighbour_pairs(c, r):
-        neighbours[i].append(j)
-        neighbours[j].append(i)
-    area = 0.0
-    for i in range(len(c)):
-        intervals = _covered_intervals(i, np.array(neighbours[i], np.int64), c, r)
-        if intervals is None:
-            continue
-        x, y, rad = c[i, 0], c[i, 1], r[i]
-        for a, b in _free_arcs(intervals):
-            # (1/2) * integral over the arc of (x dy - y dx), x = cx + R cos t, y = cy + R sin t
-            area += 0.5 * (rad * rad * (b - a) + x * rad * (math.sin(b) - math.sin(a))
-                           + y * rad * (math.cos(a) - math.cos(b)))
-    return area
+    return CircleSet(centres_m, radii_m).area_m2()
 
 
 def overlap_ratios(centres_m, radii_m) -> np.ndarray:
