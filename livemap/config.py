@@ -433,6 +433,26 @@ class LitePolicyConfig(_LearnedPolicyConfig):
     type: Literal["lite"] = "lite"
 
 
+class HeadStrictPolicyConfig(HeadPolicyConfig):
+    """HEAD keeping the coverage constraint through its period: a vehicle is unscheduled only if the union stays
+    at or above beta now and at the fleet's predicted positions (``livemap.control.strict``)."""
+
+    type: Literal["head-strict"] = "head-strict"
+    horizon_s: float | None = Field(None, gt=0.0, le=3600.0, description="how far ahead the constraint is kept "
+                                    "(default interval_s, or the time between decisions if that is longer)")
+    horizon_step_s: float = Field(0.5, gt=0.0, le=3600.0, description="predicted positions this often ahead")
+    margin: float = Field(0.02, ge=0.0, le=1.0, description="at predicted positions the union must reach "
+                                                            "beta + margin (the prediction's error)")
+
+
+class RmPolicyConfig(_LearnedPolicyConfig):
+    """RM (the paper's baseline): every vehicle scheduled, the y of the lowest latency a polynomial regression
+    predicts from the state (``livemap.control.rm``)."""
+
+    type: Literal["rm"] = "rm"
+    policy: Path = Field(Path("models/rm.json"), description="the fitted regression (livemap sim fit-rm)")
+
+
 class DHeadConfig(_LearnedPolicyConfig):
     """D-HEAD (Algorithm 1) on a vehicle: its own schedule from its replica's vehicles, the learned y."""
 
@@ -461,7 +481,8 @@ class DHeadPolicyConfig(DHeadConfig):
 
 
 PolicyConfig = Annotated[Union[StaticPolicyConfig, EdgeOffloadingPolicyConfig, LocalProcessingPolicyConfig,
-                               RandomOffloadingPolicyConfig, HeadPolicyConfig, LitePolicyConfig, DHeadPolicyConfig],
+                               RandomOffloadingPolicyConfig, HeadPolicyConfig, HeadStrictPolicyConfig, LitePolicyConfig,
+                               DHeadPolicyConfig, RmPolicyConfig],
                          Field(discriminator="type")]
 
 

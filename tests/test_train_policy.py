@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from livemap.config import ConfigError
-from tools.train_policy import compare, main
+from tools.train_policy import compare, main, training_sim_seeds
 
 SMALL = ["--episode-seconds", "4", "--norm-seconds", "2", "--set", "vehicles=4", "--set", "mobility.warmup_s=5",
          "--dqn", "learn_start=8", "--dqn", "batch_size=8", "--dqn", "hidden=[16]", "--export-every", "100",
@@ -33,6 +33,7 @@ def test_a_resumed_run_continues_exactly_as_the_uninterrupted_one(tmp_path):
         assert (tmp_path / "cut" / name).is_file()
     seeds = (tmp_path / "cut" / "seeds.txt").read_text().split()
     assert len(seeds) == 3  # the normalisation rollout's and the two episodes'
+    assert [int(v) for v in seeds] == training_sim_seeds(0, 2)  # what `livemap sim evaluate` refuses
     assert main(["--out", str(tmp_path / "cut"), "--episodes", "3", *SMALL]) == 2  # a run is there already
 
 

@@ -205,19 +205,16 @@ def _sim_config(args: argparse.Namespace):
         value = getattr(args, flag)
         if value is not None:
             values.update({key: str(value) if isinstance(value, Path) else value for key in keys})
-    if getattr(args, "algo", None):
-        values["policy"] = {"type": args.algo}  # the whole section: another policy's keys do not carry over
+    if args.sim_command == "fit-rm" and args.seconds is None:
+        values["seconds"] = 120.0  # an episode of the data collection
     config = load_config(args.config, SimConfig, args.set, values=values)
-    if getattr(args, "algo", None) in LEARNED_ALGOS:  # the policy file, and the simulation's edge as its state
-        from tools.train_policy import sim_policy_config
+    if getattr(args, "algo", None):  # the whole section: another policy's keys do not carry over
+        from tools.sim.run import sim_policy_config  # a policy file, and the simulation's edge as its state
 
         config = config.model_copy(update={"policy": sim_policy_config(args.algo, config, args.policy)})
-    elif getattr(args, "policy", None) is not None:
-        raise ConfigError(f"--policy: only for --algo {', '.join(LEARNED_ALGOS)}")
+    elif getattr(args, "policy", None) is not None and args.sim_command is None:
+        raise ConfigError("--policy: needs --algo (an algorithm with a policy file)")
     return config
-
-
-LEARNED_ALGOS = ("head", "lite", "dhead")  # `livemap sim --algo A --policy FILE`
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -226,6 +223,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = _sim_config(args)
     if args.sim_command == "sweep":
         return _cmd_sim_sweep(args, config)
+    if args.sim_command == "evaluate":
+        return _cmd_sim_evaluate(args, config)
+    if args.sim_command == "fit-rm":
+        return _cmd_sim_fit_rm(args, config)
     from livemap.onnx_model import ModelError
 
     try:
@@ -237,15 +238,55 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
-    from livemap.control.policy import POLICIES
-    from tools.sim.run import sweep, sweep_title, write_sweep
+def _algo_list(text: str) -> list[str]:
+    from livemap.control import POLICIES
 
-    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    algos = [a.strip() for a in text.split(",") if a.strip()]
     unknown = [a for a in algos if a not in POLICIES]
     if not algos or unknown:
-        raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(POLICIES)}, got {args.algos!r}")
-    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress)
+        raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(POLICIES)}, got {text!r}")
+    return algos
+
+
+def _cmd_sim_evaluate(args: argparse.Namespace, config) -> int:
+    from livemap.onnx_model import ModelError
+    from tools.sim.evaluate import evaluate, format_evaluation, write_runs_csv
+
+    files = {k: v for k, v in (("policy", args.policy), ("rm", args.rm)) if v is not None}
+    try:
+        result = evaluate(config, args.seeds, _algo_list(args.algos), files, progress=not args.no_progress)
+    except ModelError as exc:
+        raise ConfigError(f"--policy/--rm: {exc}") from None
+    print(format_evaluation(result))
+    _write_json(args.json, result)
+    if args.csv:
+        write_runs_csv(result, Path(args.csv))
+    return 0
+
+
+def _cmd_sim_fit_rm(args: argparse.Namespace, config) -> int:
+    from tools.sim.rm_fit import command_line, fit_rm, write_document
+
+    if args.episodes < 2 or args.degree < 1 or args.alpha < 0:
+        raise ConfigError("--episodes must be at least 2, --degree at least 1 and --alpha non-negative")
+    document = fit_rm(config, seed=config.seed, episodes=args.episodes, degree=args.degree, alpha=args.alpha,
+                      target=args.target, progress=not args.no_progress, command=command_line())
+    write_document(document, Path(args.out))
+    t = document["training"]
+    print(f"wrote {args.out}: degree {t['degree']} on {t['samples']} tasks of {t['episodes']} episodes "
+          f"({t['collect_s']:.0f} s); held-out episode (seed {t['held_out']['seed']}): median |log error| "
+          f"{t['held_out']['median_abs_log_error']}, R^2 of log latency {t['held_out']['r2_log']}")
+    return 0
+
+
+def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
+    from tools.sim.run import has_policy_file, sweep, sweep_title, write_sweep
+
+    algos = _algo_list(args.algos)
+    files = {a: args.policy for a in algos if args.policy is not None and has_policy_file(a) and a != "rm"}
+    if args.rm is not None:
+        files["rm"] = args.rm
+    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress, files=files)
     stem = Path(args.out) / f"sweep-{args.param}"
     csv_path, png_path = stem.with_suffix(".csv"), stem.with_suffix(".png")
     write_sweep(rows, csv_path, png_path, title=sweep_title(config, args.param))
@@ -385,17 +426,36 @@ def build_parser() -> argparse.ArgumentParser:
     sim = top.add_parser("sim", parents=[sim_common],
                          help="the paper's network simulator: latency and coverage of a control policy")
     sim.add_argument("--algo", choices=sorted(POLICIES), help="the control policy (default: the configuration's)")
-    sim.add_argument("--policy", type=Path, help="the learned policy of --algo head|lite|dhead "
-                                                 "(default models/policy.onnx; livemap train-policy)")
+    sim.add_argument("--policy", type=Path, help="the policy file of --algo (head, head-strict, lite, dhead: "
+                                                 "models/policy.onnx, livemap train-policy; rm: models/rm.json, "
+                                                 "livemap sim fit-rm)")
     sim.add_argument("--json", metavar="PATH", help="write the results as JSON")
     sim.set_defaults(func=cmd_sim, sim_command=None)
     sim_sub = sim.add_subparsers(dest="sim_command")
-    sw = sim_sub.add_parser("sweep", parents=[sim_common],
+    learned_files = argparse.ArgumentParser(add_help=False)  # the files of `sim sweep` and `sim evaluate`
+    learned_files.add_argument("--policy", type=Path, help="the learned algorithms' policy (default "
+                                                           "models/policy.onnx)")
+    learned_files.add_argument("--rm", type=Path, help="RM's regression (default models/rm.json)")
+    sw = sim_sub.add_parser("sweep", parents=[sim_common, learned_files],
                             help="one parameter over values, per algorithm: CSV and plot")
     sw.add_argument("--param", required=True, choices=("vehicles", "bandwidth-mhz", "servers"))
     sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
     sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
     sw.add_argument("--out", default="out/sim", help="folder for sweep-PARAM.csv and .png (default out/sim)")
+    ev = sim_sub.add_parser("evaluate", parents=[sim_common, learned_files],
+                            help="every algorithm on unseen mobility seeds: latency, coverage, the target ratios")
+    ev.add_argument("--seeds", nargs="+", type=_positive_int, default=[1, 2, 3], help="mobility seeds (1 2 3)")
+    ev.add_argument("--algos", default=",".join(sorted(POLICIES.keys() - {"static"})),
+                    help="comma-separated algorithms (default: every registered one but static)")
+    ev.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    ev.add_argument("--csv", metavar="PATH", help="write one row per run as CSV")
+    fit = sim_sub.add_parser("fit-rm", parents=[sim_common],
+                             help="fit RM's latency regression on simulated tasks (training seeds from --seed)")
+    fit.add_argument("--out", default="models/rm.json", help="the regression's file (default models/rm.json)")
+    fit.add_argument("--episodes", type=int, default=10, help="episodes of --seconds (default 10 of 120 s)")
+    fit.add_argument("--degree", type=int, default=2, help="the polynomial's degree (default 2)")
+    fit.add_argument("--alpha", type=float, default=1.0, help="Ridge regularisation (default 1)")
+    fit.add_argument("--target", choices=("log_latency_ms", "latency_ms"), default="log_latency_ms")
 
     from tools.train_policy import add_arguments as train_policy_arguments, cmd as cmd_train_policy
 

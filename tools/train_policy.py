@@ -45,10 +45,29 @@ import numpy as np
 from livemap.config import ConfigError, load_config, parse_override
 from livemap.control.state import STATE_NAMES
 from livemap.partition import PARTITIONS
+from tools.sim.run import sim_policy_config
 
 CURVE_FIELDS = ("episode", "sim_seed", "decisions", "updates", "epsilon", "loss_mean", "tasks", "latency_ms_mean",
                 "latency_ms_p95", "unfinished", "return_s", "y_share", "wall_s")
 POLICY_VERSION_PREFIX = "dqn-per"
+
+
+# models/policy.onnx's training (the command above): its simulation seeds are ``training_sim_seeds(**this)``
+SHIPPED_POLICY_TRAINING = {"seed": 0, "episodes": 24}
+
+
+def training_sim_seeds(seed: int, episodes: int) -> list[int]:
+    """The simulation seeds a run with ``--seed seed`` to ``episodes`` uses (its ``seeds.txt``): the normalisation
+    rollout's, then each episode's, each drawn by the Env from the seed it is reset with."""
+    from gymnasium.utils import seeding
+
+    def env_seed(reset_seed: int) -> int:  # OffloadingEnv.reset: the simulation's seed from its own generator
+        return int(seeding.np_random(reset_seed)[0].integers(0, 2**31 - 1))
+
+    norm = np.random.default_rng([seed, 7])
+    episode_rng = np.random.default_rng([seed, 11])
+    return [env_seed(int(norm.integers(2**31 - 1)))] + [env_seed(int(episode_rng.integers(2**31 - 1)))
+                                                         for _ in range(episodes)]
 
 
 def _agent_config(overrides: list[str], seed: int):
@@ -310,25 +329,6 @@ def compare(agent, sim_config, used_seeds: list[int], seed: int, seconds: float,
               f"{out[k]['latency_ms_mean_at_least']} ms; scheduled {out[k]['scheduled_ratio']}, coverage mean "
               f"{out[k]['coverage']['mean']}")
     return out
-
-
-def sim_policy_config(algo: str, sim_config, policy: Path | None = None):
-    """The policy section of ``algo`` for a simulation: a learned one (``policy``: its file, default
-    ``models/policy.onnx``) gets the simulation's servers, bandwidths and beta as its state's system part."""
-    from livemap.config import (DHeadPolicyConfig, HeadPolicyConfig, LitePolicyConfig, LocalProcessingPolicyConfig,
-                                RandomOffloadingPolicyConfig)
-
-    from tools.sim.profile import load_profile
-
-    learned = {"head": HeadPolicyConfig, "lite": LitePolicyConfig, "dhead": DHeadPolicyConfig}
-    if algo in learned:
-        edge_speed = 1.0 / load_profile(sim_config.profile_path).edge_scale  # as the Env's state has it
-        return learned[algo](policy=policy or Path("models/policy.onnx"), edge_servers=sim_config.servers,
-                             edge_speed=edge_speed,
-                             uplink_bandwidth_mhz=sim_config.uplink_bandwidth_mhz,
-                             downlink_bandwidth_mhz=sim_config.downlink_bandwidth_mhz,
-                             **({} if algo == "lite" else {"beta": sim_config.beta}))
-    return {"lp": LocalProcessingPolicyConfig(), "ro": RandomOffloadingPolicyConfig()}[algo]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

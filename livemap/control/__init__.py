@@ -7,11 +7,14 @@ from livemap.control.dhead import DHeadChooser, DHeadPolicy
 from livemap.control.head import HeadPolicy, LitePolicy
 from livemap.control.policy import (CHOOSERS, POLICIES, ChannelQuality, Chooser, Decision, EdgeChooser, Hardware,
                                     Policy, StaticPolicy, VehicleReport, build_chooser, build_policy)
+from livemap.control.rm import RmPolicy
+from livemap.control.strict import HeadStrictPolicy
 
-# The paper's baselines join the registry here: they import Decision from livemap.control.policy, which therefore
-# cannot import them.
-POLICIES.update(eo=EdgeOffloadingPolicy, lp=LocalProcessingPolicy, ro=RandomOffloadingPolicy, head=HeadPolicy,
-                lite=LitePolicy, dhead=DHeadPolicy)
+# The algorithms join the registry here (they import Decision from livemap.control.policy, which therefore cannot
+# import them). It is the one list of them: `livemap sim --algo`, `livemap sim evaluate`, the experiments.
+POLICIES.update({"eo": EdgeOffloadingPolicy, "lp": LocalProcessingPolicy, "ro": RandomOffloadingPolicy,
+                 "head": HeadPolicy, "head-strict": HeadStrictPolicy, "lite": LitePolicy, "dhead": DHeadPolicy,
+                 "rm": RmPolicy})
 CHOOSERS.update(dhead=DHeadChooser)
 
 __all__ = ["ChannelQuality", "Chooser", "Decision", "EdgeChooser", "Hardware", "Policy", "StaticPolicy",

@@ -75,20 +75,28 @@ class HeadPolicy(LitePolicy):
     def schedule(self, reports: Mapping[str, VehicleReport], now_s: float) -> set[str]:
         due = self.next_schedule_s is None or now_s >= self.next_schedule_s - 1e-9
         if due or not set(reports) <= self.known:
-            self.scheduled = schedule_fleet(reports, self.config.beta, self.config.stop_at_first_keep)
+            self.scheduled = self.schedule_now(reports, now_s)
             self.known = set(reports)
             if due:
                 self.next_schedule_s = now_s + self.config.interval_s
         return self.scheduled
 
+    def schedule_now(self, reports: Mapping[str, VehicleReport], now_s: float) -> set[str]:
+        """The outer layer over the reports as they are."""
+        return schedule_fleet(reports, self.config.beta, self.config.stop_at_first_keep)
 
-def schedule_fleet(reports: Mapping[str, VehicleReport], beta: float, stop_at_first_keep: bool = False) -> set[str]:
-    """The outer layer over the reports: ``aor_schedule`` of the placed vehicles, and every unplaced one."""
+
+def schedule_fleet(reports: Mapping[str, VehicleReport], beta: float, stop_at_first_keep: bool = False,
+                   ahead=None, ahead_beta: float | None = None) -> set[str]:
+    """The outer layer over the reports: ``aor_schedule`` of the placed vehicles, and every unplaced one.
+    ``ahead(placed ids, their centres) -> layouts``: further layouts the constraint must hold at (at
+    ``ahead_beta``; ``aor_schedule``'s ``also_at``)."""
     placed = sorted(v for v, r in reports.items() if r.position_m is not None)
     unplaced = {v for v, r in reports.items() if r.position_m is None}
     if not placed:
         return unplaced
     centres = np.array([reports[v].position_m for v in placed], np.float64)
     radii = np.array([reports[v].coverage_radius_m for v in placed], np.float64)
-    mask = aor_schedule(centres, radii, beta, stop_at_first_keep=stop_at_first_keep)
+    mask = aor_schedule(centres, radii, beta, stop_at_first_keep=stop_at_first_keep,
+                        also_at=() if ahead is None else ahead(placed, centres), also_beta=ahead_beta)
     return {v for v, keep in zip(placed, mask) if keep} | unplaced

@@ -38,10 +38,10 @@ def aor_schedule(centres_m, radii_m, beta: float, stop_at_first_keep: bool = Fal
         return scheduled
     layouts = [CircleSet(c, r)]
     for other in also_at:
-        layout = CircleSet(other, r)
-        if len(layout) != n:
-            raise ValueError(f"also_at: a layout of {len(layout)} circles for {n} vehicles")
-        layouts.append(layout)
+        other = np.asarray(other, np.float64).reshape(-1, 2)
+        if len(other) != n:
+            raise ValueError(f"also_at: a layout of {len(other)} circles for {n} vehicles")
+        layouts.append(CircleSet(other, r))
     e = overlap_ratios(c, r)
     aor_sum = e.sum(axis=1)  # sum over the scheduled j of e_ij (the 1/|I| factor does not change the order)
     covered = [layout.area_m2() for layout in layouts]

@@ -20,6 +20,46 @@ SWEEP_PARAMS = {"vehicles": ("vehicles",), "servers": ("servers",),
                 "bandwidth-mhz": ("uplink_bandwidth_mhz", "downlink_bandwidth_mhz")}
 
 
+def sim_policy_config(algo: str, sim_config: SimConfig, policy: Path | None = None):
+    """The policy section of the registered algorithm ``algo`` (``livemap.control.POLICIES``) for a simulation at
+    ``sim_config``. One with a file (a learned policy, RM's regression) gets ``policy`` (default: its
+    configuration's) and the simulation's servers, edge speed, bandwidths and beta as its state's system part;
+    the others their defaults (a random one the run's seed, ``build_simulation``)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from livemap.config import PolicyConfig
+    from livemap.control import POLICIES
+
+    if algo not in POLICIES:
+        raise ConfigError(f"unknown algorithm {algo!r} (one of {', '.join(sorted(POLICIES))})")
+    adapter = TypeAdapter(PolicyConfig)
+    fields = type(adapter.validate_python({"type": algo})).model_fields
+    values: dict = {"type": algo}
+    if "edge_servers" in fields:
+        values.update(edge_servers=sim_config.servers, uplink_bandwidth_mhz=sim_config.uplink_bandwidth_mhz,
+                      downlink_bandwidth_mhz=sim_config.downlink_bandwidth_mhz,
+                      edge_speed=1.0 / load_profile(sim_config.profile_path).edge_scale)  # as the Env's state
+    if "beta" in fields:
+        values["beta"] = sim_config.beta
+    if policy is not None:
+        if "policy" not in fields:
+            raise ConfigError(f"--policy: {algo} has no policy file")
+        values["policy"] = policy
+    try:
+        return adapter.validate_python(values)
+    except ValidationError as exc:
+        raise ConfigError(f"policy {algo}: {exc.errors()[0]['msg']}") from None
+
+
+def has_policy_file(algo: str) -> bool:
+    """Whether the registered algorithm ``algo`` runs from a file (``--policy``)."""
+    from pydantic import TypeAdapter
+
+    from livemap.config import PolicyConfig
+
+    return "policy" in type(TypeAdapter(PolicyConfig).validate_python({"type": algo})).model_fields
+
+
 def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulation:
     """The simulation a configuration describes. SUMO runs here, once, for the whole duration (its cost is not
     the simulation's: ``Simulation.wall_s`` counts only the run)."""
@@ -94,8 +134,10 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], progress: bool = False) -> list[dict]:
-    """One run per (value, algorithm), everything else as ``base``."""
+def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], progress: bool = False,
+          files: dict[str, Path] | None = None) -> list[dict]:
+    """One run per (value, algorithm), everything else as ``base``; each algorithm's policy section as
+    ``sim_policy_config`` gives it at that value (``files``: algorithm -> its policy file, else the default)."""
     from tqdm import tqdm
 
     if param not in SWEEP_PARAMS:
@@ -104,8 +146,10 @@ def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], pr
     runs = [(v, a) for v in values for a in algos]
     for value, algo in tqdm(runs, desc=f"sweep {param}", disable=not progress):
         update = {key: (int(value) if key in ("vehicles", "servers") else float(value)) for key in SWEEP_PARAMS[param]}
-        data = {**base.model_dump(exclude_unset=True), **update, "policy": {"type": algo}}
+        data = {**base.model_dump(exclude_unset=True), **update}
+        data.pop("policy", None)
         config = validate_config(SimConfig, data, f"--param {param}={value:g}")
+        config = config.model_copy(update={"policy": sim_policy_config(algo, config, (files or {}).get(algo))})
         s = run_config(config)
         lat = s["latency_ms"] or {}
         rows.append({"param": param, "value": value, "algo": algo, "seed": base.seed, "tasks": s["tasks"],
