@@ -53,4 +53,5 @@ def test_a_missing_or_misplaced_policy_is_one_line(fcd, tmp_path, capsys):  # no
                  str(fcd), "--seconds", "5"]) == 2
     assert capsys.readouterr().err.strip() == f"livemap: error: --policy: {tmp_path / 'no.onnx'}: model file does not exist"
     assert main(["sim", "--algo", "lp", "--policy", "x.onnx", "--vehicles", "3", "--fcd", str(fcd)]) == 2
-    assert "--policy: only for --algo head, lite, dhead" in capsys.readouterr().err
+    assert "--policy: only for an algorithm with a policy file (dhead, head, head-strict, lite, rm), not lp" \
+        in capsys.readouterr().err

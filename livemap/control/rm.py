@@ -100,9 +100,13 @@ class LatencyRegression:
         return terms @ self.coef + self.intercept
 
     def predict_ms(self, states, ys) -> np.ndarray:
-        """Predicted latency (ms) of an offloading at ``ys`` (one per state row, or one for all) from ``states``."""
+        """Predicted latency (ms) of an offloading at ``ys`` from ``states``: one ``y`` per state row, one ``y``
+        for every row, or one state for every ``y``."""
         s = np.array(states, np.float64, ndmin=2)
-        y = np.broadcast_to(np.asarray(ys, np.float64), (len(s),))
+        y = np.atleast_1d(np.asarray(ys, np.float64))
+        if len(s) == 1 and len(y) > 1:
+            s = np.repeat(s, len(y), axis=0)
+        y = np.broadcast_to(y, (len(s),))
         out = self.raw(np.column_stack([s, y]))
         return np.exp(np.minimum(out, 700.0)) if self.target == "log_latency_ms" else out
 

@@ -97,7 +97,10 @@ def evaluate(base: SimConfig, seeds: list[int], algos: list[str], files: dict[st
                         "slots_at_or_above_beta": s["coverage"]["fraction_at_or_above_beta"],
                         "coverage_mean": s["coverage"]["mean"], "scheduled_ratio": s["scheduled_ratio"],
                         "wall_s": round(time.perf_counter() - t0, 1)})
-        bar.set_postfix_str(f"{algo} seed {seed}: mean {m.get('mean')} ms")
+        if progress:  # a long evaluation shows each run as it ends
+            bar.write(f"{algo} seed {seed}: mean {m.get('mean')} ms, p95 {m.get('p95')}, p99 {m.get('p99')}, "
+                      f">= beta in {s['coverage']['fraction_at_or_above_beta']} of slots, "
+                      f"{per_run[-1]['wall_s']} s")
     for algo in algos:
         ages = np.concatenate(unfinished[algo])
         both = np.concatenate([*latencies[algo], ages])

@@ -43,7 +43,8 @@ def sim_policy_config(algo: str, sim_config: SimConfig, policy: Path | None = No
         values["beta"] = sim_config.beta
     if policy is not None:
         if "policy" not in fields:
-            raise ConfigError(f"--policy: {algo} has no policy file")
+            with_files = ", ".join(sorted(a for a in POLICIES if has_policy_file(a)))
+            raise ConfigError(f"--policy: only for an algorithm with a policy file ({with_files}), not {algo}")
         values["policy"] = policy
     try:
         return adapter.validate_python(values)

@@ -1,0 +1,125 @@
+"""RM (``livemap.control.rm``, ``tools.sim.rm_fit``): the scikit-learn fit recovers a known polynomial, the numpy
+evaluation of the shipped numbers equals the pipeline's, the policy schedules everyone at the argmin ``y``, a bad
+file is one line naming it, and ``livemap sim --algo rm`` runs from a file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from livemap.config import RmPolicyConfig
+from livemap.control import build_policy
+from livemap.control.policy import ChannelQuality, VehicleReport
+from livemap.control.rm import FEATURES, LatencyRegression, RmPolicy, regression_document
+from livemap.control.state import STATE_NAMES
+from livemap.onnx_model import ModelError
+from tests.test_sim_cli import fcd  # noqa: F401 (the fixture)
+from tools.cli import main
+from tools.sim.rm_fit import fit_pipeline, pipeline_document, training_seeds
+
+N = len(FEATURES)
+RSSI, Y = FEATURES.index("uplink_rssi_dbm"), FEATURES.index("y")
+
+
+def truth(x):
+    """A known polynomial of degree 2 in three of the features."""
+    q = FEATURES.index("queued_vehicles")
+    return 3.0 + 2.0 * x[:, RSSI] - 0.5 * x[:, q] * x[:, Y] + 0.25 * x[:, Y] ** 2 + 0.1 * x[:, RSSI] * x[:, q]
+
+
+def test_the_fit_recovers_a_known_polynomial_and_the_file_evaluates_it_as_the_pipeline_does():
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 3.0, (2000, N)) + np.arange(N)
+    pipeline = fit_pipeline(x, truth(x), degree=2, alpha=1e-9)
+    fresh = rng.normal(0.0, 3.0, (500, N)) + np.arange(N)
+    assert np.max(np.abs(pipeline.predict(fresh) - truth(fresh))) < 1e-6
+    regression = LatencyRegression(pipeline_document(pipeline, "latency_ms", "t", {}))
+    assert np.max(np.abs(regression.raw(fresh) - pipeline.predict(fresh))) < 1e-9
+    assert np.array_equal(regression.predict_ms(fresh[:, :-1], fresh[:, -1]), regression.raw(fresh))
+    # a degree too low cannot: the products of features are missing
+    linear = fit_pipeline(x, truth(x), degree=1, alpha=1e-9)
+    assert np.max(np.abs(linear.predict(fresh) - truth(fresh))) > 1.0
+
+
+def bowl_document(target="latency_ms"):
+    """latency_ms = 100 + 50 (y + rssi / 20)^2 on unscaled features: the best y is the one nearest -rssi / 20."""
+    powers, coef = [], []
+    for term, c in (({Y: 2}, 50.0), ({Y: 1, RSSI: 1}, 5.0), ({RSSI: 2}, 1.0 / 8.0)):
+        row = [0] * N
+        for k, p in term.items():
+            row[k] = p
+        powers.append(row)
+        coef.append(c)
+    return regression_document(np.zeros(N), np.ones(N), powers, coef, 100.0, target, "bowl", {"seeds": [7]})
+
+
+def reports(rssi_by_vehicle):
+    return {v: VehicleReport(v, 50.0, position_m=(0.0, 0.0), channel=ChannelQuality(rssi_dbm=rssi))
+            for v, rssi in rssi_by_vehicle.items()}
+
+
+def test_rm_schedules_every_vehicle_at_the_y_of_the_lowest_predicted_latency():
+    regression = LatencyRegression(bowl_document())
+    state = np.zeros(len(STATE_NAMES))
+    state[RSSI] = -60.0
+    assert regression.predict_ms(state, [0, 1, 2, 3, 4]).tolist() == [550.0, 300.0, 150.0, 100.0, 150.0]
+    policy = RmPolicy(regression, RmPolicyConfig())
+    decided = policy.decide(reports({"a": 0.0, "b": -21.0, "c": -60.0, "d": -79.0, "e": -200.0, "f": -50.0}), 0.0)
+    # -rssi / 20: 0 -> 0, 1.05 -> 1, 3 -> 3, 3.95 -> 4, 10 -> 4 (the highest), 2.5 -> a tie of 2 and 3: the first
+    assert {v: (d.x, d.y) for v, d in decided.items()} == {"a": (1, 0), "b": (1, 1), "c": (1, 3), "d": (1, 4),
+                                                           "e": (1, 4), "f": (1, 2)}
+    assert policy.decide({}, 0.0) == {}
+
+
+def test_an_unreported_value_reads_as_the_training_mean():
+    document = bowl_document()
+    document["scaler_mean"][RSSI] = -60.0  # now z = rssi + 60: the bowl's centre moves, NaN reads as rssi -60
+    regression = LatencyRegression(document)
+    row = np.full(len(STATE_NAMES), 0.0)
+    row[RSSI] = np.nan
+    assert regression.best_y(row) == [0] and regression.predict_ms(row, 3)[0] == 100.0 + 50.0 * 9
+
+
+def test_a_bad_regression_file_is_one_line_naming_it(tmp_path):
+    path = tmp_path / "rm.json"
+    for change, message in (({"kind": "other"}, "not a latency regression"),
+                            ({"features": ["y"]}, "refit it"),
+                            ({"target": "ms"}, "'target' must be one of"),
+                            ({"actions": [5]}, "'actions' must be"),
+                            ({"coef": [1.0]}, "must agree"),
+                            ({"scaler_scale": [0.0] * N}, "a scale <= 0")):
+        path.write_text(json.dumps({**bowl_document(), **change}))
+        with pytest.raises(ModelError, match=message) as caught:
+            LatencyRegression.load(path)
+        assert str(caught.value).startswith(f"{path}: ")
+    path.write_text("{")
+    with pytest.raises(ModelError, match="cannot read it as JSON"):
+        LatencyRegression.load(path)
+    with pytest.raises(ModelError, match="no such file .fit it with: livemap sim fit-rm"):
+        LatencyRegression.load(tmp_path / "none.json")
+
+
+def test_the_shipped_regression_is_the_documented_fit():
+    regression = build_policy(RmPolicyConfig()).regression  # models/rm.json
+    t = regression.training
+    assert t["seeds"] == training_seeds(0, 10) and t["degree"] == 2 and t["episodes"] == 10
+    assert t["command"].startswith("livemap sim fit-rm --out models/rm.json --seed 0 --episodes 10 --seconds 120")
+    assert regression.target == "log_latency_ms" and regression.actions == [0, 1, 2, 3, 4]
+
+
+def test_sim_algo_rm_runs_from_its_file(fcd, tmp_path):  # noqa: F811
+    y_squared = [0] * N
+    y_squared[Y] = 2
+    document = regression_document(np.zeros(N), np.ones(N), [y_squared], [50.0], 100.0, "latency_ms", "y2", {},
+                                   actions=[2, 3, 4])  # 100 + 50 y^2: the lowest allowed y, 2
+    path = tmp_path / "rm.json"
+    path.write_text(json.dumps(document))
+    out = tmp_path / "rm-run.json"
+    assert main(["sim", "--algo", "rm", "--policy", str(path), "--vehicles", "3", "--seconds", "10", "--fcd",
+                 str(fcd), "--seed", "4", "--json", str(out), "--no-progress"]) == 0
+    s = json.loads(out.read_text())
+    assert s["config"]["policy"] == {**s["config"]["policy"], "type": "rm", "policy": str(path), "edge_servers": 5}
+    assert s["scheduled_ratio"] == 1.0 and s["local_tasks"] == 0
+    assert s["tasks"] > 0 and s["tasks_per_y"] == {"0": 0, "1": 0, "2": s["tasks"], "3": 0, "4": 0}
