@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,13 +14,15 @@ import tools.sim.run
 from livemap.config import ConfigError
 from livemap.control import POLICIES
 from livemap.control.rm import FEATURES, regression_document
-from tests.test_control_sim import policy_file  # noqa: F401 (the fixture)
 from tests.test_sim_cli import fcd  # noqa: F401 (the fixture)
 from tools.cli import main
 from tools.sim.config import SimConfig
 from tools.sim.evaluate import evaluate
 from tools.sim.run import sim_policy_config
 from tools.train_policy import SHIPPED_POLICY_TRAINING, training_sim_seeds
+
+
+POLICY = Path(__file__).resolve().parents[1] / "models" / "policy.onnx"  # the shipped one (no torch to build one)
 
 
 @pytest.fixture()
@@ -49,9 +52,9 @@ def test_every_registered_algorithm_gets_its_section_with_the_simulations_edge()
         sim_policy_config("nope", config)
 
 
-def test_evaluate_pools_the_seeds_and_gives_the_ratios(fcd, policy_file, rm_y4):  # noqa: F811
+def test_evaluate_pools_the_seeds_and_gives_the_ratios(fcd, rm_y4):  # noqa: F811
     base = SimConfig(vehicles=3, seconds=6, mobility={"fcd": str(fcd)})
-    e = evaluate(base, [4, 5], ["head", "lp", "rm"], {"policy": policy_file, "rm": rm_y4})
+    e = evaluate(base, [4, 5], ["head", "lp", "rm"], {"policy": POLICY, "rm": rm_y4})
     assert [(r["algo"], r["seed"]) for r in e["per_run"]] == [("head", 4), ("head", 5), ("lp", 4), ("lp", 5),
                                                                ("rm", 4), ("rm", 5)]
     lp, rm, head = (e["per_algo"][a] for a in ("lp", "rm", "head"))
@@ -93,8 +96,7 @@ def test_sim_evaluate_prints_and_writes(fcd, tmp_path, capsys):  # noqa: F811
     assert capsys.readouterr().err.startswith("livemap: error: --algos: expected a comma-separated list of ")
 
 
-def test_sweep_gives_a_learned_algorithm_its_policy_and_the_swept_edge(fcd, policy_file, tmp_path,  # noqa: F811
-                                                                        monkeypatch):
+def test_sweep_gives_a_learned_algorithm_its_policy_and_the_swept_edge(fcd, tmp_path, monkeypatch):  # noqa: F811
     seen = []
     real = tools.sim.run.run_config
 
@@ -104,7 +106,6 @@ def test_sweep_gives_a_learned_algorithm_its_policy_and_the_swept_edge(fcd, poli
 
     monkeypatch.setattr(tools.sim.run, "run_config", recording)
     assert main(["sim", "sweep", "--param", "servers", "--values", "1", "3", "--algos", "head", "--policy",
-                 str(policy_file), "--vehicles", "3", "--seconds", "4", "--fcd", str(fcd), "--out", str(tmp_path),
+                 str(POLICY), "--vehicles", "3", "--seconds", "4", "--fcd", str(fcd), "--out", str(tmp_path),
                  "--no-progress"]) == 0
-    assert [(p.type, p.policy, p.edge_servers, p.beta) for p in seen] == [("head", policy_file, 1, 0.8),
-                                                                           ("head", policy_file, 3, 0.8)]
+    assert [(p.type, p.policy, p.edge_servers, p.beta) for p in seen] == [("head", POLICY, 1, 0.8), ("head", POLICY, 3, 0.8)]
