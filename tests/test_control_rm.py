@@ -123,3 +123,17 @@ def test_sim_algo_rm_runs_from_its_file(fcd, tmp_path):  # noqa: F811
     assert s["config"]["policy"] == {**s["config"]["policy"], "type": "rm", "policy": str(path), "edge_servers": 5}
     assert s["scheduled_ratio"] == 1.0 and s["local_tasks"] == 0
     assert s["tasks"] > 0 and s["tasks_per_y"] == {"0": 0, "1": 0, "2": s["tasks"], "3": 0, "4": 0}
+
+
+def test_sim_fit_rm_writes_a_regression_the_policy_loads(fcd, tmp_path, capsys):  # noqa: F811
+    out = tmp_path / "rm.json"
+    assert main(["sim", "fit-rm", "--out", str(out), "--seed", "3", "--episodes", "2", "--seconds", "4",
+                 "--vehicles", "3", "--fcd", str(fcd), "--no-progress"]) == 0
+    regression = LatencyRegression.load(out)
+    t = regression.training
+    assert t["seeds"] == training_seeds(3, 2) and t["episodes"] == 2 and t["episode_seconds"] == 4.0
+    assert t["samples"] >= 2 * 3 and t["held_out"]["seed"] == t["seeds"][-1]  # each vehicle: a task an episode
+    assert regression.version == "rm-poly2-seed3-ep2" and len(regression.coef) == 90  # 12 features, degree 2
+    assert capsys.readouterr().out.startswith(f"wrote {out}: degree 2 on {t['samples']} tasks of 2 episodes")
+    assert main(["sim", "fit-rm", "--out", str(out), "--episodes", "1", "--fcd", str(fcd)]) == 2
+    assert capsys.readouterr().err.startswith("livemap: error: --episodes must be at least 2")

@@ -3,7 +3,9 @@ constraint between two schedules, the strict variant's predicted layouts keep ev
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,8 @@ from livemap.control.policy import VehicleReport
 from livemap.control.scheduling import aor_schedule
 from livemap.control.strict import HeadStrictPolicy
 from tests.sim_fakes import FixedChannel, make_profile
+from tests.test_sim_cli import fcd  # noqa: F401 (the fixture)
+from tools.cli import main
 from tests.test_control_head import Recorder
 from tools.sim.config import SimConfig
 from tools.sim.engine import Simulation
@@ -85,3 +89,14 @@ def test_a_layout_ahead_can_only_keep_more_vehicles():
     assert aor_schedule(centres, R_M, 0.8, also_at=[centres]).tolist() == [False, True, True]
     with pytest.raises(ValueError, match="also_at"):
         aor_schedule(centres, R_M, 0.8, also_at=[centres[:2]])
+
+
+def test_sim_algo_head_strict_runs_with_the_policy_file(fcd, tmp_path):  # noqa: F811
+    out = tmp_path / "strict.json"
+    policy = Path(__file__).resolve().parents[1] / "models" / "policy.onnx"
+    assert main(["sim", "--algo", "head-strict", "--policy", str(policy), "--vehicles", "3", "--seconds", "10",
+                 "--fcd", str(fcd), "--radius-m", "20", "--json", str(out), "--no-progress"]) == 0
+    s = json.loads(out.read_text())
+    assert s["config"]["policy"]["type"] == "head-strict" and s["config"]["policy"]["margin"] == 0.02
+    # the three drive side by side: the layout ahead is the layout now, and the middle one goes as under HEAD
+    assert s["scheduled_ratio"] == pytest.approx(2 / 3, abs=1e-4) and s["coverage"]["fraction_at_or_above_beta"] == 1.0
