@@ -257,6 +257,17 @@ def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from tools.experiments.figures import FULL, QUICK, Context, run_experiment
+
+    if args.policy is not None and not args.policy.is_file():
+        raise ConfigError(f"--policy: {args.policy}: no such file")
+    ctx = Context(scale=QUICK if args.quick else FULL, out=Path(args.out), seed=args.seed, policy=args.policy,
+                  log=lambda line: print(line, flush=True), progress=not args.no_progress)
+    run_experiment(args.name, ctx)
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- parser
 
 
@@ -396,6 +407,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--values", required=True, nargs="+", type=float, help="the values to run")
     sw.add_argument("--algos", default="eo,lp,ro", help="comma-separated policies (default eo,lp,ro)")
     sw.add_argument("--out", default="out/sim", help="folder for sweep-PARAM.csv and .png (default out/sim)")
+
+    from tools.experiments.figures import EXPERIMENTS
+
+    exp = top.add_parser("experiment", help="regenerate a control-plane figure of the paper's evaluation "
+                                            "(docs/experiments.md)")
+    exp.add_argument("name", choices=[*EXPERIMENTS, "all"], help="the figure (all: every one)")
+    exp.add_argument("--quick", action="store_true", help="short runs, fewer points (the test suite's)")
+    exp.add_argument("--out", default="out/experiments", help="folder for NAME.png, .csv, .json "
+                                                              "(default out/experiments)")
+    exp.add_argument("--seed", type=_positive_int, default=0, help="mobility seed (default 0: one the shipped "
+                                                                   "policy's training never used)")
+    exp.add_argument("--policy", type=Path, help="the learned policy (default models/policy.onnx)")
+    exp.add_argument("--no-progress", action="store_true")
+    exp.set_defaults(func=cmd_experiment)
 
     from tools.train_policy import add_arguments as train_policy_arguments, cmd as cmd_train_policy
 

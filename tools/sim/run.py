@@ -20,11 +20,25 @@ SWEEP_PARAMS = {"vehicles": ("vehicles",), "servers": ("servers",),
                 "bandwidth-mhz": ("uplink_bandwidth_mhz", "downlink_bandwidth_mhz")}
 
 
-def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulation:
-    """The simulation a configuration describes. SUMO runs here, once, for the whole duration (its cost is not
-    the simulation's: ``Simulation.wall_s`` counts only the run)."""
-    from livemap.channel import Channel
+def build_mobility(config: SimConfig):
+    """Where the configuration's vehicles drive: SUMO runs here, once, for the whole duration."""
     from tools.sim.mobility import FcdMobility, MobilityError, SumoMobility
+
+    m = config.mobility
+    try:
+        if m.fcd is not None:
+            return FcdMobility(m.fcd, n=config.vehicles)
+        return SumoMobility(config.vehicles, config.seconds, config.seed, scenario=m.scenario,
+                            background_vehicles=m.background_vehicles, step_s=m.step_s, warmup_s=m.warmup_s)
+    except MobilityError as exc:
+        raise ConfigError(f"mobility: {exc}") from None
+
+
+def build_simulation(config: SimConfig, *, external_y: bool = False, mobility=None) -> Simulation:
+    """The simulation a configuration describes. Its mobility (``build_mobility``, unless one made for the same
+    vehicles, duration, seed and mobility section is given) is not the simulation's cost: ``Simulation.wall_s``
+    counts only the run."""
+    from livemap.channel import Channel
 
     profile = load_profile(config.profile_path)
     policy_config = config.policy
@@ -32,14 +46,8 @@ def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulati
         policy_config = policy_config.model_copy(update={"seed": config.seed})  # a random policy repeats with the run
     policy = build_policy(policy_config)
     m = config.mobility
-    try:
-        if m.fcd is not None:
-            mobility = FcdMobility(m.fcd, n=config.vehicles)
-        else:
-            mobility = SumoMobility(config.vehicles, config.seconds, config.seed, scenario=m.scenario,
-                                    background_vehicles=m.background_vehicles, step_s=m.step_s, warmup_s=m.warmup_s)
-    except MobilityError as exc:
-        raise ConfigError(f"mobility: {exc}") from None
+    if mobility is None:
+        mobility = build_mobility(config)
     if mobility.n < config.vehicles:
         raise ConfigError(f"mobility.fcd: {m.fcd} has {mobility.n} vehicles, the configuration {config.vehicles}")
     # The carrier is the uplink's (its noise and the spread of each transmitter's power); the downlink's SE is
@@ -53,10 +61,11 @@ def build_simulation(config: SimConfig, *, external_y: bool = False) -> Simulati
         raise ConfigError(str(exc)) from None
 
 
-def run_config(config: SimConfig, progress: bool = False) -> dict:
-    """One run: its summary, with what made it (policy, seed, profile) and the time SUMO took beside it."""
+def run_config(config: SimConfig, progress: bool = False, mobility=None) -> dict:
+    """One run: its summary, with what made it (policy, seed, profile) and the time SUMO took beside it
+    (``mobility``: as ``build_simulation``'s)."""
     t0 = time.perf_counter()
-    sim = build_simulation(config)
+    sim = build_simulation(config, mobility=mobility)
     setup_s = time.perf_counter() - t0
     summary = sim.run(progress=progress).summary()
     summary["setup_s"] = round(setup_s, 3)
@@ -94,19 +103,25 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], progress: bool = False) -> list[dict]:
-    """One run per (value, algorithm), everything else as ``base``."""
+def sweep(base: SimConfig, param: str, values: list[float], algos: list[str], progress: bool = False,
+          policy_for=None) -> list[dict]:
+    """One run per (value, algorithm), everything else as ``base``. ``policy_for(algo, config)``, if given, makes
+    each run's policy section (a learned policy's state holds the run's servers and bandwidths)."""
     from tqdm import tqdm
 
     if param not in SWEEP_PARAMS:
         raise ConfigError(f"--param must be one of {', '.join(SWEEP_PARAMS)}, got {param!r}")
-    rows = []
+    rows, mobility = [], {}  # one SUMO run per value: the algorithms drive the same traffic
     runs = [(v, a) for v in values for a in algos]
     for value, algo in tqdm(runs, desc=f"sweep {param}", disable=not progress):
         update = {key: (int(value) if key in ("vehicles", "servers") else float(value)) for key in SWEEP_PARAMS[param]}
         data = {**base.model_dump(exclude_unset=True), **update, "policy": {"type": algo}}
         config = validate_config(SimConfig, data, f"--param {param}={value:g}")
-        s = run_config(config)
+        if policy_for is not None:
+            config = config.model_copy(update={"policy": policy_for(algo, config)})
+        if value not in mobility:
+            mobility[value] = build_mobility(config)
+        s = run_config(config, mobility=mobility[value])
         lat = s["latency_ms"] or {}
         rows.append({"param": param, "value": value, "algo": algo, "seed": base.seed, "tasks": s["tasks"],
                      "latency_mean_ms": lat.get("mean"), "latency_p50_ms": lat.get("p50"),
