@@ -258,12 +258,17 @@ def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from tools.experiments.figures import FULL, QUICK, Context, run_experiment
+    from tools.experiments.figures import FULL, LABELS, QUICK, Context, run_experiment
 
     if args.policy is not None and not args.policy.is_file():
         raise ConfigError(f"--policy: {args.policy}: no such file")
+    algos = None
+    if args.algos is not None:
+        algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+        if not algos or any(a not in LABELS for a in algos):
+            raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(LABELS)}, got {args.algos!r}")
     ctx = Context(scale=QUICK if args.quick else FULL, out=Path(args.out), seed=args.seed, policy=args.policy,
-                  log=lambda line: print(line, flush=True), progress=not args.no_progress)
+                  log=lambda line: print(line, flush=True), progress=not args.no_progress, algos=algos)
     run_experiment(args.name, ctx)
     return 0
 
@@ -419,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--seed", type=_positive_int, default=0, help="mobility seed (default 0: one the shipped "
                                                                    "policy's training never used)")
     exp.add_argument("--policy", type=Path, help="the learned policy (default models/policy.onnx)")
+    exp.add_argument("--algos", help="only these of each figure's algorithms, comma-separated (default: all)")
     exp.add_argument("--no-progress", action="store_true")
     exp.set_defaults(func=cmd_experiment)
 

@@ -55,10 +55,14 @@ class Scale:
     bandwidths_mhz: tuple[float, ...]
     servers: tuple[int, ...]
     base: dict = field(default_factory=dict)  # SimConfig keys every run sets (a smaller fleet, for --quick)
+    algo_seconds: dict = field(default_factory=dict)  # shorter runs for the algorithms that cost the most
 
 
-FULL = Scale("full", 300.0, (20, 35, 50, 75, 100), (0.05, 0.1, 0.2, 0.5, 1.0), (1, 2, 3, 5, 8))
-QUICK = Scale("quick", 12.0, (10, 20), (0.1, 0.5), (1, 5), {"vehicles": 20, "mobility": {"warmup_s": 10.0}})
+# D-HEAD runs the pruning once per vehicle per completed offloading: at 50 vehicles it simulates at about a ninth
+# of real time on the loaded development machine (HEAD at about 2.5 times real time), so its runs are shorter.
+FULL = Scale("full", 300.0, (20, 35, 50, 75, 100), (0.05, 0.1, 0.2, 0.5, 1.0), (1, 2, 3, 5, 8),
+             algo_seconds={"dhead": 60.0})
+QUICK = Scale("quick", 10.0, (8, 15), (0.1, 0.5), (1, 5), {"vehicles": 15, "mobility": {"warmup_s": 10.0}})
 
 
 @dataclass
@@ -69,6 +73,7 @@ class Context:
     policy: Path | None = None  # the learned algorithms' file (default models/policy.onnx)
     log: Callable[[str], None] = print
     progress: bool = False
+    algos: Sequence[str] | None = None  # only these of each figure's algorithms (None: all)
     cache: dict = field(default_factory=dict)  # one run (and SUMO run) per configuration across `all`
 
 
@@ -93,14 +98,24 @@ def policy_section(algo: str, config: SimConfig, policy: Path | None = None):
     return TypeAdapter(PolicyConfig).validate_python({"type": algo})
 
 
+def algo_seconds(ctx: Context, algo: str, seconds: float) -> float:
+    return min(seconds, ctx.scale.algo_seconds.get(algo, seconds))
+
+
 def with_algo(ctx: Context, config: SimConfig, algo: str) -> SimConfig:
+    seconds = algo_seconds(ctx, algo, config.seconds)
+    if seconds != config.seconds:
+        config = validate_config(SimConfig, {**config.model_dump(exclude_unset=True), "seconds": seconds},
+                                 f"experiment ({ctx.scale.name}, {algo})")
     return config.model_copy(update={"policy": policy_section(algo, config, ctx.policy)})
 
 
 def available(ctx: Context, experiment: str, algos: Sequence[str]) -> list[str]:
-    """The registered ones among ``algos``; a line for each of the others."""
+    """The registered ones among ``algos`` (and among ``ctx.algos``); a line for each unregistered one."""
     from livemap.control import POLICIES
 
+    if ctx.algos is not None:
+        algos = [a for a in algos if a in ctx.algos]
     for algo in algos:
         if algo not in POLICIES:
             ctx.log(f"{experiment}: skipping {algo} ({LABELS.get(algo, algo)}): not a registered policy "
@@ -127,7 +142,8 @@ def simulate(ctx: Context, config: SimConfig) -> tuple[dict, np.ndarray]:
         summary.update(algo=config.policy.type, seed=config.seed, profile=str(config.profile_path),
                        config=config.model_dump(mode="json"))
         ctx.cache[key] = (summary, result.coverage)
-        ctx.log(f"  {summary['algo']}: {run_line(summary)}")
+        profile = "" if config.profile is None else f" ({config.profile_path.stem} profile)"
+        ctx.log(f"  {summary['algo']}{profile}: {run_line(summary)}")
     return ctx.cache[key]
 
 
@@ -247,11 +263,17 @@ def versus(ctx: Context, name: str) -> dict:
     if not algos:
         return None
     values = [float(v) for v in getattr(ctx.scale, values_key)]
+    by_seconds: dict[float, list[str]] = {}  # one sweep per run length (Scale.algo_seconds)
+    for algo in algos:
+        by_seconds.setdefault(algo_seconds(ctx, algo, config.seconds), []).append(algo)
+    rows = []
     try:
-        rows = sweep(config, param, values, algos, progress=ctx.progress,
-                     policy_for=lambda algo, c: policy_section(algo, c, ctx.policy))
+        for seconds, group in by_seconds.items():
+            rows += sweep(base_config(ctx, seconds=seconds), param, values, group, progress=ctx.progress,
+                          policy_for=lambda algo, c: policy_section(algo, c, ctx.policy))
     except ModelError as exc:
         raise ConfigError(f"policy: {exc}") from None
+    rows.sort(key=lambda r: (values.index(r["value"]), algos.index(r["algo"])))
     for r in rows:
         mean = "n/a" if r["latency_mean_ms"] is None else f"{r['latency_mean_ms']:.1f}"
         p95 = "n/a" if r["latency_p95_ms"] is None else f"{r['latency_p95_ms']:.1f}"
@@ -364,7 +386,7 @@ def data_plane(ctx: Context, name: str) -> dict:
         other = by_key.get(f"baseline-{algo}")
         if mine and other and mine["latency_ms"] and other["latency_ms"]:
             reduction[algo] = round(1.0 - mine["latency_ms"]["mean"] / other["latency_ms"]["mean"], 4)
-            ctx.log(f"  LiveMap's mean latency {reduction[algo]:+.1%} below {algo.upper()} on the baseline data "
+            ctx.log(f"  LiveMap's mean latency {reduction[algo]:.1%} below {algo.upper()} on the baseline data "
                     f"plane (paper: {PAPER_DATA_PLANE_REDUCTION[algo]:.1%})")
     title = "LiveMap vs the baseline data plane: " + ", ".join(
         f"{r:.1%} below {a.upper()} (paper {PAPER_DATA_PLANE_REDUCTION[a]:.1%})" for a, r in reduction.items())
