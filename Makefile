@@ -6,7 +6,7 @@ EXTRAS ?= vehicle,edge,sim,train,dev
 # pyrealsense2 needs libusb; moderngl's headless EGL backend needs Mesa (llvmpipe renders on the CPU).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri
 
-.PHONY: setup system-packages demo test bench models mutation clean
+.PHONY: setup system-packages demo test bench experiments models mutation clean
 
 setup: $(VENV)/.installed
 
@@ -42,6 +42,10 @@ bench: setup
 	$(PY) bench/bench_detector.py
 	$(PY) bench/bench_coverage.py
 	$(PY) bench/bench_sim.py
+
+# The paper's control-plane figures in out/experiments (docs/experiments.md: about N h on two shared cores)
+experiments: setup
+	$(VENV)/bin/livemap experiment all --out out/experiments --no-progress
 
 # Rebuild the shipped models from freshly generated traces (about 3 h 15 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.
