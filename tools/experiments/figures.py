@@ -217,7 +217,8 @@ def plot_cdf(runs: list[tuple[str, str, dict]], path: Path, title: str) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     for _, label, s in runs:
-        if not s["latency_cdf"]:
+        if not s["latency_cdf"]:  # named in the legend all the same
+            ax.plot([], [], " ", label=f"{label}: none finished ({s['unfinished']['tasks']} still running)")
             continue
         lat, p = np.asarray(s["latency_cdf"]).T
         text = f"{label}: mean {s['latency_ms']['mean']:.0f} ms"
