@@ -245,9 +245,7 @@ def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
     unknown = [a for a in algos if a not in POLICIES]
     if not algos or unknown:
         raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(POLICIES)}, got {args.algos!r}")
-    from tools.experiments.figures import policy_section  # a learned policy's state: each run's servers, bandwidths
-
-    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress, policy_for=policy_section)
+    rows = sweep(config, args.param, args.values, algos, progress=not args.no_progress)
     stem = Path(args.out) / f"sweep-{args.param}"
     csv_path, png_path = stem.with_suffix(".csv"), stem.with_suffix(".png")
     write_sweep(rows, csv_path, png_path, title=sweep_title(config, args.param))
