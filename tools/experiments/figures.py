@@ -86,16 +86,18 @@ def base_config(ctx: Context, **changes) -> SimConfig:
 
 
 def policy_section(algo: str, config: SimConfig, policy: Path | None = None):
-    """``algo``'s policy section for ``config``, as ``livemap sim --algo`` builds it."""
+    """``algo``'s policy section for ``config``, as ``livemap sim --algo`` builds it: one that runs from a file
+    gets it (``policy`` for the learned ones; RM its own default) and the run's servers, bandwidths and beta
+    (``sim_policy_config``); the others their defaults."""
     from pydantic import TypeAdapter
 
     from livemap.config import PolicyConfig
-    from tools.cli import LEARNED_ALGOS
     from tools.train_policy import sim_policy_config
 
-    if algo in LEARNED_ALGOS:
-        return sim_policy_config(algo, config, policy)
-    return TypeAdapter(PolicyConfig).validate_python({"type": algo})
+    default = TypeAdapter(PolicyConfig).validate_python({"type": algo})
+    if "policy" not in type(default).model_fields:
+        return default
+    return sim_policy_config(algo, config, None if algo == "rm" else policy)
 
 
 def algo_seconds(ctx: Context, algo: str, seconds: float) -> float:
