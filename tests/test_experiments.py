@@ -101,10 +101,10 @@ def test_versus_has_every_value_and_algorithm(quick, name, param, values):
 
 
 def test_sweep_gives_learned_policies_the_runs_values(monkeypatch):
-    """The swept bandwidth reaches a learned policy's state (sweep's policy_for), not only the simulation; the
+    """The swept bandwidth reaches a learned policy's state (sim_policy_config), not only the simulation; the
     algorithms of one value share one mobility."""
     import tools.sim.run as run
-    from tools.experiments.figures import base_config, policy_section
+    from tools.experiments.figures import base_config
 
     seen, built = [], []
     monkeypatch.setattr(run, "build_mobility", lambda config: built.append(config.uplink_bandwidth_mhz) or object())
@@ -112,7 +112,7 @@ def test_sweep_gives_learned_policies_the_runs_values(monkeypatch):
                "coverage": {"mean": 1.0}, "scheduled_ratio": 1.0, "sim_s": 1.0, "wall_s": 0.1}
     monkeypatch.setattr(run, "run_config", lambda config, mobility: seen.append((config, mobility)) or summary)
     base = base_config(Context(QUICK, out=None))
-    run.sweep(base, "bandwidth-mhz", [0.1, 0.5], ["head", "lp"], policy_for=policy_section)
+    run.sweep(base, "bandwidth-mhz", [0.1, 0.5], ["head", "lp"])
     assert [(c.uplink_bandwidth_mhz, c.policy.type) for c, _ in seen] == [(0.1, "head"), (0.1, "lp"),
                                                                           (0.5, "head"), (0.5, "lp")]
     head = seen[2][0].policy

@@ -86,18 +86,17 @@ def base_config(ctx: Context, **changes) -> SimConfig:
 
 
 def policy_section(algo: str, config: SimConfig, policy: Path | None = None):
-    """``algo``'s policy section for ``config``, as ``livemap sim --algo`` builds it: one that runs from a file
-    gets it (``policy`` for the learned ones; RM its own default) and the run's servers, bandwidths and beta
-    (``sim_policy_config``); the others their defaults."""
-    from pydantic import TypeAdapter
+    """``algo``'s policy section for ``config``, as ``livemap sim --algo`` builds it (``sim_policy_config``):
+    ``policy`` for the learned ones (RM keeps its own file)."""
+    from tools.sim.run import sim_policy_config
 
-    from livemap.config import PolicyConfig
-    from tools.train_policy import sim_policy_config
+    return sim_policy_config(algo, config, policy_file(algo, policy))
 
-    default = TypeAdapter(PolicyConfig).validate_python({"type": algo})
-    if "policy" not in type(default).model_fields:
-        return default
-    return sim_policy_config(algo, config, None if algo == "rm" else policy)
+
+def policy_file(algo: str, policy: Path | None) -> Path | None:
+    from tools.sim.run import has_policy_file
+
+    return policy if policy is not None and algo != "rm" and has_policy_file(algo) else None
 
 
 def algo_seconds(ctx: Context, algo: str, seconds: float) -> float:
@@ -272,8 +271,9 @@ def versus(ctx: Context, name: str) -> dict:
     rows = []
     try:
         for seconds, group in by_seconds.items():
+            files = {a: policy_file(a, ctx.policy) for a in group if policy_file(a, ctx.policy) is not None}
             rows += sweep(base_config(ctx, seconds=seconds), param, values, group, progress=ctx.progress,
-                          policy_for=lambda algo, c: policy_section(algo, c, ctx.policy))
+                          files=files)
     except ModelError as exc:
         raise ConfigError(f"policy: {exc}") from None
     rows.sort(key=lambda r: (values.index(r["value"]), algos.index(r["algo"])))
