@@ -43,7 +43,7 @@ bench: setup
 	$(PY) bench/bench_coverage.py
 	$(PY) bench/bench_sim.py
 
-# The paper's control-plane figures in out/experiments (docs/experiments.md: about N h on two shared cores)
+# The paper's control-plane figures in out/experiments (docs/experiments.md: over 5 h on two loaded cores, most of it D-HEAD)
 experiments: setup
 	$(VENV)/bin/livemap experiment all --out out/experiments --no-progress
 
