@@ -8,7 +8,7 @@ EXTRAS ?= vehicle,edge,sim,train,dev
 # and iw for a real radio's transmit power; systemd-analyze verifies the unit files (tests/test_systemd.py).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver iproute2 iw systemd
 
-.PHONY: setup system-packages demo test bench models mutation clean
+.PHONY: setup system-packages demo test bench experiments models mutation clean
 
 setup: $(VENV)/.installed
 
@@ -44,6 +44,10 @@ bench: setup
 	$(PY) bench/bench_detector.py
 	$(PY) bench/bench_coverage.py
 	$(PY) bench/bench_sim.py
+
+# The paper's control-plane figures in out/experiments (docs/experiments.md: over 5 h on two loaded cores, most of it D-HEAD)
+experiments: setup
+	$(VENV)/bin/livemap experiment all --out out/experiments --no-progress
 
 # Rebuild the shipped models from freshly generated traces (about 3 h 15 min on two cores; every step resumes).
 # models/MODEL_CARD.md lists what each step gives and how long it took.

@@ -310,6 +310,22 @@ def _cmd_sim_sweep(args: argparse.Namespace, config) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from tools.experiments.figures import FULL, LABELS, QUICK, Context, run_experiment
+
+    if args.policy is not None and not args.policy.is_file():
+        raise ConfigError(f"--policy: {args.policy}: no such file")
+    algos = None
+    if args.algos is not None:
+        algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+        if not algos or any(a not in LABELS for a in algos):
+            raise ConfigError(f"--algos: expected a comma-separated list of {', '.join(LABELS)}, got {args.algos!r}")
+    ctx = Context(scale=QUICK if args.quick else FULL, out=Path(args.out), seed=args.seed, policy=args.policy,
+                  log=lambda line: print(line, flush=True), progress=not args.no_progress, algos=algos)
+    run_experiment(args.name, ctx)
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- parser
 
 
@@ -473,6 +489,21 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--degree", type=int, default=2, help="the polynomial's degree (default 2)")
     fit.add_argument("--alpha", type=float, default=1.0, help="Ridge regularisation (default 1)")
     fit.add_argument("--target", choices=("log_latency_ms", "latency_ms"), default="log_latency_ms")
+
+    from tools.experiments.figures import EXPERIMENTS
+
+    exp = top.add_parser("experiment", help="regenerate a control-plane figure of the paper's evaluation "
+                                            "(docs/experiments.md)")
+    exp.add_argument("name", choices=[*EXPERIMENTS, "all"], help="the figure (all: every one)")
+    exp.add_argument("--quick", action="store_true", help="short runs, fewer points (the test suite's)")
+    exp.add_argument("--out", default="out/experiments", help="folder for NAME.png, .csv, .json "
+                                                              "(default out/experiments)")
+    exp.add_argument("--seed", type=_positive_int, default=0, help="mobility seed (default 0: one the shipped "
+                                                                   "policy's training never used)")
+    exp.add_argument("--policy", type=Path, help="the learned policy (default models/policy.onnx)")
+    exp.add_argument("--algos", help="only these of each figure's algorithms, comma-separated (default: all)")
+    exp.add_argument("--no-progress", action="store_true")
+    exp.set_defaults(func=cmd_experiment)
 
     from tools.train_policy import add_arguments as train_policy_arguments, cmd as cmd_train_policy
 
