@@ -21,3 +21,7 @@ data_plane:
     iou_threshold: 0.45
   features: vae              # must match the edge
   vae: /opt/livemap/models/vae_encoder.onnx
+security:                    # CURVE to the edge (livemap.security); install.sh makes this vehicle's pair
+  curve: true
+  secret_key: /etc/livemap/keys/cav_0.key_secret    # this vehicle's pair; the edge enrols its cav_0.key
+  server_public_key: /etc/livemap/keys/edge.key     # the edge's public key, copied from the edge

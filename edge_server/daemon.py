@@ -47,6 +47,7 @@ from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
 from livemap.control import build_policy
 from livemap.limits import is_vehicle_id
 from livemap.pipeline import DataPlane, data_plane_from_config
+from livemap.security import EdgeSecurity, SecurityError
 
 log = logging.getLogger("livemap.edge")
 
@@ -56,6 +57,9 @@ MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the qu
 WORKER_START_TIMEOUT_S = 120.0
 STATUS_EVERY_S = 5.0
 SHUTDOWN_LINGER_MS = 1000  # how long the last RESULTs (``shutdown``) and DELTAs may take to leave at exit
+# ZMTP heartbeats on the ROUTERs: a vehicle's dead connection (a lost network, no FIN) is closed this soon, so its
+# id is free for its reconnection (a second connection never takes a live one's id: ROUTER_HANDOVER is off)
+HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS = 1000, 5000
 
 
 class StartupError(RuntimeError):
@@ -65,8 +69,10 @@ class StartupError(RuntimeError):
 class EdgeDaemon:
     """The edge server: front end, FIFO, worker pool, map owner, broadcast."""
 
-    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO"):
+    def __init__(self, config: EdgeConfig, plane: DataPlane, log_level: str = "INFO",
+                 security: EdgeSecurity | None = None):
         self.config = config
+        self.security = security  # CURVE and the enrolled keys (livemap.security); None: plain sockets
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
         self.owner = MapOwner(config, plane, self.epoch, self.stats)
@@ -98,7 +104,13 @@ class EdgeDaemon:
             sock.setsockopt(zmq.MAXMSGSIZE, self.config.max_message_bytes)
         if kind == zmq.ROUTER:
             sock.setsockopt(zmq.ROUTER_MANDATORY, 1)  # an undeliverable reply raises: counted, not silent
-            sock.setsockopt(zmq.ROUTER_HANDOVER, 1)  # a reconnecting vehicle takes its identity back
+            # A second connection under a connected vehicle's identity is ignored, not handed the identity (the
+            # hijack: heartbeats under its id would cut the vehicle off); a dead connection goes by heartbeat.
+            sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
+            sock.setsockopt(zmq.HEARTBEAT_IVL, HEARTBEAT_IVL_MS)
+            sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, HEARTBEAT_TIMEOUT_MS)
+        if self.security is not None:
+            self.security.server(sock)
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as exc:
@@ -107,6 +119,8 @@ class EdgeDaemon:
 
     def start(self) -> None:
         ep = self.config.endpoints
+        if self.security is not None:
+            self.security.start(self.ctx)  # the ZAP handler before any socket binds
         self.upload = self._socket(zmq.ROUTER, ep.upload)
         self.deltas = self._socket(zmq.PUB, ep.deltas, receiving=False)
         self.snapshots = self._socket(zmq.ROUTER, ep.snapshots)
@@ -128,8 +142,11 @@ class EdgeDaemon:
         for sock in (self.upload, self.snapshots, self.pool.socket, self.monitor):
             self.poller.register(sock, zmq.POLLIN)
         stats_at = f", /stats on http://{self.http.address[0]}:{self.http.address[1]}" if self.http else ""
-        log.info("edge ready: epoch %s, uploads %s, deltas %s, snapshots %s, %d workers, features %s%s",
-                 self.epoch, ep.upload, ep.deltas, ep.snapshots, self.config.workers, self.kind, stats_at)
+        log.info("edge ready: epoch %s, uploads %s, deltas %s, snapshots %s, %d workers, features %s%s%s",
+                 self.epoch, ep.upload, ep.deltas, ep.snapshots, self.config.workers, self.kind, stats_at,
+                 f", CURVE: {self.security.authorized.enrolled} keys enrolled in "
+                 f"{self.security.authorized.folder}" if self.security else ", no CURVE (plain sockets)")
+        self._publish_security()
         self.notifier.notify("READY=1")
         self.notifier.notify(f"STATUS=ready, epoch {self.epoch}")
 
@@ -184,12 +201,11 @@ class EdgeDaemon:
     def receive_vehicle_messages(self) -> None:
         for _ in range(MAX_RECV_BATCH):
             try:
-                frames = self.upload.recv_multipart(zmq.NOBLOCK)
+                identity, body, sender = self._recv(self.upload)
             except zmq.Again:
                 return
-            identity, body = frames[0], frames[1:]
             try:
-                self.handle_vehicle_message(identity, body, time.monotonic())
+                self.handle_vehicle_message(identity, body, time.monotonic(), sender)
             except wire.WireError as exc:
                 self.reject(identity, exc)
             except Exception as exc:  # noqa: BLE001 -- no message may crash the edge: a bug here is counted
@@ -201,7 +217,22 @@ class EdgeDaemon:
         self.stats.rejected(exc.reason)
         self.limiter.warning(f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64], exc)
 
-    def _vehicle_id(self, identity: bytes) -> str:
+    def _recv(self, sock: zmq.Socket) -> tuple[bytes, list[bytes], str | None]:
+        """One message (``zmq.Again`` if none): its routing identity, its body and, under CURVE, the id its
+        sender's key is enrolled under now (None: revoked since it connected)."""
+        if self.security is None:
+            frames = sock.recv_multipart(zmq.NOBLOCK)
+            return frames[0], frames[1:], None
+        frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
+        return frames[0].bytes, [f.bytes for f in frames[1:]], self.security.sender(frames[0])
+
+    def _vehicle_id(self, identity: bytes, sender: str | None = None) -> str:
+        """Who sent a message: under CURVE the id its key is enrolled under (the routing identity is only where
+        replies go), otherwise its DEALER identity."""
+        if self.security is not None:
+            if sender is None:
+                raise wire.WireError("unenrolled", "the sender's key is no longer enrolled")
+            return sender
         try:
             vehicle_id = identity.decode("ascii")
         except UnicodeDecodeError:
@@ -210,11 +241,11 @@ class EdgeDaemon:
             raise wire.WireError("bad_identity", "a vehicle's DEALER identity must be its vehicle id")
         return vehicle_id
 
-    def handle_vehicle_message(self, identity: bytes, body: list[bytes], now: float) -> None:
+    def handle_vehicle_message(self, identity: bytes, body: list[bytes], now: float, sender: str | None = None) -> None:
         size = sum(len(f) for f in body)
         if size > self.config.max_message_bytes:
             raise wire.WireError("oversized", f"{size} bytes > max_message_bytes {self.config.max_message_bytes}")
-        vehicle_id = self._vehicle_id(identity)
+        vehicle_id = self._vehicle_id(identity, sender)
         try:
             msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat))
         except wire.WireError as exc:
@@ -256,15 +287,19 @@ class EdgeDaemon:
     def serve_snapshots(self) -> None:
         for _ in range(MAX_RECV_BATCH):
             try:
-                frames = self.snapshots.recv_multipart(zmq.NOBLOCK)
+                identity, body, sender = self._recv(self.snapshots)
             except zmq.Again:
                 return
-            identity, body = frames[0], frames[1:]
             try:
                 size = sum(len(f) for f in body)
                 if size > self.config.max_message_bytes:
                     raise wire.WireError("oversized", f"{size} bytes")
                 msg = wire.decode(body, self.limits, expect=(wire.SnapshotRequest,))
+                if self.security is not None:
+                    reader = self._vehicle_id(identity, sender)
+                    if msg.vehicle_id != reader:
+                        raise wire.WireError("identity_mismatch", f"snapshot request for {msg.vehicle_id!r} from "
+                                                                  f"{reader!r}")
                 self.stats.count("snapshots_served")
                 snapshot = wire.SnapshotMessage(self.live.snapshot(), self.latent_dim, self.epoch, msg.seq)
                 self.reply(identity, wire.encode(snapshot), sock=self.snapshots)
@@ -306,12 +341,45 @@ class EdgeDaemon:
 
     def housekeeping(self, now: float) -> None:
         self.notifier.tick(now)
+        if self.security is not None:
+            self._check_enrolment()
         if now >= self._next_status_s:
             self._next_status_s = now + STATUS_EVERY_S
             self.notifier.notify("STATUS=" + self.stats.status_line())
             for vid, v in self.stats.expire_vehicles(now, self.config.vehicle_timeout_s):
                 log.info("vehicle %s silent for %.0f s: gone (%d frames, %d applied, %d dropped)", vid,
                          now - v.last_seen_s, v.frames, v.applied, v.dropped)
+
+    # -------------------------------------------------------------------------------- enrolment
+
+    def _check_enrolment(self) -> None:
+        """Re-read the enrolled keys when due. A revoked key's uploads and snapshot requests are refused at the
+        next message (``unenrolled``); a PUB socket cannot refuse one subscriber, so it is bound afresh: every
+        reader reconnects (and resynchronises from a snapshot), a revoked one is refused at its handshake."""
+        _added, removed = self.security.authorized.refresh()
+        if removed:
+            log.info("keys revoked (%s): the delta socket is bound afresh", ", ".join(sorted(removed)))
+            self._rebind_deltas()
+        self._publish_security()
+
+    def _rebind_deltas(self) -> None:
+        old = self.deltas
+        self.sockets.remove(old)
+        old.close(linger=0)
+        deadline = time.monotonic() + 2.0
+        while True:  # the port is free once libzmq's I/O thread has closed the listener (well under 1 ms)
+            try:
+                self.deltas = self._socket(zmq.PUB, self.config.endpoints.deltas, receiving=False)
+                break
+            except StartupError:
+                self.sockets.pop().close(linger=0)
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.01)
+        self.stats.count("deltas_rebound")
+
+    def _publish_security(self) -> None:
+        self.stats.set_section("security", self.security.as_dict() if self.security else {"curve": False})
 
     # -------------------------------------------------------------------------------- shut down
 
@@ -337,6 +405,8 @@ class EdgeDaemon:
         for sock in self.sockets:
             sock.close(linger=linger_ms if sock in lingering else 0)
         self.sockets.clear()
+        if self.security is not None:
+            self.security.stop()  # its ZAP socket is on the context: closed before the context ends
         if not self.ctx.closed:
             self.ctx.term()
         if self._tmpdir:
@@ -374,11 +444,16 @@ def main(argv: list[str] | None = None) -> int:
         print(dump_config(config), end="")
         return 0
     try:
+        security = EdgeSecurity.from_config(config.security)
+    except SecurityError as exc:  # names the file and the key, never the key's content
+        print(f"{PROG}: error: {source}: {exc}", file=sys.stderr)
+        return 2
+    try:
         plane = data_plane_from_config(config.data_plane)
     except (ValueError, OSError) as exc:  # a model or trace the configuration names is missing or wrong
         print(f"{PROG}: error: {source}: data_plane: {exc}", file=sys.stderr)
         return 2
-    daemon = EdgeDaemon(config, plane, log_level=args.log_level)
+    daemon = EdgeDaemon(config, plane, log_level=args.log_level, security=security)
     signal.signal(signal.SIGTERM, daemon.stop)
     signal.signal(signal.SIGINT, daemon.stop)
     try:

@@ -549,6 +549,40 @@ SourceConfig = Annotated[Union[TraceSourceConfig, RecordingSourceConfig, RealSen
                          Field(discriminator="type")]
 
 
+class VehicleSecurityConfig(StrictModel):
+    """CURVE to the edge (``livemap.security``): this vehicle's key pair and the edge's public key. The vehicle's
+    id on the edge is the name its public key is enrolled under there."""
+
+    curve: bool = Field(False, description="authenticate and encrypt every connection to the edge")
+    secret_key: Path | None = Field(None, description="this vehicle's key pair: ID.key_secret (livemap keys new)")
+    server_public_key: Path | None = Field(None, description="the edge's public key: EDGE.key")
+
+    @model_validator(mode="after")
+    def _keys_named(self) -> "VehicleSecurityConfig":
+        missing = [k for k in ("secret_key", "server_public_key") if self.curve and getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"curve: true needs {' and '.join(missing)}")
+        return self
+
+
+class EdgeSecurityConfig(StrictModel):
+    """CURVE on every socket the edge binds, a ZAP handler admitting the enrolled keys (``livemap.security``)."""
+
+    curve: bool = Field(False, description="authenticate and encrypt uploads, deltas and snapshots")
+    server_secret_key: Path | None = Field(None, description="the edge's key pair: EDGE.key_secret")
+    authorized_keys_dir: Path | None = Field(
+        None, description="enrolled clients' public keys, one ID.key per vehicle or reader (its id: the file "
+                          "name); removing a file revokes it, picked up without a restart")
+    reload_s: float = Field(1.0, gt=0.0, le=3600.0, description="the folder is looked at this often for changes")
+
+    @model_validator(mode="after")
+    def _keys_named(self) -> "EdgeSecurityConfig":
+        missing = [k for k in ("server_secret_key", "authorized_keys_dir") if self.curve and getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"curve: true needs {' and '.join(missing)}")
+        return self
+
+
 class VehicleConfig(StrictModel):
     """``livemap-vehicle``: one connected vehicle."""
 
@@ -567,6 +601,7 @@ class VehicleConfig(StrictModel):
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
     control: VehicleControlConfig = VehicleControlConfig()
+    security: VehicleSecurityConfig = VehicleSecurityConfig()
 
 
 class EdgeConfig(StrictModel):
@@ -581,3 +616,4 @@ class EdgeConfig(StrictModel):
     control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
+    security: EdgeSecurityConfig = EdgeSecurityConfig()

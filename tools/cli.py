@@ -188,6 +188,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------- keys
+
+
+def cmd_keys_new(args: argparse.Namespace) -> int:
+    from livemap.security import SecurityError, new_key_pair
+
+    try:
+        public, secret = new_key_pair(args.role, args.id, args.out)
+    except SecurityError as exc:
+        print(f"livemap: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {public} (public: give it to the other side) and {secret} (secret, mode 0600: keep it here)")
+    if args.role == "vehicle":
+        print(f"enrol the vehicle: copy {public.name} into the edge's security.authorized_keys_dir; "
+              f"its id there is {args.id}")
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- sim
 
 # `livemap sim` flags -> the SimConfig keys they set
@@ -402,6 +420,14 @@ def build_parser() -> argparse.ArgumentParser:
     train = top.add_parser("train-policy", help="train the offloading policy (DQN with PER) in the simulator")
     train_policy_arguments(train)
     train.set_defaults(func=cmd_train_policy)
+
+    keys = top.add_parser("keys", help="CURVE key pairs for the edge and its vehicles").add_subparsers(
+        dest="keys_command", required=True)
+    knew = keys.add_parser("new", help="write ID.key (public) and ID.key_secret (the pair, 0600); never overwrites")
+    knew.add_argument("--role", required=True, choices=["edge", "vehicle"])
+    knew.add_argument("--id", required=True, help="the key's id: a vehicle's id on the edge (its file name there)")
+    knew.add_argument("--out", required=True, metavar="DIR", help="folder to write the two files in")
+    knew.set_defaults(func=cmd_keys_new)
 
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)

@@ -39,6 +39,7 @@ from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
 from livemap.control import build_chooser
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
+from livemap.security import ClientKeys, SecurityError, curve_client
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
 from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
@@ -64,8 +65,12 @@ class SetupError(RuntimeError):
 class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
-    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False):
+    def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
+                 keys: ClientKeys | None = None):
         self.config = config
+        if keys is None and config.security.curve:
+            keys = _client_keys(config)
+        self.keys = keys  # CURVE (livemap.security): this vehicle's pair and the edge's public key
         self.source = source
         self.plane = plane
         self.pacer = Pacer(config.replay == "realtime" and not live_source,  # a camera paces itself
@@ -88,7 +93,9 @@ class VehicleAgent:
         self.notifier = Notifier(time.monotonic())
         self.ctx = zmq.Context()
         endpoints = config.endpoints
-        identity = config.vehicle_id.encode()
+        # Under CURVE the edge knows this vehicle by its key: the DEALERs take the identities the edge's ROUTERs
+        # make up, which no other connection can claim. Without CURVE the identity is the vehicle id.
+        identity = None if keys is not None else config.vehicle_id.encode()
         self.upload = self._socket(zmq.DEALER, endpoints.upload, "endpoints.upload", identity)
         self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"))
         self.deltas = self.receiver.loop_end
@@ -108,7 +115,9 @@ class VehicleAgent:
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, RECONNECT_IVL_MAX_MS)
         if kind == zmq.DEALER:
             sock.setsockopt(zmq.IMMEDIATE, 1)  # nothing queues for an edge we are not connected to
-            sock.setsockopt(zmq.IDENTITY, identity)
+            if identity is not None:
+                sock.setsockopt(zmq.IDENTITY, identity)
+        curve_client(sock, self.keys)
         if kind == zmq.SUB:
             sock.setsockopt(zmq.SUBSCRIBE, b"")
         try:
@@ -331,11 +340,19 @@ def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
 
 
+def _client_keys(config: VehicleConfig, source_file: str = "<config>") -> ClientKeys | None:
+    try:
+        return ClientKeys.from_config(config.security)
+    except SecurityError as exc:  # names the file and the key, never the key's content
+        raise SetupError(f"{source_file}: {exc}") from None
+
+
 def run(config: VehicleConfig, source_file: str = "<config>") -> int:
     """Open the source and the data plane, connect, and run until the source ends or a signal stops it."""
     if config.heartbeat_s >= config.edge_timeout_s:
         raise SetupError(f"{source_file}: heartbeat_s ({config.heartbeat_s:g}) must be shorter than edge_timeout_s "
                          f"({config.edge_timeout_s:g}), or a quiet edge would count as down")
+    keys = _client_keys(config, source_file)  # before the models load: a missing key fails at once
     agent: VehicleAgent | None = None
     stop_requested: list[str] = []  # a signal during start-up (models can take seconds to load)
 
@@ -352,7 +369,7 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live)
+            agent = VehicleAgent(config, source, plane, live_source=source.live, keys=keys)
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:
