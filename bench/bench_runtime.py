@@ -55,7 +55,8 @@ def _stats(url: str) -> dict:
     return stats
 
 
-def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict:
+def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4, keys=None) -> dict:
+    """``keys``: a ``livemap.security.KeySet``: CURVE on every socket (``bench/bench_curve.py``)."""
     import zmq
 
     trace_dir = ensure_trace(4, 10.0, progress=False)
@@ -67,6 +68,8 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
     upload = ports.vehicle_endpoints()["upload"]
     with tempfile.TemporaryDirectory() as tmp, Supervisor(tmp) as supervisor:
         config = {"endpoints": ports.edge_endpoints(), "workers": 1, "queue_size": 4096, "deadline_s": 5.0}
+        if keys is not None:
+            config["security"] = keys.edge_section()
         supervisor.start(EDGE, config).wait_ready()
         ctx = zmq.Context.instance()
         sockets = []
@@ -76,7 +79,10 @@ def throughput(seconds: float, n_vehicles: int = 50, in_flight: int = 4) -> dict
             for k in range(n_vehicles):
                 s = ctx.socket(zmq.DEALER)
                 s.setsockopt(zmq.LINGER, 0)
-                s.setsockopt(zmq.IDENTITY, f"bench_{k}".encode())
+                if keys is None:
+                    s.setsockopt(zmq.IDENTITY, f"bench_{k}".encode())
+                else:  # the edge knows it by its key's name
+                    keys.client(f"bench_{k}").client(s)
                 s.connect(upload)
                 poller.register(s, zmq.POLLIN)
                 sockets.append(s)

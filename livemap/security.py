@@ -257,8 +257,12 @@ class AuthorizedKeys:
         return len(self._ids)
 
     def callback(self, domain: str, z85_public_key: bytes) -> bool:
-        """ZAP: admit this handshake? (pyzmq's credentials provider; runs in the authenticator's thread.)"""
+        """ZAP: admit this handshake? (pyzmq's credentials provider; runs in the authenticator's thread.) An
+        unknown key has the folder listed again at once: a key copied in a moment ago is admitted (ZeroMQ does not
+        retry a refused handshake by itself). Listing a small folder costs less than the handshake did."""
         self.refresh()
+        if self._ids.get(z85_public_key) is None:
+            self.refresh(force=True)
         if self._ids.get(z85_public_key) is None:
             self.refused += 1
             return False
@@ -356,3 +360,36 @@ def curve_client(sock: zmq.Socket, keys: ClientKeys | None) -> None:
     """``keys.client(sock)``, or nothing without CURVE: one call at every client socket."""
     if keys is not None:
         keys.client(sock)
+
+
+class KeySet:
+    """Keys for a run on one machine (``livemap demo --curve``, the benchmark, the tests): an edge pair and an
+    enrolled folder in ``root``, client pairs made on demand, enrolled or not. Real files, as deployed."""
+
+    def __init__(self, root: Path | str, reload_s: float = DEFAULT_RELOAD_S):
+        self.root = Path(root)
+        self.reload_s = reload_s
+        self.edge_public, self.edge_secret = new_key_pair("edge", "edge", self.root / "edge")
+        self.enrolled = self.root / "enrolled"
+        self.enrolled.mkdir()
+        self.pairs: dict[str, tuple[Path, Path]] = {}
+
+    def pair(self, name: str, enrol: bool = True) -> tuple[Path, Path]:
+        """``name``'s (public, secret) files, made the first time; copied into the enrolled folder if ``enrol``."""
+        if name not in self.pairs:
+            self.pairs[name] = new_key_pair("vehicle", name, self.root / "clients")
+        if enrol and not (self.enrolled / f"{name}{PUBLIC_SUFFIX}").exists():
+            (self.enrolled / f"{name}{PUBLIC_SUFFIX}").write_bytes(self.pairs[name][0].read_bytes())
+        return self.pairs[name]
+
+    def client(self, name: str, enrol: bool = True) -> ClientKeys:
+        return ClientKeys.load(self.pair(name, enrol)[1], self.edge_public)
+
+    def edge_section(self) -> dict:
+        """The edge configuration's ``security`` section."""
+        return {"curve": True, "server_secret_key": str(self.edge_secret), "authorized_keys_dir": str(self.enrolled),
+                "reload_s": self.reload_s}
+
+    def vehicle_section(self, name: str) -> dict:
+        """A vehicle configuration's ``security`` section, its key enrolled."""
+        return {"curve": True, "secret_key": str(self.pair(name)[1]), "server_public_key": str(self.edge_public)}

@@ -182,7 +182,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.vehicles < 1 or args.seconds <= 0:
         raise ConfigError("--vehicles must be >= 1 and --seconds > 0")
     result = run_demo(vehicles=args.vehicles, seconds=args.seconds, partition=args.partition, json_path=args.json,
-                      out_dir=Path(args.out), progress=not args.no_progress)
+                      out_dir=Path(args.out), progress=not args.no_progress, curve=args.curve)
     print(format_summary(result))
     print(f"plots: {Path(args.out) / 'latency_cdf.png'}, {Path(args.out) / 'top_view.png'}")
     return 0
@@ -436,6 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
+    demo.add_argument("--curve", action="store_true",
+                      help="CURVE on every socket, with throwaway keys made in a temporary folder")
     demo.set_defaults(func=cmd_demo)
     return parser
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -20,6 +21,7 @@ import numpy as np
 from livemap import wire
 from livemap.config import GeneratorConfig
 from livemap.map import LocalMapReplica, reported_view
+from livemap.security import ClientKeys, KeySet, curve_client
 from livemap.trace import open_trace, write_json_atomic
 from tools.evaluate import (EvalConfig, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps, visible_truth,
                             world_objects)
@@ -51,7 +53,8 @@ def ensure_trace(vehicles: int, seconds: float, progress: bool = True) -> Path:
 class MapObserver(threading.Thread):
     """Subscribes to the edge's deltas, keeps a replica, remembers the map at the end of each step."""
 
-    def __init__(self, deltas: str, snapshots: str, feature_kind: str, latent_dim: int):
+    def __init__(self, deltas: str, snapshots: str, feature_kind: str, latent_dim: int,
+                 keys: ClientKeys | None = None):
         super().__init__(daemon=True)
         import zmq
 
@@ -59,10 +62,12 @@ class MapObserver(threading.Thread):
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        curve_client(self.sub, keys)  # with CURVE the observer is an enrolled reader like any other
         self._handshake = self.sub.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)  # before connect: not missed
         self.sub.connect(deltas)
         self.snap = self.ctx.socket(zmq.DEALER)
         self.snap.setsockopt(zmq.LINGER, 0)
+        curve_client(self.snap, keys)
         self.snap.connect(snapshots)
         self.replica = LocalMapReplica(feature_kind=feature_kind, latent_dim=latent_dim)
         self.latent_dim = latent_dim
@@ -118,7 +123,16 @@ def _percentiles(values: list[float]) -> dict:
 
 
 def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = None, json_path: str | None = None,
-             out_dir: Path = Path("out/demo"), progress: bool = True) -> dict:
+             out_dir: Path = Path("out/demo"), progress: bool = True, curve: bool = False) -> dict:
+    """``curve``: every socket authenticated and encrypted, with throwaway keys (a temporary folder, removed at
+    the end) for the edge, each vehicle and the observer."""
+    with tempfile.TemporaryDirectory(prefix="livemap-demo-keys-") as key_dir:
+        return _run_demo(vehicles, seconds, partition, json_path, out_dir, progress,
+                         KeySet(key_dir) if curve else None)
+
+
+def _run_demo(vehicles: int, seconds: float, partition: int | None, json_path: str | None, out_dir: Path,
+              progress: bool, keys: KeySet | None) -> dict:
     trace_dir = ensure_trace(vehicles, seconds, progress)
     trace = open_trace(trace_dir)
     vehicle_ids = trace.vehicles[:vehicles]
@@ -137,6 +151,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     edge_config = {"endpoints": ports.edge_endpoints(), "workers": 2,
                    "control": {"policy": {"type": "static", "x": 1, "y": 3 if partition is None else partition}},
                    "data_plane": data_plane}
+    if keys is not None:
+        edge_config["security"] = keys.edge_section()
     observer = None
     with Supervisor(run_dir) as supervisor:  # stops the daemons however this block ends (Ctrl-C included)
         try:
@@ -149,7 +165,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
 
                 latent_dim = VaeEncoder(SHIPPED_VAE).latent_dim
             observer = MapObserver(endpoints["deltas"], endpoints["snapshots"],
-                                   "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
+                                   "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim,
+                                   keys.client("demo-observer") if keys else None)
             if not observer.wait_connected(10.0):
                 raise RuntimeError(f"the demo's observer could not connect to the edge's deltas at {endpoints['deltas']}")
             observer.start()
@@ -164,6 +181,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                           # one onnxruntime thread each, not all cores each
                           "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
                                          "onnx_threads": 1}}
+                if keys is not None:
+                    config["security"] = keys.vehicle_section(vid)
                 if seconds < trace.meta.get("seconds", seconds):
                     config["max_frames"] = max(1, int(round(seconds * trace.fps)))
                 vehicles.append(supervisor.start(VEHICLE, config, name=vid))
@@ -202,7 +221,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                              if records else 0.0})
     config = EvalConfig()
     accuracy = score_map(trace, vehicle_ids, observer.states_by_t, config)
-    result = {"trace": str(trace_dir), "partition": partition, "vehicles": vehicles_out, "edge": edge_stats_out,
+    result = {"trace": str(trace_dir), "partition": partition, "curve": keys is not None, "vehicles": vehicles_out, "edge": edge_stats_out,
               "accuracy": {"detected_ratio": accuracy["detected_ratio"], "mota": accuracy["mota"],
                            "idf1": accuracy["idf1"], "steps": accuracy["steps"],
                            "ground_truth": accuracy["ground_truth"]},
@@ -267,7 +286,8 @@ def _plots(out_dir: Path, latency: dict[str, list[float]], trace, observer: MapO
 
 def format_summary(result: dict) -> str:
     lines = [f"LiveMap demo on {result['trace']}: {len(result['vehicles'])} vehicles, "
-             f"partition {result['partition'] if result['partition'] is not None else 'from the edge'}",
+             f"partition {result['partition'] if result['partition'] is not None else 'from the edge'}, "
+             + ("CURVE (authenticated, encrypted)" if result.get("curve") else "plain sockets"),
              f"{'vehicle':<8} {'frames':>6} {'y':>10} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'bytes/frame':>12}"]
     for v in result["vehicles"]:
         lat = v["latency_ms"]

@@ -97,7 +97,9 @@ class VehicleAgent:
         # make up, which no other connection can claim. Without CURVE the identity is the vehicle id.
         identity = None if keys is not None else config.vehicle_id.encode()
         self.upload = self._socket(zmq.DEALER, endpoints.upload, "endpoints.upload", identity)
-        self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"))
+        self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"),
+                                      endpoints.deltas)
+        self._next_reconnect_s: float | None = None
         self.deltas = self.receiver.loop_end
         self.snapshots = self._socket(zmq.DEALER, endpoints.snapshots, "endpoints.snapshots", identity)
         self.channels = {UPLOAD: self.upload, SNAPSHOTS: self.snapshots}
@@ -249,7 +251,31 @@ class VehicleAgent:
             if sock in events:
                 self._receive(sock, expected)
         self._publish(self.core.tick(time.monotonic_ns()))
+        self._reconnect_while_down(time.monotonic())
         self.notifier.watchdog(time.monotonic())
+
+    def _reconnect_while_down(self, now_s: float) -> None:
+        """While the link is down, every edge_timeout_s the connections are made afresh. ZeroMQ does not retry a
+        CURVE handshake the edge refused (a key enrolled a moment later would stay refused), and without CURVE the
+        edge ignores a connection under this vehicle's id while an older one holds it (ROUTER_HANDOVER off, against
+        the hijack): one made before the edge saw our old one die (its heartbeat timeout) is never read."""
+        if self.core.link.state != DOWN:
+            self._next_reconnect_s = None
+            return
+        if self._next_reconnect_s is None:
+            self._next_reconnect_s = now_s + self.config.edge_timeout_s
+        if now_s < self._next_reconnect_s:
+            return
+        self._next_reconnect_s = now_s + self.config.edge_timeout_s
+        for sock, endpoint in ((self.upload, self.config.endpoints.upload),
+                               (self.snapshots, self.config.endpoints.snapshots)):
+            try:
+                sock.disconnect(endpoint)
+            except zmq.ZMQError:  # already gone
+                pass
+            sock.connect(endpoint)
+        self.receiver.reconnect()
+        self.counters["edge_reconnects"] += 1
 
     def _receive(self, sock: zmq.Socket, expected: tuple[type, ...]) -> None:
         for _ in range(RECV_BATCH):

@@ -18,9 +18,11 @@ class DeltaReceiver(threading.Thread):
     of the paper's L), then hands it to the loop over inproc: a frame being processed does not delay the
     stamp. ``dropped`` counts deltas the loop had no room for (the replica then sees a gap)."""
 
-    def __init__(self, ctx: zmq.Context, sub: zmq.Socket):
+    def __init__(self, ctx: zmq.Context, sub: zmq.Socket, endpoint: str | None = None):
         super().__init__(name="deltas", daemon=True)
         self.sub = sub
+        self.endpoint = endpoint  # what ``reconnect`` connects the SUB to afresh
+        self._reconnect = threading.Event()
         self.address = f"inproc://livemap-deltas-{id(self)}"
         self.loop_end = ctx.socket(zmq.PAIR)  # used by the loop's thread only
         self.loop_end.setsockopt(zmq.LINGER, 0)
@@ -37,6 +39,13 @@ class DeltaReceiver(threading.Thread):
         poller.register(self.sub, zmq.POLLIN)
         try:
             while not self.stop_event.is_set():
+                if self._reconnect.is_set() and self.endpoint is not None:
+                    self._reconnect.clear()
+                    try:
+                        self.sub.disconnect(self.endpoint)
+                    except zmq.ZMQError:  # already gone (a refused CURVE handshake ends its connection)
+                        pass
+                    self.sub.connect(self.endpoint)
                 if not poller.poll(int(POLL_MAX_S * 1000)):
                     continue
                 for _ in range(RECV_BATCH):
@@ -52,6 +61,10 @@ class DeltaReceiver(threading.Thread):
         finally:
             self.sub.close(linger=0)
             self.own_end.close(linger=0)
+
+    def reconnect(self) -> None:
+        """From the loop's thread: the SUB's connection is made afresh at the receiver's next turn."""
+        self._reconnect.set()
 
     @staticmethod
     def unstamp(frames: list) -> tuple[int, list]:
