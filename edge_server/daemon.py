@@ -73,6 +73,7 @@ class EdgeDaemon:
                  security: EdgeSecurity | None = None):
         self.config = config
         self.security = security  # CURVE and the enrolled keys (livemap.security); None: plain sockets
+        self._revocations_seen = security.authorized.revocations if security else 0
         self.epoch = secrets.token_hex(8)
         self.stats = Stats(self.epoch)
         self.owner = MapOwner(config, plane, self.epoch, self.stats)
@@ -356,9 +357,11 @@ class EdgeDaemon:
         """Re-read the enrolled keys when due. A revoked key's uploads and snapshot requests are refused at the
         next message (``unenrolled``); a PUB socket cannot refuse one subscriber, so it is bound afresh: every
         reader reconnects (and resynchronises from a snapshot), a revoked one is refused at its handshake."""
-        _added, removed = self.security.authorized.refresh()
-        if removed:
-            log.info("keys revoked (%s): the delta socket is bound afresh", ", ".join(sorted(removed)))
+        enrolled = self.security.authorized
+        enrolled.refresh()  # the ZAP thread may have re-read the folder first: revocations counts for both
+        if enrolled.revocations != self._revocations_seen:
+            self._revocations_seen = enrolled.revocations
+            log.info("a key was revoked: the delta socket is bound afresh")
             self._rebind_deltas()
         self._publish_security()
 

@@ -174,6 +174,7 @@ class AuthorizedKeys:
         self._signature: tuple | None = None
         self._next_check_s = -float("inf")
         self.refused = 0  # handshakes with a key not enrolled
+        self.revocations = 0  # re-reads that removed or replaced a key (whichever thread made them)
         self.admitted = 0
         self.skipped: dict[str, str] = {}  # file name -> why it is not enrolled (logged once per change)
         if not self.folder.is_dir():
@@ -202,14 +203,15 @@ class AuthorizedKeys:
             listing = self._listing()
             if listing == self._signature:
                 return set(), set()
-            self._signature = listing
+            first, self._signature = self._signature is None, listing
             old = self._ids
             self._ids = self._load()
-        added = {vid for key, vid in self._ids.items() if old.get(key) != vid}
-        removed = {vid for key, vid in old.items() if self._ids.get(key) != vid}
-        if added or removed or force:
+            added = {vid for key, vid in self._ids.items() if old.get(key) != vid}
+            removed = {vid for key, vid in old.items() if self._ids.get(key) != vid}
+            self.revocations += bool(removed)
+        if added or removed or first:
             log.info("enrolled keys in %s: %d%s%s", self.folder, len(self._ids),
-                     f", added {', '.join(sorted(added))}" if added and not force else "",
+                     f", added {', '.join(sorted(added))}" if added and not first else "",
                      f", removed {', '.join(sorted(removed))}" if removed else "")
         return added, removed
 

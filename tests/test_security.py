@@ -139,6 +139,7 @@ def test_enrolled_keys_follow_the_folder_without_a_restart(tmp_path):
     clock[0] = 3.0
     assert enrolled.refresh() == (set(), {"cav_0"})
     assert enrolled.vehicle_id(k0) is None and enrolled.skipped["twin.key"] == "the same key as cav_0"
+    assert enrolled.revocations == 2  # cav_1 removed, cav_0 made ambiguous
 
 
 def test_a_missing_folder_is_named(tmp_path):
@@ -182,7 +183,7 @@ def test_zap_admits_enrolled_keys_and_gives_each_message_its_id(tmp_path):
 
         (folder / "cav_0.key").unlink()  # revoked: its open connection's next message has no id
         _, removed = security.authorized.refresh(force=True)
-        assert removed == {"cav_0"}
+        assert removed == {"cav_0"} and security.authorized.revocations == 1  # the daemon rebinds its PUB on this
         good.send(b"again")
         assert router.poll(WAIT_MS)
         assert security.sender(router.recv_multipart(copy=False)[0]) is None

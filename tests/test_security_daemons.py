@@ -119,6 +119,8 @@ def test_only_enrolled_keys_write_and_read_and_a_removed_key_is_refused(tmp_path
         stranger_sub = s.open(zmq.SUB, edge.deltas, stranger_keys)
         stranger_snap = s.open(zmq.DEALER, edge.snapshots, stranger_keys)
         send(stranger_snap, wire.encode(wire.SnapshotRequest("stranger", 1)))
+        # its writer, SUB and snapshot DEALER each refused at the handshake (a refused SUB never subscribes)
+        edge.wait_stats(lambda st: st["security"]["handshakes_refused"] == 3, "3 refused handshakes")
         seq[0] += 1
         index[0] += 1
         honest = upload(writer, seq[0], index[0])
@@ -128,7 +130,7 @@ def test_only_enrolled_keys_write_and_read_and_a_removed_key_is_refused(tmp_path
         stats = edge.stats()
         assert stats["frames_received"] == start["frames_received"] + 1  # only the enrolled writer's frame
         assert stranger_frames.isdisjoint(deltas_named(reader))
-        assert stats["security"]["handshakes_refused"] >= 3  # the writer, SUB and snapshot DEALER of "stranger"
+        assert stats["security"]["handshakes_refused"] == 3  # refused once: ZeroMQ does not retry by itself
 
         # An enrolled key claiming another vehicle's id: refused and counted, the claimant told.
         other = s.open(zmq.DEALER, edge.upload, other_keys)
