@@ -1,15 +1,17 @@
 """Benchmark: what CURVE costs, with and without it side by side in one run (real daemons, real sockets, loopback).
 
-1. Upload-to-delta latency: one client uploads a y = 3 frame of the default trace, waits for the DELTA that names
-   it on its SUB, then sends the next (the network and the edge's part of the paper's latency; no vehicle
-   compute). p50/p95/p99 over ``--frames`` frames.
+1. Upload-to-delta latency: one client uploads a frame of the default trace at ``--latency-y`` (3: a few hundred
+   bytes; 0: the whole RGB-D frame, the edge detecting from the trace's ground truth), waits for the DELTA that
+   names it on its SUB, then sends the next (the network and the edge's part of the paper's latency; no
+   vehicle compute). p50/p95/p99 over ``--frames`` frames.
 2. Edge throughput: ``bench_runtime``'s 50 vehicles at y = 3, each as many frames in flight as its bound allows.
 3. With ``--demo``: ``livemap demo`` at y = 3 (4 vehicle daemons, the paper's latency on their own clocks).
 
 The plain and the CURVE edge alternate for ``--rounds`` rounds (a loaded machine drifts: each round pairs the
 two under the same load); the ratios are CURVE / plain per round and over all rounds.
 
-    .venv/bin/python bench/bench_curve.py [--frames 300] [--seconds 10] [--rounds 2] [--demo] [--json PATH]
+    .venv/bin/python bench/bench_curve.py [--frames 300] [--latency-y 3] [--seconds 10] [--rounds 2] [--demo]
+        [--json PATH]
 """
 
 from __future__ import annotations
@@ -40,21 +42,27 @@ MODES = ("plain", "curve")
 WAIT_S = 10.0
 
 
-def _intermediates(n: int) -> list[Intermediate]:
+def _intermediates(n: int, y: int = 3) -> list[Intermediate]:
+    """The default trace's first ``n`` frames at ``y``: all vehicles' at y = 3, the first vehicle's below (the
+    edge's oracle finds a frame's ground truth by its vehicle and index, which the uploads then keep)."""
     trace = open_trace(ensure_trace(4, 10.0, progress=False))
     plane = DataPlane(oracle_detect(OracleDetector()))
-    frames = heapq.merge(*[trace.frames(v) for v in trace.vehicles], key=lambda f: (f.t_s, f.vehicle_id))
-    return [plane.vehicle_stages(f, 3) for _, f in zip(range(n), frames)]
+    vehicles = trace.vehicles if y == 3 else trace.vehicles[:1]
+    frames = heapq.merge(*[trace.frames(v) for v in vehicles], key=lambda f: (f.t_s, f.vehicle_id))
+    return [plane.vehicle_stages(f, y) for _, f in zip(range(n), frames)]
 
 
 def latency(n_frames: int, keys: KeySet | None, intermediates: list[Intermediate]) -> dict:
     """Upload -> DELTA naming it, one frame at a time, through a real edge."""
     ports = LoopbackPorts.allocate()
     ep = ports.vehicle_endpoints()
-    name = "bench_lat"
+    own_ids = intermediates[0].header["y"] < 3  # the oracle looks frames up by their vehicle and index
+    name = intermediates[0].header["vehicle_id"] if own_ids else "bench_lat"
     client_keys = keys.client(name) if keys else None
     with tempfile.TemporaryDirectory() as tmp, Supervisor(tmp) as supervisor:
-        config = {"endpoints": ports.edge_endpoints(), "workers": 1, "deadline_s": 5.0}
+        # y = 0: the edge's oracle detects from the default trace's ground truth; its frames keep their own ids
+        config = {"endpoints": ports.edge_endpoints(), "workers": 1, "deadline_s": 5.0,
+                  "data_plane": {"detector": "oracle", "oracle_trace": str(ensure_trace(4, 10.0, progress=False))}}
         if keys is not None:
             config["security"] = keys.edge_section()
         supervisor.start(EDGE, config).wait_ready()
@@ -77,7 +85,8 @@ def latency(n_frames: int, keys: KeySet | None, intermediates: list[Intermediate
                 seq += 1
                 inter = intermediates[seq % len(intermediates)]
                 frame_id = f"{name}:{seq}"
-                header = {**inter.header, "vehicle_id": name, "frame_id": frame_id, "index": seq, "t_s": seq * 0.1}
+                header = {**inter.header, "vehicle_id": name, "frame_id": frame_id, "t_s": seq * 0.1,
+                          "index": inter.header["index"] if own_ids else seq}
                 message = wire.encode(wire.Upload(seq, Intermediate(header, inter.arrays)))
                 t0 = time.perf_counter()
                 dealer.send_multipart(message)
@@ -127,13 +136,14 @@ def _ratio(a: float, b: float) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="latency samples per edge")
+    parser.add_argument("--latency-y", type=int, default=3, choices=range(4), help="the latency frames' partition")
     parser.add_argument("--seconds", type=float, default=10.0, help="throughput measurement per edge")
     parser.add_argument("--vehicles", type=int, default=50, help="throughput clients")
     parser.add_argument("--rounds", type=int, default=2, help="plain/CURVE pairs, alternating")
     parser.add_argument("--demo", action="store_true", help="also livemap demo at y = 3 both ways (slow)")
     parser.add_argument("--json")
     args = parser.parse_args()
-    intermediates = _intermediates(200)
+    intermediates = _intermediates(100 if args.latency_y < 3 else 200, args.latency_y)
     rounds = []
     with tempfile.TemporaryDirectory(prefix="bench-curve-keys-") as key_dir:
         keys = KeySet(key_dir)
