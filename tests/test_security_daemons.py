@@ -6,6 +6,8 @@ bad key file is one line and exit status 2."""
 from __future__ import annotations
 
 import json
+import shutil
+import signal
 import time
 from pathlib import Path
 
@@ -268,3 +270,37 @@ def test_a_missing_enrolment_folder_is_one_line_and_exit_2(tmp_path):
         assert edge.wait(WAIT_S) == 2
     assert edge.log().splitlines() == [f"livemap-edge: error: {edge.config_path}: security.authorized_keys_dir: "
                                        f"{tmp_path / 'nowhere'}: not found"]
+
+
+def test_a_vehicle_enrolled_after_it_started_gets_through_without_a_restart(small_trace, tmp_path):
+    """ZeroMQ does not retry a refused CURVE handshake: the vehicle makes its connections afresh while its link is
+    down, and the edge lists its folder again at an unknown key, so copying the key in is enough."""
+    keys = KeySet(tmp_path / "keys", reload_s=0.1)
+    section = keys.vehicle_section("cav_0")
+    (keys.enrolled / "cav_0.key").unlink()  # made, not yet enrolled
+    ports = LoopbackPorts.allocate()
+    data_plane = {"detector": "oracle", "features": "none"}
+    with Supervisor(tmp_path / "run") as supervisor:
+        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,
+                                       "security": keys.edge_section(),
+                                       "data_plane": {**data_plane, "oracle_trace": str(small_trace)}})
+        edge.wait_ready()
+        vehicle = supervisor.start(VEHICLE, {"vehicle_id": "cav_0", "partition": 3, "endpoints": ports.vehicle_endpoints(),
+                                             "edge_timeout_s": 1.0, "heartbeat_s": 0.2,
+                                             **trace_source(small_trace, replay="realtime",
+                                                            replay_start_unix_s=time.time() + 30.0),
+                                             "records": str(tmp_path / "cav_0.jsonl"), "data_plane": data_plane,
+                                             "security": section}, name="cav_0")
+        vehicle.wait_ready()
+        edge.wait_for(lambda: (edge_stats(ports.stats_url) or {}).get("security", {}).get("handshakes_refused", 0) >= 3,
+                      WAIT_S, "the vehicle's three connections to be refused")
+        assert "cav_0" not in edge_stats(ports.stats_url)["vehicles"]
+        shutil.copy(keys.pairs["cav_0"][0], keys.enrolled / "cav_0.key")
+        stats = vehicle.wait_for(lambda: (st := edge_stats(ports.stats_url)) and st["counters"].get("snapshots_served")
+                                 and st["vehicles"].get("cav_0", {}).get("alive") and st, WAIT_S,
+                                 "the vehicle to be served once its key is enrolled")
+        assert stats["security"]["enrolled"] == 1
+        vehicle.send_signal(signal.SIGTERM)
+        assert vehicle.wait(WAIT_S) == 0
+    summary = vehicle.log().strip().splitlines()[-1]
+    assert "edge_up=1" in summary and "edge_reconnects=" in summary, summary
