@@ -3,27 +3,41 @@ endpoints:
   upload: tcp://*:5555        # vehicles' DEALER sockets connect here
   deltas: tcp://*:5556        # map deltas are published here
   snapshots: tcp://*:5557
-  stats_http: 127.0.0.1:8088  # GET /stats: the management endpoint, on localhost only
+  stats_http: 127.0.0.1:8088  # the live map page /, /stats, /metrics, /map.geojson (docs/operations.md);
+                              # the management endpoint: on localhost only
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
 control:
   policy:                     # who offloads (x) and where frames are split (y); livemap.control
-    type: static              # every vehicle: x=1 (scheduled), y=3 (the vehicle detects, projects, extracts)
-    x: 1
-    y: 3
-  interval_s: 2.0             # the fleet's decisions are remade this often
+    type: head                # HEAD: the coverage-constrained schedule, the learned y for the scheduled
+    policy: shipped:policy.onnx   # the learned policy shipped in the package (models/POLICY_CARD.md)
+    interval_s: 2.0           # the schedule's period (the outer layer)
+    beta: 0.8                 # the scheduled circles cover at least this share of all vehicles' union
+    edge_servers: 5           # the system's part of the policy's state: this edge's servers, its speed
+    edge_speed: 1.0           #   relative to the training profile's, the base station's bandwidths
+    uplink_bandwidth_mhz: 0.1
+    downlink_bandwidth_mhz: 0.1
+                              # or {type: static, x: 1, y: 3}: every vehicle the same answer
+  interval_s: 2.0             # the fleet's decisions are remade this often (and at once for a new vehicle)
 data_plane:
-  detector: /opt/livemap/models/detector.onnx   # or 'oracle' with oracle_trace (testing only)
+  detector: shipped:detector.onnx   # the package's own models (a checkout's or the installed package's models/);
+  vae: shipped:vae_encoder.onnx     # or a path; 'oracle' with oracle_trace reads ground truth (testing only)
+  features: vae
   detection:
     conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
     iou_threshold: 0.45
-  features: vae
-  vae: /opt/livemap/models/vae_encoder.onnx
+  execution:
+    providers: [cpu]           # [tensorrt, cuda, cpu] on a GPU server: install.sh then lets the unit reach the GPU
+    tensorrt_engine_cache: /var/cache/livemap/tensorrt   # built engines kept across starts
 map:
   ttl_s: 1.0
+web:                          # the management endpoint (edge_server.web)
+  max_connections: 64
+  idle_timeout_s: 15.0
+  origin_wgs84: [48.137154, 11.576124, 570.0]  # the map's origin [lat, lon, ellipsoidal alt_m]: the vehicles' origin
 security:                     # CURVE on uploads, deltas and snapshots (livemap.security); install.sh makes the keys
-  curve: true
+  curve: false                # systemd/install.sh turns it on in the configuration it installs
   server_secret_key: /etc/livemap/keys/edge.key_secret   # the edge's pair; vehicles get its edge.key
   authorized_keys_dir: /etc/livemap/enrolled              # one ID.key per vehicle or map reader: its id is ID;
                                                           # remove the file to revoke it (no restart)

@@ -138,6 +138,12 @@ def _key_parts(model: type[BaseModel], loc: Sequence) -> list[str]:
         node = None if field is None else field.annotation
         if field is not None and isinstance(field.discriminator, str):
             tag_key = field.discriminator
+        elif field is not None:  # an optional discriminated union: Optional[Annotated[Union, Field(discriminator)]]
+            for arg in get_args(node):
+                tagged = [m for m in getattr(arg, "__metadata__", ())
+                          if isinstance(getattr(m, "discriminator", None), str)]
+                if tagged:
+                    node, tag_key = get_args(arg)[0], tagged[0].discriminator
     return parts
 
 
@@ -354,17 +360,67 @@ class DetectionConfig(StrictModel):
         return self
 
 
+# The models shipped with the package: models/ beside livemap/ in a checkout and in site-packages alike
+# (pyproject.toml's package data), so ``shipped:detector.onnx`` names the same file either way.
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+SHIPPED_PREFIX = "shipped:"
+
+
+def resolve_model_path(value):
+    """``shipped:NAME`` -> the shipped model's absolute path (other values unchanged)."""
+    if isinstance(value, (str, Path)) and str(value).startswith(SHIPPED_PREFIX):
+        name = str(value)[len(SHIPPED_PREFIX):]
+        if not name or Path(name).is_absolute() or ".." in Path(name).parts:
+            raise ValueError(f"{SHIPPED_PREFIX}NAME names a file of the shipped models/ folder, got {value!r}")
+        return str(SHIPPED_MODELS_DIR / name)
+    return value
+
+
+ExecutionProvider = Literal["tensorrt", "cuda", "cpu"]
+
+
+class ExecutionConfig(StrictModel):
+    """Where the ONNX models run: onnxruntime's execution providers in order of preference (those this
+    onnxruntime build lacks are skipped, with one log line at start; the CPU is always the last resort).
+    A GPU provider also makes ``systemd/install.sh`` let the unit reach the GPU's device nodes."""
+
+    providers: list[ExecutionProvider] = Field(["tensorrt", "cuda", "cpu"], min_length=1)
+    device_id: int = Field(0, ge=0, le=63, description="the CUDA device (TensorRT and CUDA)")
+    tensorrt_fp16: bool = Field(True, description="let TensorRT build FP16 kernels (Jetson, recent GPUs)")
+    tensorrt_engine_cache: Path | None = Field(
+        None, description="folder TensorRT keeps its built engines (and timing cache) in; without it every start "
+                          "rebuilds them (minutes on a Jetson)")
+
+    @field_validator("providers")
+    @classmethod
+    def _no_repeats(cls, providers: list[str]) -> list[str]:
+        if len(set(providers)) != len(providers):
+            raise ValueError(f"each provider at most once, got {providers}")
+        return providers
+
+    @property
+    def wants_gpu(self) -> bool:
+        return any(p != "cpu" for p in self.providers)
+
+
 class DataPlaneConfig(StrictModel):
     """The stages' models; a vehicle and its edge must agree on ``features``."""
 
-    detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only) or a .onnx path")
+    detector: str = Field("oracle", description="'oracle' (ground truth; trace sources only), a .onnx path, or "
+                                                "shipped:detector.onnx (the package's own)")
     detection: DetectionConfig = DetectionConfig()
     features: Literal["vae", "orb", "none"] = "none"
-    vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae)")
+    vae: Path | None = Field(None, description="VAE encoder .onnx (features: vae), or shipped:vae_encoder.onnx")
+    execution: ExecutionConfig = ExecutionConfig()
     oracle_trace: Path | None = Field(None, description="the trace an edge's oracle reads ground truth from (y=0)")
     centre_from_class: bool = True
     onnx_threads: int = Field(0, ge=0, le=256, description="onnxruntime threads per model; 0: its default (all "
                                                             "cores); 1 when processes share a machine's cores")
+
+    @field_validator("detector", "vae", mode="before")
+    @classmethod
+    def _shipped(cls, value):
+        return resolve_model_path(value)
 
 
 # ------------------------------------------------------------------------------------------- control plane
@@ -411,8 +467,15 @@ class _LearnedPolicyConfig(StrictModel):
     """What the learned inner layer needs: the policy file and the system's part of its state
     (``livemap.control.state.SystemState``) that the reports do not carry."""
 
-    policy: Path = Field(Path("models/policy.onnx"), description="the learned policy (livemap train-policy)")
+    policy: Path = Field(default_factory=lambda: Path(resolve_model_path("shipped:policy.onnx")),
+                         description="the learned policy (livemap train-policy), or shipped:policy.onnx (the "
+                         "package's own, the default)")
     edge_servers: int = Field(5, ge=1, le=1024, description="the edge's parallel servers (state)")
+
+    @field_validator("policy", mode="before")
+    @classmethod
+    def _shipped_policy(cls, value):
+        return resolve_model_path(value)
     edge_speed: float = Field(1.0, gt=0.0, le=1000.0, description="the edge's speed relative to the profile's (state)")
     uplink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="the base station's total uplink (state)")
     downlink_bandwidth_mhz: float = Field(0.1, gt=0.0, le=400.0, description="its total downlink (state)")
@@ -431,6 +494,26 @@ class LitePolicyConfig(_LearnedPolicyConfig):
     """LiveMap-Lite: every vehicle scheduled, the learned y."""
 
     type: Literal["lite"] = "lite"
+
+
+class HeadStrictPolicyConfig(HeadPolicyConfig):
+    """HEAD keeping the coverage constraint through its period: a vehicle is unscheduled only if the union stays
+    at or above beta now and at the fleet's predicted positions (``livemap.control.strict``)."""
+
+    type: Literal["head-strict"] = "head-strict"
+    horizon_s: float | None = Field(None, gt=0.0, le=3600.0, description="how far ahead the constraint is kept "
+                                    "(default interval_s, or the time between decisions if that is longer)")
+    horizon_step_s: float = Field(0.5, gt=0.0, le=3600.0, description="predicted positions this often ahead")
+    margin: float = Field(0.02, ge=0.0, le=1.0, description="at predicted positions the union must reach "
+                                                            "beta + margin (the prediction's error)")
+
+
+class RmPolicyConfig(_LearnedPolicyConfig):
+    """RM (the paper's baseline): every vehicle scheduled, the y of the lowest latency a polynomial regression
+    predicts from the state (``livemap.control.rm``)."""
+
+    type: Literal["rm"] = "rm"
+    policy: Path = Field(Path("models/rm.json"), description="the fitted regression (livemap sim fit-rm)")
 
 
 class DHeadConfig(_LearnedPolicyConfig):
@@ -461,7 +544,8 @@ class DHeadPolicyConfig(DHeadConfig):
 
 
 PolicyConfig = Annotated[Union[StaticPolicyConfig, EdgeOffloadingPolicyConfig, LocalProcessingPolicyConfig,
-                               RandomOffloadingPolicyConfig, HeadPolicyConfig, LitePolicyConfig, DHeadPolicyConfig],
+                               RandomOffloadingPolicyConfig, HeadPolicyConfig, HeadStrictPolicyConfig, LitePolicyConfig,
+                               DHeadPolicyConfig, RmPolicyConfig],
                          Field(discriminator="type")]
 
 
@@ -506,13 +590,15 @@ class VehicleEndpoints(StrictModel):
     upload: str = Field("tcp://127.0.0.1:5555", description="edge ROUTER: uploads, control, heartbeats")
     deltas: str = Field("tcp://127.0.0.1:5556", description="edge PUB: map deltas")
     snapshots: str = Field("tcp://127.0.0.1:5557", description="edge ROUTER: snapshots")
+    metrics_http: str = Field("", description="host:port of this vehicle's Prometheus GET /metrics ('' off)")
 
 
 class EdgeEndpoints(StrictModel):
     upload: str = "tcp://*:5555"
     deltas: str = "tcp://*:5556"
     snapshots: str = "tcp://*:5557"
-    stats_http: str = Field("127.0.0.1:8088", description="host:port of GET /stats ('' to disable)")
+    stats_http: str = Field("127.0.0.1:8088", description="host:port of the management endpoint: the live map "
+                            "page /, /ws, /stats, /metrics, /map.geojson ('' to disable)")
 
 
 class TraceSourceConfig(StrictModel):
@@ -533,7 +619,7 @@ class RecordingSourceConfig(StrictModel):
 
 
 class RealSenseSourceConfig(StrictModel):
-    """A connected RealSense camera (it paces itself); its pose is the identity until a pose provider is wired."""
+    """A connected RealSense camera (it paces itself); where it is in the world comes from the vehicle's ``pose:``."""
 
     type: Literal["realsense"]
     serial: str | None = Field(None, min_length=1, description="the camera's serial number (default: the only one)")
@@ -547,6 +633,104 @@ class RealSenseSourceConfig(StrictModel):
 # Where a vehicle's frames come from, chosen by ``type``; each type has its class in livemap.sources' registry.
 SourceConfig = Annotated[Union[TraceSourceConfig, RecordingSourceConfig, RealSenseSourceConfig],
                          Field(discriminator="type")]
+RECORDING_SUFFIXES = (".db3", ".bag")
+
+
+def source_shorthand(value):
+    """``source: PATH`` (e.g. ``--set source=DIR``) is ``{type: recording, path: PATH}`` for a ``.db3``/``.bag``
+    file, else ``{type: trace, path: PATH}``."""
+    if isinstance(value, (str, Path)) and str(value).strip():
+        kind = "recording" if Path(str(value)).suffix.lower() in RECORDING_SUFFIXES else "trace"
+        return {"type": kind, "path": str(value)}
+    return value
+
+
+# ------------------------------------------------------------------------------------------- poses
+# Where the camera is in the world (livemap.pose): one type here, a member of PoseConfig, one class in
+# livemap.pose's POSE_SOURCES.
+
+
+class Wgs84Point(StrictModel):
+    """A point on the WGS84 ellipsoid."""
+
+    latitude_deg: float = Field(..., ge=-90.0, le=90.0)
+    longitude_deg: float = Field(..., ge=-180.0, le=180.0)
+    height_m: float = Field(0.0, ge=-1000.0, le=10_000.0, description="ellipsoidal height (not above sea level)")
+
+
+class MountConfig(StrictModel):
+    """Where the camera sits on the vehicle. The vehicle frame: x forward, y left, z up, its origin the point
+    the pose is of (the GNSS antenna; a fixed camera's post)."""
+
+    lever_arm_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the camera's optical centre in the vehicle frame (forward, left, up)")
+    yaw_deg: float = Field(0.0, ge=-180.0, le=180.0, description="the camera turned left of the vehicle's forward")
+    pitch_deg: float = Field(0.0, ge=-90.0, le=90.0, description="the camera tilted up (negative: down)")
+    roll_deg: float = Field(0.0, ge=-180.0, le=180.0, description="the camera turned clockwise about its view")
+
+
+class _GnssPoseConfig(StrictModel):
+    """What a GNSS receiver's fixes need to become camera poses."""
+
+    mount: MountConfig = MountConfig()
+    antenna_height_m: float | None = Field(
+        1.5, ge=-100.0, le=1000.0, description="the antenna's height above the origin's plane (the road); null: "
+                                               "the receiver's altitude (GGA; metres of vertical noise)")
+    heading: Literal["auto", "hdt", "course"] = Field(
+        "auto", description="auto: the receiver's true heading (HDT, a dual-antenna receiver) when it sends one, "
+                            "else the course over ground (RMC/VTG)")
+    min_course_speed_mps: float = Field(
+        1.0, ge=0.0, le=50.0, description="slower than this the course over ground is noise: the last heading holds")
+    max_age_s: float = Field(
+        0.3, gt=0.0, le=10.0, description="a frame later than the newest fix by more than this is not sent "
+                                          "(pose_stale): the receiver is late or unplugged")
+    max_gap_s: float = Field(1.0, gt=0.0, le=60.0, description="no pose is interpolated between fixes further apart")
+    reconnect_s: float = Field(1.0, gt=0.0, le=60.0, description="a lost receiver is looked for again this often")
+
+
+class NmeaPoseConfig(_GnssPoseConfig):
+    """A GNSS receiver speaking NMEA 0183 (RMC, GGA, VTG, HDT) on a serial port or USB serial device."""
+
+    type: Literal["nmea"]
+    port: Path = Field(..., description="the serial device, e.g. /dev/ttyACM0 or a udev symlink /dev/gnss0")
+    baud: int = Field(9600, ge=300, le=4_000_000)
+
+
+class GpsdPoseConfig(_GnssPoseConfig):
+    """A GNSS receiver shared through gpsd (its TPV reports; ATT's heading where the receiver gives one)."""
+
+    type: Literal["gpsd"]
+    host: str = Field("127.0.0.1", min_length=1, max_length=255)
+    port: int = Field(2947, ge=1, le=65535)
+
+
+class StaticPoseConfig(StrictModel):
+    """A fixed camera (a roadside unit): one pose, either a WGS84 position or local east-north-up metres."""
+
+    type: Literal["static"]
+    position: Wgs84Point | None = Field(None, description="where the mount's origin is (needs origin)")
+    enu_m: tuple[float, float, float] | None = Field(None, description="or: east, north, up from the origin")
+    heading_deg: float = Field(0.0, ge=0.0, lt=360.0, description="where the mount faces: degrees clockwise from "
+                                                                   "north, like a compass")
+    mount: MountConfig = MountConfig()
+
+    @model_validator(mode="after")
+    def _one_position(self) -> "StaticPoseConfig":
+        if (self.position is None) == (self.enu_m is None):
+            raise ValueError("a static pose needs exactly one of position (WGS84) and enu_m")
+        return self
+
+
+class SidecarPoseConfig(StrictModel):
+    """A recording's camera-to-world poses: the JSON-lines sidecar (``livemap.pose.PoseTable``)."""
+
+    type: Literal["sidecar"]
+    path: Path
+    tolerance_s: float = Field(0.05, gt=0.0, le=10.0, description="the nearest pose within this is the frame's")
+
+
+PoseConfig = Annotated[Union[NmeaPoseConfig, GpsdPoseConfig, StaticPoseConfig, SidecarPoseConfig],
+                       Field(discriminator="type")]
 
 
 class VehicleSecurityConfig(StrictModel):
@@ -588,7 +772,14 @@ class VehicleConfig(StrictModel):
 
     vehicle_id: str = Field(..., pattern=VEHICLE_ID_PATTERN, description="letters, digits, _.:- (at most 64)")
     source: SourceConfig = Field(..., description="{type: trace, path: DIR, vehicle: ID}, "
-                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}")
+                                 "{type: recording, path: FILE, poses: FILE} or {type: realsense, serial: S}; "
+                                 "a bare path is a trace folder or (.db3, .bag) a recording")
+    origin: Wgs84Point | None = Field(None, description="the map's east-north-up origin: the same point as every "
+                                                        "other vehicle's and the edge's web.origin_wgs84 (GNSS and "
+                                                        "WGS84 poses need it)")
+    pose: PoseConfig | None = Field(None, description="where the camera is: {type: nmea|gpsd|static|sidecar, ...}: "
+                                                      "it places a live camera's and a recording's frames (a trace "
+                                                      "keeps its ground truth); null: a recording's own sidecar")
     replay: Literal["realtime", "fast"] = "realtime"
     replay_start_unix_s: float | None = Field(None, description="realtime replay: wall-clock time of trace t=0")
     partition: int | None = Field(None, ge=0, le=4, description="fixed y; None: ask the edge")
@@ -603,6 +794,51 @@ class VehicleConfig(StrictModel):
     control: VehicleControlConfig = VehicleControlConfig()
     security: VehicleSecurityConfig = VehicleSecurityConfig()
 
+    @field_validator("source", mode="before")
+    @classmethod
+    def _source_shorthand(cls, value):
+        return source_shorthand(value)
+
+    @property
+    def placing_pose(self) -> PoseConfig | None:
+        """The pose source that places the frames: ``pose`` for a camera or a recording; None for a trace,
+        whose frames keep their ground-truth poses (a synthetic drive has no receiver), so the shipped
+        configuration's camera and receiver can be swapped for a trace with ``--set source=DIR`` alone."""
+        return None if self.source.type == "trace" else self.pose
+
+    @model_validator(mode="after")
+    def _pose_is_placed(self) -> "VehicleConfig":
+        if self.source.type == "realsense" and self.pose is None:
+            raise ValueError("pose: a live camera needs a pose source ({type: nmea, port: ...}, {type: gpsd}, or "
+                             "{type: static, ...} for a fixed camera): without one every object is placed around "
+                             "the origin")
+        needs_origin = isinstance(self.pose, (NmeaPoseConfig, GpsdPoseConfig)) or \
+            (isinstance(self.pose, StaticPoseConfig) and self.pose.position is not None)
+        if needs_origin and self.origin is None:
+            raise ValueError(f"origin: pose type {self.pose.type!r} gives WGS84 positions; the map's east-north-up "
+                             "frame needs its origin {latitude_deg: ..., longitude_deg: ..., height_m: ...} (the "
+                             "edge's)")
+        return self
+
+
+class WebConfig(StrictModel):
+    """The edge's management endpoint (``endpoints.stats_http``; edge_server.web)."""
+
+    max_connections: int = Field(64, ge=1, le=10_000, description="open HTTP/WebSocket requests; more get 503")
+    idle_timeout_s: float = Field(15.0, gt=0.0, le=3600.0, description="idle keep-alive connections closed after")
+    origin_wgs84: tuple[float, float, float] | None = Field(
+        None, description="[latitude, longitude, altitude_m] of the map's local (east, north, up) origin: "
+        "/map.geojson in longitude/latitude; None: local metres")
+    tiles_url: str | None = Field(None, max_length=512, description="an optional map tile URL template the page "
+                                  "may show under the map (with origin_wgs84); nothing is fetched by the edge")
+
+    @field_validator("origin_wgs84")
+    @classmethod
+    def _origin_in_range(cls, value):
+        if value is not None and not (-90 <= value[0] <= 90 and -180 <= value[1] <= 180 and -1e4 <= value[2] <= 1e5):
+            raise ValueError("latitude must be -90..90, longitude -180..180, altitude -1e4..1e5 m")
+        return value
+
 
 class EdgeConfig(StrictModel):
     """``livemap-edge``: the edge server."""
@@ -616,4 +852,5 @@ class EdgeConfig(StrictModel):
     control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
+    web: WebConfig = WebConfig()
     security: EdgeSecurityConfig = EdgeSecurityConfig()

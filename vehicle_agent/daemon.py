@@ -13,6 +13,12 @@ syncing, does not schedule this vehicle or cannot be sent to, through every stag
 does not inflate the measured latency. This module holds the sockets and the signals (``notify`` sd_notify);
 the logic (``link``, ``sync``, ``ledger``, ``control``, ``pacing``) has no socket or clock of its own.
 
+At start the frame source and the pose source (``pose:``, ``livemap.pose``) are opened, the camera started and
+the receiver connected, before READY; either failing is one line naming it and exit status 2, and so is a
+source failing part-way (a camera that stops sending). Each frame's pose is looked up at its timestamp when it
+is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither sent nor
+run locally, and is recorded ``skipped`` with that reason and counted under it.
+
 The daemon starts DOWN and waits up to ``edge_timeout_s`` for the edge to come UP before its first frame.
 Frames carry this vehicle's id (a trace vehicle replayed under another ``vehicle_id`` is renamed): the edge
 accepts uploads only for the vehicle a connection belongs to.
@@ -36,9 +42,12 @@ import zmq
 
 from livemap import wire
 from livemap.config import ConfigError, VehicleConfig, dump_config, load_config
-from livemap.control import build_chooser
+from livemap.control import Chooser, build_chooser
+from livemap.logs import add_logging_arguments, configure_logging, fields
+from livemap.metrics import serve
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
+from livemap.pose import PoseSource, PoseSourceError, open_pose_source
 from livemap.security import ClientKeys, SecurityError, curve_client
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
@@ -46,6 +55,7 @@ from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, UP
 from vehicle_agent.local import LocalFallback
+from vehicle_agent.metrics import VehicleMetrics
 from vehicle_agent.notify import Notifier
 from vehicle_agent.pacing import Pacer
 from vehicle_agent.platform import probe_channel, probe_hardware
@@ -59,19 +69,24 @@ RECONNECT_IVL_MS, RECONNECT_IVL_MAX_MS = 100, 2000  # zmq's reconnect backoff, d
 
 
 class SetupError(RuntimeError):
-    """The daemon cannot start (source, models, endpoints); the message names the key."""
+    """The daemon cannot start (source, models, endpoints), or its source failed; the message names the key."""
+
+
+POSE_REASONS = ("no_fix", "pose_stale", "no_heading", "no_pose")  # a frame without a pose: not sent, counted
 
 
 class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
     def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
-                 keys: ClientKeys | None = None):
+                 chooser: Chooser | None = None, pose: PoseSource | None = None, keys: ClientKeys | None = None):
         self.config = config
         if keys is None and config.security.curve:
             keys = _client_keys(config)
         self.keys = keys  # CURVE (livemap.security): this vehicle's pair and the edge's public key
         self.source = source
+        self.pose = pose  # None: the frames' own poses (a trace's, a recording's sidecar)
+        self.pose_counters = pose.counters if pose is not None else {}  # kept for the summary after close()
         self.plane = plane
         self.pacer = Pacer(config.replay == "realtime" and not live_source,  # a camera paces itself
                            config.replay_start_unix_s)
@@ -84,10 +99,15 @@ class VehicleAgent:
                 raise SetupError(f"records: cannot write {config.records} ({exc})") from None
         kind, dim = plane.extraction.kind, plane.extraction.latent_dim
         control = config.control
-        self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self.records,
-                                build_chooser(control.chooser), probe_hardware(control.gpu_model, control.gpu_max_mhz),
+        self.metrics = VehicleMetrics(config.vehicle_id, lambda: dict(self.all_counters()), self._metrics_state)
+        self.metrics_server = None
+        self.core = VehicleCore(config, LocalMapReplica(config.map, kind, dim), time.monotonic_ns(), self._record,
+                                chooser or build_chooser(control.chooser),
+                                probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
+        for reason in POSE_REASONS:
+            self.counters.setdefault(reason, 0)
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
         self.fallback = LocalFallback(plane, self.local_map, self.core.replica)
         self.notifier = Notifier(time.monotonic())
@@ -108,6 +128,27 @@ class VehicleAgent:
         self.poller = zmq.Poller()
         for sock in self.expected:
             self.poller.register(sock, zmq.POLLIN)
+
+    def _record(self, record: dict) -> None:
+        """A frame's record: to the records file (if any) and into the metrics."""
+        if self.records is not None:
+            self.records(record)
+        self.metrics.record(record)
+
+    def _metrics_state(self) -> dict:
+        core = self.core
+        return {"edge_up": core.link.up, "in_flight": core.ledger.in_flight(),
+                "replica_objects": len(core.replica.states), "replica_version": core.replica.version,
+                "x": core.control.x, "y": core.control.y}
+
+    def serve_metrics(self) -> None:
+        address = self.config.endpoints.metrics_http
+        if address:
+            try:
+                self.metrics_server, _ = serve(self.metrics.registry, address, f"vehicle {self.config.vehicle_id}")
+            except (OSError, ValueError) as exc:
+                self.close()
+                raise SetupError(f"endpoints.metrics_http: cannot serve /metrics on {address!r} ({exc})") from None
 
     def _socket(self, kind: int, endpoint: str, key: str, identity: bytes | None = None) -> zmq.Socket:
         sock = self.ctx.socket(kind)
@@ -139,9 +180,11 @@ class VehicleAgent:
         reason = "error"  # an exception part-way: outstanding frames are lost to it
         try:
             self._wait_for_edge()
-            frames = (self._ours(f) for f in itertools.islice(self.source, self.config.max_frames))
+            frames = (self._ours(f) for f in itertools.islice(self._source_frames(), self.config.max_frames))
             for frame in self._paced(frames):
-                self._process(frame)
+                placed = self._placed(frame)
+                if placed is not None:
+                    self._process(placed)
             if self.stopping:
                 log.info("%s: stopping; waiting up to %g s for %d frames in flight", self.stopping,
                          SHUTDOWN_WAIT_S, self.core.ledger.in_flight())
@@ -153,6 +196,31 @@ class VehicleAgent:
             self.close()
             print(self.summary(), file=sys.stderr, flush=True)
         return 0
+
+    def _source_frames(self) -> Iterator[Frame]:
+        """The source's frames; its failure part-way (a camera that stops, a corrupt recording) is a
+        ``SetupError`` naming it: one line and exit status 2."""
+        frames = iter(self.source)
+        while True:
+            try:
+                frame = next(frames)
+            except StopIteration:
+                return
+            except (TraceError, RuntimeError, OSError) as exc:  # RealSenseError is a RuntimeError
+                raise SetupError(f"source ({self.config.source.type}): {exc}") from None
+            yield frame
+
+    def _placed(self, frame: Frame) -> Frame | None:
+        """The frame with its camera-to-world pose at its time, from the pose source; None (recorded skipped,
+        counted by reason) when there is none."""
+        if self.pose is None:
+            return frame
+        found = self.pose.pose_at(frame.t_s)
+        if found.cam_to_world is None:
+            self.counters[found.reason] += 1
+            self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, found.reason)
+            return None
+        return dataclasses.replace(frame, cam_to_world=found.cam_to_world)
 
     def _ours(self, frame: Frame) -> Frame:
         """A frame under this vehicle's id (a trace's vehicle replayed as another): the edge takes uploads only
@@ -178,6 +246,7 @@ class VehicleAgent:
                     return
                 if self.pacer.late(None if upcoming is None else upcoming.t_s, time.monotonic()):
                     self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, "late")
+                    self.core.located(frame.t_s, frame.cam_to_world)  # not processed, but the vehicle is there
                     continue
             yield frame
 
@@ -192,7 +261,7 @@ class VehicleAgent:
                 return
             reason = core.local_reason() or "edge_down"
         start_ns = time.monotonic_ns()
-        core.begin_frame(frame.t_s, frame.cam_to_world)
+        x = core.begin_frame(frame.t_s, frame.cam_to_world)
         inter = None
         if reason is None:
             inter = self.plane.vehicle_stages(frame, core.control.y, core.replica)
@@ -206,7 +275,8 @@ class VehicleAgent:
                 return
             reason = "send_failed"
         y, stage_ms = self.fallback.run(frame, inter)
-        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason)
+        core.ledger.local(frame.frame_id, frame.index, frame.t_s, y, stage_ms, start_ns, time.monotonic_ns(), reason,
+                          x)
 
     def _wait_for_room(self) -> bool:
         """Receive until fewer than max_in_flight frames are outstanding. False if the edge went down
@@ -236,11 +306,12 @@ class VehicleAgent:
             self._pump(min(POLL_MAX_S, remaining))
 
     def _pump_until(self, deadline: float) -> None:
+        """Receive (and run the timers) until ``deadline``; at least once, so that a replay running late, whose
+        frames are all due already, still hears the edge and sends its heartbeats and control reports."""
         while not self.stopping:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            self._pump(min(POLL_MAX_S, max(deadline - time.monotonic(), 0.0)))
+            if time.monotonic() >= deadline:
                 return
-            self._pump(min(POLL_MAX_S, remaining))
 
     # -- receive, validate, compute, publish -------------------------------------------------------------
 
@@ -304,7 +375,8 @@ class VehicleAgent:
         self.counters["rejected"] += 1
         self.counters[key] += 1
         if self.counters[key] % 100 == 1:
-            log.warning("rejected a message from the edge (%s; %d so far)", detail, self.counters[key])
+            log.warning("rejected a message from the edge (%s; %d so far)", detail, self.counters[key],
+                        extra=fields(event="message_rejected", reason=key))
 
     def _publish(self, actions: list) -> None:
         for action in actions:
@@ -325,10 +397,14 @@ class VehicleAgent:
     # -- the end ---------------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Sockets (LINGER 0), the receiver thread, the records file, the frame source; safe to call twice."""
+        """Sockets (LINGER 0), the receiver thread, the records file, the frame and pose sources; safe to call
+        twice."""
         source, self.source = getattr(self, "source", None), None
         if source is not None:
             source.close()  # a recording's playback or a camera's pipeline stops here, not at exit
+        pose, self.pose = getattr(self, "pose", None), None
+        if pose is not None:
+            pose.close()  # the receiver's reader thread
         receiver, self.receiver = getattr(self, "receiver", None), None
         if receiver is not None:
             receiver.close()
@@ -346,10 +422,15 @@ class VehicleAgent:
         if self.records is not None:
             self.records.close()
             self.records = None
+        if self.metrics_server is not None:
+            self.metrics_server.shutdown()
+            self.metrics_server.server_close()
+            self.metrics_server = None
 
     def all_counters(self) -> dict[str, int]:
-        """The daemon's counters with the data plane's and the local map's."""
-        return {**self.counters, **self.fallback.counters()}
+        """The daemon's counters with the data plane's, the local map's and the pose source's (a receiver's
+        fixes, disconnects and bad sentences)."""
+        return {**self.pose_counters, **self.counters, **self.fallback.counters()}
 
     def summary(self) -> str:
         return summary(PROG, self.config.vehicle_id, self.all_counters(), self.core.ledger.latencies_ms)
@@ -359,9 +440,10 @@ class VehicleAgent:
 
 
 def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
-    """The frame source the configuration names; a clear ``SetupError`` when it cannot be opened."""
+    """The frame source the configuration names (not started); a clear ``SetupError`` when it cannot be made."""
     try:
-        return open_frame_source(config.source, vehicle_id=config.vehicle_id)
+        return open_frame_source(config.source, vehicle_id=config.vehicle_id,
+                                 own_poses=config.placing_pose is None)
     except (TraceError, OSError, ImportError, RuntimeError) as exc:
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
 
@@ -371,6 +453,27 @@ def _client_keys(config: VehicleConfig, source_file: str = "<config>") -> Client
         return ClientKeys.from_config(config.security)
     except SecurityError as exc:  # names the file and the key, never the key's content
         raise SetupError(f"{source_file}: {exc}") from None
+
+
+def start_sources(config: VehicleConfig, source: FrameSource, source_file: str) -> PoseSource | None:
+    """Start the frame source (a camera streams from here on) and connect the pose source that places its
+    frames; a ``SetupError`` naming the one that failed (the camera, the receiver's device, gpsd, a sidecar)."""
+    try:
+        source.open()
+    except (TraceError, OSError, RuntimeError) as exc:  # RealSenseError: no camera, or it would not start
+        raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
+    placing = config.placing_pose
+    if placing is None:
+        if config.pose is not None:
+            log.info("pose (%s) not used: a trace's frames keep their own poses", config.pose.type)
+        return None
+    try:
+        pose = open_pose_source(placing, config.origin)
+    except (PoseSourceError, OSError, ImportError) as exc:
+        source.close()
+        raise SetupError(f"{source_file}: pose ({placing.type}): {exc}") from None
+    log.info("pose: %s", pose.describe() if hasattr(pose, "describe") else placing.type)
+    return pose
 
 
 def run(config: VehicleConfig, source_file: str = "<config>") -> int:
@@ -388,14 +491,23 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
             agent.stop(stop_requested[0])
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    source: FrameSource | None = None
+    pose: PoseSource | None = None
     try:
         source = open_source(config, source_file)
+        pose = start_sources(config, source, source_file)  # a missing camera or receiver fails before the models load
         try:
             plane = data_plane_from_config(config.data_plane)
         except (ValueError, OSError, ImportError) as exc:  # a missing or wrong model file names itself
             raise SetupError(f"{source_file}: data_plane: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live, keys=keys)
+            chooser = build_chooser(config.control.chooser)
+        except (ValueError, OSError) as exc:  # D-HEAD's policy file is missing or not a policy
+            raise SetupError(f"{source_file}: control.chooser: {exc}") from None
+        try:
+            agent = VehicleAgent(config, source, plane, live_source=source.live, chooser=chooser, pose=pose,
+                                 keys=keys)
+            agent.serve_metrics()
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
         if stop_requested:
@@ -404,6 +516,12 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
                  getattr(source, "vehicle_id", "?"), config.replay,
                  config.partition if config.partition is not None else "from the edge", config.endpoints.upload)
         return agent.run()
+    except BaseException:
+        if agent is None:  # set up part-way: what was opened is closed (the agent closes its own)
+            for opened in (pose, source):
+                if opened is not None:
+                    opened.close()
+        raise
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -416,6 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a configuration key (repeatable), e.g. --set partition=2")
     parser.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    add_logging_arguments(parser)
     return parser
 
 
@@ -426,15 +545,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.print_config:
             print(dump_config(config), end="")
             return 0
-        logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                            format=f"{PROG} {config.vehicle_id}: %(levelname)s %(message)s")
+        configure_logging(PROG, args.log_level, args.log_format, vehicle_id=config.vehicle_id,
+                          text_format=f"{PROG} {config.vehicle_id}: %(levelname)s %(message)s")
         return run(config, args.config)
     except (ConfigError, SetupError) as exc:
         print(f"{PROG}: error: " + "; ".join(str(exc).splitlines()), file=sys.stderr)
         return 2
-    except TraceError as exc:  # a corrupt frame part-way through the source
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 1
 
 
 if __name__ == "__main__":
