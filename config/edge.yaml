@@ -3,7 +3,8 @@ endpoints:
   upload: tcp://*:5555        # vehicles' DEALER sockets connect here
   deltas: tcp://*:5556        # map deltas are published here
   snapshots: tcp://*:5557
-  stats_http: 127.0.0.1:8088  # the live map page /, /stats, /metrics, /map.geojson (docs/operations.md)
+  stats_http: 127.0.0.1:8088  # the live map page /, /stats, /metrics, /map.geojson (docs/operations.md);
+                              # the management endpoint: on localhost only
 workers: 2                    # parallel server queues for the stages vehicles left to the edge
 queue_size: 512
 deadline_s: 1.0               # a frame that waited longer than this is dropped (and counted)
@@ -35,3 +36,8 @@ web:                          # the management endpoint (edge_server.web)
   max_connections: 64
   idle_timeout_s: 15.0
   origin_wgs84: [48.137154, 11.576124, 570.0]  # the map's origin [lat, lon, ellipsoidal alt_m]: the vehicles' origin
+security:                     # CURVE on uploads, deltas and snapshots (livemap.security); install.sh makes the keys
+  curve: false                # systemd/install.sh turns it on in the configuration it installs
+  server_secret_key: /etc/livemap/keys/edge.key_secret   # the edge's pair; vehicles get its edge.key
+  authorized_keys_dir: /etc/livemap/enrolled              # one ID.key per vehicle or map reader: its id is ID;
+                                                          # remove the file to revoke it (no restart)

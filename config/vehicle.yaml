@@ -49,3 +49,7 @@ data_plane:
     device_id: 0
     tensorrt_fp16: true
     tensorrt_engine_cache: /var/cache/livemap/tensorrt   # without it every start rebuilds the engines (minutes)
+security:                    # CURVE to the edge (livemap.security); install.sh makes this vehicle's pair
+  curve: false               # systemd/install.sh turns it on in the configuration it installs
+  secret_key: /etc/livemap/keys/cav_0.key_secret    # this vehicle's pair; the edge enrols its cav_0.key
+  server_public_key: /etc/livemap/keys/edge.key     # the edge's public key, copied from the edge

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Install LiveMap as a systemd service: a virtualenv in /opt/livemap, configuration in /etc/livemap,
-# a system user, and the unit for this machine's role.
+# a system user, CURVE keys for this machine (/etc/livemap/keys), and the unit for this machine's role.
 #
 #   sudo systemd/install.sh edge      # an edge server
 #   sudo systemd/install.sh vehicle   # a vehicle (no torch; PyPI's onnxruntime and, on x86_64, pyrealsense2)
@@ -114,8 +114,10 @@ install_config() {
     say "keeping $etc/$service.yaml"
     return 0
   fi
-  write_file "$etc/$service.yaml" 0644 < "$config_src"
-  say "wrote $etc/$service.yaml from $config_src: edit it (endpoints, origin, source, pose) before starting"
+  # CURVE on: the shipped examples run from a checkout without keys; an installed service has them (install_keys)
+  sed -E 's/^(  curve:) false( .*)?$/\1 true/' "$config_src" | write_file "$etc/$service.yaml" 0644
+  say "wrote $etc/$service.yaml from $config_src (security.curve on): edit it (endpoints, origin, source, pose)" \
+      "before starting"
 }
 
 # the configuration the unit will run, checked by the daemon that reads it
@@ -135,6 +137,33 @@ print_config() {
 
 check_config() {
   effective_config=$(print_config) || die "$(installed_config): the daemon refuses it (above)"
+}
+
+# CURVE keys (the configuration's security section; README, "Deployment"): this machine's pair, made once and
+# never overwritten (livemap keys new: the secret 0600, owned by the service's user), and the edge's folder of
+# enrolled keys.
+install_keys() {
+  local keys=$etc/keys key_id
+  if [ "$service" = edge ]; then
+    key_id=edge
+    run install -d -m 0750 -o root -g livemap "$keys" "$etc/enrolled"
+  else
+    key_id=$(sed -n 's/^vehicle_id: *//p' <<< "$effective_config")
+    run install -d -m 0750 -o root -g livemap "$keys"
+  fi
+  if [ -e "$keys/$key_id.key_secret" ]; then
+    say "keeping $keys/$key_id.key_secret"
+  else
+    run "$prefix/venv/bin/livemap" keys new --role "$service" --id "$key_id" --out "$keys"
+    run chown livemap:livemap "$keys/$key_id.key_secret"
+  fi
+  if [ "$service" = edge ]; then
+    say "give $keys/edge.key to every vehicle (its security.server_public_key); enrol a vehicle: copy its" \
+        "ID.key into $etc/enrolled/ (remove it to revoke; no restart)"
+  else
+    say "enrol this vehicle: copy $keys/$key_id.key into the edge's $etc/enrolled/, and the edge's edge.key" \
+        "to $keys/edge.key here"
+  fi
 }
 
 install_unit() {
@@ -196,6 +225,7 @@ main() {
   check_system_packages
   install_config
   check_config
+  install_keys
   install_unit
   install_gpu_dropin
   enable_unit

@@ -86,7 +86,9 @@ def test_jetson_installs_without_pypi_onnxruntime_and_sees_the_systems_packages(
     files = written(out)
     assert set(files) == {"/etc/livemap/vehicle.yaml", "/etc/systemd/system/livemap-vehicle.service",
                           "/etc/systemd/system/livemap-vehicle.service.d/gpu.conf"}
-    assert files["/etc/livemap/vehicle.yaml"] == (ROOT / "config" / "vehicle.yaml").read_text()
+    shipped = (ROOT / "config" / "vehicle.yaml").read_text()
+    curve_off = "  curve: false               # systemd/install.sh turns it on in the configuration it installs\n"
+    assert files["/etc/livemap/vehicle.yaml"] == shipped.replace(curve_off, "  curve: true\n")  # CURVE on installed
     allowed = re.findall(r"^DeviceAllow=(\S+) rw$", files["/etc/systemd/system/livemap-vehicle.service.d/gpu.conf"],
                          re.M)
     assert allowed == ["/dev/nvidia-uvm", "/dev/nvidia0", "/dev/nvidiactl", "/dev/nvhost-ctrl", "/dev/nvhost-ctrl-gpu",

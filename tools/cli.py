@@ -194,9 +194,28 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
         return cmd_demo_testbed(args)
     result = run_demo(vehicles=args.vehicles, seconds=args.seconds, partition=args.partition, json_path=args.json,
-                      out_dir=Path(args.out), progress=not args.no_progress, control=args.control)
+                      out_dir=Path(args.out), progress=not args.no_progress, control=args.control,
+                      curve=args.curve)
     print(format_summary(result))
     print(f"plots: {Path(args.out) / 'latency_cdf.png'}, {Path(args.out) / 'top_view.png'}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------- keys
+
+
+def cmd_keys_new(args: argparse.Namespace) -> int:
+    from livemap.security import SecurityError, new_key_pair
+
+    try:
+        public, secret = new_key_pair(args.role, args.id, args.out)
+    except SecurityError as exc:
+        print(f"livemap: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {public} (public: give it to the other side) and {secret} (secret, mode 0600: keep it here)")
+    if args.role == "vehicle":
+        print(f"enrol the vehicle: copy {public.name} into the edge's security.authorized_keys_dir; "
+              f"its id there is {args.id}")
     return 0
 
 
@@ -511,6 +530,14 @@ def build_parser() -> argparse.ArgumentParser:
     train_policy_arguments(train)
     train.set_defaults(func=cmd_train_policy)
 
+    keys = top.add_parser("keys", help="CURVE key pairs for the edge and its vehicles").add_subparsers(
+        dest="keys_command", required=True)
+    knew = keys.add_parser("new", help="write ID.key (public) and ID.key_secret (the pair, 0600); never overwrites")
+    knew.add_argument("--role", required=True, choices=["edge", "vehicle"])
+    knew.add_argument("--id", required=True, help="the key's id: a vehicle's id on the edge (its file name there)")
+    knew.add_argument("--out", required=True, metavar="DIR", help="folder to write the two files in")
+    knew.set_defaults(func=cmd_keys_new)
+
     demo = top.add_parser("demo", help="an edge server and vehicle agents on loopback, replaying the default trace")
     demo.add_argument("--vehicles", type=int, default=4)
     demo.add_argument("--seconds", type=float, default=10.0)
@@ -521,6 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", metavar="PATH", help="write the summary as JSON")
     demo.add_argument("--out", default="out/demo", help="folder for plots and the run's logs")
     demo.add_argument("--no-progress", action="store_true")
+    demo.add_argument("--curve", action="store_true",
+                      help="CURVE on every socket, with throwaway keys made in a temporary folder")
     from tools.emu.demo import add_arguments as testbed_demo_arguments
 
     testbed_demo_arguments(demo)

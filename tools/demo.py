@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -33,6 +34,7 @@ import numpy as np
 from livemap import wire
 from livemap.config import GeneratorConfig
 from livemap.map import LocalMapReplica, reported_view
+from livemap.security import ClientKeys, KeySet, curve_client
 from livemap.trace import open_trace, write_json_atomic
 from tools.evaluate import (EvalConfig, MODELS_DIR, SHIPPED_DETECTOR, SHIPPED_VAE, make_step, score_steps,
                             visible_truth, world_objects)
@@ -67,7 +69,8 @@ def ensure_trace(vehicles: int, seconds: float, progress: bool = True) -> Path:
 class MapObserver(threading.Thread):
     """Subscribes to the edge's deltas, keeps a replica, remembers the map at the end of each step."""
 
-    def __init__(self, deltas: str, snapshots: str, feature_kind: str, latent_dim: int):
+    def __init__(self, deltas: str, snapshots: str, feature_kind: str, latent_dim: int,
+                 keys: ClientKeys | None = None):
         super().__init__(daemon=True)
         import zmq
 
@@ -75,10 +78,12 @@ class MapObserver(threading.Thread):
         self.sub = self.ctx.socket(zmq.SUB)
         self.sub.setsockopt(zmq.LINGER, 0)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+        curve_client(self.sub, keys)  # with CURVE the observer is an enrolled reader like any other
         self._handshake = self.sub.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)  # before connect: not missed
         self.sub.connect(deltas)
         self.snap = self.ctx.socket(zmq.DEALER)
         self.snap.setsockopt(zmq.LINGER, 0)
+        curve_client(self.snap, keys)
         self.snap.connect(snapshots)
         self.replica = LocalMapReplica(feature_kind=feature_kind, latent_dim=latent_dim)
         self.latent_dim = latent_dim
@@ -155,12 +160,21 @@ def control_configs(control: str, partition: int | None, policy: Path = SHIPPED_
 def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = None, json_path: str | None = None,
              out_dir: Path = Path("out/demo"), progress: bool = True, control: str = "static",
              trace_dir: Path | None = None, data_plane: dict | None = None, ports=None, vehicle_context=None,
-             on_start=None) -> dict:
+             on_start=None, curve: bool = False) -> dict:
     """``trace_dir``: replay this trace rather than the default one; ``data_plane``: the daemons' (default: the
     shipped detector and VAE where they exist, else the oracle). ``ports``: the edge's and the vehicles'
     endpoints (default: free ports on loopback); ``vehicle_context(i, vid)``: a context manager each vehicle is
     started in; ``on_start(unix_s)``: told the common replay start (the testbed demo, tools/emu/demo.py, runs
-    the vehicles in network namespaces with these)."""
+    the vehicles in network namespaces with these). ``curve``: every socket authenticated and encrypted, with
+    throwaway keys (a temporary folder, removed at the end) for the edge, each vehicle and the observer."""
+    with tempfile.TemporaryDirectory(prefix="livemap-demo-keys-") as key_dir:
+        return _run_demo(vehicles, seconds, partition, json_path, out_dir, progress, control, trace_dir, data_plane,
+                         ports, vehicle_context, on_start, KeySet(key_dir) if curve else None)
+
+
+def _run_demo(vehicles: int, seconds: float, partition: int | None, json_path: str | None, out_dir: Path,
+              progress: bool, control: str, trace_dir: Path | None, data_plane: dict | None, ports, vehicle_context,
+              on_start, keys: KeySet | None) -> dict:
     edge_control, vehicle_control = control_configs(control, partition)
     trace_dir = ensure_trace(vehicles, seconds, progress) if trace_dir is None else Path(trace_dir)
     trace = open_trace(trace_dir)
@@ -179,6 +193,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
     data_plane = {**data_plane, "oracle_trace": str(trace_dir.resolve())}
     edge_config = {"endpoints": ports.edge_endpoints(), "workers": 2, "control": edge_control,
                    "data_plane": data_plane}
+    if keys is not None:
+        edge_config["security"] = keys.edge_section()
     observer = None
     with Supervisor(run_dir) as supervisor:  # stops the daemons however this block ends (Ctrl-C included)
         try:
@@ -193,7 +209,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
 
                 latent_dim = VaeEncoder(SHIPPED_VAE).latent_dim
             observer = MapObserver(endpoints["deltas"], endpoints["snapshots"],
-                                   "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim)
+                                   "latent" if data_plane["features"] == "vae" else data_plane["features"], latent_dim,
+                                   keys.client("demo-observer") if keys else None)
             if not observer.wait_connected(10.0):
                 raise RuntimeError(f"the demo's observer could not connect to the edge's deltas at {endpoints['deltas']}")
             observer.start()
@@ -211,6 +228,8 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                           # one onnxruntime thread each, not all cores each
                           "data_plane": {**{k: v for k, v in data_plane.items() if k != "oracle_trace"},
                                          "onnx_threads": 1}}
+                if keys is not None:
+                    config["security"] = keys.vehicle_section(vid)
                 if seconds < trace.meta.get("seconds", seconds):
                     config["max_frames"] = max(1, int(round(seconds * trace.fps)))
                 with vehicle_context(index, vid) if vehicle_context else contextlib.nullcontext():
@@ -249,7 +268,7 @@ def run_demo(vehicles: int = 4, seconds: float = 10.0, partition: int | None = N
                              if records else 0.0})
     config = EvalConfig()
     accuracy = score_map(trace, vehicle_ids, observer.states_by_t, config)
-    result = {"trace": str(trace_dir), "partition": partition,
+    result = {"trace": str(trace_dir), "partition": partition, "curve": keys is not None,
               "control": {"mode": control, "interval_s": CONTROL_INTERVAL_S,
                           "policy": None if control == "static" else str(SHIPPED_POLICY)},
               "vehicles": vehicles_out, "edge": edge_stats_out,
@@ -330,7 +349,8 @@ def format_summary(result: dict) -> str:
            "dhead": "each vehicle runs D-HEAD from its replica"}[control]
     lines = [f"LiveMap demo on {result['trace']}: {len(result['vehicles'])} vehicles, "
              f"partition {result['partition'] if result['partition'] is not None else 'from the control plane'}, "
-             f"control {control} ({who})",
+             f"control {control} ({who}), "
+             + ("CURVE (authenticated, encrypted)" if result.get("curve") else "plain sockets"),
              f"{'vehicle':<8} {'frames':>6} {'x=1':>6} {'y (x=1 frames)':>16} {'p50 ms':>8} {'p95 ms':>8} "
              f"{'p99 ms':>8} {'bytes/frame':>12}"]
     for v in result["vehicles"]:

@@ -48,6 +48,7 @@ from livemap.metrics import serve
 from livemap.map import LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, data_plane_from_config
 from livemap.pose import PoseSource, PoseSourceError, open_pose_source
+from livemap.security import ClientKeys, SecurityError, curve_client
 from livemap.sources import FrameSource, open_frame_source
 from livemap.trace import Frame, TraceError
 from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
@@ -78,8 +79,11 @@ class VehicleAgent:
     """The daemon's sockets and its one loop around a ``VehicleCore``. ``run()`` returns the exit status."""
 
     def __init__(self, config: VehicleConfig, source: FrameSource, plane: DataPlane, live_source: bool = False,
-                 chooser: Chooser | None = None, pose: PoseSource | None = None):
+                 chooser: Chooser | None = None, pose: PoseSource | None = None, keys: ClientKeys | None = None):
         self.config = config
+        if keys is None and config.security.curve:
+            keys = _client_keys(config)
+        self.keys = keys  # CURVE (livemap.security): this vehicle's pair and the edge's public key
         self.source = source
         self.pose = pose  # None: the frames' own poses (a trace's, a recording's sidecar)
         self.pose_counters = pose.counters if pose is not None else {}  # kept for the summary after close()
@@ -109,9 +113,13 @@ class VehicleAgent:
         self.notifier = Notifier(time.monotonic())
         self.ctx = zmq.Context()
         endpoints = config.endpoints
-        identity = config.vehicle_id.encode()
+        # Under CURVE the edge knows this vehicle by its key: the DEALERs take the identities the edge's ROUTERs
+        # make up, which no other connection can claim. Without CURVE the identity is the vehicle id.
+        identity = None if keys is not None else config.vehicle_id.encode()
         self.upload = self._socket(zmq.DEALER, endpoints.upload, "endpoints.upload", identity)
-        self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"))
+        self.receiver = DeltaReceiver(self.ctx, self._socket(zmq.SUB, endpoints.deltas, "endpoints.deltas"),
+                                      endpoints.deltas)
+        self._next_reconnect_s: float | None = None
         self.deltas = self.receiver.loop_end
         self.snapshots = self._socket(zmq.DEALER, endpoints.snapshots, "endpoints.snapshots", identity)
         self.channels = {UPLOAD: self.upload, SNAPSHOTS: self.snapshots}
@@ -150,7 +158,9 @@ class VehicleAgent:
         sock.setsockopt(zmq.RECONNECT_IVL_MAX, RECONNECT_IVL_MAX_MS)
         if kind == zmq.DEALER:
             sock.setsockopt(zmq.IMMEDIATE, 1)  # nothing queues for an edge we are not connected to
-            sock.setsockopt(zmq.IDENTITY, identity)
+            if identity is not None:
+                sock.setsockopt(zmq.IDENTITY, identity)
+        curve_client(sock, self.keys)
         if kind == zmq.SUB:
             sock.setsockopt(zmq.SUBSCRIBE, b"")
         try:
@@ -312,7 +322,31 @@ class VehicleAgent:
             if sock in events:
                 self._receive(sock, expected)
         self._publish(self.core.tick(time.monotonic_ns()))
+        self._reconnect_while_down(time.monotonic())
         self.notifier.watchdog(time.monotonic())
+
+    def _reconnect_while_down(self, now_s: float) -> None:
+        """While the link is down, every edge_timeout_s the connections are made afresh. ZeroMQ does not retry a
+        CURVE handshake the edge refused (a key enrolled a moment later would stay refused), and without CURVE the
+        edge ignores a connection under this vehicle's id while an older one holds it (ROUTER_HANDOVER off, against
+        the hijack): one made before the edge saw our old one die (its heartbeat timeout) is never read."""
+        if self.core.link.state != DOWN:
+            self._next_reconnect_s = None
+            return
+        if self._next_reconnect_s is None:
+            self._next_reconnect_s = now_s + self.config.edge_timeout_s
+        if now_s < self._next_reconnect_s:
+            return
+        self._next_reconnect_s = now_s + self.config.edge_timeout_s
+        for sock, endpoint in ((self.upload, self.config.endpoints.upload),
+                               (self.snapshots, self.config.endpoints.snapshots)):
+            try:
+                sock.disconnect(endpoint)
+            except zmq.ZMQError:  # already gone
+                pass
+            sock.connect(endpoint)
+        self.receiver.reconnect()
+        self.counters["edge_reconnects"] += 1
 
     def _receive(self, sock: zmq.Socket, expected: tuple[type, ...]) -> None:
         for _ in range(RECV_BATCH):
@@ -414,6 +448,13 @@ def open_source(config: VehicleConfig, source_file: str) -> FrameSource:
         raise SetupError(f"{source_file}: source ({config.source.type}): {exc}") from None
 
 
+def _client_keys(config: VehicleConfig, source_file: str = "<config>") -> ClientKeys | None:
+    try:
+        return ClientKeys.from_config(config.security)
+    except SecurityError as exc:  # names the file and the key, never the key's content
+        raise SetupError(f"{source_file}: {exc}") from None
+
+
 def start_sources(config: VehicleConfig, source: FrameSource, source_file: str) -> PoseSource | None:
     """Start the frame source (a camera streams from here on) and connect the pose source that places its
     frames; a ``SetupError`` naming the one that failed (the camera, the receiver's device, gpsd, a sidecar)."""
@@ -440,6 +481,7 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
     if config.heartbeat_s >= config.edge_timeout_s:
         raise SetupError(f"{source_file}: heartbeat_s ({config.heartbeat_s:g}) must be shorter than edge_timeout_s "
                          f"({config.edge_timeout_s:g}), or a quiet edge would count as down")
+    keys = _client_keys(config, source_file)  # before the models load: a missing key fails at once
     agent: VehicleAgent | None = None
     stop_requested: list[str] = []  # a signal during start-up (models can take seconds to load)
 
@@ -463,7 +505,8 @@ def run(config: VehicleConfig, source_file: str = "<config>") -> int:
         except (ValueError, OSError) as exc:  # D-HEAD's policy file is missing or not a policy
             raise SetupError(f"{source_file}: control.chooser: {exc}") from None
         try:
-            agent = VehicleAgent(config, source, plane, live_source=source.live, chooser=chooser, pose=pose)
+            agent = VehicleAgent(config, source, plane, live_source=source.live, chooser=chooser, pose=pose,
+                                 keys=keys)
             agent.serve_metrics()
         except SetupError as exc:
             raise SetupError(f"{source_file}: {exc}") from None
