@@ -100,9 +100,9 @@ def test_sweep_gives_a_learned_algorithm_its_policy_and_the_swept_edge(fcd, tmp_
     seen = []
     real = tools.sim.run.run_config
 
-    def recording(config, progress=False):
+    def recording(config, progress=False, mobility=None):
         seen.append(config.policy)
-        return real(config, progress)
+        return real(config, progress, mobility)
 
     monkeypatch.setattr(tools.sim.run, "run_config", recording)
     assert main(["sim", "sweep", "--param", "servers", "--values", "1", "3", "--algos", "head", "--policy",
