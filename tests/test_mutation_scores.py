@@ -21,3 +21,15 @@ def test_each_module_gets_its_counts_and_score(tmp_path, capsys):
 def test_no_results_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(["--mutants-dir", str(tmp_path)]) == 2
     assert capsys.readouterr().err == f"no mutmut results under {tmp_path}/ (run `make mutation` first)\n"
+
+
+def test_pending_lists_only_the_untried_mutants_of_one_module(tmp_path, capsys):
+    meta = tmp_path / "mutants" / "livemap" / "x.py.meta"
+    meta.parent.mkdir(parents=True)
+    codes = {"livemap.x.f__mutmut_2": None, "livemap.x.f__mutmut_1": 1, "livemap.x.g__mutmut_1": None,
+             "livemap.x.g__mutmut_2": 0}
+    meta.write_text(json.dumps({"exit_code_by_key": codes}))
+    assert main(["--mutants-dir", str(tmp_path / "mutants"), "--pending", "livemap/x.py"]) == 0
+    assert capsys.readouterr().out == "livemap.x.f__mutmut_2\nlivemap.x.g__mutmut_1\n"
+    assert main(["--mutants-dir", str(tmp_path / "mutants"), "--pending", "livemap/y.py"]) == 2
+    assert "no mutants of livemap/y.py under" in capsys.readouterr().err

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import threading
@@ -21,7 +22,7 @@ import yaml
 import zmq
 
 from livemap import wire
-from livemap.config import DataPlaneConfig
+from livemap.config import DataPlaneConfig, GeneratorConfig
 from livemap.control import Decision
 from livemap.geometry import camera_ground_pose
 from livemap.map import LiveMap
@@ -29,6 +30,8 @@ from livemap.pipeline import data_plane_from_config
 from livemap.trace import open_trace
 from tools.processes import VEHICLE, Daemon, Supervisor, trace_source
 from tools.processes import write_config as write_daemon_config
+
+from tests.conftest import SMALL_TRACE
 
 FRAMES = 8  # cav_0 of the session's small trace: 1.6 s at 5 fps
 RUN_TIMEOUT_S = 60.0  # a bound for a hang: a vehicle run took 20 s with the load average at 20 on 2 cores
@@ -326,25 +329,49 @@ def test_late_edge_goes_local_then_resynchronises(small_trace, tmp_path):
     assert wall_s >= 1.4  # realtime: the frames span 1.4 s of recording
 
 
-def test_edge_restart_loses_the_frame_in_flight_then_resynchronises(small_trace, tmp_path):
-    with FakeEdge(small_trace, restart_after=2) as edge:
-        config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
-                              max_in_flight=1, edge_timeout_s=0.5)
+@pytest.fixture(scope="session")
+def longer_trace(tmp_path_factory) -> Path:
+    """One vehicle for 6 s (15 frames at 2.5 fps): a realtime replay long enough that a vehicle which lost its
+    edge is back on the restarted one well before the last frame, also on a loaded CPU."""
+    from tools.citygen.generate import generate_trace
+
+    out = tmp_path_factory.mktemp("traces") / "longer"
+    generate_trace(GeneratorConfig(**{**SMALL_TRACE, "vehicles": 1, "seconds": 6.0, "fps": 2.5}), out, progress=False)
+    return out
+
+
+def test_edge_restart_loses_the_frame_in_flight_then_resynchronises(longer_trace, tmp_path):
+    """The frames are named by what the edge received, not by their index: on a loaded CPU the first frames
+    may run locally before the link is up, or come late. The link goes down 1.5 s after the lost upload (so that
+    a slow answer is not taken for the restart), at about 2 s: 3.6 s of frames remain for the vehicle to
+    resynchronise with the restarted edge (it was back 1.2 to 2.4 s after the link went down, with both cores busy
+    and the load average at 12 to 16)."""
+    with FakeEdge(longer_trace, restart_after=1) as edge:
+        config = write_config(tmp_path, longer_trace, edge.endpoints(), replay="realtime", partition=3,
+                              max_in_flight=1, edge_timeout_s=1.5)
         rc, err, _ = run_vehicle(config)
         assert rc == 0, err
         assert not edge.errors
-    records = sorted(read_records(config), key=lambda r: r["index"])
-    assert_one_record_per_frame(records)
-    assert [(r["status"], r["reason"]) for r in records[:3]] == [("applied", None), ("applied", None),
-                                                                ("lost", "edge_down")]
-    assert records[-1]["status"] == "applied", records  # back on the restarted edge
+    records = {r["frame_id"]: r for r in read_records(config)}
+    assert_one_record_per_frame(list(records.values()), frames=15)
+    uploads = [m.intermediate.header["frame_id"] for name, m in edge.received if name == "upload"]
+    before, lost, after = uploads[:1], uploads[1], uploads[2:]
+    assert [(records[f]["status"], records[f]["reason"]) for f in before] == [("applied", None)], records
+    assert (records[lost]["status"], records[lost]["reason"], records[lost]["latency_ms"]) == \
+        ("lost", "edge_down", None)
+    # back on the restarted edge: every later upload applied, and the frames between ran here
+    assert after and all(records[f]["status"] == "applied" for f in after), (uploads, records)
+    others = [r for f, r in records.items() if f not in uploads]
+    assert all((r["status"], r["reason"]) in {("local", "edge_down"), ("local", "syncing"), ("skipped", "late")}
+               for r in others), others
     assert edge.count("snapshot_request") >= 2 and "edge up: epoch 8" in err
 
 
 def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
     with FakeEdge(small_trace, answer_uploads=False) as edge:
+        # edge_timeout_s long: a drain that SIGTERM did not cut to SHUTDOWN_WAIT_S (1 s) would wait 30 s
         config = write_config(tmp_path, small_trace, edge.endpoints(), replay="realtime", partition=3,
-                              edge_timeout_s=5.0, max_in_flight=8)
+                              edge_timeout_s=30.0, max_in_flight=8)
         with Supervisor(tmp_path) as supervisor:
             signalled_s = []
 
@@ -356,11 +383,14 @@ def test_sigterm_exits_zero_with_every_frame_recorded(small_trace, tmp_path):
             edge.on_upload = sigterm_at_the_third_upload
             vehicle = supervisor.start(VEHICLE, config)
             vehicle.wait_for(lambda: signalled_s, RUN_TIMEOUT_S, "the vehicle's first 3 uploads")
-            vehicle.wait(10)
+            vehicle.wait(20)  # bounded: a vehicle waiting out edge_timeout_s fails here, with its log
             stop_s = time.monotonic() - signalled_s[0]
     err = vehicle.log()
     assert vehicle.returncode == 0, err
-    assert stop_s < 3.0, stop_s  # waits at most 1 s for results
+    # It waited at most 1 s for the results, not 30 s: the margin up to 20 s is for a loaded CPU (signal to exit
+    # measured 1.4 s idle, 2.2 to 3.0 s with both cores busy and the load average at 12 to 15).
+    assert re.search(r"stopping; waiting up to 1 s for [3-7] frames in flight", err), err
+    assert stop_s < 20.0, stop_s
     records = read_records(config)
     ids = [r["frame_id"] for r in records]
     assert len(ids) == len(set(ids)) and 3 <= len(ids) < FRAMES

@@ -2,7 +2,9 @@
 
 ``python -m tools.mutation_scores`` prints one table row per mutated module; ``--survivors`` also lists each
 surviving mutant's name (``mutmut show NAME`` gives its diff). It reads mutmut's ``.meta`` files, so it also
-works while a run is going on (mutants not yet tried count as ``pending``).
+works while a run is going on (mutants not yet tried count as ``pending``). ``--pending MODULE`` prints the names
+of that module's mutants without a result, one a line: ``mutmut run NAME...`` tries exactly those, so a run of one
+module at a time can be stopped and resumed (docs/mutation-testing.md).
 """
 
 from __future__ import annotations
@@ -34,11 +36,26 @@ def module_counts(meta_path: Path) -> tuple[Counter, list[str]]:
     return counts, survivors
 
 
+def pending(meta_path: Path) -> list[str]:
+    """The mutants of one module that have no result yet."""
+    return sorted(name for name, code in _read_meta(meta_path)["exit_code_by_key"].items() if code is None)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mutants-dir", type=Path, default=Path("mutants"))
     parser.add_argument("--survivors", action="store_true", help="list the surviving mutants' names")
+    parser.add_argument("--pending", metavar="MODULE", help="print the names of MODULE's (livemap/map.py) mutants "
+                        "that have no result yet, one a line")
     args = parser.parse_args(argv)
+    if args.pending is not None:
+        meta = args.mutants_dir / f"{args.pending}.meta"
+        if not meta.is_file():
+            print(f"no mutants of {args.pending} under {args.mutants_dir}/ (is it in [tool.mutmut] only_mutate, and "
+                  "has `mutmut run` generated them?)", file=sys.stderr)
+            return 2
+        print("\n".join(pending(meta)))
+        return 0
     metas = sorted(args.mutants_dir.glob("**/*.py.meta"))
     if not metas:
         print(f"no mutmut results under {args.mutants_dir}/ (run `make mutation` first)", file=sys.stderr)
