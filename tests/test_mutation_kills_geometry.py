@@ -1,14 +1,16 @@
 """Exact expectations for livemap.geometry that its other tests leave open (mutation testing, issue 25): the
 intrinsics' checks at their boundaries, the OpenGL projection entry by entry, a box's corners, the robust depth
-window of a box outside the image, and the heading of a camera away from the origin."""
+window of a box outside the image, a camera's heading away from the origin, robust depth at the image's corner
+and on a large square, the surface angle of a near window, and the centre offset against the docstring's sum."""
 
 import math
 
 import numpy as np
 import pytest
 
-from livemap.geometry import (Intrinsics, box_corners_m, camera_ground_pose, camera_pose, gl_projection_matrix,
-                              point_to_box_distance_m, robust_depth_window)
+from livemap.geometry import (Intrinsics, box_corners_m, camera_ground_pose, camera_pose, centre_offset_m,
+                              gl_projection_matrix, point_to_box_distance_m, robust_depth, robust_depth_window,
+                              surface_angle_rad)
 
 
 def test_intrinsics_round_trip_through_a_dict_field_by_field():
@@ -95,3 +97,86 @@ def test_camera_ground_pose_heading_is_the_optical_axis_wherever_the_camera_is()
     (x_m, y_m), heading_rad = camera_ground_pose(pose)
     assert (x_m, y_m) == (30.0, -12.0)
     assert heading_rad == pytest.approx(0.7, abs=1e-12)
+
+
+def test_robust_depth_reads_the_first_row_and_column_and_depths_below_one_metre():
+    # Only pixel (0, 0) has a depth, 0.5 m: a box in the image's corner must find it (squares are clipped to
+    # the image at 0, and a valid depth is any depth > 0).
+    depth = np.zeros((8, 8))
+    depth[0, 0] = 0.5
+    assert robust_depth(depth, (0, 0, 1, 1), seed=0) == 0.5
+
+
+def test_robust_depth_takes_ten_squares_by_default():
+    depth = np.arange(1.0, 1.0 + 64 * 64).reshape(64, 64)  # every pixel a different depth
+    box = (8, 8, 55, 55)
+    assert robust_depth(depth, box, seed=4) == robust_depth(depth, box, seed=4, n_squares=10)
+    assert robust_depth(depth, box, seed=4) != robust_depth(depth, box, seed=4, n_squares=11)
+
+
+def test_robust_depth_square_value_is_the_lower_median_of_a_large_square():
+    # A 31 x 31 square (961 pixels) around the centre of a 124-pixel box: with spread 0.01 its first column is
+    # 61, 62 or 63, so every square holds the 29 x 29 block [63, 92) and 120 pixels of the constant 5 m around
+    # it. Its lower median is the block's 481st smallest depth whichever square is drawn.
+    rng = np.random.default_rng(11)
+    depth = np.full((160, 160), 5.0)
+    block = rng.permutation(np.linspace(1.0, 2.0, 29 * 29)).reshape(29, 29)
+    depth[63:92, 63:92] = block
+    expected = float(np.sort(block.ravel())[480])
+    for seed in range(5):
+        assert robust_depth(depth, (16, 16, 139, 139), seed, n_squares=1, square_px=31, spread=0.01) == expected
+
+
+def test_robust_depth_rejects_a_non_image_naming_its_shape():
+    with pytest.raises(ValueError) as exc:
+        robust_depth(np.zeros(3), (0, 0, 1, 1), seed=0)
+    assert str(exc.value) == "depth must be a 2-D image, got shape (3,)"
+
+
+def test_surface_angle_of_a_window_nearer_than_one_metre():
+    # A camera at the origin looking along +x; the window's thirds are single columns u = 10 and 12 on the
+    # row of the principal point (cx = 11, fx = 2): world points (d0, d0 / 2) and (d1, -d1 / 2).
+    intr = Intrinsics(fx=2.0, fy=2.0, cx=11.0, cy=5.0, width=30, height=11)
+    pose = camera_pose([0.0, 0.0, 0.0], 0.0)
+    # 0.5 m both: the surface is square to the ray
+    assert surface_angle_rad(np.array([[0.5, 7.0, 0.5]]), (10, 5), intr, pose) == pytest.approx(0.0, abs=1e-12)
+    # 0.5 m and 0.9 m: along (0.4, -0.7), ray to the midpoint (0.7, -0.1)
+    along, ray = np.array([0.4, -0.7]), np.array([0.7, -0.1])
+    expected = math.asin(abs(along @ ray) / (np.linalg.norm(along) * np.linalg.norm(ray)))
+    assert surface_angle_rad(np.array([[0.5, 7.0, 0.9]]), (10, 5), intr, pose) == pytest.approx(expected, abs=1e-12)
+
+
+def _centre_offset_by_hand(length_m, width_m, apparent_width_m):
+    """The docstring's weighted mean over the angles 0, 1, ..., 90 degrees (no surface angle)."""
+    total = weight_sum = 0.0
+    shown_all = [length_m * math.sin(math.radians(k)) + width_m * math.cos(math.radians(k)) for k in range(91)]
+    apparent = min(max(apparent_width_m, min(shown_all)), max(shown_all))
+    for k, shown in enumerate(shown_all):
+        phi = math.radians(k)
+        reach = width_m / 2 / math.sin(phi) if k else math.inf
+        reach = min(reach, length_m / 2 / math.cos(phi)) if k < 90 else reach
+        fraction = 0.08 if shown < apparent else 0.3
+        weight = math.exp(-0.5 * ((shown - apparent) / (fraction * (max(length_m, width_m) + 1e-6))) ** 2)
+        total, weight_sum = total + weight * reach, weight_sum + weight
+    return total / weight_sum
+
+
+@pytest.mark.parametrize("apparent_width_m", [1.8, 3.0, 4.0])
+def test_centre_offset_is_the_weighted_mean_over_one_degree_steps(apparent_width_m):
+    got = centre_offset_m(4.5, 1.8, apparent_width_m)
+    assert got == pytest.approx(_centre_offset_by_hand(4.5, 1.8, apparent_width_m), rel=1e-12)
+
+
+def test_centre_offset_clips_the_apparent_width_to_what_the_box_can_show():
+    # below the narrowest view (end-on, 1.8 m) and above the widest: the same as at the ends
+    assert centre_offset_m(4.5, 1.8, -5.0) == centre_offset_m(4.5, 1.8, 0.0) == centre_offset_m(4.5, 1.8, 1.8)
+    widest = centre_offset_m(4.5, 1.8, 100.0)
+    assert math.isfinite(widest) and widest == centre_offset_m(4.5, 1.8, 1e6)
+
+
+def test_centre_offset_raises_no_division_warning_at_the_end_on_and_side_on_angles():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert math.isfinite(centre_offset_m(4.5, 1.8, 3.0))
