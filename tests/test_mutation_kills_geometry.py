@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from livemap.geometry import (Intrinsics, box_corners_m, camera_ground_pose, camera_pose, centre_offset_m,
+from livemap.geometry import (Intrinsics, box_corners_m, camera_ground_pose, camera_pose, camera_to_pixel,
+                              camera_to_world, centre_offset_m, pixel_to_camera, world_to_camera,
                               gl_projection_matrix, point_to_box_distance_m, robust_depth, robust_depth_window,
                               surface_angle_rad)
 
@@ -180,3 +181,55 @@ def test_centre_offset_raises_no_division_warning_at_the_end_on_and_side_on_angl
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert math.isfinite(centre_offset_m(4.5, 1.8, 3.0))
+
+
+@pytest.mark.parametrize("box, expected", [
+    # 10 px wide (u1 - u0 + 1), 21 tall: square side round(10 / 4) = 2 (an 11-px box would give 3)
+    ((10, 10, 19, 30), (12, 16, 17, 24)),
+    ((10, 10, 30, 19), (16, 12, 24, 17)),  # the same across
+    ((0, 0, 1, 1), (0, 0, 2, 2)),  # a 2-px box: side 1, the smallest
+])
+def test_robust_depth_window_square_side_from_the_box_smaller_side(box, expected):
+    assert robust_depth_window(box, (100, 100)) == expected
+
+
+@pytest.mark.parametrize("box", [None, ("a", 0, 1, 1), (0, 0, 1)])
+def test_a_box_that_is_not_four_numbers_has_no_depth_and_an_empty_window(box):
+    assert robust_depth_window(box, (100, 100)) == (0, 0, 0, 0)
+    assert math.isnan(robust_depth(np.ones((10, 10)), box, seed=0))
+
+
+def test_camera_pose_is_a_4x4_matrix_with_the_position_as_given():
+    m = camera_pose(np.array([1, 2, 3], dtype=np.int32), 0.0)
+    expected = np.array([[0.0, 0.0, 1.0, 1.0], [0.0, -1.0, 0.0, 2.0], [1.0, 0.0, 0.0, 3.0], [0.0, 0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(m, expected, rtol=0, atol=1e-15)
+    assert m.dtype == np.float64
+
+
+def test_float32_inputs_give_float64_results():
+    u, v, d = (np.array(x, dtype=np.float32) for x in ([12.3, 7.1], [4.7, 9.9], [3.3, 17.7]))
+    intr = Intrinsics(fx=101.0, fy=99.0, cx=10.1, cy=5.3, width=20, height=12)
+    wide = pixel_to_camera(u.astype(np.float64), v.astype(np.float64), d.astype(np.float64), intr)
+    got = pixel_to_camera(u, v, d, intr)
+    assert got.dtype == np.float64 and np.array_equal(got, wide)
+    pose32 = camera_pose([5.0, -3.0, 1.2], 0.4, 0.05).astype(np.float32)
+    world = camera_to_world(got.astype(np.float32), pose32)
+    assert world.dtype == np.float64
+    assert np.array_equal(world, camera_to_world(got.astype(np.float32).astype(np.float64), pose32.astype(np.float64)))
+    back = world_to_camera(world.astype(np.float32), pose32)
+    assert back.dtype == np.float64
+    assert np.array_equal(back, world_to_camera(world.astype(np.float32).astype(np.float64),
+                                                pose32.astype(np.float64)))
+    pixel = camera_to_pixel(got.astype(np.float32), intr)
+    assert all(x.dtype == np.float64 for x in pixel)
+    assert all(np.array_equal(a, b) for a, b in zip(pixel, camera_to_pixel(got.astype(np.float32).astype(np.float64),
+                                                                          intr)))
+
+
+def test_camera_to_pixel_of_points_at_depth_zero_warns_nothing():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        u, v, z = camera_to_pixel([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], Intrinsics(2.0, 2.0, 1.0, 1.0, 3, 3))
+    assert (u[0], z.tolist()) == (math.inf, [0.0, 0.0]) and math.isnan(u[1]) and math.isnan(v[1])
