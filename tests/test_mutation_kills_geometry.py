@@ -233,3 +233,12 @@ def test_camera_to_pixel_of_points_at_depth_zero_warns_nothing():
         warnings.simplefilter("error")
         u, v, z = camera_to_pixel([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]], Intrinsics(2.0, 2.0, 1.0, 1.0, 3, 3))
     assert (u[0], z.tolist()) == (math.inf, [0.0, 0.0]) and math.isnan(u[1]) and math.isnan(v[1])
+
+
+def test_surface_angle_takes_the_medians_of_a_float32_window_in_float64():
+    # the left third's median of 1.0 and 1.5 + 2**-23 is 1.25 in float32 arithmetic, 1.25 + 2**-24 in float64
+    intr = Intrinsics(fx=2.0, fy=2.0, cx=11.0, cy=5.0, width=30, height=11)
+    pose = camera_pose([0.0, 0.0, 0.0], 0.0)
+    window = np.array([[1.0, 7.0, 0.9], [1.5 + 2.0 ** -23, 7.0, 0.7]], dtype=np.float32)
+    assert surface_angle_rad(window, (10, 5), intr, pose) == surface_angle_rad(window.astype(np.float64), (10, 5),
+                                                                                intr, pose)
