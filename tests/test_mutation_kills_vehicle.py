@@ -1,11 +1,21 @@
-"""Exact expectations for the vehicle's state machines (vehicle_agent.link, pacing, control, sync, ledger) that
-their own tests leave open (mutation testing, issue 25): boundaries in time, counters that count every event,
-not only the first."""
+"""Exact expectations for the vehicle's state machines (vehicle_agent.link, control, sync, ledger) that their own
+tests leave open (mutation testing, issue 25): boundaries in time, counters that count every event (not only the
+first), the log line of each transition, and what an observing chooser is shown."""
 
 from __future__ import annotations
 
 import collections
+import logging
 
+import numpy as np
+
+from livemap import wire
+from livemap.control import Decision
+from livemap.map import LocalMapReplica, Snapshot
+from tests.test_vehicle_ledger import MS, edge_record, make_ledger, never, result, upload
+from tests.test_vehicle_link import Recorder, make_client
+from tests.test_vehicle_sync import smsg, state, synced
+from vehicle_agent.ledger import RecordsFile
 from vehicle_agent.link import DOWN, SYNCING, UP, Link
 
 
@@ -32,3 +42,116 @@ def test_the_link_counts_every_time_it_goes_up_and_down():
         link.go_down()
         assert link.state == DOWN
     assert (counters["edge_up"], counters["edge_down"]) == (3, 3)
+
+
+# ------------------------------------------------------------------------------------------------ ledger
+
+
+def test_applied_frames_expire_one_nanosecond_past_the_timeout_and_each_is_counted():
+    ledger, records, counters = make_ledger()
+    for k in range(3):
+        upload(ledger, k, start_ms=0.0)
+        ledger.on_result(result(k, version=k + 1), 1000 * MS, never, 0)
+    ledger.expire(now_ns=3000 * MS, timeout_s=2.0)  # exactly 2 s old: kept
+    assert records == [] and counters["delta_missing"] == 0
+    ledger.expire(now_ns=3000 * MS + 1, timeout_s=2.0)
+    assert records == [edge_record(k, "applied") for k in range(3)] and counters["delta_missing"] == 3
+
+
+def test_a_snapshot_ends_a_missed_delta_only_for_the_epoch_the_result_named():
+    ledger, records, _ = make_ledger()
+    upload(ledger, 0, start_ms=0.0)
+    upload(ledger, 1, start_ms=0.0)
+    ledger.on_result(result(0, version=3, epoch="e1"), 30 * MS, never, 0)
+    ledger.on_result(result(1, version=3, epoch="e2"), 30 * MS, never, 0)
+    ledger.on_snapshot(arrival_ns=75 * MS, covers=lambda version, epoch: epoch == "e2" and version <= 3)
+    assert records == [edge_record(1, "applied", latency_ms=75.0)] and sorted(ledger.pending) == ["cav_0:0"]
+
+
+def test_records_file_makes_its_missing_folders(tmp_path):
+    path = tmp_path / "a" / "b" / "records.jsonl"
+    sink = RecordsFile(path)
+    sink({"frame_id": "cav_0:1", "status": "applied"})
+    sink.close()
+    assert path.read_text() == '{"frame_id": "cav_0:1", "status": "applied"}\n'
+
+
+# ------------------------------------------------------------------------------------------------ control
+
+
+class Observer(Recorder):
+    """A chooser that observes the map (like D-HEAD): records what it saw."""
+
+    def __init__(self):
+        super().__init__()
+        self.observed = []
+
+    def observe(self, states, t_s):
+        self.observed.append((list(states), t_s))
+
+
+def test_an_observing_chooser_sees_the_replica_states_at_the_frame_time_and_only_with_both():
+    replica = LocalMapReplica()
+    replica.load_snapshot(Snapshot(3, 0.5, (state(1, 1.0), state(2, 2.0)), {}))
+    chooser = Observer()
+    client, _ = make_client(chooser=chooser)
+    report = lambda: client.report(1, 0, None, None)  # noqa: E731
+    client.on_response(wire.ControlResponse(1, Decision(1, 4)), report, replica)  # no frame yet: no pose
+    assert chooser.observed == []
+    client.pose = (12.5, np.eye(4))
+    client.on_response(wire.ControlResponse(2, Decision(1, 4)), report)  # no replica
+    assert chooser.observed == []
+    client.on_response(wire.ControlResponse(3, Decision(1, 4)), report, replica)
+    assert chooser.observed == [([replica.states[1], replica.states[2]], 12.5)]
+    # a chooser that does not observe is only asked to choose, with the report
+    plain = Recorder()
+    client, _ = make_client(chooser=plain)
+    client.pose = (12.5, np.eye(4))
+    assert client.on_response(wire.ControlResponse(1, Decision(0, 2)), report, replica) == Decision(0, 2)
+    assert plain.asked == [(client.report(1, 0, None, None), Decision(0, 2))]
+
+
+def test_a_changed_decision_is_logged_and_every_stale_response_counted(caplog):
+    caplog.set_level(logging.INFO, logger="livemap.vehicle")
+    client, counters = make_client()
+    report = lambda: client.report(1, 0, None, None)  # noqa: E731
+    client.on_response(wire.ControlResponse(5, Decision(0, 4)), report)
+    assert caplog.messages == ["control plane: x=0 y=4 (was x=1 y=3)"]
+    for seq in (1, 2, 4):
+        assert client.on_response(wire.ControlResponse(seq, Decision(1, 1)), report) is None
+    assert counters["control_stale"] == 3 and (client.x, client.y) == (0, 4)
+
+
+# ------------------------------------------------------------------------------------------------ sync
+
+
+def test_each_resynchronisation_is_logged_and_counted(caplog):
+    caplog.set_level(logging.INFO, logger="livemap.vehicle")
+    sync, counters = synced("e1", version=4)
+    assert sync.on_edge_epoch("e2") == wire.SnapshotRequest("cav_0", 2)
+    sync.on_snapshot(smsg(1, "e2", state(1, 1.0), seq=2), 10)
+    assert sync.on_edge_epoch("e3") == wire.SnapshotRequest("cav_0", 3)
+    assert counters["epoch_changes"] == 2
+    assert caplog.messages == ["edge epoch e2 (replica has e1): resynchronising",
+                               "edge epoch e3 (replica has e2): resynchronising"]
+
+
+def test_each_heartbeat_gap_is_logged_and_counted(caplog):
+    caplog.set_level(logging.INFO, logger="livemap.vehicle")
+    sync, counters = synced("e1", version=4)
+    hb = lambda v: wire.Heartbeat(1, epoch="e1", version=v)  # noqa: E731
+    for k, behind in enumerate((6, 9)):
+        assert sync.on_heartbeat(hb(behind), up=True) is None
+        assert sync.on_heartbeat(hb(behind), up=True) == wire.SnapshotRequest("cav_0", 2 + k)
+        sync.on_snapshot(smsg(3, "e1", state(1, 1.0), seq=2 + k), 10 + k)  # an older map: still behind
+    assert counters["gaps"] == 2
+    assert caplog.messages == ["replica at 4, the edge was at 6 a heartbeat ago: snapshot requested",
+                               "replica at 3, the edge was at 9 a heartbeat ago: snapshot requested"]
+
+
+def test_no_heartbeat_check_while_a_snapshot_is_awaited():
+    sync, counters = synced("e1", version=4)
+    sync.request()
+    hb = wire.Heartbeat(1, epoch="e1", version=9)
+    assert sync.on_heartbeat(hb, up=True) is None and sync.edge_version_heard is None
+    assert sync.on_heartbeat(hb, up=True) is None and counters["gaps"] == 0
