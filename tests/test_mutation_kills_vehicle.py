@@ -15,7 +15,7 @@ from livemap.map import LocalMapReplica, Snapshot
 from tests.test_vehicle_ledger import MS, edge_record, make_ledger, never, result, upload
 from tests.test_vehicle_link import Recorder, make_client
 from tests.test_vehicle_sync import smsg, state, synced
-from vehicle_agent.ledger import RecordsFile
+from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, SYNCING, UP, Link
 
 
@@ -155,3 +155,12 @@ def test_no_heartbeat_check_while_a_snapshot_is_awaited():
     hb = wire.Heartbeat(1, epoch="e1", version=9)
     assert sync.on_heartbeat(hb, up=True) is None and sync.edge_version_heard is None
     assert sync.on_heartbeat(hb, up=True) is None and counters["gaps"] == 0
+
+
+def test_summary_line_with_every_fate_non_zero_and_no_other_counter():
+    counters = {"frames": 9, "mode_edge": 5, "mode_local": 3, "skipped": 1, "applied": 2, "dropped": 2, "lost": 1,
+                "local": 3, "uploaded_bytes": 999_500}
+    line = summary("livemap-vehicle", "cav_0", counters, {"edge": [10.0, 20.0], "local": [4.0, 6.0, 8.0]})
+    assert line == ("livemap-vehicle cav_0: 9 frames (edge 5, local 3, skipped 1); applied 2, dropped 2, lost 1; "
+                    "latency edge p50 15.0 ms p95 19.5 ms (n=2), local p50 6.0 ms p95 7.8 ms (n=3); "
+                    "uploaded 999.5 kB")
