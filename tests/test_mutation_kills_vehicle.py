@@ -164,3 +164,10 @@ def test_summary_line_with_every_fate_non_zero_and_no_other_counter():
     assert line == ("livemap-vehicle cav_0: 9 frames (edge 5, local 3, skipped 1); applied 2, dropped 2, lost 1; "
                     "latency edge p50 15.0 ms p95 19.5 ms (n=2), local p50 6.0 ms p95 7.8 ms (n=3); "
                     "uploaded 999.5 kB")
+
+
+def test_the_first_control_response_applies_even_with_seq_0():
+    client, counters = make_client()
+    report = lambda: client.report(0, 0, None, None)  # noqa: E731
+    assert client.on_response(wire.ControlResponse(0, Decision(1, 4)), report) == Decision(1, 4)
+    assert (client.seq_applied, counters["control_stale"]) == (0, 0)
