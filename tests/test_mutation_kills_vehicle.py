@@ -171,3 +171,10 @@ def test_the_first_control_response_applies_even_with_seq_0():
     report = lambda: client.report(0, 0, None, None)  # noqa: E731
     assert client.on_response(wire.ControlResponse(0, Decision(1, 4)), report) == Decision(1, 4)
     assert (client.seq_applied, counters["control_stale"]) == (0, 0)
+
+
+def test_a_snapshot_loaded_at_the_very_start_of_a_frame_does_not_end_its_latency():
+    ledger, records, _ = make_ledger()
+    upload(ledger, 0, start_ms=100.0)
+    ledger.on_result(result(0, version=2), 130 * MS, lambda version, epoch: True, loaded_ns=100 * MS)
+    assert records == [edge_record(0, "applied", latency_ms=30.0)]  # to the result, not 0 ms to the snapshot
