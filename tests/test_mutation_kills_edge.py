@@ -1,6 +1,7 @@
 """Exact expectations for the edge's state machines (edge_server.frames, edge_server.owner) that their own tests
 leave open (mutation testing, issue 25): the log line of each kind of drop, of a stray outcome and of the
-shutdown."""
+shutdown; a y = 4 frame on the owner's own stages; a pipeline error there; the stats' queue length and map; the
+map's settings and latent size."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ from edge_server.frames import FrameQueue, WorkerOutcome
 from edge_server.owner import MapOwner
 from edge_server.stats import Stats
 from livemap import wire
-from livemap.config import EdgeConfig
+from livemap.config import EdgeConfig, MapConfig
+from livemap.map import FEATURE_LATENT, LocalMapReplica
+from livemap.pipeline import DataPlane, Extraction, PipelineError
 from tests.test_edge_queue import FakeWorkers, receive
-from tests.test_edge_replay import EPOCH, SCRIPT, ScriptedWorkers, fixed_plane, replay, upload
+from tests.test_edge_replay import EPOCH, SCRIPT, ScriptedWorkers, fixed_plane, replay, summary, upload
+from tests.test_edge_server import make_frame
 
 
 def test_the_replay_logs_each_drop_reason_once_and_the_shutdown(caplog):
@@ -57,3 +61,67 @@ def test_a_stray_outcome_is_logged_with_its_frame_and_reason(caplog):
                                                "(stage_error)"),
         ("livemap.edge.frames", logging.ERROR, "outcome for frame 1, which is not waiting for one; ignored "
                                                "(deadline)")]
+
+
+def drive(owner: MapOwner, events, workers) -> list:
+    out = []
+    for t_s, identity, inter in events:
+        out += owner.upload(identity, identity.decode(), wire.decode(wire.encode(wire.Upload(int(t_s * 10), inter))),
+                            t_s)
+        out += owner.step(t_s, workers)
+    return out
+
+
+def test_a_y4_frame_on_the_owners_stages_applies_its_proposals_and_the_stats_follow():
+    stats = Stats(EPOCH, now_s=0.0)
+    owner = MapOwner(EdgeConfig(queue_size=3, deadline_s=0.5), fixed_plane(), EPOCH, stats)
+    workers = ScriptedWorkers(fixed_plane(), owner)
+    drive(owner, [(0.0, b"v0", fixed_plane().vehicle_stages(make_frame(1), 3))], workers)
+    replica = LocalMapReplica()
+    replica.load_snapshot(owner.live.snapshot())  # the vehicle's replica at version 1
+    inter = fixed_plane().vehicle_stages(make_frame(2, vehicle="v1"), 4, replica)
+    assert inter.header["proposals_version"] == 1
+    out = drive(owner, [(0.1, b"v1", inter)], workers)
+    assert [summary(r) for r in out] == [("delta", 2, ("v1:2",)), ("result", "v1", "v1:2", 1, "applied", None, 2)]
+    assert out[0].latent_dim == 0 and [s.id for s in out[0].delta.changed] == [1]  # the proposal: object 1
+    s = stats.as_dict(now_s=1.0)
+    assert s["map"] == {"version": 2, "objects": 1, "epoch": EPOCH,
+                        "counters": {"frames_applied": 2, "objects_created": 1, "objects_expired": 0,
+                                     "proposals_accepted": 1, "proposals_rematched": 0}}
+    assert (s["counters"], s["queue_length"]) == ({"deltas_published": 2}, 0)
+
+
+def test_the_queue_length_in_the_stats_after_each_upload_step_and_shutdown():
+    stats = Stats(EPOCH, now_s=0.0)
+    owner = MapOwner(EdgeConfig(queue_size=4, deadline_s=5.0), fixed_plane(), EPOCH, stats)
+    workers = FakeWorkers(capacity=0)  # every worker busy: y = 1 frames wait in the FIFO
+    for k in range(3):
+        inter = fixed_plane().vehicle_stages(make_frame(k), 1)
+        owner.upload(b"v0", "v0", wire.decode(wire.encode(wire.Upload(k, inter))), 0.0)
+        assert stats.queue_length == k + 1
+        owner.step(0.0, workers)
+        assert stats.queue_length == k + 1
+    owner.shutdown()
+    assert stats.queue_length == 0
+
+
+def test_a_pipeline_error_in_the_owners_stages_drops_the_frame_with_its_reason():
+    plane = fixed_plane()
+
+    def malformed(inter):
+        raise PipelineError("bad_positions", "positions are not (N, 3)")
+
+    plane.edge_stages = malformed
+    owner = MapOwner(EdgeConfig(), plane, EPOCH, Stats(EPOCH, now_s=0.0))
+    out = drive(owner, [(0.0, b"v0", fixed_plane().vehicle_stages(make_frame(1), 3))], ScriptedWorkers(plane, owner))
+    assert [summary(r) for r in out] == [("result", "v0", "v0:1", 0, "dropped", "bad_positions", 0)]
+
+
+def test_the_owners_map_uses_the_configured_map_settings_and_the_planes_latent_size():
+    config = EdgeConfig(map=MapConfig(ttl_s=2.5, report_coast_s=0.5))
+    owner = MapOwner(config, fixed_plane(), EPOCH, Stats(EPOCH, now_s=0.0))
+    assert owner.live.config == config.map and owner.live.config.ttl_s == 2.5
+    encoder = type("Encoder", (), {"latent_dim": 2, "extract": lambda self, crops: None})()
+    latent = MapOwner(EdgeConfig(), DataPlane(lambda acq: None, Extraction.vae(encoder)), EPOCH,
+                      Stats(EPOCH, now_s=0.0))
+    assert (latent.live.store.feature_kind, latent.live.store.latent_dim) == (FEATURE_LATENT, 2)

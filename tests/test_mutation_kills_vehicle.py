@@ -178,3 +178,8 @@ def test_a_snapshot_loaded_at_the_very_start_of_a_frame_does_not_end_its_latency
     upload(ledger, 0, start_ms=100.0)
     ledger.on_result(result(0, version=2), 130 * MS, lambda version, epoch: True, loaded_ns=100 * MS)
     assert records == [edge_record(0, "applied", latency_ms=30.0)]  # to the result, not 0 ms to the snapshot
+
+
+def test_a_new_ledger_has_no_last_partition():
+    ledger, _, _ = make_ledger()
+    assert ledger.y_last is None and ledger.latency_ms_last is None
