@@ -14,7 +14,7 @@ from livemap.control import Decision
 from livemap.map import LocalMapReplica, Snapshot
 from tests.test_vehicle_ledger import MS, edge_record, make_ledger, never, result, upload
 from tests.test_vehicle_link import Recorder, make_client
-from tests.test_vehicle_sync import smsg, state, synced
+from tests.test_vehicle_sync import dmsg, smsg, state, synced
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, SYNCING, UP, Link
 
@@ -183,3 +183,27 @@ def test_a_snapshot_loaded_at_the_very_start_of_a_frame_does_not_end_its_latency
 def test_a_new_ledger_has_no_last_partition():
     ledger, _, _ = make_ledger()
     assert ledger.y_last is None and ledger.latency_ms_last is None
+
+
+def test_each_delta_of_a_new_epoch_and_each_gap_is_logged_and_counted(caplog):
+    caplog.set_level(logging.INFO, logger="livemap.vehicle")
+    sync, counters = synced("e1", version=4)
+    assert sync.on_delta(dmsg(7, "e1")) == wire.SnapshotRequest("cav_0", 2)  # 5 and 6 missing
+    sync.on_snapshot(smsg(7, "e1", state(1, 1.0), seq=2), 10)
+    assert sync.on_delta(dmsg(9, "e1")) == wire.SnapshotRequest("cav_0", 3)  # 8 missing
+    sync.on_snapshot(smsg(9, "e1", state(1, 1.0), seq=3), 11)
+    assert sync.on_delta(dmsg(1, "e2")) == wire.SnapshotRequest("cav_0", 4)
+    sync.on_snapshot(smsg(1, "e2", state(1, 1.0), seq=4), 12)
+    assert sync.on_delta(dmsg(1, "e3")) == wire.SnapshotRequest("cav_0", 5)
+    assert (counters["gaps"], counters["epoch_changes"]) == (2, 2)
+    assert caplog.messages == ["gap in the deltas (replica at 4, delta 7): snapshot requested",
+                               "gap in the deltas (replica at 7, delta 9): snapshot requested",
+                               "delta of edge epoch e2 (replica has e1): resynchronising",
+                               "delta of edge epoch e3 (replica has e2): resynchronising"]
+
+
+def test_every_unrequested_snapshot_is_counted():
+    sync, counters = synced("e1", version=4)
+    for version in (5, 6, 7):
+        assert sync.on_snapshot(smsg(version, "e1", state(9, 9.0)), version) == (False, None)
+    assert counters["snapshots_unrequested"] == 3 and sync.replica.version == 4
