@@ -14,9 +14,10 @@ from livemap.control import Decision
 from livemap.map import LocalMapReplica, Snapshot
 from tests.test_vehicle_ledger import MS, edge_record, make_ledger, never, result, upload
 from tests.test_vehicle_link import Recorder, make_client
-from tests.test_vehicle_sync import dmsg, smsg, state, synced
+from tests.test_vehicle_sync import dmsg, make_sync, smsg, state, synced
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, SYNCING, UP, Link
+from vehicle_agent.sync import ReplicaSync
 
 
 def make_link(now_s: float = 100.0) -> tuple[Link, collections.Counter]:
@@ -207,3 +208,26 @@ def test_every_unrequested_snapshot_is_counted():
     for version in (5, 6, 7):
         assert sync.on_snapshot(smsg(version, "e1", state(9, 9.0)), version) == (False, None)
     assert counters["snapshots_unrequested"] == 3 and sync.replica.version == 4
+
+
+def test_a_fresh_sync_awaits_nothing_and_a_first_delta_asks_for_a_snapshot():
+    sync, counters = make_sync()
+    assert (sync.pending, sync.loaded_ns, sync.epoch) == (False, 0, None)
+    assert sync.on_delta(dmsg(1, "e1")) == wire.SnapshotRequest("cav_0", 1) and counters["epoch_changes"] == 1
+
+
+def test_a_request_not_yet_sent_is_due_again_at_once():
+    sync, _ = make_sync()
+    sync.request()
+    assert sync.retry_due(0.5) == wire.SnapshotRequest("cav_0", 2)
+
+
+def test_the_buffer_keeps_only_the_newest_max_buffered_deltas():
+    sync = ReplicaSync(LocalMapReplica(), "cav_0", edge_timeout_s=1.0, counters=collections.Counter(),
+                       max_buffered=3)
+    sync.request()
+    for version in range(1, 6):
+        assert sync.on_delta(dmsg(version, "e1")) is None
+    assert [d.version for _, d in sync.buffered] == [3, 4, 5]
+    # the snapshot at 1: 2 fell out of the buffer, so the deltas after it have a gap
+    assert sync.on_snapshot(smsg(1, "e1", state(1, 1.0)), 5) == (True, wire.SnapshotRequest("cav_0", 2))
