@@ -125,3 +125,16 @@ def test_the_owners_map_uses_the_configured_map_settings_and_the_planes_latent_s
     latent = MapOwner(EdgeConfig(), DataPlane(lambda acq: None, Extraction.vae(encoder)), EPOCH,
                       Stats(EPOCH, now_s=0.0))
     assert (latent.live.store.feature_kind, latent.live.store.latent_dim) == (FEATURE_LATENT, 2)
+
+
+def test_after_shutdown_the_queue_answers_a_new_frame_in_its_turn():
+    q, w = FrameQueue(queue_size=4, deadline_s=1.0), FakeWorkers(capacity=3)
+    receive(q, 1, 0.0)
+    receive(q, 1, 0.0)
+    q.dispatch(0.0, w)
+    assert [a.reason for a in q.shutdown()] == ["shutdown", "shutdown"]
+    receive(q, 1, 0.1)  # arrival number 3: the numbers go on
+    q.dispatch(0.1, w)
+    w.done(q, 3)
+    assert [(a.frame.seq, a.reason) for a in q.ready()] == [(3, None)]
+    assert (q.received, q.answered, len(q)) == (3, 3, 0)
