@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 
-from edge_server.frames import FrameQueue, WorkerOutcome
+from edge_server.frames import FrameQueue, Pending, WorkerOutcome
 from edge_server.owner import MapOwner
 from edge_server.stats import Stats
 from livemap import wire
@@ -138,3 +138,14 @@ def test_after_shutdown_the_queue_answers_a_new_frame_in_its_turn():
     w.done(q, 3)
     assert [(a.frame.seq, a.reason) for a in q.ready()] == [(3, None)]
     assert (q.received, q.answered, len(q)) == (3, 3, 0)
+
+
+def test_a_refused_frame_and_a_deadline_drop_keep_their_fields_and_release_the_intermediate():
+    q, w = FrameQueue(queue_size=1, deadline_s=0.5), FakeWorkers(capacity=0)
+    assert receive(q, 2, 0.0) is None
+    refused = receive(q, 4, 0.25)
+    assert refused.reason == "queue_full"
+    assert refused.frame == Pending(0, b"v0", "v0", "f2", 2, 4, 0.25, None)
+    q.dispatch(1.0, w)
+    [dropped] = q.ready()
+    assert dropped.reason == "deadline" and dropped.frame == Pending(1, b"v0", "v0", "f1", 1, 2, 0.0, None)
