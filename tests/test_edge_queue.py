@@ -72,7 +72,7 @@ def test_a_frame_older_than_the_deadline_at_the_head_is_dropped_without_reaching
     q.dispatch(1.0, w)  # ages 1.0 and 0.75 > 0.5: dropped; frame 4's age is exactly the deadline: kept
     assert [s for s, _, _ in w.submitted] == [1, 4]
     assert fates(q.ready()) == [(1, "f1", None), (2, "f2", "deadline"), (3, "f3", "deadline")]
-    assert [p.seq for p in q.fifo] == [5] and q.fifo[0].inter is not None
+    assert [p.seq for p in q.fifo] == [5] and q.fifo[0].inter == inter(1)  # still held: not handed out
 
 
 def test_an_owner_frame_waits_behind_a_blocked_head_and_is_dropped_by_the_deadline_too():
@@ -106,7 +106,7 @@ def test_frames_without_a_worker_stage_go_to_the_owner_and_still_wait_their_turn
     for y in (1, 3, 1, 4, 0):
         receive(q, y, 0.0)
     owner = q.dispatch(0.0, w)
-    assert [p.seq for p in owner] == [2, 4] and all(p.inter is not None for p in owner)  # y = 3 and y = 4
+    assert [p.seq for p in owner] == [2, 4] and [p.inter for p in owner] == [inter(3), inter(4)]
     assert [s for s, _, _ in w.submitted] == [1, 3] and [p.seq for p in q.fifo] == [5]
     for p in owner:  # the owner runs its stages at once, long before the workers answer
         assert q.finish(p.seq, WorkerOutcome(p.seq, None))

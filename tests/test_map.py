@@ -144,7 +144,8 @@ def test_latent_features_separate_neighbours():
     # Positions swapped closer to the other: appearance decides.
     d1 = live.apply(obs(0.1, [[0.75, 0, 1], [0.05, 0, 1]], features=np.stack([red, blue])))
     assert [s.id for s in d1.changed] == [a, b]
-    assert d1.changed[0].new_feature is not None
+    # each object stored the latent of the detection it was matched to
+    assert [s.new_feature.tolist() for s in d1.changed] == [red.tolist(), blue.tolist()]
 
 
 @settings(max_examples=25, deadline=None)

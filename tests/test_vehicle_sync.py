@@ -222,7 +222,7 @@ def test_after_a_gap_the_replica_is_the_edge_map():
     assert_replica_is_the_edge_map(sync.replica, edge)
     edge.frame(6)  # lost on the way
     request = sync.on_delta(edge.frame(7))
-    assert request is not None and counters["gaps"] == 1
+    assert request == wire.SnapshotRequest("cav_0", 2) and counters["gaps"] == 1
     sync.on_delta(edge.frame(8))  # arrives before the snapshot, which is taken after 9
     edge_9 = edge.frame(9)
     snapshot = edge.snapshot(request)
@@ -254,7 +254,7 @@ def test_after_an_edge_restart_the_replica_is_the_new_edge_map():
     for k in range(6, 8):
         new.frame(k)  # deltas of the new edge this vehicle missed
     request = sync.on_delta(new.frame(8))
-    assert request is not None and counters["epoch_changes"] == 1
+    assert request == wire.SnapshotRequest("cav_0", 2) and counters["epoch_changes"] == 1
     sync.on_delta(old.frame(6))  # a straggler of the old edge
     snapshot = new.snapshot(request)
     sync.on_delta(new.frame(9))
