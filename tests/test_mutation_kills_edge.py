@@ -149,3 +149,14 @@ def test_a_refused_frame_and_a_deadline_drop_keep_their_fields_and_release_the_i
     q.dispatch(1.0, w)
     [dropped] = q.ready()
     assert dropped.reason == "deadline" and dropped.frame == Pending(1, b"v0", "v0", "f1", 1, 2, 0.0, None)
+
+
+def test_a_queue_full_drop_is_logged_once_where_it_happens(caplog):
+    caplog.set_level(logging.INFO, logger="livemap.edge")
+    stats = Stats(EPOCH, now_s=0.0)
+    owner = MapOwner(EdgeConfig(queue_size=1), fixed_plane(), EPOCH, stats)
+    owner.limiter.every_s = 0.0  # every line logged: a second line for the same drop would show
+    for k in (1, 2):
+        inter = fixed_plane().vehicle_stages(make_frame(k), 1)
+        owner.upload(b"v0", "v0", wire.decode(wire.encode(wire.Upload(k, inter))), 0.0)
+    assert caplog.messages == ["queue full (1): frame v0:2 dropped"]

@@ -242,3 +242,18 @@ def test_surface_angle_takes_the_medians_of_a_float32_window_in_float64():
     window = np.array([[1.0, 7.0, 0.9], [1.5 + 2.0 ** -23, 7.0, 0.7]], dtype=np.float32)
     assert surface_angle_rad(window, (10, 5), intr, pose) == surface_angle_rad(window.astype(np.float64), (10, 5),
                                                                                 intr, pose)
+
+
+def test_robust_depth_of_a_fixed_large_square_is_its_exact_lower_median():
+    # A 125-pixel box reaching past the image's top-left corner: its 31 x 31 squares all clip to the image's first
+    # 31 rows and columns, so every draw reads the same 961 random depths; the value is their 481st smallest.
+    depth = np.random.default_rng(7).uniform(1.0, 2.0, (40, 40))
+    expected = float(np.sort(depth[:31, :31].ravel())[480])
+    for seed in range(3):
+        assert robust_depth(depth, (-100, -100, 24, 24), seed, n_squares=1, square_px=31) == expected
+
+
+def test_robust_depth_reads_the_last_row_of_the_image():
+    depth = np.zeros((8, 8))
+    depth[7, :] = 0.5  # only the last row has a depth: a 2-pixel box on rows 6..7 must reach it
+    assert robust_depth(depth, (3, 6, 4, 7), seed=0) == 0.5
