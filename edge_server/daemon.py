@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import secrets
 import shutil
 import signal
@@ -37,12 +38,12 @@ from zmq.utils.monitor import recv_monitor_message
 
 from edge_server.control import ControlPlane
 from edge_server.notify import Notifier
-from edge_server.owner import MapOwner, Outgoing, Reply
+from edge_server.owner import MapOwner, Outgoing, Reply, upload_limits
+from edge_server.snapshots import SnapshotServer
 from edge_server.stats import LogLimiter, Stats
 from edge_server.stats_http import StatsServer, parse_host_port
 from edge_server.workers import WorkerPool
 from livemap import wire
-from livemap.codec import DEFAULT_LIMITS
 from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
 from livemap.control import build_policy
 from livemap.limits import is_vehicle_id
@@ -74,7 +75,8 @@ class EdgeDaemon:
         self.kind, self.latent_dim = self.owner.kind, self.owner.latent_dim
         self.control = ControlPlane(build_policy(config.control.policy), config.control.interval_s,
                                     config.vehicle_timeout_s)
-        self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
+        self.limits = upload_limits(config)  # what an upload may decompress to (the workers accept more)
+        self.snapshot_server = SnapshotServer(config.limits, self.latent_dim, self.epoch)
         self.log_level = log_level
         self.stop_requested = False  # set by SIGTERM/SIGINT; the loop ends at its next turn
         self.limiter = LogLimiter(log)
@@ -111,7 +113,7 @@ class EdgeDaemon:
         self.deltas = self._socket(zmq.PUB, ep.deltas, receiving=False)
         self.snapshots = self._socket(zmq.ROUTER, ep.snapshots)
         self.monitor = self.upload.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
-        self._tmpdir = tempfile.mkdtemp(prefix="livemap-edge-")
+        self._tmpdir = worker_folder()
         self.pool = WorkerPool(self.ctx, f"ipc://{self._tmpdir}/workers", self.config.workers,
                                self.config.data_plane.model_dump_json(), self.owner.worker_done, self.stats,
                                stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level)
@@ -198,7 +200,7 @@ class EdgeDaemon:
                 self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
 
     def reject(self, identity: bytes, exc: wire.WireError) -> None:
-        self.stats.rejected(exc.reason)
+        self.stats.rejected(exc.reason, identity.decode("ascii", "replace"))
         self.limiter.warning(f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64], exc)
 
     def _vehicle_id(self, identity: bytes) -> str:
@@ -221,7 +223,7 @@ class EdgeDaemon:
             self._reject_upload(identity, exc)
             raise
         if isinstance(msg, wire.Upload):
-            self.handle_upload(identity, vehicle_id, msg, now)
+            self.handle_upload(identity, vehicle_id, msg, now, body)
         elif isinstance(msg, wire.ControlRequest):
             self.handle_control(identity, vehicle_id, msg, now)
         else:
@@ -238,11 +240,13 @@ class EdgeDaemon:
         if isinstance(frame_id, str) and len(frame_id) <= 256 and type(seq) is int and seq >= 0:
             self._send_result(identity, frame_id, seq, "rejected", exc.reason)
 
-    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float) -> None:
+    def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float,
+                      body: list[bytes] | None = None) -> None:
         if msg.vehicle_id != vehicle_id:
             self._send_result(identity, msg.frame_id, msg.seq, "rejected", "identity_mismatch")
             raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
-        self.send(self.owner.upload(identity, vehicle_id, msg, now))
+        # The queue holds the message as it arrived (compressed); what it decompressed to is let go here.
+        self.send(self.owner.upload(identity, vehicle_id, msg, now, body, time.time()))
 
     def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
         if msg.vehicle_id != vehicle_id:
@@ -265,9 +269,11 @@ class EdgeDaemon:
                 if size > self.config.max_message_bytes:
                     raise wire.WireError("oversized", f"{size} bytes")
                 msg = wire.decode(body, self.limits, expect=(wire.SnapshotRequest,))
+                # A cached copy per map version, one per requester per snapshot_min_interval_s.
+                messages = self.snapshot_server.serve(identity, msg.seq, self.live, time.monotonic())
                 self.stats.count("snapshots_served")
-                snapshot = wire.SnapshotMessage(self.live.snapshot(), self.latent_dim, self.epoch, msg.seq)
-                self.reply(identity, wire.encode(snapshot), sock=self.snapshots)
+                for frames in messages:
+                    self.reply(identity, frames, sock=self.snapshots)
             except wire.WireError as exc:
                 self.reject(identity, exc)
             except Exception as exc:  # noqa: BLE001 -- no message may crash the edge
@@ -312,6 +318,9 @@ class EdgeDaemon:
             for vid, v in self.stats.expire_vehicles(now, self.config.vehicle_timeout_s):
                 log.info("vehicle %s silent for %.0f s: gone (%d frames, %d applied, %d dropped)", vid,
                          now - v.last_seen_s, v.frames, v.applied, v.dropped)
+            for vid in self.stats.forget_vehicles(now, self.config.limits.stats_forget_s):
+                self.owner.forget(vid)
+            self.snapshot_server.prune(now)
 
     # -------------------------------------------------------------------------------- shut down
 
@@ -345,6 +354,34 @@ class EdgeDaemon:
 
 
 # ------------------------------------------------------------------------------------------ main
+
+
+def worker_folder() -> str:
+    """Where the workers' ipc:// socket lives: ``$RUNTIME_DIRECTORY/workers`` under systemd (emptied at start, so
+    a SIGKILLed edge's leftovers go), else a fresh temporary folder named by this process's id, after removing
+    those of edges that are no longer running."""
+    runtime = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    if runtime:
+        folder = os.path.join(runtime, "workers")
+        shutil.rmtree(folder, ignore_errors=True)
+        os.makedirs(folder, mode=0o700)
+        return folder
+    base = tempfile.gettempdir()
+    for name in os.listdir(base):
+        parts = name.split("-")
+        if name.startswith("livemap-edge-") and len(parts) >= 4 and parts[2].isdigit() and not _alive(int(parts[2])):
+            shutil.rmtree(os.path.join(base, name), ignore_errors=True)
+    return tempfile.mkdtemp(prefix=f"livemap-edge-{os.getpid()}-")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -5,6 +5,12 @@ and ``DeltaMessage`` broadcasts out, in arrival order.
 no worker needs: ``partition(y).edge_plane_stages`` empty). The daemon decodes and validates messages, calls
 ``upload`` / ``worker_done`` / ``step`` / ``shutdown`` with the time, and sends what they return: a ``Reply``
 (to one vehicle's connection) or a ``wire.DeltaMessage`` (to every vehicle).
+
+On receipt (docs/design.md, "Hardening"): a vehicle over its rate (``limits.vehicle_max_fps``, a token bucket of
+``vehicle_burst_frames``) is answered ``rate_limited``; a frame older than the deadline when it arrives (its send
+time, ``Upload.sent_unix_s``, against the edge's wall clock) is answered ``stale``; the rest wait in the queue as
+they arrived, compressed, with the deadline counted from their sending. Before the map: ``Plausibility``, each
+rejection counted by reason and vehicle, and each rejected object lowers its vehicle's trust.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ import numpy as np
 
 from edge_server.counters import plane_counters
 from edge_server.frames import Answer, FrameQueue, Pending, WorkerOutcome, Workers
+from edge_server.plausibility import Plausibility
 from edge_server.stats import LogLimiter, Stats
 from livemap import wire
+from livemap.codec import Limits
 from livemap.config import EdgeConfig
 from livemap.map import FEATURE_LATENT, LiveMap
 from livemap.pipeline import DataPlane, PipelineError
@@ -37,12 +45,32 @@ class Reply:
 Outgoing = Reply | wire.DeltaMessage
 
 
+def upload_limits(config: EdgeConfig) -> Limits:
+    """What an upload may decompress to (the owner checks with these; its workers decode what passed)."""
+    total = config.limits.max_decompressed_bytes
+    return Limits(max_array_bytes=min(Limits.max_array_bytes, total), max_total_bytes=total)
+
+
+def pose_of(msg: wire.Upload) -> tuple[float, float, float] | None:
+    """Where the frame was taken: the upload's pose, or the camera pose it ships (y = 0, 1)."""
+    if msg.pose_m is not None:
+        return msg.pose_m
+    cam = msg.intermediate.arrays.get("cam_to_world")
+    return None if cam is None else tuple(float(v) for v in cam[:3, 3])
+
+
 class MapOwner:
     def __init__(self, config: EdgeConfig, plane: DataPlane, epoch: str, stats: Stats):
+        self.config = config
         self.plane = plane
         self.kind, self.latent_dim = plane.extraction.kind, int(plane.extraction.latent_dim)
         self.live = LiveMap(config.map, self.kind, self.latent_dim)
-        self.queue = FrameQueue(config.queue_size, config.deadline_s)
+        lim = config.limits
+        self.queue = FrameQueue(config.queue_size, config.deadline_s, lim.max_queue_bytes, lim.vehicle_queue_share,
+                                lim.worker_timeout_s)
+        self.limits = upload_limits(config)
+        self.plausibility = Plausibility(config.plausibility)
+        self.buckets: dict[str, tuple[float, float]] = {}  # vehicle -> (tokens, when) for vehicle_max_fps
         self.epoch = epoch
         self.stats = stats
         self.limiter = LogLimiter(log)
@@ -51,16 +79,45 @@ class MapOwner:
     def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
         return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch))
 
-    def upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float) -> list[Outgoing]:
-        """A valid upload from ``vehicle_id`` (its connection checked): queued, or answered at once."""
+    def _within_rate(self, vehicle_id: str, now: float) -> bool:
+        lim = self.config.limits
+        tokens, then = self.buckets.get(vehicle_id, (float(lim.vehicle_burst_frames), now))
+        tokens = min(float(lim.vehicle_burst_frames), tokens + (now - then) * lim.vehicle_max_fps)
+        ok = tokens >= 1.0
+        self.buckets[vehicle_id] = (tokens - 1.0 if ok else tokens, now)
+        return ok
+
+    def upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float,
+               frames: list[bytes] | None = None, now_unix: float | None = None) -> list[Outgoing]:
+        """A valid upload from ``vehicle_id`` (its connection checked): queued, or answered at once. ``frames``: the
+        message as it arrived, what the queue holds (None: encoded again, uncompressed, for callers without it)."""
         self.stats.seen(vehicle_id, now)
         self.stats.received(vehicle_id)
-        answer = self.queue.receive(identity, vehicle_id, msg.frame_id, msg.seq, msg.intermediate, now)
+        payload = tuple(frames) if frames is not None else tuple(wire.encode(msg, compress=False))
+        # How long it was on the way: the vehicle's send time against the edge's wall clock (a vehicle whose clock
+        # runs ahead counts as just sent). Without ``now_unix`` (a replay on a scripted clock): just sent.
+        age_s = max(0.0, now_unix - msg.sent_unix_s) if now_unix is not None and msg.sent_unix_s is not None else 0.0
+        y = msg.intermediate.y
+        reason = None
+        if not self._within_rate(vehicle_id, now):
+            reason = "rate_limited"
+        elif age_s > self.config.deadline_s:
+            reason = "stale"  # it spent its deadline on the way (socket buffers, a stopped edge)
+        if reason is not None:
+            return self._publish(self.queue.refuse(identity, vehicle_id, msg.frame_id, msg.seq, y, reason, now))
+        answer = self.queue.receive(identity, vehicle_id, msg.frame_id, msg.seq, payload, now,
+                                    nbytes=sum(len(f) for f in payload), sent_s=now - age_s, y=y, pose_m=pose_of(msg))
         if answer is None:
             self.stats.set_queue(self.queue.queued)
             return []
-        self.limiter.warning("drop:queue_full", "queue full (%d): frame %s dropped", self.queue.queued, msg.frame_id)
+        self.limiter.warning(f"drop:{answer.reason}", "queue full (%d frames, %d bytes; %s): frame %s dropped",
+                             self.queue.queued, self.queue.queued_bytes, answer.reason, msg.frame_id)
         return self._publish(answer)
+
+    def forget(self, vehicle_id: str) -> None:
+        """A vehicle silent for ``limits.stats_forget_s``: its rate state and trust go (it starts afresh)."""
+        self.buckets.pop(vehicle_id, None)
+        self.live.forget_vehicle(vehicle_id)
 
     def worker_done(self, seq: int, outcome: WorkerOutcome) -> None:
         """A worker's outcome (the pool's ``on_done``), checked, into the reorder buffer."""
@@ -88,11 +145,12 @@ class MapOwner:
         return [out for answer in answers for out in self._publish(answer)]
 
     def _owner_stages(self, p: Pending) -> WorkerOutcome:
-        inter, p.inter = p.inter, None
+        frames, p.inter = p.inter, None
         t0 = time.perf_counter()
         try:
+            inter = wire.decode(list(frames), self.limits, expect=(wire.Upload,)).intermediate
             obs, proposals, version = self.plane.edge_stages(inter)
-        except PipelineError as exc:
+        except (PipelineError, wire.WireError) as exc:
             return WorkerOutcome(p.seq, exc.reason)
         except Exception:  # noqa: BLE001 -- as in a worker: one frame's failure is its drop, never the edge's end
             self.limiter.log(logging.ERROR, "stage_error", "the owner's stages failed on frame %s", p.frame_id,
@@ -109,18 +167,27 @@ class MapOwner:
 
     def _publish(self, answer: Answer) -> list[Outgoing]:
         p = answer.frame
-        if answer.reason is None:
+        reason = answer.reason
+        if reason is None:
+            o = answer.outcome
+            checked = self.plausibility.check(o.obs, o.proposals, p.pose_m, self.live.time_s)
+            if checked.rows or checked.frame_reason:
+                self.stats.implausible(p.vehicle_id, checked.rows, checked.frame_reason)
+                for _ in range(sum(checked.rows.values()) + int(checked.frame_reason is not None)):
+                    self.live.observe_trust(p.vehicle_id, agreed=False)
+                self.limiter.warning(f"implausible:{p.vehicle_id}", "frame %s from %s: rejected %s", p.frame_id,
+                                     p.vehicle_id, checked.frame_reason or dict(checked.rows))
+            reason = checked.frame_reason
+        if reason is None:
             # Not guarded: the observations are checked, so a failure here is a bug that may have left the map
             # half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles then reload a
             # snapshot) rather than publishing deltas that no longer describe its map.
-            o = answer.outcome
-            delta = self.live.apply(o.obs, o.proposals, o.proposals_version)
+            delta = self.live.apply(checked.obs, checked.proposals, o.proposals_version)
             self.stats.count("deltas_published")
-            self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters)
+            self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters, self.live.trust)
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),
                     self.result(p.identity, p.frame_id, p.upload_seq, "applied", None)]
-        self.stats.dropped(p.vehicle_id, answer.reason)
-        if answer.reason != "queue_full":  # logged where it happens, with the queue's length
-            self.limiter.warning(f"drop:{answer.reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id,
-                                 answer.reason)
-        return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", answer.reason)]
+        self.stats.dropped(p.vehicle_id, reason)
+        if reason not in ("queue_full", "queue_bytes", "vehicle_queue_full", "future_timestamp"):  # logged already
+            self.limiter.warning(f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id, reason)
+        return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", reason)]

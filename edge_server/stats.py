@@ -8,6 +8,11 @@ The stages' counters (``edge_server.counters``) appear as sections ``data_plane`
 detector's) and ``features`` (a VAE encoder's), each ``{"owner": ..., "workers": ...}``: the map owner's own
 and the sum over the workers; ``workers.<i>.counters`` holds each worker slot's. The map's counters
 (``LiveMap.counters``) are ``map.counters``.
+
+Hardening (docs/design.md): ``objects_rejected`` counts the objects (and ``frames_dropped`` the frames) that
+failed the plausibility checks, by reason; each vehicle's entry has its own ``rejected`` (plausibility and
+malformed messages, by reason) and ``trust``. A vehicle silent for ``forget_s`` leaves ``vehicles`` (and at most
+``MAX_TRACKED_VEHICLES`` are tracked at once: the rest are counted only in the totals).
 """
 
 from __future__ import annotations
@@ -16,9 +21,10 @@ import logging
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 WORKER_FIELDS = {"outstanding": 0, "processed": 0, "failed": 0, "pid": None, "ready": False}
+MAX_TRACKED_VEHICLES = 10_000
 
 
 @dataclass
@@ -28,6 +34,8 @@ class VehicleStats:
     dropped: int = 0
     last_seen_s: float = 0.0  # monotonic, of any valid message
     alive: bool = True
+    rejected: Counter = field(default_factory=Counter)  # objects, frames and messages rejected, by reason
+    trust: float = 1.0
 
 
 class Stats:
@@ -39,6 +47,7 @@ class Stats:
         self.frames_applied = 0
         self.frames_dropped: Counter[str] = Counter()
         self.messages_rejected: Counter[str] = Counter()
+        self.objects_rejected: Counter[str] = Counter()
         self.counters: Counter[str] = Counter()  # heartbeats, control_requests, snapshots_served, ...
         self.vehicles: dict[str, VehicleStats] = {}
         self.workers: dict[int, dict] = {}
@@ -51,24 +60,44 @@ class Stats:
 
     # -- writers (main loop) -----------------------------------------------------------------------
 
+    def _vehicle(self, vehicle_id: str) -> VehicleStats | None:
+        v = self.vehicles.get(vehicle_id)
+        if v is None and len(self.vehicles) < MAX_TRACKED_VEHICLES:
+            v = self.vehicles[vehicle_id] = VehicleStats()
+        return v
+
     def seen(self, vehicle_id: str, now_s: float) -> None:
         with self._lock:
-            v = self.vehicles.get(vehicle_id)
-            if v is None:
-                v = self.vehicles[vehicle_id] = VehicleStats()
-            v.last_seen_s, v.alive = now_s, True
+            v = self._vehicle(vehicle_id)
+            if v is not None:
+                v.last_seen_s, v.alive = now_s, True
 
     def received(self, vehicle_id: str) -> None:
         with self._lock:
             self.frames_received += 1
-            self.vehicles[vehicle_id].frames += 1
+            if vehicle_id in self.vehicles:
+                self.vehicles[vehicle_id].frames += 1
 
-    def applied(self, vehicle_id: str, map_version: int, map_objects: int, map_counters: dict[str, int]) -> None:
+    def applied(self, vehicle_id: str, map_version: int, map_objects: int, map_counters: dict[str, int],
+                trust: dict[str, float] | None = None) -> None:
         with self._lock:
             self.frames_applied += 1
             self.map_version, self.map_objects, self.map_counters = map_version, map_objects, dict(map_counters)
             if vehicle_id in self.vehicles:
                 self.vehicles[vehicle_id].applied += 1
+            for vid, value in (trust or {}).items():
+                if vid in self.vehicles:
+                    self.vehicles[vid].trust = value
+
+    def implausible(self, vehicle_id: str, rows: Counter, frame_reason: str | None) -> None:
+        """A frame's objects (``rows``, by reason) or the whole frame (``frame_reason``) failed plausibility."""
+        with self._lock:
+            self.objects_rejected.update(rows)
+            v = self.vehicles.get(vehicle_id)
+            if v is not None:
+                v.rejected.update(rows)
+                if frame_reason is not None:
+                    v.rejected[frame_reason] += 1
 
     def dropped(self, vehicle_id: str, reason: str) -> None:
         with self._lock:
@@ -76,9 +105,12 @@ class Stats:
             if vehicle_id in self.vehicles:
                 self.vehicles[vehicle_id].dropped += 1
 
-    def rejected(self, reason: str) -> None:
+    def rejected(self, reason: str, vehicle_id: str | None = None) -> None:
         with self._lock:
             self.messages_rejected[reason] += 1
+            v = self.vehicles.get(vehicle_id) if vehicle_id is not None else None
+            if v is not None:
+                v.rejected[reason] += 1
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -110,6 +142,14 @@ class Stats:
                     gone.append((vid, v))
         return gone
 
+    def forget_vehicles(self, now_s: float, forget_s: float) -> list[str]:
+        """Drop the entries of vehicles silent for ``forget_s``; returns their ids."""
+        with self._lock:
+            old = [vid for vid, v in self.vehicles.items() if now_s - v.last_seen_s > forget_s]
+            for vid in old:
+                del self.vehicles[vid]
+        return old
+
     # -- reader (any thread) -----------------------------------------------------------------------
 
     def as_dict(self, now_s: float | None = None) -> dict:
@@ -122,9 +162,11 @@ class Stats:
                 "frames_dropped": dict(self.frames_dropped),
                 "frames_in_progress": self.frames_received - self.frames_applied - dropped,
                 "messages_rejected": dict(self.messages_rejected),
+                "objects_rejected": dict(self.objects_rejected),
                 "queue_length": self.queue_length,
                 "vehicles": {vid: {"frames": v.frames, "applied": v.applied, "dropped": v.dropped,
-                                   "last_seen_s_ago": round(now_s - v.last_seen_s, 3), "alive": v.alive}
+                                   "last_seen_s_ago": round(now_s - v.last_seen_s, 3), "alive": v.alive,
+                                   "rejected": dict(v.rejected), "trust": round(v.trust, 4)}
                              for vid, v in sorted(self.vehicles.items())},
                 "map": {"version": self.map_version, "objects": self.map_objects, "epoch": self.epoch,
                         "counters": dict(self.map_counters)},

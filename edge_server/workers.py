@@ -8,8 +8,8 @@ names its slot and generation (``w0.3``: slot 0, third start), so a late answer 
 recognised and ignored.
 
 Internal messages are ``livemap.wire`` records under their own protocol frame (``wire.WORKER_PROTOCOL``),
-never pickled, arrays uncompressed on the loopback: owner -> worker ``WorkerJob`` (a frame's intermediate with
-its arrival seq, receipt time and deadline); worker -> owner ``WorkerReady`` (once its data plane is built) and
+never pickled: owner -> worker ``WorkerJob`` (a frame's upload as it arrived, still compressed, with its arrival
+seq, send time and deadline; the worker decompresses it); worker -> owner ``WorkerReady`` (once its data plane is built) and
 ``WorkerResult`` (observations, or why the frame is dropped, with what the worker's counters gained since its
 previous result: ``edge_server.counters``).
 
@@ -37,17 +37,18 @@ from edge_server.frames import WorkerOutcome
 from edge_server.stats import LogLimiter
 from livemap import wire
 from livemap.codec import DEFAULT_LIMITS, Limits
-from livemap.pipeline import Intermediate, PipelineError
+from livemap.limits import MAX_MESSAGE_BYTES
+from livemap.pipeline import PipelineError
 
 log = logging.getLogger("livemap.edge.workers")
 
 PIPELINE_DEPTH = 2  # frames handed to one worker at a time: one in progress, one waiting in its socket
 RESTART_BACKOFF_S = (0.2, 10.0)  # first delay after a crash, cap (doubles while it keeps crashing)
 STABLE_AFTER_S = 5.0  # a worker that ran this long before dying restarts without backoff
-# Jobs carry what an upload decompressed to (the owner decodes uploads with DEFAULT_LIMITS), uncompressed:
-# the internal sockets accept any frame that limit allows, plus the job's wrapper around the header.
+# Jobs carry an upload's frames as they arrived (each at most MAX_MESSAGE_BYTES, what the edge's sockets take);
+# results carry one frame's observations.
 INTERNAL_LIMITS = Limits(max_header_bytes=DEFAULT_LIMITS.max_header_bytes + 4096)
-INTERNAL_MAX_FRAME_BYTES = max(INTERNAL_LIMITS.max_array_bytes, INTERNAL_LIMITS.max_header_bytes)
+INTERNAL_MAX_FRAME_BYTES = max(MAX_MESSAGE_BYTES, INTERNAL_LIMITS.max_array_bytes, INTERNAL_LIMITS.max_header_bytes)
 EXIT_PROTOCOL_ERROR = 3  # a worker that cannot read its owner's job exits: the owner sees a crash
 
 
@@ -96,19 +97,21 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
             except wire.WireError as exc:  # a bug in the owner: exit, so the owner drops and restarts
                 log.error("worker %s: unreadable job (%s); exiting", identity, exc)
                 return EXIT_PROTOCOL_ERROR
-            seq, inter = job.seq, job.intermediate
+            seq = job.seq
             if time.monotonic() - job.received_s > job.deadline_s:
                 send(WorkerOutcome(seq, "deadline", counters=gained.take()))
                 continue
             t0 = time.perf_counter()
+            inter = None
             try:
+                inter = job.upload_record().intermediate  # the owner checked it with limits at most these
                 obs, proposals, version = plane.edge_stages(inter)
-            except PipelineError as exc:
+            except (PipelineError, wire.WireError) as exc:
                 send(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
             except Exception:  # noqa: BLE001 -- a stage failing on one frame (e.g. the oracle without its ground truth)
                 limiter.log(logging.ERROR, "stage_error", "worker %s: edge stages failed on frame %r", identity,
-                            inter.header.get("frame_id"), exc_info=True)
+                            inter.header.get("frame_id") if inter is not None else None, exc_info=True)
                 send(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
             send(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version, gained.take()))
@@ -247,10 +250,11 @@ class WorkerPool:
                 best = w
         return best
 
-    def submit(self, w: Worker, seq: int, received_s: float, deadline_s: float, inter: Intermediate) -> bool:
-        """Hand one frame to ``w``; False (and the worker is marked failed) if it is not reachable."""
+    def submit(self, w: Worker, seq: int, received_s: float, deadline_s: float, upload: tuple[bytes, ...]) -> bool:
+        """Hand one frame (its upload's frames) to ``w``; False (and the worker is marked failed) if it is not
+        reachable."""
         try:
-            job = wire.WorkerJob(seq, received_s, deadline_s, inter)
+            job = wire.WorkerJob(seq, received_s, deadline_s, tuple(upload))
             self.socket.send_multipart([w.identity, *wire.encode(job, compress=False)], flags=zmq.NOBLOCK,
                                        copy=False)
         except zmq.ZMQError as exc:  # EHOSTUNREACH (gone) or EAGAIN (its pipe is full)

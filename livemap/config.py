@@ -319,6 +319,35 @@ class MapConfig(StrictModel):
         0.1, ge=0.0, le=60.0, description="an object not seen for longer is not reported (it stays in the map "
                                           "until ttl_s, to be re-associated)")
     matching: MatchingConfig = MatchingConfig()
+    # Bounds (docs/design.md, "Hardening"): past them the oldest unconfirmed objects are shed first.
+    max_objects: int = Field(200_000, ge=1, le=10_000_000, description="objects in the whole map")
+    max_objects_per_cell: int = Field(20_000, ge=1, le=10_000_000,
+                                      description="objects in one cell_m x cell_m square of the map")
+    cell_m: float = Field(100.0, gt=0.0, le=100_000.0, description="the side of the squares max_objects_per_cell counts")
+    # A velocity estimate is clamped to what its class can do (people do not run at 60 m/s).
+    max_speed_mps: dict[str, float] = Field(
+        default_factory=lambda: {"person": 12.0, "bicycle": 25.0, "traffic light": 0.5, "fire hydrant": 0.5,
+                                 "stop sign": 0.5},
+        description="per class; the classes not listed: 60 m/s")
+    # Trust (docs/design.md, "Hardening"): a vehicle's views weigh confidence x trust in the combination; trust
+    # follows how often its views agree with the other vehicles' of the same object.
+    trust_agree_m: float = Field(2.0, gt=0.0, le=100.0, description="a view this close (x class scale) to the "
+                                                                     "others' position agrees")
+    trust_rate: float = Field(0.05, ge=0.0, le=1.0, description="how fast trust follows (an exponential average)")
+    trust_min: float = Field(0.05, ge=0.0, le=1.0, description="the least weight a vehicle's views keep")
+
+    @field_validator("max_speed_mps")
+    @classmethod
+    def _speed_classes(cls, speeds: dict[str, float]) -> dict[str, float]:
+        for name, speed in speeds.items():
+            if name not in CLASS_NAMES:
+                raise ValueError(f"unknown class {name!r}")
+            if not 0.0 <= speed <= 60.0:  # 60: livemap.map.MAX_SPEED_MPS, what the spatial index assumes at most
+                raise ValueError(f"{name}: must be in [0, 60] m/s, got {speed}")
+        return speeds
+
+    def class_max_speed_mps(self) -> np.ndarray:
+        return np.array([self.max_speed_mps.get(c, 60.0) for c in CLASS_NAMES])
 
     @model_validator(mode="after")
     def _coast_within_ttl(self):
@@ -569,6 +598,57 @@ class VehicleConfig(StrictModel):
     control: VehicleControlConfig = VehicleControlConfig()
 
 
+class MapAreaConfig(StrictModel):
+    """The box every object's world position must lie in (metres)."""
+
+    x_min_m: float = Field(-100_000.0, ge=-1e7, le=1e7)
+    x_max_m: float = Field(100_000.0, ge=-1e7, le=1e7)
+    y_min_m: float = Field(-100_000.0, ge=-1e7, le=1e7)
+    y_max_m: float = Field(100_000.0, ge=-1e7, le=1e7)
+    z_min_m: float = Field(-1_000.0, ge=-1e5, le=1e5)
+    z_max_m: float = Field(1_000.0, ge=-1e5, le=1e5)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "MapAreaConfig":
+        for axis in "xyz":
+            lo, hi = getattr(self, f"{axis}_min_m"), getattr(self, f"{axis}_max_m")
+            if lo >= hi:
+                raise ValueError(f"{axis}_min_m ({lo}) must be below {axis}_max_m ({hi})")
+        return self
+
+
+class PlausibilityConfig(StrictModel):
+    """What a frame's objects must satisfy before they reach the map (``edge_server.plausibility``)."""
+
+    area: MapAreaConfig = MapAreaConfig()
+    max_range_m: float = Field(80.0, gt=0.0, le=10_000.0,
+                               description="an object farther than this from the pose the frame was taken at is "
+                                           "rejected (the camera's range, with a margin)")
+    future_window_s: float = Field(2.0, gt=0.0, le=3600.0,
+                                   description="a frame stamped later than the map's time plus this is rejected")
+
+
+class EdgeLimitsConfig(StrictModel):
+    """What one vehicle (or one requester) may make the edge hold or do (docs/design.md, "Hardening")."""
+
+    max_decompressed_bytes: int = Field(48 * 1024 * 1024, ge=1024, le=48 * 1024 * 1024,
+                                        description="what one upload may decompress to (arrays, in all)")
+    max_queue_bytes: int = Field(256 * 1024 * 1024, ge=1024, le=1 << 34,
+                                 description="uploads waiting in the FIFO, in wire (compressed) bytes")
+    vehicle_queue_share: float = Field(0.25, gt=0.0, le=1.0,
+                                       description="the share of queue_size and max_queue_bytes one vehicle may hold")
+    vehicle_max_fps: float = Field(60.0, gt=0.0, le=10_000.0, description="uploads per second per vehicle (average)")
+    vehicle_burst_frames: int = Field(60, ge=1, le=100_000, description="uploads one vehicle may send at once")
+    worker_timeout_s: float = Field(1.0, gt=0.0, le=600.0,
+                                    description="a frame at a worker longer than this is dropped (worker_timeout); "
+                                                "the others' frames go on meanwhile")
+    snapshot_chunk_objects: int = Field(2_000, ge=1, le=100_000, description="objects per snapshot message")
+    snapshot_min_interval_s: float = Field(0.25, ge=0.0, le=3600.0,
+                                           description="one snapshot per requester this often; more are refused")
+    stats_forget_s: float = Field(300.0, gt=0.0, le=1e7,
+                                  description="a vehicle silent this long leaves /stats (and its rate state)")
+
+
 class EdgeConfig(StrictModel):
     """``livemap-edge``: the edge server."""
 
@@ -581,3 +661,5 @@ class EdgeConfig(StrictModel):
     control: EdgeControlConfig = EdgeControlConfig()
     data_plane: DataPlaneConfig = DataPlaneConfig()
     map: MapConfig = MapConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
+    limits: EdgeLimitsConfig = EdgeLimitsConfig()

@@ -360,8 +360,13 @@ class LiveMap:
         self._next_id = 1
         self._prov: dict[int, _Provenance] = {}
         self._expiry: list[tuple[float, int]] = []  # (last_seen_s, id), stale entries skipped lazily
-        self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0,
-                         "proposals_accepted": 0, "proposals_rematched": 0}
+        self._class_max_speed = self.config.class_max_speed_mps()
+        self._cell_of: dict[int, tuple[int, int]] = {}  # object id -> its cell (max_objects_per_cell)
+        self._cells: dict[tuple[int, int], set[int]] = {}
+        self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
+        self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
+                         "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
+                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -373,11 +378,66 @@ class LiveMap:
             seen, obj_id = heapq.heappop(self._expiry)
             prov = self._prov.get(obj_id)
             if prov is not None and prov.last_seen_s == seen:
-                del self._prov[obj_id]
-                self.store.remove(obj_id)
+                self._remove(obj_id)
                 removed.append(obj_id)
         self.counters["objects_expired"] += len(removed)
         return sorted(removed)
+
+    def _remove(self, obj_id: int) -> None:
+        del self._prov[obj_id]
+        self.store.remove(obj_id)
+        cell = self._cell_of.pop(obj_id)
+        members = self._cells[cell]
+        members.discard(obj_id)
+        if not members:
+            del self._cells[cell]
+
+    def _place(self, obj_id: int, position) -> None:
+        """Keep the object's cell (what ``max_objects_per_cell`` counts) current."""
+        size = self.config.cell_m
+        cell = (math.floor(position[0] / size), math.floor(position[1] / size))
+        old = self._cell_of.get(obj_id)
+        if old == cell:
+            return
+        if old is not None:
+            self._cells[old].discard(obj_id)
+            if not self._cells[old]:
+                del self._cells[old]
+        self._cell_of[obj_id] = cell
+        self._cells.setdefault(cell, set()).add(obj_id)
+
+    def _shed(self, keep: set[int]) -> list[int]:
+        """Past a bound, the oldest unconfirmed objects go first (then the oldest confirmed), a hundredth of the
+        bound at a time so a full map does not pay a sort per frame; never an object of this frame (``keep``)."""
+        cfg = self.config
+        shed: list[int] = []
+
+        def drop(candidates, count: int) -> None:
+            order = heapq.nsmallest(count, (i for i in candidates if i not in keep),
+                                    key=lambda i: (self._prov[i].observations >= cfg.report_min_observations,
+                                                   self._prov[i].last_seen_s, i))
+            for obj_id in order:
+                self._remove(obj_id)
+                shed.append(obj_id)
+
+        for cell in [c for c, members in self._cells.items() if len(members) > cfg.max_objects_per_cell]:
+            members = self._cells[cell]
+            drop(list(members), len(members) - cfg.max_objects_per_cell + cfg.max_objects_per_cell // 100)
+        if len(self._prov) > cfg.max_objects:
+            drop(list(self._prov), len(self._prov) - cfg.max_objects + cfg.max_objects // 100)
+        self.counters["objects_shed"] += len(shed)
+        return shed
+
+    def trust_of(self, vehicle_id: str) -> float:
+        return self.trust.get(vehicle_id, 1.0)
+
+    def observe_trust(self, vehicle_id: str, agreed: bool) -> None:
+        """One piece of evidence about a vehicle: a view that agreed with the others' (or not), or a rejection."""
+        t = self.trust.get(vehicle_id, 1.0)
+        self.trust[vehicle_id] = t + self.config.trust_rate * (float(agreed) - t)
+
+    def forget_vehicle(self, vehicle_id: str) -> None:
+        self.trust.pop(vehicle_id, None)
 
     def match(self, obs: FrameObservations, use_index: bool = True) -> MatchResult:
         return match_frame(self.store, obs, self.config.matching, use_index)
@@ -400,6 +460,9 @@ class LiveMap:
                 self.counters["proposals_rematched"] += 1
             assigned = self.match(obs, use_index).object_ids
         changed = [self._combine(obs, i, obj_id) for i, obj_id in enumerate(assigned)]
+        if len(self._prov) > self.config.max_objects or len(changed) and any(
+                len(self._cells[self._cell_of[s.id]]) > self.config.max_objects_per_cell for s in changed):
+            removed = sorted(removed + self._shed({s.id for s in changed}))
         self.version += 1
         self.counters["frames_applied"] += 1
         return Delta(self.version, t_s, (obs.frame_id,), tuple(changed), tuple(removed))
@@ -412,6 +475,18 @@ class LiveMap:
         for i, p in enumerate(proposals):
             if p is not None and (p not in self._prov or groups[self.store.cls[self.store.slot_of[p]]]
                                   != groups[int(obs.class_ids[i])]):
+                return False
+        # Within the matching gate of the object named, as the vehicle's own matching would have had it: a
+        # proposal cannot pull an object across the map.
+        store, t_s = self.store, float(obs.t_s)
+        for i, p in enumerate(proposals):
+            if p is None:
+                continue
+            slot = store.slot_of[p]
+            gate = effective_gate_m(self.config.matching, float(store.class_scales_m[int(obs.class_ids[i])]))
+            pred = store.pos[slot] + store.vel[slot] * max(t_s - float(store.t_pos[slot]), 0.0)
+            if float(np.sum((pred - np.asarray(obs.positions_m[i], np.float64)) ** 2)) > gate * gate * (1 + 1e-9):
+                self.counters["proposals_outside_gate"] += 1
                 return False
         return True
 
@@ -440,22 +515,25 @@ class LiveMap:
             vx, vy, vz = prov.velocity_mps
             oldest = t_s - cfg.combine_window_s
             prov.views = {v: view for v, view in prov.views.items() if view[0] >= oldest}
+            others = [(v, view) for v, view in prov.views.items() if v != vehicle]
+            if others:  # trust: does this view agree with the other vehicles' of the object?
+                ox, oy, oz = self._weighted(others, t_s, vx, vy, vz)
+                agree_m = cfg.trust_agree_m * float(self.store.class_scales_m[cls])
+                agreed = (gx - ox) ** 2 + (gy - oy) ** 2 + (gz - oz) ** 2 <= agree_m * agree_m
+                self.counters["views_agreeing" if agreed else "views_disagreeing"] += 1
+                self.observe_trust(vehicle, agreed)
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
-            sw = sx = sy = sz = 0.0
-            for tm, (px, py, pz), pm in prov.views.values():
-                dt = t_s - tm
-                sw += pm
-                sx += pm * (px + vx * dt)
-                sy += pm * (py + vy * dt)
-                sz += pm * (pz + vz * dt)
-            sw = max(sw, 1e-9)
-            position = (sx / sw, sy / sw, sz / sw)
+            position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history
         history.append((t_s, position))
         oldest = t_s - cfg.trajectory_window_s
         while len(history) > cfg.history_len or history[0][0] < oldest:
             del history[0]
-        prov.position_m, prov.velocity_mps = position, _fit_velocity(prov.history, cfg.trajectory_min_span_s)
+        velocity, clamped = _fit_velocity(prov.history, cfg.trajectory_min_span_s,
+                                          float(self._class_max_speed[prov.cls]))
+        self.counters["velocities_clamped"] += clamped
+        prov.position_m, prov.velocity_mps = position, velocity
+        self._place(obj_id, position)
         self.store.move(slot, position, prov.velocity_mps, t_s)
         prov.last_seen_s = t_s
         prov.observations += 1
@@ -472,6 +550,20 @@ class LiveMap:
         heapq.heappush(self._expiry, (t_s, obj_id))
         stored = self.store.add_feature(slot, feature)
         return self._state(obj_id, new_feature=stored)
+
+    def _weighted(self, views, t_s: float, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
+        """Eq. 6 over ``(vehicle, (t, g, P))`` views, each moved to ``t_s`` and weighted P x the vehicle's trust."""
+        floor = self.config.trust_min
+        sw = sx = sy = sz = 0.0
+        for v, (tm, (px, py, pz), pm) in views:
+            dt = t_s - tm
+            w = pm * max(self.trust.get(v, 1.0), floor)
+            sw += w
+            sx += w * (px + vx * dt)
+            sy += w * (py + vy * dt)
+            sz += w * (pz + vz * dt)
+        sw = max(sw, 1e-9)
+        return (sx / sw, sy / sw, sz / sw)
 
     def _state(self, obj_id: int, new_feature: np.ndarray | None = None) -> ObjectState:
         prov = self._prov[obj_id]
@@ -546,14 +638,14 @@ def reported_view(states: Iterable[ObjectState], t_s: float, config: MapConfig) 
     return out
 
 
-def _fit_velocity(history: list[tuple[float, tuple[float, float, float]]],
-                  min_span_s: float) -> tuple[float, float, float]:
+def _fit_velocity(history: list[tuple[float, tuple[float, float, float]]], min_span_s: float,
+                  max_speed_mps: float = MAX_SPEED_MPS) -> tuple[tuple[float, float, float], bool]:
     """Least-squares constant velocity over the history (the matcher's trajectory model), clamped. Zero
     until the history spans ``min_span_s``: two views a few milliseconds apart turn position noise into
-    absurd speeds."""
+    absurd speeds. Returns the velocity and whether it was clamped (to ``max_speed_mps``, the object's class's)."""
     n = len(history)
     if n < 2 or history[-1][0] - history[0][0] < min_span_s:
-        return (0.0, 0.0, 0.0)
+        return (0.0, 0.0, 0.0), False
     st = sx = sy = sz = 0.0
     for t, (x, y, z) in history:
         st += t
@@ -569,13 +661,14 @@ def _fit_velocity(history: list[tuple[float, tuple[float, float, float]]],
         vy += dt * (y - y_mean)
         vz += dt * (z - z_mean)
     if denom < 1e-6:
-        return (0.0, 0.0, 0.0)
+        return (0.0, 0.0, 0.0), False
     vx, vy, vz = vx / denom, vy / denom, vz / denom
     speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-    if speed > MAX_SPEED_MPS:
-        scale = MAX_SPEED_MPS / speed
-        vx, vy, vz = vx * scale, vy * scale, vz * scale
-    return (vx, vy, vz)
+    limit = min(max_speed_mps, MAX_SPEED_MPS)
+    if speed > limit:
+        scale = limit / speed
+        return (vx * scale, vy * scale, vz * scale), True
+    return (vx, vy, vz), False
 
 
 class LocalMapReplica:

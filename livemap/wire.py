@@ -20,6 +20,7 @@ before anything is decompressed, and no exception but ``WireError`` leaves ``dec
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, fields, replace
 from typing import ClassVar
 
@@ -34,15 +35,18 @@ from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
 from livemap.partition import PARTITIONS
 from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 
-PROTOCOL = b"LMAP/3"  # 3: typed records; ragged arrays packed one way; control requests carry a VehicleReport
-WORKER_PROTOCOL = b"LMAPW/1"  # the edge's internal owner <-> worker messages
+# 3: typed records; ragged arrays packed one way; control requests carry a VehicleReport. 4: an upload carries its
+# send time and the vehicle's pose; object states name their vehicles in arrays (no header cap on a map's size);
+# snapshots come in chunks.
+PROTOCOL = b"LMAP/4"
+WORKER_PROTOCOL = b"LMAPW/2"  # 2: a job carries the upload as it arrived (compressed)  # the edge's internal owner <-> worker messages
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
 WORKER_JOB, WORKER_READY, WORKER_RESULT = range(1, 4)
 
 __all__ = ["PROTOCOL", "WORKER_PROTOCOL", "MAX_MESSAGE_BYTES", "WireError", "encode", "decode", "decode_worker",
            "Upload", "Result", "Heartbeat", "ControlRequest", "ControlResponse", "DeltaMessage",
-           "SnapshotRequest", "SnapshotMessage", "WorkerJob", "WorkerReady", "WorkerResult"]
+           "SnapshotRequest", "SnapshotMessage", "snapshot_chunks", "merge_chunks", "WorkerJob", "WorkerReady", "WorkerResult"]
 
 
 class WireError(ValueError):
@@ -109,13 +113,28 @@ def _no_arrays(arrays: dict) -> None:
 # ------------------------------------------------------------------------------------------ the records
 
 
+def _point(h: dict, key: str, dims: int, limit: float = 1e9, optional: bool = True):
+    value = h.get(key)
+    if value is None and optional:
+        return None
+    if not isinstance(value, list) or len(value) != dims:
+        raise WireError("bad_header", f"{key!r} must be a list of {dims} numbers")
+    return tuple(_float({key: v}, key, lo=-limit, hi=limit) for v in value)
+
+
 @dataclass(frozen=True)
 class Upload:
-    """vehicle -> edge: one frame's intermediate; ``seq`` is the vehicle's own, echoed in the ``Result``."""
+    """vehicle -> edge: one frame's intermediate; ``seq`` is the vehicle's own, echoed in the ``Result``.
+
+    ``sent_unix_s``: the vehicle's wall clock when it sent the frame (stamped by ``encode`` when None), so the edge
+    measures a frame's deadline from its sending, time in socket buffers included. ``pose_m``: the camera's position
+    (world metres) when the frame was taken, what the edge checks the frame's objects against (its coverage)."""
 
     TYPE: ClassVar[int] = UPLOAD
     seq: int
     intermediate: Intermediate
+    sent_unix_s: float | None = None
+    pose_m: tuple[float, float, float] | None = None
 
     @property
     def vehicle_id(self) -> str:
@@ -126,13 +145,19 @@ class Upload:
         return self.intermediate.header["frame_id"]
 
     def to_wire(self):
-        return {**self.intermediate.header, "seq": int(self.seq)}, self.intermediate.arrays
+        sent = time.time() if self.sent_unix_s is None else float(self.sent_unix_s)
+        pose = None if self.pose_m is None else [float(v) for v in self.pose_m]
+        return {**self.intermediate.header, "seq": int(self.seq), "sent_unix_s": sent, "pose_m": pose}, \
+            self.intermediate.arrays
 
     @classmethod
     def from_wire(cls, header: dict, arrays: dict) -> "Upload":
         header = dict(header)
         seq = _int(header, "seq")
-        header.pop("seq")
+        sent = _float(header, "sent_unix_s", lo=0.0, hi=1e11)
+        pose = _point(header, "pose_m", 3)
+        for key in ("seq", "sent_unix_s", "pose_m"):
+            header.pop(key, None)
         inter = Intermediate(header, arrays)
         try:
             validate_intermediate(inter)
@@ -140,7 +165,7 @@ class Upload:
             raise WireError(exc.reason, str(exc)) from None
         if not is_vehicle_id(header["vehicle_id"]):
             raise WireError("bad_header", "vehicle_id must be a vehicle id")
-        return cls(seq, inter)
+        return cls(seq, inter, sent, pose)
 
 
 RESULT_STATUSES = ("applied", "dropped", "rejected")
@@ -295,16 +320,23 @@ def _states_to_arrays(states, latent_dim: int, features: dict[int, list] | None 
     if orb:
         arrays["orb_rows"] = np.array([i for i, _ in orb], np.int32)
         arrays["orb"], arrays["orb_counts"] = pack_ragged([f for _, f in orb], 1, np.uint8)
-    return arrays, [list(s.vehicles) for s in states]
+    # Each object's vehicles as indices into one table of names: the header holds each name once, so its size
+    # depends on how many vehicles there are, not on how many objects.
+    names = sorted({v for s in states for v in s.vehicles})
+    index = {v: i for i, v in enumerate(names)}
+    arrays["veh"] = np.array([index[v] for s in states for v in s.vehicles], np.int32)
+    arrays["veh_counts"] = np.array([len(s.vehicles) for s in states], np.int32).reshape(n, 1)
+    return arrays, names
 
 
 _STATE_ARRAYS = {"ids": ("int64", 1), "cls": ("int32", 1), "pos": ("float64", 3), "vel": ("float64", 3),
                  "conf": ("float32", 1), "seen": ("float64", 2), "obs": ("int32", 1)}
 _FEATURE_ARRAYS = ("feat_rows", "feat", "orb_rows", "orb", "orb_counts")
+MAX_VEHICLE_NAMES = 900  # distinct vehicles in one message's table (64 characters each: within the header's cap)
 
 
 def _arrays_to_states(header: dict, a: dict[str, np.ndarray], allowed_extra: tuple[str, ...] = ()):
-    unexpected = set(a) - set(_STATE_ARRAYS) - set(_FEATURE_ARRAYS) - set(allowed_extra)
+    unexpected = set(a) - set(_STATE_ARRAYS) - set(_FEATURE_ARRAYS) - {"veh", "veh_counts"} - set(allowed_extra)
     if unexpected:
         raise WireError("unexpected_array", f"{sorted(unexpected)[:4]}")
     n = a["ids"].shape[0] if "ids" in a and a["ids"].ndim == 1 else -1
@@ -314,10 +346,19 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray], allowed_extra: tup
         shape = (n,) if width == 1 else (n, width)
         if name not in a or a[name].dtype.name != dtype or a[name].shape != shape:
             raise WireError("bad_shape", f"{name} must be {dtype} {shape}")
-    vehicles = header.get("vehicles")
-    if not isinstance(vehicles, list) or len(vehicles) != n or \
-            not all(isinstance(v, list) and all(is_vehicle_id(x) for x in v) for v in vehicles):
-        raise WireError("bad_header", "vehicles must list each object's contributing vehicles")
+    names = header.get("vehicle_names")
+    if not isinstance(names, list) or len(names) > MAX_VEHICLE_NAMES or not all(is_vehicle_id(x) for x in names) \
+            or len(set(names)) != len(names):
+        raise WireError("bad_header", f"vehicle_names must list at most {MAX_VEHICLE_NAMES} distinct vehicle ids")
+    veh, veh_counts = a.get("veh"), a.get("veh_counts")
+    if veh is None or veh_counts is None or veh.dtype.name != "int32" or veh_counts.dtype.name != "int32" \
+            or veh_counts.shape != (n, 1) or (len(veh) and (veh.min() < 0 or veh.max() >= len(names))):
+        raise WireError("bad_shape", "veh (indices into vehicle_names) and veh_counts (N, 1) must pair up")
+    try:
+        per_object = unpack_ragged(veh, veh_counts)
+    except ValueError as exc:
+        raise WireError("bad_shape", f"veh: {exc}") from None
+    vehicles = [tuple(names[i] for i in part.tolist()) for part in per_object]
     for name in ("pos", "vel", "seen", "conf"):
         if not np.all(np.isfinite(a[name])):
             raise WireError("bad_value", f"{name} not finite")
@@ -334,7 +375,7 @@ def _arrays_to_states(header: dict, a: dict[str, np.ndarray], allowed_extra: tup
         raise WireError("bad_shape", "feat_rows and feat must pair up")
     states = [ObjectState(int(a["ids"][i]), int(a["cls"][i]), tuple(float(x) for x in a["pos"][i]),
                           tuple(float(x) for x in a["vel"][i]), float(a["conf"][i]), float(a["seen"][i, 0]),
-                          float(a["seen"][i, 1]), tuple(vehicles[i]), int(a["obs"][i])) for i in range(n)]
+                          float(a["seen"][i, 1]), vehicles[i], int(a["obs"][i])) for i in range(n)]
     pairs = [(int(r), f.copy()) for r, f in zip(rows, feats)] if rows is not None else []
     orb_rows, counts, orb = a.get("orb_rows"), a.get("orb_counts"), a.get("orb")
     if orb_rows is not None or counts is not None or orb is not None:
@@ -372,7 +413,7 @@ class DeltaMessage:
         arrays["removed"] = np.array(self.delta.removed, np.int64)
         d = self.delta
         return {"epoch": self.epoch, "version": d.version, "t_s": d.t_s, "frames": list(d.frames),
-                "vehicles": vehicles}, arrays
+                "vehicle_names": vehicles}, arrays
 
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "DeltaMessage":
@@ -411,29 +452,70 @@ class SnapshotRequest:
 
 @dataclass(frozen=True)
 class SnapshotMessage:
-    """edge -> one vehicle: the whole map at ``snapshot.version``, with every stored feature."""
+    """edge -> one vehicle: one chunk (``chunk`` of ``chunks``, from 0) of the whole map at ``snapshot.version``,
+    with every stored feature of the chunk's objects. A snapshot of any size goes as several bounded messages
+    (``snapshot_chunks``); the vehicle loads it once it holds every chunk of one version (``merge_chunks``)."""
 
     TYPE: ClassVar[int] = SNAPSHOT
     snapshot: Snapshot
     latent_dim: int = 0
     epoch: str | None = None
     seq: int | None = None  # the request's
+    chunk: int = 0
+    chunks: int = 1
 
     def to_wire(self):
         s = self.snapshot
         arrays, vehicles = _states_to_arrays(s.objects, self.latent_dim, s.features)
-        return {"epoch": self.epoch, "seq": self.seq, "version": s.version, "t_s": s.t_s, "vehicles": vehicles}, arrays
+        return {"epoch": self.epoch, "seq": self.seq, "version": s.version, "t_s": s.t_s, "vehicle_names": vehicles,
+                "chunk": int(self.chunk), "chunks": int(self.chunks)}, arrays
 
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "SnapshotMessage":
         version, t_s, epoch = _epoch_and_version(h)
+        chunks = _int(h, "chunks", lo=1, hi=MAX_SNAPSHOT_CHUNKS)
+        chunk = _int(h, "chunk", hi=chunks - 1)
         states, pairs = _arrays_to_states(h, arrays)
         features: dict[int, list[np.ndarray]] = {}
         for r, f in pairs:
             features.setdefault(states[r].id, []).append(f)
         latent = arrays.get("feat")
         return cls(Snapshot(version, t_s, tuple(states), features), int(latent.shape[1]) if latent is not None else 0,
-                   epoch, _int(h, "seq", optional=True))
+                   epoch, _int(h, "seq", optional=True), chunk, chunks)
+
+
+MAX_SNAPSHOT_CHUNKS = 10_000
+
+
+def snapshot_chunks(snapshot: Snapshot, latent_dim: int, epoch: str | None, seq: int | None,
+                    max_objects: int) -> list[SnapshotMessage]:
+    """The snapshot as messages of at most ``max_objects`` objects each (at least one message, also when empty)."""
+    objects = snapshot.objects
+    count = max(1, -(-len(objects) // max_objects))
+    out = []
+    for k in range(count):
+        part = objects[k * max_objects:(k + 1) * max_objects]
+        features = {s.id: snapshot.features[s.id] for s in part if s.id in snapshot.features}
+        out.append(SnapshotMessage(Snapshot(snapshot.version, snapshot.t_s, part, features), latent_dim, epoch, seq,
+                                   k, count))
+    return out
+
+
+def merge_chunks(chunks: list[SnapshotMessage]) -> Snapshot:
+    """One snapshot from every chunk of it (in any order); ``ValueError`` if they are not one whole snapshot."""
+    if not chunks:
+        raise ValueError("no chunks")
+    first = chunks[0]
+    key = (first.epoch, first.snapshot.version, first.chunks)
+    if any((c.epoch, c.snapshot.version, c.chunks) != key for c in chunks) \
+            or sorted(c.chunk for c in chunks) != list(range(first.chunks)):
+        raise ValueError("chunks of different snapshots, or some missing")
+    ordered = sorted(chunks, key=lambda c: c.chunk)
+    features: dict[int, list[np.ndarray]] = {}
+    for c in ordered:
+        features.update(c.snapshot.features)
+    return Snapshot(first.snapshot.version, first.snapshot.t_s, tuple(s for c in ordered for s in c.snapshot.objects),
+                    features)
 
 
 MESSAGES = {cls.TYPE: cls for cls in (Upload, Result, ControlRequest, ControlResponse, Heartbeat, DeltaMessage,
@@ -492,23 +574,40 @@ def _observations_from_wire(header: dict, arrays: dict[str, np.ndarray]) -> Fram
 
 @dataclass(frozen=True)
 class WorkerJob:
-    """owner -> worker: run the edge stages on one frame (``seq``: its arrival order) unless it waited too long."""
+    """owner -> worker: run the edge stages on one frame (``seq``: its arrival number) unless it waited too long.
+
+    ``upload`` is the frame's ``Upload`` message as it arrived, still compressed: the owner checked it on receipt
+    and let go of what it decompressed to, so a queue of small uploads holds their wire size only; the worker
+    decodes it again (``upload_record``)."""
 
     TYPE: ClassVar[int] = WORKER_JOB
     seq: int
-    received_s: float  # monotonic, at the edge's receipt (owner and workers share the machine's clock)
+    received_s: float  # monotonic: when the vehicle sent the frame, on the edge's clock (owner and workers share it)
     deadline_s: float
-    intermediate: Intermediate
+    upload: tuple[bytes, ...]
 
-    def to_wire(self):
-        job = {"seq": int(self.seq), "received_s": float(self.received_s), "deadline_s": float(self.deadline_s)}
-        return {"job": job, "inter": self.intermediate.header}, self.intermediate.arrays
+    def to_frames(self) -> list[bytes]:
+        job = {"seq": int(self.seq), "received_s": float(self.received_s), "deadline_s": float(self.deadline_s),
+               "parts": len(self.upload)}
+        return [*encode_arrays(job, {}), *self.upload]
 
     @classmethod
-    def from_wire(cls, h: dict, arrays: dict) -> "WorkerJob":
-        job, inter = _map(h, "job"), _map(h, "inter")
-        return cls(_int(job, "seq"), _float(job, "received_s"), _float(job, "deadline_s", lo=0.0),
-                   Intermediate(inter, arrays))
+    def from_frames(cls, frames: list[bytes], limits: Limits) -> "WorkerJob":
+        try:
+            job, _ = decode_arrays(frames[:1], limits)
+        except CodecError as exc:
+            raise WireError(exc.reason, str(exc)) from None
+        parts = _int(job, "parts", lo=3, hi=limits.max_arrays + 3)
+        if parts != len(frames) - 1:
+            raise WireError("truncated", f"job announces {parts} upload frames, {len(frames) - 1} came")
+        return cls(_int(job, "seq"), _float(job, "received_s"), _float(job, "deadline_s", lo=0.0), tuple(frames[1:]))
+
+    def upload_record(self, limits: Limits = DEFAULT_LIMITS) -> Upload:
+        return decode(list(self.upload), limits, expect=(Upload,))
+
+    @property
+    def intermediate(self) -> Intermediate:
+        return self.upload_record().intermediate
 
 
 @dataclass(frozen=True)
@@ -593,6 +692,8 @@ WORKER_MESSAGES = {cls.TYPE: cls for cls in (WorkerJob, WorkerReady, WorkerResul
 def encode(record, compress: bool = True) -> list[bytes]:
     """The frames of one record (``[protocol, type, header, buffers...]``)."""
     protocol = WORKER_PROTOCOL if type(record) in WORKER_MESSAGES.values() else PROTOCOL
+    if hasattr(record, "to_frames"):  # a record that carries another message's frames as they are
+        return [protocol, bytes([record.TYPE]), *record.to_frames()]
     header, arrays = record.to_wire()
     return [protocol, bytes([record.TYPE]), *encode_arrays(header, arrays, compress=compress)]
 
@@ -608,6 +709,8 @@ def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect):
     cls = types[frames[1][0]]
     if expect is not None and cls not in expect:
         raise WireError("unexpected_type", f"{cls.__name__} is not expected here")
+    if hasattr(cls, "from_frames"):
+        return cls.from_frames(frames[2:], limits)
     try:
         header, arrays = decode_arrays(frames[2:], limits)
     except CodecError as exc:

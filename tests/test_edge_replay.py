@@ -51,47 +51,49 @@ def upload(vehicle: str, index: int, y: int) -> tuple[str, list[bytes]]:
 
 
 # (arrival time on the edge's clock, event). Frame ids are "<vehicle>:<index>"; the workers take one frame each.
+# Answers go out in arrival order per vehicle (a frame waits only for its own vehicle's earlier ones).
 SCRIPT = [
     (0.00, upload("v0", 1, 1)),  # seq 1 -> a worker
-    (0.01, upload("v1", 2, 3)),  # seq 2 -> the owner's own stages at once; waits for 1
+    (0.01, upload("v1", 2, 3)),  # seq 2 -> the owner's own stages at once; v1 has nothing earlier: applied
     (0.02, upload("v0", 3, 1)),  # seq 3 -> the other worker
-    (0.03, upload("v1", 4, 1)),  # seq 4 -> the FIFO (both workers busy)
-    (0.04, ("done", 3)),  # out of order: 3 waits for 1
-    (0.05, ("done", 1)),  # 1, 2, 3 applied; 4 to a worker
+    (0.03, upload("v1", 4, 1)),  # seq 4 -> v1's lane (both workers busy)
+    (0.04, ("done", 3)),  # out of order: 3 waits for 1 (both v0's)
+    (0.05, ("done", 1)),  # 1, 3 applied; 4 to a worker
     (0.06, upload("v0", 5, 1)),  # seq 5 -> the free worker
-    (0.07, upload("v0", 6, 1)),  # seq 6, 7, 8 -> the FIFO (queue_size 3)
+    (0.07, upload("v0", 6, 1)),  # seq 6, 7, 8 -> the lanes (queue_size 3)
     (0.07, upload("v1", 7, 1)),
     (0.07, upload("v0", 8, 1)),
-    (0.07, upload("v1", 9, 1)),  # the FIFO is full: dropped at once
-    (0.80, ("done", 5)),
-    (0.80, ("done", 4)),  # 4, 5 applied; 6, 7, 8 waited 0.73 s > deadline 0.5 s: dropped at the head
+    (0.07, upload("v1", 9, 1)),  # the queue is full: dropped at once
+    (0.80, ("done", 5)),  # 5 applied (v0's earlier frames are answered); 6, 7, 8 waited 0.73 s > 0.5 s:
+    (0.80, ("done", 4)),  # dropped at their lanes' heads, 6 and 8 at once, 7 after v1's 4, which is applied
     (0.81, upload("v1", 10, 3)),  # seq 9 -> the owner, applied at once
     (0.82, upload("v0", 11, 1)),  # seq 10 -> a worker
-    (0.82, upload("v1", 12, 3)),  # seq 11 -> the owner, waits for 10
-    (0.83, ("shutdown",)),  # 10 and 11 answered shutdown
+    (0.82, upload("v1", 12, 3)),  # seq 11 -> the owner: applied, it does not wait for v0's 10
+    (0.83, ("shutdown",)),  # 10 answered shutdown
 ]
 
 # What goes out, in order: ("delta", version, frames) and ("result", to, frame, seq, status, reason, version).
 EXPECTED = [
-    ("delta", 1, ("v0:1",)), ("result", "v0", "v0:1", 1, "applied", None, 1),
-    ("delta", 2, ("v1:2",)), ("result", "v1", "v1:2", 2, "applied", None, 2),
+    ("delta", 1, ("v1:2",)), ("result", "v1", "v1:2", 2, "applied", None, 1),
+    ("delta", 2, ("v0:1",)), ("result", "v0", "v0:1", 1, "applied", None, 2),
     ("delta", 3, ("v0:3",)), ("result", "v0", "v0:3", 3, "applied", None, 3),
     ("result", "v1", "v1:9", 9, "dropped", "queue_full", 3),
-    ("delta", 4, ("v1:4",)), ("result", "v1", "v1:4", 4, "applied", None, 4),
-    ("delta", 5, ("v0:5",)), ("result", "v0", "v0:5", 5, "applied", None, 5),
-    ("result", "v0", "v0:6", 6, "dropped", "deadline", 5),
+    ("delta", 4, ("v0:5",)), ("result", "v0", "v0:5", 5, "applied", None, 4),
+    ("result", "v0", "v0:6", 6, "dropped", "deadline", 4),
+    ("result", "v0", "v0:8", 8, "dropped", "deadline", 4),
+    ("delta", 5, ("v1:4",)), ("result", "v1", "v1:4", 4, "applied", None, 5),
     ("result", "v1", "v1:7", 7, "dropped", "deadline", 5),
-    ("result", "v0", "v0:8", 8, "dropped", "deadline", 5),
     ("delta", 6, ("v1:10",)), ("result", "v1", "v1:10", 10, "applied", None, 6),
-    ("result", "v0", "v0:11", 11, "dropped", "shutdown", 6),
-    ("result", "v1", "v1:12", 12, "dropped", "shutdown", 6),
+    ("delta", 7, ("v1:12",)), ("result", "v1", "v1:12", 12, "applied", None, 7),
+    ("result", "v0", "v0:11", 11, "dropped", "shutdown", 7),
 ]
 
 
 def replay(script):
     """Drive the owner as the daemon's loop does: each event, then one ``step`` at its time."""
     stats = Stats(EPOCH, now_s=0.0)
-    owner = MapOwner(EdgeConfig(queue_size=3, deadline_s=0.5), fixed_plane(), EPOCH, stats)
+    owner = MapOwner(EdgeConfig(queue_size=3, deadline_s=0.5, limits={"vehicle_queue_share": 1.0}), fixed_plane(), EPOCH,
+                     stats)
     workers = ScriptedWorkers(fixed_plane(), owner)
     out: list = []
     for t_s, event in script:
@@ -123,26 +125,35 @@ def test_replay_gives_the_expected_results_and_deltas_in_arrival_order():
     assert workers.submitted == [1, 3, 4, 5, 10]
     # Every delta is about the one car: created by the first frame, matched by each later one.
     deltas = [r.delta for r in out if isinstance(r, wire.DeltaMessage)]
-    assert [[o.id for o in d.changed] for d in deltas] == [[1]] * 6 and all(d.removed == () for d in deltas)
-    assert [sorted(d.changed[0].vehicles) for d in deltas] == [["v0"], ["v0", "v1"], ["v0", "v1"], ["v0", "v1"],
-                                                             ["v0", "v1"], ["v0", "v1"]]
+    assert [[o.id for o in d.changed] for d in deltas] == [[1]] * 7 and all(d.removed == () for d in deltas)
+    assert [sorted(d.changed[0].vehicles) for d in deltas] == [["v1"]] + [["v0", "v1"]] * 6
     s = stats.as_dict(now_s=1.0)
-    assert (s["frames_received"], s["frames_applied"], s["frames_in_progress"]) == (12, 6, 0)
-    assert s["frames_dropped"] == {"queue_full": 1, "deadline": 3, "shutdown": 2}
-    assert s["map"]["counters"] == {"frames_applied": 6, "objects_created": 1, "objects_expired": 0,
-                                    "proposals_accepted": 0, "proposals_rematched": 0}
+    assert (s["frames_received"], s["frames_applied"], s["frames_in_progress"]) == (12, 7, 0)
+    assert s["frames_dropped"] == {"queue_full": 1, "deadline": 3, "shutdown": 1}
+    assert s["map"]["counters"] == {"frames_applied": 7, "objects_created": 1, "objects_expired": 0,
+                                    "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
+                                    "proposals_outside_gate": 0, "velocities_clamped": 0, "views_agreeing": 4,
+                                    "views_disagreeing": 0}
     assert {v: (x["frames"], x["applied"], x["dropped"]) for v, x in s["vehicles"].items()} == \
-        {"v0": (6, 3, 3), "v1": (6, 3, 3)}
+        {"v0": (6, 3, 3), "v1": (6, 4, 2)}
     assert len(owner.queue) == 0 and owner.queue.stray_outcomes == 0
 
 
 def test_replay_is_the_same_whichever_worker_finishes_first():
-    """Swapping the order in which the workers finish 1 and 3 (and 4 and 5) changes nothing that goes out."""
+    """Swapping the order in which the workers finish one vehicle's frames 1 and 3 changes nothing that goes out;
+    swapping two vehicles' (4 and 5) changes only which of the two is applied first."""
     swapped = list(SCRIPT)
     swapped[4], swapped[5] = (0.04, ("done", 1)), (0.05, ("done", 3))
-    swapped[11], swapped[12] = (0.80, ("done", 4)), (0.80, ("done", 5))
     out, *_ = replay(swapped)
     assert [summary(r) for r in out] == EXPECTED
+    swapped[11], swapped[12] = (0.80, ("done", 4)), (0.80, ("done", 5))
+    out, *_ = replay(swapped)
+    assert [summary(r)[:6] for r in out] == [e[:6] for e in EXPECTED[:7]] + [
+        ("delta", 4, ("v1:4",)), ("result", "v1", "v1:4", 4, "applied", None),
+        ("result", "v1", "v1:7", 7, "dropped", "deadline"),
+        ("delta", 5, ("v0:5",)), ("result", "v0", "v0:5", 5, "applied", None),
+        ("result", "v0", "v0:6", 6, "dropped", "deadline"),
+        ("result", "v0", "v0:8", 8, "dropped", "deadline")] + [e[:6] for e in EXPECTED[14:]]
 
 
 def test_a_failure_in_the_owners_own_stages_drops_that_frame_only():

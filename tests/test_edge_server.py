@@ -437,7 +437,7 @@ def test_worker_crash_is_counted_and_the_worker_restarted(edge, client):
 
 
 def test_queue_full_and_deadline_drops_are_reported(tmp_path):
-    edge = start_edge(tmp_path, workers=1, queue_size=2, deadline_s=0.003)
+    edge = start_edge(tmp_path, workers=1, queue_size=3, deadline_s=0.03, limits={"vehicle_queue_share": 1.0})
     c = Client()
     try:
         dealer = c.socket(zmq.DEALER, edge.upload, VEHICLE.encode())
@@ -447,7 +447,8 @@ def test_queue_full_and_deadline_drops_are_reported(tmp_path):
             dealer.send_multipart(wire.encode(wire.Upload(k, inter)))
         results = recv_results(dealer, len(inters))
         reasons = {r["reason"] for r in results.values() if r["status"] == "dropped"}
-        assert {"queue_full", "deadline"} <= reasons, (reasons, edge.log())
+        # deadline: at the queue's head; stale: already older than the deadline when it arrived
+        assert "queue_full" in reasons and reasons & {"deadline", "stale"}, (reasons, edge.log())
         stats = edge.wait_stats(lambda s: s["frames_in_progress"] == 0, "all frames answered")
         assert stats["frames_received"] == len(inters)
         assert stats["frames_applied"] + sum(stats["frames_dropped"].values()) == len(inters)

@@ -122,17 +122,18 @@ def test_a_dropped_frame_travels_with_its_reason_and_time():
     assert (processed.seq, processed.reason, processed.stage_ms, processed.proposals) == (4, None, 0.0, None)
 
 
-def test_a_worker_job_carries_the_intermediate_and_its_times():
-    from livemap.pipeline import Intermediate
+def test_a_worker_job_carries_the_upload_as_it_arrived_and_its_times():
+    import msgpack
 
-    inter = Intermediate({"frame_id": "v0:1", "y": 3}, {"boxes": np.ones((1, 4), np.float32)})
-    job = worker_round_trip(wire.WorkerJob(9, 12.5, 0.0, inter))
-    assert (job.seq, job.received_s, job.deadline_s) == (9, 12.5, 0.0)
-    assert job.intermediate.header == {"frame_id": "v0:1", "y": 3}
-    assert list(job.intermediate.arrays) == ["boxes"] and job.intermediate.arrays["boxes"].tolist() == [[1.0] * 4]
-    header, arrays = wire.WorkerJob(9, 12.5, -0.25, inter).to_wire()
-    assert rejection(worker_frames(wire.WORKER_JOB, header, arrays)) == \
-        "bad_header: 'deadline_s' must be a finite number in [0, inf], got -0.25"
+    upload = (b"LMAP/4", b"\x01", b"header", b"buffer")
+    job = worker_round_trip(wire.WorkerJob(9, 12.5, 0.0, upload))
+    assert (job.seq, job.received_s, job.deadline_s, job.upload) == (9, 12.5, 0.0, upload)
+    frames = wire.encode(wire.WorkerJob(9, 12.5, -0.25, upload))
+    assert rejection(frames) == "bad_header: 'deadline_s' must be a finite number in [0, inf], got -0.25"
+    header = msgpack.unpackb(frames[2])
+    assert header == {"seq": 9, "received_s": 12.5, "deadline_s": -0.25, "parts": 4, "arrays": []}
+    short = [*frames[:2], msgpack.packb({**header, "deadline_s": 0.0, "parts": 5}), *frames[3:]]
+    assert rejection(short) == "truncated: job announces 5 upload frames, 4 came"
 
 
 # ------------------------------------------------------------------------------- envelopes, both protocols
@@ -309,8 +310,8 @@ def test_a_nested_field_that_is_not_a_map_is_named():
         "bad_header: 'hardware' must be a map"
     assert rejection(report_frames(set_field(None, "channel", None)), wire.decode) == \
         "bad_header: 'channel' must be a map"
-    assert rejection(worker_frames(wire.WORKER_JOB, {"job": [], "inter": {}})) == "bad_header: 'job' must be a map"
-    assert rejection(worker_frames(wire.WORKER_JOB, {"job": {}, "inter": 3})) == "bad_header: 'inter' must be a map"
+    assert rejection(worker_frames(wire.WORKER_JOB, {"job": [], "inter": {}})) == \
+        "bad_header: 'parts' must be an integer >= 3 <= 35, got None"
     assert rejection(worker_frames(wire.WORKER_RESULT, {"seq": 1, "reason": None, "stage_ms": 0.0})) == \
         "bad_header: 'obs' must be a map"
 
@@ -381,9 +382,19 @@ def delta_rejection(header=None, arrays=None, drop=()):
     ({}, {}, ("ids",), "bad_shape: ids must be int64 (-1,)"),
     ({}, {"ids": np.array([[1], [2]], np.int64)}, (), "bad_shape: ids must be int64 (-1,)"),
     ({}, {"pos": np.zeros((2, 3), np.float32)}, (), "bad_shape: pos must be float64 (2, 3)"),
-    ({"vehicles": [["v0"]]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
-    ({"vehicles": ["v0", "v1"]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
-    ({"vehicles": [["v0"], ["v 1"]]}, {}, (), "bad_header: vehicles must list each object's contributing vehicles"),
+    ({"vehicle_names": "v0"}, {}, (), "bad_header: vehicle_names must list at most 900 distinct vehicle ids"),
+    ({"vehicle_names": ["v0", "v0"]}, {}, (), "bad_header: vehicle_names must list at most 900 distinct vehicle ids"),
+    ({"vehicle_names": ["v0", "v 1"]}, {}, (), "bad_header: vehicle_names must list at most 900 distinct vehicle ids"),
+    ({"vehicle_names": [f"v{i}" for i in range(901)]}, {}, (),
+     "bad_header: vehicle_names must list at most 900 distinct vehicle ids"),
+    ({}, {"veh": np.array([0, 5], np.int32)}, (),
+     "bad_shape: veh (indices into vehicle_names) and veh_counts (N, 1) must pair up"),
+    ({}, {"veh": np.array([0, -1], np.int32)}, (),
+     "bad_shape: veh (indices into vehicle_names) and veh_counts (N, 1) must pair up"),
+    ({}, {"veh_counts": np.array([1, 1], np.int32)}, (),
+     "bad_shape: veh (indices into vehicle_names) and veh_counts (N, 1) must pair up"),
+    ({}, {"veh_counts": np.array([[2], [1]], np.int32)}, (),
+     "bad_shape: veh: ragged parts add up to 3 elements, the buffer has 4"),
     ({}, {"conf": np.array([0.5, np.nan], np.float32)}, (), "bad_value: conf not finite"),
     ({}, {"seen": np.array([[0.0, 1.0], [np.inf, 1.0]])}, (), "bad_value: seen not finite"),
     ({}, {"obs": np.array([1, 0], np.int32)}, (), "bad_value: obs (observations per object) must be at least 1"),
@@ -415,7 +426,8 @@ def test_a_message_may_carry_up_to_the_object_limit():
         arrays = {"ids": np.arange(n, dtype=np.int64), "cls": np.zeros(n, np.int32), "pos": np.zeros((n, 3)),
                   "vel": np.zeros((n, 3)), "conf": np.ones(n, np.float32), "seen": np.zeros((n, 2)),
                   "obs": np.ones(n, np.int32), "removed": np.zeros(0, np.int64)}
-        header = {"version": 1, "t_s": 0.0, "frames": [], "vehicles": [[]] * n}
+        arrays.update(veh=np.zeros(0, np.int32), veh_counts=np.zeros((n, 1), np.int32))
+        header = {"version": 1, "t_s": 0.0, "frames": [], "vehicle_names": []}
         return [wire.PROTOCOL, bytes([wire.DELTA]), *encode_arrays(header, arrays)]
 
     roomy = Limits(max_header_bytes=1 << 20)

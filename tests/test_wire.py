@@ -131,8 +131,10 @@ def test_worker_records_round_trip_exactly():
         (4, None, 1.5, [None, 7], 3)
     assert [f.shape for f in result.obs.features] == [(3, 32), (0, 32)]
     assert np.array_equal(result.obs.positions_m, obs.positions_m) and result.obs.positions_m.dtype == np.float32
-    job = wire.decode_worker(wire.encode(wire.WorkerJob(9, 1.0, 0.5, upload_y3().intermediate)), wire.DEFAULT_LIMITS)
-    assert (job.seq, job.received_s, job.deadline_s) == (9, 1.0, 0.5)
+    upload = wire.encode(upload_y3())  # a job carries the upload as it arrived, compressed
+    job = wire.decode_worker(wire.encode(wire.WorkerJob(9, 1.0, 0.5, tuple(upload))), wire.DEFAULT_LIMITS)
+    assert (job.seq, job.received_s, job.deadline_s, job.upload) == (9, 1.0, 0.5, tuple(upload))
+    assert job.intermediate.header == upload_y3().intermediate.header
     with pytest.raises(wire.WireError, match="bad_protocol"):  # a worker message is not a vehicle's, nor back
         wire.decode(wire.encode(wire.WorkerReady(1, "none", 0)))
     with pytest.raises(wire.WireError, match="bad_protocol"):
@@ -183,7 +185,7 @@ def test_bad_delta_contents():
     record = wire.DeltaMessage(deltas[-1], 3)
     pos = record.to_wire()[1]["pos"]
     cases = [({}, {"pos": pos[:1]}, (), "bad_shape"),
-             ({"vehicles": "everyone"}, {}, (), "bad_header"),
+             ({"vehicle_names": "everyone"}, {}, (), "bad_header"),
              ({}, {"feat_rows": np.array([99], np.int32), "feat": np.zeros((1, 3), np.float32)}, (), "bad_shape"),
              ({}, {"obs": np.zeros(len(pos), np.int32)}, (), "bad_value"),
              ({}, {}, ("obs",), "bad_shape"),  # a delta of protocol 1, which had no observation counts

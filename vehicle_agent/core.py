@@ -199,7 +199,9 @@ class VehicleCore:
     def upload(self, intermediate) -> wire.Upload:
         """The next upload of this vehicle (``seq`` counts every one, sent or not)."""
         self._upload_seq += 1
-        return wire.Upload(self._upload_seq, intermediate)
+        pose = self.control.pose  # the frame's (begin_frame): the edge checks its objects lie within range of it
+        return wire.Upload(self._upload_seq, intermediate,
+                           pose_m=None if pose is None else tuple(float(v) for v in pose[1][:3, 3]))
 
     def uploaded(self, upload: wire.Upload, index: int, t_s: float, size: int, start_ns: int, sent_ns: int) -> None:
         inter = upload.intermediate

@@ -4,7 +4,10 @@ Deltas apply in version order. A gap in the versions, a delta or an answer of a 
 showing the replica still behind the version the edge reported one heartbeat earlier, asks for a snapshot;
 uploading carries on meanwhile. Deltas arriving while the snapshot is awaited are buffered, and those of its
 epoch newer than the snapshot are applied after it (a gap among them asks again). While the link is DOWN deltas
-are not applied (the caller does not pass them), and going down forgets the request and the buffer.
+are not applied (the caller does not pass them), and going down forgets the request and the buffer. A snapshot
+comes in chunks (``wire.snapshot_chunks``): it is loaded once every chunk of one version has come; chunks of
+another version or epoch start the collection afresh, and a missing chunk is asked for again with the whole
+snapshot when the retry is due.
 
 No clock and no socket: methods take the decoded records (and ``now_s`` where a retry is timed) and return the
 ``SnapshotRequest`` to send, if any; ``request_sent`` says whether it went.
@@ -36,6 +39,7 @@ class ReplicaSync:
         self.next_request_s = 0.0  # when an unanswered (or unsent) request is repeated
         self.buffered: collections.deque = collections.deque(maxlen=max_buffered)  # (epoch, delta)
         self.edge_version_heard: int | None = None  # the edge's map version in the last heartbeat, if ahead
+        self.chunks: dict[int, wire.SnapshotMessage] = {}  # the awaited snapshot's chunks so far, by index
         self._seq = itertools.count(1)
 
     def request(self) -> wire.SnapshotRequest:
@@ -55,6 +59,7 @@ class ReplicaSync:
         """The edge went down: nothing is awaited, nothing buffered (a new link starts with a new snapshot)."""
         self.pending = False
         self.buffered.clear()
+        self.chunks.clear()
 
     def covers(self, version: int | None, epoch: object) -> bool:
         """Whether the replica includes the edge's map at ``version`` of ``epoch``."""
@@ -91,10 +96,23 @@ class ReplicaSync:
 
     def on_snapshot(self, msg: wire.SnapshotMessage, arrival_ns: int) -> tuple[bool, wire.SnapshotRequest | None]:
         """(whether it was loaded, a new request if the buffered deltas after it have a gap)."""
-        snapshot, epoch = msg.snapshot, msg.epoch
+        epoch = msg.epoch
         if not self.pending:
             self.counters["snapshots_unrequested"] += 1
             return False, None
+        if msg.chunks > 1:
+            self.counters["snapshot_chunks"] += 1
+            first = next(iter(self.chunks.values()), None)
+            if first is not None and (first.epoch, first.snapshot.version, first.chunks) != \
+                    (epoch, msg.snapshot.version, msg.chunks):
+                self.chunks.clear()  # a newer snapshot (another request's answer) replaces the one being collected
+            self.chunks[msg.chunk] = msg
+            if len(self.chunks) < msg.chunks:
+                return False, None
+            snapshot = wire.merge_chunks(list(self.chunks.values()))
+            self.chunks.clear()
+        else:
+            snapshot = msg.snapshot
         self.replica.load_snapshot(snapshot)
         self.epoch, self.pending, self.loaded_ns = epoch, False, arrival_ns
         self.counters["snapshots_loaded"] += 1

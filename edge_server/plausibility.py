@@ -1,0 +1,71 @@
+"""What a frame's objects must satisfy before they reach the map (docs/design.md, "Hardening"): a vehicle may
+only write where it can see. No sockets, no clock: ``check`` takes one frame's observations, the pose the frame
+was taken at and the map's time, and returns what may be applied with every rejection counted by reason.
+
+Per object (the row is left out; the rest of the frame is applied): ``nonfinite`` (a NaN or infinite
+coordinate), ``outside_area`` (outside ``plausibility.area``), ``out_of_coverage`` (farther than ``max_range_m``
+from the frame's pose). Per frame (nothing of it is applied): ``future_timestamp`` (stamped later than the
+map's time plus ``future_window_s``: a frame from the future would move the map's time forward, expire every
+other object and make its own objects outlive them).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from livemap.config import PlausibilityConfig
+from livemap.map import FrameObservations
+
+ROW_REASONS = ("nonfinite", "outside_area", "out_of_coverage")
+
+
+@dataclass(frozen=True)
+class Checked:
+    obs: FrameObservations | None  # None: the whole frame is rejected (``frame_reason``)
+    proposals: list | None  # y = 4's proposals, None where rows were left out (the map re-matches)
+    frame_reason: str | None
+    rows: Counter  # rejected objects by reason
+
+
+def _keep_rows(obs: FrameObservations, keep: np.ndarray) -> FrameObservations:
+    features = obs.features
+    if isinstance(features, np.ndarray):
+        features = features[keep]
+    elif features is not None:
+        features = [f for f, k in zip(features, keep) if k]
+    return FrameObservations(obs.frame_id, obs.vehicle_id, obs.t_s, obs.class_ids[keep], obs.positions_m[keep],
+                             obs.confidences[keep], features)
+
+
+class Plausibility:
+    def __init__(self, config: PlausibilityConfig):
+        self.config = config
+        a = config.area
+        self._lo = np.array([a.x_min_m, a.y_min_m, a.z_min_m])
+        self._hi = np.array([a.x_max_m, a.y_max_m, a.z_max_m])
+
+    def check(self, obs: FrameObservations, proposals: list | None, pose_m, map_time_s: float) -> Checked:
+        if math.isfinite(map_time_s) and float(obs.t_s) > map_time_s + self.config.future_window_s:
+            return Checked(None, None, "future_timestamp", Counter())
+        rows: Counter = Counter()
+        pos = np.asarray(obs.positions_m, np.float64).reshape(len(obs), 3)
+        keep = np.all(np.isfinite(pos), axis=1)
+        rows["nonfinite"] = int((~keep).sum())
+        with np.errstate(invalid="ignore"):
+            inside = np.all((pos >= self._lo) & (pos <= self._hi), axis=1)
+        rows["outside_area"] = int((keep & ~inside).sum())
+        keep &= inside
+        if pose_m is not None:
+            reach = self.config.max_range_m
+            with np.errstate(invalid="ignore", over="ignore"):
+                near = np.sum((pos - np.asarray(pose_m, np.float64)) ** 2, axis=1) <= reach * reach
+            rows["out_of_coverage"] = int((keep & ~near).sum())
+            keep &= near
+        rows = +rows  # only the reasons that occurred
+        if keep.all():
+            return Checked(obs, proposals, None, rows)
+        return Checked(_keep_rows(obs, keep), None, None, rows)
