@@ -74,6 +74,8 @@ class MapOwner:
         self.epoch = epoch
         self.stats = stats
         self.limiter = LogLimiter(log)
+        self.now = 0.0  # the latest ``now`` the daemon gave (monotonic)
+        self._time_moved_s: float | None = None  # when the map's time last moved forward (monotonic)
         stats.set_owner_counters(plane_counters(plane))
 
     def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
@@ -91,6 +93,7 @@ class MapOwner:
                frames: list[bytes] | None = None, now_unix: float | None = None) -> list[Outgoing]:
         """A valid upload from ``vehicle_id`` (its connection checked): queued, or answered at once. ``frames``: the
         message as it arrived, what the queue holds (None: encoded again, uncompressed, for callers without it)."""
+        self.now = now
         self.stats.seen(vehicle_id, now)
         self.stats.received(vehicle_id)
         payload = tuple(frames) if frames is not None else tuple(wire.encode(msg, compress=False))
@@ -125,7 +128,8 @@ class MapOwner:
 
     def step(self, now: float, workers: Workers) -> list[Outgoing]:
         """Serve the queue (deadline drops, hand-offs, the owner's own stages) and publish every frame whose turn
-        has come, in arrival order."""
+        has come, in arrival order per vehicle."""
+        self.now = now
         for p in self.queue.dispatch(now, workers):
             self.queue.finish(p.seq, self._checked(self._owner_stages(p)))
         self.stats.set_queue(self.queue.queued)
@@ -170,7 +174,8 @@ class MapOwner:
         reason = answer.reason
         if reason is None:
             o = answer.outcome
-            checked = self.plausibility.check(o.obs, o.proposals, p.pose_m, self.live.time_s)
+            idle_s = 0.0 if self._time_moved_s is None else max(0.0, self.now - self._time_moved_s)
+            checked = self.plausibility.check(o.obs, o.proposals, p.pose_m, self.live.time_s, idle_s)
             if checked.rows or checked.frame_reason:
                 self.stats.implausible(p.vehicle_id, checked.rows, checked.frame_reason)
                 for _ in range(sum(checked.rows.values()) + int(checked.frame_reason is not None)):
@@ -182,7 +187,10 @@ class MapOwner:
             # Not guarded: the observations are checked, so a failure here is a bug that may have left the map
             # half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles then reload a
             # snapshot) rather than publishing deltas that no longer describe its map.
+            before = self.live.time_s
             delta = self.live.apply(checked.obs, checked.proposals, o.proposals_version)
+            if self.live.time_s > before:
+                self._time_moved_s = self.now
             self.stats.count("deltas_published")
             self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters, self.live.trust)
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),

@@ -5,7 +5,7 @@ was taken at and the map's time, and returns what may be applied with every reje
 Per object (the row is left out; the rest of the frame is applied): ``nonfinite`` (a NaN or infinite
 coordinate), ``outside_area`` (outside ``plausibility.area``), ``out_of_coverage`` (farther than ``max_range_m``
 from the frame's pose). Per frame (nothing of it is applied): ``future_timestamp`` (stamped later than the
-map's time plus ``future_window_s``: a frame from the future would move the map's time forward, expire every
+map's time plus ``future_window_s``, plus the time the edge's clock ran since the map's time last moved: a frame from the future would move the map's time forward, expire every
 other object and make its own objects outlive them).
 """
 
@@ -48,8 +48,11 @@ class Plausibility:
         self._lo = np.array([a.x_min_m, a.y_min_m, a.z_min_m])
         self._hi = np.array([a.x_max_m, a.y_max_m, a.z_max_m])
 
-    def check(self, obs: FrameObservations, proposals: list | None, pose_m, map_time_s: float) -> Checked:
-        if math.isfinite(map_time_s) and float(obs.t_s) > map_time_s + self.config.future_window_s:
+    def check(self, obs: FrameObservations, proposals: list | None, pose_m, map_time_s: float,
+              idle_s: float = 0.0) -> Checked:
+        """``idle_s``: how long the edge's clock ran since the map's time last moved (a quiet map's time stands
+        still while the vehicles' clocks go on)."""
+        if math.isfinite(map_time_s) and float(obs.t_s) > map_time_s + self.config.future_window_s + idle_s:
             return Checked(None, None, "future_timestamp", Counter())
         rows: Counter = Counter()
         pos = np.asarray(obs.positions_m, np.float64).reshape(len(obs), 3)

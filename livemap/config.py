@@ -624,8 +624,9 @@ class PlausibilityConfig(StrictModel):
     max_range_m: float = Field(80.0, gt=0.0, le=10_000.0,
                                description="an object farther than this from the pose the frame was taken at is "
                                            "rejected (the camera's range, with a margin)")
-    future_window_s: float = Field(2.0, gt=0.0, le=3600.0,
-                                   description="a frame stamped later than the map's time plus this is rejected")
+    future_window_s: float = Field(10.0, gt=0.0, le=3600.0,
+                                   description="a frame stamped later than the map's time plus this (plus the time "
+                                               "the edge's clock ran since the map's time last moved) is rejected")
 
 
 class EdgeLimitsConfig(StrictModel):

@@ -90,7 +90,9 @@ def test_stage_detector_and_map_counters_of_the_owner_and_each_worker_reach_stat
         assert sum(w["processed"] for w in stats["workers"].values()) == 7  # all but the two y = 3 frames
         # Only the duplicate-box frames see the car: the first creates it, the next two match it.
         assert stats["map"]["counters"] == {"frames_applied": 9, "objects_created": 1, "objects_expired": 0,
-                                            "proposals_accepted": 0, "proposals_rematched": 0}
+                                            "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
+                                            "proposals_outside_gate": 0, "velocities_clamped": 0,
+                                            "views_agreeing": 0, "views_disagreeing": 0}
         snap_sock = c.socket(zmq.DEALER, edge.snapshots, b"snap-v0")
         snap_sock.send_multipart(wire.encode(wire.SnapshotRequest(VEHICLE, 1)))
         snapshot = recv_msg(snap_sock, wire.SnapshotMessage).snapshot
@@ -127,18 +129,20 @@ def test_deltas_and_results_go_out_in_arrival_order_when_workers_finish_out_of_o
 
 
 def test_frames_waiting_past_the_deadline_are_dropped_at_the_queue_head(tmp_path):
-    edge = start_edge(tmp_path, workers=1, queue_size=100, deadline_s=0.003)
+    edge = start_edge(tmp_path, workers=1, queue_size=100, deadline_s=0.03, limits={"vehicle_queue_share": 1.0})
     c = Client()
     try:
         dealer = c.socket(zmq.DEALER, edge.upload, VEHICLE.encode())
         heavy = fixed_plane(n_boxes=HEAVY_BOXES)
         messages = [wire.encode(wire.Upload(k, heavy.vehicle_stages(make_frame(k), 1))) for k in range(30)]
-        for frames in messages:  # all at once: the one worker holds two, the rest wait far longer than 3 ms
+        for frames in messages:  # all at once: the one worker holds two, the rest wait far longer than 30 ms
             dealer.send_multipart(frames)
         results = recv_results(dealer, len(messages))
         stats = edge.wait_stats(lambda s: s["frames_in_progress"] == 0, "every frame answered")
+        # stale: older than the deadline on arrival already (a loaded machine), never queued
         applied, deadline = stats["frames_applied"], stats["frames_dropped"].get("deadline", 0)
-        assert applied + deadline == 30 and set(stats["frames_dropped"]) <= {"deadline"}, stats
+        stale = stats["frames_dropped"].get("stale", 0)
+        assert applied + deadline + stale == 30 and set(stats["frames_dropped"]) <= {"deadline", "stale"}, stats
         assert applied == sum(r["status"] == "applied" for r in results.values())
         reached_worker = stats["workers"]["0"]["processed"]  # applied, or dropped by the worker's own check
         at_head = deadline - (reached_worker - applied)
