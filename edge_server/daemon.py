@@ -54,6 +54,7 @@ log = logging.getLogger("livemap.edge")
 PROG = "livemap-edge"
 POLL_MS = 50  # the loop wakes at least this often (deadlines, worker health, signals, watchdog)
 MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the queue is served
+RECV_BUDGET_S = 0.05  # ... or this long, whichever comes first (a flood must not keep the queue unserved)
 WORKER_START_TIMEOUT_S = 120.0
 STATUS_EVERY_S = 5.0
 SHUTDOWN_LINGER_MS = 1000  # how long the last RESULTs (``shutdown``) and DELTAs may take to leave at exit
@@ -184,7 +185,10 @@ class EdgeDaemon:
     # -------------------------------------------------------------------------------- receive
 
     def receive_vehicle_messages(self) -> None:
+        until = time.monotonic() + RECV_BUDGET_S
         for _ in range(MAX_RECV_BATCH):
+            if time.monotonic() > until:
+                return
             try:
                 frames = self.upload.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
@@ -217,8 +221,15 @@ class EdgeDaemon:
         if size > self.config.max_message_bytes:
             raise wire.WireError("oversized", f"{size} bytes > max_message_bytes {self.config.max_message_bytes}")
         vehicle_id = self._vehicle_id(identity)
+        peeked = wire.peek_upload(body)
+        if peeked is not None and not self.owner.take_token(vehicle_id, now):
+            # over its rate: answered from the header alone, nothing decompressed
+            self.send(self.owner.refuse(identity, vehicle_id, *peeked, "rate_limited", now))
+            return
         try:
-            msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat))
+            # images, depth and crops stay compressed: checked for shape and size only (the worker decodes them)
+            msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat),
+                              defer=wire.DEFERRED_ARRAYS)
         except wire.WireError as exc:
             self._reject_upload(identity, exc)
             raise
@@ -246,7 +257,7 @@ class EdgeDaemon:
             self._send_result(identity, msg.frame_id, msg.seq, "rejected", "identity_mismatch")
             raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
         # The queue holds the message as it arrived (compressed); what it decompressed to is let go here.
-        self.send(self.owner.upload(identity, vehicle_id, msg, now, body, time.time()))
+        self.send(self.owner.upload(identity, vehicle_id, msg, now, body, time.time(), token_taken=True))
 
     def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
         if msg.vehicle_id != vehicle_id:
@@ -258,7 +269,10 @@ class EdgeDaemon:
         self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch)))
 
     def serve_snapshots(self) -> None:
+        until = time.monotonic() + RECV_BUDGET_S
         for _ in range(MAX_RECV_BATCH):
+            if time.monotonic() > until:
+                return
             try:
                 frames = self.snapshots.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:

@@ -84,6 +84,7 @@ class FrameQueue:
         self.finished: dict[int, WorkerOutcome] = {}  # the reorder buffer: outcomes waiting for their turn
         self.unanswered: dict[str, deque[int]] = {}  # vehicle -> its frames' seqs not yet answered, in order
         self._touched: set[str] = set()  # vehicles with an outcome in since the last ready()
+        self.at_workers: dict[str, int] = {}  # vehicle -> its frames at workers (not finished)
         self.next_seq = 1  # the next arrival sequence number to hand out
         self.received = 0
         self.answered = 0
@@ -141,11 +142,17 @@ class FrameQueue:
         """Serve the lanes round robin, one frame per lane per pass: a frame older than the deadline is dropped
         (``deadline``) without reaching a worker; one with no stage for a worker (``partition(y).edge_plane_stages``
         empty) is returned for the owner's own stages (the caller runs them and calls ``finish``); the rest go to
-        the least-loaded worker while one has room (a lane whose head waits for a worker waits whole). Frames at a
-        worker for longer than ``worker_timeout_s`` are dropped first (``worker_timeout``)."""
+        the least-loaded worker while one has room and the vehicle holds less than its share of the workers' ``slots``
+        (where ``workers`` says how many: a vehicle alone may use them all; of n vehicles with frames, each its
+        n-th); a lane whose head waits for a worker waits whole. Frames at a worker for longer than
+        ``worker_timeout_s`` are dropped first (``worker_timeout``)."""
         self._time_out(now)
         owner: list[Pending] = []
         blocked: set[str] = set()
+        # A vehicle's share of the workers' slots: no more than its part of them at once (all of them when alone).
+        slots = getattr(workers, "slots", None)
+        active = set(self.lanes) | {p.vehicle_id for p in self.handed_out.values() if p.dispatched_s is not None}
+        share = math.inf if not slots else max(1, -(-slots // max(1, len(active))))
         progress = True
         while progress:
             progress = False
@@ -159,12 +166,13 @@ class FrameQueue:
                 elif not partition(head.y).edge_plane_stages:
                     owner.append(self._take(vehicle))
                 else:
-                    worker = workers.least_loaded()
+                    worker = workers.least_loaded() if self.at_workers.get(vehicle, 0) < share else None
                     if worker is None:
                         blocked.add(vehicle)
                         continue
                     self._take(vehicle)
                     head.dispatched_s = now
+                    self.at_workers[vehicle] = self.at_workers.get(vehicle, 0) + 1
                     inter, head.inter = head.inter, None
                     if not workers.submit(worker, head.seq, head.received_s, self.deadline_s, inter):
                         self.finish(head.seq, WorkerOutcome(head.seq, "worker_failed"))
@@ -193,7 +201,14 @@ class FrameQueue:
 
     def _finished(self, seq: int, outcome: WorkerOutcome) -> None:
         self.finished[seq] = outcome
-        self._touched.add(self.handed_out[seq].vehicle_id)
+        p = self.handed_out[seq]
+        self._touched.add(p.vehicle_id)
+        if p.dispatched_s is not None:  # its worker slot counts no more for the vehicle's share
+            left = self.at_workers[p.vehicle_id] - 1
+            if left:
+                self.at_workers[p.vehicle_id] = left
+            else:
+                del self.at_workers[p.vehicle_id]
 
     def finish(self, seq: int, outcome: WorkerOutcome) -> bool:
         """A handed-out frame's outcome into the reorder buffer; False (and ignored) for any other frame."""
@@ -238,5 +253,6 @@ class FrameQueue:
         self.unanswered.clear()
         self._touched.clear()
         self._timed_out.clear()
+        self.at_workers.clear()
         self.answered += len(frames)
         return [Answer(p, "shutdown") for p in frames]

@@ -81,7 +81,8 @@ class MapOwner:
     def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
         return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch))
 
-    def _within_rate(self, vehicle_id: str, now: float) -> bool:
+    def take_token(self, vehicle_id: str, now: float) -> bool:
+        """One upload's worth of ``vehicle_id``'s rate (False: over it)."""
         lim = self.config.limits
         tokens, then = self.buckets.get(vehicle_id, (float(lim.vehicle_burst_frames), now))
         tokens = min(float(lim.vehicle_burst_frames), tokens + (now - then) * lim.vehicle_max_fps)
@@ -89,8 +90,16 @@ class MapOwner:
         self.buckets[vehicle_id] = (tokens - 1.0 if ok else tokens, now)
         return ok
 
+    def refuse(self, identity: bytes, vehicle_id: str, frame_id: str, upload_seq: int, y: int, reason: str,
+               now: float) -> list[Outgoing]:
+        """An upload answered at once, dropped with ``reason`` (a received frame all the same)."""
+        self.stats.seen(vehicle_id, now)
+        self.stats.received(vehicle_id)
+        return self._publish(self.queue.refuse(identity, vehicle_id, frame_id, upload_seq, y, reason, now))
+
     def upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float,
-               frames: list[bytes] | None = None, now_unix: float | None = None) -> list[Outgoing]:
+               frames: list[bytes] | None = None, now_unix: float | None = None,
+               token_taken: bool = False) -> list[Outgoing]:
         """A valid upload from ``vehicle_id`` (its connection checked): queued, or answered at once. ``frames``: the
         message as it arrived, what the queue holds (None: encoded again, uncompressed, for callers without it)."""
         self.now = now
@@ -102,7 +111,7 @@ class MapOwner:
         age_s = max(0.0, now_unix - msg.sent_unix_s) if now_unix is not None and msg.sent_unix_s is not None else 0.0
         y = msg.intermediate.y
         reason = None
-        if not self._within_rate(vehicle_id, now):
+        if not token_taken and not self.take_token(vehicle_id, now):
             reason = "rate_limited"
         elif age_s > self.config.deadline_s:
             reason = "stale"  # it spent its deadline on the way (socket buffers, a stopped edge)

@@ -265,6 +265,11 @@ class WorkerPool:
         self._publish(w)
         return True
 
+    @property
+    def slots(self) -> int:
+        """Frames the pool takes at once (each worker's pipeline)."""
+        return len(self.workers) * PIPELINE_DEPTH
+
     def outstanding_total(self) -> int:
         return sum(len(w.outstanding) for w in self.workers)
 

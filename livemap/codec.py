@@ -74,7 +74,16 @@ def encode_arrays(header: dict, arrays: dict[str, np.ndarray], compress: bool = 
     return [msgpack.packb({**header, "arrays": specs}, use_bin_type=True), *buffers]
 
 
-def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple[dict, dict[str, np.ndarray]]:
+def placeholder(dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """An array of ``dtype`` and ``shape`` that holds no memory (every element is one zero): what a deferred array
+    looks like to checks of shapes and sizes."""
+    return np.lib.stride_tricks.as_strided(np.zeros(1, dtype), shape=shape, strides=(0,) * len(shape), writeable=False)
+
+
+def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS,
+                  defer: frozenset[str] = frozenset()) -> tuple[dict, dict[str, np.ndarray]]:
+    """``defer``: compressed arrays of these names are checked (dtype, shape, sizes) but not decompressed; each is
+    a ``placeholder`` (whoever needs the values decodes the frames again)."""
     if not frames:
         raise CodecError("empty", "no frames")
     head = frames[0]
@@ -113,6 +122,11 @@ def decode_arrays(frames: list[bytes], limits: Limits = DEFAULT_LIMITS) -> tuple
             raise CodecError("oversized", f"array {name!r} of {nbytes} bytes (total {total})")
         if codec == CODEC_LZ4_SHUFFLE and dtype.itemsize != 2:
             raise CodecError("bad_header", f"array {name!r}: shuffle needs a 16-bit dtype")
+        if name in defer and codec != CODEC_RAW:
+            if nbytes == 0 or not len(buf):
+                raise CodecError("bad_lz4", f"array {name!r}: compressed but empty")
+            arrays[name] = placeholder(dtype, tuple(shape))
+            continue
         buf = bytes(buf)
         if codec == CODEC_RAW:
             raw = buf

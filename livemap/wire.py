@@ -24,6 +24,7 @@ import time
 from dataclasses import asdict, dataclass, fields, replace
 from typing import ClassVar
 
+import msgpack
 import numpy as np
 
 from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays, pack_ragged, \
@@ -46,7 +47,7 @@ WORKER_JOB, WORKER_READY, WORKER_RESULT = range(1, 4)
 
 __all__ = ["PROTOCOL", "WORKER_PROTOCOL", "MAX_MESSAGE_BYTES", "WireError", "encode", "decode", "decode_worker",
            "Upload", "Result", "Heartbeat", "ControlRequest", "ControlResponse", "DeltaMessage",
-           "SnapshotRequest", "SnapshotMessage", "snapshot_chunks", "merge_chunks", "WorkerJob", "WorkerReady", "WorkerResult"]
+           "SnapshotRequest", "SnapshotMessage", "snapshot_chunks", "merge_chunks", "DEFERRED_ARRAYS", "peek_upload", "WorkerJob", "WorkerReady", "WorkerResult"]
 
 
 class WireError(ValueError):
@@ -698,7 +699,12 @@ def encode(record, compress: bool = True) -> list[bytes]:
     return [protocol, bytes([record.TYPE]), *encode_arrays(header, arrays, compress=compress)]
 
 
-def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect):
+# The bulk of an upload: images, depth, crops. The edge checks their dtypes, shapes and sizes on receipt and
+# leaves them compressed (``decode(defer=DEFERRED_ARRAYS)``); the worker that runs the stages decompresses them.
+DEFERRED_ARRAYS = frozenset({"color", "depth_mm", "depth_patches", "crops"})
+
+
+def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect, defer=frozenset()):
     frames = [bytes(f) for f in frames]
     if len(frames) < 3:
         raise WireError("truncated", f"{len(frames)} frames")
@@ -712,7 +718,7 @@ def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect):
     if hasattr(cls, "from_frames"):
         return cls.from_frames(frames[2:], limits)
     try:
-        header, arrays = decode_arrays(frames[2:], limits)
+        header, arrays = decode_arrays(frames[2:], limits, defer)
     except CodecError as exc:
         raise WireError(exc.reason, str(exc)) from None
     try:
@@ -726,15 +732,36 @@ def _decode(frames: list, limits: Limits, protocol: bytes, types: dict, expect):
         raise error from None
 
 
-def decode(frames: list, limits: Limits = DEFAULT_LIMITS, expect: tuple[type, ...] | None = None):
+def decode(frames: list, limits: Limits = DEFAULT_LIMITS, expect: tuple[type, ...] | None = None,
+           defer: frozenset[str] = frozenset()):
     """One message from the network (without a ROUTER's identity frame), checked, as its record. ``expect``: the
-    record types this socket takes (another is ``unexpected_type``). Only ``WireError`` is raised."""
+    record types this socket takes (another is ``unexpected_type``); ``defer``: arrays left compressed (their
+    values unread: ``codec.placeholder``). Only ``WireError`` is raised."""
     try:
-        return _decode(frames, limits, PROTOCOL, MESSAGES, expect)
+        return _decode(frames, limits, PROTOCOL, MESSAGES, expect, defer)
     except WireError:
         raise
     except Exception as exc:  # noqa: BLE001 -- e.g. a frame that is not bytes-like
         raise WireError("malformed", f"{type(exc).__name__}: {exc!s:.120}") from None
+
+
+def peek_upload(frames: list) -> tuple[str, int, int] | None:
+    """An upload's (frame_id, seq, y) from its header alone, nothing decompressed or checked beyond those three
+    (None when they are not there): enough to answer an upload the edge will not take (``rate_limited``)."""
+    try:
+        if len(frames) < 3 or bytes(frames[0]) != PROTOCOL or bytes(frames[1]) != bytes([UPLOAD]) \
+                or len(frames[2]) > DEFAULT_LIMITS.max_header_bytes:
+            return None
+        h = msgpack.unpackb(bytes(frames[2]), raw=False, max_bin_len=0, max_ext_len=0)
+    except Exception:  # noqa: BLE001 -- garbage: the full decode names what is wrong
+        return None
+    if not isinstance(h, dict):
+        return None
+    frame_id, seq, y = h.get("frame_id"), h.get("seq"), h.get("y")
+    if not (isinstance(frame_id, str) and 0 < len(frame_id) <= MAX_FRAME_ID_CHARS and type(seq) is int and seq >= 0
+            and y in PARTITIONS and type(y) is int):
+        return None
+    return frame_id, seq, y
 
 
 def decode_worker(frames: list, limits: Limits, expect: tuple[type, ...] | None = None):
