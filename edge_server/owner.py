@@ -67,7 +67,7 @@ class MapOwner:
         self.live = LiveMap(config.map, self.kind, self.latent_dim)
         lim = config.limits
         self.queue = FrameQueue(config.queue_size, config.deadline_s, lim.max_queue_bytes, lim.vehicle_queue_share,
-                                lim.worker_timeout_s)
+                                lim.worker_timeout_s or config.deadline_s)
         self.limits = upload_limits(config)
         self.plausibility = Plausibility(config.plausibility)
         self.buckets: dict[str, tuple[float, float]] = {}  # vehicle -> (tokens, when) for vehicle_max_fps

@@ -640,9 +640,10 @@ class EdgeLimitsConfig(StrictModel):
                                        description="the share of queue_size and max_queue_bytes one vehicle may hold")
     vehicle_max_fps: float = Field(60.0, gt=0.0, le=10_000.0, description="uploads per second per vehicle (average)")
     vehicle_burst_frames: int = Field(60, ge=1, le=100_000, description="uploads one vehicle may send at once")
-    worker_timeout_s: float = Field(1.0, gt=0.0, le=600.0,
-                                    description="a frame at a worker longer than this is dropped (worker_timeout); "
-                                                "the others' frames go on meanwhile")
+    worker_timeout_s: float | None = Field(None, gt=0.0, le=600.0,
+                                           description="a frame at a worker longer than this is dropped "
+                                                       "(worker_timeout; the others' frames go on meanwhile); "
+                                                       "None: deadline_s")
     snapshot_chunk_objects: int = Field(2_000, ge=1, le=100_000, description="objects per snapshot message")
     snapshot_min_interval_s: float = Field(0.25, ge=0.0, le=3600.0,
                                            description="one snapshot per requester this often; more are refused")

@@ -348,10 +348,11 @@ def _malformed_uploads() -> list[tuple[str, list[bytes]]]:
     good = wire.encode(wire.Upload(1, y3))
     y0 = wire.encode(wire.Upload(2, plane.vehicle_stages(frame, 0)))
     specs = msgpack.unpackb(y0[2])["arrays"]
-    color = 3 + [s[0] for s in specs].index("color")
-    assert specs[color - 3][3] == "lz4"
+    # not the image: images, depth and crops stay compressed until a worker needs them (wire.DEFERRED_ARRAYS)
+    pose = 3 + [s[0] for s in specs].index("cam_to_world")
+    assert specs[pose - 3][3] == "lz4"
     bad_lz4 = list(y0)
-    bad_lz4[color] = b"\xff" * len(y0[color])
+    bad_lz4[pose] = b"\xff" * len(y0[pose])
     rng = np.random.default_rng(0)
     noise = lambda n: rng.integers(0, 256, n, dtype=np.uint8).tobytes()
     wrong_dtype = {**y3.arrays, "class_ids": y3.arrays["class_ids"].astype(np.float32)}

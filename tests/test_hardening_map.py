@@ -253,3 +253,24 @@ def test_a_vehicle_over_its_rate_is_refused_rate_limited():
     reasons = [results(feed(o, y3("v0", k, 0.01 * k, [[10.0, 0.0, 0.0]]), now=0.0))[0][2] for k in range(5)]
     assert reasons == [None, None, None, "rate_limited", "rate_limited"]
     assert results(feed(o, y3("v0", 9, 0.09, [[10.0, 0.0, 0.0]]), now=0.1))[0][2] is None  # 0.1 s: one more token
+
+
+def test_an_image_stays_compressed_on_receipt_and_its_bad_lz4_is_found_by_whoever_decodes_it():
+    from livemap.codec import CodecError, decode_arrays
+
+    h, w = 1500, 2000
+    header = {"frame_id": "v0:1", "vehicle_id": "v0", "index": 1, "t_s": 0.1, "y": 0}
+    arrays = {"color": np.zeros((h, w, 3), np.uint8), "depth_mm": np.zeros((h, w), np.uint16),
+              "cam_to_world": np.eye(4), "intrinsics": np.array([1000.0, 1000.0, w / 2, h / 2, w, h])}
+    frames = wire.encode(wire.Upload(1, Intermediate(header, arrays)))
+    received = wire.decode(frames, defer=wire.DEFERRED_ARRAYS).intermediate.arrays
+    assert received["color"].shape == (h, w, 3) and received["color"].strides == (0, 0, 0)  # no memory behind it
+    assert received["depth_mm"].strides == (0, 0) and received["cam_to_world"].tolist() == np.eye(4).tolist()
+    names = [spec[0] for spec in __import__("msgpack").unpackb(frames[2])["arrays"]]
+    broken = list(frames)
+    broken[3 + names.index("color")] = b"\xff" * 40
+    wire.decode(broken, defer=wire.DEFERRED_ARRAYS)  # the owner takes it (shape and size are right) ...
+    with pytest.raises(wire.WireError, match="^bad_lz4"):  # ... the worker, decoding it, drops it: bad_lz4
+        wire.WorkerJob(1, 0.0, 1.0, tuple(broken)).upload_record()
+    with pytest.raises(CodecError, match="^bad_lz4"):
+        decode_arrays(broken[2:], defer=frozenset({"color"}) - {"color"})
