@@ -22,3 +22,20 @@ data_plane:
   vae: /opt/livemap/models/vae_encoder.onnx
 map:
   ttl_s: 1.0
+  max_objects: 200000         # past it the oldest unconfirmed objects are shed first (docs/design.md, "Hardening")
+  max_objects_per_cell: 20000 # ... and in any cell_m x cell_m square
+  cell_m: 100.0
+plausibility:                 # what a frame's objects must satisfy before they reach the map
+  area: {x_min_m: -100000.0, x_max_m: 100000.0, y_min_m: -100000.0, y_max_m: 100000.0,
+         z_min_m: -1000.0, z_max_m: 1000.0}
+  max_range_m: 80.0           # from the pose the frame was taken at
+  future_window_s: 10.0       # a frame stamped later than the map's time plus this is rejected
+limits:                       # what one vehicle or requester may make the edge hold or do
+  max_decompressed_bytes: 50331648   # one upload, decompressed (48 MiB)
+  max_queue_bytes: 268435456         # the queue, in wire bytes (256 MiB)
+  vehicle_queue_share: 0.25   # of the queue's frames and bytes, per vehicle
+  vehicle_max_fps: 60.0       # uploads per vehicle per second (burst: vehicle_burst_frames)
+  vehicle_burst_frames: 60
+  snapshot_chunk_objects: 2000
+  snapshot_min_interval_s: 0.25   # one snapshot per requester this often
+  stats_forget_s: 300.0       # a vehicle silent this long leaves /stats

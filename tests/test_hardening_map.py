@@ -274,3 +274,31 @@ def test_an_image_stays_compressed_on_receipt_and_its_bad_lz4_is_found_by_whoeve
         wire.WorkerJob(1, 0.0, 1.0, tuple(broken)).upload_record()
     with pytest.raises(CodecError, match="^bad_lz4"):
         decode_arrays(broken[2:], defer=frozenset({"color"}) - {"color"})
+
+
+# -------------------------------------------------------------------------------------- housekeeping
+
+
+def test_stats_forget_vehicles_silent_for_a_while_and_track_a_bounded_number():
+    from edge_server import stats as stats_module
+
+    s = Stats(EPOCH, now_s=0.0)
+    for k in range(5):
+        s.seen(f"v{k}", float(k))
+    assert s.forget_vehicles(now_s=302.0, forget_s=300.0) == ["v0", "v1"]  # v2: exactly 300 s, kept
+    assert sorted(s.as_dict(now_s=302.0)["vehicles"]) == ["v2", "v3", "v4"]
+    s = Stats(EPOCH, now_s=0.0)
+    for k in range(stats_module.MAX_TRACKED_VEHICLES + 50):  # 10,000 identities and more: the first 10,000 kept
+        s.seen(f"id{k}", 0.0)
+        s.rejected("bad_header", f"id{k}")
+    d = s.as_dict(now_s=0.0)
+    assert len(d["vehicles"]) == stats_module.MAX_TRACKED_VEHICLES
+    assert d["messages_rejected"] == {"bad_header": stats_module.MAX_TRACKED_VEHICLES + 50}
+
+
+def test_a_forgotten_vehicle_starts_afresh_in_rate_and_trust():
+    o = owner(limits={"vehicle_max_fps": 1.0, "vehicle_burst_frames": 1})
+    assert o.take_token("v0", 0.0) and not o.take_token("v0", 0.1)
+    o.live.observe_trust("v0", agreed=False)
+    o.forget("v0")
+    assert o.take_token("v0", 0.2) and o.live.trust_of("v0") == 1.0
