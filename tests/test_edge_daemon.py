@@ -129,12 +129,14 @@ def test_deltas_and_results_go_out_in_arrival_order_when_workers_finish_out_of_o
 
 
 def test_frames_waiting_past_the_deadline_are_dropped_at_the_queue_head(tmp_path):
-    edge = start_edge(tmp_path, workers=1, queue_size=100, deadline_s=0.2, limits={"vehicle_queue_share": 1.0})
+    edge = start_edge(tmp_path, workers=1, queue_size=100, deadline_s=0.2,
+                      limits={"vehicle_queue_share": 1.0, "worker_timeout_s": 10.0})
     c = Client()
     try:
         dealer = c.socket(zmq.DEALER, edge.upload, VEHICLE.encode())
         heavy = fixed_plane(n_boxes=HEAVY_BOXES)
-        messages = [wire.encode(wire.Upload(k, heavy.vehicle_stages(make_frame(k), 1))) for k in range(30)]
+        inters = [heavy.vehicle_stages(make_frame(k), 1) for k in range(30)]
+        messages = [wire.encode(wire.Upload(k, inter)) for k, inter in enumerate(inters)]  # stamped as sent
         for frames in messages:  # all at once: the one worker holds two, the rest wait far longer than 0.2 s
             dealer.send_multipart(frames)
         results = recv_results(dealer, len(messages))
