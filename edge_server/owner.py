@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,14 +134,28 @@ class MapOwner:
 
     def worker_done(self, seq: int, outcome: WorkerOutcome) -> None:
         """A worker's outcome (the pool's ``on_done``), checked, into the reorder buffer."""
+        p = self.queue.handed_out.get(seq)
+        if p is not None and outcome.counters:  # the stages dropped NaN/Inf rows: the frame's vehicle's doing
+            self._count_nonfinite(p.vehicle_id, outcome.counters.get("data_plane.nonfinite_positions", 0)
+                                  + outcome.counters.get("data_plane.nonfinite_features", 0))
         self.queue.finish(seq, self._checked(outcome))
+
+    def _count_nonfinite(self, vehicle_id: str, rows: int) -> None:
+        if rows > 0:
+            self.stats.implausible(vehicle_id, Counter(nonfinite=rows), None)
+            for _ in range(rows):
+                self.live.observe_trust(vehicle_id, agreed=False)
 
     def step(self, now: float, workers: Workers) -> list[Outgoing]:
         """Serve the queue (deadline drops, hand-offs, the owner's own stages) and publish every frame whose turn
         has come, in arrival order per vehicle."""
         self.now = now
         for p in self.queue.dispatch(now, workers):
-            self.queue.finish(p.seq, self._checked(self._owner_stages(p)))
+            counters = self.plane.counters
+            before = counters["nonfinite_positions"] + counters["nonfinite_features"]
+            outcome = self._owner_stages(p)
+            self._count_nonfinite(p.vehicle_id, counters["nonfinite_positions"] + counters["nonfinite_features"] - before)
+            self.queue.finish(p.seq, self._checked(outcome))
         self.stats.set_queue(self.queue.queued)
         out: list[Outgoing] = []
         for answer in self.queue.ready():

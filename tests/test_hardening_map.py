@@ -302,3 +302,13 @@ def test_a_forgotten_vehicle_starts_afresh_in_rate_and_trust():
     o.live.observe_trust("v0", agreed=False)
     o.forget("v0")
     assert o.take_token("v0", 0.2) and o.live.trust_of("v0") == 1.0
+
+
+def test_nan_and_inf_rows_are_counted_per_vehicle():
+    o = owner()
+    out = feed(o, y3("v0", 1, 0.1, [[10.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [np.inf, 1.0, 0.0]]))
+    assert [s.position_m for s in next(r for r in out if isinstance(r, wire.DeltaMessage)).delta.changed] == \
+        [(10.0, 0.0, 0.0)]
+    s = o.stats.as_dict(now_s=0.0)
+    assert s["objects_rejected"] == {"nonfinite": 2} and s["vehicles"]["v0"]["rejected"] == {"nonfinite": 2}
+    assert s["vehicles"]["v0"]["trust"] == pytest.approx(0.95 ** 2)
