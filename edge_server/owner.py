@@ -29,6 +29,7 @@ from edge_server.stats import LogLimiter, Stats
 from livemap import wire
 from livemap.codec import Limits
 from livemap.config import EdgeConfig
+from livemap.logs import fields
 from livemap.map import FEATURE_LATENT, LiveMap
 from livemap.pipeline import DataPlane, PipelineError
 
@@ -78,6 +79,7 @@ class MapOwner:
         self.now = 0.0  # the latest ``now`` the daemon gave (monotonic)
         self._time_moved_s: float | None = None  # when the map's time last moved forward (monotonic)
         stats.set_owner_counters(plane_counters(plane))
+        self.metrics = None  # an EdgeMetrics: the daemon's (the owner's tests need none)
 
     def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
         return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch))
@@ -217,9 +219,13 @@ class MapOwner:
                 self._time_moved_s = self.now
             self.stats.count("deltas_published")
             self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters, self.live.trust)
+            if self.metrics is not None:
+                self.metrics.applied(p.y, o.stage_ms, time.monotonic() - p.received_s)
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),
                     self.result(p.identity, p.frame_id, p.upload_seq, "applied", None)]
         self.stats.dropped(p.vehicle_id, reason)
         if reason not in ("queue_full", "queue_bytes", "vehicle_queue_full", "future_timestamp"):  # logged already
-            self.limiter.warning(f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id, p.vehicle_id, reason)
+            self.limiter.log(logging.WARNING, f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id,
+                             p.vehicle_id, reason, extra=fields(event="frame_dropped", vehicle_id=p.vehicle_id,
+                                                                frame_id=p.frame_id, reason=reason))
         return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", reason)]
