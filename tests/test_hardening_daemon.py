@@ -87,7 +87,10 @@ def test_under_a_y1_flood_from_one_client_an_honest_vehicle_keeps_90_percent_of_
         results = honest_run(c, dealer, 30)
         applied = sum(r["status"] == "applied" for r in results.values())
         stats = edge.stats()
-        assert applied >= 27, (collections.Counter((r["status"], r["reason"]) for r in results.values()), stats)
+        fates = collections.Counter((r["status"], r["reason"]) for r in results.values())
+        print(f"honest vehicle under a y=1 flood: {applied}/30 applied {dict(fates)}; flood: {sent['flood']} sent, "
+              f"{stats['vehicles']['flood']['applied']} applied, {stats['frames_dropped']}")
+        assert applied >= 27, (fates, stats)
         assert stats["vehicles"]["flood"]["frames"] > 500 and stats["frames_dropped"]["rate_limited"] > 0
     finally:
         stop.set()
@@ -118,6 +121,8 @@ def test_edge_memory_stays_bounded_under_100_decompression_bombs(tmp_path):
         stats = edge.wait_stats(lambda s: s["frames_received"] == 100 and s["frames_in_progress"] == 0,
                                 "every bomb answered")
         peak = rss_kb(edge.proc.pid, "VmHWM")
+        print(f"100 bombs ({sum(len(f) for f in messages[0])} B each on the wire, 15 MB decompressed): edge RSS "
+              f"{before / 1024:.0f} MiB before, peak {peak / 1024:.0f} MiB; {stats['frames_dropped']}")
         # held compressed: the queue's 100 bombs are a few MB; one is decompressed at a time on receipt (15 MB)
         assert peak - before < 150_000, (before, peak, stats["frames_dropped"])
         assert edge.proc.poll() is None
@@ -137,6 +142,7 @@ def test_map_updates_go_on_while_a_worker_is_stopped(tmp_path):
         fates = collections.Counter((r["status"], r["reason"]) for r in results.values())
         # the frames handed to the stopped worker (one, or two: it takes two at most) are dropped after
         # limits.worker_timeout_s (1 s); every other one is applied
+        print(f"one of two workers SIGSTOPped: {dict(fates)}")
         timeouts = fates[("dropped", "worker_timeout")]
         assert 1 <= timeouts <= 2 and fates[("applied", None)] == 30 - timeouts, fates
     finally:
@@ -171,9 +177,12 @@ def test_a_vehicle_resynchronises_from_a_snapshot_of_50000_objects(tmp_path):
         sync = ReplicaSync(LocalMapReplica(MapConfig()), "v9", 3.0, collections.Counter())
         sync.request()
         loaded = False
+        t0 = time.monotonic()
         deadline = time.monotonic() + 60.0
         while not loaded and time.monotonic() < deadline:
             loaded = sync.on_snapshot(recv_msg(snap, wire.SnapshotMessage, 60.0), 0)[0]
+        print(f"snapshot of 50,000 objects: {sync.counters['snapshot_chunks']} chunks, loaded in "
+              f"{time.monotonic() - t0:.2f} s")
         assert loaded and sync.replica.version == stats["map"]["version"] == 50
         assert len(sync.replica.states) == 50_000 and sync.counters["snapshot_chunks"] == 25
     finally:
@@ -196,6 +205,9 @@ def test_a_flood_of_snapshot_requests_does_not_hold_up_honest_frames(tmp_path):
         results = honest_run(c, dealer, 20, y=3, t0_s=1.0)
         assert sum(r["status"] == "applied" for r in results.values()) == 20, results
         stats = edge.stats()
+        print(f"3,000 snapshot requests: {stats['counters'].get('snapshots_served', 0)} served, "
+              f"{stats['messages_rejected'].get('snapshot_rate_limited', 0)} refused; honest "
+              f"{sum(r['status'] == 'applied' for r in results.values())}/20 applied")
         assert stats["messages_rejected"].get("snapshot_rate_limited", 0) > 2000, stats["messages_rejected"]
     finally:
         c.close()
