@@ -92,8 +92,9 @@ EXPECTED = [
 def replay(script):
     """Drive the owner as the daemon's loop does: each event, then one ``step`` at its time."""
     stats = Stats(EPOCH, now_s=0.0)
-    owner = MapOwner(EdgeConfig(queue_size=3, deadline_s=0.5, limits={"vehicle_queue_share": 1.0}), fixed_plane(), EPOCH,
-                     stats)
+    # the whole queue for one vehicle, and the workers' timeout past the script (its workers take 0.75 s)
+    config = EdgeConfig(queue_size=3, deadline_s=0.5, limits={"vehicle_queue_share": 1.0, "worker_timeout_s": 10.0})
+    owner = MapOwner(config, fixed_plane(), EPOCH, stats)
     workers = ScriptedWorkers(fixed_plane(), owner)
     out: list = []
     for t_s, event in script:
