@@ -351,6 +351,7 @@ class EdgeDaemon:
                          extra=fields(event="vehicle_gone", vehicle_id=vid))
             for vid in self.stats.forget_vehicles(now, self.config.limits.stats_forget_s):
                 self.owner.forget(vid)
+            self.owner.forget_idle(now, self.config.limits.stats_forget_s)
             self.snapshot_server.prune(now)
 
     # -------------------------------------------------------------------------------- shut down

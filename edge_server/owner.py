@@ -134,6 +134,13 @@ class MapOwner:
         self.buckets.pop(vehicle_id, None)
         self.live.forget_vehicle(vehicle_id)
 
+    def forget_idle(self, now: float, forget_s: float) -> list[str]:
+        """Every vehicle that has not uploaded for ``forget_s`` forgotten, also those ``/stats`` does not track."""
+        idle = [vid for vid, (_, then) in self.buckets.items() if now - then > forget_s]
+        for vid in idle:
+            self.forget(vid)
+        return idle
+
     def worker_done(self, seq: int, outcome: WorkerOutcome) -> None:
         """A worker's outcome (the pool's ``on_done``), checked, into the reorder buffer."""
         p = self.queue.handed_out.get(seq)

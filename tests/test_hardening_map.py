@@ -302,6 +302,10 @@ def test_a_forgotten_vehicle_starts_afresh_in_rate_and_trust():
     o.live.observe_trust("v0", agreed=False)
     o.forget("v0")
     assert o.take_token("v0", 0.2) and o.live.trust_of("v0") == 1.0
+    o.take_token("v1", 100.0)
+    o.live.observe_trust("v1", agreed=False)
+    assert o.forget_idle(now=300.5, forget_s=300.0) == ["v0"]  # v1 uploaded 200.5 s ago: kept
+    assert sorted(o.buckets) == ["v1"] and o.live.trust_of("v1") == 0.95
 
 
 def test_nan_and_inf_rows_are_counted_per_vehicle():
