@@ -30,6 +30,7 @@ from livemap.control import ChannelQuality, Decision, Hardware, VehicleReport
 from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
 from livemap.pipeline import Intermediate
 from tests.test_edge_server import VEHICLE, fixed_plane, make_frame, start_edge, stop_edge
+from tools.processes import wait_until
 
 VARIANTS = 9  # mutants per hypothesis case beyond the drawn one
 
@@ -302,7 +303,7 @@ def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
     ctx = zmq.Context()
     socks = []
     try:
-        for identity in (b"v0", b"v0", b"v1", b"not a vehicle"):
+        for identity in (b"v0", b"v1", b"v2", b"not a vehicle"):  # distinct: a ROUTER hands a taken one over
             for endpoint in (edge.upload, edge.snapshots):
                 s = ctx.socket(zmq.DEALER)
                 s.setsockopt(zmq.LINGER, 0)
@@ -331,7 +332,12 @@ def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
                      + c.get("control_requests", 0) + c.get("snapshots_served", 0))
             return total >= messages
 
-        stats = edge.wait_stats(counted, f"{messages} messages counted")
+        # the edge works through its backlog at its own pace (on a loaded machine, a few thousand a second)
+        def all_counted():
+            s = edge.stats()
+            return s if counted(s) else None
+
+        stats = wait_until(all_counted, max(60.0, messages / 500), f"{messages} messages counted", context=edge.log)
         c = stats["counters"]
         total = (sum(stats["messages_rejected"].values()) + stats["frames_received"] + c.get("heartbeats", 0)
                  + c.get("control_requests", 0) + c.get("snapshots_served", 0))
