@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import secrets
 import shutil
 import signal
@@ -38,13 +39,13 @@ from zmq.utils.monitor import recv_monitor_message
 from edge_server.control import ControlPlane
 from edge_server.metrics import EdgeMetrics
 from edge_server.notify import Notifier
-from edge_server.owner import MapOwner, Outgoing, Reply
+from edge_server.owner import MapOwner, Outgoing, Reply, upload_limits
+from edge_server.snapshots import SnapshotServer
 from edge_server.stats import LogLimiter, Stats
 from edge_server.stats_http import parse_host_port
 from edge_server.web import ManagementServer, MapFeed
 from edge_server.workers import WorkerPool
 from livemap import wire
-from livemap.codec import DEFAULT_LIMITS
 from livemap.config import ConfigError, EdgeConfig, dump_config, load_config
 from livemap.control import Policy, build_policy
 from livemap.limits import is_vehicle_id
@@ -57,6 +58,7 @@ log = logging.getLogger("livemap.edge")
 PROG = "livemap-edge"
 POLL_MS = 50  # the loop wakes at least this often (deadlines, worker health, signals, watchdog)
 MAX_RECV_BATCH = 256  # messages taken from a socket per loop turn before the queue is served
+RECV_BUDGET_S = 0.05  # ... or this long, whichever comes first (a flood must not keep the queue unserved)
 WORKER_START_TIMEOUT_S = 120.0
 STATUS_EVERY_S = 5.0
 SHUTDOWN_LINGER_MS = 1000  # how long the last RESULTs (``shutdown``) and DELTAs may take to leave at exit
@@ -84,7 +86,8 @@ class EdgeDaemon:
         self.kind, self.latent_dim = self.owner.kind, self.owner.latent_dim
         self.control = ControlPlane(policy or build_policy(config.control.policy), config.control.interval_s,
                                     config.vehicle_timeout_s)
-        self.limits = DEFAULT_LIMITS  # what an upload may decompress to (the workers accept the same)
+        self.limits = upload_limits(config)  # what an upload may decompress to (the workers accept more)
+        self.snapshot_server = SnapshotServer(config.limits, self.latent_dim, self.epoch)
         self.log_level, self.log_format = log_level, log_format
         self.metrics = EdgeMetrics(self.stats, config.control.policy.type)
         self.feed = MapFeed(self.epoch)  # what the live map page and /map.geojson read
@@ -132,7 +135,7 @@ class EdgeDaemon:
         self.deltas = self._socket(zmq.PUB, ep.deltas, receiving=False)
         self.snapshots = self._socket(zmq.ROUTER, ep.snapshots)
         self.monitor = self.upload.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
-        self._tmpdir = tempfile.mkdtemp(prefix="livemap-edge-")
+        self._tmpdir = worker_folder()
         self.pool = WorkerPool(self.ctx, f"ipc://{self._tmpdir}/workers", self.config.workers,
                                self.config.data_plane.model_dump_json(), self.owner.worker_done, self.stats,
                                stall_s=max(30.0, 10 * self.config.deadline_s), log_level=self.log_level,
@@ -211,7 +214,10 @@ class EdgeDaemon:
     # -------------------------------------------------------------------------------- receive
 
     def receive_vehicle_messages(self) -> None:
+        until = time.monotonic() + RECV_BUDGET_S
         for _ in range(MAX_RECV_BATCH):
+            if time.monotonic() > until:
+                return
             try:
                 identity, body, sender = self._recv(self.upload)
             except zmq.Again:
@@ -226,7 +232,7 @@ class EdgeDaemon:
                 self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
 
     def reject(self, identity: bytes, exc: wire.WireError) -> None:
-        self.stats.rejected(exc.reason)
+        self.stats.rejected(exc.reason, identity.decode("ascii", "replace"))
         self.limiter.log(logging.WARNING, f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64],
                          exc, extra=fields(event="message_rejected", reason=exc.reason,
                                            vehicle_id=identity[:64].decode("ascii", "replace")))
@@ -260,13 +266,20 @@ class EdgeDaemon:
         if size > self.config.max_message_bytes:
             raise wire.WireError("oversized", f"{size} bytes > max_message_bytes {self.config.max_message_bytes}")
         vehicle_id = self._vehicle_id(identity, sender)
+        peeked = wire.peek_upload(body)
+        if peeked is not None and not self.owner.take_token(vehicle_id, now):
+            # over its rate: answered from the header alone, nothing decompressed
+            self.send(self.owner.refuse(identity, vehicle_id, *peeked, "rate_limited", now))
+            return
         try:
-            msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat))
+            # images, depth and crops stay compressed: checked for shape and size only (the worker decodes them)
+            msg = wire.decode(body, self.limits, expect=(wire.Upload, wire.ControlRequest, wire.Heartbeat),
+                              defer=wire.DEFERRED_ARRAYS)
         except wire.WireError as exc:
             self._reject_upload(identity, exc)
             raise
         if isinstance(msg, wire.Upload):
-            self.handle_upload(identity, vehicle_id, msg, now, wire_bytes=size)
+            self.handle_upload(identity, vehicle_id, msg, now, body, wire_bytes=size)
         elif isinstance(msg, wire.ControlRequest):
             self.handle_control(identity, vehicle_id, msg, now)
         else:
@@ -284,13 +297,14 @@ class EdgeDaemon:
             self._send_result(identity, frame_id, seq, "rejected", exc.reason)
 
     def handle_upload(self, identity: bytes, vehicle_id: str, msg: wire.Upload, now: float,
-                      wire_bytes: int = 0) -> None:
+                      body: list[bytes] | None = None, wire_bytes: int = 0) -> None:
         if msg.vehicle_id != vehicle_id:
             self._send_result(identity, msg.frame_id, msg.seq, "rejected", "identity_mismatch")
             raise wire.WireError("identity_mismatch", f"upload for {msg.vehicle_id!r} from {vehicle_id!r}")
         header = msg.intermediate.header
         self.metrics.upload(header["y"], wire_bytes, header.get("stage_ms"))
-        self.send(self.owner.upload(identity, vehicle_id, msg, now))
+        # The queue holds the message as it arrived (compressed); what it decompressed to is let go here.
+        self.send(self.owner.upload(identity, vehicle_id, msg, now, body, time.time(), token_taken=True))
 
     def handle_control(self, identity: bytes, vehicle_id: str, msg: wire.ControlRequest, now: float) -> None:
         if msg.vehicle_id != vehicle_id:
@@ -302,7 +316,10 @@ class EdgeDaemon:
         self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch)))
 
     def serve_snapshots(self) -> None:
+        until = time.monotonic() + RECV_BUDGET_S
         for _ in range(MAX_RECV_BATCH):
+            if time.monotonic() > until:
+                return
             try:
                 identity, body, sender = self._recv(self.snapshots)
             except zmq.Again:
@@ -317,9 +334,11 @@ class EdgeDaemon:
                     if msg.vehicle_id != reader:
                         raise wire.WireError("identity_mismatch", f"snapshot request for {msg.vehicle_id!r} from "
                                                                   f"{reader!r}")
+                # A cached copy per map version, one per requester per snapshot_min_interval_s.
+                messages = self.snapshot_server.serve(identity, msg.seq, self.live, time.monotonic())
                 self.stats.count("snapshots_served")
-                snapshot = wire.SnapshotMessage(self.live.snapshot(), self.latent_dim, self.epoch, msg.seq)
-                self.reply(identity, wire.encode(snapshot), sock=self.snapshots)
+                for frames in messages:
+                    self.reply(identity, frames, sock=self.snapshots)
             except wire.WireError as exc:
                 self.reject(identity, exc)
             except Exception as exc:  # noqa: BLE001 -- no message may crash the edge
@@ -368,6 +387,10 @@ class EdgeDaemon:
                 log.info("vehicle %s silent for %.0f s: gone (%d frames, %d applied, %d dropped)", vid,
                          now - v.last_seen_s, v.frames, v.applied, v.dropped,
                          extra=fields(event="vehicle_gone", vehicle_id=vid))
+            for vid in self.stats.forget_vehicles(now, self.config.limits.stats_forget_s):
+                self.owner.forget(vid)
+            self.owner.forget_idle(now, self.config.limits.stats_forget_s)
+            self.snapshot_server.prune(now)
 
     # -------------------------------------------------------------------------------- enrolment
 
@@ -436,6 +459,34 @@ class EdgeDaemon:
 
 
 # ------------------------------------------------------------------------------------------ main
+
+
+def worker_folder() -> str:
+    """Where the workers' ipc:// socket lives: ``$RUNTIME_DIRECTORY/workers`` under systemd (emptied at start, so
+    a SIGKILLed edge's leftovers go), else a fresh temporary folder named by this process's id, after removing
+    those of edges that are no longer running."""
+    runtime = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    if runtime:
+        folder = os.path.join(runtime, "workers")
+        shutil.rmtree(folder, ignore_errors=True)
+        os.makedirs(folder, mode=0o700)
+        return folder
+    base = tempfile.gettempdir()
+    for name in os.listdir(base):
+        parts = name.split("-")
+        if name.startswith("livemap-edge-") and len(parts) >= 4 and parts[2].isdigit() and not _alive(int(parts[2])):
+            shutil.rmtree(os.path.join(base, name), ignore_errors=True)
+    return tempfile.mkdtemp(prefix=f"livemap-edge-{os.getpid()}-")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
