@@ -186,7 +186,7 @@ def test_the_demo_counts_each_vehicles_decisions_from_its_records():
                             "bytes_per_frame": 100.0}],
               "edge": {}, "accuracy": {"detected_ratio": None, "mota": None, "idf1": None, "steps": 0}}
     lines = format_summary(result).splitlines()
-    assert lines[0].endswith("control dhead (each vehicle runs D-HEAD from its replica)"), lines[0]
+    assert lines[0].endswith("control dhead (each vehicle runs D-HEAD from its replica), plain sockets"), lines[0]
     assert lines[2].split() == ["cav_0", "6", "80%", "3:1,4:3", "10.0", "20.0", "30.0", "100"], lines[2]
 
 

@@ -6,6 +6,7 @@ map's settings and latent size."""
 from __future__ import annotations
 
 import logging
+import re
 
 from edge_server.frames import FrameQueue, Pending, WorkerOutcome
 from edge_server.owner import MapOwner
@@ -23,10 +24,13 @@ def test_the_replay_logs_each_drop_reason_once_and_the_shutdown(caplog):
     caplog.set_level(logging.INFO, logger="livemap.edge")
     replay(SCRIPT)
     # the log limiter keeps one line per reason per second: the replay takes well under one
-    assert [(r.name, r.levelno, r.getMessage()) for r in caplog.records] == [
-        ("livemap.edge", logging.WARNING, "queue full (3): frame v1:9 dropped"),
+    lines = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
+    # the queue-full line names the queue's frames and bytes at the drop (the bytes: the encoded uploads')
+    assert re.fullmatch(r"queue full \(3 frames, \d+ bytes; queue_full\): frame v1:9 dropped", lines[0][2]), lines[0]
+    assert lines[0][:2] == ("livemap.edge", logging.WARNING)
+    assert lines[1:] == [
         ("livemap.edge", logging.WARNING, "frame v0:6 from v0 dropped: deadline"),
-        ("livemap.edge", logging.INFO, "2 frame(s) still queued or in progress at shutdown"),
+        ("livemap.edge", logging.INFO, "1 frame(s) still queued or in progress at shutdown"),
         ("livemap.edge", logging.WARNING, "frame v0:11 from v0 dropped: shutdown")]
 
 
@@ -87,13 +91,17 @@ def test_a_y4_frame_on_the_owners_stages_applies_its_proposals_and_the_stats_fol
     s = stats.as_dict(now_s=1.0)
     assert s["map"] == {"version": 2, "objects": 1, "epoch": EPOCH,
                         "counters": {"frames_applied": 2, "objects_created": 1, "objects_expired": 0,
-                                     "proposals_accepted": 1, "proposals_rematched": 0}}
+                                     "objects_shed": 0, "proposals_accepted": 1, "proposals_rematched": 0,
+                                     "proposals_outside_gate": 0, "velocities_clamped": 0, "views_agreeing": 1,
+                                     "views_disagreeing": 0}}
     assert (s["counters"], s["queue_length"]) == ({"deltas_published": 2}, 0)
 
 
 def test_the_queue_length_in_the_stats_after_each_upload_step_and_shutdown():
     stats = Stats(EPOCH, now_s=0.0)
-    owner = MapOwner(EdgeConfig(queue_size=4, deadline_s=5.0), fixed_plane(), EPOCH, stats)
+    # one vehicle may hold the whole queue here (by default a quarter of it)
+    owner = MapOwner(EdgeConfig(queue_size=4, deadline_s=5.0, limits={"vehicle_queue_share": 1.0}), fixed_plane(),
+                     EPOCH, stats)
     workers = FakeWorkers(capacity=0)  # every worker busy: y = 1 frames wait in the FIFO
     for k in range(3):
         inter = fixed_plane().vehicle_stages(make_frame(k), 1)
@@ -159,4 +167,5 @@ def test_a_queue_full_drop_is_logged_once_where_it_happens(caplog):
     for k in (1, 2):
         inter = fixed_plane().vehicle_stages(make_frame(k), 1)
         owner.upload(b"v0", "v0", wire.decode(wire.encode(wire.Upload(k, inter))), 0.0)
-    assert caplog.messages == ["queue full (1): frame v0:2 dropped"]
+    assert len(caplog.messages) == 1, caplog.messages
+    assert re.fullmatch(r"queue full \(1 frames, \d+ bytes; queue_full\): frame v0:2 dropped", caplog.messages[0])
