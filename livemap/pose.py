@@ -36,6 +36,7 @@ gone the frames turn ``pose_stale`` and the counters say why (``gnss_disconnects
 
 from __future__ import annotations
 
+import abc
 import bisect
 import collections
 import dataclasses
@@ -509,7 +510,7 @@ class SidecarPoseSource:
         """Nothing to release: the file was read at open."""
 
 
-class GnssPoseSource:
+class GnssPoseSource(abc.ABC):
     """Fixes from a receiver, read on a thread, into a ``PoseTrack``; ``pose_at`` adds the mount.
 
     Subclasses give ``_connect()`` (raises ``OSError`` or ``PoseSourceError`` when the receiver is not
@@ -629,15 +630,18 @@ class GnssPoseSource:
         position, yaw = found
         return PoseLookup(vehicle_matrix(position, yaw) @ self.mount)
 
-    # -- for subclasses
+    # -- what a receiver's transport provides (NmeaPoseSource: a serial port; GpsdPoseSource: gpsd)
+    @abc.abstractmethod
     def _connect(self):
-        raise NotImplementedError
+        """Open the receiver: a connection, or OSError / PoseSourceError (looked for again after reconnect_s)."""
 
+    @abc.abstractmethod
     def _fixes(self, connection) -> Iterable[Fix]:
-        raise NotImplementedError
+        """The receiver's fixes as they come, until it goes away."""
 
+    @abc.abstractmethod
     def _disconnect(self, connection) -> None:
-        raise NotImplementedError
+        """Close what ``_connect`` opened."""
 
 
 class NmeaPoseSource(GnssPoseSource):
