@@ -268,7 +268,7 @@ class MatchingConfig(StrictModel):
 
     gate_m: float = Field(100.0, gt=0.0, le=1000.0, description="candidates within this of the prediction")
     geo_weight_per_m2: float = Field(1.0, ge=0.0, le=1e3, description="w: cost per squared metre")
-    # 0.01: chosen with the shipped models on tuning traces (intersection seeds 114, 115; models/MODEL_CARD.md):
+    # 0.01: chosen with the shipped models on tuning traces (intersection seeds 114, 115; models/CHANGELOG.md):
     # with positions this good a heavier appearance term splits objects whose views look different (0.05:
     # MOTA 0.60 / 0.44 there, 0.01: 0.63 / 0.48)
     vae_weight: float = Field(0.01, ge=0.0, le=1e3, description="cost per unit squared latent distance")
@@ -311,11 +311,11 @@ class MapConfig(StrictModel):
     max_features_per_object: int = Field(8, ge=1, le=64, description="bounded multi-view feature set")
     index_slack_m: float = Field(5.0, gt=0.0, le=100.0, description="movement before the spatial index is rebuilt")
     # What a consumer sees (livemap.map.reported_view). 3 and 0.1 s: chosen on tuning traces (intersection
-    # seeds 114, 115; models/MODEL_CARD.md): most false detections last one or two frames.
+    # seeds 114, 115; models/CHANGELOG.md): most false detections last one or two frames.
     report_min_observations: int = Field(
         3, ge=1, le=1000, description="detections combined before an object is reported (confirmed)")
     # 1.0 (overlapping footprints, the rule detection.duplicate_width_fraction applies to one frame): chosen
-    # on twelve tuning traces (models/MODEL_CARD.md): it cuts the false positives by 30%, most of them cars and
+    # on twelve tuning traces (models/CHANGELOG.md): it cuts the false positives by 30%, most of them cars and
     # traffic lights held twice, for 16 more misses; 1.5 tied, 2.0 hid real neighbours.
     report_duplicate_width_fraction: float = Field(
         1.0, ge=0.0, le=10.0,
@@ -370,7 +370,7 @@ class DetectionConfig(StrictModel):
     """What an ONNX detector keeps of its raw output."""
 
     # 0.45: the shipped detector's best trade-off of detected ratio against MOTA on tuning traces
-    # (intersection seeds 114, 115; models/MODEL_CARD.md); lower finds a little more and adds false positives.
+    # (intersection seeds 114, 115; models/CHANGELOG.md); lower finds a little more and adds false positives.
     conf_threshold: float = Field(0.45, ge=0.0, le=1.0, description="objectness x class score to keep a box")
     iou_threshold: float = Field(0.45, ge=0.0, le=1.0, description="NMS overlap")
     nms_class_groups: list[list[str]] = Field(

@@ -15,7 +15,7 @@ What the file holds, and how it is undone:
 * ``models.slimming.pad_channels`` may have widened layers with channels that are exactly zero (weights and
   bias 0, so ``leaky(0) = 0`` everywhere downstream): such channels are dropped again (exactly; ``prune``
   does the surgery), so the model trains at the width it was pruned to. The parameter count is then that of
-  the pruned model (``models/MODEL_CARD.md``: 419,674 for 1.5 and 1.6), not the padded file's.
+  the pruned model (``models/CHANGELOG.md``: 419,674 for 1.5 and 1.6), not the padded file's.
 
 The layer list must be ``models.yolo``'s: the exporter names each conv's initializers after its module
 (``layers.<k>.conv.weight``, ``layers.<k>.conv.weight_bias`` for a folded bias, ``layers.<k>.conv.bias`` for

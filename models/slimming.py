@@ -72,11 +72,11 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4, channel_mu
 
     ``min_fraction`` keeps one global threshold from emptying a whole path: at 5% of the parameters it left
     the stride-32 branch (the head with the large anchors: buses, near trucks) 4 channels wide, and the
-    pruned model stopped finding buses (``models/MODEL_CARD.md``).
+    pruned model stopped finding buses (``models/CHANGELOG.md``).
 
     ``channel_multiple`` 8 suits CPU runtimes: onnxruntime computes convolutions in blocks of 8 or 16
     channels (NCHWc), and a width off the block pays for padding and layout reorders (measured in
-    ``models/MODEL_CARD.md``)."""
+    ``models/CHANGELOG.md``)."""
     if min_channels < 1 or channel_multiple < 1:
         raise ValueError(f"min_channels and channel_multiple must be at least 1, got {min_channels}, "
                          f"{channel_multiple}")
@@ -116,7 +116,7 @@ def pad_channels(model: YoloV3Tiny, multiple: int) -> YoloV3Tiny:
     exactly zero (zero weights in and out, batch-norm scale and shift 0), so ``leaky(0) = 0`` flows through
     pooling, upsampling and the route unchanged. For CPU runtimes that compute convolutions in blocks of 8
     or 16 channels (onnxruntime's NCHWc): a width off the block costs padding and layout reorders at run
-    time, which this pays once in the file instead (``models/MODEL_CARD.md`` measures it)."""
+    time, which this pays once in the file instead (``models/CHANGELOG.md`` measures it)."""
     if multiple < 1:
         raise ValueError(f"multiple must be at least 1, got {multiple}")
     widths = {i: -(-b.conv.out_channels // multiple) * multiple for i, b in prunable_blocks(model)}
