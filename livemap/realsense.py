@@ -62,7 +62,7 @@ import pyrealsense2 as rs
 
 from livemap.geometry import Intrinsics
 from livemap.pose import DEFAULT_POSE_TOLERANCE_S, PoseNotFoundError, PoseTable  # noqa: F401 (re-exported)
-from livemap.trace import DEPTH_UNITS_M, Frame, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m
+from livemap.trace import DEPTH_UNITS_M, Frame, FrameRef, TraceError, _matrix4, depth_m_to_mm, depth_mm_to_m
 
 if TYPE_CHECKING:
     from livemap.config import RealSenseSourceConfig, RecordingSourceConfig
@@ -309,12 +309,19 @@ class RealSenseRecordingSource:
     # -- playing
 
     def __iter__(self) -> Iterator[Frame]:
+        for ref in self.refs():
+            yield ref.load()
+
+    def refs(self) -> Iterator[FrameRef]:
+        """The paired frames with their time (the colour frame's) and pose, each converted (aligned, copied out of
+        the SDK's buffers) only when its ``load()`` is called; call it before taking the ref after next, the SDK's
+        frame pools are small."""
         device = self._load()
         playback = _Playback(device, self._pick_profiles(device)[0], self.queue_size)
         self._playbacks.add(playback)
         try:
             playback.start()
-            yield from self._frames(self._pairs(playback.arrivals(self.stall_timeout_s, self.path)))
+            yield from self._refs(self._pairs(playback.arrivals(self.stall_timeout_s, self.path)))
         finally:
             playback.stop()
 
@@ -361,27 +368,43 @@ class RealSenseRecordingSource:
             raise TraceError(f"{self.path}: no colour frame has a depth frame within {self.max_pair_gap_s} s "
                              "(are both streams on one clock?)")
 
-    def _frames(self, pairs: Iterable[tuple]) -> Iterator[Frame]:
+    def _refs(self, pairs: Iterable[tuple]) -> Iterator[FrameRef]:
         maker = _FramesetMaker()
         aligner = rs.align(rs.stream.color) if self.aligned else None
         index = 0
         for depth, color in pairs:
+            t_s = color.get_timestamp() / 1000.0
             try:
-                frame = frameset_to_frame(maker.make(depth, color), self.vehicle_id, index, self._pose_at,
-                                          aligner)
+                cam_to_world = np.asarray(self._pose_at(t_s), np.float64)
             except PoseNotFoundError:
                 if self.on_missing_pose == "skip":
                     continue
                 raise
-            except TraceError as exc:
-                raise TraceError(f"{self.path}: {exc}") from None
-            except RuntimeError as exc:  # from rs.align or the frame API
-                raise TraceError(f"{self.path}: could not convert a frame ({exc})") from None
+            yield FrameRef(self.vehicle_id, index, t_s, cam_to_world,
+                           _Conversion(self, maker, aligner, depth, color, index, cam_to_world))
             index += 1
-            yield frame
 
     def _pose_at(self, t_s: float) -> np.ndarray:
         return np.eye(4) if self.poses is None else self.poses.at(t_s, self.pose_tolerance_s)
+
+
+class _Conversion:
+    """One recorded (depth, colour) pair into a ``Frame`` of ``source``, when the frame is loaded."""
+
+    def __init__(self, source: RealSenseRecordingSource, maker: _FramesetMaker, aligner: "rs.align | None",
+                 depth: "rs.frame", color: "rs.frame", index: int, cam_to_world: np.ndarray):
+        self.source, self.maker, self.aligner = source, maker, aligner
+        self.depth, self.color, self.index, self.cam_to_world = depth, color, index, cam_to_world
+
+    def __call__(self) -> Frame:
+        path = self.source.path
+        try:
+            return frameset_to_frame(self.maker.make(self.depth, self.color), self.source.vehicle_id, self.index,
+                                     lambda _t_s: self.cam_to_world, self.aligner)
+        except TraceError as exc:
+            raise TraceError(f"{path}: {exc}") from None
+        except RuntimeError as exc:  # from rs.align or the frame API
+            raise TraceError(f"{path}: could not convert a frame ({exc})") from None
 
 
 class _Playback:
@@ -573,6 +596,10 @@ class RealSenseLiveSource:
                 index += 1
         finally:
             self.close()
+
+    def refs(self) -> Iterator[FrameRef]:
+        """The camera's frames, decoded as they come: a live camera gives its newest frame, nothing to skip."""
+        return (FrameRef.of(frame) for frame in self)
 
     def __enter__(self) -> "RealSenseLiveSource":
         self.start()

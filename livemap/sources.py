@@ -2,7 +2,9 @@
 
 Each source is a class with ``vehicle_id``, ``live`` (a live camera paces itself: the vehicle does not
 replay it in real time), ``open()`` (a camera starts: the vehicle reports READY after it), iteration (frames in
-order) and ``close()``, built by its ``from_config(config, vehicle_id, own_poses)`` from its typed section of
+order), ``refs()`` (the same frames as ``livemap.trace.FrameRef``: index, time and pose first, the images decoded
+by ``load()``, so that a realtime replay decodes only the frames it processes; a live camera's come decoded,
+the newest it has) and ``close()``, built by its ``from_config(config, vehicle_id, own_poses)`` from its typed section of
 the vehicle's configuration (``livemap.config.SourceConfig``, chosen by ``type``). ``own_poses`` False: the
 vehicle's ``pose:`` source (``livemap.pose``) places the frames, so a recording needs no sidecar.
 
@@ -24,7 +26,7 @@ from pathlib import Path
 from typing import Iterator, Protocol, runtime_checkable
 
 from livemap.config import SourceConfig, TraceSourceConfig
-from livemap.trace import Frame, TraceError, open_trace
+from livemap.trace import Frame, FrameRef, TraceError, open_trace
 
 
 @runtime_checkable
@@ -35,6 +37,8 @@ class FrameSource(Protocol):
     def open(self) -> None: ...
 
     def __iter__(self) -> Iterator[Frame]: ...
+
+    def refs(self) -> Iterator[FrameRef]: ...
 
     def close(self) -> None: ...
 
@@ -68,6 +72,10 @@ class TraceSource:
 
     def __iter__(self) -> Iterator[Frame]:
         return self.trace.frames(self.vehicle_id)
+
+    def refs(self) -> Iterator[FrameRef]:
+        """Index, time and pose from ``frames.jsonl``; a frame's images are read when it is loaded."""
+        return self.trace.frame_refs(self.vehicle_id)
 
     def close(self) -> None:
         """Nothing to release: each frame's files are opened and closed as it is read."""

@@ -12,9 +12,9 @@ import os
 import shutil
 import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -77,6 +77,37 @@ class Frame:
     @property
     def frame_id(self) -> str:
         return f"{self.vehicle_id}:{self.index}"
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """A frame known by its index, time and pose before its images are decoded: ``load()`` decodes them. A
+    realtime replay picks the frame it will process from these and decodes that one only."""
+
+    vehicle_id: str
+    index: int
+    t_s: float
+    cam_to_world: np.ndarray  # 4 x 4
+    loader: Callable[[], Frame] = field(repr=False, compare=False)
+
+    @property
+    def frame_id(self) -> str:
+        return f"{self.vehicle_id}:{self.index}"
+
+    def load(self) -> Frame:
+        """The frame with its images (read and checked now: a bad image raises ``TraceError`` here)."""
+        return self.loader()
+
+    @classmethod
+    def of(cls, frame: Frame) -> "FrameRef":
+        """A frame decoded already (a live camera's)."""
+        return cls(frame.vehicle_id, frame.index, frame.t_s, frame.cam_to_world, lambda: frame)
+
+    def as_vehicle(self, vehicle_id: str) -> "FrameRef":
+        """The same frame under another vehicle id (its loaded frame too)."""
+        if vehicle_id == self.vehicle_id:
+            return self
+        return replace(self, vehicle_id=vehicle_id, loader=lambda: replace(self.load(), vehicle_id=vehicle_id))
 
 
 def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
@@ -238,11 +269,17 @@ class Trace:
         return [row for _, row in read_jsonl(self.path / "vehicles" / vehicle_id / FRAMES_FILE)]
 
     def frames(self, vehicle_id: str, load_images: bool = True) -> Iterator[Frame]:
+        """The vehicle's frames in order, each image read and checked as its frame is yielded; without
+        ``load_images`` the frames carry empty images (ground truth and poses only)."""
+        for ref in self.frame_refs(vehicle_id):
+            yield ref.load() if load_images else ref.loader.header
+
+    def frame_refs(self, vehicle_id: str) -> Iterator[FrameRef]:
+        """The vehicle's frames in order, each read from disk only when its ``load()`` is called (the index,
+        time, pose and ground truth come from ``frames.jsonl`` and ``objects.jsonl``)."""
         intr = self.intrinsics(vehicle_id)
         vdir = self.path / "vehicles" / vehicle_id
         steps = {s["step"]: s for s in self.steps()}
-        empty_color = np.zeros((0, 0, 3), np.uint8)
-        empty_depth = np.zeros((0, 0), np.float32)
         for line_no, rec in read_jsonl(vdir / FRAMES_FILE):
             where = f"{vdir / FRAMES_FILE}:{line_no}"
             try:
@@ -262,10 +299,29 @@ class Trace:
                 bbox = tuple(float(x) for x in vis["bbox"])
                 objects.append(ObjectTruth(obj.id, obj.cls, obj.center_m, obj.size_m, obj.yaw_rad, bbox,
                                            float(vis["visible_fraction"])))
-            color = read_color(vdir / color_rel, intr) if load_images else empty_color
-            depth = read_depth(vdir / depth_rel, intr, self.depth_units_m) if load_images else empty_depth
-            yield Frame(vehicle_id, index, t_s, color, depth, intr, _matrix4(rec.get("cam_to_world"), where),
-                        tuple(objects))
+            header = Frame(vehicle_id, index, t_s, _EMPTY_COLOR, _EMPTY_DEPTH, intr,
+                           _matrix4(rec.get("cam_to_world"), where), tuple(objects))
+            loader = _ImageLoader(header, vdir / color_rel, vdir / depth_rel, self.depth_units_m)
+            yield FrameRef(vehicle_id, index, t_s, header.cam_to_world, loader)
+
+
+_EMPTY_COLOR = np.zeros((0, 0, 3), np.uint8)
+_EMPTY_DEPTH = np.zeros((0, 0), np.float32)
+
+
+@dataclass(frozen=True)
+class _ImageLoader:
+    """Reads one trace frame's images into its ``header`` (the frame without them)."""
+
+    header: Frame
+    color_path: Path
+    depth_path: Path
+    depth_units_m: float
+
+    def __call__(self) -> Frame:
+        intr = self.header.intrinsics
+        return replace(self.header, color=read_color(self.color_path, intr),
+                       depth_m=read_depth(self.depth_path, intr, self.depth_units_m))
 
 
 def open_trace(path) -> Trace:

@@ -130,13 +130,30 @@ def test_a_source_failing_part_way_is_a_setup_error_naming_it():
     from vehicle_agent.daemon import SetupError, VehicleAgent
 
     class Stalls:
-        def __iter__(self):
+        def refs(self):
             yield "frame 0"
             raise RuntimeError("camera stopped sending frames (Frame didn't arrive within 5000)")
 
     agent = SimpleNamespace(source=Stalls(), config=SimpleNamespace(source=SimpleNamespace(type="realsense")))
-    frames = VehicleAgent._source_frames(agent)
-    assert next(frames) == "frame 0"
+    refs = VehicleAgent._source_refs(agent)
+    assert next(refs) == "frame 0"
     with pytest.raises(SetupError) as err:
-        next(frames)
+        next(refs)
     assert str(err.value) == "source (realsense): camera stopped sending frames (Frame didn't arrive within 5000)"
+
+
+def test_a_frame_whose_images_cannot_be_read_is_a_setup_error_naming_it(small_trace, tmp_path):
+    """A trace frame's images are read when it is loaded: a corrupt one ends the vehicle with one line."""
+    import shutil
+    from types import SimpleNamespace
+
+    from vehicle_agent.daemon import SetupError, VehicleAgent
+
+    source = TraceSource(shutil.copytree(small_trace, tmp_path / "trace"), "cav_0")  # the shared trace stays whole
+    first = next(source.refs())
+    color_path = first.loader.color_path
+    color_path.write_bytes(b"not a png")
+    agent = SimpleNamespace(source=source, config=SimpleNamespace(source=SimpleNamespace(type="trace")))
+    with pytest.raises(SetupError) as err:
+        VehicleAgent._load(agent, first)
+    assert str(err.value) == f"source (trace): {color_path}: missing or not a readable image"

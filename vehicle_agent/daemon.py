@@ -3,7 +3,8 @@
     livemap-vehicle --config vehicle.yaml [--set key=value ...] [--print-config]
 
 One loop (``VehicleAgent.run``): receive -> validate -> compute -> publish. The rate keeper (``pacing``) releases
-a frame; the daemon takes whatever has arrived (results, deltas, snapshots, control answers, heartbeats),
+a frame from the source's references (index, time, pose: ``FrameSource.refs``), and only a released frame that
+has a pose is decoded (a realtime replay running late skips frames without reading their images); the daemon takes whatever has arrived (results, deltas, snapshots, control answers, heartbeats),
 decodes it (``livemap.wire.decode``: a bad message is a counted rejection) and hands the record to the logic
 (``core.VehicleCore``: the edge link, the replica sync, the frame ledger, the control client), which says what to
 send. The frame goes to the edge (the vehicle's stages up to ``y``, then an upload) or, when the edge is down,
@@ -16,8 +17,9 @@ the logic (``link``, ``sync``, ``ledger``, ``control``, ``pacing``) has no socke
 At start the frame source and the pose source (``pose:``, ``livemap.pose``) are opened, the camera started and
 the receiver connected, before READY; either failing is one line naming it and exit status 2, and so is a
 source failing part-way (a camera that stops sending). Each frame's pose is looked up at its timestamp when it
-is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither sent nor
-run locally, and is recorded ``skipped`` with that reason and counted under it.
+is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither decoded, sent nor
+run locally, and is recorded ``skipped`` with that reason and counted under it. Frames skipped by the replay are
+counted ``skipped_late``, those the daemon stopped before ``skipped_shutdown``.
 
 The daemon starts DOWN and waits up to ``edge_timeout_s`` for the edge to come UP before its first frame.
 Frames carry this vehicle's id (a trace vehicle replayed under another ``vehicle_id`` is renamed): the edge
@@ -50,7 +52,7 @@ from livemap.pipeline import DataPlane, data_plane_from_config
 from livemap.pose import PoseSource, PoseSourceError, open_pose_source
 from livemap.security import ClientKeys, SecurityError, curve_client
 from livemap.sources import FrameSource, open_frame_source
-from livemap.trace import Frame, TraceError
+from livemap.trace import Frame, FrameRef, TraceError
 from vehicle_agent.core import DELTAS, EXPECTED, SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
 from vehicle_agent.ledger import RecordsFile, summary
 from vehicle_agent.link import DOWN, UP
@@ -73,6 +75,7 @@ class SetupError(RuntimeError):
 
 
 POSE_REASONS = ("no_fix", "pose_stale", "no_heading", "no_pose")  # a frame without a pose: not sent, counted
+SKIP_COUNTERS = ("skipped_late", "skipped_shutdown")  # the other skips by reason (``skipped`` counts them all)
 
 
 class VehicleAgent:
@@ -106,7 +109,7 @@ class VehicleAgent:
                                 probe_hardware(control.gpu_model, control.gpu_max_mhz),
                                 lambda: probe_channel(control.wireless_interface))
         self.counters = self.core.counters
-        for reason in POSE_REASONS:
+        for reason in POSE_REASONS + SKIP_COUNTERS:
             self.counters.setdefault(reason, 0)
         self.local_map = LiveMap(config.map, kind, dim)  # the vehicle's own map while the edge is down
         self.fallback = LocalFallback(plane, self.local_map, self.core.replica)
@@ -180,11 +183,12 @@ class VehicleAgent:
         reason = "error"  # an exception part-way: outstanding frames are lost to it
         try:
             self._wait_for_edge()
-            frames = (self._ours(f) for f in itertools.islice(self._source_frames(), self.config.max_frames))
-            for frame in self._paced(frames):
-                placed = self._placed(frame)
-                if placed is not None:
-                    self._process(placed)
+            refs = (ref.as_vehicle(self.config.vehicle_id)  # the edge takes uploads only under our id
+                    for ref in itertools.islice(self._source_refs(), self.config.max_frames))
+            for ref in self._paced(refs):
+                cam_to_world = self._pose_of(ref)
+                if cam_to_world is not None:
+                    self._process(dataclasses.replace(self._load(ref), cam_to_world=cam_to_world))
             if self.stopping:
                 log.info("%s: stopping; waiting up to %g s for %d frames in flight", self.stopping,
                          SHUTDOWN_WAIT_S, self.core.ledger.in_flight())
@@ -197,58 +201,54 @@ class VehicleAgent:
             print(self.summary(), file=sys.stderr, flush=True)
         return 0
 
-    def _source_frames(self) -> Iterator[Frame]:
-        """The source's frames; its failure part-way (a camera that stops, a corrupt recording) is a
+    def _source_refs(self) -> Iterator[FrameRef]:
+        """The source's frame references; its failure part-way (a camera that stops, a corrupt recording) is a
         ``SetupError`` naming it: one line and exit status 2."""
-        frames = iter(self.source)
+        refs = iter(self.source.refs())
         while True:
             try:
-                frame = next(frames)
+                ref = next(refs)
             except StopIteration:
                 return
             except (TraceError, RuntimeError, OSError) as exc:  # RealSenseError is a RuntimeError
                 raise SetupError(f"source ({self.config.source.type}): {exc}") from None
-            yield frame
+            yield ref
 
-    def _placed(self, frame: Frame) -> Frame | None:
-        """The frame with its camera-to-world pose at its time, from the pose source; None (recorded skipped,
+    def _load(self, ref: FrameRef) -> Frame:
+        """The frame's images, decoded now; a bad one (a corrupt image file) is a ``SetupError`` as above."""
+        try:
+            return ref.load()
+        except (TraceError, RuntimeError, OSError) as exc:
+            raise SetupError(f"source ({self.config.source.type}): {exc}") from None
+
+    def _pose_of(self, ref: FrameRef):
+        """The frame's camera-to-world pose at its time: its own, or the pose source's; None (recorded skipped,
         counted by reason) when there is none."""
         if self.pose is None:
-            return frame
-        found = self.pose.pose_at(frame.t_s)
+            return ref.cam_to_world
+        found = self.pose.pose_at(ref.t_s)
         if found.cam_to_world is None:
             self.counters[found.reason] += 1
-            self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, found.reason)
+            self.core.ledger.skipped(ref.frame_id, ref.index, ref.t_s, found.reason)
             return None
-        return dataclasses.replace(frame, cam_to_world=found.cam_to_world)
-
-    def _ours(self, frame: Frame) -> Frame:
-        """A frame under this vehicle's id (a trace's vehicle replayed as another): the edge takes uploads only
-        for the vehicle its connection belongs to."""
-        if frame.vehicle_id == self.config.vehicle_id:
-            return frame
-        return dataclasses.replace(frame, vehicle_id=self.config.vehicle_id)
+        return found.cam_to_world
 
     def stop(self, why: str) -> None:
         """From a signal handler: only a flag; the loop stops reading frames at its next look."""
         self.stopping = self.stopping or why
 
-    def _paced(self, frames: Iterable[Frame]) -> Iterator[Frame]:
-        """Frames as the rate keeper releases them (``pacing.Pacer``), receiving while it waits; a frame
-        released late is recorded ``skipped``."""
-        frames = iter(frames)
-        upcoming = next(frames, None)
-        while upcoming is not None and not self.stopping:
-            frame, upcoming = upcoming, next(frames, None)
-            if self.pacer.realtime:
-                self._pump_until(self.pacer.due_s(frame.t_s, time.monotonic(), time.time()))
-                if self.stopping:
-                    return
-                if self.pacer.late(None if upcoming is None else upcoming.t_s, time.monotonic()):
-                    self.core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, "late")
-                    self.core.located(frame.t_s, frame.cam_to_world)  # not processed, but the vehicle is there
-                    continue
-            yield frame
+    def _paced(self, refs: Iterable[FrameRef]) -> Iterator[FrameRef]:
+        """The frames the rate keeper releases (``pacing.Pacer.paced``), receiving while it waits; one it skips
+        (the next was due already) is recorded ``skipped``/``late`` without being decoded."""
+        for ref, skip in self.pacer.paced(refs, time.monotonic, time.time, self._pump_until):
+            if self.stopping:
+                return
+            if skip is not None:
+                self.counters[f"skipped_{skip}"] += 1
+                self.core.ledger.skipped(ref.frame_id, ref.index, ref.t_s, skip)
+                self.core.located(ref.t_s, ref.cam_to_world)  # not processed, but the vehicle is there
+                continue
+            yield ref
 
     def _process(self, frame: Frame) -> None:
         """One frame: take what arrived, decide where it goes, run the stages, upload or finish locally."""
@@ -257,6 +257,7 @@ class VehicleAgent:
         reason = core.local_reason()
         if reason is None and not self._wait_for_room():
             if self.stopping:
+                self.counters["skipped_shutdown"] += 1
                 core.ledger.skipped(frame.frame_id, frame.index, frame.t_s, "shutdown")
                 return
             reason = core.local_reason() or "edge_down"
