@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import subprocess
@@ -99,6 +100,27 @@ def test_replays_from_the_start_and_stops_early_cleanly(small):
     assert [f.index for f in first_two] == [0, 1]
     assert len(list(itertools.islice(source, 3))) == 3
     assert_same_frames(frames, list(source))
+
+
+def test_refs_convert_only_the_frames_loaded(small, monkeypatch):
+    """A replay that skips frames converts only those it loads: time and pose come before the conversion."""
+    import livemap.realsense as realsense
+
+    path, frames = small
+    converted = []
+    convert = realsense.frameset_to_frame
+    monkeypatch.setattr(realsense, "frameset_to_frame", lambda fs, vid, index, *a: converted.append(index) or
+                        convert(fs, vid, index, *a))
+    refs = list(RealSenseRecordingSource(path).refs())  # plays the file to its end, converting nothing
+    assert converted == []
+    assert [r.index for r in refs] == [0, 1, 2, 3, 4]
+    assert [r.t_s for r in refs] == pytest.approx([f.t_s for f in frames], abs=1e-9)
+    assert all(np.array_equal(r.cam_to_world, f.cam_to_world) for r, f in zip(refs, frames))
+    source = RealSenseRecordingSource(path)
+    loaded = [ref.load() for ref in source.refs() if ref.index % 2 == 0]  # each loaded before the next is taken
+    assert converted == [0, 2, 4]
+    assert_same_frames([frames[k] for k in (0, 2, 4)], [dataclasses.replace(f, index=k) for k, f in enumerate(loaded)])
+    assert [f.index for f in loaded] == [0, 2, 4]
 
 
 @pytest.mark.parametrize("how", ["it.close()", "pass  # left open until exit"])

@@ -1,3 +1,4 @@
+from pathlib import Path
 from typing import get_args
 
 import numpy as np
@@ -27,6 +28,28 @@ def test_trace_source_yields_frames_of_one_vehicle(small_trace):
     source.close()
     assert open_frame_source(trace_config(small_trace), vehicle_id="cav_1").vehicle_id == "cav_1"
     assert open_frame_source(trace_config(small_trace)).vehicle_id == "cav_0"  # first vehicle by default
+
+
+def test_trace_refs_read_images_only_when_loaded(small_trace, monkeypatch):
+    """The references carry index, time and pose from frames.jsonl; the images are read by load() alone."""
+    import livemap.trace as trace_module
+
+    reads = []
+    read_color = trace_module.read_color
+    monkeypatch.setattr(trace_module, "read_color", lambda path, intr: reads.append(path.name) or read_color(path, intr))
+    source = TraceSource(small_trace, "cav_1")
+    refs = list(source.refs())
+    assert reads == []
+    expected = list(open_trace(small_trace).frames("cav_1"))
+    reads.clear()
+    assert [(r.frame_id, r.index, r.t_s) for r in refs] == [(f.frame_id, f.index, f.t_s) for f in expected]
+    assert all(np.array_equal(r.cam_to_world, f.cam_to_world) for r, f in zip(refs, expected))
+    last = refs[-1].load()
+    assert reads == [Path(refs[-1].loader.color_path).name]
+    assert np.array_equal(last.color, expected[-1].color) and np.array_equal(last.depth_m, expected[-1].depth_m)
+    assert last.objects == expected[-1].objects and last.intrinsics == expected[-1].intrinsics
+    renamed = refs[0].as_vehicle("veh-a")
+    assert (renamed.frame_id, renamed.load().vehicle_id, refs[0].load().vehicle_id) == ("veh-a:0", "veh-a", "cav_1")
 
 
 def test_missing_or_wrong_trace_is_one_clear_error(small_trace, tmp_path):
