@@ -133,6 +133,29 @@ def test_a_live_camera_is_started_by_open(monkeypatch):
         live.open()
 
 
+def test_a_live_cameras_refs_are_its_frames_as_they_come(monkeypatch):
+    """A live camera gives its newest frame: each reference is the frame decoded already, and one is handed on
+    before the camera is asked for the next."""
+    pytest.importorskip("pyrealsense2")
+    from livemap.realsense import RealSenseLiveSource
+
+    taken = []
+
+    def camera(self):
+        for k in range(3):
+            taken.append(k)
+            yield Frame("rs0", k, 50.0 + k, np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), None,
+                        np.eye(4))
+
+    monkeypatch.setattr(RealSenseLiveSource, "__iter__", camera)
+    refs = RealSenseLiveSource().refs()
+    for k in range(3):
+        ref = next(refs)
+        assert (ref.index, ref.t_s, taken) == (k, 50.0 + k, list(range(k + 1)))
+        frame = ref.load()
+        assert frame.index == k and frame is ref.load()  # decoded once, by the camera
+
+
 def test_every_pose_type_has_exactly_one_registered_class():
     from livemap.config import PoseConfig
     from livemap.pose import POSE_SOURCES, PoseSource, pose_source_class
