@@ -4,9 +4,9 @@ Each source is a class with ``vehicle_id``, ``live`` (a live camera paces itself
 replay it in real time), ``open()`` (a camera starts: the vehicle reports READY after it), iteration (frames in
 order), ``refs()`` (the same frames as ``livemap.trace.FrameRef``: index, time and pose first, the images decoded
 by ``load()``, so that a realtime replay decodes only the frames it processes; a live camera's come decoded,
-the newest it has) and ``close()``, built by its ``from_config(config, vehicle_id, own_poses)`` from its typed section of
-the vehicle's configuration (``livemap.config.SourceConfig``, chosen by ``type``). ``own_poses`` False: the
-vehicle's ``pose:`` source (``livemap.pose``) places the frames, so a recording needs no sidecar.
+the newest it has) and ``close()``, built by its ``from_config(config, vehicle_id, own_poses)`` from its typed
+section of the vehicle's configuration (``livemap.config.SourceConfig``, chosen by ``type``). ``own_poses``
+False: the vehicle's ``pose:`` source (``livemap.pose``) places the frames, so a recording needs no sidecar.
 
 * ``trace`` -> ``TraceSource``: one vehicle of a trace folder (``docs/trace-format.md``).
 * ``recording`` -> ``livemap.realsense.RealSenseRecordingSource``: a RealSense recording (``.db3``, or an

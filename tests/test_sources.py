@@ -36,7 +36,8 @@ def test_trace_refs_read_images_only_when_loaded(small_trace, monkeypatch):
 
     reads = []
     read_color = trace_module.read_color
-    monkeypatch.setattr(trace_module, "read_color", lambda path, intr: reads.append(path.name) or read_color(path, intr))
+    monkeypatch.setattr(trace_module, "read_color",
+                        lambda path, intr: reads.append(path.name) or read_color(path, intr))
     source = TraceSource(small_trace, "cav_1")
     refs = list(source.refs())
     assert reads == []

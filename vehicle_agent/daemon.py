@@ -4,8 +4,9 @@
 
 One loop (``VehicleAgent.run``): receive -> validate -> compute -> publish. The rate keeper (``pacing``) releases
 a frame from the source's references (index, time, pose: ``FrameSource.refs``), and only a released frame that
-has a pose is decoded (a realtime replay running late skips frames without reading their images); the daemon takes whatever has arrived (results, deltas, snapshots, control answers, heartbeats),
-decodes it (``livemap.wire.decode``: a bad message is a counted rejection) and hands the record to the logic
+has a pose is decoded (a realtime replay running late skips frames without reading their images); the daemon
+takes whatever has arrived (results, deltas, snapshots, control answers, heartbeats), decodes it
+(``livemap.wire.decode``: a bad message is a counted rejection) and hands the record to the logic
 (``core.VehicleCore``: the edge link, the replica sync, the frame ledger, the control client), which says what to
 send. The frame goes to the edge (the vehicle's stages up to ``y``, then an upload) or, when the edge is down,
 syncing, does not schedule this vehicle or cannot be sent to, through every stage into the local map
@@ -17,8 +18,8 @@ the logic (``link``, ``sync``, ``ledger``, ``control``, ``pacing``) has no socke
 At start the frame source and the pose source (``pose:``, ``livemap.pose``) are opened, the camera started and
 the receiver connected, before READY; either failing is one line naming it and exit status 2, and so is a
 source failing part-way (a camera that stops sending). Each frame's pose is looked up at its timestamp when it
-is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither decoded, sent nor
-run locally, and is recorded ``skipped`` with that reason and counted under it. Frames skipped by the replay are
+is taken: a frame without one (``no_fix``, ``pose_stale``, ``no_heading``, ``no_pose``) is neither decoded, sent
+nor run locally, and is recorded ``skipped`` with that reason and counted under it. Frames skipped by the replay are
 counted ``skipped_late``, those the daemon stopped before ``skipped_shutdown``.
 
 The daemon starts DOWN and waits up to ``edge_timeout_s`` for the edge to come UP before its first frame.
@@ -40,6 +41,7 @@ import sys
 import time
 from collections.abc import Iterable, Iterator
 
+import numpy as np
 import zmq
 
 from livemap import wire
@@ -221,7 +223,7 @@ class VehicleAgent:
         except (TraceError, RuntimeError, OSError) as exc:
             raise SetupError(f"source ({self.config.source.type}): {exc}") from None
 
-    def _pose_of(self, ref: FrameRef):
+    def _pose_of(self, ref: FrameRef) -> np.ndarray | None:
         """The frame's camera-to-world pose at its time: its own, or the pose source's; None (recorded skipped,
         counted by reason) when there is none."""
         if self.pose is None:
