@@ -2,24 +2,16 @@
 is decoded, and decodes only the frames it processes.
 
 ``Pacer.paced`` against a fake clock: decoding and processing advance the clock by a stated cost, and waiting
-moves it to the deadline, so the frames taken for a given cost are exact. Then the real daemon loop
-(``VehicleAgent``, in this process) replays the small trace in real time through a source whose decoder is
-slower than the frame period: every frame it decodes is one it processes, and every other frame is recorded
-``skipped``/``late`` and counted.
+moves it to the deadline, so the frames taken for a given cost are exact. (The real daemon loop with a slow
+decoder: ``test_vehicle_replay.py``.) No trace, no sockets: these tests are in the mutation runs' reach.
 """
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from livemap.config import VehicleConfig
-from livemap.pipeline import data_plane_from_config
-from livemap.sources import TraceSource
 from livemap.trace import Frame, FrameRef
-from vehicle_agent import daemon
 from vehicle_agent.pacing import LATE, Pacer
 
 PERIOD_S = 0.125  # exact in binary: due times are exact, so the comparisons below are too
@@ -127,66 +119,3 @@ def test_without_realtime_every_frame_goes_as_it_comes_without_looking_ahead():
         assert reason is None and pulled[-1] == ref.index
         released.append(ref.index)
     assert released == [0, 1, 2, 3] and clock.waits == []
-
-
-# ------------------------------------------------------------------------------- the daemon, a slow decoder
-
-
-class SlowDecoding:
-    """A trace source whose frames take ``decode_s`` to decode; the indices decoded are kept in ``decoded``."""
-
-    live = False
-
-    def __init__(self, trace: TraceSource, decode_s: float, clock_sleep):
-        self.trace, self.decode_s, self.sleep = trace, decode_s, clock_sleep
-        self.vehicle_id = trace.vehicle_id
-        self.decoded: list[int] = []
-
-    def open(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def __iter__(self):
-        raise AssertionError("the daemon takes refs(), not decoded frames")
-
-    def refs(self):
-        for ref in self.trace.refs():
-            yield FrameRef(ref.vehicle_id, ref.index, ref.t_s, ref.cam_to_world, self._slow(ref))
-
-    def _slow(self, ref: FrameRef):
-        def load() -> Frame:
-            self.decoded.append(ref.index)
-            self.sleep(self.decode_s)
-            return ref.load()
-        return load
-
-
-def test_a_realtime_replay_with_a_slow_decoder_decodes_no_skipped_frame(small_trace, tmp_path):
-    """The small trace's cav_0: 8 frames at 5 fps (0.2 s apart) with decoding at 0.3 s a frame, so at least
-    every other frame is late. What the replay takes depends on the machine's load; that it decodes exactly the
-    frames it takes, records every other one ``skipped``/``late`` and counts them, does not."""
-    import time
-
-    from test_vehicle_agent import FakeEdge
-
-    with FakeEdge(small_trace) as edge:
-        config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": str(small_trace)},
-                               replay="realtime", heartbeat_s=0.1, edge_timeout_s=2.0, max_in_flight=2,
-                               records=tmp_path / "records.jsonl", endpoints=edge.endpoints())
-        source = SlowDecoding(TraceSource(small_trace, "cav_0"), 0.3, time.sleep)
-        agent = daemon.VehicleAgent(config, source, data_plane_from_config(config.data_plane))
-        assert agent.run() == 0
-    records = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
-    assert sorted(r["index"] for r in records) == list(range(8))
-    skipped = sorted(r["index"] for r in records if r["status"] == "skipped")
-    taken = sorted(r["index"] for r in records if r["status"] != "skipped")
-    assert {r["reason"] for r in records if r["status"] == "skipped"} <= {"late"}
-    assert source.decoded == taken  # in order, once each, and no skipped frame among them
-    assert 0 in taken and 7 in taken  # the first is due at once, the last is never skipped
-    # Each frame taken but the last is taken before the next one's due time (at most 1.4 s, frame 7's), and
-    # decodes take 0.3 s one after another: at most 5 such frames (starting at 0, 0.3, ..., 1.2), 6 in all.
-    assert len(skipped) >= 2
-    assert (agent.counters["skipped"], agent.counters["skipped_late"]) == (len(skipped), len(skipped))
-    assert f"skipped {len(skipped)})" in agent.summary() and f"skipped_late={len(skipped)}" in agent.summary()

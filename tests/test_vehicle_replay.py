@@ -6,12 +6,15 @@ delta buffered while the first snapshot is awaited, a gap, a snapshot covering a
 a drop, an edge restart (a new epoch), a frame in flight unanswered until the link times out, a late result.
 The second is recorded from a run of the real daemon loop (``VehicleAgent``, in this process) against the fake
 edge of ``test_vehicle_agent``, then replayed into a fresh core: the same records and the same messages,
-which holds only if the logic reads no clock and no state but what it is given."""
+which holds only if the logic reads no clock and no state but what it is given. Last, a realtime replay of the
+small trace through the real daemon loop with a decoder slower than the frame period decodes no frame it skips
+(the exact frames a replay takes for a given clock: ``test_vehicle_pacing.py``)."""
 
 from __future__ import annotations
 
 import collections
 import json
+import time
 
 import numpy as np
 import pytest
@@ -21,6 +24,8 @@ from livemap.config import VehicleConfig
 from livemap.control import ChannelQuality, Decision, EdgeChooser, Hardware, VehicleReport
 from livemap.map import Delta, LocalMapReplica, ObjectState, Snapshot
 from livemap.pipeline import Intermediate, data_plane_from_config
+from livemap.sources import TraceSource
+from livemap.trace import Frame, FrameRef
 from vehicle_agent import daemon
 from vehicle_agent.core import SNAPSHOTS, UPLOAD, Notify, Send, VehicleCore
 from vehicle_agent.link import DOWN, SYNCING, UP
@@ -254,3 +259,64 @@ def test_a_recording_of_the_daemon_replays_to_the_same_records(small_trace, tmp_
         {i: s.position_m for i, s in recorded.replica.states.items()}
     assert {k: v for k, v in core.counters.items() if v} == \
         {k: v for k, v in recorded.counters.items() if v and k != "deltas_dropped" and not k.startswith("rejected")}
+
+
+# ------------------------------------------------------------------- a realtime replay, a slow decoder
+
+
+class SlowDecoding:
+    """A trace source whose frames take ``decode_s`` to decode; the indices decoded are kept in ``decoded``."""
+
+    live = False
+
+    def __init__(self, trace: TraceSource, decode_s: float):
+        self.trace, self.decode_s = trace, decode_s
+        self.vehicle_id = trace.vehicle_id
+        self.decoded: list[int] = []
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __iter__(self):
+        raise AssertionError("the daemon takes refs(), not decoded frames")
+
+    def refs(self):
+        for ref in self.trace.refs():
+            yield FrameRef(ref.vehicle_id, ref.index, ref.t_s, ref.cam_to_world, self._slow(ref))
+
+    def _slow(self, ref: FrameRef):
+        def load() -> Frame:
+            self.decoded.append(ref.index)
+            time.sleep(self.decode_s)  # the decoder's cost: this is what it stands for
+            return ref.load()
+        return load
+
+
+def test_a_realtime_replay_with_a_slow_decoder_decodes_no_skipped_frame(small_trace, tmp_path):
+    """The small trace's cav_0: 8 frames at 5 fps (0.2 s apart) with decoding at 0.3 s a frame, so at least
+    every other frame is late. What the replay takes depends on the machine's load; that it decodes exactly the
+    frames it takes, records every other one ``skipped``/``late`` and counts them, does not."""
+    from test_vehicle_agent import FakeEdge
+
+    with FakeEdge(small_trace) as edge:
+        config = VehicleConfig(vehicle_id="cav_0", source={"type": "trace", "path": str(small_trace)},
+                               replay="realtime", heartbeat_s=0.1, edge_timeout_s=2.0, max_in_flight=2,
+                               records=tmp_path / "records.jsonl", endpoints=edge.endpoints())
+        source = SlowDecoding(TraceSource(small_trace, "cav_0"), 0.3)
+        agent = daemon.VehicleAgent(config, source, data_plane_from_config(config.data_plane))
+        assert agent.run() == 0
+    records = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert sorted(r["index"] for r in records) == list(range(8))
+    skipped = sorted(r["index"] for r in records if r["status"] == "skipped")
+    taken = sorted(r["index"] for r in records if r["status"] != "skipped")
+    assert {r["reason"] for r in records if r["status"] == "skipped"} <= {"late"}
+    assert source.decoded == taken  # in order, once each, and no skipped frame among them
+    assert 0 in taken and 7 in taken  # the first is due at once, the last is never skipped
+    # Each frame taken but the last is taken before the next one's due time (at most 1.4 s, frame 7's), and
+    # decodes take 0.3 s one after another: at most 5 such frames (starting at 0, 0.3, ..., 1.2), 6 in all.
+    assert len(skipped) >= 2
+    assert (agent.counters["skipped"], agent.counters["skipped_late"]) == (len(skipped), len(skipped))
+    assert f"skipped {len(skipped)})" in agent.summary() and f"skipped_late={len(skipped)}" in agent.summary()
