@@ -116,6 +116,9 @@ def test_refs_convert_only_the_frames_loaded(small, monkeypatch):
     assert [r.index for r in refs] == [0, 1, 2, 3, 4]
     assert [r.t_s for r in refs] == pytest.approx([f.t_s for f in frames], abs=1e-9)
     assert all(np.array_equal(r.cam_to_world, f.cam_to_world) for r, f in zip(refs, frames))
+    # The daemon loads the last frame after the playback has ended (it looked for a next one): still whole.
+    assert_same_frames(frames[-1:], [dataclasses.replace(refs[-1].load(), index=0)])
+    converted.clear()
     source = RealSenseRecordingSource(path)
     loaded = [ref.load() for ref in source.refs() if ref.index % 2 == 0]  # each loaded before the next is taken
     assert converted == [0, 2, 4]
