@@ -1,3 +1,4 @@
+from pathlib import Path
 from typing import get_args
 
 import numpy as np
@@ -27,6 +28,29 @@ def test_trace_source_yields_frames_of_one_vehicle(small_trace):
     source.close()
     assert open_frame_source(trace_config(small_trace), vehicle_id="cav_1").vehicle_id == "cav_1"
     assert open_frame_source(trace_config(small_trace)).vehicle_id == "cav_0"  # first vehicle by default
+
+
+def test_trace_refs_read_images_only_when_loaded(small_trace, monkeypatch):
+    """The references carry index, time and pose from frames.jsonl; the images are read by load() alone."""
+    import livemap.trace as trace_module
+
+    reads = []
+    read_color = trace_module.read_color
+    monkeypatch.setattr(trace_module, "read_color",
+                        lambda path, intr: reads.append(path.name) or read_color(path, intr))
+    source = TraceSource(small_trace, "cav_1")
+    refs = list(source.refs())
+    assert reads == []
+    expected = list(open_trace(small_trace).frames("cav_1"))
+    reads.clear()
+    assert [(r.frame_id, r.index, r.t_s) for r in refs] == [(f.frame_id, f.index, f.t_s) for f in expected]
+    assert all(np.array_equal(r.cam_to_world, f.cam_to_world) for r, f in zip(refs, expected))
+    last = refs[-1].load()
+    assert reads == [Path(refs[-1].loader.color_path).name]
+    assert np.array_equal(last.color, expected[-1].color) and np.array_equal(last.depth_m, expected[-1].depth_m)
+    assert last.objects == expected[-1].objects and last.intrinsics == expected[-1].intrinsics
+    renamed = refs[0].as_vehicle("veh-a")
+    assert (renamed.frame_id, renamed.load().vehicle_id, refs[0].load().vehicle_id) == ("veh-a:0", "veh-a", "cav_1")
 
 
 def test_missing_or_wrong_trace_is_one_clear_error(small_trace, tmp_path):
@@ -110,6 +134,29 @@ def test_a_live_camera_is_started_by_open(monkeypatch):
         live.open()
 
 
+def test_a_live_cameras_refs_are_its_frames_as_they_come(monkeypatch):
+    """A live camera gives its newest frame: each reference is the frame decoded already, and one is handed on
+    before the camera is asked for the next."""
+    pytest.importorskip("pyrealsense2")
+    from livemap.realsense import RealSenseLiveSource
+
+    taken = []
+
+    def camera(self):
+        for k in range(3):
+            taken.append(k)
+            yield Frame("rs0", k, 50.0 + k, np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), None,
+                        np.eye(4))
+
+    monkeypatch.setattr(RealSenseLiveSource, "__iter__", camera)
+    refs = RealSenseLiveSource().refs()
+    for k in range(3):
+        ref = next(refs)
+        assert (ref.index, ref.t_s, taken) == (k, 50.0 + k, list(range(k + 1)))
+        frame = ref.load()
+        assert frame.index == k and frame is ref.load()  # decoded once, by the camera
+
+
 def test_every_pose_type_has_exactly_one_registered_class():
     from livemap.config import PoseConfig
     from livemap.pose import POSE_SOURCES, PoseSource, pose_source_class
@@ -130,13 +177,30 @@ def test_a_source_failing_part_way_is_a_setup_error_naming_it():
     from vehicle_agent.daemon import SetupError, VehicleAgent
 
     class Stalls:
-        def __iter__(self):
+        def refs(self):
             yield "frame 0"
             raise RuntimeError("camera stopped sending frames (Frame didn't arrive within 5000)")
 
     agent = SimpleNamespace(source=Stalls(), config=SimpleNamespace(source=SimpleNamespace(type="realsense")))
-    frames = VehicleAgent._source_frames(agent)
-    assert next(frames) == "frame 0"
+    refs = VehicleAgent._source_refs(agent)
+    assert next(refs) == "frame 0"
     with pytest.raises(SetupError) as err:
-        next(frames)
+        next(refs)
     assert str(err.value) == "source (realsense): camera stopped sending frames (Frame didn't arrive within 5000)"
+
+
+def test_a_frame_whose_images_cannot_be_read_is_a_setup_error_naming_it(small_trace, tmp_path):
+    """A trace frame's images are read when it is loaded: a corrupt one ends the vehicle with one line."""
+    import shutil
+    from types import SimpleNamespace
+
+    from vehicle_agent.daemon import SetupError, VehicleAgent
+
+    source = TraceSource(shutil.copytree(small_trace, tmp_path / "trace"), "cav_0")  # the shared trace stays whole
+    first = next(source.refs())
+    color_path = first.loader.color_path
+    color_path.write_bytes(b"not a png")
+    agent = SimpleNamespace(source=source, config=SimpleNamespace(source=SimpleNamespace(type="trace")))
+    with pytest.raises(SetupError) as err:
+        VehicleAgent._load(agent, first)
+    assert str(err.value) == f"source (trace): {color_path}: missing or not a readable image"
