@@ -45,6 +45,7 @@ class Pending:
     nbytes: int = 0  # the payload's size, what max_bytes counts
     dispatched_s: float | None = None  # when it went to a worker
     pose_m: tuple[float, float, float] | None = None  # where the frame was taken (plausibility)
+    arrived_s: float | None = None  # monotonic: when it arrived (its answer's queue_ms counts from here)
 
 
 @dataclass(frozen=True)
@@ -128,8 +129,10 @@ class FrameQueue:
         y = int(inter.y) if y is None else y
         if reason is not None:
             self.answered += 1
-            return Answer(Pending(0, identity, vehicle_id, frame_id, upload_seq, y, sent_s, None, nbytes), reason)
-        p = Pending(self.next_seq, identity, vehicle_id, frame_id, upload_seq, y, sent_s, inter, nbytes, pose_m=pose_m)
+            return Answer(Pending(0, identity, vehicle_id, frame_id, upload_seq, y, sent_s, None, nbytes,
+                                  arrived_s=now), reason)
+        p = Pending(self.next_seq, identity, vehicle_id, frame_id, upload_seq, y, sent_s, inter, nbytes, pose_m=pose_m,
+                    arrived_s=now)
         self.next_seq += 1
         self.lanes.setdefault(vehicle_id, deque()).append(p)
         self.lane_bytes[vehicle_id] = self.lane_bytes.get(vehicle_id, 0) + nbytes

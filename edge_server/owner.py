@@ -81,8 +81,10 @@ class MapOwner:
         stats.set_owner_counters(plane_counters(plane))
         self.metrics = None  # an EdgeMetrics: the daemon's (the owner's tests need none)
 
-    def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None) -> Reply:
-        return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch))
+    def result(self, identity: bytes, frame_id: str, upload_seq: int, status: str, reason: str | None,
+               edge_ms: dict[str, float] | None = None, queue_ms: float | None = None) -> Reply:
+        return Reply(identity, wire.Result(frame_id, upload_seq, status, reason, self.live.version, self.epoch,
+                                           edge_ms, queue_ms))
 
     def take_token(self, vehicle_id: str, now: float) -> bool:
         """One upload's worth of ``vehicle_id``'s rate (False: over it)."""
@@ -186,27 +188,31 @@ class MapOwner:
         t0 = time.perf_counter()
         try:
             inter = wire.decode(list(frames), self.limits, expect=(wire.Upload,)).intermediate
-            obs, proposals, version = self.plane.edge_stages(inter)
+            edge_ms = {"decode": (time.perf_counter() - t0) * 1e3}
+            obs, proposals, version = self.plane.edge_stages(inter, edge_ms)
         except (PipelineError, wire.WireError) as exc:
             return WorkerOutcome(p.seq, exc.reason)
         except Exception:  # noqa: BLE001 -- as in a worker: one frame's failure is its drop, never the edge's end
             self.limiter.log(logging.ERROR, "stage_error", "the owner's stages failed on frame %s", p.frame_id,
                              exc_info=True)
             return WorkerOutcome(p.seq, "stage_error")
-        return WorkerOutcome(p.seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version)
+        return WorkerOutcome(p.seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version,
+                             edge_ms=edge_ms)
 
     def _checked(self, outcome: WorkerOutcome) -> WorkerOutcome:
         """What the map needs that the wire checks cannot know: the latent size this edge's map uses."""
         feats = outcome.obs.features if outcome.reason is None else None
         if self.kind == FEATURE_LATENT and feats is not None and np.shape(feats)[1:] != (self.latent_dim,):
-            return WorkerOutcome(outcome.seq, "bad_feature_dim", outcome.stage_ms)
+            return WorkerOutcome(outcome.seq, "bad_feature_dim", outcome.stage_ms, edge_ms=outcome.edge_ms)
         return outcome
 
     def _publish(self, answer: Answer) -> list[Outgoing]:
         p = answer.frame
         reason = answer.reason
+        o = answer.outcome
+        edge_ms = dict(o.edge_ms) if o is not None and o.edge_ms else None
+        combine_t0 = time.perf_counter()
         if reason is None:
-            o = answer.outcome
             idle_s = 0.0 if self._time_moved_s is None else max(0.0, self.now - self._time_moved_s)
             checked = self.plausibility.check(o.obs, o.proposals, p.pose_m, self.live.time_s, idle_s)
             if checked.rows or checked.frame_reason:
@@ -228,11 +234,22 @@ class MapOwner:
             self.stats.applied(p.vehicle_id, self.live.version, len(self.live), self.live.counters, self.live.trust)
             if self.metrics is not None:
                 self.metrics.applied(p.y, o.stage_ms, time.monotonic() - p.received_s)
+            edge_ms = {**(edge_ms or {}), "combine": (time.perf_counter() - combine_t0) * 1e3}
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),
-                    self.result(p.identity, p.frame_id, p.upload_seq, "applied", None)]
+                    self.result(p.identity, p.frame_id, p.upload_seq, "applied", None, edge_ms,
+                                self._queue_ms(p, edge_ms))]
         self.stats.dropped(p.vehicle_id, reason)
         if reason not in ("queue_full", "queue_bytes", "vehicle_queue_full", "future_timestamp"):  # logged already
             self.limiter.log(logging.WARNING, f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id,
                              p.vehicle_id, reason, extra=fields(event="frame_dropped", vehicle_id=p.vehicle_id,
                                                                 frame_id=p.frame_id, reason=reason))
-        return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", reason)]
+        return [self.result(p.identity, p.frame_id, p.upload_seq, "dropped", reason, edge_ms,
+                            self._queue_ms(p, edge_ms))]
+
+    def _queue_ms(self, p: Pending, edge_ms: dict[str, float] | None) -> float | None:
+        """The frame's time at the edge from its arrival to ``now`` (the daemon's clock), less the stages that ran
+        in it: a worker's ran before ``now``; the owner's own stages and combination run after it."""
+        if p.arrived_s is None:
+            return None
+        ran_ms = sum(v for k, v in (edge_ms or {}).items() if k != "combine") if p.dispatched_s is not None else 0.0
+        return min(max(0.0, (self.now - p.arrived_s) * 1e3 - ran_ms), wire.MAX_EDGE_MS)

@@ -106,7 +106,8 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
             inter = None
             try:
                 inter = job.upload_record().intermediate  # the owner checked it with limits at most these
-                obs, proposals, version = plane.edge_stages(inter)
+                edge_ms = {"decode": (time.perf_counter() - t0) * 1e3}
+                obs, proposals, version = plane.edge_stages(inter, edge_ms)
             except (PipelineError, wire.WireError) as exc:
                 send(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
@@ -115,7 +116,8 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
                             inter.header.get("frame_id") if inter is not None else None, exc_info=True)
                 send(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
-            send(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version, gained.take()))
+            send(WorkerOutcome(seq, None, (time.perf_counter() - t0) * 1e3, obs, proposals, version, gained.take(),
+                               edge_ms))
     finally:
         sock.close(linger=0)
         ctx.term()

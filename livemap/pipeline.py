@@ -487,12 +487,20 @@ class DataPlane:
         version = h.get("proposals_version")
         return Proposed(**vars(described), proposals=a["proposals"], proposals_version=version)
 
-    def edge_stages(self, inter: Intermediate) -> tuple[FrameObservations, list[int | None] | None, int | None]:
-        """The stages after ``y``; returns the observations for the map, and y=4's proposals and version."""
+    def edge_stages(self, inter: Intermediate, edge_ms: dict[str, float] | None = None
+                    ) -> tuple[FrameObservations, list[int | None] | None, int | None]:
+        """The stages after ``y``; returns the observations for the map, and y=4's proposals and version.
+        ``edge_ms``: gets each stage's time (``decode``: reading the intermediate, added to what is there)."""
         row = partition(inter.y)
+        t0 = time.perf_counter()
         value = self.received(inter)
+        if edge_ms is not None:
+            edge_ms["decode"] = edge_ms.get("decode", 0.0) + (time.perf_counter() - t0) * 1e3
         for name in row.edge_plane_stages:
+            t0 = time.perf_counter()
             value = self._run(name, value)
+            if edge_ms is not None:
+                edge_ms[name] = (time.perf_counter() - t0) * 1e3
         obs = self._clean(value.observations())
         proposals = None
         version = None

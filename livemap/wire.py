@@ -33,21 +33,23 @@ from livemap.control.policy import ChannelQuality, Decision, Hardware, VehicleRe
 from livemap.limits import (MAX_FRAME_ID_CHARS, MAX_MESSAGE_BYTES, MAX_OBJECTS_PER_MESSAGE, MAX_REASON_CHARS,
                             MAX_TEXT_CHARS, is_vehicle_id)
 from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
-from livemap.partition import PARTITIONS
+from livemap.partition import PARTITIONS, PLANE_STAGES
 from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 
 # 3: typed records; ragged arrays packed one way; control requests carry a VehicleReport. 4: an upload carries its
 # send time and the vehicle's pose; object states name their vehicles in arrays (no header cap on a map's size);
-# snapshots come in chunks.
-PROTOCOL = b"LMAP/4"
-WORKER_PROTOCOL = b"LMAPW/2"  # 2: a job carries the upload as it arrived (compressed)  # the edge's internal owner <-> worker messages
+# snapshots come in chunks. 5: a result carries the edge's time per stage and in its queue.
+PROTOCOL = b"LMAP/5"
+# The edge's internal owner <-> worker messages. 2: a job carries the upload as it arrived (compressed); 3: a result
+# carries its time per stage.
+WORKER_PROTOCOL = b"LMAPW/3"
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
 WORKER_JOB, WORKER_READY, WORKER_RESULT = range(1, 4)
 
 __all__ = ["PROTOCOL", "WORKER_PROTOCOL", "MAX_MESSAGE_BYTES", "WireError", "encode", "decode", "decode_worker",
            "Upload", "Result", "Heartbeat", "ControlRequest", "ControlResponse", "DeltaMessage",
-           "SnapshotRequest", "SnapshotMessage", "snapshot_chunks", "merge_chunks", "DEFERRED_ARRAYS", "peek_upload", "WorkerJob", "WorkerReady", "WorkerResult"]
+           "SnapshotRequest", "SnapshotMessage", "snapshot_chunks", "merge_chunks", "DEFERRED_ARRAYS", "peek_upload", "WorkerJob", "WorkerReady", "WorkerResult", "EDGE_TIMES"]
 
 
 class WireError(ValueError):
@@ -170,11 +172,30 @@ class Upload:
 
 
 RESULT_STATUSES = ("applied", "dropped", "rejected")
+# What the edge times per frame: reading the upload (decompression, checks, the typed stage input), each stage a
+# worker (or the map owner) runs, and combination (plausibility, matching or y = 4's verification, the map update).
+EDGE_TIMES = ("decode", *PLANE_STAGES, "combine")
+MAX_EDGE_MS = 3.6e6  # one stage's time (an hour): anything longer is not a measurement
+
+
+def _edge_ms(h: dict, key: str = "edge_ms") -> dict[str, float] | None:
+    value = h.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, dict) or len(value) > len(EDGE_TIMES):
+        raise WireError("bad_header", f"{key!r} must be a map of at most {len(EDGE_TIMES)} stage times")
+    if any(name not in EDGE_TIMES for name in value):
+        raise WireError("bad_header", f"{key!r}: stage names are {EDGE_TIMES}")
+    return {name: _float(value, name, lo=0.0, hi=MAX_EDGE_MS) for name in EDGE_TIMES if name in value}
 
 
 @dataclass(frozen=True)
 class Result:
-    """edge -> vehicle: a frame's fate. ``rejected``: the upload was malformed (``reason`` says how)."""
+    """edge -> vehicle: a frame's fate. ``rejected``: the upload was malformed (``reason`` says how).
+
+    ``edge_ms``: the edge's compute time for the frame per stage (``EDGE_TIMES``; only those it ran; None when it
+    ran none: a frame refused or dropped before its stages). ``queue_ms``: the rest of its time at the edge, from its
+    arrival to this answer (the queue, a worker's backlog, the wait for the vehicle's earlier frames)."""
 
     TYPE: ClassVar[int] = RESULT
     frame_id: str
@@ -183,9 +204,16 @@ class Result:
     reason: str | None = None
     version: int | None = None  # the edge's map version after it (applied: includes the frame)
     epoch: str | None = None
+    edge_ms: dict[str, float] | None = None
+    queue_ms: float | None = None
 
     def to_wire(self):
-        return asdict(self), {}
+        header = asdict(self)
+        if self.edge_ms is not None:
+            header["edge_ms"] = {str(k): float(v) for k, v in self.edge_ms.items()}
+        if self.queue_ms is not None:
+            header["queue_ms"] = float(self.queue_ms)
+        return header, {}
 
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "Result":
@@ -195,7 +223,8 @@ class Result:
             raise WireError("bad_header", f"status must be one of {RESULT_STATUSES}")
         return cls(_str(h, "frame_id", max_chars=MAX_FRAME_ID_CHARS), _int(h, "seq"), status,
                    _str(h, "reason", optional=True, max_chars=MAX_REASON_CHARS), _int(h, "version", optional=True),
-                   _str(h, "epoch", optional=True))
+                   _str(h, "epoch", optional=True), _edge_ms(h),
+                   _float(h, "queue_ms", optional=True, lo=0.0, hi=MAX_EDGE_MS))
 
 
 @dataclass(frozen=True)
@@ -647,7 +676,8 @@ def _counters(h: dict) -> dict[str, int] | None:
 @dataclass(frozen=True)
 class WorkerResult:
     """worker -> owner: ``reason`` None: processed into ``obs``; else why the frame is dropped. ``counters``: what
-    the worker's counters gained since its previous result (``section.name`` -> increment)."""
+    the worker's counters gained since its previous result (``section.name`` -> increment). ``edge_ms``: the time
+    per stage (``EDGE_TIMES`` but combination, the owner's), ``stage_ms`` their sum."""
 
     TYPE: ClassVar[int] = WORKER_RESULT
     seq: int
@@ -657,11 +687,14 @@ class WorkerResult:
     proposals: list | None = None
     proposals_version: int | None = None
     counters: dict[str, int] | None = None
+    edge_ms: dict[str, float] | None = None
 
     def to_wire(self):
         header: dict = {"seq": int(self.seq), "reason": self.reason, "stage_ms": float(self.stage_ms)}
         if self.counters:
             header["counters"] = {str(k): int(v) for k, v in self.counters.items()}
+        if self.edge_ms is not None:
+            header["edge_ms"] = {str(k): float(v) for k, v in self.edge_ms.items()}
         arrays: dict[str, np.ndarray] = {}
         if self.obs is not None:
             header["obs"], arrays = _observations_to_wire(self.obs)
@@ -673,15 +706,15 @@ class WorkerResult:
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "WorkerResult":
         seq, reason = _int(h, "seq"), _str(h, "reason", optional=True, max_chars=MAX_REASON_CHARS)
-        stage_ms, counters = _float(h, "stage_ms", lo=0.0), _counters(h)
+        stage_ms, counters, edge_ms = _float(h, "stage_ms", lo=0.0), _counters(h), _edge_ms(h)
         if reason is not None:
-            return cls(seq, reason, stage_ms, counters=counters)
+            return cls(seq, reason, stage_ms, counters=counters, edge_ms=edge_ms)
         proposals = h.get("proposals")
         if proposals is not None and not (isinstance(proposals, list)
                                           and all(p is None or type(p) is int for p in proposals)):
             raise WireError("bad_header", "proposals must be a list of ids")
         return cls(seq, None, stage_ms, _observations_from_wire(_map(h, "obs"), arrays), proposals,
-                   _int(h, "proposals_version", optional=True), counters)
+                   _int(h, "proposals_version", optional=True), counters, edge_ms)
 
 
 WORKER_MESSAGES = {cls.TYPE: cls for cls in (WorkerJob, WorkerReady, WorkerResult)}

@@ -233,6 +233,48 @@ def test_a_result_outside_its_fields_is_rejected(header):
         wire.decode(reencode(wire.Result("v0:1", 1, "applied"), header))
 
 
+def test_a_result_carries_the_edges_stage_times_and_queue_exactly():
+    times = {"decode": 1.25, "detect": 40.5, "project": 0.75, "combine": 2.0}
+    result = round_trip(wire.Result("v0:1", 1, "applied", None, 3, "abc", times, 12.5))
+    assert (result.edge_ms, result.queue_ms) == (times, 12.5)
+    assert list(result.edge_ms) == ["decode", "detect", "project", "combine"]  # in the stages' order
+    assert round_trip(wire.Result("v0:1", 1, "dropped", "deadline", 3, "abc")).edge_ms is None
+    ints = round_trip(wire.Result("v0:1", 1, "applied", edge_ms={"combine": 2}, queue_ms=0))  # msgpack ints
+    assert (ints.edge_ms, type(ints.edge_ms["combine"]), ints.queue_ms, type(ints.queue_ms)) == \
+        ({"combine": 2.0}, float, 0.0, float)
+    assert wire.EDGE_TIMES == ("decode", "detect", "project", "extract", "combine")
+
+
+@pytest.mark.parametrize("header, message", [
+    ({"edge_ms": [1.0, 2.0]}, "'edge_ms' must be a map of at most 5 stage times"),
+    ({"edge_ms": {k: 1.0 for k in "abcdef"}}, "'edge_ms' must be a map of at most 5 stage times"),
+    ({"edge_ms": {"verify": 1.0}}, "'edge_ms': stage names are ('decode', 'detect', 'project', 'extract', 'combine')"),
+    ({"edge_ms": {"detect": float("nan")}}, "'detect' must be a finite number in [0, 3.6e+06], got nan"),
+    ({"edge_ms": {"detect": float("inf")}}, "'detect' must be a finite number in [0, 3.6e+06], got inf"),
+    ({"edge_ms": {"detect": -0.5}}, "'detect' must be a finite number in [0, 3.6e+06], got -0.5"),
+    ({"edge_ms": {"detect": 4e6}}, "'detect' must be a finite number in [0, 3.6e+06], got 4000000.0"),
+    ({"edge_ms": {"detect": "1.0"}}, "'detect' must be a finite number in [0, 3.6e+06], got '1.0'"),
+    ({"edge_ms": {"detect": True}}, "'detect' must be a finite number in [0, 3.6e+06], got True"),
+    ({"edge_ms": {"detect": None}}, "'detect' must be a finite number in [0, 3.6e+06], got None"),
+    ({"edge_ms": "fast"}, "'edge_ms' must be a map of at most 5 stage times"),
+    ({"queue_ms": -1.0}, "'queue_ms' must be a finite number in [0, 3.6e+06], got -1.0"),
+    ({"queue_ms": float("nan")}, "'queue_ms' must be a finite number in [0, 3.6e+06], got nan"),
+    ({"queue_ms": [1.0]}, "'queue_ms' must be a finite number in [0, 3.6e+06], got [1.0]"),
+])
+def test_a_results_stage_times_outside_their_bounds_are_rejected(header, message):
+    with pytest.raises(wire.WireError) as err:
+        wire.decode(reencode(wire.Result("v0:1", 1, "applied", edge_ms={"combine": 1.0}), header))
+    assert (err.value.reason, str(err.value)) == ("bad_header", f"bad_header: {message}")
+
+
+def test_a_results_stage_times_with_a_non_string_key_are_rejected():
+    h, _ = wire.Result("v0:1", 1, "applied").to_wire()
+    packed = msgpack.packb({**h, "edge_ms": {1: 2.0}, "arrays": []})
+    with pytest.raises(wire.WireError) as err:  # msgpack itself refuses a map key that is not a string
+        wire.decode([wire.PROTOCOL, bytes([wire.RESULT]), packed])
+    assert str(err.value) == "bad_header: bad_header: not msgpack (ValueError)"
+
+
 def test_a_rejected_upload_keeps_its_header_for_the_answer():
     with pytest.raises(wire.WireError) as err:
         wire.decode(reencode(upload_y3(), {"y": 9}))

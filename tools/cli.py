@@ -157,10 +157,25 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
     if args.vehicle_scale <= 0 or args.edge_scale <= 0:
         raise ConfigError("--vehicle-scale and --edge-scale must be > 0")
+    if args.testbed and args.from_profile:
+        raise ConfigError("give --testbed (measure there) or --from PROFILE (derive), not both")
+    if (args.vehicles is not None or args.rate_mbit is not None) and not args.testbed:
+        raise ConfigError("--vehicles and --rate-mbit go with --testbed PREFIX")
     if args.from_profile:
         if args.trace:
             raise ConfigError("give --trace (measure) or --from PROFILE (derive), not both")
         profile = load_profile(args.from_profile)
+    elif args.testbed:
+        from tools.emu.netns import EmuError
+        from tools.emu.profile import DEFAULT_FRAMES, profile_testbed
+
+        try:
+            profile, left_out = profile_testbed(args.testbed, args.vehicles, args.rate_mbit,
+                                                args.max_frames or DEFAULT_FRAMES, args.trace, args.detector,
+                                                args.features, args.vae, progress=not args.no_progress)
+        except (EmuError, ModelError) as exc:
+            raise ConfigError(str(exc)) from None
+        print("frames left out (dropped, or no delta) per y: " + ", ".join(f"{y}: {n}" for y, n in left_out.items()))
     elif args.trace:
         try:
             profile = profile_trace(args.trace, detector=args.detector, features=args.features, vae_path=args.vae,
@@ -444,7 +459,13 @@ def build_parser() -> argparse.ArgumentParser:
     prof.add_argument("--detector", help="'oracle' or a detector .onnx (default: the shipped one, else oracle)")
     prof.add_argument("--features", choices=("vae", "orb", "none"), help="default: vae when shipped, else none")
     prof.add_argument("--vae", help="VAE encoder .onnx (default: the shipped one)")
-    prof.add_argument("--max-frames", type=_positive_int, default=None, help="frames per y (default: all)")
+    prof.add_argument("--max-frames", type=_positive_int, default=None,
+                      help="frames per y (default: all); with --testbed per vehicle and y (default 12)")
+    prof.add_argument("--testbed", metavar="PREFIX", help="measure the running daemons in the livemap-emu testbed "
+                      "PREFIX (root; brought up if it is not, with --vehicles), over its links as they are or set "
+                      "to --rate-mbit; --trace: default the demo trace")
+    prof.add_argument("--vehicles", type=_positive_int, help="with --testbed: vehicles of a testbed brought up (4)")
+    prof.add_argument("--rate-mbit", type=float, help="with --testbed: every vehicle's link, both directions")
     prof.add_argument("--vehicle-scale", "--hardware-scale", type=float, default=1.0, metavar="X",
                       help="the vehicle's compute times x X (e.g. 3: a vehicle three times slower)")
     prof.add_argument("--edge-scale", type=float, default=1.0, metavar="X", help="the edge's compute times x X")

@@ -85,11 +85,11 @@ class VehicleCore:
 
     # -- the edge's messages ---------------------------------------------------------------------------
 
-    def on_message(self, msg, arrival_ns: int, now_ns: int) -> list:
+    def on_message(self, msg, arrival_ns: int, now_ns: int, nbytes: int | None = None) -> list:
         """One decoded record from the edge. ``arrival_ns``: when it arrived (a delta's is stamped by the receiver
-        thread); ``now_ns``: when it is handled (liveness counts from here)."""
+        thread); ``now_ns``: when it is handled (liveness counts from here); ``nbytes``: its size as it arrived."""
         if isinstance(msg, wire.DeltaMessage):
-            return self._on_delta(msg, arrival_ns, now_ns)
+            return self._on_delta(msg, arrival_ns, now_ns, nbytes)
         if isinstance(msg, wire.SnapshotMessage):
             return self._on_snapshot(msg, arrival_ns, now_ns)
         actions = self._heard_on_upload(msg.epoch, now_ns)
@@ -114,10 +114,10 @@ class VehicleCore:
             return [Notify("STATUS=edge heard: resynchronising"), *self._snapshot(self.sync.request())]
         return self._snapshot(self.sync.on_edge_epoch(epoch))
 
-    def _on_delta(self, msg: wire.DeltaMessage, arrival_ns: int, now_ns: int) -> list:
+    def _on_delta(self, msg: wire.DeltaMessage, arrival_ns: int, now_ns: int, nbytes: int | None = None) -> list:
         self.link.touch(_s(now_ns))
         self.counters["deltas"] += 1
-        self.ledger.on_delta(msg.delta.frames, arrival_ns)
+        self.ledger.on_delta(msg.delta.frames, arrival_ns, nbytes)
         if self.link.state == DOWN:
             return []
         return self._snapshot(self.sync.on_delta(msg))

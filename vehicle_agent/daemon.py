@@ -363,7 +363,7 @@ class VehicleAgent:
                 self._reject(exc.reason, str(exc))
                 continue
             try:
-                actions = self.core.on_message(msg, arrival_ns, time.monotonic_ns())
+                actions = self.core.on_message(msg, arrival_ns, time.monotonic_ns(), sum(len(f) for f in frames))
             except Exception as exc:  # noqa: BLE001 -- a valid record the logic cannot take: counted, not a crash
                 self._reject("unprocessable", f"{type(msg).__name__}: {type(exc).__name__}: {exc!s:.120}")
                 continue

@@ -23,8 +23,70 @@ import numpy as np
 
 from livemap.trace import write_json_atomic
 from tools.emu import shaping, txpower
-from tools.emu.netns import in_netns, require_root
+from tools.emu.netns import EmuError, in_netns, require_root
 from tools.emu.testbed import Testbed, down
+
+
+PORTS = {"upload": 5555, "deltas": 5556, "snapshots": 5557}
+# A y = 0 frame at a few Mbit/s is seconds on the way: the runs measure its latency, not the default 1 s deadline's
+# drops (nor a vehicle taking the edge for down while its one frame is on the way).
+DEADLINE_S = 30.0
+
+
+def data_plane_config(trace_dir: Path, detector: str | None, features: str | None = None,
+                      vae: str | None = None) -> dict:
+    """The edge's data plane (the vehicles' is the same without ``oracle_trace``, with one onnx thread each):
+    ``detector`` ``oracle`` or an ONNX file, None: the shipped detector (oracle without one); ``features`` None:
+    ``vae`` when the encoder is shipped (or ``vae`` given), else ``none``."""
+    from tools.evaluate import SHIPPED_DETECTOR, SHIPPED_VAE
+
+    if detector is None:
+        detector = str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle"
+    vae = vae or (str(SHIPPED_VAE) if SHIPPED_VAE.exists() else None)
+    features = features or ("vae" if vae else "none")
+    data_plane = {"detector": detector, "features": features, "oracle_trace": str(Path(trace_dir).resolve())}
+    if features == "vae":
+        if vae is None:
+            raise EmuError("features vae need an encoder: --vae FILE (none is shipped)")
+        data_plane["vae"] = str(vae)
+    return data_plane
+
+
+def run_partition(testbed: Testbed, trace_dir: Path, data_plane: dict, y: int, frames: int,
+                  run_dir: Path) -> list[dict]:
+    """A fresh edge in ``P-edge`` and every vehicle of the testbed in its own namespace (``vK`` replays the trace's
+    K-th vehicle), fixed at ``y``, each replaying its first ``frames`` frames one in flight; every vehicle's ledger
+    records (``run_dir/VEHICLE.jsonl``)."""
+    from livemap.trace import open_trace
+    from tools.processes import EDGE, VEHICLE, Supervisor, trace_source
+
+    vids = open_trace(trace_dir).vehicles[:testbed.vehicles]
+    if len(vids) < testbed.vehicles:
+        raise EmuError(f"{trace_dir}: {len(vids)} vehicles, the testbed has {testbed.vehicles}")
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for old in run_dir.glob("*.jsonl"):
+        old.unlink()
+    edge_addr = testbed.address("edge")
+    with in_netns(testbed.ns("edge")), Supervisor(run_dir) as sup:
+        edge_config = {"endpoints": {k: f"tcp://*:{p}" for k, p in PORTS.items()} | {"stats_http": "127.0.0.1:8088"},
+                       "workers": 2, "deadline_s": DEADLINE_S,
+                       "control": {"policy": {"type": "static", "x": 1, "y": y}}, "data_plane": data_plane}
+        sup.start(EDGE, edge_config).wait_ready()
+        cars = []
+        for k, vid in enumerate(vids, 1):
+            config = {"vehicle_id": vid, **trace_source(trace_dir, replay="fast"), "partition": y,
+                      "max_frames": frames, "max_in_flight": 1, "records": str(run_dir / f"{vid}.jsonl"),
+                      "edge_timeout_s": DEADLINE_S,
+                      "endpoints": {k2: f"tcp://{edge_addr}:{p}" for k2, p in PORTS.items()},
+                      "data_plane": {**{k2: v for k2, v in data_plane.items() if k2 != "oracle_trace"},
+                                     "onnx_threads": 1}}
+            with in_netns(testbed.ns(f"v{k}")):
+                cars.append(sup.start(VEHICLE, config, name=vid))
+        for car in cars:
+            car.wait(600.0)
+    return [json.loads(line) for vid in vids for line in (run_dir / f"{vid}.jsonl").read_text().splitlines()
+            if line.strip()]
 
 
 def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int = 4, frames: int = 20,
@@ -33,23 +95,15 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
     """``detector``: ``oracle`` takes the boxes from the trace's ground truth on the vehicles and the edge (no
     detector's CPU: on a loaded machine the link's share of the latency shows); default the shipped one."""
     from tools.demo import ensure_trace
-    from tools.evaluate import SHIPPED_DETECTOR, SHIPPED_VAE
-    from tools.processes import EDGE, VEHICLE, Supervisor, trace_source
 
     require_root("experiment")
     emulation = emulation or txpower.load_emulation(None)
     trace_dir = ensure_trace(vehicles, 10.0, progress=False)
-    if detector is None:
-        detector = str(SHIPPED_DETECTOR) if SHIPPED_DETECTOR.exists() else "oracle"
-    data_plane = {"detector": detector,
-                  "features": "vae" if SHIPPED_VAE.exists() else "none", "oracle_trace": str(trace_dir.resolve())}
-    if SHIPPED_VAE.exists():
-        data_plane["vae"] = str(SHIPPED_VAE)
+    data_plane = data_plane_config(trace_dir, detector)
     testbed = Testbed(prefix or f"lmx{os.getpid() % 100000}", vehicles)
-    edge_addr = testbed.address("edge")
-    ports = {"upload": 5555, "deltas": 5556, "snapshots": 5557}
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
+    loads = []
     testbed.up()
     try:
         links = [link for k in range(1, vehicles + 1) for link in shaping.testbed_links(testbed, k, "both")]
@@ -59,31 +113,9 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
             up, dn = txpower.emulated_rates_mbit(emulation, dbm)
             shaping.change_rates([(link, up if i % 2 == 0 else dn) for i, link in enumerate(links)])
             for y in partitions:
-                run_dir = out_dir / f"dbm{dbm:g}-y{y}"
-                run_dir.mkdir(parents=True, exist_ok=True)
-                for old in run_dir.glob("*.jsonl"):
-                    old.unlink()
                 started = time.monotonic()
-                with in_netns(testbed.ns("edge")), Supervisor(run_dir) as sup:
-                    edge_config = {"endpoints": {k: f"tcp://*:{p}" for k, p in ports.items()} |
-                                   {"stats_http": "127.0.0.1:8088"}, "workers": 2,
-                                   "control": {"policy": {"type": "static", "x": 1, "y": y}},
-                                   "data_plane": data_plane}
-                    sup.start(EDGE, edge_config).wait_ready()
-                    cars = []
-                    for k in range(1, vehicles + 1):
-                        vid = f"cav_{k - 1}"
-                        config = {"vehicle_id": vid, **trace_source(trace_dir, replay="fast"), "partition": y,
-                                  "max_frames": frames, "max_in_flight": 1, "records": str(run_dir / f"{vid}.jsonl"),
-                                  "endpoints": {k2: f"tcp://{edge_addr}:{p}" for k2, p in ports.items()},
-                                  "data_plane": {**{k2: v for k2, v in data_plane.items() if k2 != "oracle_trace"},
-                                                 "onnx_threads": 1}}
-                        with in_netns(testbed.ns(f"v{k}")):
-                            cars.append(sup.start(VEHICLE, config, name=vid))
-                    for car in cars:
-                        car.wait(600.0)
-                records = [json.loads(l) for k in range(vehicles)
-                           for l in (run_dir / f"cav_{k}.jsonl").read_text().splitlines() if l.strip()]
+                records = run_partition(testbed, trace_dir, data_plane, y, frames, out_dir / f"dbm{dbm:g}-y{y}")
+                loads.append(os.getloadavg()[0])
                 latency = [r["latency_ms"] for r in records if r.get("latency_ms") is not None]
                 row = {"dbm": dbm, "y": y, "up_mbit": round(up, 2), "down_mbit": round(dn, 2), "frames": len(records),
                        "with_latency": len(latency), "status": _count(r["status"] for r in records),
@@ -91,7 +123,7 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
                        "latency_ms_mean": round(float(np.mean(latency)), 1) if latency else None,
                        "latency_ms_p50": round(float(np.percentile(latency, 50)), 1) if latency else None,
                        "latency_ms_p95": round(float(np.percentile(latency, 95)), 1) if latency else None,
-                       "wall_s": round(time.monotonic() - started, 1)}
+                       "wall_s": round(time.monotonic() - started, 1), "load_1min": round(loads[-1], 2)}
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
     finally:
@@ -99,7 +131,7 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
     result = {"vehicles": vehicles, "frames_per_vehicle": frames, "trace": str(trace_dir),
               "detector": data_plane["detector"], "features": data_plane["features"],
               "emulation": emulation.model_dump(mode="json"), "rows": rows,
-              "load_average": os.getloadavg()}
+              "load_average": os.getloadavg(), "load_1min_after_each_run": loads}
     write_json_atomic(out_dir / "experiment.json", result)
     (out_dir / "table.md").write_text(format_table(result) + "\n")
     _plot(out_dir / "latency_vs_power.png", result)

@@ -6,6 +6,11 @@ uploads (the LZ4-compressed ``wire.Upload`` exactly as the daemons ship it), the
 (and combination), and the bytes of the delta it publishes. The rows stay aligned, so a sampled task is one real
 frame: its times and sizes are as correlated as a real frame's are (a frame with many objects is slow to detect
 and big to ship). ``scaled`` derives a slower or faster vehicle or edge for heterogeneous fleets.
+
+A profile measured through the testbed (``livemap profile --testbed``: the running daemons in network namespaces)
+states the link it crossed (``link``) and keeps, per frame, what the vehicles measured end to end
+(``measured_ms``: ``latency``, frame start to its delta; ``result``, upload sent to its result; ``queue``, the
+edge's time not computing), which the simulator does not sample but a reader can compare its output with.
 """
 
 from __future__ import annotations
@@ -32,18 +37,32 @@ class HardwareInfo(StrictModel):
     onnx_providers: list[str] = Field(default_factory=list)
 
 
+class LinkInfo(StrictModel):
+    """The link a profile was measured over: the testbed's vehicles' links as tc held them."""
+
+    testbed: str = Field(..., description="the livemap-emu testbed's prefix")
+    vehicles: int = Field(..., ge=1)
+    up_mbit: float | None = Field(..., gt=0.0, description="vehicle -> edge; None: not shaped (the veth's speed)")
+    down_mbit: float | None = Field(..., gt=0.0, description="edge -> vehicle; None: not shaped")
+    delay_ms: float = Field(0.0, ge=0.0, description="one way, added (none: this kernel has no netem)")
+    loss_pct: float = Field(0.0, ge=0.0, le=100.0)
+
+
 class PartitionSamples(StrictModel):
-    """One row per frame: ``onboard_ms[stage][k]``, ``uplink_bytes[k]``, ``edge_ms[stage][k]``, ``downlink_bytes[k]``."""
+    """One row per frame: ``onboard_ms[stage][k]``, ``uplink_bytes[k]``, ``edge_ms[stage][k]``, ``downlink_bytes[k]``
+    (and, measured through the testbed, ``measured_ms[series][k]``)."""
 
     onboard_ms: dict[str, list[float]]
     uplink_bytes: list[int]
     edge_ms: dict[str, list[float]]
     downlink_bytes: list[int]
+    measured_ms: dict[Literal["latency", "result", "queue"], list[float]] | None = None
 
     @model_validator(mode="after")
     def _aligned(self) -> "PartitionSamples":
         n = len(self.uplink_bytes)
-        series = [*self.onboard_ms.values(), *self.edge_ms.values(), self.downlink_bytes]
+        series = [*self.onboard_ms.values(), *self.edge_ms.values(), self.downlink_bytes,
+                  *(self.measured_ms or {}).values()]
         if n == 0 or any(len(s) != n for s in series):
             raise ValueError(f"every series must have one value per frame ({n})")
         if any(not np.all(np.isfinite(s)) or min(s) < 0 for s in series + [self.uplink_bytes]):
@@ -76,6 +95,7 @@ class Profile(StrictModel):
     edge_hardware: HardwareInfo
     vehicle_scale: float = Field(1.0, gt=0.0, le=100.0, description="onboard times x this (1: as measured)")
     edge_scale: float = Field(1.0, gt=0.0, le=100.0, description="edge times x this (1: as measured)")
+    link: LinkInfo | None = Field(None, description="measured through the testbed: the link it crossed")
     partitions: dict[int, PartitionSamples]
 
     @model_validator(mode="after")
