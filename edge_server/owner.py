@@ -188,8 +188,9 @@ class MapOwner:
         t0 = time.perf_counter()
         try:
             inter = wire.decode(list(frames), self.limits, expect=(wire.Upload,)).intermediate
-            edge_ms = {"decode": (time.perf_counter() - t0) * 1e3}
-            obs, proposals, version = self.plane.edge_stages(inter, edge_ms)
+            decode_ms = (time.perf_counter() - t0) * 1e3
+            obs, proposals, version = self.plane.edge_stages(inter)
+            edge_ms = {**self.plane.last_edge_ms, "decode": decode_ms + self.plane.last_edge_ms.get("decode", 0.0)}
         except (PipelineError, wire.WireError) as exc:
             return WorkerOutcome(p.seq, exc.reason)
         except Exception:  # noqa: BLE001 -- as in a worker: one frame's failure is its drop, never the edge's end

@@ -106,8 +106,9 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
             inter = None
             try:
                 inter = job.upload_record().intermediate  # the owner checked it with limits at most these
-                edge_ms = {"decode": (time.perf_counter() - t0) * 1e3}
-                obs, proposals, version = plane.edge_stages(inter, edge_ms)
+                decode_ms = (time.perf_counter() - t0) * 1e3
+                obs, proposals, version = plane.edge_stages(inter)
+                edge_ms = {**plane.last_edge_ms, "decode": decode_ms + plane.last_edge_ms.get("decode", 0.0)}
             except (PipelineError, wire.WireError) as exc:
                 send(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue

@@ -362,6 +362,7 @@ class DataPlane:
     duplicate_class_groups: tuple[tuple[str, ...], ...] = CONFUSABLE_CLASS_GROUPS
     counters: dict = field(default_factory=lambda: {"invalid_depth": 0, "duplicate_detections": 0,
                                                      "nonfinite_features": 0, "nonfinite_positions": 0})
+    last_edge_ms: dict = field(default_factory=dict, repr=False)  # the latest edge_stages' time per stage (ms)
 
     def __post_init__(self) -> None:
         self._duplicate_group_of_class = class_group_ids(self.duplicate_class_groups)  # once, not per frame
@@ -487,20 +488,18 @@ class DataPlane:
         version = h.get("proposals_version")
         return Proposed(**vars(described), proposals=a["proposals"], proposals_version=version)
 
-    def edge_stages(self, inter: Intermediate, edge_ms: dict[str, float] | None = None
-                    ) -> tuple[FrameObservations, list[int | None] | None, int | None]:
-        """The stages after ``y``; returns the observations for the map, and y=4's proposals and version.
-        ``edge_ms``: gets each stage's time (``decode``: reading the intermediate, added to what is there)."""
+    def edge_stages(self, inter: Intermediate) -> tuple[FrameObservations, list[int | None] | None, int | None]:
+        """The stages after ``y``; returns the observations for the map, and y=4's proposals and version. Each
+        stage's time goes to ``last_edge_ms`` (``decode``: reading the intermediate into the stages' input)."""
         row = partition(inter.y)
+        times = self.last_edge_ms = {}
         t0 = time.perf_counter()
         value = self.received(inter)
-        if edge_ms is not None:
-            edge_ms["decode"] = edge_ms.get("decode", 0.0) + (time.perf_counter() - t0) * 1e3
+        times["decode"] = (time.perf_counter() - t0) * 1e3
         for name in row.edge_plane_stages:
             t0 = time.perf_counter()
             value = self._run(name, value)
-            if edge_ms is not None:
-                edge_ms[name] = (time.perf_counter() - t0) * 1e3
+            times[name] = (time.perf_counter() - t0) * 1e3
         obs = self._clean(value.observations())
         proposals = None
         version = None

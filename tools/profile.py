@@ -110,9 +110,17 @@ def profile_trace(trace_dir, detector: str | None = None, features: str | None =
 
 def format_profile(profile: Profile) -> str:
     lines = [f"profile of {profile.trace} ({profile.detector}, features {profile.features}; "
-             f"vehicle x{profile.vehicle_scale:g}, edge x{profile.edge_scale:g})",
-             f"{'y':>2} {'frames':>6} {'onboard ms':>11} {'uplink B':>10} {'edge ms':>8} {'downlink B':>10}"]
+             f"vehicle x{profile.vehicle_scale:g}, edge x{profile.edge_scale:g})"]
+    link = profile.link
+    if link is not None:
+        rate = lambda r: "unshaped" if r is None else f"{r:g} Mbit/s"  # noqa: E731
+        lines.append(f"measured in testbed {link.testbed} ({link.vehicles} vehicles): up {rate(link.up_mbit)}, "
+                     f"down {rate(link.down_mbit)}; latency: the vehicles' own, frame start to its delta")
+    lines.append(f"{'y':>2} {'frames':>6} {'onboard ms':>11} {'uplink B':>10} {'edge ms':>8} {'downlink B':>10}"
+                 + (f" {'latency ms':>10}" if link is not None else ""))
     for y, row in profile.summary().items():
+        measured = profile.partitions[y].measured_ms
         lines.append(f"{y:>2} {profile.partitions[y].frames:>6} {row['onboard_ms']:>11.2f} {row['uplink_bytes']:>10.0f} "
-                     f"{row['edge_ms']:>8.2f} {row['downlink_bytes']:>10.0f}")
+                     f"{row['edge_ms']:>8.2f} {row['downlink_bytes']:>10.0f}"
+                     + (f" {sum(measured['latency']) / len(measured['latency']):>10.1f}" if measured else ""))
     return "\n".join(lines)

@@ -15,7 +15,7 @@ once both its ``Result`` and its latency are known, or when the ledger gives up 
 Records (JSON lines, one per frame)::
 
     vehicle_id, frame_id, index, t_s, x, y, mode ("edge" | "local" | null), status, reason, stage_ms, bytes,
-    latency_ms, edge_ms, queue_ms, result_ms, delta_bytes
+    latency_ms[, edge_ms, queue_ms, result_ms, delta_bytes]
 
 ``status``: ``applied`` / ``dropped`` (the edge's RESULT; ``reason`` says why it dropped the frame),
 ``lost`` (the edge went down, or the daemon stopped, before the RESULT: ``reason`` edge_down, shutdown,
@@ -25,9 +25,10 @@ while the frame waited for room, ``reason`` shutdown). ``x``: the control plane'
 frame was taken (1 scheduled: it offloads at ``y``; 0 not: ``reason`` not_scheduled; null when skipped). A
 local frame's ``y`` is 3: its vehicle stages ran to y=3, then the edge stages and combination ran here too.
 
-An edge frame's record also has what its ``Result`` says of the edge (``edge_ms``: its compute time per stage,
-``queue_ms``: the rest of its time there), ``result_ms`` (from the upload's sending to its ``Result``'s arrival) and
-``delta_bytes`` (the size of the delta message that named it, as it arrived); null where unknown.
+The record of a frame whose ``Result`` told the edge's times (an ``LMAP/5`` edge's do) also has them (``edge_ms``:
+its compute time per stage, ``queue_ms``: the rest of its time there; null where the Result had none),
+``result_ms`` (from the upload's sending to its ``Result``'s arrival) and ``delta_bytes`` (the size of the delta
+message that named it, as it arrived; null when none did).
 
 The ledger holds no clock and no file of its own: every method takes the time, and records go to ``sink``.
 """
@@ -70,14 +71,15 @@ class FrameRecord:
     delta_bytes: int | None = None  # the delta that named it, as it arrived
 
     def to_json(self, vehicle_id: str, status: str, reason: str | None) -> dict:
-        return {"vehicle_id": vehicle_id, "frame_id": self.frame_id, "index": self.index, "t_s": self.t_s,
-                "x": self.x, "y": self.y, "mode": self.mode, "status": status, "reason": reason,
-                "stage_ms": {k: round(float(v), 3) for k, v in self.stage_ms.items()}, "bytes": self.bytes,
-                "latency_ms": None if self.latency_ms is None else round(self.latency_ms, 3),
-                "edge_ms": None if self.edge_ms is None else {k: round(float(v), 3) for k, v in self.edge_ms.items()},
-                "queue_ms": None if self.queue_ms is None else round(self.queue_ms, 3),
-                "result_ms": round(ms_between(self.sent_ns, self.result_ns), 3) if self.result_ns and self.sent_ns
-                else None, "delta_bytes": self.delta_bytes}
+        out = {"vehicle_id": vehicle_id, "frame_id": self.frame_id, "index": self.index, "t_s": self.t_s,
+               "x": self.x, "y": self.y, "mode": self.mode, "status": status, "reason": reason,
+               "stage_ms": {k: round(float(v), 3) for k, v in self.stage_ms.items()}, "bytes": self.bytes,
+               "latency_ms": None if self.latency_ms is None else round(self.latency_ms, 3)}
+        if self.edge_ms is not None or self.queue_ms is not None:
+            out.update(edge_ms=None if self.edge_ms is None else {k: round(float(v), 3) for k, v in self.edge_ms.items()},
+                       queue_ms=None if self.queue_ms is None else round(self.queue_ms, 3),
+                       result_ms=round(ms_between(self.sent_ns, self.result_ns), 3), delta_bytes=self.delta_bytes)
+        return out
 
 
 def ms_between(start_ns: int, end_ns: int) -> float:
