@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 from livemap import wire
@@ -45,7 +45,8 @@ class Pending:
     nbytes: int = 0  # the payload's size, what max_bytes counts
     dispatched_s: float | None = None  # when it went to a worker
     pose_m: tuple[float, float, float] | None = None  # where the frame was taken (plausibility)
-    arrived_s: float | None = None  # monotonic: when it arrived (its answer's queue_ms counts from here)
+    # monotonic: when it arrived (its answer's queue_ms counts from here); timing, not the frame's identity
+    arrived_s: float | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True)
