@@ -213,7 +213,7 @@ def cmd_experiment(args) -> int:
     result = run_experiment(powers, partitions, vehicles=args.vehicles, frames=args.frames, out_dir=args.out,
                             emulation=txpower.load_emulation(args.emulation_config, args.set),
                             detector=args.detector)
-    print(format_table(result))
+    print((args.out / "table.md").read_text().rstrip())
     print(f"wrote {args.out / 'experiment.json'}, {args.out / 'table.md'}, {args.out / 'latency_vs_power.png'}")
     return 0
 

@@ -117,12 +117,15 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
                 records = run_partition(testbed, trace_dir, data_plane, y, frames, out_dir / f"dbm{dbm:g}-y{y}")
                 loads.append(os.getloadavg()[0])
                 latency = [r["latency_ms"] for r in records if r.get("latency_ms") is not None]
+                transit = transit_ms(records)
                 row = {"dbm": dbm, "y": y, "up_mbit": round(up, 2), "down_mbit": round(dn, 2), "frames": len(records),
                        "with_latency": len(latency), "status": _count(r["status"] for r in records),
                        "bytes_mean": round(float(np.mean([r["bytes"] for r in records])), 0) if records else None,
                        "latency_ms_mean": round(float(np.mean(latency)), 1) if latency else None,
                        "latency_ms_p50": round(float(np.percentile(latency, 50)), 1) if latency else None,
                        "latency_ms_p95": round(float(np.percentile(latency, 95)), 1) if latency else None,
+                       "transit_ms_p50": round(float(np.percentile(transit, 50)), 1) if transit else None,
+                       "transit_ms_p95": round(float(np.percentile(transit, 95)), 1) if transit else None,
                        "wall_s": round(time.monotonic() - started, 1), "load_1min": round(loads[-1], 2)}
                 rows.append(row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
@@ -133,9 +136,21 @@ def run_experiment(powers_dbm: list[float], partitions: list[int], vehicles: int
               "emulation": emulation.model_dump(mode="json"), "rows": rows,
               "load_average": os.getloadavg(), "load_1min_after_each_run": loads}
     write_json_atomic(out_dir / "experiment.json", result)
-    (out_dir / "table.md").write_text(format_table(result) + "\n")
+    tables = format_table(result)
+    if any(r.get("transit_ms_p50") is not None for r in rows):
+        tables += "\n\nnetwork share (upload sent to its result, less the edge's stage times and queue), ms:\n\n" \
+            + format_table(result, "transit_ms")
+    (out_dir / "table.md").write_text(tables + "\n")
     _plot(out_dir / "latency_vs_power.png", result)
     return result
+
+
+def transit_ms(records: list[dict]) -> list[float]:
+    """Per applied frame, its time on the network: from the upload's sending to its result's arrival
+    (``result_ms``) less its time at the edge (the ``Result``'s stage times and ``queue_ms``): the upload crossing
+    the link and the result coming back, which the CPU's load touches only through wake-ups."""
+    return [r["result_ms"] - sum(r["edge_ms"].values()) - r["queue_ms"] for r in records
+            if r["status"] == "applied" and r.get("edge_ms") is not None and r.get("queue_ms") is not None]
 
 
 def _count(values) -> dict:
@@ -145,7 +160,8 @@ def _count(values) -> dict:
     return out
 
 
-def format_table(result: dict) -> str:
+def format_table(result: dict, key: str = "latency_ms") -> str:
+    """Median / p95 of ``key`` (``latency_ms``: frame start to its delta; ``transit_ms``: the network's share)."""
     powers = sorted({r["dbm"] for r in result["rows"]})
     ys = sorted({r["y"] for r in result["rows"]})
     cell = {(r["dbm"], r["y"]): r for r in result["rows"]}
@@ -156,8 +172,9 @@ def format_table(result: dict) -> str:
         cells = []
         for p in powers:
             r = cell.get((p, y))
-            cells.append("-" if r is None or r["latency_ms_p50"] is None else
-                         f"{r['latency_ms_p50']:.0f} / {r['latency_ms_p95']:.0f} (n={r['with_latency']})")
+            cells.append("-" if r is None or r.get(f"{key}_p50") is None else
+                         f"{r[f'{key}_p50']:.0f} / {r[f'{key}_p95']:.0f}" + (f" (n={r['with_latency']})"
+                                                                           if key == "latency_ms" else ""))
         lines.append(f"| {y} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -168,19 +185,23 @@ def _plot(path: Path, result: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for y in sorted({r["y"] for r in result["rows"]}):
-        rows = sorted((r for r in result["rows"] if r["y"] == y and r["latency_ms_p50"] is not None),
-                      key=lambda r: r["dbm"])
-        ax.errorbar([r["dbm"] for r in rows], [r["latency_ms_p50"] for r in rows],
-                    yerr=[[0] * len(rows), [r["latency_ms_p95"] - r["latency_ms_p50"] for r in rows]],
-                    marker="o", capsize=3, label=f"y={y}")
-    ax.set_xlabel("emulated transmit power (dBm)")
-    ax.set_ylabel("latency (ms): median, bar to p95")
-    ax.set_yscale("log")
-    ax.set_title(f"LiveMap in the testbed: {result['vehicles']} vehicles, one edge")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend()
+    keys = ["latency_ms"] + (["transit_ms"] if any(r.get("transit_ms_p50") is not None for r in result["rows"])
+                             else [])
+    titles = {"latency_ms": "latency (ms): median, bar to p95", "transit_ms": "network share (ms): median, bar to p95"}
+    fig, axes = plt.subplots(1, len(keys), figsize=(6.5 * len(keys), 4), squeeze=False)
+    for key, ax in zip(keys, axes[0]):
+        for y in sorted({r["y"] for r in result["rows"]}):
+            rows = sorted((r for r in result["rows"] if r["y"] == y and r.get(f"{key}_p50") is not None),
+                          key=lambda r: r["dbm"])
+            ax.errorbar([r["dbm"] for r in rows], [r[f"{key}_p50"] for r in rows],
+                        yerr=[[0] * len(rows), [r[f"{key}_p95"] - r[f"{key}_p50"] for r in rows]],
+                        marker="o", capsize=3, label=f"y={y}")
+        ax.set_xlabel(f"emulated transmit power (dBm), {result['emulation']['distance_m']:g} m")
+        ax.set_ylabel(titles[key])
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(f"LiveMap in the testbed: {result['vehicles']} vehicles, one edge")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
