@@ -31,6 +31,7 @@ PORTS = {"upload": 5555, "deltas": 5556, "snapshots": 5557}
 # A y = 0 frame at a few Mbit/s is seconds on the way: the runs measure its latency, not the default 1 s deadline's
 # drops (nor a vehicle taking the edge for down while its one frame is on the way).
 DEADLINE_S = 30.0
+READY_TIMEOUT_S = 300.0  # the edge and its workers load their models: minutes on a machine loaded by others
 
 
 def data_plane_config(trace_dir: Path, detector: str | None, features: str | None = None,
@@ -72,7 +73,7 @@ def run_partition(testbed: Testbed, trace_dir: Path, data_plane: dict, y: int, f
         edge_config = {"endpoints": {k: f"tcp://*:{p}" for k, p in PORTS.items()} | {"stats_http": "127.0.0.1:8088"},
                        "workers": 2, "deadline_s": DEADLINE_S,
                        "control": {"policy": {"type": "static", "x": 1, "y": y}}, "data_plane": data_plane}
-        sup.start(EDGE, edge_config).wait_ready()
+        sup.start(EDGE, edge_config).wait_ready(READY_TIMEOUT_S)
         cars = []
         for k, vid in enumerate(vids, 1):
             config = {"vehicle_id": vid, **trace_source(trace_dir, replay="fast"), "partition": y,
