@@ -77,7 +77,15 @@ def link_info(testbed: Testbed) -> LinkInfo:
             raise EmuError(f"testbed {testbed.prefix}: the vehicles' {name}links differ "
                            f"({', '.join(f'v{k}: {r} Mbit/s' for k, r in enumerate(rates, 1))}): a profile states one "
                            f"link; give --rate-mbit R")
-    return LinkInfo(testbed=testbed.prefix, vehicles=testbed.vehicles, up_mbit=ups[0], down_mbit=downs[0])
+    # netem's delay and loss, where the kernel has it: the same on every link and direction, or no one link
+    impairments = {(info["delay_ms"] or 0.0, info["loss_pct"] or 0.0)
+                   for info in map(shaping.show_link, up_links + down_links)}
+    if len(impairments) > 1:
+        raise EmuError(f"testbed {testbed.prefix}: the links' netem delay and loss differ "
+                       f"({sorted(impairments)}): a profile states one link")
+    ((delay_ms, loss_pct),) = impairments
+    return LinkInfo(testbed=testbed.prefix, vehicles=testbed.vehicles, up_mbit=ups[0], down_mbit=downs[0],
+                    delay_ms=delay_ms, loss_pct=loss_pct)
 
 
 def profile_testbed(prefix: str, vehicles: int | None = None, rate_mbit: float | None = None,

@@ -44,7 +44,7 @@ class LinkInfo(StrictModel):
     vehicles: int = Field(..., ge=1)
     up_mbit: float | None = Field(..., gt=0.0, description="vehicle -> edge; None: not shaped (the veth's speed)")
     down_mbit: float | None = Field(..., gt=0.0, description="edge -> vehicle; None: not shaped")
-    delay_ms: float = Field(0.0, ge=0.0, description="one way, added (none: this kernel has no netem)")
+    delay_ms: float = Field(0.0, ge=0.0, description="netem's, each direction (0: none, or no netem here)")
     loss_pct: float = Field(0.0, ge=0.0, le=100.0)
 
 
