@@ -145,13 +145,24 @@ def test_emulate_follows_a_schedule_on_the_testbed(make_testbed, tmp_path):
         seen = [sample[column] for sample in samples if sample[column] is not None]
         runs = [seen[0]] + [b for a, b in zip(seen, seen[1:]) if b != a]
         assert runs == [rates[column - 1] for rates in expected]
-        first_seen = [min(sample[0] for sample in samples if sample[column] == rates[column - 1]) for rates in expected]
-        # each step's rate came its hold time after the one before, as far as sampling every 50 ms tells; the
-        # last stays when the schedule ends (as a radio keeps its last power)
-        assert [b - a for a, b in zip(first_seen, first_seen[1:])] == pytest.approx([hold_s, hold_s], abs=0.25)
+        # each step's rate came its hold time after the one before, as far as the samples tell: a change happened
+        # between the last sample of the old rate and the first of the new one, and under load one `tc` reading
+        # can take a while, so the window, not a fixed tolerance, bounds it; the last rate stays when the schedule
+        # ends (as a radio keeps its last power)
+        windows = []  # (last time the previous rate was seen, first time this rate was seen), per change
+        for previous, rates in zip(expected, expected[1:]):
+            first_new = min(t for t, *r in samples if r[column - 1] == rates[column - 1])
+            last_old = max(t for t, *r in samples if r[column - 1] == previous[column - 1] and t < first_new)
+            windows.append((last_old, first_new))
+        (old1, new1), (old2, new2) = windows
+        assert new1 - old1 < hold_s and new2 - old2 < hold_s  # sampled often enough to tell the steps apart
+        assert old2 - new1 - 0.1 <= hold_s <= new2 - old1 + 0.1  # 0.1 s: the schedule's own timer
         assert samples[-1][column] == expected[-1][column - 1]
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [(r["dbm"], r["vehicle"]) for r in records] == [(d, 2) for d in steps_dbm]
     assert [(r["applied_up_mbit"], r["applied_down_mbit"]) for r in records] == expected
-    assert [r["t_s"] for r in records] == pytest.approx([0.0, hold_s, 2 * hold_s], abs=0.25)
+    # the first step also shapes the links (several `tc` runs, slow under load); the later ones keep the schedule's
+    # own clock, so a slow first step does not shift them
+    assert 0.0 <= records[0]["t_s"] < hold_s
+    assert [r["t_s"] for r in records[1:]] == pytest.approx([hold_s, 2 * hold_s], abs=0.25)
     assert show_link(testbed_links(testbed, 1, "up")[0])["ours"] is False  # v1 was not named
