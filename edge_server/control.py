@@ -16,6 +16,8 @@ from collections import Counter
 from dataclasses import dataclass
 
 from livemap.control import Decision, Policy, VehicleReport
+from livemap.control.policy import FleetRecord
+from livemap.wire import MAX_FLEET_RECORDS
 
 log = logging.getLogger("livemap.edge.control")
 
@@ -85,6 +87,20 @@ class ControlPlane:
         self.counters["control_decisions"] += 1
         self.decisions = {vehicle_id: decisions[vehicle_id] for vehicle_id in fleet}
         self.decided_on, self.decided_s = fleet, now_s
+
+    def fleet(self, vehicle_id: str, now_s: float) -> tuple[FleetRecord, ...]:
+        """The connected vehicles a control response carries (D-HEAD's fleet): each placed vehicle heard within
+        ``vehicle_timeout_s``, at its last reported position (the report's ``t_s``, else when the edge received
+        it) and radius; beyond ``MAX_FLEET_RECORDS`` the ones nearest ``vehicle_id``."""
+        records = [FleetRecord(v, r.report.position_m, r.report.coverage_radius_m,
+                               r.received_s if r.report.t_s is None else r.report.t_s)
+                   for v, r in self.reports.items()
+                   if r.report.position_m is not None and now_s - r.received_s <= self.vehicle_timeout_s]
+        own = self.reports.get(vehicle_id)
+        if len(records) > MAX_FLEET_RECORDS and own is not None and own.report.position_m is not None:
+            x, y = own.report.position_m
+            records.sort(key=lambda f: (f.position_m[0] - x) ** 2 + (f.position_m[1] - y) ** 2)
+        return tuple(records[:MAX_FLEET_RECORDS])
 
     def as_dict(self) -> dict:
         """For ``GET /stats``: per vehicle what it reported last, what it was told, the report that decision was

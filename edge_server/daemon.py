@@ -313,7 +313,8 @@ class EdgeDaemon:
         self.stats.count("control_requests")
         decision = self.control.on_request(msg.report, now)
         self.stats.set_section("control", self.control.as_dict())
-        self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch)))
+        self.reply(identity, wire.encode(wire.ControlResponse(msg.seq, decision, self.epoch,
+                                                              self.control.fleet(vehicle_id, now))))
 
     def serve_snapshots(self) -> None:
         until = time.monotonic() + RECV_BUDGET_S

@@ -546,28 +546,15 @@ class RmPolicyConfig(_LearnedPolicyConfig):
 
 
 class DHeadConfig(_LearnedPolicyConfig):
-    """D-HEAD (Algorithm 1) on a vehicle: its own schedule from its replica's vehicles, the learned y."""
+    """D-HEAD (Algorithm 1) on a vehicle: its own schedule from the edge's fleet records, the learned y."""
 
     beta: float = Field(0.8, ge=0.0, le=1.0, description="scheduled union >= beta x the union of all circles")
     stop_at_first_keep: bool = Field(False, description="stop pruning at the first vehicle kept (Algorithm 1)")
-    vehicle_classes: list[str] = Field(["car", "motorcycle", "bus", "truck"], min_length=1,
-                                       description="the replica's objects taken for other vehicles")
-    max_age_s: float = Field(5.0, gt=0.0, le=3600.0, description="objects not seen for this long are left out")
-    self_exclusion_m: float = Field(3.0, ge=0.0, le=100.0,
-                                    description="an object this close to the vehicle's own position is itself")
-
-    @field_validator("vehicle_classes")
-    @classmethod
-    def _classes(cls, names: list[str]) -> list[str]:
-        unknown = [n for n in names if n not in CLASS_NAMES]
-        if unknown:
-            raise ValueError(f"unknown classes {unknown}; expected names from {list(CLASS_NAMES)}")
-        return names
 
 
 class DHeadPolicyConfig(DHeadConfig):
-    """Every vehicle's D-HEAD chooser run by one process (the simulator: each vehicle's replica holds the
-    fleet's positions)."""
+    """Every vehicle's D-HEAD chooser run by one process (the simulator: each vehicle receives the fleet's
+    records at every decision)."""
 
     type: Literal["dhead"] = "dhead"
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from livemap.codec import DEFAULT_LIMITS, CodecError, Limits, decode_arrays, encode_arrays, pack_ragged, \
     unpack_ragged
-from livemap.control.policy import ChannelQuality, Decision, Hardware, VehicleReport
+from livemap.control.policy import ChannelQuality, Decision, FleetRecord, Hardware, VehicleReport
 from livemap.limits import (MAX_FRAME_ID_CHARS, MAX_MESSAGE_BYTES, MAX_OBJECTS_PER_MESSAGE, MAX_REASON_CHARS,
                             MAX_TEXT_CHARS, is_vehicle_id)
 from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
@@ -38,8 +38,8 @@ from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 
 # 3: typed records; ragged arrays packed one way; control requests carry a VehicleReport. 4: an upload carries its
 # send time and the vehicle's pose; object states name their vehicles in arrays (no header cap on a map's size);
-# snapshots come in chunks.
-PROTOCOL = b"LMAP/4"
+# snapshots come in chunks. 5: a control response carries the connected vehicles' records (D-HEAD's fleet).
+PROTOCOL = b"LMAP/5"
 WORKER_PROTOCOL = b"LMAPW/2"  # 2: a job carries the upload as it arrived (compressed)  # the edge's internal owner <-> worker messages
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
@@ -277,23 +277,60 @@ class ControlRequest:
         return cls(_int(h, "seq"), _report_from_header(_map(h, "report")))
 
 
+MAX_FLEET_RECORDS = 900  # connected vehicles in one control response (64-character ids: within the header's cap)
+_FLEET_ARRAYS = {"fleet_pos_m": (2,), "fleet_radius_m": (), "fleet_t_s": ()}
+
+
 @dataclass(frozen=True)
 class ControlResponse:
-    """edge -> vehicle: the policy's decision for it."""
+    """edge -> vehicle: the policy's decision for it, and the fleet: the connected vehicles' last reported
+    positions, radii and times (what D-HEAD schedules over; ``ControlPlane.fleet``)."""
 
     TYPE: ClassVar[int] = CONTROL_RESPONSE
     seq: int
     decision: Decision
     epoch: str | None = None
+    fleet: tuple[FleetRecord, ...] = ()
 
     def to_wire(self):
-        return {"seq": int(self.seq), "x": self.decision.x, "y": self.decision.y, "epoch": self.epoch}, {}
+        header = {"seq": int(self.seq), "x": self.decision.x, "y": self.decision.y, "epoch": self.epoch}
+        if not self.fleet:
+            return header, {}
+        header["fleet_ids"] = [r.vehicle_id for r in self.fleet]
+        n = len(self.fleet)
+        return header, {"fleet_pos_m": np.array([r.position_m for r in self.fleet], np.float64).reshape(n, 2),
+                        "fleet_radius_m": np.array([r.radius_m for r in self.fleet], np.float64),
+                        "fleet_t_s": np.array([r.t_s for r in self.fleet], np.float64)}
 
     @classmethod
     def from_wire(cls, h: dict, arrays: dict) -> "ControlResponse":
-        _no_arrays(arrays)
         x, y = _int(h, "x", hi=1), _int(h, "y", hi=max(PARTITIONS))
-        return cls(_int(h, "seq"), Decision(x, y), _str(h, "epoch", optional=True))
+        return cls(_int(h, "seq"), Decision(x, y), _str(h, "epoch", optional=True), _fleet_from_wire(h, arrays))
+
+
+def _fleet_from_wire(h: dict, arrays: dict) -> tuple[FleetRecord, ...]:
+    ids = h.get("fleet_ids")
+    if ids is None:
+        _no_arrays(arrays)
+        return ()
+    if not isinstance(ids, list) or len(ids) > MAX_FLEET_RECORDS or not all(is_vehicle_id(v) for v in ids) \
+            or len(set(ids)) != len(ids):
+        raise WireError("bad_header", f"fleet_ids must list at most {MAX_FLEET_RECORDS} distinct vehicle ids")
+    if set(arrays) != set(_FLEET_ARRAYS):
+        raise WireError("unexpected_array" if set(arrays) - set(_FLEET_ARRAYS) else "bad_shape",
+                        f"a fleet is the arrays {sorted(_FLEET_ARRAYS)}, got {sorted(arrays)[:4]}")
+    n = len(ids)
+    for name, width in _FLEET_ARRAYS.items():
+        a = arrays[name]
+        if a.dtype.name != "float64" or a.shape != (n, *width):
+            raise WireError("bad_shape", f"{name} must be float64 {(n, *width)}")
+        if not np.all(np.isfinite(a)):
+            raise WireError("bad_value", f"{name} not finite")
+    pos, radius, t_s = arrays["fleet_pos_m"], arrays["fleet_radius_m"], arrays["fleet_t_s"]
+    if n and (np.abs(pos).max() > 1e7 or radius.min() <= 0.0 or radius.max() > 10_000.0 or np.abs(t_s).max() > 1e12):
+        raise WireError("bad_value", "fleet: positions within 1e7 m, radii in (0, 10000] m, times within 1e12 s")
+    return tuple(FleetRecord(v, (float(p[0]), float(p[1])), float(r), float(t))
+                 for v, p, r, t in zip(ids, pos.tolist(), radius.tolist(), t_s.tolist()))
 
 
 # -------------------------------------------------------------------------------- object states (deltas)

@@ -5,8 +5,9 @@ this vehicle's ``VehicleReport``; each ``ControlResponse`` older than one alread
 The chooser (``livemap.control.Chooser``) makes the decision from the report and the edge's latest answer: the
 vehicle's own (D-HEAD), falling back to the edge's. It is asked at each response and whenever an offloading
 completes with nothing else in flight (``offload_done``: D-HEAD reschedules "whenever its last offloading
-completes"); a chooser that observes the map (D-HEAD) sees the replica at each response, so its prediction's slot
-is the interval. A configured ``partition`` fixes ``y``: nothing is asked, nothing changes. No clock: methods
+completes"); a chooser that observes the fleet (D-HEAD) is given each response's fleet records (the connected
+vehicles' reported positions and radii; the map's other vehicles are not connected), so its prediction's slot is
+the interval. A configured ``partition`` fixes ``y``: nothing is asked, nothing changes. No clock: methods
 take ``now_s``.
 """
 
@@ -65,8 +66,7 @@ class ControlClient:
         self.counters["control_requests"] += int(ok)
         self.next_request_s = now_s + (self.interval_s if ok else RETRY_S)
 
-    def on_response(self, msg: wire.ControlResponse, report: Callable[[], VehicleReport],
-                    replica=None) -> Decision | None:
+    def on_response(self, msg: wire.ControlResponse, report: Callable[[], VehicleReport]) -> Decision | None:
         """The decision now in force if it changed (None: unchanged, stale, or a fixed partition)."""
         self.counters["control_responses"] += 1
         if msg.seq < self.seq_applied:
@@ -74,8 +74,8 @@ class ControlClient:
             return None
         self.seq_applied = msg.seq
         self.edge_decision = msg.decision
-        if replica is not None and self.pose is not None and hasattr(self.chooser, "observe"):
-            self.chooser.observe(replica.states.values(), self.pose[0])
+        if hasattr(self.chooser, "observe"):
+            self.chooser.observe(msg.fleet)
         return self._choose(report())
 
     def offload_done(self, report: Callable[[], VehicleReport]) -> Decision | None:

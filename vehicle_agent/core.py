@@ -100,7 +100,7 @@ class VehicleCore:
         elif isinstance(msg, wire.Heartbeat):
             actions += self._snapshot(self.sync.on_heartbeat(msg, self.link.up))
         elif isinstance(msg, wire.ControlResponse):
-            self.control.on_response(msg, self.report, self.replica)
+            self.control.on_response(msg, self.report)
         else:
             raise TypeError(f"{type(msg).__name__} is not a message for a vehicle")
         return actions

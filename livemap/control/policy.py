@@ -7,6 +7,8 @@
   ``{vehicle_id: Decision(x, y)}`` for the fleet. ``StaticPolicy`` answers every vehicle the same.
 * ``Chooser`` (the vehicle, D-HEAD's place): given its own report and the edge's latest decision (or none),
   the decision it acts on; ``EdgeChooser`` follows the edge.
+* ``FleetRecord``: one connected vehicle as the edge publishes it to the fleet (its last reported position,
+  coverage radius and time; ``livemap.wire.ControlResponse.fleet``): what D-HEAD knows of the others.
 
 A new policy is one class here (or in a module of this package) with ``from_config``, one configuration type in
 ``livemap.config`` (a member of ``PolicyConfig``) and one line in ``POLICIES``; likewise a chooser.
@@ -56,6 +58,17 @@ class VehicleReport:
     frames_in_flight: int = 0  # uploaded, result not yet back
     latency_ms_last: float | None = None  # the last edge frame's latency (the paper's L)
     y_last: int | None = None  # the partition point the last frame used
+
+
+@dataclass(frozen=True)
+class FleetRecord:
+    """One connected vehicle (a CAV) as the edge last heard of it: the map's other vehicles (background traffic)
+    are not in the fleet."""
+
+    vehicle_id: str
+    position_m: tuple[float, float]  # world x, y of its last report
+    radius_m: float  # its coverage circle
+    t_s: float  # the time of that position (the report's ``t_s``)
 
 
 @dataclass(frozen=True)
