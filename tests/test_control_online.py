@@ -1,13 +1,11 @@
-"""The control plane live (issue 19, item 8): ``python -m edge_server`` answering control requests with HEAD, a
-vehicle running D-HEAD itself from its map replica, on loopback with the real daemons.
+"""The control plane live (issue 19, item 8): ``python -m edge_server`` answering control requests with HEAD, vehicles
+running D-HEAD themselves on the edge's fleet records, on loopback with the real daemons.
 
 The small trace's two vehicles are about 190 m apart (cav_0 drives north from (1.6, -199), cav_1 east from
 (24, -1.6)). With cav_0's coverage radius 300 m and cav_1's 50 m, cav_1's circle lies inside cav_0's
 (190 + 50 < 300): HEAD's pruning unschedules cav_1 at any beta and must keep cav_0, once both have reported a
-position. cav_0 sees one car, 42-45 m ahead, all along: a D-HEAD vehicle gives it its own radius; at 300 m
-one circle covers 91% of the pair's union (>= beta 0.8), the two tie on AoR and the vehicle itself (index 0)
-goes first: once its replica holds that car, it unschedules itself although the edge says x = 1.
-
+position. cav_0 sees one car, 42-45 m ahead, all along: a background car, in the map but not in the
+fleet of connected vehicles the edge sends with each control response, so D-HEAD does not count it.
 Every wait is bounded; ``tools.processes`` stops every daemon a test started.
 """
 
@@ -22,7 +20,9 @@ import zmq
 
 from livemap import wire
 from livemap.config import DHeadChooserConfig, HeadPolicyConfig
-from livemap.control import ChannelQuality, Decision, Hardware, VehicleReport
+from edge_server.control import ControlPlane
+from livemap.classes import CLASS_INDEX
+from livemap.control import ChannelQuality, Decision, Hardware, StaticPolicy, VehicleReport
 from livemap.control.dhead import DHeadChooser
 from livemap.control.head import HeadPolicy
 from livemap.control.learned import LearnedPolicy
@@ -127,40 +127,59 @@ def snapshot_of(endpoint: str, timeout_s: float = 10.0) -> LocalMapReplica:
     return replica
 
 
-def test_a_vehicle_runs_dhead_from_its_replica(small_trace, tmp_path):
+def test_vehicles_run_dhead_on_the_edges_fleet_records(small_trace, tmp_path):
+    # Both vehicles run D-HEAD; the edge says x = 1 to both. cav_1 learns cav_0's 300 m radius from the fleet
+    # and finds its own 50 m circle inside it: it unschedules itself (with its own radius for cav_0, 190 m away,
+    # the circles would not meet and it would stay). cav_0 stays scheduled: the car 42-45 m ahead of it in the
+    # map is no connected vehicle (counted as one it had cav_0 leave, 91% of the pair's union >= beta).
     dhead = {"type": "dhead", "policy": str(POLICY), "beta": 0.8}
     ports = LoopbackPorts.allocate()
+
+    def has_position(vehicle_id: str) -> bool:
+        section = (edge_stats(ports.stats_url) or {}).get("control", {})
+        return vehicle_id in section and section[vehicle_id]["report"]["position_m"] is not None
+
     with Supervisor(tmp_path) as supervisor:
-        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,  # the edge says x = 1
+        edge = supervisor.start(EDGE, {"endpoints": ports.edge_endpoints(), "workers": 1,
+                                       "vehicle_timeout_s": 600.0,  # cav_0's last report stays in the fleet
                                        "control": {"policy": {"type": "static", "x": 1, "y": 3}},
                                        "data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)}})
         edge.wait_ready(WAIT_S)
-        vehicle = supervisor.start(VEHICLE, {"vehicle_id": "cav_0", **trace_source(small_trace, replay="realtime"),
-                                             "endpoints": ports.vehicle_endpoints(), "data_plane": DATA_PLANE,
-                                             "records": str(tmp_path / "cav_0.jsonl"),
-                                             "control": {"interval_s": 0.1, "coverage_radius_m": 300.0,
-                                                         "chooser": dhead}}, name="cav_0")
-        assert vehicle.wait(WAIT_S) == 0, vehicle.log(3000)
+        vehicles = []
+        for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0)):  # cav_0 in the fleet before cav_1 starts
+            if vehicles:
+                wait_until(lambda: has_position("cav_0"), WAIT_S, "the edge to have cav_0's position",
+                           context=lambda: vehicles[0].log(2000))
+            vehicles.append(supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace,
+                                                                                          replay="realtime"),
+                                                       "endpoints": ports.vehicle_endpoints(),
+                                                       "data_plane": DATA_PLANE,
+                                                       "records": str(tmp_path / f"{vid}.jsonl"),
+                                                       "control": {"interval_s": 0.1, "coverage_radius_m": radius_m,
+                                                                   "chooser": dhead}}, name=vid))
+        for v in vehicles:
+            assert v.wait(WAIT_S) == 0, v.log(3000)
         final = wait_until(lambda: edge_stats(ports.stats_url), 10.0, "the edge's GET /stats")
         replica = snapshot_of(ports.vehicle_endpoints()["snapshots"])
-    log = vehicle.log()
+    vehicle_classes = {CLASS_INDEX[name] for name in ("car", "motorcycle", "bus", "truck")}
+    assert any(o.cls in vehicle_classes for o in replica.states.values()), replica.states  # traffic in the map
 
-    taken = [r for r in read_records(tmp_path / "cav_0.jsonl") if r["status"] != "skipped"]
-    xs = [r["x"] for r in taken]
-    # Alone in its replica it offloads; the frames it offloaded put the car ahead into the map, and from then on
-    # it processes locally (its own map: the replica keeps the car, which its schedule keeps predicting).
-    assert xs[0] == 1 and 0 in xs and xs == sorted(xs, reverse=True), taken
-    assert all((r["mode"], r["reason"]) == ("local", "not_scheduled") for r in taken if r["x"] == 0)
-    assert "control plane: x=0 y=4 (was x=1" in log and "(own; the edge's x=1 y=3)" in log, log
-    assert final["control"]["cav_0"]["answers"]["x"] == {"0": 0, "1": final["control"]["cav_0"]["answers"]["x"]["1"]}
+    taken = {vid: [r for r in read_records(tmp_path / f"{vid}.jsonl") if r["status"] != "skipped"]
+             for vid in ("cav_0", "cav_1")}
+    assert taken["cav_0"] and all((r["x"], r["mode"]) == (1, "edge") for r in taken["cav_0"]), taken["cav_0"]
+    xs = [r["x"] for r in taken["cav_1"]]
+    assert 0 in xs and xs == sorted(xs, reverse=True), taken["cav_1"]  # once it knows cav_0, it stays out
+    assert all((r["mode"], r["reason"]) == ("local", "not_scheduled") for r in taken["cav_1"] if r["x"] == 0)
+    assert final["control"]["cav_1"]["answers"]["x"]["0"] == 0  # the edge said x = 1 throughout: its own x = 0
 
-    # The same chooser on the edge's map (what the vehicle's replica was built from) and the vehicle's last
-    # report decides x = 0: the car is in the map, 42-45 m from where the vehicle last was.
-    last = report_from_stats(final["control"]["cav_0"]["report"])
-    chooser = DHeadChooser(LearnedPolicy(POLICY), DHeadChooserConfig(**dhead))
-    chooser.observe(replica.states.values(), last.t_s)
-    assert len(chooser.history) == 1, replica.states
-    assert chooser.choose(last) == Decision(0, 4)
+    # The same chooser on the fleet the edge last published (both vehicles' last reports) decides the same.
+    plane = ControlPlane(StaticPolicy(1, 3), interval_s=2.0, vehicle_timeout_s=600.0)
+    for vid in ("cav_0", "cav_1"):
+        plane.on_request(report_from_stats(final["control"][vid]["report"]), 0.0)
+    for vid, x in (("cav_0", 1), ("cav_1", 0)):
+        chooser = DHeadChooser(LearnedPolicy(POLICY), DHeadChooserConfig(**dhead))
+        chooser.observe(plane.fleet(vid, 0.0))
+        assert chooser.choose(report_from_stats(final["control"][vid]["report"])).x == x
 
 
 def head_decides(section: dict, config: HeadPolicyConfig) -> bool:

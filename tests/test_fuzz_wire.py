@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 from livemap import wire
 from livemap.codec import CodecError, decode_arrays, unpack_ragged
 from livemap.control import ChannelQuality, Decision, Hardware, VehicleReport
+from livemap.control.policy import FleetRecord
 from livemap.map import Delta, FrameObservations, ObjectState, Snapshot
 from livemap.pipeline import Intermediate
 from tests.test_edge_server import VEHICLE, fixed_plane, make_frame, start_edge, stop_edge
@@ -63,6 +64,8 @@ def _corpus() -> list[list[bytes]]:
         wire.encode(wire.Result("v0:1", 3, "dropped", "deadline", 4, "e")),
         wire.encode(wire.ControlRequest(2, report)),
         wire.encode(wire.ControlResponse(2, Decision(1, 3), "e")),
+        wire.encode(wire.ControlResponse(3, Decision(0, 4), "e", (FleetRecord("v0", (1.0, 2.0), 50.0, 3.0),
+                                                                  FleetRecord("v1", (-4.0, 0.5), 25.0, 2.5)))),
         wire.encode(wire.Heartbeat(5, VEHICLE)),
         wire.encode(wire.DeltaMessage(delta, 0, "e")),
         wire.encode(wire.DeltaMessage(Delta(6, 2.5, ("v0:2",), (replace_feature(_state(1)),), ()), 4, "e")),
@@ -136,7 +139,7 @@ def _mutate(frames: list[bytes], op: int, a: int, b: int) -> list[bytes]:
             frames[i] = frames[i][:b % (len(frames[i]) + 1)]
     elif kind == 3:  # wrong version or type
         if b % 2:
-            frames[0] = [b"LMAP/3", b"LMAP/5", b"LMAPW/1", b"", b"LMAP/4\x00", wire.WORKER_PROTOCOL, wire.PROTOCOL][a % 7]
+            frames[0] = [b"LMAP/3", b"LMAP/4", b"LMAPW/1", b"", b"LMAP/4\x00", wire.WORKER_PROTOCOL, wire.PROTOCOL][a % 7]
         elif len(frames) > 1:
             frames[1] = bytes([a % 256]) if a % 5 else b"\x01\x02"
     elif kind in (4, 5, 6) and (h := _header(frames)) is not None:  # a header field set to an odd value

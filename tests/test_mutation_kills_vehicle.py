@@ -11,7 +11,8 @@ import numpy as np
 
 from livemap import wire
 from livemap.control import Decision
-from livemap.map import LocalMapReplica, Snapshot
+from livemap.control.policy import FleetRecord
+from livemap.map import LocalMapReplica
 from tests.test_vehicle_ledger import MS, edge_record, make_ledger, never, result, upload
 from tests.test_vehicle_link import Recorder, make_client
 from tests.test_vehicle_sync import dmsg, make_sync, smsg, state, synced
@@ -81,34 +82,30 @@ def test_records_file_makes_its_missing_folders(tmp_path):
 
 
 class Observer(Recorder):
-    """A chooser that observes the map (like D-HEAD): records what it saw."""
+    """A chooser that observes the fleet (like D-HEAD): records what it saw."""
 
     def __init__(self):
         super().__init__()
         self.observed = []
 
-    def observe(self, states, t_s):
-        self.observed.append((list(states), t_s))
+    def observe(self, records):
+        self.observed.append(tuple(records))
 
 
-def test_an_observing_chooser_sees_the_replica_states_at_the_frame_time_and_only_with_both():
-    replica = LocalMapReplica()
-    replica.load_snapshot(Snapshot(3, 0.5, (state(1, 1.0), state(2, 2.0)), {}))
+def test_an_observing_chooser_sees_each_fresh_responses_fleet_and_a_plain_one_only_chooses():
+    fleet = (FleetRecord("v1", (1.0, 2.0), 50.0, 3.0), FleetRecord("v2", (4.0, 5.0), 25.0, 3.5))
     chooser = Observer()
     client, _ = make_client(chooser=chooser)
     report = lambda: client.report(1, 0, None, None)  # noqa: E731
-    client.on_response(wire.ControlResponse(1, Decision(1, 4)), report, replica)  # no frame yet: no pose
-    assert chooser.observed == []
-    client.pose = (12.5, np.eye(4))
-    client.on_response(wire.ControlResponse(2, Decision(1, 4)), report)  # no replica
-    assert chooser.observed == []
-    client.on_response(wire.ControlResponse(3, Decision(1, 4)), report, replica)
-    assert chooser.observed == [([replica.states[1], replica.states[2]], 12.5)]
+    client.on_response(wire.ControlResponse(2, Decision(1, 4), fleet=fleet), report)
+    client.on_response(wire.ControlResponse(1, Decision(1, 4), fleet=fleet[:1]), report)  # stale: not seen
+    client.on_response(wire.ControlResponse(3, Decision(1, 4)), report)  # an edge that sends no fleet
+    assert chooser.observed == [fleet, ()]
+    assert [asked for asked, _ in chooser.asked] == [report(), report()]
     # a chooser that does not observe is only asked to choose, with the report
     plain = Recorder()
     client, _ = make_client(chooser=plain)
-    client.pose = (12.5, np.eye(4))
-    assert client.on_response(wire.ControlResponse(1, Decision(0, 2)), report, replica) == Decision(0, 2)
+    assert client.on_response(wire.ControlResponse(1, Decision(0, 2), fleet=fleet), report) == Decision(0, 2)
     assert plain.asked == [(client.report(1, 0, None, None), Decision(0, 2))]
 
 

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from livemap import wire
 from livemap.codec import encode_arrays
 from livemap.control import ChannelQuality, Decision, Hardware, VehicleReport
+from livemap.control.policy import FleetRecord
 from livemap.map import FEATURE_LATENT, FEATURE_ORB, FrameObservations, LiveMap, LocalMapReplica
 from livemap.pipeline import Intermediate
 
@@ -53,11 +54,16 @@ def report():
                          y_last=3)
 
 
+def fleet():
+    return (FleetRecord("v0", (12.5, -3.0), 50.0, 0.7), FleetRecord("cav_1", (-1e6, 2.25), 25.0, 1.5))
+
+
 def every_record():
     live, deltas = live_map_with_features()
     return [upload_y3(), wire.Result("v0:7", 5, "dropped", "deadline", 12, "abc"),
             wire.Heartbeat(3, "v0"), wire.Heartbeat(3, epoch="abc", version=9),
             wire.ControlRequest(4, report()), wire.ControlResponse(4, Decision(1, 2), "abc"),
+            wire.ControlResponse(5, Decision(0, 4), "abc", fleet()),
             wire.DeltaMessage(deltas[-1], 3, "abc"), wire.SnapshotRequest("v0", 2),
             wire.SnapshotMessage(live.snapshot(), 3, "abc", 2)]
 
@@ -224,6 +230,34 @@ def test_a_control_report_is_checked_field_by_field(field, value):
 def test_a_control_response_outside_the_decisions_is_rejected(header):
     with pytest.raises(wire.WireError, match="bad_header"):
         wire.decode(reencode(wire.ControlResponse(1, Decision(1, 3)), header))
+
+
+def test_a_control_responses_fleet_is_checked_for_types_sizes_and_finiteness():
+    record = wire.ControlResponse(5, Decision(1, 3), "e", fleet())
+    h, a = record.to_wire()
+    assert h["fleet_ids"] == ["v0", "cav_1"] and a["fleet_pos_m"].tolist() == [[12.5, -3.0], [-1e6, 2.25]]
+    assert a["fleet_radius_m"].tolist() == [50.0, 25.0] and a["fleet_t_s"].tolist() == [0.7, 1.5]
+    assert round_trip(wire.ControlResponse(5, Decision(1, 3))).fleet == ()
+    pos = a["fleet_pos_m"]
+    cases = [({"fleet_ids": "everyone"}, {}, (), "bad_header"),
+             ({"fleet_ids": ["v0", "v0"]}, {}, (), "bad_header"),  # one vehicle twice
+             ({"fleet_ids": ["v0", "no spaces"]}, {}, (), "bad_header"),
+             ({"fleet_ids": [f"v{k}" for k in range(wire.MAX_FLEET_RECORDS + 1)]}, {}, (), "bad_header"),
+             ({"fleet_ids": ["v0"]}, {}, (), "bad_shape"),  # 1 id, 2 rows
+             ({}, {"fleet_pos_m": pos.astype(np.float32)}, (), "bad_shape"),
+             ({}, {"fleet_pos_m": pos.reshape(4)}, (), "bad_shape"),
+             ({}, {"fleet_radius_m": np.array([50.0, np.nan])}, (), "bad_value"),
+             ({}, {"fleet_t_s": np.array([np.inf, 0.0])}, (), "bad_value"),
+             ({}, {"fleet_radius_m": np.array([50.0, 0.0])}, (), "bad_value"),  # no circle
+             ({}, {"fleet_radius_m": np.array([50.0, 1e5])}, (), "bad_value"),
+             ({}, {"fleet_pos_m": pos * 100.0}, (), "bad_value"),  # 1e8 m: off the planet
+             ({}, {}, ("fleet_t_s",), "bad_shape"),
+             ({}, {"extra": np.zeros(2)}, (), "unexpected_array"),
+             ({"fleet_ids": None}, {}, (), "unexpected_array")]  # arrays without the ids
+    for header, arrays, drop, reason in cases:
+        with pytest.raises(wire.WireError) as err:
+            wire.decode(reencode(record, header, arrays, drop))
+        assert err.value.reason == reason, (header, list(arrays), drop)
 
 
 @pytest.mark.parametrize("header", [{"status": "maybe"}, {"seq": -1}, {"frame_id": 7}, {"reason": "r" * 500},
