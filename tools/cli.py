@@ -285,7 +285,8 @@ def _cmd_sim_evaluate(args: argparse.Namespace, config) -> int:
 
     files = {k: v for k, v in (("policy", args.policy), ("rm", args.rm)) if v is not None}
     try:
-        result = evaluate(config, args.seeds, _algo_list(args.algos), files, progress=not args.no_progress)
+        result = evaluate(config, args.seeds, _algo_list(args.algos), files, progress=not args.no_progress,
+                          jobs=args.jobs)
     except ModelError as exc:
         raise ConfigError(f"--policy/--rm: {exc}") from None
     print(format_evaluation(result))
@@ -499,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seeds", nargs="+", type=_positive_int, default=[1, 2, 3], help="mobility seeds (1 2 3)")
     ev.add_argument("--algos", default=",".join(sorted(POLICIES.keys() - {"static"})),
                     help="comma-separated algorithms (default: every registered one but static)")
+    ev.add_argument("--jobs", type=_positive_int, default=1, help="runs at once, in processes (default 1)")
     ev.add_argument("--json", metavar="PATH", help="write the results as JSON")
     ev.add_argument("--csv", metavar="PATH", help="write one row per run as CSV")
     fit = sim_sub.add_parser("fit-rm", parents=[sim_common],

@@ -2,6 +2,12 @@
 an offloaded task's latency on the network state and ``y``; every vehicle offloads, at the ``y`` of the lowest
 predicted latency.
 
+``y`` enters as a category (one indicator per partition point, ``y=0`` ... ``y=4``), not as a number: the latency
+falls by orders of magnitude from ``y`` = 0 (raw frames) to 2 and by a few per cent between 3 and 4, and a
+polynomial in a numeric ``y`` fits the large drop and ranks 3 against 4 by that curve's shape rather than by the
+data (the first fit, numeric ``y``, ranked them so for every state). With indicators each ``y`` has its own level
+and its own slope in every state entry (the degree-2 products of an indicator with the state).
+
 The regression is fitted with scikit-learn (``tools.sim.rm_fit``: ``StandardScaler``, ``PolynomialFeatures``
 and ``Ridge`` in a ``Pipeline``, on tasks the simulator ran with training seeds) and shipped as the numbers that
 define it, in a small JSON file (``models/rm.json``): the feature names, the scaler's mean and scale, each
@@ -10,7 +16,7 @@ the simulator run RM without scikit-learn (or torch), and the file, unlike a pic
 the scikit-learn version and runs no code when loaded. ``tests/test_control_rm.py`` checks that this evaluation
 equals the pipeline's ``predict``.
 
-The file's fields: ``kind`` = ``latency-regression``, ``version``, ``features`` (``STATE_NAMES`` then ``y``),
+The file's fields: ``kind`` = ``latency-regression``, ``version``, ``features`` (``STATE_NAMES`` then ``y=0`` ...),
 ``target`` (``latency_ms`` or ``log_latency_ms``: the regression's output, its exponential for the latter),
 ``scaler_mean``, ``scaler_scale``, ``powers`` (terms x features), ``coef``, ``intercept``, ``actions`` (the
 partition points chosen among) and ``training`` (how it was made: seeds, command, samples, fit quality).
@@ -31,7 +37,7 @@ from livemap.onnx_model import ModelError
 from livemap.partition import PARTITIONS
 
 RM_KIND = "latency-regression"
-FEATURES = (*STATE_NAMES, "y")
+FEATURES = (*STATE_NAMES, *(f"y={y}" for y in PARTITIONS))  # the state, then y's indicators
 TARGETS = ("latency_ms", "log_latency_ms")
 
 
@@ -103,11 +109,10 @@ class LatencyRegression:
         """Predicted latency (ms) of an offloading at ``ys`` from ``states``: one ``y`` per state row, one ``y``
         for every row, or one state for every ``y``."""
         s = np.array(states, np.float64, ndmin=2)
-        y = np.atleast_1d(np.asarray(ys, np.float64))
+        y = np.atleast_1d(np.asarray(ys))
         if len(s) == 1 and len(y) > 1:
             s = np.repeat(s, len(y), axis=0)
-        y = np.broadcast_to(y, (len(s),))
-        out = self.raw(np.column_stack([s, y]))
+        out = self.raw(design(s, np.broadcast_to(y, (len(s),))))
         return np.exp(np.minimum(out, 700.0)) if self.target == "log_latency_ms" else out
 
     def best_y(self, states) -> list[int]:
@@ -115,6 +120,15 @@ class LatencyRegression:
         s = np.array(states, np.float64, ndmin=2)
         predicted = np.column_stack([self.predict_ms(s, y) for y in self.actions])
         return [self.actions[k] for k in np.argmin(predicted, axis=1).tolist()]
+
+
+def design(states, ys) -> np.ndarray:
+    """The regression's rows (``FEATURES``): each state, then the indicators of its ``y``."""
+    s = np.array(states, np.float64, ndmin=2)
+    y = np.asarray(ys).reshape(-1)
+    if len(y) != len(s) or not np.all(np.isin(y, PARTITIONS)):
+        raise ValueError(f"one y in {PARTITIONS} per state row: {len(s)} rows, ys {y[:8].tolist()}")
+    return np.column_stack([s, (y[:, None] == np.asarray(PARTITIONS)[None, :]).astype(np.float64)])
 
 
 class RmPolicy:
@@ -149,4 +163,4 @@ def regression_document(mean, scale, powers, coef, intercept: float, target: str
             "intercept": float(intercept), "training": training}
 
 
-__all__ = ["FEATURES", "LatencyRegression", "RM_KIND", "RmPolicy", "regression_document"]
+__all__ = ["FEATURES", "LatencyRegression", "RM_KIND", "RmPolicy", "design", "regression_document"]

@@ -60,47 +60,66 @@ def _pooled(latencies: list[np.ndarray], coverage: list[np.ndarray], beta: float
     return {**out, **extra}
 
 
+def _run(config: SimConfig) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, float]:
+    """One run: its summary, offloaded latencies, coverage per slot, unfinished ages and wall time."""
+    t0 = time.perf_counter()
+    result = build_simulation(config).run()
+    lat = result.tasks["latency_ms"][result.tasks["x"] == 1]
+    return result.summary(), lat, result.coverage, result.unfinished_age_ms, time.perf_counter() - t0
+
+
 def evaluate(base: SimConfig, seeds: list[int], algos: list[str], files: dict[str, Path] | None = None,
-             progress: bool = False) -> dict:
-    """Every ``algos`` at every seed; ``files``: ``policy`` (the learned algorithms' file) and ``rm``."""
+             progress: bool = False, jobs: int = 1) -> dict:
+    """Every ``algos`` at every seed; ``files``: ``policy`` (the learned algorithms' file) and ``rm``; ``jobs``:
+    runs at once (processes; the runs are independent and each is seeded, so the results do not depend on it)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
     files = files or {}
     if not seeds or len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds: distinct seeds, at least one, got {seeds}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs: at least 1, got {jobs}")
     used = training_seeds(algos, files)
     clash = [f"{s} ({used[s]})" for s in seeds if s in used]
     if clash:
         raise ConfigError(f"--seeds: training used {', '.join(clash)}")
     per_run, pooled = [], {}
     runs = [(a, s) for a in algos for s in seeds]
-    bar = tqdm(runs, desc="evaluate", unit="run", disable=not progress)
+    configs = []
+    for algo, seed in runs:
+        config = base.model_copy(update={"seed": seed})
+        file = files.get("rm" if algo == "rm" else "policy") if has_policy_file(algo) else None
+        configs.append(config.model_copy(update={"policy": sim_policy_config(algo, config, file)}))
     latencies: dict[str, list] = {a: [] for a in algos}
     coverage: dict[str, list] = {a: [] for a in algos}
     unfinished: dict[str, list] = {a: [] for a in algos}
-    for algo, seed in bar:
-        config = base.model_copy(update={"seed": seed})
-        file = files.get("rm" if algo == "rm" else "policy") if has_policy_file(algo) else None
-        config = config.model_copy(update={"policy": sim_policy_config(algo, config, file)})
-        t0 = time.perf_counter()
-        result = build_simulation(config).run()
-        s = result.summary()
-        lat = result.tasks["latency_ms"][result.tasks["x"] == 1]
-        latencies[algo].append(lat)
-        coverage[algo].append(result.coverage)
-        unfinished[algo].append(result.unfinished_age_ms)
-        m = s["latency_ms"] or {}
-        per_run.append({"algo": algo, "seed": seed, "tasks": s["tasks"], "latency_mean_ms": m.get("mean"),
-                        "latency_p95_ms": m.get("p95"), "latency_p99_ms": m.get("p99"),
-                        "latency_mean_at_least_ms": s["latency_ms_mean_at_least"],
-                        "unfinished": s["unfinished"]["tasks"],
-                        "slots_at_or_above_beta": s["coverage"]["fraction_at_or_above_beta"],
-                        "coverage_mean": s["coverage"]["mean"], "scheduled_ratio": s["scheduled_ratio"],
-                        "wall_s": round(time.perf_counter() - t0, 1)})
-        if progress:  # a long evaluation shows each run as it ends
-            bar.write(f"{algo} seed {seed}: mean {m.get('mean')} ms, p95 {m.get('p95')}, p99 {m.get('p99')}, "
-                      f">= beta in {s['coverage']['fraction_at_or_above_beta']} of slots, "
-                      f"{per_run[-1]['wall_s']} s")
+    bar = tqdm(total=len(runs), desc="evaluate", unit="run", disable=not progress)
+    pool = ProcessPoolExecutor(min(jobs, len(runs))) if jobs > 1 else None
+    try:
+        outcomes = pool.map(_run, configs) if pool is not None else map(_run, configs)
+        for (algo, seed), (s, lat, cov, ages, wall_s) in zip(runs, outcomes):  # in the runs' order
+            bar.update(1)
+            latencies[algo].append(lat)
+            coverage[algo].append(cov)
+            unfinished[algo].append(ages)
+            m = s["latency_ms"] or {}
+            per_run.append({"algo": algo, "seed": seed, "tasks": s["tasks"], "latency_mean_ms": m.get("mean"),
+                            "latency_p95_ms": m.get("p95"), "latency_p99_ms": m.get("p99"),
+                            "latency_mean_at_least_ms": s["latency_ms_mean_at_least"],
+                            "unfinished": s["unfinished"]["tasks"],
+                            "slots_at_or_above_beta": s["coverage"]["fraction_at_or_above_beta"],
+                            "coverage_mean": s["coverage"]["mean"], "scheduled_ratio": s["scheduled_ratio"],
+                            "wall_s": round(wall_s, 1)})
+            if progress:  # a long evaluation shows each run as it ends
+                bar.write(f"{algo} seed {seed}: mean {m.get('mean')} ms, p95 {m.get('p95')}, p99 {m.get('p99')}, "
+                          f">= beta in {s['coverage']['fraction_at_or_above_beta']} of slots, "
+                          f"{per_run[-1]['wall_s']} s")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     for algo in algos:
         ages = np.concatenate(unfinished[algo])
         both = np.concatenate([*latencies[algo], ages])

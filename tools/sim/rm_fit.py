@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from livemap.control.rm import FEATURES, LatencyRegression, regression_document
+from livemap.control.rm import LatencyRegression, design, regression_document
+from livemap.control.state import STATE_NAMES
 from livemap.partition import PARTITIONS
 from tools.sim.config import SimConfig
 
@@ -75,7 +76,7 @@ def collect_episode(config: SimConfig, episode: int, rng: np.random.Generator, m
     for vehicle, (s0, y0) in pending.items():  # still running: at its age so far
         i = sim.index[vehicle]
         states.append(s0), ys.append(y0), latency.append((sim.now - sim.t_start[i]) * sim.step_ms)
-    return {"states": np.asarray(states, np.float64).reshape(-1, len(FEATURES) - 1),
+    return {"states": np.asarray(states, np.float64).reshape(-1, len(STATE_NAMES)),
             "ys": np.asarray(ys, np.float64), "latency_ms": np.maximum(np.asarray(latency, np.float64), 1e-3),
             "y_probabilities": [round(float(v), 4) for v in p], "seed": seed}
 
@@ -117,17 +118,17 @@ def fit_rm(config: SimConfig, seed: int = 0, episodes: int = 8, degree: int = 2,
     collect_s = time.perf_counter() - t0
 
     def stack(part):
-        return (np.vstack([np.column_stack([d["states"], d["ys"]]) for d in part]),
+        return (np.vstack([d["states"] for d in part]), np.concatenate([d["ys"] for d in part]).astype(int),
                 np.concatenate([d["latency_ms"] for d in part]))
 
-    x_fit, lat_fit = stack(data[:-1])
-    x_held, lat_held = stack(data[-1:])
-    held = LatencyRegression(pipeline_document(fit_pipeline(x_fit, _to_target(lat_fit, target), degree, alpha),
-                                               target, "held-out", {}))
-    predicted = held.predict_ms(x_held[:, :-1], x_held[:, -1])
+    s_fit, y_fit, lat_fit = stack(data[:-1])
+    s_held, y_held, lat_held = stack(data[-1:])
+    held = LatencyRegression(pipeline_document(fit_pipeline(design(s_fit, y_fit), _to_target(lat_fit, target),
+                                                            degree, alpha), target, "held-out", {}))
+    predicted = held.predict_ms(s_held, y_held)
     log_error = np.log(np.maximum(predicted, 1e-3)) - np.log(lat_held)
-    x_all, lat_all = stack(data)
-    pipeline = fit_pipeline(x_all, _to_target(lat_all, target), degree, alpha)
+    s_all, y_all, lat_all = stack(data)
+    pipeline = fit_pipeline(design(s_all, y_all), _to_target(lat_all, target), degree, alpha)
     training = {"seeds": seeds, "seed": seed, "episodes": episodes, "episode_seconds": config.seconds,
                 "degree": degree, "alpha": alpha, "samples": int(len(lat_all)),
                 "y_probabilities": [d["y_probabilities"] for d in data],
