@@ -7,7 +7,7 @@ and each vehicle's control decisions, a JSON file and plots under ``out/demo/``.
 * ``static``: the edge answers every vehicle x = 1, y = 3 (or ``--partition``'s y, fixed on the vehicles);
 * ``head``: the edge runs HEAD (``control.policy: {type: head}``) on the vehicles' reports, with the shipped
   policy file (``models/policy.onnx``) for y;
-* ``dhead``: each vehicle runs D-HEAD itself (``control.chooser: {type: dhead}``) from its map replica, with the
+* ``dhead``: each vehicle runs D-HEAD itself (``control.chooser: {type: dhead}``) on the edge's fleet records, with the
   same file; the edge's static answer is only its fallback.
 
 The control plane decides every ``CONTROL_INTERVAL_S`` (the vehicles report as often), so that a demo of a few
