@@ -58,10 +58,9 @@ class Scale:
     algo_seconds: dict = field(default_factory=dict)  # shorter runs for the algorithms that cost the most
 
 
-# D-HEAD runs the pruning once per vehicle per completed offloading: at 50 vehicles it simulates at about a ninth
-# of real time on the loaded development machine (HEAD at about 1.3 times real time), so its runs are shorter.
-FULL = Scale("full", 300.0, (20, 35, 50, 75, 100), (0.05, 0.1, 0.2, 0.5, 1.0), (1, 2, 3, 5, 8),
-             algo_seconds={"dhead": 60.0})
+# Every algorithm runs as long: D-HEAD prunes its fleet estimate once per decision (livemap.control.dhead), as
+# HEAD does, and costs about what HEAD costs.
+FULL = Scale("full", 300.0, (20, 35, 50, 75, 100), (0.05, 0.1, 0.2, 0.5, 1.0), (1, 2, 3, 5, 8))
 QUICK = Scale("quick", 10.0, (8, 15), (0.1, 0.5), (1, 5), {"vehicles": 15, "mobility": {"warmup_s": 10.0}})
 
 
