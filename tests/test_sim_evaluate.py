@@ -29,7 +29,7 @@ POLICY = Path(__file__).resolve().parents[1] / "models" / "policy.onnx"  # the s
 def rm_y4(tmp_path):
     """A regression whose lowest latency is always at y = 4 (LP's), fitted on seed 7."""
     y = [0] * len(FEATURES)
-    y[FEATURES.index("y")] = 1
+    y[FEATURES.index("y=4")] = 1
     path = tmp_path / "rm-y4.json"
     path.write_text(json.dumps(regression_document(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), [y], [-1.0],
                                                    10.0, "latency_ms", "y4", {"seeds": [7]})))
@@ -70,6 +70,13 @@ def test_evaluate_pools_the_seeds_and_gives_the_ratios(fcd, rm_y4):  # noqa: F81
     assert ratios["head/lp"]["mean_latency"] == round(head["latency_mean_ms"] / lp["latency_mean_ms"], 4)
     assert ratios["head/lp"]["met"] is (ratios["head/lp"]["mean_latency"] <= 0.65)
     assert head["scheduled_ratio"] < 1.0  # the three side by side: HEAD leaves the middle one out
+    # in processes, the same runs give the same numbers (each run is seeded), in the same order
+    parallel = evaluate(base, [4, 5], ["head", "lp", "rm"], {"policy": POLICY, "rm": rm_y4}, jobs=3)
+    assert parallel["per_algo"] == e["per_algo"] and parallel["ratios"] == e["ratios"]
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in parallel["per_run"]] == \
+        [{k: v for k, v in r.items() if k != "wall_s"} for r in e["per_run"]]
+    with pytest.raises(ConfigError, match="--jobs: at least 1, got 0"):
+        evaluate(base, [4], ["lp"], jobs=0)
 
 
 def test_evaluate_refuses_a_seed_a_training_used(fcd, rm_y4):  # noqa: F811
