@@ -293,6 +293,8 @@ def test_heartbeat_control_and_snapshot(edge, client):
     client.dealer.send_multipart(wire.encode(wire.ControlRequest(9, report)))
     control = recv_msg(client.dealer, wire.ControlResponse)
     assert (control.seq, control.decision) == (9, Decision(1, 1))  # the configured static policy
+    # the fleet D-HEAD schedules over: the connected vehicles as reported (no t_s reported: the edge's clock)
+    assert [(r.vehicle_id, r.position_m, r.radius_m) for r in control.fleet] == [(VEHICLE, (1.0, 2.0), 50.0)]
     told = edge.stats()["control"][VEHICLE]
     assert told["decision"] == {"x": 1, "y": 1} and told["report"]["position_m"] == [1.0, 2.0]
     assert told["report"]["channel"]["rssi_dbm"] == -60.0
