@@ -73,6 +73,9 @@ class GeneratorConfig(StrictModel):
         "classes not named share the rest in their default proportions (the default mix when unset)")
     camera: CameraConfig = CameraConfig()
     depth_noise: DepthNoiseConfig = DepthNoiseConfig()
+    render_style: Literal["flat", "street"] = Field(
+        "flat", description="flat: the low-poly look the shipped detector was trained on; street: smooth "
+        "shading, rounded vehicles, human figures, textures, anti-aliasing, shadows, sensor noise and blur")
 
     @model_validator(mode="after")
     def _routes_need_net(self) -> "GeneratorConfig":

@@ -25,6 +25,7 @@ from tools.citygen.meshes import object_mesh
 from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
 from tools.citygen.render import Lighting, Renderer, RenderItem
+from tools.citygen.street_meshes import street_object_mesh
 
 log = logging.getLogger("tools.citygen")
 from tools.citygen.scene import build_city
@@ -80,14 +81,16 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         work_dir = Path(work)
         net_path = config.sumo_net or build_network(config.scenario, work_dir)
         city = build_city(net_path, np.random.default_rng([config.seed, 1]),
-                          urban=config.sumo_net is not None or config.scenario != "highway")
-        renderer = Renderer(intrinsics)
+                          urban=config.sumo_net is not None or config.scenario != "highway",
+                          style=config.render_style)
+        renderer = Renderer(intrinsics, style=config.render_style)
+        make_mesh = street_object_mesh if config.render_style == "street" else object_mesh
         scenery = renderer.upload(city.scenery)
         lighting = Lighting.random(np.random.default_rng([config.seed, 2]))
         items: dict[int, RenderItem] = {}
         statics = {}
         for s in city.static_objects:
-            mesh = object_mesh(s.cls, "", s.size_m, s.id, np.random.default_rng([config.seed, 3, s.id]))
+            mesh = make_mesh(s.cls, "", s.size_m, s.id, np.random.default_rng([config.seed, 3, s.id]))
             items[s.id] = RenderItem(s.id, renderer.upload(mesh), _model_matrix(s.center_m, s.yaw_rad), max(s.size_m))
             statics[s.id] = ObjectTruth(s.id, s.cls, s.center_m, s.size_m, s.yaw_rad)
         meta = {
@@ -127,8 +130,8 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         truths.append(ObjectTruth(oid, obj.cls, obj.center_m, obj.size_m, obj.yaw_rad))
                         model = _model_matrix(obj.center_m, obj.yaw_rad)
                         if oid not in items:
-                            mesh = object_mesh(obj.cls, obj.type_id, obj.size_m, oid,
-                                               np.random.default_rng([config.seed, 4, oid]))
+                            mesh = make_mesh(obj.cls, obj.type_id, obj.size_m, oid,
+                                             np.random.default_rng([config.seed, 4, oid]))
                             items[oid] = RenderItem(oid, renderer.upload(mesh), model, max(obj.size_m))
                         else:
                             items[oid].model = model

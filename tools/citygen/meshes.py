@@ -70,8 +70,8 @@ class Mesh:
             self.add_triangles(q[[0, 1, 2, 0, 2, 3]], rot @ np.asarray(normal, dtype=np.float64), color, material)
 
     def cylinder(self, center, radius: float, length: float, axis: str, color, segments: int = 12,
-                 material: float = MATERIAL_PLAIN, cap_color=None) -> None:
-        """A closed cylinder along a local axis ``x``, ``y`` or ``z``."""
+                 material: float = MATERIAL_PLAIN, cap_color=None, smooth: bool = False) -> None:
+        """A closed cylinder along a local axis ``x``, ``y`` or ``z``; ``smooth``: per-vertex normals."""
         angles = np.linspace(0.0, 2.0 * math.pi, segments + 1)
         ring = np.stack([np.cos(angles), np.sin(angles)], axis=1) * radius
         perm = {"x": (1, 2, 0), "y": (2, 0, 1), "z": (0, 1, 2)}[axis]
@@ -87,8 +87,11 @@ class Mesh:
         tris, norms = [], []
         for i in range(segments):
             tris += [lo[i], lo[i + 1], hi[i + 1], lo[i], hi[i + 1], hi[i]]
-            mid = (nrm[i] + nrm[i + 1]) / 2.0
-            norms += [mid] * 6
+            if smooth:
+                norms += [nrm[i], nrm[i + 1], nrm[i + 1], nrm[i], nrm[i + 1], nrm[i]]
+            else:
+                mid = (nrm[i] + nrm[i + 1]) / 2.0
+                norms += [mid] * 6
         self.add_triangles(tris, np.asarray(norms), color, material)
         axis_vec = np.zeros(3)
         axis_vec[perm[2]] = 1.0

@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tools.citygen.meshes import MATERIAL_FACADE, Mesh
+from tools.citygen.meshes import MATERIAL_FACADE, MATERIAL_PLAIN, Mesh
+from tools.citygen.street_meshes import MATERIAL_ASPHALT, MATERIAL_CONCRETE, MATERIAL_GRASS, MATERIAL_MARKING
 
 ASPHALT = (0.22, 0.22, 0.23)
 CONCRETE = (0.58, 0.57, 0.55)
@@ -68,8 +69,14 @@ def _resample(shape, step_m: float):
 
 
 def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 1,
-               urban: bool = True) -> City:
+               urban: bool = True, style: str = "flat") -> City:
+    """The city; ``style`` "street" gives the surfaces the street shader's materials (asphalt, paving,
+    grass, worn paint) and round poles, and draws the same geometry from the same random numbers."""
     import sumolib
+
+    street = style == "street"
+    m_asphalt, m_concrete, m_grass, m_marking = ((MATERIAL_ASPHALT, MATERIAL_CONCRETE, MATERIAL_GRASS,
+                                                  MATERIAL_MARKING) if street else (MATERIAL_PLAIN,) * 4)
 
     net = sumolib.net.readNet(str(net_path), withInternal=True, withPedestrianConnections=True)
     (x0, y0), (x1, y1) = net.getBBoxXY()
@@ -78,7 +85,7 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
     ground = tuple(float(c) for c in np.clip(np.asarray((0.33, 0.38, 0.24)) + rng.normal(0, 0.04, 3), 0, 1))
     margin = 600.0
     mesh.flat_polygon([(x0 - margin, y0 - margin), (x1 + margin, y0 - margin), (x1 + margin, y1 + margin),
-                       (x0 - margin, y1 + margin)], -0.02, ground)
+                       (x0 - margin, y1 + margin)], -0.02, ground, m_grass)
 
     # Road and sidewalk occupancy on a 1 m grid, so buildings and furniture keep off the roads.
     grid_origin = np.array([x0 - 100.0, y0 - 100.0])
@@ -92,7 +99,7 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
     for node in net.getNodes():
         shape = node.getShape()
         if len(shape) >= 3:
-            mesh.flat_polygon(shape, -0.004, asphalt)
+            mesh.flat_polygon(shape, -0.004, asphalt, m_asphalt)
             cv2.fillPoly(occupied, [np.rint(np.asarray(shape)[:, :2] - grid_origin).astype(np.int32)], 1)
 
     sidewalk_lanes = []
@@ -103,16 +110,18 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
             shape = lane.getShape()
             width = lane.getWidth()
             if function == "walkingarea":
-                mesh.flat_polygon(shape, 0.006, CONCRETE)
+                mesh.flat_polygon(shape, 0.006, CONCRETE, m_concrete)
                 continue
             if function == "crossing":
-                mesh.strip(shape, width, -0.002, asphalt)
+                mesh.strip(shape, width, -0.002, asphalt, material=m_asphalt)
                 for point, heading in _resample(shape, 1.0)[1:-1]:
                     d = np.array([math.cos(heading), math.sin(heading)])
-                    mesh.strip([point - d * 0.25, point + d * 0.25], width * 0.9, 0.004, MARKING_WHITE)
+                    mesh.strip([point - d * 0.25, point + d * 0.25], width * 0.9, 0.004, MARKING_WHITE,
+                               material=m_marking)
                 continue
             is_walk = lane.allows("pedestrian") and not lane.allows("passenger")
-            mesh.strip(shape, width, 0.006 if is_walk else 0.0, CONCRETE if is_walk else asphalt)
+            mesh.strip(shape, width, 0.006 if is_walk else 0.0, CONCRETE if is_walk else asphalt,
+                       material=m_concrete if is_walk else m_asphalt)
             mark(shape, width)
             if is_walk and function != "internal":
                 sidewalk_lanes.append(lane)
@@ -125,15 +134,17 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
         for ln in lanes[:-1]:
             for point, heading in _resample(ln.getShape(), 9.0):
                 d = np.array([math.cos(heading), math.sin(heading)])
-                mesh.strip([point, point + d * 3.0], 0.15, 0.005, MARKING_WHITE, offset=ln.getWidth() / 2.0)
+                mesh.strip([point, point + d * 3.0], 0.15, 0.005, MARKING_WHITE, offset=ln.getWidth() / 2.0,
+                           material=m_marking)
         leftmost = lanes[-1]
         mesh.strip(leftmost.getShape(), 0.15, 0.005, MARKING_YELLOW if urban else MARKING_WHITE,
-                   offset=leftmost.getWidth() / 2.0 - 0.1)
+                   offset=leftmost.getWidth() / 2.0 - 0.1, material=m_marking)
         if edge.getToNode().getType() in ("traffic_light", "allway_stop", "priority_stop"):
             for ln in lanes:
                 end, heading = _lane_side_point(ln.getShape(), True, 0.0)
                 d = np.array([math.cos(heading), math.sin(heading)])
-                mesh.strip([end - d * 0.9, end - d * 0.4], ln.getWidth() * 0.95, 0.005, MARKING_WHITE)
+                mesh.strip([end - d * 0.9, end - d * 0.4], ln.getWidth() * 0.95, 0.005, MARKING_WHITE,
+                           material=m_marking)
 
     statics: list[StaticObject] = []
     next_id = [first_object_id]
@@ -143,7 +154,8 @@ def build_city(net_path: Path, rng: np.random.Generator, first_object_id: int = 
         next_id[0] += 1
 
     def pole(xy, top_z):
-        mesh.cylinder((xy[0], xy[1], top_z / 2.0), 0.06, top_z, "z", POLE, segments=8)
+        mesh.cylinder((xy[0], xy[1], top_z / 2.0), 0.06, top_z, "z", POLE, segments=12 if street else 8,
+                      smooth=street)
 
     # Signals and stop signs at each approach, on the right-hand sidewalk, facing oncoming traffic.
     for edge in road_edges:
