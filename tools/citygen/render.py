@@ -166,12 +166,11 @@ void main() {
     vec3 albedo = v_color;
     float spec = 0.0, gloss = 8.0, refl = 0.0;
     int mat = int(floor(m + 0.5));
-    // One filtered sample of smooth noise at a scale for the material, and unfiltered grain: texture reads
-    // inside the branches below would run for every pixel (llvmpipe shades in masked SIMD lanes).
+    // One filtered sample of noise at a scale for the material, read before the branches: reads inside them
+    // would run for every pixel (llvmpipe shades in masked SIMD lanes). Fine grain comes from the sensor noise.
     float k = mat == 9 ? 0.05 : (mat == 4 ? 0.011 : 0.02);
     vec2 uv = mat == 10 ? v_local.xz * 0.6 : v_world.xy * k + (mat == 1 ? v_world.z * 0.03 : 0.0);
     vec4 tex = TEX(uv);
-    float grain = texelFetch(u_noise, ivec2(mod(floor(v_world.xy * (mat == 8 ? 0.9 : 0.6) * 256.0), 256.0)), 0).g;
     if (m > 5.05 && m < 5.95) {  // a car body: paint below 5.5, glass above
         if (m > 5.5) { albedo = vec3(0.035, 0.045, 0.055); spec = 0.9; gloss = 90.0; refl = 0.3; }
         else { spec = 0.6; gloss = 50.0; refl = 0.08; }
@@ -203,13 +202,13 @@ void main() {
         f_color = vec4(albedo * 1.1, 1.0);
         return;
     } else if (mat == 4) {  // asphalt: patches and aggregate
-        albedo *= 0.78 + 0.4 * tex.r + 0.18 * (grain - 0.5);
+        albedo *= 0.8 + 0.4 * tex.r;
     } else if (mat == 7) {  // paving slabs with joints
         vec2 f = fract(v_world.xy / 1.2);
         float joint = min(f.x, f.y) < 0.025 ? 0.72 : 1.0;
         albedo *= joint * (0.9 + 0.2 * cell_noise(floor(v_world.xy / 1.2)));
     } else if (mat == 8) {  // grass
-        albedo *= 0.65 + 0.6 * tex.r + 0.3 * (grain - 0.5);
+        albedo *= 0.65 + 0.6 * tex.r;
     } else if (mat == 9) {  // worn paint
         albedo = mix(albedo, vec3(0.25), smoothstep(0.55, 0.8, tex.r) * 0.7);
     } else if (mat == 10) {  // cloth: soft folds
@@ -221,14 +220,15 @@ void main() {
     vec3 lit = albedo * (u_ambient * (0.72 + 0.28 * n.z) + u_sun_color * diffuse);
     if (spec > 0.0 && diffuse > 0.0) {
         vec3 h = normalize(u_sun_dir + view);
-        lit += spec * pow(max(dot(n, h), 0.0), gloss) * u_sun_color;
+        float x = max(dot(n, h), 0.0);
+        lit += spec * (x / (gloss - gloss * x + x)) * u_sun_color;  // Schlick's cheap stand-in for pow(x, gloss)
     }
     if (refl > 0.0) {
         float c = 1.0 - max(dot(n, view), 0.0);
         float fresnel = refl + (1.0 - refl) * 0.5 * c * c * c * c * c;
         lit = mix(lit, sky(reflect(-view, n)), fresnel);
     }
-    lit = mix(lit, u_sky_horizon, 0.7 - 0.7 * exp(-v_eye_depth / 900.0));  // haze
+    lit = mix(lit, u_sky_horizon, min(v_eye_depth / 1300.0, 0.7));  // haze
     vec2 q = gl_FragCoord.xy / u_size - 0.5;
     lit *= 1.0 - 0.35 * dot(q, q);  // lens vignetting
     // Sensor noise that grows with the signal (shot noise) over a floor (read noise).

@@ -20,6 +20,12 @@ from tools.citygen.meshes import CAR_PAINTS, CLOTHES, SKIN, TYRE, Mesh, _jitter,
 MATERIAL_ASPHALT, MATERIAL_CONCRETE, MATERIAL_GRASS, MATERIAL_MARKING = 4.0, 7.0, 8.0, 9.0
 MATERIAL_CLOTH, MATERIAL_SKIN, MATERIAL_RUBBER = 10.0, 11.0, 12.0
 MATERIAL_BODY = 5.5  # 5.1 .. 5.9: paint below 5.5, glass above
+# People's clothes as streets show them: tops of any colour, mostly dark or blue trousers, dark shoes.
+TOPS = CLOTHES + ((0.9, 0.9, 0.88), (0.75, 0.15, 0.12), (0.2, 0.35, 0.65), (0.95, 0.75, 0.2), (0.35, 0.2, 0.45),
+                  (0.12, 0.12, 0.13), (0.55, 0.7, 0.85), (0.9, 0.55, 0.6))
+BOTTOMS = ((0.12, 0.17, 0.3), (0.18, 0.25, 0.42), (0.08, 0.08, 0.09), (0.25, 0.25, 0.27), (0.55, 0.48, 0.35),
+           (0.3, 0.22, 0.15), (0.15, 0.2, 0.35), (0.1, 0.1, 0.12))
+SHOES = ((0.06, 0.05, 0.05), (0.9, 0.9, 0.9), (0.3, 0.18, 0.1), (0.15, 0.15, 0.18))
 HAIR = ((0.06, 0.045, 0.035), (0.15, 0.09, 0.05), (0.35, 0.22, 0.10), (0.55, 0.45, 0.30), (0.5, 0.5, 0.5))
 
 
@@ -297,73 +303,75 @@ def street_person_mesh(mesh: Mesh, size, rng: np.random.Generator, base_z: float
     """A person in a walking pose (or seated, ``riding``) inside a (length, width, height) box."""
     length, width, height = size
     z0 = -height / 2.0 if base_z is None else base_z
+    k = height / 1.72  # proportions below are an adult's of 1.72 m
     skin = _pick(rng, SKIN)
-    shirt = _jitter(rng, _pick(rng, CLOTHES))
-    trousers = _jitter(rng, _pick(rng, CLOTHES))
-    shoes = _jitter(rng, ((0.08, 0.07, 0.07)), 0.05)
-    top = z0 + height
-    head_r = 0.062 * height
-    head_c = top - head_r * 1.05
-    neck = head_c - head_r * 1.25
-    shoulder_z = neck - 0.03 * height
-    hip_z = z0 + 0.5 * height
-    shoulder_y = min(0.13 * height, width / 2.0 - 0.07)
-    hip_y = 0.055 * height
-    reach = length / 2.0 - 0.05  # how far a hand or foot may swing forward and stay in the box
-    phase = float(rng.uniform(-1.0, 1.0))  # where in the stride this person is
-    # Legs: thigh and shin, the forward leg straight, the back leg bent a little at the knee.
-    thigh_r, shin_r = 0.075 * height * 0.75, 0.05 * height * 0.75
-    knee_z = z0 + 0.27 * height
+    top = _jitter(rng, _pick(rng, TOPS))
+    bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
+    shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
+    head_top = z0 + height
+    head_r = 0.11 * k
+    head_c = head_top - head_r * 1.05
+    neck = head_c - head_r * 1.1
+    shoulder_z = neck - 0.05 * k
+    hip_z = z0 + 0.52 * height
+    shoulder_y = min(0.2 * k, width / 2.0 - 0.06 * k)
+    hip_y = 0.085 * k
+    foot_len = min(0.12 * k, length / 2.0 - 0.01)
+    reach = length / 2.0 - foot_len  # how far a foot's middle may swing and keep the shoe in the box
+    phase = float(rng.uniform(0.4, 1.0)) * (1.0 if rng.random() < 0.5 else -1.0)  # where in the stride
+    knee_z = z0 + 0.28 * height
+    # Legs: thigh and shin; the feet a little apart, so there is a gap between the legs.
     for side, sign in ((-1.0, 1.0), (1.0, -1.0)):
         swing = sign * phase * reach
         hip = (0.0, side * hip_y, hip_z)
         if riding:
-            knee = (reach, side * (hip_y + 0.02), hip_z + 0.02)
-            foot = (reach * 0.7, side * (hip_y + 0.02), z0 + 0.07)
+            knee = (length / 2.0 - 0.06 * k, side * (hip_y + 0.03 * k), hip_z + 0.02)
+            foot = (length / 2.0 - foot_len, side * (hip_y + 0.03 * k), z0 + 0.07 * k)
         else:
-            knee = (swing * 0.55, side * hip_y * 0.95, knee_z)
-            foot = (swing, side * hip_y * 0.9, z0 + 0.06)
-        tube(mesh, hip, knee, thigh_r, shin_r * 1.15, trousers, MATERIAL_CLOTH)
-        tube(mesh, knee, foot, shin_r * 1.1, shin_r * 0.8, trousers, MATERIAL_CLOTH)
-        ball(mesh, (foot[0] + 0.04, foot[1], z0 + 0.04), (0.1 * min(1.0, length / 0.3), 0.045, 0.04), shoes,
+            knee = (swing * 0.6, side * hip_y * 1.05, knee_z)
+            foot = (swing, side * hip_y * 1.15, z0 + 0.07 * k)
+        tube(mesh, hip, knee, 0.08 * k, 0.055 * k, bottom, MATERIAL_CLOTH)
+        tube(mesh, knee, foot, 0.055 * k, 0.04 * k, bottom, MATERIAL_CLOTH)
+        ball(mesh, (foot[0] + 0.03 * k, foot[1], z0 + 0.04 * k), (foot_len, 0.045 * k, 0.04 * k), shoes,
              rings=4, segments=8)
-    # Torso: a lofted body from the hips to the shoulders, a little wider at the chest.
-    rows = np.array([0.0, 0.3, 0.7, 0.92, 1.0])
-    zs = hip_z - 0.02 + rows * (shoulder_z + 0.03 - (hip_z - 0.02))
-    half_w = np.array([0.9, 0.85, 1.0, 1.0, 0.55]) * (shoulder_y - 0.015)
-    half_d = np.array([0.95, 0.85, 1.0, 0.9, 0.6]) * min(0.075 * height * 0.95, length / 2.0 - 0.02)
+    # Torso: lofted from the hips to the shoulders, wider at the chest and shoulders than at the waist.
+    rows = np.array([0.0, 0.35, 0.7, 0.9, 1.0])
+    zs = hip_z - 0.03 * k + rows * (shoulder_z + 0.04 * k - (hip_z - 0.03 * k))
+    half_w = np.array([0.72, 0.66, 0.8, 0.86, 0.45]) * shoulder_y
+    half_d = np.array([0.95, 0.85, 1.0, 0.9, 0.6]) * min(0.11 * k, length / 2.0 - 0.02)
     ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
     ca, sa = np.cos(ang), np.sin(ang)
     p = np.stack([half_d[:, None] * ca[None], half_w[:, None] * sa[None], np.broadcast_to(zs[:, None], (5, 16))],
                  axis=-1)
     centre = np.stack([np.zeros(5), np.zeros(5), zs], axis=1)
-    _grid_surface(mesh, p, _grid_normals(p, centre), shirt, MATERIAL_CLOTH)
-    ball(mesh, (0.0, 0.0, zs[-1]), (half_d[-1], half_w[-1], 0.02), shirt, MATERIAL_CLOTH, rings=3, segments=12)
-    # Hips closed with trousers.
-    ball(mesh, (0.0, 0.0, hip_z), (half_d[0], half_w[0], 0.06), trousers, MATERIAL_CLOTH, rings=4, segments=12)
-    # Arms swing against the legs; forearms bend forward a little.
-    upper_r, fore_r = 0.035 * height * 0.8, 0.028 * height * 0.8
+    _grid_surface(mesh, p, _grid_normals(p, centre), top, MATERIAL_CLOTH)
+    ball(mesh, (0.0, 0.0, zs[-1]), (half_d[-1], half_w[-1], 0.02 * k), top, MATERIAL_CLOTH, rings=3, segments=12)
+    ball(mesh, (0.0, 0.0, hip_z), (half_d[0], half_w[0], 0.07 * k), bottom, MATERIAL_CLOTH, rings=4, segments=12)
+    # Arms hang a little away from the body and swing against the legs; forearms bend forward.
+    sleeves = rng.random() < 0.6
     for side, sign in ((-1.0, -1.0), (1.0, 1.0)):
-        swing = sign * phase * reach * 0.8
-        sh = (0.0, side * shoulder_y, shoulder_z - upper_r)
-        elbow = (swing * 0.4, side * (shoulder_y + 0.01), shoulder_z - 0.19 * height)
-        hand = (min(reach, swing * 0.8 + 0.04) if not riding else reach, side * (shoulder_y - 0.005),
-                shoulder_z - (0.36 if not riding else 0.25) * height)
-        tube(mesh, sh, elbow, upper_r, fore_r * 1.1, shirt, MATERIAL_CLOTH)
-        tube(mesh, elbow, hand, fore_r, fore_r * 0.8, skin if rng.random() < 0.4 else shirt, MATERIAL_CLOTH)
-        ball(mesh, hand, (0.03, 0.025, 0.04), skin, MATERIAL_SKIN, rings=3, segments=8)
-    tube(mesh, (0.0, 0.0, neck - 0.02), (0.0, 0.0, head_c - head_r * 0.5), 0.028 * height * 0.75,
-         0.025 * height * 0.75, skin, MATERIAL_SKIN, segments=8)
-    ball(mesh, (0.005, 0.0, head_c), (head_r * 1.0, head_r * 0.86, head_r * 1.12), skin, MATERIAL_SKIN,
+        swing = sign * phase * (length / 2.0 - 0.04 * k)
+        sh = (0.0, side * (shoulder_y - 0.045 * k), shoulder_z - 0.03 * k)
+        elbow = (swing * 0.45, side * (shoulder_y - 0.02 * k), shoulder_z - 0.28 * k)
+        if riding:
+            hand = (length / 2.0 - 0.04 * k, side * (shoulder_y - 0.04 * k), shoulder_z - 0.3 * k)
+        else:
+            hand = (swing, side * (shoulder_y - 0.03 * k), shoulder_z - 0.55 * k)
+        tube(mesh, sh, elbow, 0.048 * k, 0.038 * k, top, MATERIAL_CLOTH)
+        tube(mesh, elbow, hand, 0.036 * k, 0.03 * k, top if sleeves else skin, MATERIAL_CLOTH)
+        ball(mesh, hand, (0.035 * k, 0.028 * k, 0.045 * k), skin, MATERIAL_SKIN, rings=3, segments=8)
+    tube(mesh, (0.0, 0.0, shoulder_z), (0.0, 0.0, head_c - head_r * 0.5), 0.05 * k, 0.045 * k, skin, MATERIAL_SKIN,
+         segments=8)
+    ball(mesh, (0.005, 0.0, head_c), (head_r * 0.95, head_r * 0.8, head_r * 1.05), skin, MATERIAL_SKIN,
          rings=7, segments=14)
     hair = _pick(rng, HAIR)
-    ball(mesh, (-0.012, 0.0, head_c + head_r * 0.25), (head_r * 1.04, head_r * 0.9, head_r * 0.95), hair,
+    ball(mesh, (-0.012 * k, 0.0, head_c + head_r * 0.22), (head_r * 0.99, head_r * 0.84, head_r * 0.9), hair,
          MATERIAL_CLOTH, rings=5, segments=14)
     if rng.random() < 0.3:  # a bag on one shoulder
         side = 1.0 if rng.random() < 0.5 else -1.0
-        bag = _jitter(rng, _pick(rng, CLOTHES))
-        ball(mesh, (-0.02, side * (shoulder_y + 0.02), hip_z + 0.02), (0.1 * min(1.0, length / 0.3), 0.04, 0.12),
-             bag, MATERIAL_CLOTH, rings=4, segments=10)
+        bag = _jitter(rng, _pick(rng, TOPS))
+        ball(mesh, (-0.03 * k, side * (shoulder_y - 0.02 * k), hip_z + 0.02), (0.09 * k, 0.04 * k, 0.12 * k), bag,
+             MATERIAL_CLOTH, rings=4, segments=10)
 
 
 def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: bool) -> None:
@@ -374,11 +382,19 @@ def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: b
     for x in (wheel_x, -wheel_x):
         wheel(mesh, (x, 0.0, z0 + r), r, 0.12 if motor else 0.05, segments=16)
     paint = _jitter(rng, _pick(rng, CAR_PAINTS), 0.05)
-    if motor:
-        ball(mesh, (0.0, 0.0, z0 + r + 0.22), (length * 0.28, width * 0.22, 0.18), paint, rings=5, segments=12)
-        ball(mesh, (-0.2, 0.0, z0 + r + 0.4), (0.32, width * 0.17, 0.06), (0.08, 0.08, 0.08), rings=4, segments=10)
-        tube(mesh, (wheel_x, 0.0, z0 + r), (wheel_x - 0.2, 0.0, z0 + r + 0.55), 0.03, 0.03, (0.6, 0.6, 0.62),
-             caps=False)
+    if motor:  # engine, tank, seat, tail, fork, handlebar and headlight
+        dark, metal = (0.1, 0.1, 0.11), (0.6, 0.6, 0.62)
+        ball(mesh, (0.0, 0.0, z0 + r + 0.02), (0.28, 0.14, 0.16), dark, meshes.MATERIAL_GLASS, rings=4, segments=10)
+        ball(mesh, (0.12, 0.0, z0 + r + 0.3), (0.24, 0.13, 0.1), paint, rings=5, segments=12)
+        ball(mesh, (-0.28, 0.0, z0 + r + 0.3), (0.28, 0.12, 0.05), dark, rings=4, segments=10)
+        ball(mesh, (-wheel_x + 0.1, 0.0, z0 + r + 0.22), (0.22, 0.08, 0.05), paint, rings=4, segments=10)
+        for side in (-1.0, 1.0):
+            tube(mesh, (wheel_x, side * 0.08, z0 + r), (wheel_x - 0.22, side * 0.08, z0 + r + 0.58), 0.025,
+                 0.025, metal, meshes.MATERIAL_GLASS, caps=False)
+        tube(mesh, (wheel_x - 0.25, -width * 0.42, z0 + r + 0.62), (wheel_x - 0.25, width * 0.42, z0 + r + 0.62),
+             0.018, 0.018, dark, caps=False)
+        ball(mesh, (wheel_x - 0.12, 0.0, z0 + r + 0.5), (0.06, 0.08, 0.07), (1.0, 0.97, 0.88), meshes.MATERIAL_LAMP,
+             rings=3, segments=8)
     else:
         frame = [((wheel_x, z0 + r), (0.0, z0 + r + 0.45)), ((-wheel_x, z0 + r), (0.0, z0 + r + 0.45)),
                  ((-0.1, z0 + r), (-0.1, z0 + r + 0.5)), ((wheel_x, z0 + r), (wheel_x - 0.12, z0 + r + 0.6))]
@@ -408,4 +424,8 @@ def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.ran
         street_person_mesh(mesh, size, rng)
     else:
         return meshes.object_mesh(cls, type_id, size, object_id, rng)
-    return mesh.array()
+    vertices = mesh.array()
+    # Rounded parts may poke a few millimetres out: the box must stay exactly what a camera can see.
+    half = np.asarray(size, np.float32) / 2.0
+    vertices[:, :3] = np.clip(vertices[:, :3], -half, half)
+    return vertices
