@@ -1,10 +1,13 @@
-"""Benchmark: synthetic trace generation speed at the paper's 741x540.
+"""Benchmark: synthetic trace generation speed at the paper's 741x540, per render style, side by side.
 
-Generates a real trace (SUMO + moderngl on EGL/llvmpipe + PNG writing) into a temporary folder and
-prints rendered frames per second (the render call alone: draw, read back, boxes and visible fractions)
-and overall frames per second (everything, including SUMO and writing the trace), against the 20 fps aim.
+Generates a real trace (SUMO + moderngl on EGL/llvmpipe + PNG writing) into a temporary folder for each
+style and prints rendered frames per second (the render call alone: draw, read back, boxes and visible
+fractions) against the 20 fps aim, the render call's CPU time per frame (all threads, llvmpipe's included:
+what the wall-clock figure would be on an idle machine times the cores it keeps busy, so it stays
+comparable on a shared machine) and overall frames per second (everything, including SUMO and writing).
 
     .venv/bin/python bench/bench_trace_generation.py [--scenario intersection] [--vehicles 4] [--seconds 5]
+        [--render-style flat|street|both]
 """
 
 from __future__ import annotations
@@ -26,25 +29,33 @@ def main() -> None:
     parser.add_argument("--scenario", default="intersection", choices=("intersection", "highway", "grid"))
     parser.add_argument("--vehicles", type=int, default=4)
     parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--render-style", default="both", choices=("flat", "street", "both"))
     parser.add_argument("--json", help="write the numbers as JSON")
     args = parser.parse_args()
-    config = GeneratorConfig(scenario=args.scenario, vehicles=args.vehicles, seconds=args.seconds, seed=1234)
-    with tempfile.TemporaryDirectory() as tmp:
-        stats = generate_trace(config, Path(tmp) / "bench", progress=False)
-    result = {
-        "scenario": args.scenario, "resolution": f"{config.camera.width_px}x{config.camera.height_px}",
-        "frames": stats.frames, "cpu_count": os.cpu_count(),
-        "rendered_fps": round(stats.rendered_fps, 1), "overall_fps": round(stats.overall_fps, 1),
-        "target_rendered_fps": TARGET_RENDERED_FPS,
-        "rendered_vs_target": round(stats.rendered_fps / TARGET_RENDERED_FPS, 2),
-    }
-    print(f"trace generation, {result['scenario']}, {args.vehicles} vehicles, {stats.frames} frames at "
-          f"{result['resolution']} on {os.cpu_count()} CPUs")
-    print(f"  rendered frames/s : {result['rendered_fps']:7.1f}  ({result['rendered_vs_target']:.2f}x the "
-          f"{TARGET_RENDERED_FPS:g} fps aim)")
-    print(f"  overall frames/s  : {result['overall_fps']:7.1f}  (SUMO + render + PNG writing)")
+    styles = ("flat", "street") if args.render_style == "both" else (args.render_style,)
+    results = {}
+    for style in styles:
+        config = GeneratorConfig(scenario=args.scenario, vehicles=args.vehicles, seconds=args.seconds, seed=1234,
+                                 render_style=style)
+        with tempfile.TemporaryDirectory() as tmp:
+            stats = generate_trace(config, Path(tmp) / "bench", progress=False)
+        results[style] = {
+            "scenario": args.scenario, "resolution": f"{config.camera.width_px}x{config.camera.height_px}",
+            "frames": stats.frames, "cpu_count": os.cpu_count(),
+            "rendered_fps": round(stats.rendered_fps, 1), "overall_fps": round(stats.overall_fps, 1),
+            "render_cpu_ms_per_frame": round(stats.render_cpu_ms_per_frame, 1),
+            "target_rendered_fps": TARGET_RENDERED_FPS,
+            "rendered_vs_target": round(stats.rendered_fps / TARGET_RENDERED_FPS, 2),
+        }
+    first = results[styles[0]]
+    print(f"trace generation, {args.scenario}, {args.vehicles} vehicles, {first['frames']} frames at "
+          f"{first['resolution']} on {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f})")
+    print(f"  {'style':8s} {'rendered frames/s':>18s} {'x aim':>6s} {'render CPU ms/frame':>20s} {'overall frames/s':>17s}")
+    for style, r in results.items():
+        print(f"  {style:8s} {r['rendered_fps']:18.1f} {r['rendered_vs_target']:6.2f} "
+              f"{r['render_cpu_ms_per_frame']:20.1f} {r['overall_fps']:17.1f}")
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(results if len(results) > 1 else first, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -38,10 +38,15 @@ class GenerationStats:
     frames: int
     render_s: float
     wall_s: float
+    render_cpu_s: float = 0.0  # CPU time of the render calls, all threads (llvmpipe's too): robust to a busy machine
 
     @property
     def rendered_fps(self) -> float:
         return self.frames / self.render_s if self.render_s > 0 else 0.0
+
+    @property
+    def render_cpu_ms_per_frame(self) -> float:
+        return 1000.0 * self.render_cpu_s / self.frames if self.frames else 0.0
 
     @property
     def overall_fps(self) -> float:
@@ -101,7 +106,7 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
             "lighting": lighting.__dict__,
         }
         writer = TraceWriter(out_dir, meta, overwrite=overwrite)
-        render_s = 0.0
+        render_s = render_cpu_s = 0.0
         frames = 0
         try:
             with Mobility(net_path, work_dir, step_s, config.seed, config.vehicles, config.background_vehicles,
@@ -151,10 +156,11 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         position[2] = ego.center_m[2] - ego.size_m[2] / 2.0 + cam.height_m
                         cam_to_world = camera_pose(position, ego.yaw_rad, math.radians(cam.pitch_deg))
                         others = [it for oid, it in items.items() if oid != ids[vid]]
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         result = renderer.render(cam_to_world, scenery, others, lighting,
                                                  noise_seed=step * 7.0 + ids[vid])
                         render_s += time.perf_counter() - t0
+                        render_cpu_s += time.process_time() - c0
                         depth = result.depth_m
                         if config.depth_noise.enabled:
                             depth = apply_depth_noise(depth, config.depth_noise,
@@ -165,4 +171,4 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
             writer.abort()
             raise
         path = writer.close()
-    return GenerationStats(path, n_steps, frames, render_s, time.perf_counter() - started)
+    return GenerationStats(path, n_steps, frames, render_s, time.perf_counter() - started, render_cpu_s)

@@ -391,7 +391,7 @@ def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: b
         for side in (-1.0, 1.0):
             tube(mesh, (wheel_x, side * 0.08, z0 + r), (wheel_x - 0.22, side * 0.08, z0 + r + 0.58), 0.025,
                  0.025, metal, meshes.MATERIAL_GLASS, caps=False)
-        tube(mesh, (wheel_x - 0.25, -width * 0.42, z0 + r + 0.62), (wheel_x - 0.25, width * 0.42, z0 + r + 0.62),
+        tube(mesh, (wheel_x - 0.25, -width * 0.48, z0 + r + 0.62), (wheel_x - 0.25, width * 0.48, z0 + r + 0.62),
              0.018, 0.018, dark, caps=False)
         ball(mesh, (wheel_x - 0.12, 0.0, z0 + r + 0.5), (0.06, 0.08, 0.07), (1.0, 0.97, 0.88), meshes.MATERIAL_LAMP,
              rings=3, segments=8)
@@ -400,6 +400,8 @@ def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: b
                  ((-0.1, z0 + r), (-0.1, z0 + r + 0.5)), ((wheel_x, z0 + r), (wheel_x - 0.12, z0 + r + 0.6))]
         for a, b in frame:
             tube(mesh, (a[0], 0.0, a[1]), (b[0], 0.0, b[1]), 0.018, 0.018, paint, segments=6, caps=False)
+        tube(mesh, (wheel_x - 0.12, -width * 0.48, z0 + r + 0.6), (wheel_x - 0.12, width * 0.48, z0 + r + 0.6),
+             0.014, 0.014, (0.1, 0.1, 0.11), segments=6, caps=False)
     rider_base = z0 + r + (0.35 if motor else 0.5)
     rider = Mesh()
     street_person_mesh(rider, (length * 0.3, width * 0.95, height - (rider_base - z0) + 0.45), rng,

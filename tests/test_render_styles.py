@@ -1,0 +1,118 @@
+"""The generator's two render styles: "flat" (the default, unchanged) and "street" (issue 20, item 5)."""
+
+import hashlib
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from livemap.config import GeneratorConfig
+from livemap.geometry import Intrinsics, camera_pose
+from tools.citygen.generate import _model_matrix
+from tools.citygen.meshes import object_mesh
+from tools.citygen.network import build_network
+from tools.citygen.render import Lighting, Renderer, RenderItem
+from tools.citygen.scene import build_city
+from tools.citygen.street_meshes import street_object_mesh
+
+# sha256 of colour + depth of _scene()'s flat render, recorded with the renderer before the street style
+# existed (commit eac3603), Mesa llvmpipe 22.3.6 / LLVM 15 (Debian 12). Another Mesa may round differently.
+FLAT_SCENE_SHA256 = "030d8863c98aff76946866d66e82c566270d789417298e7efa03dd400173ecc2"
+FLAT_SCENE_VISIBLE = [{"id": 1, "bbox": [115, 116, 134, 172], "visible_fraction": 1.0, "pixels": 719},
+                      {"id": 2, "bbox": [184, 121, 271, 154], "visible_fraction": 0.9713, "pixels": 2266},
+                      {"id": 3, "bbox": [88, 98, 137, 137], "visible_fraction": 0.8616, "pixels": 1557}]
+ROAD_USERS = [("person", "", (0.32, 0.55, 1.72), 9.0, 1.0, 0.0), ("car", "car_sedan", (4.6, 1.8, 1.45), 15.0, -3.0, 0.4),
+              ("bus", "bus", (12.0, 2.55, 3.2), 30.0, 4.0, 3.1)]
+
+
+@pytest.fixture(scope="module")
+def network():
+    with tempfile.TemporaryDirectory() as tmp:
+        yield build_network("intersection", Path(tmp))
+
+
+def _scene(network, renderer_style="flat", mesh_style="flat", noise_seed=3.0, renderer=None):
+    """A small static scene: the intersection city, a person, a car and a bus, seen from one camera."""
+    kwargs = {} if mesh_style == "flat" else {"style": mesh_style}
+    city = build_city(network, np.random.default_rng([7, 1]), **kwargs)
+    renderer = renderer or Renderer(Intrinsics.from_horizontal_fov(320, 240, 54.04), style=renderer_style)
+    x0, y0, x1, y1 = city.bounds_m
+    cx, cy = (x0 + x1) / 2.0 - 40.0, (y0 + y1) / 2.0 - 1.5
+    make = object_mesh if mesh_style == "flat" else street_object_mesh
+    items = []
+    for k, (cls, type_id, size, dx, dy, yaw) in enumerate(ROAD_USERS):
+        mesh = make(cls, type_id, size, k + 1, np.random.default_rng([7, 4, k + 1]))
+        items.append(RenderItem(k + 1, renderer.upload(mesh), _model_matrix((cx + dx, cy + dy, size[2] / 2.0), yaw),
+                                max(size)))
+    return renderer.render(camera_pose(np.array([cx, cy, 1.5]), 0.0, 0.0), renderer.upload(city.scenery), items,
+                           Lighting.random(np.random.default_rng([7, 2])), noise_seed=noise_seed)
+
+
+def test_flat_style_is_unchanged(network):
+    result = _scene(network)
+    assert result.visible == FLAT_SCENE_VISIBLE
+    assert hashlib.sha256(result.color.tobytes() + result.depth_m.tobytes()).hexdigest() == FLAT_SCENE_SHA256
+
+
+def test_street_renderer_keeps_depth_ids_and_visible_fractions_exact(network):
+    """The same geometry through both renderers: the street style's MSAA, shadows, noise and blur touch the
+    colour only; depth, boxes and visible fractions are bit for bit the flat renderer's."""
+    flat = _scene(network, "flat", "street")
+    street = _scene(network, "street", "street")
+    np.testing.assert_array_equal(street.depth_m, flat.depth_m)
+    assert street.visible == flat.visible and len(street.visible) == 3
+    assert np.abs(street.color.astype(int) - flat.color.astype(int)).mean() > 10.0
+
+
+def test_street_style_is_deterministic_and_its_noise_follows_the_seed(network):
+    renderer = Renderer(Intrinsics.from_horizontal_fov(320, 240, 54.04), style="street")
+    first = _scene(network, mesh_style="street", renderer=renderer)
+    again = _scene(network, "street", "street")  # a fresh renderer
+    np.testing.assert_array_equal(first.color, again.color)
+    other_seed = _scene(network, mesh_style="street", noise_seed=4.0, renderer=renderer)
+    np.testing.assert_array_equal(other_seed.depth_m, first.depth_m)
+    changed = (other_seed.color != first.color).any(axis=2).mean()
+    assert changed > 0.5  # sensor noise is per pixel and per frame
+
+
+@pytest.mark.parametrize("cls, type_id, size", [
+    ("car", "car_sedan", (4.6, 1.8, 1.45)), ("car", "car_suv", (4.9, 1.95, 1.75)), ("bus", "bus", (12.0, 2.55, 3.2)),
+    ("truck", "truck", (8.5, 2.5, 3.5)), ("motorcycle", "motorcycle", (2.1, 0.8, 1.5)),
+    ("bicycle", "bicycle", (1.75, 0.65, 1.7)), ("person", "ped_short", (0.3, 0.5, 1.58)),
+    ("traffic light", "", (0.35, 0.35, 1.0))])
+def test_street_meshes_fill_their_boxes(cls, type_id, size):
+    """A mesh stays inside its ground-truth box and reaches each of its faces (within 3% of the size, 6 cm for
+    the rounded, swinging people), so the box is what a camera sees."""
+    half = np.asarray(size) / 2.0
+    slack = np.maximum(0.03 * np.asarray(size), 0.06 if cls == "person" else 0.0)
+    for seed in range(5):
+        v = street_object_mesh(cls, type_id, size, 9, np.random.default_rng(seed))
+        assert (v[:, 9] == 9).all()
+        assert (np.abs(v[:, :3]) <= half + 1e-6).all()
+        assert (v[:, :3].max(axis=0) >= half - slack).all() and (v[:, :3].min(axis=0) <= -half + slack).all()
+        if cls != "traffic light":  # furniture keeps its flat-style mesh
+            np.testing.assert_allclose(np.linalg.norm(v[:, 3:6], axis=1), 1.0, atol=1e-4)
+
+
+def test_street_scenery_is_the_flat_geometry(network):
+    """The street city draws the same triangles from the same random numbers; only materials (and the poles'
+    normals and segments) differ, so both styles of one seed are the same city."""
+    flat = build_city(network, np.random.default_rng([7, 1]))
+    street = build_city(network, np.random.default_rng([7, 1]), style="street")
+    assert [s.__dict__ for s in street.static_objects] == [s.__dict__ for s in flat.static_objects]
+
+    def ground(scenery):  # roads, markings, pavements and grass: the upward faces below kerb height
+        return scenery[(scenery[:, 2] < 0.01) & (scenery[:, 5] == 1.0)][:, :9]
+
+    np.testing.assert_array_equal(ground(street.scenery), ground(flat.scenery))
+    assert set(np.unique(street.scenery[:, 10])) == {0.0, 1.0, 4.0, 7.0, 8.0, 9.0}
+
+
+def test_render_style_option():
+    assert GeneratorConfig().render_style == "flat"
+    assert GeneratorConfig(render_style="street").render_style == "street"
+    with pytest.raises(ValueError, match="render_style"):
+        GeneratorConfig(render_style="cartoon")
+    with pytest.raises(ValueError, match="render style must be one of"):
+        Renderer(Intrinsics.from_horizontal_fov(64, 48, 54.04), style="cartoon")
