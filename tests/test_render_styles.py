@@ -116,3 +116,42 @@ def test_render_style_option():
         GeneratorConfig(render_style="cartoon")
     with pytest.raises(ValueError, match="render style must be one of"):
         Renderer(Intrinsics.from_horizontal_fov(64, 48, 54.04), style="cartoon")
+
+
+@pytest.fixture(scope="module")
+def small_street_trace(tmp_path_factory):
+    from tests.conftest import SMALL_TRACE
+    from tools.citygen.generate import generate_trace
+
+    out = tmp_path_factory.mktemp("traces") / "street"
+    generate_trace(GeneratorConfig(**{**SMALL_TRACE, "seconds": 0.8, "render_style": "street"}), out, progress=False)
+    return out
+
+
+def test_street_trace_boxes_and_projection(small_street_trace):
+    """The generator's checks of the flat style hold in the street style: every visible box lies within its
+    object's projected box, and box centres lifted with the depth image land on their objects."""
+    from livemap.geometry import box_corners_m, camera_to_pixel, world_to_camera
+    from livemap.trace import open_trace
+    from tools.geometry_check import check_projection
+
+    trace = open_trace(small_street_trace)
+    assert trace.meta["generator"]["render_style"] == "street"
+    checked = 0
+    for vid in trace.vehicles:
+        for frame in trace.frames(vid, load_images=False):
+            for obj in frame.objects:
+                if obj.bbox is None:
+                    continue
+                p = world_to_camera(box_corners_m(obj.center_m, obj.size_m, obj.yaw_rad), frame.cam_to_world)
+                if (p[:, 2] < 0.2).any():
+                    continue
+                u, v, _ = camera_to_pixel(p, frame.intrinsics)
+                u0, v0, u1, v1 = obj.bbox
+                assert u0 >= u.min() - 1.0 and u1 <= u.max() + 1.0 and v0 >= v.min() - 1.0 and v1 <= v.max() + 1.0
+                assert 0.0 < obj.visible_fraction <= 1.0
+                checked += 1
+    assert checked > 20
+    result = check_projection(small_street_trace)
+    assert result["objects_checked"] > 10
+    assert result["within_tolerance_fraction"] >= 0.95, result
