@@ -50,7 +50,8 @@ def main() -> None:
     first = results[styles[0]]
     print(f"trace generation, {args.scenario}, {args.vehicles} vehicles, {first['frames']} frames at "
           f"{first['resolution']} on {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f})")
-    print(f"  {'style':8s} {'rendered frames/s':>18s} {'x aim':>6s} {'render CPU ms/frame':>20s} {'overall frames/s':>17s}")
+    print(f"  {'style':8s} {'rendered frames/s':>18s} {'x aim':>6s} {'render CPU ms/frame':>20s} "
+          f"{'overall frames/s':>17s}")
     for style, r in results.items():
         print(f"  {style:8s} {r['rendered_fps']:18.1f} {r['rendered_vs_target']:6.2f} "
               f"{r['render_cpu_ms_per_frame']:20.1f} {r['overall_fps']:17.1f}")

@@ -22,7 +22,8 @@ FLAT_SCENE_SHA256 = "030d8863c98aff76946866d66e82c566270d789417298e7efa03dd40017
 FLAT_SCENE_VISIBLE = [{"id": 1, "bbox": [115, 116, 134, 172], "visible_fraction": 1.0, "pixels": 719},
                       {"id": 2, "bbox": [184, 121, 271, 154], "visible_fraction": 0.9713, "pixels": 2266},
                       {"id": 3, "bbox": [88, 98, 137, 137], "visible_fraction": 0.8616, "pixels": 1557}]
-ROAD_USERS = [("person", "", (0.32, 0.55, 1.72), 9.0, 1.0, 0.0), ("car", "car_sedan", (4.6, 1.8, 1.45), 15.0, -3.0, 0.4),
+ROAD_USERS = [("person", "", (0.32, 0.55, 1.72), 9.0, 1.0, 0.0),
+              ("car", "car_sedan", (4.6, 1.8, 1.45), 15.0, -3.0, 0.4),
               ("bus", "bus", (12.0, 2.55, 3.2), 30.0, 4.0, 3.1)]
 
 

@@ -128,14 +128,12 @@ def wheel(mesh: Mesh, centre, radius: float, width: float, segments: int = 14) -
     y = prof[:, 1] * width
     p = np.stack([cx + r[:, None] * np.cos(ang)[None], cy + y[:, None] * np.ones_like(ang)[None],
                   cz + r[:, None] * np.sin(ang)[None]], axis=-1)
-    centre_rows = np.stack([np.full(len(r), cx), cy + y * 0.0, np.full(len(r), cz)], axis=1)
     # Normals of a torus-like profile: radial on the tread, axial on the walls.
     dr = np.gradient(r)
     dy = np.gradient(y)
     radial = np.stack([np.cos(ang), np.zeros_like(ang), np.sin(ang)], axis=-1)
     n = (dy[:, None, None] * radial[None] - dr[:, None, None] * np.array([0.0, 1.0, 0.0]))
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
-    del centre_rows
     _grid_surface(mesh, p, n, TYRE, MATERIAL_RUBBER)
     for side in (-1.0, 1.0):  # the rims: a slightly recessed bright disc with a dark hub
         yy = cy + side * width * 0.42
@@ -171,7 +169,6 @@ def _lofted_body(mesh: Mesh, length: float, half_width: float, stations, bottom,
     lo, hi = np.interp(x, stations, bottom), np.interp(x, stations, top)
     zc = (lo + hi) / 2.0
     hh = (hi - lo) / 2.0 * (0.35 + 0.65 * end)
-    zc = np.where(end < 1.0, zc, zc)
     ang = np.linspace(0.0, 2.0 * math.pi, n_around, endpoint=False)
     ca, sa = np.cos(ang), np.sin(ang)
     e = 2.0 / body_exp
