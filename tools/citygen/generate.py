@@ -25,6 +25,7 @@ from tools.citygen.meshes import object_mesh
 from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
 from tools.citygen.render import Lighting, Renderer, RenderItem
+from tools.citygen.street_meshes import street_object_mesh
 
 log = logging.getLogger("tools.citygen")
 from tools.citygen.scene import build_city
@@ -37,10 +38,15 @@ class GenerationStats:
     frames: int
     render_s: float
     wall_s: float
+    render_cpu_s: float = 0.0  # CPU time of the render calls, all threads (llvmpipe's too): robust to a busy machine
 
     @property
     def rendered_fps(self) -> float:
         return self.frames / self.render_s if self.render_s > 0 else 0.0
+
+    @property
+    def render_cpu_ms_per_frame(self) -> float:
+        return 1000.0 * self.render_cpu_s / self.frames if self.frames else 0.0
 
     @property
     def overall_fps(self) -> float:
@@ -80,14 +86,16 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         work_dir = Path(work)
         net_path = config.sumo_net or build_network(config.scenario, work_dir)
         city = build_city(net_path, np.random.default_rng([config.seed, 1]),
-                          urban=config.sumo_net is not None or config.scenario != "highway")
-        renderer = Renderer(intrinsics)
+                          urban=config.sumo_net is not None or config.scenario != "highway",
+                          style=config.render_style)
+        renderer = Renderer(intrinsics, style=config.render_style)
+        make_mesh = street_object_mesh if config.render_style == "street" else object_mesh
         scenery = renderer.upload(city.scenery)
         lighting = Lighting.random(np.random.default_rng([config.seed, 2]))
         items: dict[int, RenderItem] = {}
         statics = {}
         for s in city.static_objects:
-            mesh = object_mesh(s.cls, "", s.size_m, s.id, np.random.default_rng([config.seed, 3, s.id]))
+            mesh = make_mesh(s.cls, "", s.size_m, s.id, np.random.default_rng([config.seed, 3, s.id]))
             items[s.id] = RenderItem(s.id, renderer.upload(mesh), _model_matrix(s.center_m, s.yaw_rad), max(s.size_m))
             statics[s.id] = ObjectTruth(s.id, s.cls, s.center_m, s.size_m, s.yaw_rad)
         meta = {
@@ -98,7 +106,7 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
             "lighting": lighting.__dict__,
         }
         writer = TraceWriter(out_dir, meta, overwrite=overwrite)
-        render_s = 0.0
+        render_s = render_cpu_s = 0.0
         frames = 0
         try:
             with Mobility(net_path, work_dir, step_s, config.seed, config.vehicles, config.background_vehicles,
@@ -127,8 +135,8 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         truths.append(ObjectTruth(oid, obj.cls, obj.center_m, obj.size_m, obj.yaw_rad))
                         model = _model_matrix(obj.center_m, obj.yaw_rad)
                         if oid not in items:
-                            mesh = object_mesh(obj.cls, obj.type_id, obj.size_m, oid,
-                                               np.random.default_rng([config.seed, 4, oid]))
+                            mesh = make_mesh(obj.cls, obj.type_id, obj.size_m, oid,
+                                             np.random.default_rng([config.seed, 4, oid]))
                             items[oid] = RenderItem(oid, renderer.upload(mesh), model, max(obj.size_m))
                         else:
                             items[oid].model = model
@@ -148,10 +156,11 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         position[2] = ego.center_m[2] - ego.size_m[2] / 2.0 + cam.height_m
                         cam_to_world = camera_pose(position, ego.yaw_rad, math.radians(cam.pitch_deg))
                         others = [it for oid, it in items.items() if oid != ids[vid]]
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         result = renderer.render(cam_to_world, scenery, others, lighting,
                                                  noise_seed=step * 7.0 + ids[vid])
                         render_s += time.perf_counter() - t0
+                        render_cpu_s += time.process_time() - c0
                         depth = result.depth_m
                         if config.depth_noise.enabled:
                             depth = apply_depth_noise(depth, config.depth_noise,
@@ -162,4 +171,4 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
             writer.abort()
             raise
         path = writer.close()
-    return GenerationStats(path, n_steps, frames, render_s, time.perf_counter() - started)
+    return GenerationStats(path, n_steps, frames, render_s, time.perf_counter() - started, render_cpu_s)
