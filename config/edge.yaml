@@ -40,6 +40,7 @@ plausibility:                 # what a frame's objects must satisfy before they 
          z_min_m: -1000.0, z_max_m: 1000.0}
   max_range_m: 80.0           # from the pose the frame was taken at
   future_window_s: 10.0       # a frame stamped later than the map's time plus this is rejected
+  clock_tolerance_s: 1.0      # ... or later than the edge's wall clock at its receipt plus this
 limits:                       # what one vehicle or requester may make the edge hold or do
   max_decompressed_bytes: 50331648   # one upload, decompressed (48 MiB)
   max_queue_bytes: 268435456         # the queue, in wire bytes (256 MiB)

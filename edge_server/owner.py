@@ -9,8 +9,10 @@ no worker needs: ``partition(y).edge_plane_stages`` empty). The daemon decodes a
 On receipt (docs/design.md, "Hardening"): a vehicle over its rate (``limits.vehicle_max_fps``, a token bucket of
 ``vehicle_burst_frames``) is answered ``rate_limited``; a frame older than the deadline when it arrives (its send
 time, ``Upload.sent_unix_s``, against the edge's wall clock) is answered ``stale``; the rest wait in the queue as
-they arrived, compressed, with the deadline counted from their sending. Before the map: ``Plausibility``, each
-rejection counted by reason and vehicle, and each rejected object lowers its vehicle's trust.
+they arrived, compressed, with the deadline counted from their sending; a frame stamped ahead of the edge's wall
+clock (``plausibility.clock_tolerance_s``) is answered ``frame_time_future``. Before the map: ``Plausibility``,
+each rejection counted by reason and vehicle, and each rejected object lowers its vehicle's trust. The map's time
+and expiry never run ahead of the edge's wall clock (``LiveMap.apply``'s ``clock_s``).
 """
 
 from __future__ import annotations
@@ -78,6 +80,7 @@ class MapOwner:
         self.limiter = LogLimiter(log)
         self.now = 0.0  # the latest ``now`` the daemon gave (monotonic)
         self._time_moved_s: float | None = None  # when the map's time last moved forward (monotonic)
+        self._wall_minus_mono_s: float | None = None  # the edge's wall clock less its monotonic one (None: unknown)
         stats.set_owner_counters(plane_counters(plane))
         self.metrics = None  # an EdgeMetrics: the daemon's (the owner's tests need none)
 
@@ -112,12 +115,20 @@ class MapOwner:
         # How long it was on the way: the vehicle's send time against the edge's wall clock (a vehicle whose clock
         # runs ahead counts as just sent). Without ``now_unix`` (a replay on a scripted clock): just sent.
         age_s = max(0.0, now_unix - msg.sent_unix_s) if now_unix is not None and msg.sent_unix_s is not None else 0.0
+        if now_unix is not None:
+            self._wall_minus_mono_s = now_unix - now
         y = msg.intermediate.y
         reason = None
         if not token_taken and not self.take_token(vehicle_id, now):
             reason = "rate_limited"
         elif age_s > self.config.deadline_s:
             reason = "stale"  # it spent its deadline on the way (socket buffers, a stopped edge)
+        elif (reason := self.plausibility.received(msg.intermediate.header["t_s"], now_unix)) is not None:
+            # stamped ahead of the edge's clock: it would move the map's time forward and expire the others
+            self.stats.implausible(vehicle_id, Counter(), reason)
+            self.live.observe_trust(vehicle_id, agreed=False)
+            self.limiter.warning(f"implausible:{vehicle_id}", "frame %s from %s: rejected %s (t_s %.3f, edge %.3f)",
+                                 msg.frame_id, vehicle_id, reason, msg.intermediate.header["t_s"], now_unix)
         if reason is not None:
             return self._publish(self.queue.refuse(identity, vehicle_id, msg.frame_id, msg.seq, y, reason, now))
         answer = self.queue.receive(identity, vehicle_id, msg.frame_id, msg.seq, payload, now,
@@ -221,7 +232,8 @@ class MapOwner:
             # half-changed; the daemon exits and systemd restarts it with a new epoch (vehicles then reload a
             # snapshot) rather than publishing deltas that no longer describe its map.
             before = self.live.time_s
-            delta = self.live.apply(checked.obs, checked.proposals, o.proposals_version)
+            clock_s = None if self._wall_minus_mono_s is None else self.now + self._wall_minus_mono_s
+            delta = self.live.apply(checked.obs, checked.proposals, o.proposals_version, clock_s=clock_s)
             if self.live.time_s > before:
                 self._time_moved_s = self.now
             self.stats.count("deltas_published")
@@ -231,7 +243,8 @@ class MapOwner:
             return [wire.DeltaMessage(delta, self.latent_dim, self.epoch),
                     self.result(p.identity, p.frame_id, p.upload_seq, "applied", None)]
         self.stats.dropped(p.vehicle_id, reason)
-        if reason not in ("queue_full", "queue_bytes", "vehicle_queue_full", "future_timestamp"):  # logged already
+        if reason not in ("queue_full", "queue_bytes", "vehicle_queue_full", "future_timestamp",
+                          "frame_time_future"):  # logged already
             self.limiter.log(logging.WARNING, f"drop:{reason}", "frame %s from %s dropped: %s", p.frame_id,
                              p.vehicle_id, reason, extra=fields(event="frame_dropped", vehicle_id=p.vehicle_id,
                                                                 frame_id=p.frame_id, reason=reason))

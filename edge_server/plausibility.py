@@ -5,8 +5,12 @@ was taken at and the map's time, and returns what may be applied with every reje
 Per object (the row is left out; the rest of the frame is applied): ``nonfinite`` (a NaN or infinite
 coordinate), ``outside_area`` (outside ``plausibility.area``), ``out_of_coverage`` (farther than ``max_range_m``
 from the frame's pose). Per frame (nothing of it is applied): ``future_timestamp`` (stamped later than the
-map's time plus ``future_window_s``, plus the time the edge's clock ran since the map's time last moved: a frame from the future would move the map's time forward, expire every
-other object and make its own objects outlive them).
+map's time plus ``future_window_s``, plus the time the edge's clock ran since the map's time last moved: a frame
+from the future would move the map's time forward, expire every other object and make its own objects outlive
+them); before that, on receipt, ``frame_time_future`` (``received``: stamped later than the edge's wall clock plus
+``clock_tolerance_s``; vehicles and edge keep their clocks in step, docs/design.md). The second bounds the map's
+time by the edge's own clock, the first frame's included, for frames stamped on that shared clock; a replay on a
+trace's own time (from t = 0) stays far below it and is bounded by the first check alone.
 """
 
 from __future__ import annotations
@@ -47,6 +51,13 @@ class Plausibility:
         a = config.area
         self._lo = np.array([a.x_min_m, a.y_min_m, a.z_min_m])
         self._hi = np.array([a.x_max_m, a.y_max_m, a.z_max_m])
+
+    def received(self, t_s: float, now_unix_s: float | None) -> str | None:
+        """On receipt: ``frame_time_future`` for a frame stamped later than the edge's wall clock ``now_unix_s``
+        plus ``clock_tolerance_s`` (None: no wall clock, a replay on a scripted one), else None."""
+        if now_unix_s is not None and float(t_s) > now_unix_s + self.config.clock_tolerance_s:
+            return "frame_time_future"
+        return None
 
     def check(self, obs: FrameObservations, proposals: list | None, pose_m, map_time_s: float,
               idle_s: float = 0.0) -> Checked:

@@ -879,6 +879,10 @@ class PlausibilityConfig(StrictModel):
     future_window_s: float = Field(10.0, gt=0.0, le=3600.0,
                                    description="a frame stamped later than the map's time plus this (plus the time "
                                                "the edge's clock ran since the map's time last moved) is rejected")
+    clock_tolerance_s: float = Field(1.0, gt=0.0, le=3600.0,
+                                     description="a frame stamped later than the edge's wall clock at its receipt "
+                                                 "plus this is rejected (frame_time_future): vehicles and edge keep "
+                                                 "their clocks in step (NTP)")
 
 
 class EdgeLimitsConfig(StrictModel):

@@ -443,12 +443,15 @@ class LiveMap:
         return match_frame(self.store, obs, self.config.matching, use_index)
 
     def apply(self, obs: FrameObservations, proposals: Sequence[int | None] | None = None,
-              proposals_version: int | None = None, use_index: bool = True) -> Delta:
+              proposals_version: int | None = None, use_index: bool = True, clock_s: float | None = None) -> Delta:
         """Match and combine one frame. ``proposals`` (a vehicle's own matching, partition point 4) are
-        used when they were made against this very map version, and re-matched otherwise."""
+        used when they were made against this very map version, and re-matched otherwise. ``clock_s``: the
+        edge's clock in the frames' time (None: none); the map's time and expiry never run ahead of it, so a frame
+        stamped ahead of it expires nothing the edge's clock would not."""
         t_s = float(obs.t_s)
-        self.time_s = max(self.time_s, t_s)
-        removed = self._expire(t_s)
+        now_s = t_s if clock_s is None else min(t_s, float(clock_s))
+        self.time_s = max(self.time_s, now_s)
+        removed = self._expire(now_s)
         # Matching ignores expired objects whether or not they have been removed yet, so proposals made at
         # this version are exactly what matching here would give.
         if proposals is not None and proposals_version == self.version \

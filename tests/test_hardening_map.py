@@ -103,6 +103,47 @@ def test_a_frame_from_the_future_neither_moves_time_nor_wipes_the_map():
     assert results(feed(o, y3("v0", 6, 60.3, [[5.0, 0.0, 0.0]]), now=30.0)) == [("v0:6", "applied", None)]
 
 
+def feed_wall(o: MapOwner, msg: wire.Upload, now_unix: float) -> list:
+    """As the daemon does: the edge's monotonic clock (here 1000 s behind its wall clock) and its wall clock."""
+    now = now_unix - 1000.0
+    out = o.upload(msg.vehicle_id.encode(), msg.vehicle_id, msg, now, now_unix=now_unix)
+    return out + o.step(now, NoWorkers())
+
+
+def test_a_future_stamped_first_frame_does_not_start_the_map_in_the_future():
+    o = owner()
+    # the first frame sets the map's time: stamped a day ahead of the edge's wall clock, it is refused on receipt
+    out = feed_wall(o, y3("v1", 1, 2000.0 + 86400.0, [[1.0, 1.0, 0.0]]), now_unix=2000.0)
+    assert results(out) == [("v1:1", "dropped", "frame_time_future")]
+    assert (o.live.time_s, len(o.live), o.live.version) == (-math.inf, 0, 0)
+    # the tolerance (clock_tolerance_s, 1 s): 0.9 s ahead is taken, 1.1 s is not
+    assert results(feed_wall(o, y3("v1", 2, 2001.1, [[1.0, 1.0, 0.0]]), now_unix=2000.0)) == \
+        [("v1:2", "dropped", "frame_time_future")]
+    assert results(feed_wall(o, y3("v0", 3, 1999.5, [[5.0, 0.0, 0.0]]), now_unix=2000.0)) == [("v0:3", "applied", None)]
+    assert o.live.time_s == 1999.5
+    s = o.stats.as_dict(now_s=0.0)
+    assert s["frames_dropped"] == {"frame_time_future": 2} and s["vehicles"]["v1"]["rejected"] == {"frame_time_future": 2}
+    assert s["vehicles"]["v1"]["trust"] == pytest.approx(0.95 ** 2)
+
+
+def test_frames_each_a_window_ahead_cannot_step_the_map_s_time_past_the_edge_s_clock():
+    o = owner()
+    feed_wall(o, y3("v0", 1, 2000.0, [[5.0, 0.0, 0.0]]), now_unix=2000.0)
+    # each frame 10 s (future_window_s) past the last, 0.1 s of the edge's clock apart: before, each moved the map's
+    # time by the window and the first expired v0's object; now each is refused, the map's time stays
+    for k in range(1, 6):
+        out = feed_wall(o, y3("v1", 1 + k, 2000.0 + 10.0 * k, [[1.0, 1.0, 0.0]]), now_unix=2000.0 + 0.1 * k)
+        assert results(out) == [(f"v1:{1 + k}", "dropped", "frame_time_future")]
+    assert (o.live.time_s, len(o.live), o.live.version) == (2000.0, 1, 1)
+    # within the tolerance (0.9 s ahead of the edge's clock at 2000.5): applied, but the map's time and expiry
+    # run on the edge's clock (2000.5), so v0's object seen at 2000.0 (ttl_s 1.0) stays
+    out = feed_wall(o, y3("v1", 9, 2001.4, [[1.0, 1.0, 0.0]]), now_unix=2000.5)
+    delta = next(r for r in out if isinstance(r, wire.DeltaMessage)).delta
+    assert results(out) == [("v1:9", "applied", None)] and delta.removed == () and len(o.live) == 2
+    assert o.live.time_s == 2000.5
+    assert o.stats.as_dict(now_s=0.0)["frames_dropped"] == {"frame_time_future": 5}
+
+
 def test_a_proposal_outside_the_matching_gate_is_rematched_and_moves_nothing():
     o = owner()
     feed(o, y3("v0", 1, 0.1, [[10.0, 0.0, 0.0]]))
