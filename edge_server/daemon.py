@@ -14,7 +14,8 @@ The main loop has one shape: ``recv -> validate -> compute -> publish``. The com
 valid upload is a received frame and ends applied or dropped with a reason (``queue_full``, ``deadline``,
 ``worker_failed``, a stage's ``PipelineError`` reason, ``stage_error``, ``bad_feature_dim``, ``shutdown``),
 and the vehicle is told with a ``RESULT``. Invalid
-messages are counted by ``WireError.reason`` in ``messages_rejected``, logged (rate-limited) and dropped;
+messages are counted by ``WireError.reason`` in ``messages_rejected`` and against their sender (under CURVE the id
+its key is enrolled under, never the routing identity), logged (rate-limited) and dropped;
 the daemon carries on. A random epoch chosen at start rides in every DELTA, SNAPSHOT, HEARTBEAT and RESULT,
 so a vehicle notices a restarted edge.
 
@@ -225,17 +226,26 @@ class EdgeDaemon:
             try:
                 self.handle_vehicle_message(identity, body, time.monotonic(), sender)
             except wire.WireError as exc:
-                self.reject(identity, exc)
+                self.reject(identity, exc, sender)
             except Exception as exc:  # noqa: BLE001 -- no message may crash the edge: a bug here is counted
                 self.limiter.log(logging.ERROR, "internal_error", "message from %r failed: %s", identity[:64], exc,
                                  exc_info=True)
-                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
+                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"), sender)
 
-    def reject(self, identity: bytes, exc: wire.WireError) -> None:
-        self.stats.rejected(exc.reason, identity.decode("ascii", "replace"))
-        self.limiter.log(logging.WARNING, f"reject:{exc.reason}", "rejected a message from %r: %s", identity[:64],
-                         exc, extra=fields(event="message_rejected", reason=exc.reason,
-                                           vehicle_id=identity[:64].decode("ascii", "replace")))
+    def _sender_of(self, identity: bytes, sender: str | None) -> str | None:
+        """Whom a rejected message is counted against: under CURVE the id its key is enrolled under (the routing
+        identity is the client's choice), without it its DEALER identity where that is a vehicle id; else None."""
+        if self.security is not None:
+            return sender
+        vehicle_id = identity.decode("ascii", "replace")
+        return vehicle_id if is_vehicle_id(vehicle_id) else None
+
+    def reject(self, identity: bytes, exc: wire.WireError, sender: str | None = None) -> None:
+        vehicle_id = self._sender_of(identity, sender)
+        self.stats.rejected(exc.reason, vehicle_id, track=self.security is not None)
+        self.limiter.log(logging.WARNING, f"reject:{exc.reason}", "rejected a message from %s (connection %r): %s",
+                         vehicle_id or "an unknown sender", identity[:64], exc,
+                         extra=fields(event="message_rejected", reason=exc.reason, vehicle_id=vehicle_id))
 
     def _recv(self, sock: zmq.Socket) -> tuple[bytes, list[bytes], str | None]:
         """One message (``zmq.Again`` if none): its routing identity, its body and, under CURVE, the id its
@@ -340,11 +350,11 @@ class EdgeDaemon:
                 for frames in messages:
                     self.reply(identity, frames, sock=self.snapshots)
             except wire.WireError as exc:
-                self.reject(identity, exc)
+                self.reject(identity, exc, sender)
             except Exception as exc:  # noqa: BLE001 -- no message may crash the edge
                 self.limiter.log(logging.ERROR, "internal_error", "snapshot request from %r failed: %s",
                                  identity[:64], exc, exc_info=True)
-                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"))
+                self.reject(identity, wire.WireError("internal_error", f"{type(exc).__name__}: {exc}"), sender)
 
     def count_connection_events(self) -> None:
         while self.monitor.poll(0):

@@ -11,7 +11,9 @@ and the sum over the workers; ``workers.<i>.counters`` holds each worker slot's.
 
 Hardening (docs/design.md): ``objects_rejected`` counts the objects (and ``frames_dropped`` the frames) that
 failed the plausibility checks, by reason; each vehicle's entry has its own ``rejected`` (plausibility and
-malformed messages, by reason) and ``trust``. A vehicle silent for ``forget_s`` leaves ``vehicles`` (and at most
+malformed messages, by reason) and ``trust``. A rejected message whose sender is not known (under CURVE: a key no
+longer enrolled; without it: a DEALER identity that is no vehicle id) is counted in ``messages_rejected_unattributed``,
+one bucket by reason. A vehicle silent for ``forget_s`` leaves ``vehicles`` (and at most
 ``MAX_TRACKED_VEHICLES`` are tracked at once: the rest are counted only in the totals).
 """
 
@@ -48,6 +50,7 @@ class Stats:
         self.frames_dropped: Counter[str] = Counter()
         self.messages_rejected: Counter[str] = Counter()
         self.objects_rejected: Counter[str] = Counter()
+        self.unattributed: Counter[str] = Counter()  # rejected messages of no known sender, by reason
         self.counters: Counter[str] = Counter()  # heartbeats, control_requests, snapshots_served, ...
         self.vehicles: dict[str, VehicleStats] = {}
         self.workers: dict[int, dict] = {}
@@ -105,10 +108,15 @@ class Stats:
             if vehicle_id in self.vehicles:
                 self.vehicles[vehicle_id].dropped += 1
 
-    def rejected(self, reason: str, vehicle_id: str | None = None) -> None:
+    def rejected(self, reason: str, vehicle_id: str | None = None, track: bool = False) -> None:
+        """A message rejected: counted for ``vehicle_id`` (None: the sender is not known, one bucket); ``track``: the
+        id is authenticated (CURVE), so it gets an entry if it has none yet (bounded by the enrolled keys)."""
         with self._lock:
             self.messages_rejected[reason] += 1
-            v = self.vehicles.get(vehicle_id) if vehicle_id is not None else None
+            if vehicle_id is None:
+                self.unattributed[reason] += 1
+                return
+            v = self._vehicle(vehicle_id) if track else self.vehicles.get(vehicle_id)
             if v is not None:
                 v.rejected[reason] += 1
 
@@ -162,6 +170,7 @@ class Stats:
                 "frames_dropped": dict(self.frames_dropped),
                 "frames_in_progress": self.frames_received - self.frames_applied - dropped,
                 "messages_rejected": dict(self.messages_rejected),
+                "messages_rejected_unattributed": dict(self.unattributed),
                 "objects_rejected": dict(self.objects_rejected),
                 "queue_length": self.queue_length,
                 "vehicles": {vid: {"frames": v.frames, "applied": v.applied, "dropped": v.dropped,

@@ -304,3 +304,36 @@ def test_a_vehicle_enrolled_after_it_started_gets_through_without_a_restart(smal
         assert vehicle.wait(WAIT_S) == 0
     summary = vehicle.log().strip().splitlines()[-1]
     assert "edge_up=1" in summary and "edge_reconnects=" in summary, summary
+
+
+# ------------------------------------------------------------------------------------------ attribution
+
+
+def test_under_curve_a_rejected_message_counts_against_its_key_s_vehicle_not_its_routing_identity(tmp_path):
+    """A message rejected before its sender is known was counted under the ROUTER's routing identity, which the
+    client chooses: an enrolled v0 connecting as b"v1" had its garbage counted against v1. Now against the id
+    its key is enrolled under, and a revoked key's messages in one bucket (``messages_rejected_unattributed``)."""
+    keys = KeySet(tmp_path / "keys", reload_s=0.1)
+    v0_keys, v1_keys = keys.client("v0"), keys.client("v1")
+    edge = start_edge(tmp_path / "edge", workers=1, security=keys.edge_section())
+    s = Sockets()
+    try:
+        v1 = s.open(zmq.DEALER, edge.upload, v1_keys)  # its own routing identity: one libzmq makes up
+        v1.send_multipart(wire.encode(wire.Heartbeat(1, "v1")))
+        recv_msg(v1, wire.Heartbeat)
+        posing = s.open(zmq.DEALER, edge.upload, v0_keys, identity=b"v1")
+        for _ in range(3):
+            posing.send_multipart([b"junk"])
+        st = edge.wait_stats(lambda st: st["messages_rejected"].get("truncated") == 3, "3 truncated messages")
+        assert st["vehicles"]["v0"]["rejected"] == {"truncated": 3}  # tracked from its first message, bad as it was
+        assert st["vehicles"]["v1"]["rejected"] == {} and st["messages_rejected_unattributed"] == {}
+        # v0's key removed: its open connection's messages belong to no vehicle, one bucket
+        (keys.enrolled / "v0.key").unlink()
+        edge.wait_stats(lambda st: st["security"]["enrolled"] == 1, "the revocation to be picked up")
+        posing.send_multipart([b"junk"])
+        st = edge.wait_stats(lambda st: st["messages_rejected"].get("unenrolled") == 1, "the revoked message counted")
+        assert st["messages_rejected_unattributed"] == {"unenrolled": 1}
+        assert st["vehicles"]["v0"]["rejected"] == {"truncated": 3} and st["vehicles"]["v1"]["rejected"] == {}
+    finally:
+        s.close()
+        stop_edge(edge)
