@@ -336,9 +336,10 @@ class MapConfig(StrictModel):
                                  "stop sign": 0.5},
         description="per class; the classes not listed: 60 m/s")
     # Trust (docs/design.md, "Hardening"): a vehicle's views weigh confidence x trust in the combination; trust
-    # follows how often its views agree with the other vehicles' of the same object.
-    trust_agree_m: float = Field(2.0, gt=0.0, le=100.0, description="a view this close (x class scale) to the "
-                                                                     "others' position agrees")
+    # follows how often the majority of the vehicles that see the same object side with its views
+    # (``livemap.trust``).
+    trust_agree_m: float = Field(2.0, gt=0.0, le=100.0, description="two views this close (x class scale) to "
+                                                                     "each other agree")
     trust_rate: float = Field(0.05, ge=0.0, le=1.0, description="how fast trust follows (an exponential average)")
     trust_min: float = Field(0.05, ge=0.0, le=1.0, description="the least weight a vehicle's views keep")
 

@@ -26,11 +26,14 @@ from scipy.spatial import cKDTree
 
 from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES
 from livemap.config import MapConfig, MatchingConfig
+from livemap.trust import AGREED, DISPUTED, OUTVOTED, judge
 
 FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB = "none", "latent", "orb"
 FEATURE_KINDS = (FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB)
 MAX_SPEED_MPS = 60.0  # velocity estimates are clamped to this: it bounds how far a prediction can move
 _UNASSIGNABLE = 1e12
+
+VERDICT_COUNTERS = {AGREED: "views_agreeing", OUTVOTED: "views_disagreeing", DISPUTED: "views_disputed"}
 
 
 @dataclass(frozen=True)
@@ -366,7 +369,8 @@ class LiveMap:
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
-                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0}
+                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
+                         "views_disputed": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -518,13 +522,13 @@ class LiveMap:
             vx, vy, vz = prov.velocity_mps
             oldest = t_s - cfg.combine_window_s
             prov.views = {v: view for v, view in prov.views.items() if view[0] >= oldest}
-            others = [(v, view) for v, view in prov.views.items() if v != vehicle]
-            if others:  # trust: does this view agree with the other vehicles' of the object?
-                ox, oy, oz = self._weighted(others, t_s, vx, vy, vz)
-                agree_m = cfg.trust_agree_m * float(self.store.class_scales_m[cls])
-                agreed = (gx - ox) ** 2 + (gy - oy) ** 2 + (gz - oz) ** 2 <= agree_m * agree_m
-                self.counters["views_agreeing" if agreed else "views_disagreeing"] += 1
-                self.observe_trust(vehicle, agreed)
+            others = [(p[0] + vx * (t_s - tm), p[1] + vy * (t_s - tm), p[2] + vz * (t_s - tm))
+                      for v, (tm, p, _) in prov.views.items() if v != vehicle]
+            if others:  # trust: does the majority of the vehicles that see the object side with this view?
+                verdict = judge((gx, gy, gz), others, cfg.trust_agree_m * float(self.store.class_scales_m[cls]))
+                self.counters[VERDICT_COUNTERS[verdict]] += 1
+                if verdict != DISPUTED:
+                    self.observe_trust(vehicle, verdict == AGREED)
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
             position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history

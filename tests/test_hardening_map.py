@@ -18,6 +18,7 @@ from livemap import wire
 from livemap.config import EdgeConfig, EdgeLimitsConfig, MapConfig
 from livemap.map import FrameObservations, LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, Intermediate
+from livemap.trust import AGREED, DISPUTED, OUTVOTED, judge
 from vehicle_agent.sync import ReplicaSync
 
 CAR, PERSON = 2, 0
@@ -171,24 +172,54 @@ def test_a_velocity_is_clamped_to_what_its_class_can_do():
     assert live.counters["velocities_clamped"] == 2  # from the third view on: the history spans 0.15 s
 
 
-def test_trust_falls_for_a_vehicle_that_disagrees_and_lowers_its_weight():
+def car_view(vehicle: str, k: int, x: float) -> FrameObservations:
+    return FrameObservations(f"{vehicle}:{k}", vehicle, 0.01 * k, np.array([CAR]), np.array([[x, 0.0, 0.0]]),
+                             np.array([0.9], np.float32))
+
+
+def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its_weight():
     live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0))
-
-    def view(vehicle, k, x):
-        return FrameObservations(f"{vehicle}:{k}", vehicle, 0.01 * k, np.array([CAR]), np.array([[x, 0.0, 0.0]]),
-                                 np.array([0.9], np.float32))
-
-    live.apply(view("a", 0, 0.0))
-    for k in range(1, 21):  # b always 1.5 m off a's views (within the gate; agreeing: within 1 m): disagrees
-        live.apply(view("b", 2 * k, 1.5), [1], live.version)
-        live.apply(view("a", 2 * k + 1, 0.0), [1], live.version)
+    live.apply(car_view("a", 0, 0.0))
+    # b 1.5 m off (within the gate; agreeing: within 1 m): alone with a, a 1-1 dispute; once c sides with a, b is
+    # outvoted at each of its views and a and c agree at each of theirs
+    for k in range(0, 21):
+        live.apply(car_view("b", 3 * k + 1, 1.5), [1], live.version)
+        live.apply(car_view("c", 3 * k + 2, 0.0), [1], live.version)
+        if k:
+            live.apply(car_view("a", 3 * k + 3, 0.0), [1], live.version)
     assert live.trust["b"] == pytest.approx(0.95 ** 20)
-    assert "a" not in live.trust or live.trust["a"] < 1.0  # a is judged against b's (off) views too
-    assert live.counters["views_disagreeing"] >= 20 and len(live) == 1
-    # eq. 6 with b's weight 0.9 * trust: the object sits near a's 0 m, not at the 0.75 m midpoint
+    assert live.trust_of("a") == 1.0 and live.trust_of("c") == 1.0
+    assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
+        == (1, 20, 41)
+    assert len(live) == 1
+    # eq. 6 with b's weight 0.9 x trust: the object sits near a's and c's 0 m, not at their 0.5 m mean with b
     (state,) = live.objects()
     tb = 0.95 ** 20
-    assert state.position_m[0] == pytest.approx(1.5 * tb / (live.trust.get("a", 1.0) + tb), abs=0.02)
+    assert state.position_m[0] == pytest.approx(1.5 * tb / (2.0 + tb), abs=0.02)
+
+
+def test_two_vehicles_that_disagree_with_no_third_leave_both_trusts_as_they_were():
+    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0))
+    live.apply(car_view("a", 0, 0.0))
+    for k in range(1, 21):  # before: both lost trust alike (a to 0.95 ** 20 as well as b)
+        live.apply(car_view("b", 2 * k, 1.5), [1], live.version)
+        live.apply(car_view("a", 2 * k + 1, 0.0), [1], live.version)
+    assert live.trust_of("a") == 1.0 and live.trust_of("b") == 1.0
+    assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
+        == (40, 0, 0)
+    (state,) = live.objects()
+    assert state.position_m[0] == pytest.approx(0.75, abs=0.02)  # equal weights: the midpoint
+
+
+def test_the_majority_judgement_by_hand():
+    far, near = (3.0, 0.0, 0.0), (0.5, 0.0, 0.0)
+    me = (0.0, 0.0, 0.0)
+    assert judge(me, [near], 1.0) == AGREED  # nobody contradicts it
+    assert judge(me, [far], 1.0) == DISPUTED  # 1-1
+    assert judge(me, [far, far], 1.0) == OUTVOTED  # two agreeing others contradict it
+    assert judge(me, [near, far], 1.0) == AGREED  # 2-1 its way
+    assert judge(me, [far, (-3.0, 0.0, 0.0)], 1.0) == DISPUTED  # three apart: no majority, no one to blame
+    assert judge(me, [near, far, far, (3.5, 0.0, 0.0)], 1.0) == OUTVOTED  # 2 against 3
 
 
 def test_trust_is_visible_in_stats():
