@@ -345,7 +345,11 @@ def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
         assert "internal_error" not in stats["messages_rejected"], edge.log()
         assert edge.proc.poll() is None
         assert c.get("connections_dropped", 0) == 0  # no frame over ZMQ_MAXMSGSIZE: every message reached the loop
-        print(f"{messages} messages in {time.monotonic() - start:.1f} s:", sent, stats["messages_rejected"])
+        print(f"{messages} messages in {time.monotonic() - start:.1f} s:", sent, "rejected",
+              stats["messages_rejected"],
+              "frames received", stats["frames_received"], "applied", stats["frames_applied"], "dropped",
+              stats["frames_dropped"], "heartbeats", c.get("heartbeats", 0), "control", c.get("control_requests", 0),
+              "snapshots", c.get("snapshots_served", 0))
     finally:
         for s, _ in socks:
             s.close(linger=0)

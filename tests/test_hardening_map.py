@@ -123,7 +123,8 @@ def test_a_future_stamped_first_frame_does_not_start_the_map_in_the_future():
     assert results(feed_wall(o, y3("v0", 3, 1999.5, [[5.0, 0.0, 0.0]]), now_unix=2000.0)) == [("v0:3", "applied", None)]
     assert o.live.time_s == 1999.5
     s = o.stats.as_dict(now_s=0.0)
-    assert s["frames_dropped"] == {"frame_time_future": 2} and s["vehicles"]["v1"]["rejected"] == {"frame_time_future": 2}
+    assert s["frames_dropped"] == {"frame_time_future": 2}
+    assert s["vehicles"]["v1"]["rejected"] == {"frame_time_future": 2}
     assert s["vehicles"]["v1"]["trust"] == pytest.approx(0.95 ** 2)
 
 
