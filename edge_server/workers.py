@@ -110,7 +110,7 @@ def run_worker(endpoint: str, identity: str, data_plane_json: str, parent_pid: i
             except (PipelineError, wire.WireError) as exc:
                 send(WorkerOutcome(seq, exc.reason, (time.perf_counter() - t0) * 1e3, counters=gained.take()))
                 continue
-            except Exception:  # noqa: BLE001 -- a stage failing on one frame (e.g. the oracle without its ground truth)
+            except Exception:  # noqa: BLE001 -- a stage failing on one frame (a bug): its drop, not the worker's end
                 limiter.log(logging.ERROR, "stage_error", "worker %s: edge stages failed on frame %r", identity,
                             inter.header.get("frame_id") if inter is not None else None, exc_info=True)
                 send(WorkerOutcome(seq, "stage_error", (time.perf_counter() - t0) * 1e3, counters=gained.take()))

@@ -145,12 +145,16 @@ def oracle_detect(oracle, trace=None) -> Callable[[Acquired], Detections]:
 
     def run(acq: Acquired) -> Detections:
         frame = acq.frame
-        if frame is None:
+        if frame is None:  # the vehicle and index come from the network: a frame the trace lacks is its drop
             if trace is None:
-                raise ValueError("the oracle detector needs the trace to detect on the edge")
+                raise PipelineError("no_ground_truth", "the oracle detector needs the trace to detect on the edge")
             if acq.vehicle_id not in cache:
+                if acq.vehicle_id not in trace.vehicles:
+                    raise PipelineError("no_ground_truth", f"vehicle {acq.vehicle_id!r} is not in the trace")
                 cache[acq.vehicle_id] = {f.index: f for f in trace.frames(acq.vehicle_id, load_images=False)}
-            frame = cache[acq.vehicle_id][acq.index]
+            frame = cache[acq.vehicle_id].get(acq.index)
+            if frame is None:
+                raise PipelineError("no_ground_truth", f"{acq.vehicle_id!r} has no frame {acq.index} in the trace")
         return oracle.detect_frame(frame)
 
     return run

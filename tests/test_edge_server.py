@@ -315,11 +315,11 @@ def test_y0_and_y1_uploads_go_through_the_workers(edge, client):
     results = recv_results(client.dealer, 3)
     assert results[y1_id]["status"] == "applied", edge.log()
     assert results[y0_id]["status"] == "applied", edge.log()
-    assert (results[unknown_id]["status"], results[unknown_id]["reason"]) == ("dropped", "stage_error")
+    assert (results[unknown_id]["status"], results[unknown_id]["reason"]) == ("dropped", "no_ground_truth")
     delta = wait_delta(client.sub, y0_id).delta
     assert [s.cls for s in delta.changed] == [CAR]  # the oracle found the car at the edge
     after = edge.wait_stats(lambda s: processed(s) >= processed(before) + 3, "3 frames processed by workers")
-    assert after["frames_dropped"].get("stage_error", 0) == before["frames_dropped"].get("stage_error", 0) + 1
+    assert after["frames_dropped"].get("no_ground_truth", 0) == before["frames_dropped"].get("no_ground_truth", 0) + 1
 
 
 def test_stats_endpoint(edge, client):

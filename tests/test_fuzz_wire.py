@@ -42,17 +42,23 @@ def _state(i: int, vehicles=("v0",)) -> ObjectState:
     return ObjectState(i, 2, (1.0 * i, 2.0, 0.0), (0.5, 0.0, 0.0), 0.9, 0.0, 1.0, vehicles, 3)
 
 
+# The uploads' send time: ahead of the edge's clock, which counts as just sent (docs/design.md), so they never go
+# stale however long a run takes and the valid ones reach the queue, the stages and the map.
+SENT_UNIX_S = 1e10
+
+
 def _corpus() -> list[list[bytes]]:
     plane = fixed_plane(n_boxes=2)
     frame = make_frame(3)
-    uploads = [wire.encode(wire.Upload(7, plane.vehicle_stages(frame, y), pose_m=(0.0, 0.0, 0.0))) for y in range(4)]
+    uploads = [wire.encode(wire.Upload(7, plane.vehicle_stages(frame, y), sent_unix_s=SENT_UNIX_S,
+                                       pose_m=(0.0, 0.0, 0.0))) for y in range(4)]
     inter4 = plane.vehicle_stages(frame, 3)
     inter4 = Intermediate({**inter4.header, "y": 4, "proposals_version": 2},
                           {**inter4.arrays, "proposals": np.array([1, -1], np.int64)})
-    uploads.append(wire.encode(wire.Upload(8, inter4)))
+    uploads.append(wire.encode(wire.Upload(8, inter4, sent_unix_s=SENT_UNIX_S)))
     latent = Intermediate(plane.vehicle_stages(frame, 3).header,
                           {**plane.vehicle_stages(frame, 3).arrays, "features": np.ones((2, 4), np.float32)})
-    uploads.append(wire.encode(wire.Upload(9, latent)))
+    uploads.append(wire.encode(wire.Upload(9, latent, sent_unix_s=SENT_UNIX_S)))
     report = VehicleReport(VEHICLE, 50.0, (1.0, 2.0), 0.5, 3.0, Hardware("cpu", 4, 2000.0, None, None),
                            ChannelQuality(-60.0, None, 54.0), 10, 1, 35.0, 3)
     delta = Delta(4, 1.5, ("v0:1",), (_state(1), _state(2, ("v0", "v1"))), (3,))
