@@ -301,6 +301,9 @@ def test_100000_mutated_messages_through_every_decoder_raise_only_counted_reject
 # ------------------------------------------------------------------------------------------ the edge's sockets
 
 
+BACKLOG = 3000  # messages the socket fuzz lets the edge fall behind by
+
+
 def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
     """``messages`` mutants at the real edge's upload and snapshot sockets, from several identities (some not
     vehicle ids); every one is counted and the edge stays up."""
@@ -317,10 +320,25 @@ def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
                 s.setsockopt(zmq.IDENTITY, identity)
                 s.connect(endpoint)
                 socks.append((s, endpoint == edge.upload))
+        def counted_now(s) -> int:
+            c = s["counters"]
+            return (sum(s["messages_rejected"].values()) + s["frames_received"] + c.get("heartbeats", 0)
+                    + c.get("control_requests", 0) + c.get("snapshots_served", 0))
+
+        def backlog() -> str:
+            s = edge.stats()
+            return f"{counted_now(s)} counted, connections {s['counters']}\n{edge.log()[-4000:]}"
+
         r = random.Random(seed)
         sent = collections.Counter()
         start = time.monotonic()
         for k in range(messages):
+            if k % 1000 == 0 and k:
+                # At most BACKLOG uncounted: an edge behind a flood stops reading (its receive queue full), and
+                # libzmq then times the connection out on its ZMTP heartbeat and drops what it held
+                # (zeromq/libzmq#2709), which a loaded machine reached once in four 100,000-message runs.
+                wait_until(lambda: counted_now(edge.stats()) >= k - BACKLOG, 60.0, f"the edge within {BACKLOG} "
+                           f"of {k} messages", context=backlog)
             frames = CORPUS[r.randrange(len(CORPUS))]
             for _ in range(r.randint(0, 3)):  # 0: a valid message now and then
                 frames = mutate(frames, r.randrange(16), r.randrange(1 << 16), r.randrange(1 << 16))
@@ -332,22 +350,14 @@ def fuzz_edge(tmp_path, messages: int, seed: int) -> None:
                     while s.poll(0):
                         s.recv_multipart()
 
-        def counted(s):
-            c = s["counters"]
-            total = (sum(s["messages_rejected"].values()) + s["frames_received"] + c.get("heartbeats", 0)
-                     + c.get("control_requests", 0) + c.get("snapshots_served", 0))
-            return total >= messages
-
         # the edge works through its backlog at its own pace (on a loaded machine, a few thousand a second)
         def all_counted():
             s = edge.stats()
-            return s if counted(s) else None
+            return s if counted_now(s) >= messages else None
 
-        stats = wait_until(all_counted, max(60.0, messages / 500), f"{messages} messages counted", context=edge.log)
+        stats = wait_until(all_counted, 60.0, f"{messages} messages counted", context=backlog)
         c = stats["counters"]
-        total = (sum(stats["messages_rejected"].values()) + stats["frames_received"] + c.get("heartbeats", 0)
-                 + c.get("control_requests", 0) + c.get("snapshots_served", 0))
-        assert total == messages, (sent, stats)
+        assert counted_now(stats) == messages, (sent, stats)
         assert "internal_error" not in stats["messages_rejected"], edge.log()
         assert edge.proc.poll() is None
         assert c.get("connections_dropped", 0) == 0  # no frame over ZMQ_MAXMSGSIZE: every message reached the loop
