@@ -369,6 +369,18 @@ def test_stats_forget_vehicles_silent_for_a_while_and_track_a_bounded_number():
     assert d["messages_rejected"] == {"bad_header": stats_module.MAX_TRACKED_VEHICLES + 50}
 
 
+def test_rejected_messages_count_against_a_known_sender_or_one_bucket():
+    s = Stats(EPOCH, now_s=0.0)
+    s.rejected("truncated", "v0", track=True)  # authenticated (CURVE): tracked from its first, bad, message
+    s.rejected("truncated", "v1")  # claimed (no CURVE) and never heard from validly: only the totals
+    s.rejected("unenrolled", None)
+    s.rejected("bad_identity", None)
+    d = s.as_dict(now_s=0.0)
+    assert {vid: v["rejected"] for vid, v in d["vehicles"].items()} == {"v0": {"truncated": 1}}
+    assert d["messages_rejected_unattributed"] == {"unenrolled": 1, "bad_identity": 1}
+    assert d["messages_rejected"] == {"truncated": 2, "unenrolled": 1, "bad_identity": 1}
+
+
 def test_a_forgotten_vehicle_starts_afresh_in_rate_and_trust():
     o = owner(limits={"vehicle_max_fps": 1.0, "vehicle_burst_frames": 1})
     assert o.take_token("v0", 0.0) and not o.take_token("v0", 0.1)
