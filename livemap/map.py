@@ -26,11 +26,14 @@ from scipy.spatial import cKDTree
 
 from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES
 from livemap.config import MapConfig, MatchingConfig
+from livemap.trust import AGREED, DISPUTED, OUTVOTED, judge
 
 FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB = "none", "latent", "orb"
 FEATURE_KINDS = (FEATURE_NONE, FEATURE_LATENT, FEATURE_ORB)
 MAX_SPEED_MPS = 60.0  # velocity estimates are clamped to this: it bounds how far a prediction can move
 _UNASSIGNABLE = 1e12
+
+VERDICT_COUNTERS = {AGREED: "views_agreeing", OUTVOTED: "views_disagreeing", DISPUTED: "views_disputed"}
 
 
 @dataclass(frozen=True)
@@ -366,7 +369,8 @@ class LiveMap:
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
-                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0}
+                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
+                         "views_disputed": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -443,12 +447,15 @@ class LiveMap:
         return match_frame(self.store, obs, self.config.matching, use_index)
 
     def apply(self, obs: FrameObservations, proposals: Sequence[int | None] | None = None,
-              proposals_version: int | None = None, use_index: bool = True) -> Delta:
+              proposals_version: int | None = None, use_index: bool = True, clock_s: float | None = None) -> Delta:
         """Match and combine one frame. ``proposals`` (a vehicle's own matching, partition point 4) are
-        used when they were made against this very map version, and re-matched otherwise."""
+        used when they were made against this very map version, and re-matched otherwise. ``clock_s``: the
+        edge's clock in the frames' time (None: none); the map's time and expiry never run ahead of it, so a frame
+        stamped ahead of it expires nothing the edge's clock would not."""
         t_s = float(obs.t_s)
-        self.time_s = max(self.time_s, t_s)
-        removed = self._expire(t_s)
+        now_s = t_s if clock_s is None else min(t_s, float(clock_s))
+        self.time_s = max(self.time_s, now_s)
+        removed = self._expire(now_s)
         # Matching ignores expired objects whether or not they have been removed yet, so proposals made at
         # this version are exactly what matching here would give.
         if proposals is not None and proposals_version == self.version \
@@ -515,13 +522,13 @@ class LiveMap:
             vx, vy, vz = prov.velocity_mps
             oldest = t_s - cfg.combine_window_s
             prov.views = {v: view for v, view in prov.views.items() if view[0] >= oldest}
-            others = [(v, view) for v, view in prov.views.items() if v != vehicle]
-            if others:  # trust: does this view agree with the other vehicles' of the object?
-                ox, oy, oz = self._weighted(others, t_s, vx, vy, vz)
-                agree_m = cfg.trust_agree_m * float(self.store.class_scales_m[cls])
-                agreed = (gx - ox) ** 2 + (gy - oy) ** 2 + (gz - oz) ** 2 <= agree_m * agree_m
-                self.counters["views_agreeing" if agreed else "views_disagreeing"] += 1
-                self.observe_trust(vehicle, agreed)
+            others = [(p[0] + vx * (t_s - tm), p[1] + vy * (t_s - tm), p[2] + vz * (t_s - tm))
+                      for v, (tm, p, _) in prov.views.items() if v != vehicle]
+            if others:  # trust: does the majority of the vehicles that see the object side with this view?
+                verdict = judge((gx, gy, gz), others, cfg.trust_agree_m * float(self.store.class_scales_m[cls]))
+                self.counters[VERDICT_COUNTERS[verdict]] += 1
+                if verdict != DISPUTED:
+                    self.observe_trust(vehicle, verdict == AGREED)
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
             position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history

@@ -18,6 +18,7 @@ from livemap import wire
 from livemap.config import EdgeConfig, EdgeLimitsConfig, MapConfig
 from livemap.map import FrameObservations, LiveMap, LocalMapReplica
 from livemap.pipeline import DataPlane, Intermediate
+from livemap.trust import AGREED, DISPUTED, OUTVOTED, judge
 from vehicle_agent.sync import ReplicaSync
 
 CAR, PERSON = 2, 0
@@ -103,6 +104,48 @@ def test_a_frame_from_the_future_neither_moves_time_nor_wipes_the_map():
     assert results(feed(o, y3("v0", 6, 60.3, [[5.0, 0.0, 0.0]]), now=30.0)) == [("v0:6", "applied", None)]
 
 
+def feed_wall(o: MapOwner, msg: wire.Upload, now_unix: float) -> list:
+    """As the daemon does: the edge's monotonic clock (here 1000 s behind its wall clock) and its wall clock."""
+    now = now_unix - 1000.0
+    out = o.upload(msg.vehicle_id.encode(), msg.vehicle_id, msg, now, now_unix=now_unix)
+    return out + o.step(now, NoWorkers())
+
+
+def test_a_future_stamped_first_frame_does_not_start_the_map_in_the_future():
+    o = owner()
+    # the first frame sets the map's time: stamped a day ahead of the edge's wall clock, it is refused on receipt
+    out = feed_wall(o, y3("v1", 1, 2000.0 + 86400.0, [[1.0, 1.0, 0.0]]), now_unix=2000.0)
+    assert results(out) == [("v1:1", "dropped", "frame_time_future")]
+    assert (o.live.time_s, len(o.live), o.live.version) == (-math.inf, 0, 0)
+    # the tolerance (clock_tolerance_s, 1 s): 0.9 s ahead is taken, 1.1 s is not
+    assert results(feed_wall(o, y3("v1", 2, 2001.1, [[1.0, 1.0, 0.0]]), now_unix=2000.0)) == \
+        [("v1:2", "dropped", "frame_time_future")]
+    assert results(feed_wall(o, y3("v0", 3, 1999.5, [[5.0, 0.0, 0.0]]), now_unix=2000.0)) == [("v0:3", "applied", None)]
+    assert o.live.time_s == 1999.5
+    s = o.stats.as_dict(now_s=0.0)
+    assert s["frames_dropped"] == {"frame_time_future": 2}
+    assert s["vehicles"]["v1"]["rejected"] == {"frame_time_future": 2}
+    assert s["vehicles"]["v1"]["trust"] == pytest.approx(0.95 ** 2)
+
+
+def test_frames_each_a_window_ahead_cannot_step_the_map_s_time_past_the_edge_s_clock():
+    o = owner()
+    feed_wall(o, y3("v0", 1, 2000.0, [[5.0, 0.0, 0.0]]), now_unix=2000.0)
+    # each frame 10 s (future_window_s) past the last, 0.1 s of the edge's clock apart: before, each moved the map's
+    # time by the window and the first expired v0's object; now each is refused, the map's time stays
+    for k in range(1, 6):
+        out = feed_wall(o, y3("v1", 1 + k, 2000.0 + 10.0 * k, [[1.0, 1.0, 0.0]]), now_unix=2000.0 + 0.1 * k)
+        assert results(out) == [(f"v1:{1 + k}", "dropped", "frame_time_future")]
+    assert (o.live.time_s, len(o.live), o.live.version) == (2000.0, 1, 1)
+    # within the tolerance (0.9 s ahead of the edge's clock at 2000.5): applied, but the map's time and expiry
+    # run on the edge's clock (2000.5), so v0's object seen at 2000.0 (ttl_s 1.0) stays
+    out = feed_wall(o, y3("v1", 9, 2001.4, [[1.0, 1.0, 0.0]]), now_unix=2000.5)
+    delta = next(r for r in out if isinstance(r, wire.DeltaMessage)).delta
+    assert results(out) == [("v1:9", "applied", None)] and delta.removed == () and len(o.live) == 2
+    assert o.live.time_s == 2000.5
+    assert o.stats.as_dict(now_s=0.0)["frames_dropped"] == {"frame_time_future": 5}
+
+
 def test_a_proposal_outside_the_matching_gate_is_rematched_and_moves_nothing():
     o = owner()
     feed(o, y3("v0", 1, 0.1, [[10.0, 0.0, 0.0]]))
@@ -130,24 +173,54 @@ def test_a_velocity_is_clamped_to_what_its_class_can_do():
     assert live.counters["velocities_clamped"] == 2  # from the third view on: the history spans 0.15 s
 
 
-def test_trust_falls_for_a_vehicle_that_disagrees_and_lowers_its_weight():
+def car_view(vehicle: str, k: int, x: float) -> FrameObservations:
+    return FrameObservations(f"{vehicle}:{k}", vehicle, 0.01 * k, np.array([CAR]), np.array([[x, 0.0, 0.0]]),
+                             np.array([0.9], np.float32))
+
+
+def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its_weight():
     live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0))
-
-    def view(vehicle, k, x):
-        return FrameObservations(f"{vehicle}:{k}", vehicle, 0.01 * k, np.array([CAR]), np.array([[x, 0.0, 0.0]]),
-                                 np.array([0.9], np.float32))
-
-    live.apply(view("a", 0, 0.0))
-    for k in range(1, 21):  # b always 1.5 m off a's views (within the gate; agreeing: within 1 m): disagrees
-        live.apply(view("b", 2 * k, 1.5), [1], live.version)
-        live.apply(view("a", 2 * k + 1, 0.0), [1], live.version)
+    live.apply(car_view("a", 0, 0.0))
+    # b 1.5 m off (within the gate; agreeing: within 1 m): alone with a, a 1-1 dispute; once c sides with a, b is
+    # outvoted at each of its views and a and c agree at each of theirs
+    for k in range(0, 21):
+        live.apply(car_view("b", 3 * k + 1, 1.5), [1], live.version)
+        live.apply(car_view("c", 3 * k + 2, 0.0), [1], live.version)
+        if k:
+            live.apply(car_view("a", 3 * k + 3, 0.0), [1], live.version)
     assert live.trust["b"] == pytest.approx(0.95 ** 20)
-    assert "a" not in live.trust or live.trust["a"] < 1.0  # a is judged against b's (off) views too
-    assert live.counters["views_disagreeing"] >= 20 and len(live) == 1
-    # eq. 6 with b's weight 0.9 * trust: the object sits near a's 0 m, not at the 0.75 m midpoint
+    assert live.trust_of("a") == 1.0 and live.trust_of("c") == 1.0
+    assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
+        == (1, 20, 41)
+    assert len(live) == 1
+    # eq. 6 with b's weight 0.9 x trust: the object sits near a's and c's 0 m, not at their 0.5 m mean with b
     (state,) = live.objects()
     tb = 0.95 ** 20
-    assert state.position_m[0] == pytest.approx(1.5 * tb / (live.trust.get("a", 1.0) + tb), abs=0.02)
+    assert state.position_m[0] == pytest.approx(1.5 * tb / (2.0 + tb), abs=0.02)
+
+
+def test_two_vehicles_that_disagree_with_no_third_leave_both_trusts_as_they_were():
+    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0))
+    live.apply(car_view("a", 0, 0.0))
+    for k in range(1, 21):  # before: both lost trust alike (a to 0.95 ** 20 as well as b)
+        live.apply(car_view("b", 2 * k, 1.5), [1], live.version)
+        live.apply(car_view("a", 2 * k + 1, 0.0), [1], live.version)
+    assert live.trust_of("a") == 1.0 and live.trust_of("b") == 1.0
+    assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
+        == (40, 0, 0)
+    (state,) = live.objects()
+    assert state.position_m[0] == pytest.approx(0.75, abs=0.02)  # equal weights: the midpoint
+
+
+def test_the_majority_judgement_by_hand():
+    far, near = (3.0, 0.0, 0.0), (0.5, 0.0, 0.0)
+    me = (0.0, 0.0, 0.0)
+    assert judge(me, [near], 1.0) == AGREED  # nobody contradicts it
+    assert judge(me, [far], 1.0) == DISPUTED  # 1-1
+    assert judge(me, [far, far], 1.0) == OUTVOTED  # two agreeing others contradict it
+    assert judge(me, [near, far], 1.0) == AGREED  # 2-1 its way
+    assert judge(me, [far, (-3.0, 0.0, 0.0)], 1.0) == DISPUTED  # three apart: no majority, no one to blame
+    assert judge(me, [near, far, far, (3.5, 0.0, 0.0)], 1.0) == OUTVOTED  # 2 against 3
 
 
 def test_trust_is_visible_in_stats():
@@ -294,6 +367,18 @@ def test_stats_forget_vehicles_silent_for_a_while_and_track_a_bounded_number():
     d = s.as_dict(now_s=0.0)
     assert len(d["vehicles"]) == stats_module.MAX_TRACKED_VEHICLES
     assert d["messages_rejected"] == {"bad_header": stats_module.MAX_TRACKED_VEHICLES + 50}
+
+
+def test_rejected_messages_count_against_a_known_sender_or_one_bucket():
+    s = Stats(EPOCH, now_s=0.0)
+    s.rejected("truncated", "v0", track=True)  # authenticated (CURVE): tracked from its first, bad, message
+    s.rejected("truncated", "v1")  # claimed (no CURVE) and never heard from validly: only the totals
+    s.rejected("unenrolled", None)
+    s.rejected("bad_identity", None)
+    d = s.as_dict(now_s=0.0)
+    assert {vid: v["rejected"] for vid, v in d["vehicles"].items()} == {"v0": {"truncated": 1}}
+    assert d["messages_rejected_unattributed"] == {"unenrolled": 1, "bad_identity": 1}
+    assert d["messages_rejected"] == {"truncated": 2, "unenrolled": 1, "bad_identity": 1}
 
 
 def test_a_forgotten_vehicle_starts_afresh_in_rate_and_trust():
