@@ -207,3 +207,36 @@ def test_an_object_that_moves_to_another_cell_leaves_its_old_one():
     d = live.apply(obs(0.2, [[5.0, 5.0, 1.0]]))  # 2 in (0, 0): one object there, at its bound
     assert [s.id for s in d.changed] == [2] and d.removed == () and len(live) == 2
     assert live._cells == {(0, 0): {2}, (1, 0): {1}}
+
+
+# ------------------------------------------------------------------ velocity and the index's reach
+
+
+def test_views_too_close_in_time_for_a_velocity_give_zero_even_without_a_minimum_span():
+    # trajectory_min_span_s 0: two views 1 ms apart pass the span check; their time spread (denominator
+    # 2 x 0.0005^2 = 5e-7 s^2) is under the 1e-6 guard: no velocity from them.
+    live = LiveMap(MapConfig(trajectory_min_span_s=0.0))
+    live.apply(obs(0.0, [[0.0, 0.0, 1.0]]))
+    (s,) = live.apply(obs(0.001, [[0.01, 0.0, 1.0]])).changed
+    assert s.id == 1 and s.velocity_mps == (0.0, 0.0, 0.0) and live.counters["velocities_clamped"] == 0
+
+
+def test_a_velocity_at_exactly_its_class_limit_is_not_counted_as_clamped():
+    # x = 0, 1, 2 at t = 0, 0.25, 0.5 (exact in binary) fits 4 m/s exactly, a person's limit here.
+    live = LiveMap(MapConfig(max_speed_mps={"person": 4.0}))
+    for t, x in ((0.0, 0.0), (0.25, 1.0), (0.5, 2.0)):
+        (s,) = live.apply(obs(t, [[x, 0.0, 1.0]])).changed
+    assert s.velocity_mps == (4.0, 0.0, 0.0) and live.counters["velocities_clamped"] == 0
+
+
+def test_the_index_reaches_an_object_moving_along_y_to_its_prediction():
+    # A person walking 10 m/s along y: 0.4 s after the index was built its prediction is 4 m on, beyond the
+    # 2 m gate from where the index has it; the query must widen by its speed (or rebuild) to find it.
+    live = LiveMap()
+    for k in range(3):
+        live.apply(obs(0.1 * k, [[0.0, 1.0 * k, 1.0]]))
+    (state,) = live.objects()
+    assert state.velocity_mps == pytest.approx((0.0, 10.0, 0.0))
+    assert live.match(obs(0.2, [[0.0, 2.0, 1.0]])).object_ids == [1]  # builds the index at t = 0.2
+    probe = obs(0.6, [[0.0, 6.0, 1.0]])
+    assert live.match(probe).object_ids == live.match(probe, use_index=False).object_ids == [1]
