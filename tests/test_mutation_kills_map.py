@@ -240,3 +240,17 @@ def test_the_index_reaches_an_object_moving_along_y_to_its_prediction():
     assert live.match(obs(0.2, [[0.0, 2.0, 1.0]])).object_ids == [1]  # builds the index at t = 0.2
     probe = obs(0.6, [[0.0, 6.0, 1.0]])
     assert live.match(probe).object_ids == live.match(probe, use_index=False).object_ids == [1]
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2], ids=["x", "y", "z"])
+def test_the_index_measures_drift_from_where_it_indexed_an_object_on_the_negative_side(axis):
+    """Indexed at -2 m on one axis (at t = 0.01), an object walks 1.9 m steps through 0: its drift from the
+    indexed position is 1.9, then 3.8 m, and the fourth detection, 5.7 m from it, lies within the 2 m gate
+    plus that drift (5.8). A drift taken from the positions' sum instead (|-0.1 - 2|, |1.8 - 2|: at most
+    2.1 m) would miss it, and make it a second object."""
+    for use_index in (True, False):
+        live = LiveMap()
+        for k in range(4):
+            position = [0.0, 0.0, 1.0]
+            position[axis] = -2.0 + 1.9 * k
+            assert [s.id for s in live.apply(obs(0.01 * k, [position]), use_index=use_index).changed] == [1], k
