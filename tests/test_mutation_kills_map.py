@@ -254,3 +254,13 @@ def test_the_index_measures_drift_from_where_it_indexed_an_object_on_the_negativ
             position = [0.0, 0.0, 1.0]
             position[axis] = -2.0 + 1.9 * k
             assert [s.id for s in live.apply(obs(0.01 * k, [position]), use_index=use_index).changed] == [1], k
+
+
+def test_an_unknown_feature_kind_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"feature kind must be one of \('none', 'latent', 'orb'\), got 'sift'"):
+        LiveMap(feature_kind="sift")
+
+
+def test_candidates_of_an_empty_map_have_the_shapes_of_a_full_answer():
+    slots, predicted, sq_dist = LiveMap().store.candidates(np.zeros((3, 3)), 0.0, 2.0)
+    assert (slots.shape, slots.dtype, predicted.shape, sq_dist.shape) == ((0,), np.int64, (0, 3), (3, 0))
