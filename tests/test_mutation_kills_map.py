@@ -165,7 +165,9 @@ def test_a_stored_latent_is_float32_as_the_bank_holds_it():
     (s,) = live.apply(obs(0.0, [[0.0, 0.0, 1.0]], features=np.array([[0.1, 0.2]], np.float64))).changed
     assert s.new_feature.dtype == np.float32
     assert s.new_feature.tolist() == np.array([0.1, 0.2], np.float32).tolist()
-    assert live.store.latents(live.store.slot_of[s.id]).tolist() == [s.new_feature.tolist()]
+    stored = live.store.latents(live.store.slot_of[s.id])
+    assert stored.dtype == np.float32 and stored.tolist() == [s.new_feature.tolist()]
+    assert [f.dtype for f in live.snapshot().features[s.id]] == [np.float32]  # the bank is float32 from the start
 
 
 # ------------------------------------------------------------------ combination: class, trust, cells
