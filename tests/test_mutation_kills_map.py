@@ -47,11 +47,15 @@ def test_unique_by_footprint_takes_unsigned_and_list_inputs_at_their_values():
 
 
 def test_unique_by_footprint_compares_float32_positions_in_float64():
-    # 1.79999998 m apart in float64, under the car's 1.8 m width: one car. The float32 norm of the same
-    # difference rounds to 1.8 exactly, which is not closer than 1.8.
-    positions = np.array([[0.0, 0.0, 0.0], [0.9717305302619934, 1.5151698589324951, 0.0]], np.float32)
-    assert np.linalg.norm(positions[1] - positions[0]) == np.float32(1.8)  # the float32 arithmetic
-    assert unique_by_footprint(positions, np.full(2, CAR), np.array([2.0, 1.0]), 1.0).tolist() == [True, False]
+    # Two cars 1.80000003 m apart in float64: not closer than the car's 1.8 m width, both kept. The float32
+    # norm of the same difference rounds to 1.79999995, which is. (A truck far off widens the k-d tree's
+    # search to its 2.4 m width, so that the pair reaches the exact test.)
+    positions = np.array([[0.0, 0.0, 0.0], [1.729650855064392, 0.49830514192581177, 0.0], [100.0, 0.0, 0.0]],
+                         np.float32)
+    assert float(np.linalg.norm(positions[1] - positions[0])) < 1.8  # the float32 arithmetic
+    assert float(np.linalg.norm(positions[1].astype(np.float64))) == pytest.approx(1.8000000263596347, abs=1e-15)
+    classes = np.array([CAR, CAR, CLASS_INDEX["truck"]])
+    assert unique_by_footprint(positions, classes, np.array([2.0, 1.0, 1.0]), 1.0).tolist() == [True, True, True]
 
 
 def test_reported_view_keeps_an_object_at_the_coast_limit_plus_its_tolerance():
