@@ -33,3 +33,19 @@ def test_pending_lists_only_the_untried_mutants_of_one_module(tmp_path, capsys):
     assert capsys.readouterr().out == "livemap.x.f__mutmut_2\nlivemap.x.g__mutmut_1\n"
     assert main(["--mutants-dir", str(tmp_path / "mutants"), "--pending", "livemap/y.py"]) == 2
     assert "no mutants of livemap/y.py under" in capsys.readouterr().err
+
+
+def test_sample_draws_a_seeded_random_subset_that_a_larger_size_extends(tmp_path, capsys):
+    import random
+
+    meta = tmp_path / "mutants" / "livemap" / "x.py.meta"
+    meta.parent.mkdir(parents=True)
+    names = [f"livemap.x.f__mutmut_{k}" for k in range(1, 21)]
+    meta.write_text(json.dumps({"exit_code_by_key": {n: (1 if k % 2 else None) for k, n in enumerate(names)}}))
+    expected = sorted(names)
+    random.Random(7).shuffle(expected)  # the draw: a seeded shuffle of the names in sorted order
+    args = ["--mutants-dir", str(tmp_path / "mutants"), "--pending", "livemap/x.py", "--seed", "7", "--sample"]
+    assert main(args + ["5"]) == 0
+    assert capsys.readouterr().out.split() == expected[:5]  # tried or not
+    assert main(args + ["8"]) == 0
+    assert capsys.readouterr().out.split() == expected[:8]

@@ -4,13 +4,16 @@
 surviving mutant's name (``mutmut show NAME`` gives its diff). It reads mutmut's ``.meta`` files, so it also
 works while a run is going on (mutants not yet tried count as ``pending``). ``--pending MODULE`` prints the names
 of that module's mutants without a result, one a line: ``mutmut run NAME...`` tries exactly those, so a run of one
-module at a time can be stopped and resumed (docs/mutation-testing.md).
+module at a time can be stopped and resumed (docs/mutation-testing.md). ``--sample N --pending MODULE`` prints
+instead a seeded random sample of N of the module's mutants (whatever their result): run alone, their table row
+is the sample's score.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import random
 import sys
 import time
 from collections import Counter
@@ -41,12 +44,23 @@ def pending(meta_path: Path) -> list[str]:
     return sorted(name for name, code in _read_meta(meta_path)["exit_code_by_key"].items() if code is None)
 
 
+def sample(meta_path: Path, size: int, seed: int) -> list[str]:
+    """``size`` of one module's mutants drawn at random (the first of a seeded shuffle of all, by name): a
+    larger size with the same seed extends the sample."""
+    names = sorted(_read_meta(meta_path)["exit_code_by_key"])
+    random.Random(seed).shuffle(names)
+    return names[:size]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mutants-dir", type=Path, default=Path("mutants"))
     parser.add_argument("--survivors", action="store_true", help="list the surviving mutants' names")
     parser.add_argument("--pending", metavar="MODULE", help="print the names of MODULE's (livemap/map.py) mutants "
                         "that have no result yet, one a line")
+    parser.add_argument("--sample", type=int, metavar="N", help="with --pending: N of the module's mutants drawn "
+                        "at random (seeded), whatever their result, instead")
+    parser.add_argument("--seed", type=int, default=25, help="the sample's seed (default 25)")
     args = parser.parse_args(argv)
     if args.pending is not None:
         meta = args.mutants_dir / f"{args.pending}.meta"
@@ -54,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"no mutants of {args.pending} under {args.mutants_dir}/ (is it in [tool.mutmut] only_mutate, and "
                   "has `mutmut run` generated them?)", file=sys.stderr)
             return 2
-        print("\n".join(pending(meta)))
+        print("\n".join(pending(meta) if args.sample is None else sample(meta, args.sample, args.seed)))
         return 0
     metas = sorted(args.mutants_dir.glob("**/*.py.meta"))
     if not metas:
