@@ -190,7 +190,8 @@ def _second_view(live_config, cls, first, second):
     live.apply(obs(0.0, [first], classes=[cls], vehicle="a"))
     live.apply(obs(0.0, [second], classes=[cls], vehicle="b"), [1], proposals_version=live.version)
     assert len(live) == 1 and live.counters["proposals_accepted"] == 1
-    return live.counters["views_agreeing"], live.counters["views_disagreeing"], live.trust["b"]
+    return (live.counters["views_agreeing"], live.counters["views_disputed"], live.counters["views_disagreeing"],
+            live.trust.get("b", 1.0))
 
 
 @pytest.mark.parametrize("cls, second, agreed", [
@@ -202,8 +203,9 @@ def _second_view(live_config, cls, first, second):
 ], ids=["at-the-limit", "negative-y", "z", "truck-inside", "truck-outside"])
 def test_a_view_agrees_within_trust_agree_m_times_the_class_scale(cls, second, agreed):
     counts = _second_view(MapConfig(trust_agree_m=1.0), cls, [0.0, 0.0, 1.0], second)
-    # trust_rate 0.05: one agreeing view keeps b's trust at 1, one disagreeing takes it to 0.95
-    assert counts == ((1, 0, 1.0) if agreed else (0, 1, 0.95))
+    # two vehicles: a view that agrees keeps b's trust at 1; one that does not is a 1-1 dispute (no third vehicle to
+    # say who is right), which moves neither trust (livemap/trust.py)
+    assert counts == ((1, 0, 0, 1.0) if agreed else (0, 1, 0, 1.0))
 
 
 def test_an_object_that_moves_to_another_cell_leaves_its_old_one():
