@@ -30,7 +30,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, WeightedRandomSampler
+from torch.utils.data import DataLoader, RandomSampler, WeightedRandomSampler
 from tqdm import tqdm
 
 from livemap.classes import CLASS_INDEX, COCO_IDS
@@ -199,8 +199,66 @@ def _bn_l1_penalty():
     return bn_l1_penalty
 
 
-def _epoch_seed(seed: int, epoch: int) -> int:
-    return int(np.random.SeedSequence((seed, epoch)).generate_state(1)[0])
+def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
+    """The seed of an epoch's draws; ``stream`` 1: the unlabelled distillation images' (their own draws, so
+    adding them leaves the labelled batches as they were)."""
+    key = (seed, epoch) if stream == 0 else (seed, epoch, stream)
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
+
+
+def freeze_layers(model: YoloV3Tiny, count: int) -> list[str]:
+    """Stop training darknet layers ``0 .. count - 1`` (``model.layers``): no gradients for their weights
+    and biases, and (``set_train_mode``) their batch norms keep their statistics. Returns the frozen
+    parameters' names."""
+    if not 0 <= count <= len(model.layers):
+        raise ValueError(f"freeze must be in 0..{len(model.layers)} (the model's layers), got {count}")
+    frozen = []
+    for index in range(count):
+        for name, param in model.layers[index].named_parameters():
+            param.requires_grad_(False)
+            frozen.append(f"layers.{index}.{name}")
+    return frozen
+
+
+def set_train_mode(model: YoloV3Tiny, frozen_layers: int) -> None:
+    """Training mode, except the frozen layers, whose batch norms normalise with (and keep) their running
+    statistics, so a frozen layer computes exactly what it did."""
+    model.train()
+    for index in range(frozen_layers):
+        model.layers[index].eval()
+
+
+def step_loss(model: YoloV3Tiny, criterion: YoloLoss, images: torch.Tensor, targets: torch.Tensor, *,
+              teacher: YoloV3Tiny | None = None, distill_weight: float = 1.0,
+              unlabelled: torch.Tensor | None = None, penalty=None,
+              sparsity_l1: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One step's loss and its logged terms: the label loss on the labelled ``images``; with a ``teacher``,
+    ``distill_weight`` times the distillation loss on them and, on the ``unlabelled`` images (which have no
+    labels and add no label loss), ``distill_weight`` times their own distillation loss (``kd_unlabelled``,
+    per image as the other terms are); the L1 penalty times ``sparsity_l1``."""
+    heads = model(images)
+    loss, parts = criterion(heads, targets)
+    if teacher is not None:
+        from models.distill import distillation_loss
+
+        with torch.no_grad():
+            teacher_heads = teacher(images)
+        kd, kd_parts = distillation_loss(heads, teacher_heads, model.anchors, model.num_classes)
+        loss = loss + distill_weight * kd
+        parts.update(kd_parts)
+        if unlabelled is not None:
+            with torch.no_grad():
+                teacher_heads = teacher(unlabelled)
+            kd_u, _ = distillation_loss(model(unlabelled), teacher_heads, model.anchors, model.num_classes)
+            loss = loss + distill_weight * kd_u
+            parts["kd_unlabelled"] = kd_u.detach()
+    elif unlabelled is not None:
+        raise ValueError("unlabelled images are for distillation: they need a teacher")
+    if penalty is not None:
+        l1 = penalty(model)
+        loss = loss + sparsity_l1 * l1
+        parts["l1"] = l1.detach()
+    return loss, parts
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -215,7 +273,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           canvas_size: int | Sequence[int] | None = None, channels_last: bool = False,
           cache_images: bool = False, repeat_threshold: float | None = None,
           distill_from: Path | str | None = None, distill_weight: float = 1.0,
-          checkpoint_steps: int = 0, also_eval: Path | str | None = None) -> dict[str, Any]:
+          checkpoint_steps: int = 0, also_eval: Path | str | None = None,
+          distill_images: Path | str | None = None, distill_batch: int = 8, freeze: int = 0) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -238,6 +297,11 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     has them (the steps before it are drawn without loading their images), so an hour-long CPU epoch cut
     short by a build session's end loses minutes, not the epoch. Needs ``workers`` 0 to continue mid-epoch
     (loader processes would load the skipped images); with workers the epoch starts again.
+    ``distill_images``: a data.yaml whose train split's images (unlabelled; any labels are ignored) are
+    mixed into every step, ``distill_batch`` of them drawn with replacement (seeded per epoch, augmented as
+    the training images are), with the distillation loss only (``step_loss``): real photos that keep the
+    student near the COCO teacher on real images, not only on the renders. Needs ``distill_from``.
+    ``freeze``: train only darknet layers from this index on (``freeze_layers``; 0: all).
     ``also_eval``: another data.yaml whose val split is also measured after every epoch and recorded
     (``also_map50``, ``also_map50_95``), never used to choose an epoch: the real-image set
     (``models.real_eval``) while training on the synthetic city.
@@ -253,6 +317,10 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0 or not distill_weight > 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0, distill_weight > 0; got "
                          f"{epochs}, {batch_size}, {lr}, {sparsity_l1}, {distill_weight}")
+    if distill_images is not None and distill_from is None:
+        raise ValueError("distill_images needs distill_from: unlabelled images are learnt from the teacher only")
+    if distill_batch < 1:
+        raise ValueError(f"distill_batch must be >= 1, got {distill_batch}")
     penalty = _bn_l1_penalty() if sparsity_l1 > 0 else None
     out = Path(out_dir)
     if not resume and (out / LAST).exists():
@@ -265,6 +333,12 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     train_set = YoloDataset(config, "train", size_wh, augment or Augment(), seed, canvas_size=canvas_wh,
                             cache_images=cache_images)
     YoloDataset(config, "val", infer_wh)  # check the val labels now, not after the first epoch
+    unlabelled_set = None
+    if distill_images is not None:
+        unlabelled_set = YoloDataset(load_data_yaml(distill_images), "train", size_wh, augment or Augment(), seed,
+                                     canvas_size=canvas_wh, cache_images=cache_images)
+        if not len(unlabelled_set):
+            raise ValueError(f"{distill_images}: its train split has no images")
     sample_weights = None
     if repeat_threshold is not None:
         sample_weights = torch.as_tensor(repeat_factors(train_set.samples, config.num_classes, repeat_threshold))
@@ -293,13 +367,15 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         (out / METRICS).write_text("", encoding="utf-8")
     memory_format = torch.channels_last if channels_last else torch.contiguous_format
     model.to(dev, memory_format=memory_format).train()
+    if freeze:
+        log.info("layers 0..%d frozen (%d parameter tensors)", freeze - 1, len(freeze_layers(model, freeze)))
     opt = make_optimizer(model, optimizer, lr, weight_decay)
     if resume:
         opt.load_state_dict(checkpoint["optimizer"])
     criterion = YoloLoss(model.anchors, model.strides, model.num_classes)
     teacher = None
     if distill_from is not None:
-        from models.distill import check_teacher, distillation_loss
+        from models.distill import check_teacher
 
         teacher, teacher_ckpt = load_checkpoint(distill_from)
         check_teacher(teacher, model, teacher_ckpt["names"], config.names, str(distill_from))
@@ -323,6 +399,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "channels_last": channels_last, "cache_images": cache_images, "repeat_threshold": repeat_threshold,
                 "distill_from": None if distill_from is None else str(distill_from),
                 "distill_weight": distill_weight if distill_from is not None else None,
+                "distill_images": None if distill_images is None else str(distill_images),
+                "distill_batch": distill_batch if distill_images is not None else None, "freeze": freeze,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d%s", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs,
@@ -332,6 +410,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     for epoch in range(start_epoch, epochs):
         epoch_start = time.perf_counter()
         train_set.set_epoch(epoch)
+        set_train_mode(model, freeze)  # evaluation left it in eval mode
         order = torch.Generator().manual_seed(_epoch_seed(seed, epoch))
         # as many draws as images per epoch either way, so the schedule's steps do not change; the plain
         # shuffle stays the DataLoader's own, whose draws from ``order`` earlier models were trained with
@@ -345,28 +424,33 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         if skip and partial is not None:
             sums, images_seen, earlier_s = dict(partial["sums"]), partial["images_seen"], partial["train_s"]
         resumed_images = images_seen
+        unlabelled_batches: Any = iter(())
+        if unlabelled_set is not None:
+            unlabelled_set.set_epoch(epoch)
+            draws = torch.Generator().manual_seed(_epoch_seed(seed, epoch, stream=1))
+            unlabelled_batches = iter(DataLoader(
+                unlabelled_set, batch_size=distill_batch, collate_fn=collate, num_workers=workers,
+                sampler=RandomSampler(unlabelled_set, replacement=True, num_samples=steps_per_epoch * distill_batch,
+                                      generator=draws)))
+            unlabelled_set.skip_loading = skip > 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", unit="batch", disable=not progress)
         train_set.skip_loading = skip > 0  # the same draws from the sampler and generator, no images loaded
         for i, (images, targets, _) in enumerate(bar):
+            unlabelled = next(unlabelled_batches)[0] if unlabelled_set is not None else None
             if i < skip:
                 train_set.skip_loading = i + 1 < skip
+                if unlabelled_set is not None:
+                    unlabelled_set.skip_loading = i + 1 < skip
                 continue
             step = epoch * steps_per_epoch + i
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, total_steps, warmup_steps, lr)
             images = images.to(dev, non_blocking=True, memory_format=memory_format)
-            heads = model(images)
-            loss, parts = criterion(heads, targets.to(dev))
-            if teacher is not None:
-                with torch.no_grad():
-                    teacher_heads = teacher(images)
-                kd, kd_parts = distillation_loss(heads, teacher_heads, model.anchors, model.num_classes)
-                loss = loss + distill_weight * kd
-                parts.update(kd_parts)
-            if penalty is not None:
-                l1 = penalty(model)
-                loss = loss + sparsity_l1 * l1
-                parts["l1"] = l1.detach()
+            if unlabelled is not None:
+                unlabelled = unlabelled.to(dev, non_blocking=True, memory_format=memory_format)
+            loss, parts = step_loss(model, criterion, images, targets.to(dev), teacher=teacher,
+                                    distill_weight=distill_weight, unlabelled=unlabelled, penalty=penalty,
+                                    sparsity_l1=sparsity_l1)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP_NORM)
@@ -388,6 +472,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                                                                 settings=settings, step_in_epoch=i + 1, partial=at),
                                              "optimizer": opt.state_dict()})
         train_set.skip_loading = False
+        if unlabelled_set is not None:
+            unlabelled_set.skip_loading = False
         train_s = earlier_s + time.perf_counter() - epoch_start
 
         val = evaluate(model, config, "val", infer_wh)
@@ -494,6 +580,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--distill", type=Path, default=None, metavar="TEACHER.pt",
                         help="also learn this checkpoint's head maps (knowledge distillation, models.distill)")
     parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    parser.add_argument("--distill-images", type=Path, default=None, metavar="DATA.yaml",
+                        help="unlabelled images (this data.yaml's train split; python -m models.real_eval "
+                             "fetch-distill) mixed into every step with the distillation loss only (needs --distill)")
+    parser.add_argument("--distill-batch", type=int, default=8, metavar="N",
+                        help="unlabelled images per step with --distill-images (default 8)")
+    parser.add_argument("--freeze", type=int, default=0, metavar="N",
+                        help="do not train darknet layers 0..N-1 (weights, biases and batch-norm statistics)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--checkpoint-steps", type=int, default=0, metavar="N",
                         help="also write last.pt every N steps within an epoch; --resume continues from there")
@@ -506,6 +599,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--distill {args.distill}: file does not exist")
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
+    if args.distill_images is not None:
+        if args.distill is None:
+            parser.error("--distill-images needs --distill (unlabelled images are learnt from the teacher only)")
+        if not args.distill_images.is_file():
+            parser.error(f"--distill-images {args.distill_images}: file does not exist")
+    if args.distill_batch < 1:
+        parser.error(f"--distill-batch {args.distill_batch} must be at least 1")
+    if args.freeze < 0:
+        parser.error(f"--freeze {args.freeze} must be >= 0")
     set_threads(parser, args.threads)
     if args.also_eval is not None and not args.also_eval.is_file():
         parser.error(f"--also-eval {args.also_eval}: file does not exist")
@@ -517,7 +619,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     workers=args.workers, canvas_size=args.canvas, channels_last=args.channels_last,
                     cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                     progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
-                    checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval)
+                    checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
+                    distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -97,3 +97,93 @@ def test_the_command_refuses_a_missing_teacher(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train_main(["--data", "d.yaml", "--out", str(tmp_path), "--distill", str(tmp_path / "none.pt")])
     assert f"--distill {tmp_path / 'none.pt'}: file does not exist" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- unlabelled images
+
+
+def test_unlabelled_images_add_their_distillation_loss_and_no_label_loss():
+    from models.loss import YoloLoss
+    from models.train_detector import step_loss
+
+    torch.manual_seed(0)
+    teacher, student = YoloV3Tiny(2, SMALL_WIDTHS).eval(), YoloV3Tiny(2, SMALL_WIDTHS).eval()
+    criterion = YoloLoss(student.anchors, student.strides, 2)
+    images, unlabelled = torch.rand(2, 3, IMGSZ, IMGSZ), torch.rand(3, 3, IMGSZ, IMGSZ)
+    targets = torch.tensor([[0, 1, 20.0, 30.0, 16.0, 24.0], [1, 0, 40.0, 40.0, 20.0, 20.0]])
+    with torch.no_grad():
+        label, label_parts = criterion(student(images), targets)
+        kd, _ = distillation_loss(student(images), teacher(images), student.anchors, 2)
+        kd_u, _ = distillation_loss(student(unlabelled), teacher(unlabelled), student.anchors, 2)
+        total, parts = step_loss(student, criterion, images, targets, teacher=teacher, distill_weight=3.0,
+                                 unlabelled=unlabelled)
+        other, other_parts = step_loss(student, criterion, images, targets, teacher=teacher, distill_weight=3.0,
+                                       unlabelled=torch.rand(3, 3, IMGSZ, IMGSZ))
+    assert float(total) == pytest.approx(float(label) + 3.0 * (float(kd) + float(kd_u)), rel=1e-5)
+    assert float(parts["kd_unlabelled"]) == pytest.approx(float(kd_u), rel=1e-6)
+    for term in ("xy", "wh", "obj", "cls"):  # other unlabelled images: the same label terms to the bit
+        assert float(parts[term]) == float(label_parts[term]) == float(other_parts[term])
+    assert float(other_parts["kd_unlabelled"]) != float(parts["kd_unlabelled"])
+    with pytest.raises(ValueError, match="need a teacher"):
+        step_loss(student, criterion, images, targets, unlabelled=unlabelled)
+
+
+def test_a_student_equal_to_its_teacher_learns_nothing_from_unlabelled_images():
+    from models.loss import YoloLoss
+    from models.train_detector import step_loss
+
+    torch.manual_seed(1)
+    teacher = YoloV3Tiny(2, SMALL_WIDTHS).eval()
+    student = YoloV3Tiny(2, SMALL_WIDTHS).eval()
+    student.load_state_dict(teacher.state_dict())
+    criterion = YoloLoss(student.anchors, student.strides, 2)
+    _, parts = step_loss(student, criterion, torch.rand(1, 3, IMGSZ, IMGSZ), torch.zeros((0, 6)), teacher=teacher,
+                         unlabelled=torch.rand(4, 3, IMGSZ, IMGSZ))
+    assert float(parts["kd_unlabelled"]) == pytest.approx(0.0, abs=1e-4)
+
+
+def test_a_run_with_unlabelled_images_records_them_and_resumes_within_an_epoch_to_the_same_weights(tmp_path):
+    data = write_dataset(tmp_path / "ds")
+    unlabelled = write_dataset(tmp_path / "unl", n_train=5, n_val=1, seed=3)
+    for label in (tmp_path / "unl" / "labels" / "train").iterdir():
+        label.unlink()  # unlabelled: background images to the dataset, learnt from the teacher only
+    train(data, tmp_path / "teacher", 1, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False)
+    teacher = tmp_path / "teacher" / "last.pt"
+    kwargs = dict(init_weights=teacher, distill_from=teacher, distill_images=unlabelled, distill_batch=3,
+                  progress=False, seed=5)
+    train(data, tmp_path / "whole", 1, 4, IMGSZ, **kwargs)
+    record = json.loads((tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()[0])
+    assert record["kd_unlabelled"] > 0
+    _, whole = load_checkpoint(tmp_path / "whole" / "last.pt")
+    assert whole["settings"]["distill_images"] == str(unlabelled) and whole["settings"]["distill_batch"] == 3
+
+    # cut after step 1 of 2 (checkpoint_steps 1), resumed: the unlabelled draws continue as they were
+    from models import train_detector
+
+    real_save, saves = train_detector.save_checkpoint, []
+
+    def save_then_stop(path, checkpoint):
+        real_save(path, checkpoint)
+        saves.append(checkpoint.get("step_in_epoch"))
+        if checkpoint.get("step_in_epoch") == 1:
+            raise KeyboardInterrupt
+
+    train_detector.save_checkpoint = save_then_stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(data, tmp_path / "cut", 1, 4, IMGSZ, checkpoint_steps=1, **kwargs)
+    finally:
+        train_detector.save_checkpoint = real_save
+    train(data, tmp_path / "cut", 1, 4, IMGSZ, resume=True, checkpoint_steps=1, **kwargs)
+    _, cut = load_checkpoint(tmp_path / "cut" / "last.pt")
+    for key, value in whole["model"].items():
+        torch.testing.assert_close(cut["model"][key], value, rtol=0, atol=0, msg=key)
+
+
+def test_unlabelled_images_without_a_teacher_are_refused(tmp_path, capsys):
+    data = write_dataset(tmp_path / "ds")
+    with pytest.raises(ValueError, match="needs distill_from"):
+        train(data, tmp_path / "run", 1, 4, IMGSZ, widths=SMALL_WIDTHS, distill_images=data, progress=False)
+    with pytest.raises(SystemExit):
+        train_main(["--data", str(data), "--out", str(tmp_path / "run"), "--distill-images", str(data)])
+    assert "--distill-images needs --distill" in capsys.readouterr().err

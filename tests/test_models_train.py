@@ -480,3 +480,22 @@ def test_a_run_cut_within_an_epoch_resumes_at_its_step_to_the_same_weights(tmp_p
     cut_metrics = [json.loads(ln) for ln in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert [m["loss"] for m in cut_metrics] == pytest.approx([m["loss"] for m in whole_metrics], rel=1e-6)
     assert whole["best_epoch"] is not None
+
+
+def test_frozen_layers_stay_bit_identical_after_a_step_and_the_rest_learns(data_yaml, tmp_path):
+    train(data_yaml, tmp_path / "init", 1, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False)
+    init = tmp_path / "init" / "last.pt"
+    train(data_yaml, tmp_path / "frozen", 1, 8, IMGSZ, lr=1e-2, init_weights=init, freeze=3, sparsity_l1=1e-3,
+          progress=False)
+    _, before = load_checkpoint(init)
+    _, after = load_checkpoint(tmp_path / "frozen" / "last.pt")
+    # layers 0 (conv), 1 (max-pool) and 2 (conv): weights, batch-norm scales, shifts and running statistics
+    frozen = [k for k in before["model"] if k.split(".")[1] in ("0", "1", "2")]
+    assert {k.split(".")[1] for k in frozen} == {"0", "2"} and any("running_mean" in k for k in frozen)
+    for key in frozen:
+        assert torch.equal(after["model"][key], before["model"][key]), key
+    assert not torch.equal(after["model"]["layers.4.conv.weight"], before["model"]["layers.4.conv.weight"])
+    assert not torch.equal(after["model"]["layers.4.bn.running_mean"], before["model"]["layers.4.bn.running_mean"])
+    assert after["settings"]["freeze"] == 3
+    with pytest.raises(ValueError, match="freeze must be in 0..24"):
+        train(data_yaml, tmp_path / "too-many", 1, 4, IMGSZ, init_weights=init, freeze=25, progress=False)
