@@ -101,7 +101,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          final_epochs: int | None = None, progress: bool = True, channels_last: bool = False,
          cache_images: bool = False, repeat_threshold: float | None = None,
          distill_from: Path | None = None, distill_weight: float = 1.0,
-         checkpoint_steps: int = 0, also_eval: Path | None = None) -> dict[str, Any]:
+         checkpoint_steps: int = 0, also_eval: Path | None = None, distill_images: Path | None = None,
+         distill_batch: int = 8, freeze: int = 0) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -109,7 +110,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
                            cache_images=cache_images, repeat_threshold=repeat_threshold,
                            distill_from=distill_from, distill_weight=distill_weight,
-                           checkpoint_steps=checkpoint_steps, also_eval=also_eval)  # every fine-tune alike
+                           checkpoint_steps=checkpoint_steps, also_eval=also_eval, distill_images=distill_images,
+                           distill_batch=distill_batch, freeze=freeze)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -230,6 +232,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--distill", type=Path, default=None, metavar="TEACHER.pt",
                         help="fine-tune with knowledge distillation from this checkpoint (models.distill)")
     parser.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    parser.add_argument("--distill-images", type=Path, default=None, metavar="DATA.yaml",
+                        help="unlabelled images mixed into every fine-tuning step, distillation loss only "
+                             "(train_detector --distill-images; needs --distill)")
+    parser.add_argument("--distill-batch", type=int, default=8, metavar="N", help="unlabelled images per step")
+    parser.add_argument("--freeze", type=int, default=0, metavar="N",
+                        help="fine-tunes do not train darknet layers 0..N-1 (train_detector --freeze)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--also-eval", type=Path, default=None, metavar="DATA.yaml",
                         help="also measure this data.yaml's val split at every stage and epoch (the real images)")
@@ -245,8 +253,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(parser, args.threads)
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
+    if args.distill_images is not None and args.distill is None:
+        parser.error("--distill-images needs --distill (unlabelled images are learnt from the teacher only)")
     for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test),
-                       ("--distill", args.distill), ("--also-eval", args.also_eval)):
+                       ("--distill", args.distill), ("--also-eval", args.also_eval),
+                       ("--distill-images", args.distill_images)):
         if path is not None and not path.is_file():
             parser.error(f"{flag} {path}: file does not exist")
     report = slim(args.data, args.base, args.out, test=args.test, target_fraction=args.target_fraction,
@@ -256,7 +267,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   final_epochs=args.final_epochs, progress=not args.no_progress, channels_last=args.channels_last,
                   cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                   distill_from=args.distill, distill_weight=args.distill_weight,
-                  checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval)
+                  checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
+                  distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -104,7 +104,8 @@ def test_width_rules_shape_only_the_last_round(tmp_path):
 
 @pytest.mark.parametrize("flags,named", [(["--min-fraction", "1.5"], "--min-fraction"),
                                          (["--channel-multiple", "0"], "--channel-multiple"),
-                                         (["--repeat-threshold", "0"], "--repeat-threshold")])
+                                         (["--repeat-threshold", "0"], "--repeat-threshold"),
+                                         (["--distill-images", "d.yaml"], "--distill-images needs --distill")])
 def test_cli_refuses_bad_values(tmp_path, capsys, flags, named):
     from models.slim import main
     with pytest.raises(SystemExit) as exc:
@@ -122,12 +123,16 @@ def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(t
     assert main(["--data", str(data), "--base", str(teacher), "--out", str(tmp_path / "slim"), "--target-fraction",
                  "0.25", "--rounds", "2", "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--distill",
                  str(teacher), "--distill-weight", "0.5", "--threads", "1", "--checkpoint-steps", "1",
-                 "--also-eval", str(data), "--no-progress"]) == 0
+                 "--also-eval", str(data), "--distill-images", str(data), "--distill-batch", "2", "--freeze", "3",
+                 "--no-progress"]) == 0
     rows = json.loads((tmp_path / "slim" / "slimming.json").read_text())["rows"]
     assert [r["also_map50"] for r in rows] == [r["val_map50"] for r in rows]  # the same split, measured twice
     for r in (1, 2):
         _, ckpt = load_checkpoint(tmp_path / "slim" / f"round{r}" / "last.pt")
         assert ckpt["settings"]["distill_from"] == str(teacher) and ckpt["settings"]["distill_weight"] == 0.5
+        assert ckpt["settings"]["distill_images"] == str(data) and ckpt["settings"]["freeze"] == 3
+        pruned = load_checkpoint(tmp_path / "slim" / f"round{r}" / "pruned.pt")[1]["model"]
+        assert torch.equal(ckpt["model"]["layers.0.conv.weight"], pruned["layers.0.conv.weight"])  # frozen
         record = json.loads((tmp_path / "slim" / f"round{r}" / "metrics.jsonl").read_text().splitlines()[-1])
-        assert record["kd_obj"] > 0 and ("l1" in record) == (r == 1)  # the penalty in every round but the last
+        assert record["kd_obj"] > 0 and record["kd_unlabelled"] > 0 and ("l1" in record) == (r == 1)  # the penalty in every round but the last
         assert record["also_map50"] == record["val_map50"]
