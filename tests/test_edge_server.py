@@ -33,7 +33,7 @@ from livemap.pipeline import DataPlane, Intermediate
 from livemap.trace import Frame, ObjectTruth, TraceWriter
 from tools.processes import EDGE, Daemon, LoopbackPorts, Supervisor, wait_until
 
-WAIT_S = 15.0  # the longest any single wait may take before the test fails
+WAIT_S = 60.0  # the longest any single wait may take before the test fails (the edge took 20 s to start at load 30)
 MAX_MESSAGE_BYTES = 256 * 1024
 INTR = Intrinsics.from_horizontal_fov(64, 48, 60.0)
 BOX = [20.0, 15.0, 40.0, 30.0]
