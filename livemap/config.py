@@ -52,13 +52,18 @@ class DepthNoiseConfig(StrictModel):
 
 # the classes SUMO's background traffic is drawn from (tools.citygen.mobility.VEHICLE_TYPES; a test keeps the two
 # alike: the config cannot import the generator, which needs SUMO and OpenGL)
+# the staged scenes (tools.citygen.staged.STAGED_SCENARIOS; a test keeps the two alike)
+STAGED_SCENARIOS = ("crossing", "reentry", "disagreement")
 BackgroundClass = Literal["car", "bus", "truck", "motorcycle", "bicycle"]
 
 
 class GeneratorConfig(StrictModel):
     """``livemap trace generate``: every CLI flag has a key here."""
 
-    scenario: Literal["intersection", "highway", "grid"] = "intersection"
+    # The staged scenes (tools.citygen.staged: crossing, reentry, disagreement) script their own actors and
+    # parked cameras on the intersection's roads: vehicles, background_vehicles, pedestrians and warmup_s do
+    # not apply to them.
+    scenario: Literal["intersection", "highway", "grid", "crossing", "reentry", "disagreement"] = "intersection"
     vehicles: int = Field(4, ge=1, le=64, description="connected vehicles with cameras")
     background_vehicles: int = Field(30, ge=0, le=2000)
     pedestrians: int = Field(40, ge=0, le=2000)
@@ -78,6 +83,8 @@ class GeneratorConfig(StrictModel):
     def _routes_need_net(self) -> "GeneratorConfig":
         if self.sumo_routes is not None and self.sumo_net is None:
             raise ValueError("sumo_routes needs sumo_net")
+        if self.sumo_net is not None and self.scenario in STAGED_SCENARIOS:
+            raise ValueError(f"scenario {self.scenario} is a staged scene on the built-in roads: not with sumo_net")
         return self
 
     @model_validator(mode="after")

@@ -366,7 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--config", help="YAML file with generator settings (livemap.config.GeneratorConfig)")
     gen.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a configuration key, e.g. camera.height_m=1.6 (repeatable)")
-    gen.add_argument("--scenario", choices=("intersection", "highway", "grid"))
+    gen.add_argument("--scenario", choices=("intersection", "highway", "grid", "crossing", "reentry", "disagreement"),
+                     help="crossing, reentry, disagreement: staged scenes where appearance must decide "
+                          "(tools.citygen.staged; two parked cameras, their own actors)")
     gen.add_argument("--vehicles", type=_positive_int, help="connected vehicles with cameras")
     gen.add_argument("--background-vehicles", type=_positive_int)
     gen.add_argument("--pedestrians", type=_positive_int)

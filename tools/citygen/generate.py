@@ -24,6 +24,7 @@ from livemap.trace import ObjectTruth, TraceWriter
 from tools.citygen.meshes import object_mesh
 from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
+from tools.citygen.staged import NETWORK_OF, STAGED_SCENARIOS, StagedMobility
 from tools.citygen.render import Lighting, Renderer, RenderItem
 
 log = logging.getLogger("tools.citygen")
@@ -78,7 +79,8 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         check_user_network(config.sumo_net, config.sumo_routes)
     with tempfile.TemporaryDirectory(prefix="livemap-sumo-") as work:
         work_dir = Path(work)
-        net_path = config.sumo_net or build_network(config.scenario, work_dir)
+        staged = config.scenario in STAGED_SCENARIOS
+        net_path = config.sumo_net or build_network(NETWORK_OF if staged else config.scenario, work_dir)
         city = build_city(net_path, np.random.default_rng([config.seed, 1]),
                           urban=config.sumo_net is not None or config.scenario != "highway")
         renderer = Renderer(intrinsics)
@@ -101,15 +103,17 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         render_s = 0.0
         frames = 0
         try:
-            with Mobility(net_path, work_dir, step_s, config.seed, config.vehicles, config.background_vehicles,
-                          config.pedestrians, config.sumo_routes, config.traffic_mix) as mobility:
+            mobility = StagedMobility(config.scenario, step_s, config.seed, n_steps * step_s) if staged else \
+                Mobility(net_path, work_dir, step_s, config.seed, config.vehicles, config.background_vehicles,
+                         config.pedestrians, config.sumo_routes, config.traffic_mix)
+            with mobility:
                 ids: dict[str, int] = {}
                 next_id = max(statics, default=0) + 1
                 for vid in mobility.connected_ids:
                     ids[vid] = next_id
                     next_id += 1
                     writer.add_vehicle(vid, intrinsics, object_id=ids[vid])
-                for _ in range(int(round(config.warmup_s / step_s))):
+                for _ in range(0 if staged else int(round(config.warmup_s / step_s))):
                     mobility.step()
                 bar = tqdm(range(n_steps), desc="trace", unit="step", disable=not progress, file=sys.stderr)
                 for step in bar:

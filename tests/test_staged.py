@@ -1,0 +1,104 @@
+"""The staged scenes (tools.citygen.staged): deterministic, and they contain what they claim."""
+
+import math
+from typing import get_args
+
+import numpy as np
+import pytest
+
+from livemap.config import STAGED_SCENARIOS as CONFIG_STAGED, ConfigError, GeneratorConfig, load_config
+from livemap.trace import observable, open_trace
+from tools.citygen.staged import STAGED_SCENARIOS, StagedMobility, staged_actors
+
+STEP_S = 0.1
+
+
+def track(scenario: str, seed: int, seconds: float) -> dict[str, dict[float, tuple]]:
+    """sumo id -> {t_s: MobileObject} over a scene's steps."""
+    mobility = StagedMobility(scenario, STEP_S, seed, seconds)
+    out: dict[str, dict] = {}
+    for step in range(int(round(seconds / STEP_S))):
+        for o in mobility.step():
+            out.setdefault(o.sumo_id, {})[round(step * STEP_S, 3)] = o
+    return out
+
+
+def closest(a: dict, b: dict) -> tuple[float, float]:
+    """(least ground distance, its time) of two tracks over the steps both are present."""
+    return min((math.dist(a[t].center_m[:2], b[t].center_m[:2]), t) for t in a if t in b)
+
+
+def test_config_and_generator_agree_on_the_staged_names():
+    assert CONFIG_STAGED == STAGED_SCENARIOS
+    assert set(STAGED_SCENARIOS) <= set(get_args(GeneratorConfig.model_fields["scenario"].annotation))
+    with pytest.raises(ConfigError, match="staged scene on the built-in roads: not with sumo_net"):
+        load_config(None, GeneratorConfig, [], values={"scenario": "crossing", "sumo_net": "/tmp/x.net.xml"})
+    with pytest.raises(ValueError, match="unknown staged scenario 'moon'"):
+        staged_actors("moon", 0, 1.0)
+
+
+@pytest.mark.parametrize("scenario", STAGED_SCENARIOS)
+def test_scenes_are_deterministic_per_seed(scenario):
+    assert staged_actors(scenario, 4, 8.0) == staged_actors(scenario, 4, 8.0)
+    assert staged_actors(scenario, 4, 8.0) != staged_actors(scenario, 5, 8.0)  # the seed shifts the timing
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_crossing_pedestrians_meet_inside_the_gate(seed):
+    tracks = track("crossing", seed, 8.0)
+    # Pair 1 passes 0.6 m apart (x 42.0 and 42.6, at the same walking speed from mirrored starts) ...
+    d, t = closest(tracks["ped_a"], tracks["ped_b"])
+    assert 0.6 - 1e-9 <= d <= math.hypot(0.6, 2 * 1.3 * STEP_S / 2)  # between steps they close 2.6 m/s
+    a, b = tracks["ped_a"], tracks["ped_b"]
+    t_after = round(t + 1.0, 3)  # ... and goes on: a northwards, b southwards
+    assert a[t_after].center_m[1] > 0.5 and b[t_after].center_m[1] < -0.5
+    # Pair 2 meets 0.5 m apart, stands 0.5 s, and both walk back where they came from.
+    c, e = tracks["ped_c"], tracks["ped_d"]
+    d, t = closest(c, e)
+    assert d == pytest.approx(0.5, abs=1e-6)
+    assert 3.3 + 2.25 / 1.2 - 0.05 <= t <= 3.9 + 2.25 / 1.2 + 0.55
+    late = round(t + 1.5, 3)
+    assert c[late].center_m[1] < -0.5 and e[late].center_m[1] > 0.5
+    assert all(o.speed_mps == 0.0 for o in tracks["cav_0"].values())  # the cameras are parked
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_reentry_pedestrians_pass_each_other_in_the_truck_shadow(seed):
+    tracks = track("reentry", seed, 7.0)
+    d, t = closest(tracks["ped_n"], tracks["ped_s"])
+    assert 0.6 - 1e-9 <= d <= math.hypot(0.6, 2 * 1.2 * STEP_S / 2)
+    # They meet at y = -1 (4.5 m from both starts at 1.2 m/s), in the band the truck hides.
+    assert tracks["ped_n"][t].center_m[1] == pytest.approx(-1.0, abs=0.13)
+    assert 0.2 - 0.3 + 4.5 / 1.2 - 0.06 <= t <= 0.2 + 0.3 + 4.5 / 1.2 + 0.06
+
+
+def test_disagreement_has_a_bus_before_each_camera():
+    actors = {a.sumo_id: a for a in staged_actors("disagreement", 0, 5.0)}
+    assert actors["bg_bus"].cls == "bus" and actors["bg_bus"].size_m == (12.0, 2.55, 3.2)
+    cam0, cam1, bus = (actors[k].position(2.0) for k in ("cav_0", "cav_1", "bg_bus"))
+    assert cam0[0] - bus[0] == pytest.approx(20.0) and bus[0] - cam1[0] == pytest.approx(28.0)
+
+
+@pytest.mark.slow
+def test_generated_reentry_trace_hides_both_pedestrians_longer_than_the_ttl(tmp_path):
+    """The rendered truth: each pedestrian is observable by no camera for > 1 s (map.ttl_s), then seen again."""
+    from tools.citygen.generate import generate_trace
+    from tools.evaluate import EvalConfig
+
+    config = GeneratorConfig(scenario="reentry", seconds=7.0, seed=1)
+    generate_trace(config, tmp_path / "t", progress=False)
+    trace = open_trace(tmp_path / "t")
+    ev = EvalConfig()
+    seen: dict[int, set[float]] = {}
+    for vid in trace.vehicles:
+        for fr in trace.frames(vid):
+            for o in fr.objects:
+                if o.cls == "person":
+                    seen.setdefault(o.id, set())
+                    if observable(o, fr.cam_to_world[:3, 3], ev.min_visible_fraction, ev.min_box_px, ev.range_m):
+                        seen[o.id].add(round(fr.t_s, 3))
+    assert len(seen) == 2
+    for times in seen.values():
+        ts = np.array(sorted(times))
+        gaps = np.diff(ts)
+        assert gaps.max() > 2.0 and ts[0] < 1.0 and ts[-1] > 6.0
