@@ -281,6 +281,11 @@ class MatchingConfig(StrictModel):
     vae_weight: float = Field(0.01, ge=0.0, le=1e3, description="cost per unit squared latent distance")
     orb_weight: float = Field(2.0, ge=0.0, le=1e3, description="cost per unit ORB distance (0..1)")
     new_object_cost: float = Field(4.0, gt=0.0, le=1e6, description="above this a detection is a new object")
+    # livemap.map.match_frame, docs/design.md "Matching": where two candidates lie inside the gate the feature
+    # cost above the detection's best-looking candidate's weighs this much more in the assignment.
+    feature_decides_weight: float = Field(
+        0.0, ge=0.0, le=1e3, description="weight of the feature cost (above the row's least) between contested "
+                                         "candidates inside the gate; 0: off")
     # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
     # is measured in units of this scale (1 m where not listed).
     class_scale_m: dict[str, float] = Field(default_factory=lambda: {"truck": 1.5, "bus": 2.0, "train": 2.0})
@@ -332,6 +337,16 @@ class MapConfig(StrictModel):
         0.1, ge=0.0, le=60.0, description="an object not seen for longer is not reported (it stays in the map "
                                           "until ttl_s, to be re-associated)")
     matching: MatchingConfig = MatchingConfig()
+    # Re-identification (livemap.map.LiveMap, docs/design.md "Matching"): an object that expired unseen (hidden
+    # longer than ttl_s) is kept this long by its features; a new detection of its class group that looks like
+    # it (within the distance below) and lies where it can have walked to gets its identity back.
+    reid_window_s: float = Field(5.0, ge=0.0, le=600.0, description="how long an expired object can be "
+                                                                     "re-identified by its features; 0: off")
+    reid_speed_mps: float = Field(3.0, ge=0.0, le=60.0, description="how fast an unseen object is taken to "
+                                                                     "move at most (plus 2 m)")
+    reid_max_latent_sq: float = Field(12.0, gt=0.0, le=1e6, description="VAE: the largest squared latent "
+                                                                         "distance that re-identifies")
+    reid_max_orb: float = Field(0.2, gt=0.0, le=1.0, description="ORB: the largest ORB distance that re-identifies")
     # Bounds (docs/design.md, "Hardening"): past them the oldest unconfirmed objects are shed first.
     max_objects: int = Field(200_000, ge=1, le=10_000_000, description="objects in the whole map")
     max_objects_per_cell: int = Field(20_000, ge=1, le=10_000_000,

@@ -280,35 +280,46 @@ def effective_gate_m(config: MatchingConfig, scale_m: float = 1.0) -> float:
     return config.gate_m
 
 
-def _feature_costs(store: _ObjectStore, obs: FrameObservations, slots: np.ndarray,
-                   config: MatchingConfig) -> np.ndarray:
-    n, m = len(obs), len(slots)
-    if store.feature_kind == FEATURE_NONE or obs.features is None or m == 0:
-        return np.zeros((n, m))
+def _feature_distances(store: _ObjectStore, features, n: int, slots: np.ndarray) -> np.ndarray:
+    """``(N, M)`` feature distance of each detection to each candidate: the squared latent distance (min over
+    the stored views) or the ORB distance (0..1, min over the views); NaN where there is nothing to compare
+    (no feature on either side, or features off)."""
+    m = len(slots)
+    if store.feature_kind == FEATURE_NONE or features is None or m == 0 or n == 0:
+        return np.full((n, m), np.nan)
     if store.feature_kind == FEATURE_LATENT:
         from livemap.features import latent_sq_distances
 
         bank = store.bank[slots]
         mask = np.arange(bank.shape[1])[None, :] < store.bank_count[slots][:, None]
-        dist = latent_sq_distances(np.asarray(obs.features, np.float32), bank, mask)
-        dist = np.where(np.isfinite(dist), dist, 0.0)  # no stored or query feature: geo alone decides
-        return config.vae_weight * dist
+        dist = latent_sq_distances(np.asarray(features, np.float32), bank, mask)
+        return np.where(np.isfinite(dist), dist, np.nan)
     from livemap.features import orb_distance
 
-    costs = np.zeros((n, m))
-    for i, desc in enumerate(obs.features):
+    dist = np.full((n, m), np.nan)
+    for i, desc in enumerate(features):
         if desc is None or not len(desc):
             continue
         for j, slot in enumerate(slots):
             views = store.orb[slot]
             if views:
-                costs[i, j] = config.orb_weight * min(orb_distance(desc, v) for v in views)
-    return costs
+                dist[i, j] = min(orb_distance(desc, v) for v in views)
+    return dist
+
+
+def _feature_weight(store: _ObjectStore, config: MatchingConfig) -> float:
+    return config.vae_weight if store.feature_kind == FEATURE_LATENT else config.orb_weight
 
 
 def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingConfig,
                 use_index: bool = True) -> MatchResult:
-    """Assign a frame's detections to map objects: gate, predict, location-aware cost, Hungarian, threshold."""
+    """Assign a frame's detections to map objects: gate, predict, location-aware cost, Hungarian, threshold.
+
+    Where a detection has several candidates inside the gate, or a candidate several detections, the
+    assignment also weighs how much worse each pair looks than the detection's best-looking candidate
+    (``feature_decides_weight`` x the feature cost above that row's least): location alone cannot tell
+    those apart. The threshold against ``new_object_cost`` is on the location-aware cost without that
+    term, so it never turns a match into a new object."""
     n = len(obs)
     if n == 0:
         return MatchResult([])
@@ -319,11 +330,22 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate, use_index=use_index)
     if not len(slots):
         return MatchResult([None] * n, 0)
-    cost = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2) + _feature_costs(store, obs, slots, config)
+    geo = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2)
+    fdist = _feature_distances(store, obs.features, n, slots)
+    fcost = _feature_weight(store, config) * np.nan_to_num(fdist, nan=0.0)  # nothing to compare: geo decides
+    cost = geo + fcost
     groups = store.class_group
     invalid = (geo_sq > config.gate_m ** 2) | (groups[class_ids][:, None] != groups[store.cls[slots]][None, :])
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
-    rows, cols = linear_sum_assignment(cost)
+    assign_cost = cost
+    if config.feature_decides_weight > 0 and store.feature_kind != FEATURE_NONE:
+        inside = (cost <= config.new_object_cost) & np.isfinite(fdist)
+        contested = inside & ((inside.sum(axis=1, keepdims=True) > 1) | (inside.sum(axis=0, keepdims=True) > 1))
+        if contested.any():
+            best = np.where(inside, fcost, np.inf).min(axis=1, keepdims=True)
+            extra = np.where(contested, config.feature_decides_weight * (fcost - best), 0.0)
+            assign_cost = cost + extra
+    rows, cols = linear_sum_assignment(assign_cost)
     result: list[int | None] = [None] * n
     for r, c in zip(rows, cols):
         if cost[r, c] <= config.new_object_cost:
@@ -349,6 +371,22 @@ class _Provenance:
     observations: int = 0
 
 
+@dataclass(frozen=True)
+class _Expired:
+    """What re-identification keeps of an object that expired unseen."""
+
+    cls: int
+    position_m: tuple[float, float, float]
+    last_seen_s: float
+    first_seen_s: float
+    observations: int
+    views: list  # its stored features (latents or ORB sets)
+
+
+REID_MARGIN_M = 2.0  # how far from its last position an expired object may reappear at once
+MAX_EXPIRED = 10_000  # expired objects kept for re-identification at most (the oldest go first)
+
+
 class LiveMap:
     """The edge's global map. ``apply(obs)`` matches and combines one frame and returns its delta."""
 
@@ -364,9 +402,11 @@ class LiveMap:
         self._cell_of: dict[int, tuple[int, int]] = {}  # object id -> its cell (max_objects_per_cell)
         self._cells: dict[tuple[int, int], set[int]] = {}
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
+        self._expired: dict[int, _Expired] = {}  # id -> what re-identification keeps, oldest first
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
-                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0}
+                         "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
+                         "objects_reidentified": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -378,10 +418,72 @@ class LiveMap:
             seen, obj_id = heapq.heappop(self._expiry)
             prov = self._prov.get(obj_id)
             if prov is not None and prov.last_seen_s == seen:
+                self._keep_for_reid(obj_id, prov)
                 self._remove(obj_id)
                 removed.append(obj_id)
         self.counters["objects_expired"] += len(removed)
+        oldest = t_s - self.config.ttl_s - self.config.reid_window_s
+        while self._expired and (next(iter(self._expired.values())).last_seen_s < oldest
+                                 or len(self._expired) > MAX_EXPIRED):
+            del self._expired[next(iter(self._expired))]
         return sorted(removed)
+
+    def _keep_for_reid(self, obj_id: int, prov: _Provenance) -> None:
+        """A confirmed object with features that expires is kept for re-identification."""
+        cfg = self.config
+        if cfg.reid_window_s <= 0 or self.store.feature_kind == FEATURE_NONE \
+                or prov.observations < cfg.report_min_observations:
+            return
+        views = self.store.views(self.store.slot_of[obj_id])
+        if views:
+            self._expired[obj_id] = _Expired(prov.cls, prov.position_m, prov.last_seen_s, prov.first_seen_s,
+                                             prov.observations, views)
+
+    def _reidentify(self, obs: FrameObservations, assigned: Sequence[int | None]) -> dict[int, int]:
+        """Detection index -> expired object id, for detections about to become new objects that look like
+        an expired object of their class group (feature distance under ``reid_max_*``) and lie within
+        ``REID_MARGIN_M + reid_speed_mps x`` its time unseen of where it was last; one-to-one, the closest
+        looks first (Hungarian on the feature distance)."""
+        cfg, store = self.config, self.store
+        fresh = [i for i, a in enumerate(assigned) if a is None]
+        if not fresh or not self._expired or obs.features is None:
+            return {}
+        ids = list(self._expired)
+        entries = [self._expired[k] for k in ids]
+        groups = store.class_group
+        t_s = float(obs.t_s)
+        dist = np.full((len(fresh), len(ids)), np.inf)
+        for a, i in enumerate(fresh):
+            feature = obs.features[i]
+            if feature is None:
+                continue
+            g = np.asarray(obs.positions_m[i], np.float64)
+            for b, e in enumerate(entries):
+                reach = REID_MARGIN_M + cfg.reid_speed_mps * max(t_s - e.last_seen_s, 0.0)
+                if groups[e.cls] != groups[int(obs.class_ids[i])] \
+                        or float(np.sum((g - np.asarray(e.position_m)) ** 2)) > reach * reach:
+                    continue
+                if store.feature_kind == FEATURE_LATENT:
+                    from livemap.features import latent_sq_distances
+
+                    f = np.asarray(feature, np.float32).reshape(1, -1)
+                    if f.shape[1] != store.latent_dim or not np.all(np.isfinite(f)):
+                        continue
+                    d = float(latent_sq_distances(f, np.asarray(e.views, np.float32)[None])[0, 0])
+                    limit = cfg.reid_max_latent_sq
+                else:
+                    from livemap.features import orb_distance
+
+                    if not len(feature):
+                        continue
+                    d = min(orb_distance(np.asarray(feature, np.uint8).reshape(-1, 32), v) for v in e.views)
+                    limit = cfg.reid_max_orb
+                if d <= limit:
+                    dist[a, b] = d
+        if not np.isfinite(dist).any():
+            return {}
+        rows, cols = linear_sum_assignment(np.where(np.isfinite(dist), dist, _UNASSIGNABLE))
+        return {fresh[r]: ids[c] for r, c in zip(rows, cols) if np.isfinite(dist[r, c])}
 
     def _remove(self, obj_id: int) -> None:
         del self._prov[obj_id]
@@ -459,7 +561,8 @@ class LiveMap:
             if proposals is not None:
                 self.counters["proposals_rematched"] += 1
             assigned = self.match(obs, use_index).object_ids
-        changed = [self._combine(obs, i, obj_id) for i, obj_id in enumerate(assigned)]
+        revived = self._reidentify(obs, assigned)
+        changed = [self._combine(obs, i, obj_id, revived.get(i)) for i, obj_id in enumerate(assigned)]
         if len(self._prov) > self.config.max_objects or len(changed) and any(
                 len(self._cells[self._cell_of[s.id]]) > self.config.max_objects_per_cell for s in changed):
             removed = sorted(removed + self._shed({s.id for s in changed}))
@@ -490,10 +593,12 @@ class LiveMap:
                 return False
         return True
 
-    def _combine(self, obs: FrameObservations, i: int, obj_id: int | None) -> ObjectState:
+    def _combine(self, obs: FrameObservations, i: int, obj_id: int | None, revive: int | None = None) -> ObjectState:
         """Confidence-weighted position over the recent views of each vehicle (paper eq. 6), each view moved
         to this frame's time along the object's velocity. Plain floats: per object this is a handful of
-        3-vectors, where numpy's per-call cost would dominate."""
+        3-vectors, where numpy's per-call cost would dominate. ``revive``: a new object takes back this
+        expired object's identity (``_reidentify``); it starts afresh otherwise (no views, no features
+        but this one's), so replicas rebuild it from the delta exactly."""
         cfg = self.config
         t_s, vehicle = float(obs.t_s), obs.vehicle_id
         gx, gy, gz = (float(x) for x in obs.positions_m[i])
@@ -501,12 +606,18 @@ class LiveMap:
         cls = int(obs.class_ids[i])
         feature = obs.features[i] if obs.features is not None else None
         if obj_id is None:
-            obj_id = self._next_id
-            self._next_id += 1
+            if revive is not None:
+                obj_id, expired = revive, self._expired.pop(revive)
+                self.counters["objects_reidentified"] += 1
+            else:
+                obj_id, expired = self._next_id, None
+                self._next_id += 1
+                self.counters["objects_created"] += 1
             slot = self.store.add(obj_id, cls, (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
             prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf, cls=cls)
+            if expired is not None:
+                prov.first_seen_s, prov.observations = expired.first_seen_s, expired.observations
             self._prov[obj_id] = prov
-            self.counters["objects_created"] += 1
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
             position = (gx, gy, gz)
         else:

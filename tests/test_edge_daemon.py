@@ -89,7 +89,7 @@ def test_stage_detector_and_map_counters_of_the_owner_and_each_worker_reach_stat
             assert summed == stats[section]["workers"], per_worker
         assert sum(w["processed"] for w in stats["workers"].values()) == 7  # all but the two y = 3 frames
         # Only the duplicate-box frames see the car: the first creates it, the next two match it.
-        assert stats["map"]["counters"] == {"frames_applied": 9, "objects_created": 1, "objects_expired": 0,
+        assert stats["map"]["counters"] == {"frames_applied": 9, "objects_created": 1, "objects_expired": 0, "objects_reidentified": 0,
                                             "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
                                             "proposals_outside_gate": 0, "velocities_clamped": 0,
                                             "views_agreeing": 0, "views_disagreeing": 0}

@@ -131,7 +131,7 @@ def test_replay_gives_the_expected_results_and_deltas_in_arrival_order():
     s = stats.as_dict(now_s=1.0)
     assert (s["frames_received"], s["frames_applied"], s["frames_in_progress"]) == (12, 7, 0)
     assert s["frames_dropped"] == {"queue_full": 1, "deadline": 3, "shutdown": 1}
-    assert s["map"]["counters"] == {"frames_applied": 7, "objects_created": 1, "objects_expired": 0,
+    assert s["map"]["counters"] == {"frames_applied": 7, "objects_created": 1, "objects_expired": 0, "objects_reidentified": 0,
                                     "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
                                     "proposals_outside_gate": 0, "velocities_clamped": 0, "views_agreeing": 4,
                                     "views_disagreeing": 0}

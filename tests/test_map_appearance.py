@@ -1,0 +1,159 @@
+"""Where appearance decides in the map (livemap.map): contested candidates inside the gate, and the
+re-identification of an object that expired unseen. Hand-computed costs; 2-value latents."""
+
+import numpy as np
+import pytest
+
+from livemap.classes import CLASS_INDEX
+from livemap.config import MapConfig, MatchingConfig
+from livemap.map import FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LiveMap, LocalMapReplica
+
+PERSON, CAR = CLASS_INDEX["person"], CLASS_INDEX["car"]
+
+
+def obs(t, positions, latents=None, classes=None, vehicle="v0"):
+    positions = np.asarray(positions, np.float32).reshape(-1, 3)
+    n = len(positions)
+    classes = np.full(n, PERSON, np.int32) if classes is None else np.asarray(classes, np.int32)
+    orb = latents is not None and isinstance(latents[0], np.ndarray) and latents[0].dtype == np.uint8
+    features = latents if latents is None or orb else np.asarray(latents, np.float32)
+    return FrameObservations(f"{vehicle}:{t}", vehicle, t, classes, positions, np.full(n, 0.9, np.float32), features)
+
+
+def two_objects(decides: float, kind=FEATURE_LATENT) -> tuple[LiveMap, int, int]:
+    """Objects A at x = 0 (latent (0, 0)) and B at x = 1 (latent (3, 0)), one frame, standing still."""
+    config = MapConfig(matching=MatchingConfig(feature_decides_weight=decides))
+    live = LiveMap(config, kind, latent_dim=2)
+    d = live.apply(obs(0.0, [[0, 0, 1], [1, 0, 1]], [[0, 0], [3, 0]]))
+    return live, d.changed[0].id, d.changed[1].id
+
+
+def test_two_candidates_inside_the_gate_the_feature_decides():
+    # A detection at x = 0.6 that looks like A: location favours B (geo 0.16 + 0.01 x 9 = 0.25 against
+    # 0.36 + 0 for A), the contested term 10 x (0.09 - 0) = 0.9 turns it to A (0.36 against 1.15).
+    live, a, b = two_objects(decides=10.0)
+    assert live.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [a]
+    live_off, a, b = two_objects(decides=0.0)  # off (the default): location decides
+    assert live_off.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [b]
+    # Just below the turning point: 0.36 against 0.25 + w x 0.09 ties at w = 11/9.
+    live, a, b = two_objects(decides=1.2)
+    assert live.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [b]
+    live, a, b = two_objects(decides=1.25)
+    assert live.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [a]
+
+
+def test_two_detections_two_objects_swap_by_look():
+    # Detections at x = 0.4 (looks like B) and 0.6 (looks like A). Location: 0.4 -> A, 0.6 -> B,
+    # 0.16 + 0.01 x 9 + 0.16 + 0.01 x 9 = 0.5 against the swap's 0.36 + 0 + 0.36 + 0 = 0.72; the contested
+    # term adds 10 x 0.09 to each unlike pair: 2.3 against 0.72, so each detection goes to its look.
+    live, a, b = two_objects(decides=10.0)
+    assert live.match(obs(0.1, [[0.4, 0, 1], [0.6, 0, 1]], [[3, 0], [0, 0]])).object_ids == [b, a]
+    live, a, b = two_objects(decides=0.0)
+    assert live.match(obs(0.1, [[0.4, 0, 1], [0.6, 0, 1]], [[3, 0], [0, 0]])).object_ids == [a, b]
+
+
+def test_a_lone_candidate_is_matched_however_it_looks_and_the_threshold_ignores_the_term():
+    config = MapConfig(matching=MatchingConfig(feature_decides_weight=100.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    a = live.apply(obs(0.0, [[0, 0, 1]], [[0, 0]])).changed[0].id
+    # 0.25 + 0.01 x 225 = 2.5 <= 4: matched, the contested term does not apply to one candidate.
+    assert live.match(obs(0.1, [[0.5, 0, 1]], [[15, 0]])).object_ids == [a]
+    # Two candidates, one detection at x = 0.9 that looks like neither alike: A 0.81 + 0.01 x 400 = 4.81
+    # (over 4), B at x = 1.5 (latent (18, 0)): 0.36 + 0.01 x 4 = 0.4 -> B, and A's term changes nothing.
+    b = live.apply(obs(0.1, [[0, 0, 1], [1.5, 0, 1]], [[0, 0], [18, 0]])).changed[1].id
+    assert b != a
+    assert live.match(obs(0.2, [[0.9, 0, 1]], [[20, 0]])).object_ids == [b]
+
+
+def test_no_features_or_features_off_location_alone():
+    live, a, b = two_objects(decides=10.0, kind=FEATURE_NONE)
+    assert live.match(obs(0.1, [[0.6, 0, 1]])).object_ids == [b]
+    live, a, b = two_objects(decides=10.0)
+    assert live.match(obs(0.1, [[0.6, 0, 1]])).object_ids == [b]  # a frame without features
+    nan = np.full((1, 2), np.nan, np.float32)
+    assert live.match(obs(0.1, [[0.6, 0, 1]], nan)).object_ids == [b]
+
+
+def confirmed(live: LiveMap, xs, latents) -> list[int]:
+    """Objects seen three times (confirmed) at ``xs``, at t = 0, 0.1, 0.2."""
+    for k in range(3):
+        d = live.apply(obs(0.1 * k, [[x, 0, 1] for x in xs], latents))
+    assert live.counters["objects_created"] == len(xs)
+    return [s.id for s in d.changed]
+
+
+def test_an_object_hidden_longer_than_the_ttl_gets_its_identity_back_by_its_look():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    (a,) = confirmed(live, [0.0], [[0, 0]])
+    # At t = 2.0 it has expired (last seen 0.2, ttl 1 s); 3 m away (reach 2 + 3 x 1.8 = 7.4 m), latent
+    # distance 1 (<= 12): it is A again, confirmed at once (observations 3 + 1).
+    d = live.apply(obs(2.0, [[3.0, 0, 1]], [[1, 0]]))
+    assert d.removed == (a,) and [s.id for s in d.changed] == [a] and d.changed[0].observations == 4
+    assert live.counters["objects_reidentified"] == 1 and live.counters["objects_created"] == 1
+    assert d.changed[0].first_seen_s == 0.0
+
+
+def test_two_hidden_pedestrians_who_swapped_sides_are_told_apart_by_look():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    a, b = confirmed(live, [0.0, 1.0], [[0, 0], [6, 0]])
+    # They come out on each other's side: each goes to its look (latent distances 0.25 and 0.25).
+    d = live.apply(obs(2.0, [[1.2, 0, 1], [-0.2, 0, 1]], [[0.5, 0], [6, 0.5]]))
+    assert [s.id for s in d.changed] == [a, b]
+    assert live.counters["objects_reidentified"] == 2
+
+
+@pytest.mark.parametrize("latent, x, t, reidentified", [
+    ([3.5, 0], 0.0, 2.0, False),  # latent distance 12.25 > 12: another person
+    ([3.4, 0], 0.0, 2.0, True),  # 11.56
+    ([0, 0], 7.5, 2.0, False),  # beyond 2 + 3 x 1.8 = 7.4 m
+    ([0, 0], 7.3, 2.0, True),
+    ([0, 0], 0.0, 6.3, False),  # kept ttl 1 + window 5 s after it was last seen (0.2): 6.2
+])
+def test_reidentification_limits(latent, x, t, reidentified):
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    (a,) = confirmed(live, [0.0], [[0, 0]])
+    d = live.apply(obs(t, [[x, 0, 1]], [latent]))
+    assert (d.changed[0].id == a) is reidentified
+
+
+def test_what_is_not_reidentified():
+    # Another class group, an unconfirmed object, features off, and re-identification off.
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    (a,) = confirmed(live, [0.0], [[0, 0]])
+    assert live.apply(obs(2.0, [[0, 0, 1]], [[0, 0]], classes=[CAR])).changed[0].id != a
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    b = live.apply(obs(0.0, [[0, 0, 1]], [[0, 0]])).changed[0].id
+    assert live.apply(obs(2.0, [[0, 0, 1]], [[0, 0]])).changed[0].id != b
+    live = LiveMap(MapConfig(), FEATURE_NONE)
+    c = {live.apply(obs(0.1 * k, [[0, 0, 1]])).changed[0].id for k in range(3)}.pop()
+    assert live.apply(obs(2.0, [[0, 0, 1]])).changed[0].id != c
+    live = LiveMap(MapConfig(reid_window_s=0.0), FEATURE_LATENT, latent_dim=2)
+    (a,) = confirmed(live, [0.0], [[0, 0]])
+    assert live.apply(obs(2.0, [[0, 0, 1]], [[0, 0]])).changed[0].id != a
+
+
+def test_orb_reidentification():
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (20, 32), dtype=np.uint8)
+    other = rng.integers(0, 256, (20, 32), dtype=np.uint8)  # random bits: ORB distance about 0.4 > 0.2
+    live = LiveMap(MapConfig(), FEATURE_ORB)
+    a = {live.apply(obs(0.1 * k, [[0, 0, 1]], [desc])).changed[0].id for k in range(3)}.pop()
+    assert live.apply(obs(2.0, [[1, 0, 1]], [other])).changed[0].id != a
+    live = LiveMap(MapConfig(), FEATURE_ORB)
+    a = {live.apply(obs(0.1 * k, [[0, 0, 1]], [desc])).changed[0].id for k in range(3)}.pop()
+    assert live.apply(obs(2.0, [[1, 0, 1]], [desc])).changed[0].id == a
+
+
+def test_a_replica_follows_a_reidentification_exactly():
+    config = MapConfig(matching=MatchingConfig(feature_decides_weight=10.0))
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    replica = LocalMapReplica(config, FEATURE_LATENT, latent_dim=2)
+    frames = [obs(0.1 * k, [[0, 0, 1], [1, 0, 1]], [[0, 0], [3, 0]]) for k in range(3)]
+    frames += [obs(2.0, [[1.2, 0, 1], [-0.1, 0, 1]], [[0.2, 0], [3, 0.1]]),
+               obs(2.1, [[1.25, 0, 1], [-0.15, 0, 1]], [[0.1, 0], [3, 0.2]]),
+               obs(2.2, [[0.6, 0, 1], [0.5, 0, 1]], [[0, 0], [3, 0]])]
+    for f in frames:
+        assert replica.match(f).object_ids == live.match(f).object_ids
+        assert replica.apply(live.apply(f))
+    assert live.counters["objects_reidentified"] == 2
+    assert sorted(replica.states) == sorted(s.id for s in live.objects())
