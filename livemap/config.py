@@ -282,9 +282,10 @@ class MatchingConfig(StrictModel):
     orb_weight: float = Field(2.0, ge=0.0, le=1e3, description="cost per unit ORB distance (0..1)")
     new_object_cost: float = Field(4.0, gt=0.0, le=1e6, description="above this a detection is a new object")
     # livemap.map.match_frame, docs/design.md "Matching": where two candidates lie inside the gate the feature
-    # cost above the detection's best-looking candidate's weighs this much more in the assignment.
+    # cost above the detection's best-looking candidate's weighs this much more in the assignment. 10: on the
+    # staged crossing scene it ends the identity switches of two people passing (docs/design.md).
     feature_decides_weight: float = Field(
-        0.0, ge=0.0, le=1e3, description="weight of the feature cost (above the row's least) between contested "
+        10.0, ge=0.0, le=1e3, description="weight of the feature cost (above the row's least) between contested "
                                          "candidates inside the gate; 0: off")
     # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
     # is measured in units of this scale (1 m where not listed).

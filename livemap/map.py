@@ -384,6 +384,7 @@ class _Expired:
 
 
 REID_MARGIN_M = 2.0  # how far from its last position an expired object may reappear at once
+REID_YOUNG_S = 1.0  # an object first seen this recently may still turn out to be an expired one
 MAX_EXPIRED = 10_000  # expired objects kept for re-identification at most (the oldest go first)
 
 
@@ -440,46 +441,48 @@ class LiveMap:
                                              prov.observations, views)
 
     def _reidentify(self, obs: FrameObservations, assigned: Sequence[int | None]) -> dict[int, int]:
-        """Detection index -> expired object id, for detections about to become new objects that look like
-        an expired object of their class group (feature distance under ``reid_max_*``) and lie within
-        ``REID_MARGIN_M + reid_speed_mps x`` its time unseen of where it was last; one-to-one, the closest
-        looks first (Hungarian on the feature distance)."""
+        """Detection index -> expired object id, for detections that would start a new object, or that
+        matched an object younger than ``REID_YOUNG_S`` (the first views of an object coming out from behind
+        an occluder are partial and often look unlike it), that look like an expired object of their class
+        group (feature distance under ``reid_max_*``) and lie within ``REID_MARGIN_M + reid_speed_mps x``
+        its time unseen of where it was last; one-to-one, the closest looks first (Hungarian on the
+        feature distance)."""
         cfg, store = self.config, self.store
-        fresh = [i for i, a in enumerate(assigned) if a is None]
-        if not fresh or not self._expired or obs.features is None:
+        if not self._expired or obs.features is None:
+            return {}
+        t_s = float(obs.t_s)
+        fresh = [i for i, a in enumerate(assigned)
+                 if a is None or self._prov[a].first_seen_s >= t_s - REID_YOUNG_S]
+        if not fresh:
             return {}
         ids = list(self._expired)
         entries = [self._expired[k] for k in ids]
         groups = store.class_group
-        t_s = float(obs.t_s)
-        dist = np.full((len(fresh), len(ids)), np.inf)
-        for a, i in enumerate(fresh):
-            feature = obs.features[i]
-            if feature is None:
-                continue
-            g = np.asarray(obs.positions_m[i], np.float64)
-            for b, e in enumerate(entries):
-                reach = REID_MARGIN_M + cfg.reid_speed_mps * max(t_s - e.last_seen_s, 0.0)
-                if groups[e.cls] != groups[int(obs.class_ids[i])] \
-                        or float(np.sum((g - np.asarray(e.position_m)) ** 2)) > reach * reach:
+        last_pos = np.array([e.position_m for e in entries], np.float64)
+        reach = REID_MARGIN_M + cfg.reid_speed_mps * np.maximum(t_s - np.array([e.last_seen_s for e in entries]), 0.0)
+        entry_group = groups[np.array([e.cls for e in entries])]
+        points = np.asarray(obs.positions_m, np.float64)[fresh]
+        near = (np.sum((points[:, None, :] - last_pos[None]) ** 2, axis=2) <= reach[None] ** 2) \
+            & (groups[np.asarray(obs.class_ids)[fresh]][:, None] == entry_group[None])
+        dist = np.full(near.shape, np.inf)
+        for a, b in zip(*np.nonzero(near)):
+            feature, views = obs.features[fresh[a]], entries[b].views
+            if store.feature_kind == FEATURE_LATENT:
+                from livemap.features import latent_sq_distances
+
+                f = np.asarray(feature, np.float32).reshape(1, -1)
+                if f.shape[1] != store.latent_dim or not np.all(np.isfinite(f)):
                     continue
-                if store.feature_kind == FEATURE_LATENT:
-                    from livemap.features import latent_sq_distances
+                d, limit = float(latent_sq_distances(f, np.asarray(views, np.float32)[None])[0, 0]), cfg.reid_max_latent_sq
+            else:
+                from livemap.features import orb_distance
 
-                    f = np.asarray(feature, np.float32).reshape(1, -1)
-                    if f.shape[1] != store.latent_dim or not np.all(np.isfinite(f)):
-                        continue
-                    d = float(latent_sq_distances(f, np.asarray(e.views, np.float32)[None])[0, 0])
-                    limit = cfg.reid_max_latent_sq
-                else:
-                    from livemap.features import orb_distance
-
-                    if not len(feature):
-                        continue
-                    d = min(orb_distance(np.asarray(feature, np.uint8).reshape(-1, 32), v) for v in e.views)
-                    limit = cfg.reid_max_orb
-                if d <= limit:
-                    dist[a, b] = d
+                if feature is None or not len(feature):
+                    continue
+                desc = np.asarray(feature, np.uint8).reshape(-1, 32)
+                d, limit = min(orb_distance(desc, v) for v in views), cfg.reid_max_orb
+            if d <= limit:
+                dist[a, b] = d
         if not np.isfinite(dist).any():
             return {}
         rows, cols = linear_sum_assignment(np.where(np.isfinite(dist), dist, _UNASSIGNABLE))
@@ -562,6 +565,11 @@ class LiveMap:
                 self.counters["proposals_rematched"] += 1
             assigned = self.match(obs, use_index).object_ids
         revived = self._reidentify(obs, assigned)
+        for i in revived:
+            if assigned[i] is not None:  # a young object that turns out to be an expired one: it goes
+                self._remove(assigned[i])
+                removed = sorted(removed + [assigned[i]])
+                assigned[i] = None
         changed = [self._combine(obs, i, obj_id, revived.get(i)) for i, obj_id in enumerate(assigned)]
         if len(self._prov) > self.config.max_objects or len(changed) and any(
                 len(self._cells[self._cell_of[s.id]]) > self.config.max_objects_per_cell for s in changed):

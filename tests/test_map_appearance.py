@@ -33,7 +33,7 @@ def test_two_candidates_inside_the_gate_the_feature_decides():
     # 0.36 + 0 for A), the contested term 10 x (0.09 - 0) = 0.9 turns it to A (0.36 against 1.15).
     live, a, b = two_objects(decides=10.0)
     assert live.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [a]
-    live_off, a, b = two_objects(decides=0.0)  # off (the default): location decides
+    live_off, a, b = two_objects(decides=0.0)  # off: location decides
     assert live_off.match(obs(0.1, [[0.6, 0, 1]], [[0, 0]])).object_ids == [b]
     # Just below the turning point: 0.36 against 0.25 + w x 0.09 ties at w = 11/9.
     live, a, b = two_objects(decides=1.2)
@@ -157,3 +157,28 @@ def test_a_replica_follows_a_reidentification_exactly():
         assert replica.apply(live.apply(f))
     assert live.counters["objects_reidentified"] == 2
     assert sorted(replica.states) == sorted(s.id for s in live.objects())
+
+
+def test_a_young_object_that_turns_out_to_be_an_expired_one_takes_its_identity():
+    # A's first view after the occluder looks unlike it (latent distance 25 > 12): a new object Y; the next
+    # view matches Y by location and looks like A (0.25): Y goes (removed), A is back.
+    config = MapConfig()
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    replica = LocalMapReplica(config, FEATURE_LATENT, latent_dim=2)
+    frames = [obs(0.1 * k, [[0, 0, 1]], [[0, 0]]) for k in range(3)]
+    frames += [obs(2.0, [[3.0, 0, 1]], [[5, 0]]), obs(2.1, [[3.1, 0, 1]], [[0.5, 0]])]
+    deltas = []
+    for f in frames:
+        deltas.append(live.apply(f))
+        assert replica.apply(deltas[-1])
+    a, y = deltas[0].changed[0].id, deltas[3].changed[0].id
+    assert y != a and deltas[3].removed == (a,)
+    assert deltas[4].removed == (y,) and [s.id for s in deltas[4].changed] == [a]
+    assert sorted(replica.states) == [a] and [s.id for s in live.objects()] == [a]
+    # Older than REID_YOUNG_S (1 s), an object keeps its identity however it looks.
+    live = LiveMap(config, FEATURE_LATENT, latent_dim=2)
+    for f in frames[:3]:
+        live.apply(f)
+    y = live.apply(obs(2.0, [[3.0, 0, 1]], [[5, 0]])).changed[0].id
+    assert live.apply(obs(2.6, [[3.0, 0, 1]], [[5, 0]])).changed[0].id == y
+    assert live.apply(obs(3.1, [[3.1, 0, 1]], [[0.5, 0]])).changed[0].id == y

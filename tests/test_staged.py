@@ -102,3 +102,22 @@ def test_generated_reentry_trace_hides_both_pedestrians_longer_than_the_ttl(tmp_
         ts = np.array(sorted(times))
         gaps = np.diff(ts)
         assert gaps.max() > 2.0 and ts[0] < 1.0 and ts[-1] > 6.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, seconds", [("crossing", 8.0), ("reentry", 7.0)])
+def test_appearance_pays_on_the_staged_scenes(tmp_path, scenario, seconds):
+    """End to end (oracle detector, the shipped VAE): the VAE keeps the identities that location alone
+    loses. Measured on seed 1 (docs/design.md, "Matching"): crossing: none 2 identity switches, IDF1
+    0.898, VAE 0 and 0.975; reentry: none 2 and 0.823, VAE 0 and 0.988."""
+    from tools.citygen.generate import generate_trace
+    from tools.evaluate import SHIPPED_VAE, evaluate
+
+    if not SHIPPED_VAE.exists():
+        pytest.skip("no shipped VAE encoder")
+    generate_trace(GeneratorConfig(scenario=scenario, seconds=seconds, seed=1), tmp_path / "t", progress=False)
+    none = evaluate(tmp_path / "t", detector="oracle", features="none")
+    vae = evaluate(tmp_path / "t", detector="oracle", features="vae")
+    assert none["id_switches"] >= 2 and vae["id_switches"] == 0
+    assert vae["idf1"] >= none["idf1"] + 0.07
+    assert vae["detected_ratio"] >= none["detected_ratio"] - 0.005
