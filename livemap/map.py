@@ -379,7 +379,6 @@ class _Expired:
     position_m: tuple[float, float, float]
     last_seen_s: float
     first_seen_s: float
-    observations: int
     views: list  # its stored features (latents or ORB sets)
 
 
@@ -437,8 +436,7 @@ class LiveMap:
             return
         views = self.store.views(self.store.slot_of[obj_id])
         if views:
-            self._expired[obj_id] = _Expired(prov.cls, prov.position_m, prov.last_seen_s, prov.first_seen_s,
-                                             prov.observations, views)
+            self._expired[obj_id] = _Expired(prov.cls, prov.position_m, prov.last_seen_s, prov.first_seen_s, views)
 
     def _reidentify(self, obs: FrameObservations, assigned: Sequence[int | None]) -> dict[int, int]:
         """Detection index -> expired object id, for detections that would start a new object, or that
@@ -623,8 +621,8 @@ class LiveMap:
                 self.counters["objects_created"] += 1
             slot = self.store.add(obj_id, cls, (gx, gy, gz), (0.0, 0.0, 0.0), t_s)
             prov = _Provenance(first_seen_s=t_s, last_seen_s=t_s, confidence=conf, cls=cls)
-            if expired is not None:
-                prov.first_seen_s, prov.observations = expired.first_seen_s, expired.observations
+            if expired is not None:  # its identity back; confirmed anew (report_min_observations), as a
+                prov.first_seen_s = expired.first_seen_s  # false detection revived must not be reported at once
             self._prov[obj_id] = prov
             prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
             position = (gx, gy, gz)

@@ -86,9 +86,9 @@ def test_an_object_hidden_longer_than_the_ttl_gets_its_identity_back_by_its_look
     live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
     (a,) = confirmed(live, [0.0], [[0, 0]])
     # At t = 2.0 it has expired (last seen 0.2, ttl 1 s); 3 m away (reach 2 + 3 x 1.8 = 7.4 m), latent
-    # distance 1 (<= 12): it is A again, confirmed at once (observations 3 + 1).
+    # distance 1 (<= 12): it is A again, to be confirmed anew (observations 1).
     d = live.apply(obs(2.0, [[3.0, 0, 1]], [[1, 0]]))
-    assert d.removed == (a,) and [s.id for s in d.changed] == [a] and d.changed[0].observations == 4
+    assert d.removed == (a,) and [s.id for s in d.changed] == [a] and d.changed[0].observations == 1
     assert live.counters["objects_reidentified"] == 1 and live.counters["objects_created"] == 1
     assert d.changed[0].first_seen_s == 0.0
 
