@@ -109,7 +109,7 @@ def test_generated_reentry_trace_hides_both_pedestrians_longer_than_the_ttl(tmp_
 def test_appearance_pays_on_the_staged_scenes(tmp_path, scenario, seconds):
     """End to end (oracle detector, the shipped VAE): the VAE keeps the identities that location alone
     loses. Measured on seed 1 (docs/design.md, "Matching"): crossing: none 2 identity switches, IDF1
-    0.898, VAE 0 and 0.975; reentry: none 2 and 0.823, VAE 0 and 0.988."""
+    0.898, VAE 0 and 0.975; reentry: none 2 and 0.823, VAE 0 and 0.978."""
     from tools.citygen.generate import generate_trace
     from tools.evaluate import SHIPPED_VAE, evaluate
 
