@@ -160,3 +160,23 @@ def test_the_headline_is_the_distance_to_the_centre_and_the_box_distance_is_repo
     assert near["motp_m"] == pytest.approx(0.9) and near["box"]["motp_m"] == 0.0  # inside the box
     by_box = scores([make_step(0.0, [bus], [state(6.5)])], EvalConfig(criterion="box"))
     assert (by_box["detected"], by_box["centre"]["detected"]) == (1, 0)
+
+
+def test_a_class_with_false_positives_and_no_ground_truth_has_no_mota():
+    """A person seen and a bus reported where there is none: the bus's MOTA is undefined (None, not motmetrics'
+    -inf, which JSON cannot carry); its false positive still counts in the whole map's MOTA (1 - 1/1 = 0)."""
+    from types import SimpleNamespace
+
+    from tools.evaluate import EvalConfig, make_step, scores
+
+    person = SimpleNamespace(id=1, cls="person", center_m=(0.0, 0.0, 0.9), size_m=(0.5, 0.5, 1.8), yaw_rad=0.0)
+    seen = SimpleNamespace(id=5, cls=0, position_m=np.array([0.0, 0.0, 0.9]), velocity_mps=(0.0, 0.0, 0.0),
+                           last_seen_s=0.0, observations=5)
+    ghost = SimpleNamespace(id=6, cls=4, position_m=np.array([30.0, 0.0, 1.5]), velocity_mps=(0.0, 0.0, 0.0),
+                            last_seen_s=0.0, observations=5)
+    r = scores([make_step(0.0, [person], [seen, ghost])], EvalConfig())
+    assert (r["mota"], r["false_positives"], r["detected"]) == (0.0, 1, 1)
+    bus = r["per_class"]["bus"]
+    assert (bus["ground_truth"], bus["detected_ratio"], bus["mota"], bus["false_positives"]) == (0, None, None, 1)
+    assert r["per_class"]["person"]["mota"] == 1.0
+    json.dumps(r, allow_nan=False)  # every number is JSON

@@ -323,7 +323,10 @@ def score_steps(steps: list[_Step], config: EvalConfig, criterion: str | None = 
         if summary is None or name not in names:
             return {"mota": None, "motp_m": None, "idf1": None, "id_switches": 0, "misses": 0, "false_positives": 0}
         r = summary.loc[name]
-        return {"mota": _num(r["mota"]), "motp_m": _num(r["motp"]), "idf1": _num(r["idf1"]),
+        # MOTA is 1 - errors / ground truth: undefined without ground truth (motmetrics gives -inf with false
+        # positives, which JSON cannot carry), so None, as for a class with no events
+        mota = _num(r["mota"]) if int(r["num_objects"]) else None
+        return {"mota": mota, "motp_m": _num(r["motp"]), "idf1": _num(r["idf1"]),
                 "id_switches": int(r["num_switches"]), "misses": int(r["num_misses"]),
                 "false_positives": int(r["num_false_positives"])}
 
