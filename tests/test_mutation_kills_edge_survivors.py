@@ -318,3 +318,12 @@ def test_each_kind_of_queue_drop_is_logged_under_its_own_key(caplog):
     assert len(lines) == 2
     assert lines[0].endswith("vehicle_queue_full): frame v0:2 dropped")
     assert lines[1].endswith("queue_full): frame v2:4 dropped") and "vehicle" not in lines[1]
+
+
+def test_one_nonfinite_position_a_worker_reports_is_one_rejection():
+    o, workers = owner(), SlotWorkers(1)
+    _, vehicle, frames = upload("v5", 1, 1)
+    o.upload(b"v5", vehicle, wire.decode(frames), 0.0)
+    o.step(0.0, workers)
+    o.worker_done(1, WorkerOutcome(1, "stage_error", counters={"data_plane.nonfinite_positions": 1}))
+    assert o.stats.as_dict(now_s=0.0)["vehicles"]["v5"]["rejected"] == {"nonfinite": 1}
