@@ -272,3 +272,20 @@ def test_an_unknown_feature_kind_is_refused_by_name():
 def test_candidates_of_an_empty_map_have_the_shapes_of_a_full_answer():
     slots, predicted, sq_dist = LiveMap().store.candidates(np.zeros((3, 3)), 0.0, 2.0)
     assert (slots.shape, slots.dtype, predicted.shape, sq_dist.shape) == ((0,), np.int64, (0, 3), (3, 0))
+
+
+def test_an_update_older_than_the_index_drifts_by_its_prediction_for_the_index_time():
+    """Indexed at x = 0 for t = 10 (at rest), the object is then updated with a view from t = 9: at x = 1, moving
+    +1 m/s in x. For the index's time it is predicted at x = 2, 2 m from where the index holds it: that drift (under
+    the 5 m slack, so no rebuild) widens the query, and a point at x = 2 finds it within 0.5 m, as brute force does.
+    A drift taken along the velocity backwards (x - v * 1 = 0: no drift) would miss it."""
+    live = LiveMap()
+    live.apply(obs(10.0, [[0.0, 0.0, 1.0]]))
+    store = live.store
+    point = np.array([[2.0, 0.0, 1.0]])
+    assert store.candidates(np.array([[0.0, 0.0, 1.0]]), 10.0, 0.5)[0].tolist() == [0]  # indexed for t = 10
+    slot = store.slot_of[1]
+    store.move(slot, np.array([1.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), 9.0)
+    assert store._drift_m == pytest.approx(2.0)
+    brute = store.candidates(point, 10.0, 0.5, use_index=False)[0].tolist()
+    assert brute == [slot] and store.candidates(point, 10.0, 0.5)[0].tolist() == brute
