@@ -31,11 +31,11 @@ def test_bad_messages_are_counted_rejections_and_the_loop_goes_on(small_trace, t
             seen = []
             on_message = agent.core.on_message
 
-            def core_on_message(msg, arrival_ns, now_ns):  # a valid record the logic fails on
+            def core_on_message(msg, *args, **kwargs):  # a valid record the logic fails on
                 seen.append(type(msg).__name__)
                 if isinstance(msg, wire.DeltaMessage) and msg.delta.version == 2:
                     raise ValueError("boom")
-                return on_message(msg, arrival_ns, now_ns)
+                return on_message(msg, *args, **kwargs)
 
             monkeypatch.setattr(agent.core, "on_message", core_on_message)
             # What the receiver thread forwards (its end of the inproc pair): [arrival stamp, *message].
