@@ -102,7 +102,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          cache_images: bool = False, repeat_threshold: float | None = None,
          distill_from: Path | None = None, distill_weight: float = 1.0,
          checkpoint_steps: int = 0, also_eval: Path | None = None, distill_images: Path | None = None,
-         distill_batch: int = 8, freeze: int = 0) -> dict[str, Any]:
+         distill_batch: int = 8, freeze: int = 0, sparsity_gamma_lr: float | None = None) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -124,6 +124,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
     report = json.loads(report_path.read_text()) if report_path.exists() else {"rows": []}
     report.update(base=str(base), data=str(data), test=None if test is None else str(test),
                   target_fraction=target_fraction, rounds=rounds, epochs_per_round=epochs, sparsity_l1=sparsity_l1,
+                  sparsity_gamma_lr=sparsity_gamma_lr,
                   base_parameters=base_parameters, input_size=list(infer_wh))
     done = {row["stage"] for row in report["rows"]}
 
@@ -159,7 +160,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             record(measure(f"round {r} pruned", pruned, names, infer_wh, data, test, base_parameters, digest,
                            latency_runs, also_eval) | {"threshold": pruned_ckpt["threshold"]})
         train(data, round_dir, epochs, batch, imgsz, lr, seed, "auto", 0.0 if last_round else sparsity_l1,
-              resume=(round_dir / LAST).exists(), init_weights=pruned_path, **trainer_options)
+              resume=(round_dir / LAST).exists(), init_weights=pruned_path,
+              sparsity_gamma_lr=None if last_round else sparsity_gamma_lr, **trainer_options)
         tuned, _ = load_checkpoint(round_dir / BEST)
         record(measure(f"round {r} fine-tuned", tuned, names, infer_wh, data, test, base_parameters, digest,
                        latency_runs, also_eval))
@@ -211,6 +213,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--canvas", type=parse_size, default=None)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--sparsity-l1", type=float, default=5e-4)
+    parser.add_argument("--sparsity-gamma-lr", type=float, default=None, metavar="LR",
+                        help="proximal sparsity in the rounds before the last (models.train_detector's option)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--min-channels", type=int, default=4)
     parser.add_argument("--channel-multiple", type=int, default=1,
@@ -268,7 +272,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                   distill_from=args.distill, distill_weight=args.distill_weight,
                   checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
-                  distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze)
+                  distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
+                  sparsity_gamma_lr=args.sparsity_gamma_lr)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -1,7 +1,12 @@
 """Network slimming (Liu et al., ICCV 2017), the paper's pruning: sparsity training, channel pruning, fine-tune.
 
 1. Train with ``loss + lambda * bn_l1_penalty(model)``: an L1 penalty on the batch-norm scales (gamma) drives
-   the scales of unneeded channels towards zero.
+   the scales of unneeded channels towards zero. Under Adam(W) that term barely works: Adam divides each
+   gradient by its running size, so the penalty moves a scale by about the learning rate whatever lambda is
+   (measured: 4 epochs at lr 1e-4 from the COCO model left mean |gamma| at 2.497 of 2.504, none below 0.05).
+   The proximal alternative (``soft_threshold_``, ``models.train_detector``'s ``sparsity_gamma_lr``) updates
+   the scales by plain SGD on the task loss and then shrinks each by ``lr * lambda`` (ISTA): exact L1,
+   independent of the adaptive optimizer that trains the other weights.
 2. ``global_threshold`` picks one threshold over all prunable layers from the sorted ``|gamma|``, and
    ``prune`` removes the channels below it: a new, narrower ``YoloV3Tiny`` gets the kept weights.
 3. Fine-tune, and repeat 1-3 while the accuracy allows.
@@ -32,6 +37,20 @@ def prunable_blocks(model: YoloV3Tiny) -> list[tuple[int, ConvBlock]]:
 def bn_l1_penalty(model: YoloV3Tiny) -> torch.Tensor:
     """Sum of ``|gamma|`` over the prunable batch norms (differentiable; scale it by lambda in the loss)."""
     return torch.stack([b.bn.weight.abs().sum() for _, b in prunable_blocks(model)]).sum()  # type: ignore[union-attr]
+
+
+def bn_scales(model: YoloV3Tiny) -> list[torch.nn.Parameter]:
+    """The prunable batch norms' scale parameters (gamma), in layer order."""
+    return [b.bn.weight for _, b in prunable_blocks(model)]  # type: ignore[union-attr]
+
+
+def soft_threshold_(params: list[torch.Tensor], threshold: float) -> None:
+    """The L1 proximal step in place: ``p <- sign(p) * max(|p| - threshold, 0)``; zero stays zero."""
+    if not threshold >= 0:
+        raise ValueError(f"threshold must be >= 0, got {threshold}")
+    with torch.no_grad():
+        for p in params:
+            p.copy_(p.sign() * (p.abs() - threshold).clamp_min(0.0))
 
 
 def abs_gammas(model: YoloV3Tiny) -> dict[int, torch.Tensor]:

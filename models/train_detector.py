@@ -173,9 +173,13 @@ def lr_at(step: int, total_steps: int, warmup_steps: int, base_lr: float,
     return base_lr * (final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
-def make_optimizer(model: torch.nn.Module, name: str, lr: float, weight_decay: float) -> torch.optim.Optimizer:
-    decay = [p for n, p in model.named_parameters() if n.endswith("conv.weight")]
-    rest = [p for n, p in model.named_parameters() if not n.endswith("conv.weight")]
+def make_optimizer(model: torch.nn.Module, name: str, lr: float, weight_decay: float,
+                   exclude: Sequence[torch.Tensor] = ()) -> torch.optim.Optimizer:
+    """The optimizer of every parameter but those in ``exclude`` (which another optimizer updates)."""
+    skip = {id(p) for p in exclude}
+    named = [(n, p) for n, p in model.named_parameters() if id(p) not in skip]
+    decay = [p for n, p in named if n.endswith("conv.weight")]
+    rest = [p for n, p in named if not n.endswith("conv.weight")]
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
     if name == "adamw":
         return torch.optim.AdamW(groups, lr=lr, betas=(0.937, 0.999))
@@ -197,6 +201,14 @@ def _bn_l1_penalty():
         raise RuntimeError(f"sparsity_l1 > 0 needs models.slimming.bn_l1_penalty, which cannot be imported "
                            f"({exc}); train with sparsity_l1=0 or install the models package") from None
     return bn_l1_penalty
+
+
+def _sparsity_tools():
+    try:
+        from models.slimming import bn_scales, soft_threshold_
+    except ImportError as exc:
+        raise RuntimeError(f"sparsity_gamma_lr needs models.slimming, which cannot be imported ({exc})") from None
+    return bn_scales, soft_threshold_
 
 
 def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
@@ -274,7 +286,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           cache_images: bool = False, repeat_threshold: float | None = None,
           distill_from: Path | str | None = None, distill_weight: float = 1.0,
           checkpoint_steps: int = 0, also_eval: Path | str | None = None,
-          distill_images: Path | str | None = None, distill_batch: int = 8, freeze: int = 0) -> dict[str, Any]:
+          distill_images: Path | str | None = None, distill_batch: int = 8, freeze: int = 0,
+          sparsity_gamma_lr: float | None = None) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
@@ -302,6 +315,14 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     the training images are), with the distillation loss only (``step_loss``): real photos that keep the
     student near the COCO teacher on real images, not only on the renders. Needs ``distill_from``.
     ``freeze``: train only darknet layers from this index on (``freeze_layers``; 0: all).
+    ``sparsity_gamma_lr``: the proximal sparsity stage (None: ``sparsity_l1`` times sum |gamma| in the loss,
+    as the shipped 1.7 was trained). The prunable, unfrozen batch-norm scales leave the main optimizer for
+    plain SGD at this constant lr on the loss without the penalty, and after every step each is shrunk by
+    ``sparsity_gamma_lr * sparsity_l1`` towards zero (``models.slimming.soft_threshold_``; ISTA). Why: under
+    AdamW the penalty in the loss moves each scale by about the learning rate whatever lambda is (Adam
+    normalises the gradient): 4 epochs at lr 1e-4 from the COCO model moved mean |gamma| 2.504 -> 2.497, none
+    below 0.05, and a 5% cut by |gamma| then removed channels with scales up to 4.7 (real mAP@0.5 0.94 ->
+    0.10). Needs ``sparsity_l1`` > 0.
     ``also_eval``: another data.yaml whose val split is also measured after every epoch and recorded
     (``also_map50``, ``also_map50_95``), never used to choose an epoch: the real-image set
     (``models.real_eval``) while training on the synthetic city.
@@ -321,7 +342,11 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         raise ValueError("distill_images needs distill_from: unlabelled images are learnt from the teacher only")
     if distill_batch < 1:
         raise ValueError(f"distill_batch must be >= 1, got {distill_batch}")
-    penalty = _bn_l1_penalty() if sparsity_l1 > 0 else None
+    if sparsity_gamma_lr is not None and not (sparsity_gamma_lr > 0 and sparsity_l1 > 0):
+        raise ValueError(f"sparsity_gamma_lr needs sparsity_gamma_lr > 0 and sparsity_l1 > 0; got "
+                         f"{sparsity_gamma_lr}, {sparsity_l1}")
+    proximal = sparsity_gamma_lr is not None
+    penalty = _bn_l1_penalty() if sparsity_l1 > 0 and not proximal else None
     out = Path(out_dir)
     if not resume and (out / LAST).exists():
         raise FileExistsError(f"{out / LAST} exists: pass resume=True (--resume) to continue it, or choose "
@@ -369,9 +394,22 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     model.to(dev, memory_format=memory_format).train()
     if freeze:
         log.info("layers 0..%d frozen (%d parameter tensors)", freeze - 1, len(freeze_layers(model, freeze)))
-    opt = make_optimizer(model, optimizer, lr, weight_decay)
+    scales: list[torch.Tensor] = []
+    gamma_opt = None
+    if proximal:
+        bn_scales, soft_threshold_ = _sparsity_tools()
+        scales = [p for p in bn_scales(model) if p.requires_grad]  # frozen layers keep theirs
+        gamma_opt = torch.optim.SGD(scales, lr=sparsity_gamma_lr)
+        shrink = sparsity_gamma_lr * sparsity_l1
+    opt = make_optimizer(model, optimizer, lr, weight_decay, exclude=scales)
     if resume:
         opt.load_state_dict(checkpoint["optimizer"])
+        if gamma_opt is not None and "gamma_optimizer" in checkpoint:
+            gamma_opt.load_state_dict(checkpoint["gamma_optimizer"])
+
+    def optimizer_states() -> dict[str, Any]:
+        return {"optimizer": opt.state_dict(),
+                **({"gamma_optimizer": gamma_opt.state_dict()} if gamma_opt is not None else {})}
     criterion = YoloLoss(model.anchors, model.strides, model.num_classes)
     teacher = None
     if distill_from is not None:
@@ -401,6 +439,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "distill_weight": distill_weight if distill_from is not None else None,
                 "distill_images": None if distill_images is None else str(distill_images),
                 "distill_batch": distill_batch if distill_images is not None else None, "freeze": freeze,
+                "sparsity_gamma_lr": sparsity_gamma_lr,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d%s", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs,
@@ -452,9 +491,15 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                                     distill_weight=distill_weight, unlabelled=unlabelled, penalty=penalty,
                                     sparsity_l1=sparsity_l1)
             opt.zero_grad(set_to_none=True)
+            if gamma_opt is not None:
+                gamma_opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP_NORM)
             opt.step()
+            if gamma_opt is not None:
+                gamma_opt.step()
+                soft_threshold_(scales, shrink)
+                parts["l1"] = torch.stack([p.detach().abs().sum() for p in scales]).sum()
             n = images.shape[0]
             images_seen += n
             for k, v in {"loss": loss.detach(), **parts}.items():
@@ -470,7 +515,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 save_checkpoint(out / LAST, {**model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch,
                                                                 best_map50=best_map50, best_epoch=best_epoch,
                                                                 settings=settings, step_in_epoch=i + 1, partial=at),
-                                             "optimizer": opt.state_dict()})
+                                             **optimizer_states()})
         train_set.skip_loading = False
         if unlabelled_set is not None:
             unlabelled_set.skip_loading = False
@@ -488,7 +533,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                   **({"also_map50": also["map50"], "also_map50_95": also["map50_95"]} if also else {})}
         common = model_checkpoint(model, config.names, infer_wh, digest, epoch=epoch + 1, best_map50=best_map50,
                                   best_epoch=best_epoch, metrics=record, settings=settings)
-        save_checkpoint(out / LAST, {**common, "optimizer": opt.state_dict()})
+        save_checkpoint(out / LAST, {**common, **optimizer_states()})
         if improved:
             save_checkpoint(out / BEST, common)
         with open(out / METRICS, "a", encoding="utf-8") as fh:
@@ -563,6 +608,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
     parser.add_argument("--sparsity-l1", type=float, default=0.0, help="lambda of the batch-norm L1 penalty")
+    parser.add_argument("--sparsity-gamma-lr", type=float, default=None, metavar="LR",
+                        help="proximal sparsity: the batch-norm scales by plain SGD at this lr, shrunk by LR times "
+                             "--sparsity-l1 after every step, instead of the L1 term in the AdamW loss (which "
+                             "barely moves them)")
     parser.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
     parser.add_argument("--weights", default=None,
                         help="initial weights: a .pt checkpoint, a detector .onnx that models.export wrote "
@@ -613,6 +662,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--also-eval {args.also_eval}: file does not exist")
     if args.checkpoint_steps < 0:
         parser.error(f"--checkpoint-steps {args.checkpoint_steps} must be >= 0")
+    if args.sparsity_gamma_lr is not None and not (args.sparsity_gamma_lr > 0 and args.sparsity_l1 > 0):
+        parser.error(f"--sparsity-gamma-lr {args.sparsity_gamma_lr} must be positive and needs --sparsity-l1 > 0 "
+                     f"(got {args.sparsity_l1})")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
@@ -620,7 +672,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     cache_images=args.cache_images, repeat_threshold=args.repeat_threshold,
                     progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
                     checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
-                    distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze)
+                    distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
+                    sparsity_gamma_lr=args.sparsity_gamma_lr)
     print(json.dumps(summary, indent=2))
     return 0
 

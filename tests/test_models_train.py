@@ -499,3 +499,81 @@ def test_frozen_layers_stay_bit_identical_after_a_step_and_the_rest_learns(data_
     assert after["settings"]["freeze"] == 3
     with pytest.raises(ValueError, match="freeze must be in 0..24"):
         train(data_yaml, tmp_path / "too-many", 1, 4, IMGSZ, init_weights=init, freeze=25, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------- proximal sparsity
+
+
+def test_the_proximal_step_is_the_soft_threshold():
+    from models.slimming import soft_threshold_
+
+    scales = [torch.tensor([3.0, -0.5, 0.25, -0.125, 0.0, 1.0]), torch.tensor([[-2.0, 0.375]])]
+    soft_threshold_(scales, 0.25)
+    assert scales[0].tolist() == [2.75, -0.25, 0.0, 0.0, 0.0, 0.75]
+    assert scales[1].tolist() == [[-1.75, 0.125]]
+    soft_threshold_(scales, 0.0)  # a zero threshold changes nothing
+    assert scales[0].tolist() == [2.75, -0.25, 0.0, 0.0, 0.0, 0.75]
+    with pytest.raises(ValueError, match="threshold must be >= 0"):
+        soft_threshold_(scales, -0.1)
+
+
+def _zero_task_loss(model, criterion, images, targets, **_):
+    """The task loss off: a zero loss that still reaches every parameter (all gradients exactly zero)."""
+    return 0.0 * sum(h.sum() for h in model(images)), {}
+
+
+def test_without_the_task_loss_proximal_sparsity_shrinks_each_scale_by_lr_times_lambda_to_zero(
+        data_yaml, tmp_path, monkeypatch):
+    from models.slimming import prunable_blocks
+
+    train(data_yaml, tmp_path / "init", 1, 4, IMGSZ, widths=SMALL_WIDTHS, progress=False)
+    init = tmp_path / "init" / "last.pt"
+    model, checkpoint = load_checkpoint(init)
+    pattern = torch.tensor([0.25, -0.5, 1.0, 2.0, -3.0, 0.0, 0.625, 4.0])  # dyadic: every step below is exact
+    start = {}
+    for i, block in prunable_blocks(model):
+        start[i] = pattern.repeat(block.bn.weight.numel() // 8 + 1)[:block.bn.weight.numel()]
+        checkpoint["model"][f"layers.{i}.bn.weight"] = start[i].clone()
+    torch.save(checkpoint, tmp_path / "start.pt")
+    monkeypatch.setattr(train_detector, "step_loss", _zero_task_loss)
+    shrink = 0.5 * 0.25  # lr_gamma times lambda, per step
+    kwargs = dict(batch_size=2, input_size=IMGSZ, lr=1e-2, init_weights=tmp_path / "start.pt", sparsity_l1=0.25,
+                  sparsity_gamma_lr=0.5, freeze=1, progress=False)  # 8 images: 4 steps an epoch
+    train(data_yaml, tmp_path / "prox", 1, **kwargs)
+    for epochs, steps in ((1, 4), (3, 12)):  # then resumed: 8 steps more, the zeros stay zero
+        if epochs > 1:
+            train(data_yaml, tmp_path / "prox", epochs, resume=True, **kwargs)
+        _, after = load_checkpoint(tmp_path / "prox" / "last.pt")
+        assert after["settings"]["sparsity_gamma_lr"] == 0.5
+        for i, gamma in start.items():
+            got = after["model"][f"layers.{i}.bn.weight"]
+            if i == 0:  # the frozen layer keeps its scales
+                assert torch.equal(got, gamma)
+                continue
+            assert torch.equal(got, gamma.sign() * (gamma.abs() - steps * shrink).clamp_min(0.0)), (i, steps)
+        assert sum(int((after["model"][f"layers.{i}.bn.weight"] == 0).sum()) for i in start if i) > 0
+    with pytest.raises(ValueError, match="sparsity_gamma_lr needs"):
+        train(data_yaml, tmp_path / "no-lambda", 1, **{**kwargs, "sparsity_l1": 0.0})
+
+
+def test_with_the_option_off_a_seeded_run_trains_the_weights_it_trained_before(data_yaml, tmp_path, monkeypatch):
+    kwargs = dict(epochs=1, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=3, widths=SMALL_WIDTHS, sparsity_l1=1e-3,
+                  progress=False)
+    train(data_yaml, tmp_path / "now", **kwargs)
+
+    def make_optimizer_before(model, name, lr, weight_decay, exclude=()):  # before the proximal option, verbatim
+        assert not exclude
+        decay = [p for n, p in model.named_parameters() if n.endswith("conv.weight")]
+        rest = [p for n, p in model.named_parameters() if not n.endswith("conv.weight")]
+        groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+        return torch.optim.AdamW(groups, lr=lr, betas=(0.937, 0.999))
+
+    monkeypatch.setattr(train_detector, "make_optimizer", make_optimizer_before)
+    monkeypatch.setattr(train_detector, "_sparsity_tools", None)  # the default path never reaches it
+    train(data_yaml, tmp_path / "before", **kwargs)
+    _, now = load_checkpoint(tmp_path / "now" / "last.pt")
+    _, before = load_checkpoint(tmp_path / "before" / "last.pt")
+    assert now["model"].keys() == before["model"].keys()
+    for key in now["model"]:
+        assert torch.equal(now["model"][key], before["model"][key]), key
+    assert now["settings"]["sparsity_gamma_lr"] is None and "gamma_optimizer" not in now
