@@ -259,6 +259,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     if args.distill_images is not None and args.distill is None:
         parser.error("--distill-images needs --distill (unlabelled images are learnt from the teacher only)")
+    if args.sparsity_gamma_lr is not None and not (args.sparsity_gamma_lr > 0 and args.sparsity_l1 > 0):
+        parser.error(f"--sparsity-gamma-lr {args.sparsity_gamma_lr} must be positive and needs --sparsity-l1 > 0 "
+                     f"(got {args.sparsity_l1})")
     for flag, path in (("--data", args.data), ("--base", args.base), ("--test", args.test),
                        ("--distill", args.distill), ("--also-eval", args.also_eval),
                        ("--distill-images", args.distill_images)):

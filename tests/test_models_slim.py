@@ -105,7 +105,10 @@ def test_width_rules_shape_only_the_last_round(tmp_path):
 @pytest.mark.parametrize("flags,named", [(["--min-fraction", "1.5"], "--min-fraction"),
                                          (["--channel-multiple", "0"], "--channel-multiple"),
                                          (["--repeat-threshold", "0"], "--repeat-threshold"),
-                                         (["--distill-images", "d.yaml"], "--distill-images needs --distill")])
+                                         (["--distill-images", "d.yaml"], "--distill-images needs --distill"),
+                                         (["--sparsity-gamma-lr", "0"], "--sparsity-gamma-lr 0.0 must be positive"),
+                                         (["--sparsity-gamma-lr", "1e-2", "--sparsity-l1", "0"],
+                                          "needs --sparsity-l1 > 0")])
 def test_cli_refuses_bad_values(tmp_path, capsys, flags, named):
     from models.slim import main
     with pytest.raises(SystemExit) as exc:
@@ -124,13 +127,14 @@ def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(t
                  "0.25", "--rounds", "2", "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--distill",
                  str(teacher), "--distill-weight", "0.5", "--threads", "1", "--checkpoint-steps", "1",
                  "--also-eval", str(data), "--distill-images", str(data), "--distill-batch", "2", "--freeze", "3",
-                 "--no-progress"]) == 0
+                 "--sparsity-l1", "0.5", "--sparsity-gamma-lr", "0.01", "--no-progress"]) == 0
     rows = json.loads((tmp_path / "slim" / "slimming.json").read_text())["rows"]
     assert [r["also_map50"] for r in rows] == [r["val_map50"] for r in rows]  # the same split, measured twice
     for r in (1, 2):
         _, ckpt = load_checkpoint(tmp_path / "slim" / f"round{r}" / "last.pt")
         assert ckpt["settings"]["distill_from"] == str(teacher) and ckpt["settings"]["distill_weight"] == 0.5
         assert ckpt["settings"]["distill_images"] == str(data) and ckpt["settings"]["freeze"] == 3
+        assert ckpt["settings"]["sparsity_gamma_lr"] == (0.01 if r == 1 else None)  # proximal in round 1 only
         pruned = load_checkpoint(tmp_path / "slim" / f"round{r}" / "pruned.pt")[1]["model"]
         assert torch.equal(ckpt["model"]["layers.0.conv.weight"], pruned["layers.0.conv.weight"])  # frozen
         record = json.loads((tmp_path / "slim" / f"round{r}" / "metrics.jsonl").read_text().splitlines()[-1])
