@@ -379,6 +379,10 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
         if checkpoint["data_hash"] != digest:
             log.warning("%s was trained on other data (hash %s..., now %s...)", out / LAST,
                         checkpoint["data_hash"][:12], digest[:12])
+        if checkpoint.get("settings", {}).get("sparsity_gamma_lr") != sparsity_gamma_lr:
+            raise ValueError(f"{out / LAST} was trained with sparsity_gamma_lr "
+                             f"{checkpoint.get('settings', {}).get('sparsity_gamma_lr')}, not {sparsity_gamma_lr}: its "
+                             "optimizer state does not fit; resume it as it was or choose another output folder")
         start_epoch, best_map50, best_epoch = checkpoint["epoch"], checkpoint["best_map50"], checkpoint["best_epoch"]
         resume_step, partial = checkpoint.get("step_in_epoch", 0), checkpoint.get("partial")
         _keep_metrics_up_to(out / METRICS, start_epoch)

@@ -552,6 +552,8 @@ def test_without_the_task_loss_proximal_sparsity_shrinks_each_scale_by_lr_times_
                 continue
             assert torch.equal(got, gamma.sign() * (gamma.abs() - steps * shrink).clamp_min(0.0)), (i, steps)
         assert sum(int((after["model"][f"layers.{i}.bn.weight"] == 0).sum()) for i in start if i) > 0
+    with pytest.raises(ValueError, match="trained with sparsity_gamma_lr 0.5, not None"):
+        train(data_yaml, tmp_path / "prox", 4, resume=True, **{**kwargs, "sparsity_gamma_lr": None})
     with pytest.raises(ValueError, match="sparsity_gamma_lr needs"):
         train(data_yaml, tmp_path / "no-lambda", 1, **{**kwargs, "sparsity_l1": 0.0})
 
