@@ -1,8 +1,10 @@
 """Train ``models.yolo.YoloV3Tiny`` on a YOLO dataset (``livemap trace export-yolo``), with optional network
-slimming's sparsity penalty (paper, "Object Detection": ``loss + lambda * sum |gamma|``).
+slimming's sparsity penalty (paper, "Object Detection": ``loss + lambda * sum |gamma|``), in the loss or, with
+``--sparsity-gamma-lr``, as a proximal shrink of the batch-norm scales after each step (``train``'s
+``sparsity_gamma_lr``: the L1 term barely moves them under AdamW).
 
 ``python -m models.train_detector --data DATA.yaml --out DIR [--epochs N --batch 16 --imgsz 416 --lr 1e-3
---seed K --sparsity-l1 X --canvas 640x480 --resume --weights W]`` (the shipped detector's command is in
+--seed K --sparsity-l1 X [--sparsity-gamma-lr LR] --canvas 640x480 --resume --weights W]`` (the shipped detector's command is in
 ``models/MODEL_CARD.md``)
 
 ``DIR`` receives ``last.pt`` (after every epoch: model, optimizer, epoch; what ``--resume`` continues),
