@@ -4,8 +4,8 @@ slimming's sparsity penalty (paper, "Object Detection": ``loss + lambda * sum |g
 ``sparsity_gamma_lr``: the L1 term barely moves them under AdamW).
 
 ``python -m models.train_detector --data DATA.yaml --out DIR [--epochs N --batch 16 --imgsz 416 --lr 1e-3
---seed K --sparsity-l1 X [--sparsity-gamma-lr LR] --canvas 640x480 --resume --weights W]`` (the shipped detector's command is in
-``models/MODEL_CARD.md``)
+--seed K --sparsity-l1 X --sparsity-gamma-lr LR --canvas 640x480 --resume --weights W]`` (the shipped
+detector's command is in ``models/MODEL_CARD.md``)
 
 ``DIR`` receives ``last.pt`` (after every epoch: model, optimizer, epoch; what ``--resume`` continues),
 ``best.pt`` (the epoch with the best val mAP@0.5) and ``metrics.jsonl`` (one line per epoch: loss terms,
