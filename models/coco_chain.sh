@@ -32,6 +32,12 @@ TEACHER=$COCO/yolov3-tiny-coco10.pt
 # 10) on the labelled renders and on 8 unlabelled real photos per step, darknet layers 0-6 (1.1% of the
 # parameters) frozen; the slimming fine-tunes at the sparsity stage's lr 1e-4, not models.slim's default 1e-3
 RECIPE=(--distill "$TEACHER" --distill-weight 10 --distill-images "$DISTILL/data.yaml" --distill-batch 8 --freeze 7)
+# the sparsity: lambda * sum |gamma| as a proximal shrink after each step (the scales by SGD at lr 0.1, each
+# shrunk by 0.1 * 0.02 = 0.002 a step, 4.3 over the stage's 2,160 steps), not as a term of the AdamW loss, under
+# which the scales did not move (mean |gamma| 2.504 -> 2.497 in 4 epochs). lambda 0.02 is about the lower
+# quartile of the teacher's |dL/dgamma| (models/CHANGELOG.md, 2026-12-17): a scale whose gradient stays below it ends
+# at zero. The *-prox folders keep the runs of the earlier, L1-in-the-loss chain apart (a resume refuses a mix).
+SPARSITY=(--sparsity-l1 0.02 --sparsity-gamma-lr 0.1)
 resume_if() { if [ -e "$1/last.pt" ]; then echo --resume; fi; }
 echo "== $(date -u +%FT%TZ) coco chain (re)started"
 # the data's builder moved from models/ to tools/; whichever this checkout has
@@ -41,14 +47,15 @@ $PY -m $TRAINING_DATA --out "$DATA" --heldout-seeds 4 --mix-seeds 4,4 \
 $PY -m models.coco_weights --out "$COCO"
 $PY -m models.real_eval fetch --out "$REAL"
 $PY -m models.real_eval fetch-distill --out "$DISTILL"
-$PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse" --weights "$TEACHER" \
-  "${RECIPE[@]}" --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 --sparsity-l1 5e-4 --seed 0 \
+$PY -m models.train_detector --data "$DATA/data-mix2.yaml" --out "$RUNS/coco-sparse-prox" --weights "$TEACHER" \
+  "${RECIPE[@]}" "${SPARSITY[@]}" --epochs 6 --batch 16 --imgsz 320 --canvas 640x480 --lr 1e-4 --seed 0 \
   --channels-last --threads 1 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress \
-  $(resume_if "$RUNS/coco-sparse")
-$PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse/last.pt" \
-  --out "$RUNS/coco-slim" --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 --lr 1e-4 \
-  --sparsity-l1 5e-4 --channel-multiple 8 --min-fraction 0.15 --channels-last "${RECIPE[@]}" --threads 1 \
-  --final-epochs 12 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress
-$PY -m models.export --checkpoint "$RUNS/coco-slim/round2/last.pt" --out "$RUNS/coco-slim/detector-coco.onnx" \
+  $(resume_if "$RUNS/coco-sparse-prox")
+$PY -m models.slim --data "$DATA/data-mix2.yaml" --test "$DATA/test.yaml" --base "$RUNS/coco-sparse-prox/last.pt" \
+  --out "$RUNS/coco-slim-prox" --target-fraction 0.05 --rounds 2 --epochs 4 --imgsz 320 --canvas 640x480 \
+  --lr 1e-4 "${SPARSITY[@]}" --channel-multiple 8 --min-fraction 0.15 --channels-last "${RECIPE[@]}" \
+  --threads 1 --final-epochs 12 --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress
+$PY -m models.export --checkpoint "$RUNS/coco-slim-prox/round2/last.pt" \
+  --out "$RUNS/coco-slim-prox/detector-coco.onnx" \
   --pad-channels 16 --version 2.0-coco-wip
 echo "== $(date -u +%FT%TZ) coco chain done"
