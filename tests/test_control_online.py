@@ -46,6 +46,21 @@ def read_records(path: Path) -> list[dict]:
                   key=lambda r: r["index"])
 
 
+def start_cav0_then_cav1(supervisor, ports, small_trace, tmp_path, vehicles: list, has_position,
+                         control: dict) -> None:
+    """cav_0 (a 300 m radius) and then cav_1 (50 m), realtime replay of the small trace, appended to
+    ``vehicles``; cav_1 starts once the edge has cav_0's position (``has_position``)."""
+    for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0)):
+        if vehicles:
+            wait_until(lambda: has_position("cav_0"), WAIT_S, "the edge to have cav_0's position",
+                       context=lambda: vehicles[0].log(2000))
+        vehicles.append(supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace, replay="realtime"),
+                                                   "endpoints": ports.vehicle_endpoints(), "data_plane": DATA_PLANE,
+                                                   "records": str(tmp_path / f"{vid}.jsonl"),
+                                                   "control": {"interval_s": 0.1, "coverage_radius_m": radius_m,
+                                                               **control}}, name=vid))
+
+
 def test_the_edge_answers_with_head_and_the_vehicles_act_on_it(small_trace, tmp_path):
     head = {"type": "head", "policy": str(POLICY), "interval_s": 0.3, "beta": 0.8}
     ports = LoopbackPorts.allocate()
@@ -64,17 +79,7 @@ def test_the_edge_answers_with_head_and_the_vehicles_act_on_it(small_trace, tmp_
         # cav_0 first, until the edge knows where it is: cav_1's frames (1.6 s of them) all come after that, and
         # the first rounds that place cav_1 unschedule it (started together, a loaded machine can finish cav_1
         # before cav_0 has sent a position).
-        for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0)):
-            if vehicles:
-                wait_until(lambda: has_position("cav_0"), WAIT_S, "the edge to have cav_0's position",
-                           context=lambda: vehicles[0].log(2000))
-            vehicles.append(supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace,
-                                                                                          replay="realtime"),
-                                                       "endpoints": ports.vehicle_endpoints(),
-                                                       "data_plane": DATA_PLANE,
-                                                       "records": str(tmp_path / f"{vid}.jsonl"),
-                                                       "control": {"interval_s": 0.1,
-                                                                   "coverage_radius_m": radius_m}}, name=vid))
+        start_cav0_then_cav1(supervisor, ports, small_trace, tmp_path, vehicles, has_position, {})
         deadline = time.monotonic() + WAIT_S
         while any(v.running for v in vehicles) and time.monotonic() < deadline:  # the decisions as they are made
             section = (edge_stats(ports.stats_url) or {}).get("control")
@@ -146,17 +151,7 @@ def test_vehicles_run_dhead_on_the_edges_fleet_records(small_trace, tmp_path):
                                        "data_plane": {**DATA_PLANE, "oracle_trace": str(small_trace)}})
         edge.wait_ready(WAIT_S)
         vehicles = []
-        for vid, radius_m in (("cav_0", 300.0), ("cav_1", 50.0)):  # cav_0 in the fleet before cav_1 starts
-            if vehicles:
-                wait_until(lambda: has_position("cav_0"), WAIT_S, "the edge to have cav_0's position",
-                           context=lambda: vehicles[0].log(2000))
-            vehicles.append(supervisor.start(VEHICLE, {"vehicle_id": vid, **trace_source(small_trace,
-                                                                                          replay="realtime"),
-                                                       "endpoints": ports.vehicle_endpoints(),
-                                                       "data_plane": DATA_PLANE,
-                                                       "records": str(tmp_path / f"{vid}.jsonl"),
-                                                       "control": {"interval_s": 0.1, "coverage_radius_m": radius_m,
-                                                                   "chooser": dhead}}, name=vid))
+        start_cav0_then_cav1(supervisor, ports, small_trace, tmp_path, vehicles, has_position, {"chooser": dhead})
         for v in vehicles:
             assert v.wait(WAIT_S) == 0, v.log(3000)
         final = wait_until(lambda: edge_stats(ports.stats_url), 10.0, "the edge's GET /stats")
