@@ -289,8 +289,12 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           distill_from: Path | str | None = None, distill_weight: float = 1.0,
           checkpoint_steps: int = 0, also_eval: Path | str | None = None,
           distill_images: Path | str | None = None, distill_batch: int = 8, freeze: int = 0,
-          sparsity_gamma_lr: float | None = None) -> dict[str, Any]:
+          sparsity_gamma_lr: float | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
+
+    ``stop_after``: stop after this epoch of the ``epochs``-epoch schedule (its learning rates unchanged); a
+    later resume continues the same schedule. The COCO chain takes its slimming base this way: the first epoch
+    of a longer sparsity run (``models/coco_chain.sh``).
 
     ``init_weights``: see ``initial_model``. ``widths``: the model's channel widths
     (``models.yolo.resolve_widths``). On resume the model, widths included, comes from ``last.pt``.
@@ -451,8 +455,10 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs,
              f", from step {resume_step + 1} of epoch {start_epoch + 1}" if resume_step else "")
 
+    if stop_after is not None and not 1 <= stop_after <= epochs:
+        raise ValueError(f"stop_after {stop_after} must be within 1..{epochs} (the schedule's epochs)")
     run_start = time.perf_counter()
-    for epoch in range(start_epoch, epochs):
+    for epoch in range(start_epoch, epochs if stop_after is None else stop_after):
         epoch_start = time.perf_counter()
         train_set.set_epoch(epoch)
         set_train_mode(model, freeze)  # evaluation left it in eval mode
@@ -619,6 +625,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "--sparsity-l1 after every step, instead of the L1 term in the AdamW loss (which "
                              "barely moves them)")
     parser.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCH",
+                        help="stop after this epoch of the --epochs schedule (--resume continues it later)")
     parser.add_argument("--weights", default=None,
                         help="initial weights: a .pt checkpoint, a detector .onnx that models.export wrote "
                              "(models/detector.onnx), or darknet .weights")
@@ -671,6 +679,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.sparsity_gamma_lr is not None and not (args.sparsity_gamma_lr > 0 and args.sparsity_l1 > 0):
         parser.error(f"--sparsity-gamma-lr {args.sparsity_gamma_lr} must be positive and needs --sparsity-l1 > 0 "
                      f"(got {args.sparsity_l1})")
+    if args.stop_after is not None and not 1 <= args.stop_after <= args.epochs:
+        parser.error(f"--stop-after {args.stop_after} must be within 1..--epochs ({args.epochs})")
     widths = [int(w) for w in args.widths.split(",")] if args.widths else None
     summary = train(args.data, args.out, args.epochs, args.batch, args.imgsz, args.lr, args.seed, args.device,
                     args.sparsity_l1, args.resume, args.weights, widths, optimizer=args.optimizer,
@@ -679,7 +689,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
                     checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
                     distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
-                    sparsity_gamma_lr=args.sparsity_gamma_lr)
+                    sparsity_gamma_lr=args.sparsity_gamma_lr, stop_after=args.stop_after)
     print(json.dumps(summary, indent=2))
     return 0
 

@@ -267,6 +267,25 @@ def test_a_killed_run_resumes_exactly_where_it_stopped(data_yaml, tmp_path, monk
         assert 0.0 <= r["val_map50_95"] <= r["val_map50"] <= 1.0
 
 
+def test_a_run_stopped_after_an_epoch_keeps_its_schedule_and_resumes_to_the_same_weights(data_yaml, tmp_path):
+    kwargs = dict(epochs=2, batch_size=4, input_size=IMGSZ, lr=2e-3, seed=7, device="cpu", widths=SMALL_WIDTHS,
+                  progress=False)
+    straight = tmp_path / "straight"
+    train(data_yaml, straight, **kwargs)
+    stopped = tmp_path / "stopped"
+    train(data_yaml, stopped, stop_after=1, **kwargs)
+    first = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()][0]
+    [only] = [json.loads(line) for line in (stopped / "metrics.jsonl").read_text().splitlines()]
+    assert only["epoch"] == 1 and only["lr"] == first["lr"] and only["loss"] == first["loss"]
+    assert load_checkpoint(stopped / "last.pt")[1]["epoch"] == 1
+    train(data_yaml, stopped, resume=True, **kwargs)
+    a, b = load_checkpoint(straight / "last.pt")[0], load_checkpoint(stopped / "last.pt")[0]
+    for key, value in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[key], value, msg=key)
+    with pytest.raises(ValueError, match="stop_after 3 must be within 1..2"):
+        train(data_yaml, tmp_path / "bad", stop_after=3, **kwargs)
+
+
 def test_lr_schedule_warms_up_then_decays():
     lrs = [lr_at(step, 100, 10, 1.0) for step in range(100)]
     assert lrs[0] == pytest.approx(0.1) and lrs[9] == pytest.approx(1.0)
