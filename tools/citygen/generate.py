@@ -26,7 +26,7 @@ from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
 from tools.citygen.staged import NETWORK_OF, STAGED_SCENARIOS, StagedMobility
 from tools.citygen.render import Lighting, Renderer, RenderItem
-from tools.citygen.street_meshes import street_object_mesh
+from tools.citygen.street_meshes import GAIT_POSES, gait_pose, person_box, street_object_mesh
 
 log = logging.getLogger("tools.citygen")
 from tools.citygen.scene import build_city
@@ -91,7 +91,12 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                           urban=config.sumo_net is not None or config.scenario != "highway",
                           style=config.render_style)
         renderer = Renderer(intrinsics, style=config.render_style)
-        make_mesh = street_object_mesh if config.render_style == "street" else object_mesh
+        street = config.render_style == "street"
+        make_mesh = street_object_mesh if street else object_mesh
+        # The street style's people walk: each is built once per gait pose (standing first), and each step
+        # draws the pose its distance walked has reached.
+        gaits: dict[int, tuple[list, float]] = {}  # id -> (uploaded poses, phase offset)
+        walked_m: dict[int, float] = {}
         scenery = renderer.upload(city.scenery)
         lighting = Lighting.random(np.random.default_rng([config.seed, 2]))
         items: dict[int, RenderItem] = {}
@@ -136,18 +141,35 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                             next_id += 1
                         oid = ids[obj.sumo_id]
                         present.add(oid)
-                        truths.append(ObjectTruth(oid, obj.cls, obj.center_m, obj.size_m, obj.yaw_rad))
+                        walker = street and obj.cls == "person"
+                        size = person_box(obj.size_m) if walker else obj.size_m
+                        truths.append(ObjectTruth(oid, obj.cls, obj.center_m, size, obj.yaw_rad))
                         model = _model_matrix(obj.center_m, obj.yaw_rad)
                         if oid not in items:
-                            mesh = make_mesh(obj.cls, obj.type_id, obj.size_m, oid,
-                                             np.random.default_rng([config.seed, 4, oid]))
-                            items[oid] = RenderItem(oid, renderer.upload(mesh), model, max(obj.size_m))
+                            if walker:
+                                built = [renderer.upload(street_object_mesh(
+                                    obj.cls, obj.type_id, size, oid, np.random.default_rng([config.seed, 4, oid]),
+                                    phase=None if k == 0 else (k - 1) / GAIT_POSES)) for k in range(GAIT_POSES + 1)]
+                                gaits[oid] = (built, float(np.random.default_rng([config.seed, 6, oid]).random()))
+                                walked_m[oid] = 0.0
+                                vao = built[0]
+                            else:
+                                vao = renderer.upload(make_mesh(obj.cls, obj.type_id, size, oid,
+                                                                np.random.default_rng([config.seed, 4, oid])))
+                            items[oid] = RenderItem(oid, vao, model, max(size))
                         else:
                             items[oid].model = model
+                        if walker:
+                            walked_m[oid] += obj.speed_mps * step_s
+                            built, offset = gaits[oid]
+                            items[oid].vao = built[gait_pose(obj.speed_mps, walked_m[oid], size[2], offset)]
                         if obj.sumo_id in mobility.connected_ids:
                             poses[obj.sumo_id] = obj
                     for oid in [k for k in items if k not in present and k not in statics]:
-                        items.pop(oid).vao.release()  # it left the simulation
+                        item = items.pop(oid)  # it left the simulation
+                        for vao in gaits.pop(oid, ([item.vao], 0.0))[0]:
+                            vao.release()
+                        walked_m.pop(oid, None)
                     writer.add_step(step, t_s, truths)
                     for vid in mobility.connected_ids:
                         ego = poses.get(vid)

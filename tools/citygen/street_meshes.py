@@ -295,80 +295,189 @@ def street_truck_mesh(mesh: Mesh, size, rng: np.random.Generator) -> None:
             wheel(mesh, (x, side * (width / 2.0 - 0.2), z0 + r), r, 0.35)
 
 
+# A walking figure's box: SUMO's pedestrians are 0.3 m long, a stride is not; the street style's person box is
+# this share of the height long (0.72 m for 1.72 m), so that a step fits in it (``person_box``).
+STRIDE_BOX_PER_HEIGHT = 0.42
+GAIT_POSES = 8  # phases of the gait cycle the generator builds each person in (plus one standing pose)
+GAIT_CYCLE_PER_HEIGHT = 0.8  # metres walked per gait cycle (two steps) per metre of height
+
+
+def person_box(size) -> tuple[float, float, float]:
+    """The street style's box of a pedestrian of SUMO size ``size``: long enough for a stride."""
+    length, width, height = (float(v) for v in size)
+    return (max(length, STRIDE_BOX_PER_HEIGHT * height), width, height)
+
+
+def gait_pose(speed_mps: float, walked_m: float, height_m: float, offset: float) -> int:
+    """Which of a person's poses to draw: 0 standing (slower than 0.2 m/s), else 1 + the gait phase
+    (``walked_m`` into the cycle, plus the person's own ``offset`` in [0, 1)) in ``GAIT_POSES`` steps."""
+    if speed_mps < 0.2:
+        return 0
+    phase = (walked_m / (GAIT_CYCLE_PER_HEIGHT * height_m) + offset) % 1.0
+    return 1 + int(phase * GAIT_POSES) % GAIT_POSES
+
+
+def _pick_apart(rng: np.random.Generator, options, other, min_distance: float = 0.25):
+    """A colour from ``options`` that stands apart from ``other`` (a shirt from its trousers), drawn once."""
+    order = rng.permutation(len(options))
+    for i in order:
+        if np.linalg.norm(np.subtract(options[i], other)) >= min_distance:
+            return options[i]
+    return options[order[0]]
+
+
 def street_person_mesh(mesh: Mesh, size, rng: np.random.Generator, base_z: float | None = None,
-                       riding: bool = False) -> None:
-    """A person in a walking pose (or seated, ``riding``) inside a (length, width, height) box."""
+                       riding: bool = False, phase: float | None = None) -> None:
+    """A person inside a (length, width, height) box: standing (``phase`` None), walking at gait ``phase`` in
+    [0, 1) (the left leg forward at 0.25, the right at 0.75), or seated (``riding``). Appearance comes from
+    ``rng`` alone, so the poses of one person built from equal generators wear the same clothes.
+
+    Proportions are an adult's (head 1/7.5 of the height, shoulders 0.24 of it, wider than the hips); the
+    arms hang clear of the torso and the legs apart, so the silhouette has the gaps a person's has."""
     length, width, height = size
     z0 = -height / 2.0 if base_z is None else base_z
-    k = height / 1.72  # proportions below are an adult's of 1.72 m
+    k = height / 1.72  # lengths below are an adult's of 1.72 m
+    # Appearance, drawn in one order whatever the pose.
     skin = _pick(rng, SKIN)
-    top = _jitter(rng, _pick(rng, TOPS))
     bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
+    top = _jitter(rng, _pick_apart(rng, TOPS, bottom))
     shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
-    head_top = z0 + height
-    head_r = 0.11 * k
-    head_c = head_top - head_r * 1.05
-    neck = head_c - head_r * 1.1
-    shoulder_z = neck - 0.05 * k
-    hip_z = z0 + 0.52 * height
-    shoulder_y = min(0.2 * k, width / 2.0 - 0.06 * k)
-    hip_y = 0.085 * k
-    foot_len = min(0.12 * k, length / 2.0 - 0.01)
-    reach = length / 2.0 - foot_len  # how far a foot's middle may swing and keep the shoe in the box
-    phase = float(rng.uniform(0.4, 1.0)) * (1.0 if rng.random() < 0.5 else -1.0)  # where in the stride
-    knee_z = z0 + 0.28 * height
-    # Legs: thigh and shin; the feet a little apart, so there is a gap between the legs.
-    for side, sign in ((-1.0, 1.0), (1.0, -1.0)):
-        swing = sign * phase * reach
-        hip = (0.0, side * hip_y, hip_z)
-        if riding:
-            knee = (length / 2.0 - 0.06 * k, side * (hip_y + 0.03 * k), hip_z + 0.02)
-            foot = (length / 2.0 - foot_len, side * (hip_y + 0.03 * k), z0 + 0.07 * k)
+    hair = _jitter(rng, _pick(rng, HAIR), 0.02)
+    lower = float(rng.random())  # < 0.12: shorts, < 0.24: a skirt, else trousers
+    sleeves = rng.random() < 0.65
+    long_hair = rng.random() < 0.3
+    bag = rng.random() < 0.3
+    bag_side = 1.0 if rng.random() < 0.5 else -1.0
+    bag_color = _jitter(rng, _pick(rng, BOTTOMS + TOPS[:4]))
+    build = float(rng.uniform(0.92, 1.1))  # slimmer or broader
+    # Heights, from an adult's proportions.
+    head_h = height / 7.5
+    head_c = z0 + height - head_h * 0.5
+    chin = z0 + height - head_h
+    shoulder_z = z0 + 0.815 * height
+    hip_joint = z0 + 0.52 * height
+    ankle_h = 0.045 * height
+    thigh, shin = 0.245 * height, 0.235 * height
+    half_w = min(width / 2.0, 0.275 * k)
+    shoulder_y = 0.19 * k * build
+    hip_y = 0.085 * k * build
+    foot_len = 0.26 * k
+    r_thigh, r_knee, r_ankle = 0.075 * k * build, 0.056 * k * build, 0.043 * k
+    if lower < 0.12:  # shorts: bare shins
+        shin_color = skin
+    else:
+        shin_color = bottom
+    # The legs' angles: hip flexion swings the legs against each other, the swinging leg's knee bends.
+    legs = []
+    for side, shift in ((1.0, 0.0), (-1.0, 0.5)):  # left (y > 0) leads at phase 0.25
+        if phase is None:
+            hip_a, knee_a = 0.0, 0.05
         else:
-            knee = (swing * 0.6, side * hip_y * 1.05, knee_z)
-            foot = (swing, side * hip_y * 1.15, z0 + 0.07 * k)
-        tube(mesh, hip, knee, 0.08 * k, 0.055 * k, bottom, MATERIAL_CLOTH)
-        tube(mesh, knee, foot, 0.055 * k, 0.04 * k, bottom, MATERIAL_CLOTH)
-        ball(mesh, (foot[0] + 0.03 * k, foot[1], z0 + 0.04 * k), (foot_len, 0.045 * k, 0.04 * k), shoes,
-             rings=4, segments=8)
-    # Torso: lofted from the hips to the shoulders, wider at the chest and shoulders than at the waist.
-    rows = np.array([0.0, 0.35, 0.7, 0.9, 1.0])
-    zs = hip_z - 0.03 * k + rows * (shoulder_z + 0.04 * k - (hip_z - 0.03 * k))
-    half_w = np.array([0.72, 0.66, 0.8, 0.86, 0.45]) * shoulder_y
-    half_d = np.array([0.95, 0.85, 1.0, 0.9, 0.6]) * min(0.11 * k, length / 2.0 - 0.02)
+            w = 2.0 * math.pi * ((phase + shift) % 1.0)
+            hip_a = math.sin(w)  # scaled below to fit the box
+            knee_a = 0.12 + 0.75 * max(0.0, math.sin(w + 2.2)) ** 2  # bent most as the leg swings through
+        legs.append((side, hip_a, knee_a))
+    # The stride's amplitude: as wide as the box lets the feet reach (at most 24 degrees at the hip).
+    reach = length / 2.0 - foot_len * 0.62
+    amp = min(math.radians(24.0), math.asin(max(0.0, min(1.0, reach / (thigh + shin)))))
+    drops, chains = [], []
+    for side, hip_a, knee_a in legs:
+        a = amp * hip_a
+        kx, kz = thigh * math.sin(a), -thigh * math.cos(a)
+        b = a - knee_a * (1.0 if phase is not None else 0.0)
+        ax, az = kx + shin * math.sin(b), kz - shin * math.cos(b)
+        chains.append((side, (kx, kz), (ax, az), b))
+        drops.append(-az)
+    # The body bobs: the lower ankle is on the ground.
+    hip_joint = z0 + ankle_h + max(drops) if not riding else hip_joint
+    lift = hip_joint - (z0 + 0.52 * height)
+    shoulder_z += lift
+    head_c += lift
+    chin += lift
+    if riding:  # seated: thighs forward, shins down to the pegs
+        chains = [(side, None, None, None) for side in (1.0, -1.0)]
+    for side, knee_rel, ankle_rel, shin_angle in chains:
+        hip = np.array([0.0, side * hip_y, hip_joint])
+        foot_y = side * (hip_y + 0.025 * k)
+        if riding:
+            knee = np.array([length / 2.0 - 0.07 * k, side * (hip_y + 0.03 * k), hip_joint + 0.02])
+            ankle = np.array([length / 2.0 - foot_len * 0.6, foot_y, z0 + ankle_h])
+        else:
+            knee = np.array([knee_rel[0], side * (hip_y + 0.012 * k), hip_joint + knee_rel[1]])
+            ankle = np.array([ankle_rel[0], foot_y, hip_joint + ankle_rel[1]])
+        tube(mesh, hip, knee, r_thigh, r_knee, bottom, MATERIAL_CLOTH, segments=10)
+        tube(mesh, knee, ankle, r_knee * 0.97, r_ankle, shin_color,
+             MATERIAL_SKIN if shin_color is skin else MATERIAL_CLOTH, segments=10)
+        # The shoe: heel under the ankle, toes forward; lifted feet tip with the shin.
+        tip = 0.0 if riding or phase is None else max(0.0, -(shin_angle or 0.0)) * 0.5
+        toe = ankle + np.array([foot_len * 0.62 * math.cos(tip), 0.0, -ankle_h * 0.55 - foot_len * 0.6 * math.sin(tip)])
+        heel = ankle + np.array([-foot_len * 0.3, 0.0, -ankle_h * 0.55])
+        ball(mesh, (heel + toe) / 2.0, (foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
+    # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
+    crotch = hip_joint - 0.06 * height
+    rows = np.array([0.0, 0.2, 0.45, 0.7, 0.86, 0.95, 1.0])
+    zs = crotch + rows * (shoulder_z + 0.02 * k - crotch)
+    widths = np.array([0.9, 0.88, 0.76, 0.84, 0.92, 0.8, 0.42]) * 0.19 * k * build
+    depths = np.array([0.95, 0.92, 0.85, 1.0, 0.95, 0.8, 0.5]) * min(0.115 * k * build, length / 2.0 - 0.01)
     ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
     ca, sa = np.cos(ang), np.sin(ang)
-    p = np.stack([half_d[:, None] * ca[None], half_w[:, None] * sa[None], np.broadcast_to(zs[:, None], (5, 16))],
-                 axis=-1)
-    centre = np.stack([np.zeros(5), np.zeros(5), zs], axis=1)
-    _grid_surface(mesh, p, _grid_normals(p, centre), top, MATERIAL_CLOTH)
-    ball(mesh, (0.0, 0.0, zs[-1]), (half_d[-1], half_w[-1], 0.02 * k), top, MATERIAL_CLOTH, rings=3, segments=12)
-    ball(mesh, (0.0, 0.0, hip_z), (half_d[0], half_w[0], 0.07 * k), bottom, MATERIAL_CLOTH, rings=4, segments=12)
-    # Arms hang a little away from the body and swing against the legs; forearms bend forward.
-    sleeves = rng.random() < 0.6
-    for side, sign in ((-1.0, -1.0), (1.0, 1.0)):
-        swing = sign * phase * (length / 2.0 - 0.04 * k)
-        sh = (0.0, side * (shoulder_y - 0.045 * k), shoulder_z - 0.03 * k)
-        elbow = (swing * 0.45, side * (shoulder_y - 0.02 * k), shoulder_z - 0.28 * k)
+    # Two surfaces meeting at the waistband, so trousers and shirt part along a line, not a gradient.
+    band = 0.3
+    for part, color in ((np.array([0.0, 0.12, band]), bottom), (np.array([band, 0.45, 0.7, 0.86, 0.95, 1.0]), top)):
+        z = crotch + part * (shoulder_z + 0.02 * k - crotch)
+        wy, dx = np.interp(part, rows, widths), np.interp(part, rows, depths)
+        ring = np.stack([dx[:, None] * ca[None] + 0.012 * k, wy[:, None] * sa[None],
+                         np.broadcast_to(z[:, None], (len(part), 16))], axis=-1)
+        centre = np.stack([np.zeros(len(part)), np.zeros(len(part)), z], axis=1)
+        _grid_surface(mesh, ring, _grid_normals(ring, centre), color, MATERIAL_CLOTH)
+    ball(mesh, (0.012 * k, 0.0, zs[-1]), (depths[-1], widths[-1], 0.025 * k), top, MATERIAL_CLOTH, rings=3,
+         segments=12)
+    ball(mesh, (0.012 * k, 0.0, crotch + 0.01 * k), (depths[0] * 0.9, widths[0] * 0.95, 0.06 * k), bottom,
+         MATERIAL_CLOTH, rings=4, segments=12)
+    if lower >= 0.12 and lower < 0.24 and not riding:  # a skirt: a cone from the hips to above the knees
+        hem = hip_joint - 0.55 * thigh
+        tube(mesh, (0.0, 0.0, crotch + 0.05 * k), (0.0, 0.0, hem), widths[0] * 1.02, widths[0] * 1.25, bottom,
+             MATERIAL_CLOTH, segments=14, caps=False)
+    # Arms hang from the shoulders clear of the torso, swing against the legs, forearms bent forward a little.
+    upper, fore = 0.185 * height, 0.16 * height
+    r_upper, r_fore = 0.047 * k * build, 0.038 * k
+    hand_y = min(half_w - 0.04 * k, shoulder_y + 0.045 * k)
+    for side, _hip_a, _knee_a in legs:
+        swing = 0.0 if phase is None else -0.7 * amp * _hip_a
+        sh = np.array([0.0, side * (shoulder_y - 0.035 * k), shoulder_z - 0.035 * k])
         if riding:
-            hand = (length / 2.0 - 0.04 * k, side * (shoulder_y - 0.04 * k), shoulder_z - 0.3 * k)
+            elbow = np.array([length * 0.2, side * (shoulder_y - 0.01 * k), shoulder_z - 0.25 * k])
+            hand = np.array([length / 2.0 - 0.04 * k, side * (shoulder_y - 0.03 * k), shoulder_z - 0.3 * k])
         else:
-            hand = (swing, side * (shoulder_y - 0.03 * k), shoulder_z - 0.55 * k)
-        tube(mesh, sh, elbow, 0.048 * k, 0.038 * k, top, MATERIAL_CLOTH)
-        tube(mesh, elbow, hand, 0.036 * k, 0.03 * k, top if sleeves else skin, MATERIAL_CLOTH)
-        ball(mesh, hand, (0.035 * k, 0.028 * k, 0.045 * k), skin, MATERIAL_SKIN, rings=3, segments=8)
-    tube(mesh, (0.0, 0.0, shoulder_z), (0.0, 0.0, head_c - head_r * 0.5), 0.05 * k, 0.045 * k, skin, MATERIAL_SKIN,
-         segments=8)
-    ball(mesh, (0.005, 0.0, head_c), (head_r * 0.95, head_r * 0.8, head_r * 1.05), skin, MATERIAL_SKIN,
-         rings=7, segments=14)
-    hair = _pick(rng, HAIR)
-    ball(mesh, (-0.012 * k, 0.0, head_c + head_r * 0.22), (head_r * 0.99, head_r * 0.84, head_r * 0.9), hair,
+            elbow_y = side * (0.5 * (abs(sh[1]) + hand_y) + 0.005 * k)
+            elbow = sh + np.array([upper * math.sin(swing), 0.0, -upper * math.cos(swing)])
+            elbow[1] = elbow_y
+            bend = swing + 0.2 + (0.25 if swing > 0 else 0.0)
+            hand = elbow + np.array([fore * math.sin(bend), 0.0, -fore * math.cos(bend)])
+            hand[1] = side * hand_y
+        tube(mesh, sh, elbow, r_upper, r_upper * 0.85, top, MATERIAL_CLOTH, segments=10)
+        tube(mesh, elbow, hand, r_fore, r_fore * 0.8, top if sleeves else skin,
+             MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
+        ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin, MATERIAL_SKIN,
+             rings=3, segments=8)
+    # Neck, head and hair: the head 1/7.5 of the height, a little deeper than wide.
+    tube(mesh, (0.005 * k, 0.0, shoulder_z - 0.01 * k), (0.01 * k, 0.0, chin + 0.02 * k), 0.052 * k, 0.047 * k,
+         skin, MATERIAL_SKIN, segments=10, caps=False)
+    head_r = head_h / 2.0
+    ball(mesh, (0.015 * k, 0.0, head_c), (head_r * 0.86, head_r * 0.7, head_r), skin, MATERIAL_SKIN, rings=7,
+         segments=14)
+    ball(mesh, (-0.005 * k, 0.0, head_c + head_r * 0.2), (head_r * 0.88, head_r * 0.74, head_r * 0.86), hair,
          MATERIAL_CLOTH, rings=5, segments=14)
-    if rng.random() < 0.3:  # a bag on one shoulder
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        bag = _jitter(rng, _pick(rng, TOPS))
-        ball(mesh, (-0.03 * k, side * (shoulder_y - 0.02 * k), hip_z + 0.02), (0.09 * k, 0.04 * k, 0.12 * k), bag,
-             MATERIAL_CLOTH, rings=4, segments=10)
+    if long_hair:  # down the back of the head to the shoulders
+        ball(mesh, (-0.05 * k, 0.0, chin), (head_r * 0.55, head_r * 0.72, head_r * 1.1), hair, MATERIAL_CLOTH,
+             rings=4, segments=10)
+    if bag:  # a backpack, or a bag at the back of one hip
+        if bag_side > 0:
+            ball(mesh, (-depths[3] - 0.05 * k, 0.0, shoulder_z - 0.17 * k), (0.07 * k, 0.14 * k, 0.19 * k), bag_color,
+                 MATERIAL_CLOTH, rings=4, segments=10)
+        else:
+            ball(mesh, (-depths[1] - 0.02 * k, 0.12 * k, hip_joint + 0.02 * k), (0.05 * k, 0.09 * k, 0.1 * k),
+                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
 
 
 def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: bool) -> None:
@@ -406,8 +515,10 @@ def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: b
     mesh.add_mesh(rider)
 
 
-def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.random.Generator) -> np.ndarray:
-    """Like ``meshes.object_mesh``, for the street style (furniture keeps its flat-style mesh)."""
+def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.random.Generator,
+                       phase: float | None = None) -> np.ndarray:
+    """Like ``meshes.object_mesh``, for the street style (furniture keeps its flat-style mesh); a person
+    walks at gait ``phase`` (None: stands)."""
     mesh = Mesh(object_id)
     if cls == "car":
         street_car_mesh(mesh, size, rng, tall_cabin=type_id == "car_suv")
@@ -420,7 +531,7 @@ def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.ran
     elif cls == "bicycle":
         street_two_wheeler_mesh(mesh, size, rng, motor=False)
     elif cls == "person":
-        street_person_mesh(mesh, size, rng)
+        street_person_mesh(mesh, size, rng, phase=phase)
     else:
         return meshes.object_mesh(cls, type_id, size, object_id, rng)
     vertices = mesh.array()
