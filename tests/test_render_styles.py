@@ -156,3 +156,97 @@ def test_street_trace_boxes_and_projection(small_street_trace):
     result = check_projection(small_street_trace)
     assert result["objects_checked"] > 10
     assert result["within_tolerance_fraction"] >= 0.95, result
+
+
+# ---------------------------------------------------------------------------------------------- street people
+
+PERSON = (0.32, 0.55, 1.72)  # SUMO's ped_mid
+
+
+def _slice(vertices, z):
+    """The pieces a horizontal plane at height ``z`` cuts from a mesh, as sorted, disjoint y intervals: each
+    triangle the plane crosses gives a segment, and overlapping segments' y ranges are merged."""
+    tri = vertices[:, :3].reshape(-1, 3, 3).astype(np.float64)
+    below = tri[:, :, 2] < z
+    crossed = tri[below.any(axis=1) & ~below.all(axis=1)]
+    intervals = []
+    for t in crossed:
+        ys = []
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            a, b = t[i], t[j]
+            if (a[2] < z) != (b[2] < z):
+                ys.append(a[1] + (z - a[2]) / (b[2] - a[2]) * (b[1] - a[1]))
+        intervals.append((min(ys), max(ys)))
+    pieces = []
+    for lo, hi in sorted(intervals):
+        if pieces and lo <= pieces[-1][1]:
+            pieces[-1][1] = max(pieces[-1][1], hi)
+        else:
+            pieces.append([lo, hi])
+    return pieces
+
+
+def test_person_box_holds_a_stride_and_arms():
+    from tools.citygen.street_meshes import person_box
+
+    assert person_box(PERSON) == pytest.approx((0.42 * 1.72, 0.34 * 1.72, 1.72))
+    assert person_box((0.9, 0.7, 1.72)) == (0.9, 0.7, 1.72)  # never smaller than SUMO's
+
+
+def test_gait_pose_follows_the_distance_walked():
+    from tools.citygen.street_meshes import GAIT_POSES, gait_pose
+
+    cycle_m = 0.8 * 1.72  # GAIT_CYCLE_PER_HEIGHT * height
+    assert GAIT_POSES == 8
+    assert gait_pose(0.1, 5.0, 1.72, 0.3) == 0  # standing still
+    assert gait_pose(1.3, 0.0, 1.72, 0.0) == 1
+    assert gait_pose(1.3, cycle_m * 0.5, 1.72, 0.0) == 5
+    assert gait_pose(1.3, cycle_m * 3.0, 1.72, 0.9) == 8  # three whole cycles on from its offset
+    assert gait_pose(1.3, cycle_m * 0.26, 1.72, 0.9) == 2  # (0.26 + 0.9) mod 1 = 0.16
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_street_person_has_two_legs_and_arms_clear_of_the_torso(seed):
+    """Slices through the standing figure: at knee height two legs at least 4 cm apart (the inner surfaces
+    are at hip_y + 1.2 cm - knee radius = 0.029 * build + 0.012 m >= 0.04 m from the middle); at elbow height
+    three pieces, arm, torso, arm, with gaps wider than 1 cm between them."""
+    from tools.citygen.street_meshes import PersonRig, person_box
+
+    size = person_box(PERSON)
+    rig = PersonRig(size, np.random.default_rng(seed))
+    standing = rig.pose(None)
+    legs = _slice(standing, rig.rest["thigh+1"][1][2])
+    assert len(legs) == 2
+    assert legs[0][1] <= -0.04 and legs[1][0] >= 0.04
+    arms_and_torso = _slice(standing, rig.rest["upper+1"][1][2])
+    assert len(arms_and_torso) == 3
+    assert min(b[0] - a[1] for a, b in zip(arms_and_torso, arms_and_torso[1:])) > 0.01
+    assert standing[:, 2].max() == pytest.approx(size[2] / 2.0, abs=1e-3)  # the head reaches the box top
+
+
+def test_street_person_walks():
+    """The poses differ with the gait phase: at 0.25 the left foot (y > 0) is ahead and the right behind, at
+    0.75 the other way round; standing, both are level; the legs stay apart in every pose."""
+    from tools.citygen.street_meshes import GAIT_POSES, PersonRig, person_box, street_person_poses
+
+    size = person_box(PERSON)
+    rig = PersonRig(size, np.random.default_rng(3))
+
+    def feet_x(v):  # the mean x of each foot's shoe (the lowest 6 cm)
+        low = v[v[:, 2] < -size[2] / 2.0 + 0.06]
+        return low[low[:, 1] > 0, 0].mean(), low[low[:, 1] < 0, 0].mean()
+
+    left, right = feet_x(rig.pose(0.25))
+    assert left - right > 0.25
+    left, right = feet_x(rig.pose(0.75))
+    assert right - left > 0.25
+    left, right = feet_x(rig.pose(None))
+    assert abs(left - right) < 1e-3
+    poses = street_person_poses(size, 9, np.random.default_rng(3))
+    assert len(poses) == GAIT_POSES + 1 and all(len(p) == len(poses[0]) for p in poses)
+    np.testing.assert_array_equal(poses[3], street_object_mesh("person", "", size, 9, np.random.default_rng(3),
+                                                               phase=2 / GAIT_POSES))
+    half = np.asarray(size) / 2.0
+    for p in poses:
+        assert (p[:, 9] == 9).all() and (np.abs(p[:, :3]) <= half + 1e-6).all()
+        assert len(_slice(p, rig.rest["thigh+1"][1][2] + 0.1)) == 2  # through both thighs, apart

@@ -26,7 +26,7 @@ from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
 from tools.citygen.staged import NETWORK_OF, STAGED_SCENARIOS, StagedMobility
 from tools.citygen.render import Lighting, Renderer, RenderItem
-from tools.citygen.street_meshes import GAIT_POSES, gait_pose, person_box, street_object_mesh
+from tools.citygen.street_meshes import gait_pose, person_box, street_object_mesh, street_person_poses
 
 log = logging.getLogger("tools.citygen")
 from tools.citygen.scene import build_city
@@ -147,9 +147,8 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         model = _model_matrix(obj.center_m, obj.yaw_rad)
                         if oid not in items:
                             if walker:
-                                built = [renderer.upload(street_object_mesh(
-                                    obj.cls, obj.type_id, size, oid, np.random.default_rng([config.seed, 4, oid]),
-                                    phase=None if k == 0 else (k - 1) / GAIT_POSES)) for k in range(GAIT_POSES + 1)]
+                                built = [renderer.upload(v) for v in street_person_poses(
+                                    size, oid, np.random.default_rng([config.seed, 4, oid]))]
                                 gaits[oid] = (built, float(np.random.default_rng([config.seed, 6, oid]).random()))
                                 walked_m[oid] = 0.0
                                 vao = built[0]

@@ -298,6 +298,7 @@ def street_truck_mesh(mesh: Mesh, size, rng: np.random.Generator) -> None:
 # A walking figure's box: SUMO's pedestrians are 0.3 m long, a stride is not; the street style's person box is
 # this share of the height long (0.72 m for 1.72 m), so that a step fits in it (``person_box``).
 STRIDE_BOX_PER_HEIGHT = 0.42
+ARMS_BOX_PER_HEIGHT = 0.34  # and wide enough for arms hanging clear of a broad torso (0.58 m for 1.72 m)
 GAIT_POSES = 8  # phases of the gait cycle the generator builds each person in (plus one standing pose)
 GAIT_CYCLE_PER_HEIGHT = 0.8  # metres walked per gait cycle (two steps) per metre of height
 
@@ -305,7 +306,7 @@ GAIT_CYCLE_PER_HEIGHT = 0.8  # metres walked per gait cycle (two steps) per metr
 def person_box(size) -> tuple[float, float, float]:
     """The street style's box of a pedestrian of SUMO size ``size``: long enough for a stride."""
     length, width, height = (float(v) for v in size)
-    return (max(length, STRIDE_BOX_PER_HEIGHT * height), width, height)
+    return (max(length, STRIDE_BOX_PER_HEIGHT * height), max(width, ARMS_BOX_PER_HEIGHT * height), height)
 
 
 def gait_pose(speed_mps: float, walked_m: float, height_m: float, offset: float) -> int:
@@ -317,7 +318,7 @@ def gait_pose(speed_mps: float, walked_m: float, height_m: float, offset: float)
     return 1 + int(phase * GAIT_POSES) % GAIT_POSES
 
 
-def _pick_apart(rng: np.random.Generator, options, other, min_distance: float = 0.25):
+def _pick_apart(rng: np.random.Generator, options, other, min_distance: float = 0.35):
     """A colour from ``options`` that stands apart from ``other`` (a shirt from its trousers), drawn once."""
     order = rng.permutation(len(options))
     for i in order:
@@ -326,158 +327,235 @@ def _pick_apart(rng: np.random.Generator, options, other, min_distance: float = 
     return options[order[0]]
 
 
+class _Figure:
+    """A person's proportions inside a (length, width, height) box, ``build`` wide; ``joints(phase)`` places
+    the limbs' segments for a pose."""
+
+    def __init__(self, size, z0: float, build: float, riding: bool):
+        self.length, self.width, self.height = (float(v) for v in size)
+        height = self.height
+        self.z0, self.build, self.riding = z0, build, riding
+        self.k = k = height / 1.72  # lengths below are an adult's of 1.72 m
+        self.head_h = height / 7.5
+        self.ankle_h = 0.045 * height
+        self.thigh, self.shin = 0.245 * height, 0.235 * height
+        self.upper, self.fore = 0.185 * height, 0.16 * height
+        self.shoulder_y = 0.2 * k * build
+        self.hip_y = 0.085 * k * build
+        self.foot_len = 0.26 * k
+        # The torso's profile from the crotch (0) to the shoulders (1): half-widths and half-depths. Broad
+        # builds widen the limbs more than the torso, so the arms still hang clear of it inside the box.
+        self.rows = np.array([0.0, 0.2, 0.45, 0.7, 0.86, 0.95, 1.0])
+        self.widths = np.array([0.9, 0.88, 0.76, 0.84, 0.92, 0.8, 0.42]) * 0.19 * k * min(build, 1.1)
+        self.depths = np.array([0.95, 0.92, 0.85, 1.0, 0.95, 0.8, 0.5]) * min(0.115 * k * build,
+                                                                             self.length / 2.0 - 0.01)
+        self.crotch_z, self.top_z = z0 + 0.46 * height, z0 + 0.815 * height + 0.02 * k
+        self.r_elbow = 0.04 * k * build
+        elbow_z = z0 + 0.815 * height - 0.035 * k - self.upper
+        torso_y = np.interp((elbow_z - self.crotch_z) / (self.top_z - self.crotch_z), self.rows, self.widths)
+        self.elbow_y = torso_y + self.r_elbow + 0.02 * k  # a 2 cm gap between arm and waist
+        self.hand_y = min(self.elbow_y + 0.015 * k, self.width / 2.0 - 0.045 * k)
+        # The stride's amplitude: as wide as the box lets the feet reach (at most 24 degrees at the hip).
+        reach = self.length / 2.0 - self.foot_len * 0.62
+        self.amp = min(math.radians(24.0), math.asin(max(0.0, min(1.0, reach / (self.thigh + self.shin)))))
+
+    def joints(self, phase: float | None) -> dict:
+        """Each limb's segment (start, end) by bone name, and ``lift``: how far the hips are above standing.
+        Segment lengths are the same in every pose, so a pose is the rest pose's limbs turned rigidly."""
+        k, z0, height = self.k, self.z0, self.height
+        out = {}
+        hips, legs = [], []
+        for side, shift in ((1.0, 0.0), (-1.0, 0.5)):  # the left leg (y > 0) is forward at phase 0.25
+            if phase is None:
+                a, bend = 0.0, 0.0
+            else:
+                w = 2.0 * math.pi * ((phase + shift) % 1.0)
+                a = self.amp * math.sin(w)
+                bend = 0.12 + 0.75 * max(0.0, math.sin(w + 2.2)) ** 2  # most as the leg swings through
+            knee = np.array([self.thigh * math.sin(a), side * 0.012 * k, -self.thigh * math.cos(a)])
+            ankle = knee + np.array([self.shin * math.sin(a - bend), side * 0.013 * k, -self.shin * math.cos(a - bend)])
+            legs.append((side, a, knee, ankle))
+            hips.append(-ankle[2])
+        rest_hip = z0 + 0.52 * height
+        hip_z = rest_hip if self.riding else z0 + self.ankle_h + max(hips)  # the lower foot is on the ground
+        lift = hip_z - rest_hip
+        out["lift"] = lift
+        shoulder_z = z0 + 0.815 * height + lift
+        for side, a, knee, ankle in legs:
+            hip = np.array([0.0, side * self.hip_y, hip_z])
+            if self.riding:  # seated: thighs forward, shins down to the pegs
+                knee_p = np.array([self.length / 2.0 - 0.07 * k, side * (self.hip_y + 0.03 * k), hip_z + 0.02])
+                ankle_p = np.array([self.length / 2.0 - self.foot_len * 0.6, side * (self.hip_y + 0.025 * k),
+                                    z0 + self.ankle_h])
+            else:
+                knee_p, ankle_p = hip + knee, hip + ankle
+            out[f"thigh{side:+.0f}"] = (hip, knee_p)
+            out[f"shin{side:+.0f}"] = (knee_p, ankle_p)
+            # Arms hang clear of the torso and swing against the legs; forearms bend forward a little.
+            sh = np.array([0.0, side * (self.shoulder_y - 0.035 * k), shoulder_z - 0.035 * k])
+            if self.riding:
+                elbow = np.array([self.length * 0.2, side * (self.shoulder_y - 0.01 * k), shoulder_z - 0.25 * k])
+                hand = np.array([self.length / 2.0 - 0.04 * k, side * (self.shoulder_y - 0.03 * k),
+                                 shoulder_z - 0.3 * k])
+            else:
+                swing = -0.7 * a
+                elbow = np.array([self.upper * math.sin(swing), side * self.elbow_y,
+                                  sh[2] - self.upper * math.cos(swing)])
+                fore = swing + 0.2 + (0.25 if swing > 0 else 0.0)
+                hand = np.array([elbow[0] + self.fore * math.sin(fore), side * self.hand_y,
+                                 elbow[2] - self.fore * math.cos(fore)])
+            out[f"upper{side:+.0f}"] = (sh, elbow)
+            out[f"fore{side:+.0f}"] = (elbow, hand)
+        return out
+
+
+def _rotation_between(u, v) -> np.ndarray:
+    """The smallest rotation taking direction ``u`` to direction ``v`` (Rodrigues)."""
+    u = u / np.linalg.norm(u)
+    v = v / np.linalg.norm(v)
+    axis = np.cross(u, v)
+    s, c = np.linalg.norm(axis), float(np.dot(u, v))
+    if s < 1e-9:
+        return np.eye(3)
+    x = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + x + x @ x * ((1.0 - c) / (s * s))
+
+
+class PersonRig:
+    """One person's look, built once in the standing pose with each part bound to a bone; ``pose(phase)``
+    turns the limbs rigidly to a walking pose (a few matrix products instead of rebuilding the mesh).
+
+    Proportions are an adult's (head 1/7.5 of the height, shoulders 0.4 of it wide at 1.0 ``build``, wider
+    than the hips); the arms hang clear of the torso and the legs apart, so the silhouette has the gaps a
+    person's has. Appearance comes from ``rng`` alone."""
+
+    def __init__(self, size, rng: np.random.Generator, base_z: float | None = None, riding: bool = False,
+                 object_id: int = 0):
+        length, width, height = (float(v) for v in size)
+        z0 = -height / 2.0 if base_z is None else base_z
+        skin = _pick(rng, SKIN)
+        bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
+        top = _jitter(rng, _pick_apart(rng, TOPS, bottom))
+        shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
+        hair = _jitter(rng, _pick(rng, HAIR), 0.02)
+        lower = float(rng.random())  # < 0.12: shorts, < 0.24: a skirt, else trousers
+        sleeves = rng.random() < 0.65
+        long_hair = rng.random() < 0.3
+        bag = float(rng.random())  # < 0.15: a backpack, < 0.3: a bag at the hip
+        bag_color = _jitter(rng, _pick(rng, BOTTOMS + TOPS[:4]))
+        # Slimmer or broader, mostly in clothes that add bulk: the COCO detector finds broad figures at smaller
+        # sizes than thin ones (people 42 px tall: 3 of 12 found at 0.92..1.1, 6 of 12 at 1.25).
+        build = float(rng.uniform(0.98, 1.26))
+        f = self.figure = _Figure((length, width, height), z0, build, riding)
+        k = f.k
+        self.rest = f.joints(None)
+        mesh = self._mesh = Mesh(object_id)
+        self._bones: list[tuple[str, int, int]] = []  # (bone, first part, end part)
+
+        def bone(name):
+            self._bones.append((name, len(mesh._parts), -1))
+
+        def done():
+            name, first, _ = self._bones[-1]
+            self._bones[-1] = (name, first, len(mesh._parts))
+
+        shin_color, shin_mat = (skin, MATERIAL_SKIN) if lower < 0.12 else (bottom, MATERIAL_CLOTH)
+        for side in (1.0, -1.0):
+            hip, knee = self.rest[f"thigh{side:+.0f}"]
+            ankle = self.rest[f"shin{side:+.0f}"][1]
+            bone(f"thigh{side:+.0f}")
+            tube(mesh, hip, knee, 0.075 * k * build, 0.056 * k * build, bottom, MATERIAL_CLOTH, segments=10)
+            done()
+            bone(f"shin{side:+.0f}")
+            tube(mesh, knee, ankle, 0.054 * k * build, 0.043 * k, shin_color, shin_mat, segments=10)
+            # The shoe, heel under the ankle and toes forward: it turns with the shin (toes up as the heel
+            # strikes, down as the foot pushes off).
+            toe = ankle + np.array([f.foot_len * 0.62, 0.0, -f.ankle_h * 0.55])
+            heel = ankle + np.array([-f.foot_len * 0.3, 0.0, -f.ankle_h * 0.55])
+            ball(mesh, (heel + toe) / 2.0, (f.foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
+            done()
+            sh, elbow = self.rest[f"upper{side:+.0f}"]
+            hand = self.rest[f"fore{side:+.0f}"][1]
+            bone(f"upper{side:+.0f}")
+            tube(mesh, sh, elbow, 0.047 * k * build, f.r_elbow, top, MATERIAL_CLOTH, segments=10)
+            done()
+            bone(f"fore{side:+.0f}")
+            tube(mesh, elbow, hand, 0.038 * k, 0.03 * k, top if sleeves else skin,
+                 MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
+            ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin,
+                 MATERIAL_SKIN, rings=3, segments=8)
+            done()
+        bone("body")
+        # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
+        hip_z = z0 + 0.52 * height
+        shoulder_z = z0 + 0.815 * height
+        crotch, top_z, rows, widths, depths = f.crotch_z, f.top_z, f.rows, f.widths, f.depths
+        ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
+        ca, sa = np.cos(ang), np.sin(ang)
+        band = 0.3  # two surfaces meet at the waistband: trousers and shirt part along a line, not a gradient
+        for part, color in ((np.array([0.0, 0.12, band]), bottom), (np.array([band, 0.45, 0.7, 0.86, 0.95, 1.0]), top)):
+            z = crotch + part * (top_z - crotch)
+            wy, dx = np.interp(part, rows, widths), np.interp(part, rows, depths)
+            ring = np.stack([dx[:, None] * ca[None] + 0.012 * k, wy[:, None] * sa[None],
+                             np.broadcast_to(z[:, None], (len(part), 16))], axis=-1)
+            centre = np.stack([np.zeros(len(part)), np.zeros(len(part)), z], axis=1)
+            _grid_surface(mesh, ring, _grid_normals(ring, centre), color, MATERIAL_CLOTH)
+        ball(mesh, (0.012 * k, 0.0, top_z), (depths[-1], widths[-1], 0.025 * k), top, MATERIAL_CLOTH, rings=3,
+             segments=12)
+        ball(mesh, (0.012 * k, 0.0, crotch + 0.01 * k), (depths[0] * 0.9, widths[0] * 0.95, 0.06 * k), bottom,
+             MATERIAL_CLOTH, rings=4, segments=12)
+        if 0.12 <= lower < 0.24 and not riding:  # a skirt: a cone from the hips to above the knees
+            tube(mesh, (0.0, 0.0, crotch + 0.05 * k), (0.0, 0.0, hip_z - 0.55 * f.thigh), widths[0] * 1.02,
+                 widths[0] * 1.25, bottom, MATERIAL_CLOTH, segments=14, caps=False)
+        # Neck, head and hair: the head 1/7.5 of the height, a little deeper than wide.
+        chin = z0 + height - f.head_h
+        head_r = f.head_h / 2.0
+        head_c = chin + head_r
+        tube(mesh, (0.005 * k, 0.0, shoulder_z - 0.01 * k), (0.01 * k, 0.0, chin + 0.02 * k), 0.052 * k,
+             0.047 * k, skin, MATERIAL_SKIN, segments=10, caps=False)
+        ball(mesh, (0.015 * k, 0.0, head_c), (head_r * 0.86, head_r * 0.7, head_r), skin, MATERIAL_SKIN, rings=7,
+             segments=14)
+        ball(mesh, (-0.005 * k, 0.0, head_c + head_r * 0.2), (head_r * 0.88, head_r * 0.74, head_r * 0.8), hair,
+             MATERIAL_CLOTH, rings=5, segments=14)
+        if long_hair:  # down the back of the head to the shoulders
+            ball(mesh, (-0.05 * k, 0.0, chin), (head_r * 0.55, head_r * 0.72, head_r * 1.1), hair, MATERIAL_CLOTH,
+                 rings=4, segments=10)
+        if bag < 0.15:  # a backpack
+            ball(mesh, (-depths[3] - 0.05 * k, 0.0, shoulder_z - 0.17 * k), (0.07 * k, 0.14 * k, 0.19 * k),
+                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
+        elif bag < 0.3:  # a bag at the back of one hip
+            ball(mesh, (-depths[1] - 0.02 * k, 0.12 * k, hip_z + 0.02 * k), (0.05 * k, 0.09 * k, 0.1 * k),
+                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
+        done()
+        self._rest_vertices = mesh.array()
+        offsets = np.cumsum([0] + [len(p) for p in mesh._parts])
+        self._ranges = [(name, int(offsets[a]), int(offsets[b])) for name, a, b in self._bones]
+
+    def pose(self, phase: float | None) -> np.ndarray:
+        """The vertex array at gait ``phase`` in [0, 1) (left leg forward at 0.25; None: standing)."""
+        v = self._rest_vertices.copy()
+        if phase is None or self.figure.riding:
+            return v
+        joints = self.figure.joints(phase)
+        for name, lo, hi in self._ranges:
+            block = v[lo:hi]
+            if name == "body":
+                block[:, 2] += joints["lift"] - self.rest["lift"]
+                continue
+            (a0, b0), (a1, b1) = self.rest[name], joints[name]
+            rot = _rotation_between(b0 - a0, b1 - a1).astype(np.float32)
+            block[:, 0:3] = (block[:, 0:3] - a0.astype(np.float32)) @ rot.T + a1.astype(np.float32)
+            block[:, 3:6] = block[:, 3:6] @ rot.T
+        return v
+
+
 def street_person_mesh(mesh: Mesh, size, rng: np.random.Generator, base_z: float | None = None,
                        riding: bool = False, phase: float | None = None) -> None:
-    """A person inside a (length, width, height) box: standing (``phase`` None), walking at gait ``phase`` in
-    [0, 1) (the left leg forward at 0.25, the right at 0.75), or seated (``riding``). Appearance comes from
-    ``rng`` alone, so the poses of one person built from equal generators wear the same clothes.
-
-    Proportions are an adult's (head 1/7.5 of the height, shoulders 0.24 of it, wider than the hips); the
-    arms hang clear of the torso and the legs apart, so the silhouette has the gaps a person's has."""
-    length, width, height = size
-    z0 = -height / 2.0 if base_z is None else base_z
-    k = height / 1.72  # lengths below are an adult's of 1.72 m
-    # Appearance, drawn in one order whatever the pose.
-    skin = _pick(rng, SKIN)
-    bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
-    top = _jitter(rng, _pick_apart(rng, TOPS, bottom))
-    shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
-    hair = _jitter(rng, _pick(rng, HAIR), 0.02)
-    lower = float(rng.random())  # < 0.12: shorts, < 0.24: a skirt, else trousers
-    sleeves = rng.random() < 0.65
-    long_hair = rng.random() < 0.3
-    bag = rng.random() < 0.3
-    bag_side = 1.0 if rng.random() < 0.5 else -1.0
-    bag_color = _jitter(rng, _pick(rng, BOTTOMS + TOPS[:4]))
-    build = float(rng.uniform(0.92, 1.1))  # slimmer or broader
-    # Heights, from an adult's proportions.
-    head_h = height / 7.5
-    head_c = z0 + height - head_h * 0.5
-    chin = z0 + height - head_h
-    shoulder_z = z0 + 0.815 * height
-    hip_joint = z0 + 0.52 * height
-    ankle_h = 0.045 * height
-    thigh, shin = 0.245 * height, 0.235 * height
-    half_w = min(width / 2.0, 0.275 * k)
-    shoulder_y = 0.19 * k * build
-    hip_y = 0.085 * k * build
-    foot_len = 0.26 * k
-    r_thigh, r_knee, r_ankle = 0.075 * k * build, 0.056 * k * build, 0.043 * k
-    if lower < 0.12:  # shorts: bare shins
-        shin_color = skin
-    else:
-        shin_color = bottom
-    # The legs' angles: hip flexion swings the legs against each other, the swinging leg's knee bends.
-    legs = []
-    for side, shift in ((1.0, 0.0), (-1.0, 0.5)):  # left (y > 0) leads at phase 0.25
-        if phase is None:
-            hip_a, knee_a = 0.0, 0.05
-        else:
-            w = 2.0 * math.pi * ((phase + shift) % 1.0)
-            hip_a = math.sin(w)  # scaled below to fit the box
-            knee_a = 0.12 + 0.75 * max(0.0, math.sin(w + 2.2)) ** 2  # bent most as the leg swings through
-        legs.append((side, hip_a, knee_a))
-    # The stride's amplitude: as wide as the box lets the feet reach (at most 24 degrees at the hip).
-    reach = length / 2.0 - foot_len * 0.62
-    amp = min(math.radians(24.0), math.asin(max(0.0, min(1.0, reach / (thigh + shin)))))
-    drops, chains = [], []
-    for side, hip_a, knee_a in legs:
-        a = amp * hip_a
-        kx, kz = thigh * math.sin(a), -thigh * math.cos(a)
-        b = a - knee_a * (1.0 if phase is not None else 0.0)
-        ax, az = kx + shin * math.sin(b), kz - shin * math.cos(b)
-        chains.append((side, (kx, kz), (ax, az), b))
-        drops.append(-az)
-    # The body bobs: the lower ankle is on the ground.
-    hip_joint = z0 + ankle_h + max(drops) if not riding else hip_joint
-    lift = hip_joint - (z0 + 0.52 * height)
-    shoulder_z += lift
-    head_c += lift
-    chin += lift
-    if riding:  # seated: thighs forward, shins down to the pegs
-        chains = [(side, None, None, None) for side in (1.0, -1.0)]
-    for side, knee_rel, ankle_rel, shin_angle in chains:
-        hip = np.array([0.0, side * hip_y, hip_joint])
-        foot_y = side * (hip_y + 0.025 * k)
-        if riding:
-            knee = np.array([length / 2.0 - 0.07 * k, side * (hip_y + 0.03 * k), hip_joint + 0.02])
-            ankle = np.array([length / 2.0 - foot_len * 0.6, foot_y, z0 + ankle_h])
-        else:
-            knee = np.array([knee_rel[0], side * (hip_y + 0.012 * k), hip_joint + knee_rel[1]])
-            ankle = np.array([ankle_rel[0], foot_y, hip_joint + ankle_rel[1]])
-        tube(mesh, hip, knee, r_thigh, r_knee, bottom, MATERIAL_CLOTH, segments=10)
-        tube(mesh, knee, ankle, r_knee * 0.97, r_ankle, shin_color,
-             MATERIAL_SKIN if shin_color is skin else MATERIAL_CLOTH, segments=10)
-        # The shoe: heel under the ankle, toes forward; lifted feet tip with the shin.
-        tip = 0.0 if riding or phase is None else max(0.0, -(shin_angle or 0.0)) * 0.5
-        toe = ankle + np.array([foot_len * 0.62 * math.cos(tip), 0.0, -ankle_h * 0.55 - foot_len * 0.6 * math.sin(tip)])
-        heel = ankle + np.array([-foot_len * 0.3, 0.0, -ankle_h * 0.55])
-        ball(mesh, (heel + toe) / 2.0, (foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
-    # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
-    crotch = hip_joint - 0.06 * height
-    rows = np.array([0.0, 0.2, 0.45, 0.7, 0.86, 0.95, 1.0])
-    zs = crotch + rows * (shoulder_z + 0.02 * k - crotch)
-    widths = np.array([0.9, 0.88, 0.76, 0.84, 0.92, 0.8, 0.42]) * 0.19 * k * build
-    depths = np.array([0.95, 0.92, 0.85, 1.0, 0.95, 0.8, 0.5]) * min(0.115 * k * build, length / 2.0 - 0.01)
-    ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
-    ca, sa = np.cos(ang), np.sin(ang)
-    # Two surfaces meeting at the waistband, so trousers and shirt part along a line, not a gradient.
-    band = 0.3
-    for part, color in ((np.array([0.0, 0.12, band]), bottom), (np.array([band, 0.45, 0.7, 0.86, 0.95, 1.0]), top)):
-        z = crotch + part * (shoulder_z + 0.02 * k - crotch)
-        wy, dx = np.interp(part, rows, widths), np.interp(part, rows, depths)
-        ring = np.stack([dx[:, None] * ca[None] + 0.012 * k, wy[:, None] * sa[None],
-                         np.broadcast_to(z[:, None], (len(part), 16))], axis=-1)
-        centre = np.stack([np.zeros(len(part)), np.zeros(len(part)), z], axis=1)
-        _grid_surface(mesh, ring, _grid_normals(ring, centre), color, MATERIAL_CLOTH)
-    ball(mesh, (0.012 * k, 0.0, zs[-1]), (depths[-1], widths[-1], 0.025 * k), top, MATERIAL_CLOTH, rings=3,
-         segments=12)
-    ball(mesh, (0.012 * k, 0.0, crotch + 0.01 * k), (depths[0] * 0.9, widths[0] * 0.95, 0.06 * k), bottom,
-         MATERIAL_CLOTH, rings=4, segments=12)
-    if lower >= 0.12 and lower < 0.24 and not riding:  # a skirt: a cone from the hips to above the knees
-        hem = hip_joint - 0.55 * thigh
-        tube(mesh, (0.0, 0.0, crotch + 0.05 * k), (0.0, 0.0, hem), widths[0] * 1.02, widths[0] * 1.25, bottom,
-             MATERIAL_CLOTH, segments=14, caps=False)
-    # Arms hang from the shoulders clear of the torso, swing against the legs, forearms bent forward a little.
-    upper, fore = 0.185 * height, 0.16 * height
-    r_upper, r_fore = 0.047 * k * build, 0.038 * k
-    hand_y = min(half_w - 0.04 * k, shoulder_y + 0.045 * k)
-    for side, _hip_a, _knee_a in legs:
-        swing = 0.0 if phase is None else -0.7 * amp * _hip_a
-        sh = np.array([0.0, side * (shoulder_y - 0.035 * k), shoulder_z - 0.035 * k])
-        if riding:
-            elbow = np.array([length * 0.2, side * (shoulder_y - 0.01 * k), shoulder_z - 0.25 * k])
-            hand = np.array([length / 2.0 - 0.04 * k, side * (shoulder_y - 0.03 * k), shoulder_z - 0.3 * k])
-        else:
-            elbow_y = side * (0.5 * (abs(sh[1]) + hand_y) + 0.005 * k)
-            elbow = sh + np.array([upper * math.sin(swing), 0.0, -upper * math.cos(swing)])
-            elbow[1] = elbow_y
-            bend = swing + 0.2 + (0.25 if swing > 0 else 0.0)
-            hand = elbow + np.array([fore * math.sin(bend), 0.0, -fore * math.cos(bend)])
-            hand[1] = side * hand_y
-        tube(mesh, sh, elbow, r_upper, r_upper * 0.85, top, MATERIAL_CLOTH, segments=10)
-        tube(mesh, elbow, hand, r_fore, r_fore * 0.8, top if sleeves else skin,
-             MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
-        ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin, MATERIAL_SKIN,
-             rings=3, segments=8)
-    # Neck, head and hair: the head 1/7.5 of the height, a little deeper than wide.
-    tube(mesh, (0.005 * k, 0.0, shoulder_z - 0.01 * k), (0.01 * k, 0.0, chin + 0.02 * k), 0.052 * k, 0.047 * k,
-         skin, MATERIAL_SKIN, segments=10, caps=False)
-    head_r = head_h / 2.0
-    ball(mesh, (0.015 * k, 0.0, head_c), (head_r * 0.86, head_r * 0.7, head_r), skin, MATERIAL_SKIN, rings=7,
-         segments=14)
-    ball(mesh, (-0.005 * k, 0.0, head_c + head_r * 0.2), (head_r * 0.88, head_r * 0.74, head_r * 0.86), hair,
-         MATERIAL_CLOTH, rings=5, segments=14)
-    if long_hair:  # down the back of the head to the shoulders
-        ball(mesh, (-0.05 * k, 0.0, chin), (head_r * 0.55, head_r * 0.72, head_r * 1.1), hair, MATERIAL_CLOTH,
-             rings=4, segments=10)
-    if bag:  # a backpack, or a bag at the back of one hip
-        if bag_side > 0:
-            ball(mesh, (-depths[3] - 0.05 * k, 0.0, shoulder_z - 0.17 * k), (0.07 * k, 0.14 * k, 0.19 * k), bag_color,
-                 MATERIAL_CLOTH, rings=4, segments=10)
-        else:
-            ball(mesh, (-depths[1] - 0.02 * k, 0.12 * k, hip_joint + 0.02 * k), (0.05 * k, 0.09 * k, 0.1 * k),
-                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
+    """A person (``PersonRig``) inside a (length, width, height) box: standing (``phase`` None), walking at
+    gait ``phase`` or seated (``riding``)."""
+    part = PersonRig(size, rng, base_z, riding).pose(phase)
+    part[:, 9] = mesh.object_id
+    mesh._parts.append(part)
 
 
 def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: bool) -> None:
@@ -534,8 +612,18 @@ def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.ran
         street_person_mesh(mesh, size, rng, phase=phase)
     else:
         return meshes.object_mesh(cls, type_id, size, object_id, rng)
-    vertices = mesh.array()
-    # Rounded parts may poke a few millimetres out: the box must stay exactly what a camera can see.
+    return _clipped(mesh.array(), size)
+
+
+def _clipped(vertices: np.ndarray, size) -> np.ndarray:
+    """Rounded parts may poke a few millimetres out: the box must stay exactly what a camera can see."""
     half = np.asarray(size, np.float32) / 2.0
     vertices[:, :3] = np.clip(vertices[:, :3], -half, half)
     return vertices
+
+
+def street_person_poses(size, object_id: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One person's vertex arrays, standing and then at each of ``GAIT_POSES`` gait phases (what
+    ``gait_pose`` indexes); the same as ``street_object_mesh`` would build pose by pose, built once."""
+    rig = PersonRig(size, rng, object_id=object_id)
+    return [_clipped(rig.pose(None if k == 0 else (k - 1) / GAIT_POSES), size) for k in range(GAIT_POSES + 1)]
