@@ -189,7 +189,7 @@ def _slice(vertices, z):
 def test_person_box_holds_a_stride_and_arms():
     from tools.citygen.street_meshes import person_box
 
-    assert person_box(PERSON) == pytest.approx((0.42 * 1.72, 0.34 * 1.72, 1.72))
+    assert person_box(PERSON) == pytest.approx((0.5 * 1.72, 0.36 * 1.72, 1.72))
     assert person_box((0.9, 0.7, 1.72)) == (0.9, 0.7, 1.72)  # never smaller than SUMO's
 
 
@@ -209,7 +209,7 @@ def test_gait_pose_follows_the_distance_walked():
 def test_street_person_has_two_legs_and_arms_clear_of_the_torso(seed):
     """Slices through the standing figure: at knee height two legs at least 4 cm apart (the inner surfaces
     are at hip_y + 1.2 cm - knee radius = 0.029 * build + 0.012 m >= 0.04 m from the middle); at elbow height
-    three pieces, arm, torso, arm, with gaps wider than 1 cm between them."""
+    three pieces, arm, torso, arm, with the 3 cm gaps the figure is built with between them."""
     from tools.citygen.street_meshes import PersonRig, person_box
 
     size = person_box(PERSON)
@@ -220,7 +220,9 @@ def test_street_person_has_two_legs_and_arms_clear_of_the_torso(seed):
     assert legs[0][1] <= -0.04 and legs[1][0] >= 0.04
     arms_and_torso = _slice(standing, rig.rest["upper+1"][1][2])
     assert len(arms_and_torso) == 3
-    assert min(b[0] - a[1] for a, b in zip(arms_and_torso, arms_and_torso[1:])) > 0.01
+    # 3 cm between the waist and the arm's inner side at the elbow, less what the torso widens over the 1 cm the
+    # standing hips are lifted (the figure's polygons lie inside the round shapes they stand for)
+    assert min(b[0] - a[1] for a, b in zip(arms_and_torso, arms_and_torso[1:])) > 0.025
     assert standing[:, 2].max() == pytest.approx(size[2] / 2.0, abs=1e-3)  # the head reaches the box top
 
 

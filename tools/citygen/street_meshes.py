@@ -296,9 +296,9 @@ def street_truck_mesh(mesh: Mesh, size, rng: np.random.Generator) -> None:
 
 
 # A walking figure's box: SUMO's pedestrians are 0.3 m long, a stride is not; the street style's person box is
-# this share of the height long (0.72 m for 1.72 m), so that a step fits in it (``person_box``).
-STRIDE_BOX_PER_HEIGHT = 0.42
-ARMS_BOX_PER_HEIGHT = 0.34  # and wide enough for arms hanging clear of a broad torso (0.58 m for 1.72 m)
+# this share of the height long (0.86 m for 1.72 m), so that a step fits in it (``person_box``).
+STRIDE_BOX_PER_HEIGHT = 0.5
+ARMS_BOX_PER_HEIGHT = 0.36  # and wide enough for arms hanging clear of a broad torso (0.62 m for 1.72 m)
 GAIT_POSES = 8  # phases of the gait cycle the generator builds each person in (plus one standing pose)
 GAIT_CYCLE_PER_HEIGHT = 0.8  # metres walked per gait cycle (two steps) per metre of height
 
@@ -353,8 +353,8 @@ class _Figure:
         self.r_elbow = 0.04 * k * build
         elbow_z = z0 + 0.815 * height - 0.035 * k - self.upper
         torso_y = np.interp((elbow_z - self.crotch_z) / (self.top_z - self.crotch_z), self.rows, self.widths)
-        self.elbow_y = torso_y + self.r_elbow + 0.02 * k  # a 2 cm gap between arm and waist
-        self.hand_y = min(self.elbow_y + 0.015 * k, self.width / 2.0 - 0.045 * k)
+        self.elbow_y = torso_y + self.r_elbow + 0.03 * k  # a 3 cm gap between arm and waist
+        self.hand_y = min(self.elbow_y + 0.025 * k, self.width / 2.0 - 0.045 * k)
         # The stride's amplitude: as wide as the box lets the feet reach (at most 24 degrees at the hip).
         reach = self.length / 2.0 - self.foot_len * 0.62
         self.amp = min(math.radians(24.0), math.asin(max(0.0, min(1.0, reach / (self.thigh + self.shin)))))
@@ -398,7 +398,7 @@ class _Figure:
                 hand = np.array([self.length / 2.0 - 0.04 * k, side * (self.shoulder_y - 0.03 * k),
                                  shoulder_z - 0.3 * k])
             else:
-                swing = -0.7 * a
+                swing = -1.3 * a  # the arms swing further than the legs, as people's do
                 elbow = np.array([self.upper * math.sin(swing), side * self.elbow_y,
                                   sh[2] - self.upper * math.cos(swing)])
                 fore = swing + 0.2 + (0.25 if swing > 0 else 0.0)
@@ -441,7 +441,7 @@ class PersonRig:
         lower = float(rng.random())  # < 0.12: shorts, < 0.24: a skirt, else trousers
         sleeves = rng.random() < 0.65
         long_hair = rng.random() < 0.3
-        bag = float(rng.random())  # < 0.15: a backpack, < 0.3: a bag at the hip
+        bag = float(rng.random())  # < 0.15: a backpack, < 0.3: a bag at the hip, < 0.45: a bag in the hand
         bag_color = _jitter(rng, _pick(rng, BOTTOMS + TOPS[:4]))
         # Slimmer or broader, mostly in clothes that add bulk: the COCO detector finds broad figures at smaller
         # sizes than thin ones (people 42 px tall: 3 of 12 found at 0.92..1.1, 6 of 12 at 1.25).
@@ -484,6 +484,9 @@ class PersonRig:
                  MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
             ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin,
                  MATERIAL_SKIN, rings=3, segments=8)
+            if side > 0 and 0.3 <= bag < 0.45:  # a bag carried in the hand swings with the arm
+                ball(mesh, hand + np.array([0.0, 0.0, -0.2 * k]), (0.13 * k, 0.035 * k, 0.15 * k), bag_color,
+                     MATERIAL_CLOTH, rings=4, segments=10)
             done()
         bone("body")
         # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
