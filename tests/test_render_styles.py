@@ -136,12 +136,19 @@ def test_street_trace_boxes_and_projection(small_street_trace):
     from livemap.trace import open_trace
     from tools.geometry_check import check_projection
 
+    from tools.citygen.mobility import PERSON_TYPES
+    from tools.citygen.street_meshes import person_box
+
     trace = open_trace(small_street_trace)
     assert trace.meta["generator"]["render_style"] == "street"
-    checked = 0
+    walker_boxes = {tuple(np.float32(person_box(t[1:4]))) for t in PERSON_TYPES}
+    checked = people = 0
     for vid in trace.vehicles:
         for frame in trace.frames(vid, load_images=False):
             for obj in frame.objects:
+                if obj.cls == "person":  # a street-style person's box holds its stride
+                    assert tuple(np.float32(obj.size_m)) in walker_boxes
+                    people += 1
                 if obj.bbox is None:
                     continue
                 p = world_to_camera(box_corners_m(obj.center_m, obj.size_m, obj.yaw_rad), frame.cam_to_world)
@@ -152,7 +159,7 @@ def test_street_trace_boxes_and_projection(small_street_trace):
                 assert u0 >= u.min() - 1.0 and u1 <= u.max() + 1.0 and v0 >= v.min() - 1.0 and v1 <= v.max() + 1.0
                 assert 0.0 < obj.visible_fraction <= 1.0
                 checked += 1
-    assert checked > 20
+    assert checked > 20 and people > 20
     result = check_projection(small_street_trace)
     assert result["objects_checked"] > 10
     assert result["within_tolerance_fraction"] >= 0.95, result
