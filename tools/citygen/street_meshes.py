@@ -9,6 +9,7 @@ so window edges are where the interpolated value crosses it, not where the trian
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -425,9 +426,9 @@ class PersonRig:
     """One person's look, built once in the standing pose with each part bound to a bone; ``pose(phase)``
     turns the limbs rigidly to a walking pose (a few matrix products instead of rebuilding the mesh).
 
-    Proportions are an adult's (head 1/7.5 of the height, shoulders 0.4 of it wide at 1.0 ``build``, wider
-    than the hips); the arms hang clear of the torso and the legs apart, so the silhouette has the gaps a
-    person's has. Appearance comes from ``rng`` alone."""
+    Proportions are an adult's (head 1/7.5 of the height; shoulders 0.4 m wide at 1.72 m and ``build`` 1,
+    wider than the hips); the arms hang clear of the torso and the legs apart, so the silhouette has the gaps
+    a person's has. Appearance comes from ``rng`` alone."""
 
     def __init__(self, size, rng: np.random.Generator, base_z: float | None = None, riding: bool = False,
                  object_id: int = 0):
@@ -449,46 +450,41 @@ class PersonRig:
         f = self.figure = _Figure((length, width, height), z0, build, riding)
         k = f.k
         self.rest = f.joints(None)
-        mesh = self._mesh = Mesh(object_id)
-        self._bones: list[tuple[str, int, int]] = []  # (bone, first part, end part)
+        mesh = Mesh(object_id)
+        bones: list[tuple[str, int, int]] = []  # (bone, first part, end part): what each bone moves
 
+        @contextlib.contextmanager
         def bone(name):
-            self._bones.append((name, len(mesh._parts), -1))
-
-        def done():
-            name, first, _ = self._bones[-1]
-            self._bones[-1] = (name, first, len(mesh._parts))
+            first = len(mesh._parts)
+            yield
+            bones.append((name, first, len(mesh._parts)))
 
         shin_color, shin_mat = (skin, MATERIAL_SKIN) if lower < 0.12 else (bottom, MATERIAL_CLOTH)
         for side in (1.0, -1.0):
             hip, knee = self.rest[f"thigh{side:+.0f}"]
             ankle = self.rest[f"shin{side:+.0f}"][1]
-            bone(f"thigh{side:+.0f}")
-            tube(mesh, hip, knee, 0.075 * k * build, 0.056 * k * build, bottom, MATERIAL_CLOTH, segments=10)
-            done()
-            bone(f"shin{side:+.0f}")
-            tube(mesh, knee, ankle, 0.054 * k * build, 0.043 * k, shin_color, shin_mat, segments=10)
-            # The shoe, heel under the ankle and toes forward: it turns with the shin (toes up as the heel
-            # strikes, down as the foot pushes off).
-            toe = ankle + np.array([f.foot_len * 0.62, 0.0, -f.ankle_h * 0.55])
-            heel = ankle + np.array([-f.foot_len * 0.3, 0.0, -f.ankle_h * 0.55])
-            ball(mesh, (heel + toe) / 2.0, (f.foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
-            done()
+            with bone(f"thigh{side:+.0f}"):
+                tube(mesh, hip, knee, 0.075 * k * build, 0.056 * k * build, bottom, MATERIAL_CLOTH, segments=10)
+            with bone(f"shin{side:+.0f}"):
+                tube(mesh, knee, ankle, 0.054 * k * build, 0.043 * k, shin_color, shin_mat, segments=10)
+                # The shoe, heel under the ankle and toes forward: it turns with the shin (toes up as the heel
+                # strikes, down as the foot pushes off).
+                toe = ankle + np.array([f.foot_len * 0.62, 0.0, -f.ankle_h * 0.55])
+                heel = ankle + np.array([-f.foot_len * 0.3, 0.0, -f.ankle_h * 0.55])
+                ball(mesh, (heel + toe) / 2.0, (f.foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
             sh, elbow = self.rest[f"upper{side:+.0f}"]
             hand = self.rest[f"fore{side:+.0f}"][1]
-            bone(f"upper{side:+.0f}")
-            tube(mesh, sh, elbow, 0.047 * k * build, f.r_elbow, top, MATERIAL_CLOTH, segments=10)
-            done()
-            bone(f"fore{side:+.0f}")
-            tube(mesh, elbow, hand, 0.038 * k, 0.03 * k, top if sleeves else skin,
-                 MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
-            ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin,
-                 MATERIAL_SKIN, rings=3, segments=8)
-            if side > 0 and 0.3 <= bag < 0.45:  # a bag carried in the hand swings with the arm
-                ball(mesh, hand + np.array([0.0, 0.0, -0.2 * k]), (0.13 * k, 0.035 * k, 0.15 * k), bag_color,
-                     MATERIAL_CLOTH, rings=4, segments=10)
-            done()
-        bone("body")
+            with bone(f"upper{side:+.0f}"):
+                tube(mesh, sh, elbow, 0.047 * k * build, f.r_elbow, top, MATERIAL_CLOTH, segments=10)
+            with bone(f"fore{side:+.0f}"):
+                tube(mesh, elbow, hand, 0.038 * k, 0.03 * k, top if sleeves else skin,
+                     MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
+                ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin,
+                     MATERIAL_SKIN, rings=3, segments=8)
+                if side > 0 and 0.3 <= bag < 0.45:  # a bag carried in the hand swings with the arm
+                    ball(mesh, hand + np.array([0.0, 0.0, -0.2 * k]), (0.13 * k, 0.035 * k, 0.15 * k), bag_color,
+                         MATERIAL_CLOTH, rings=4, segments=10)
+        body_first = len(mesh._parts)  # the torso, head and bags: they only bob
         # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
         hip_z = z0 + 0.52 * height
         shoulder_z = z0 + 0.815 * height
@@ -529,10 +525,10 @@ class PersonRig:
         elif bag < 0.3:  # a bag at the back of one hip
             ball(mesh, (-depths[1] - 0.02 * k, 0.12 * k, hip_z + 0.02 * k), (0.05 * k, 0.09 * k, 0.1 * k),
                  bag_color, MATERIAL_CLOTH, rings=4, segments=10)
-        done()
+        bones.append(("body", body_first, len(mesh._parts)))
         self._rest_vertices = mesh.array()
         offsets = np.cumsum([0] + [len(p) for p in mesh._parts])
-        self._ranges = [(name, int(offsets[a]), int(offsets[b])) for name, a, b in self._bones]
+        self._ranges = [(name, int(offsets[a]), int(offsets[b])) for name, a, b in bones]
 
     def pose(self, phase: float | None) -> np.ndarray:
         """The vertex array at gait ``phase`` in [0, 1) (left leg forward at 0.25; None: standing)."""
