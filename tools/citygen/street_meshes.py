@@ -9,6 +9,7 @@ so window edges are where the interpolated value crosses it, not where the trian
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -295,80 +296,265 @@ def street_truck_mesh(mesh: Mesh, size, rng: np.random.Generator) -> None:
             wheel(mesh, (x, side * (width / 2.0 - 0.2), z0 + r), r, 0.35)
 
 
+# A walking figure's box: SUMO's pedestrians are 0.3 m long, a stride is not; the street style's person box is
+# this share of the height long (0.86 m for 1.72 m), so that a step fits in it (``person_box``).
+STRIDE_BOX_PER_HEIGHT = 0.5
+ARMS_BOX_PER_HEIGHT = 0.36  # and wide enough for arms hanging clear of a broad torso (0.62 m for 1.72 m)
+GAIT_POSES = 8  # phases of the gait cycle the generator builds each person in (plus one standing pose)
+GAIT_CYCLE_PER_HEIGHT = 0.8  # metres walked per gait cycle (two steps) per metre of height
+
+
+def person_box(size) -> tuple[float, float, float]:
+    """The street style's box of a pedestrian of SUMO size ``size``: long enough for a stride."""
+    length, width, height = (float(v) for v in size)
+    return (max(length, STRIDE_BOX_PER_HEIGHT * height), max(width, ARMS_BOX_PER_HEIGHT * height), height)
+
+
+def gait_pose(speed_mps: float, walked_m: float, height_m: float, offset: float) -> int:
+    """Which of a person's poses to draw: 0 standing (slower than 0.2 m/s), else 1 + the gait phase
+    (``walked_m`` into the cycle, plus the person's own ``offset`` in [0, 1)) in ``GAIT_POSES`` steps."""
+    if speed_mps < 0.2:
+        return 0
+    phase = (walked_m / (GAIT_CYCLE_PER_HEIGHT * height_m) + offset) % 1.0
+    return 1 + int(phase * GAIT_POSES) % GAIT_POSES
+
+
+def _pick_apart(rng: np.random.Generator, options, other, min_distance: float = 0.35):
+    """A colour from ``options`` that stands apart from ``other`` (a shirt from its trousers), drawn once."""
+    order = rng.permutation(len(options))
+    for i in order:
+        if np.linalg.norm(np.subtract(options[i], other)) >= min_distance:
+            return options[i]
+    return options[order[0]]
+
+
+class _Figure:
+    """A person's proportions inside a (length, width, height) box, ``build`` wide; ``joints(phase)`` places
+    the limbs' segments for a pose."""
+
+    def __init__(self, size, z0: float, build: float, riding: bool):
+        self.length, self.width, self.height = (float(v) for v in size)
+        height = self.height
+        self.z0, self.build, self.riding = z0, build, riding
+        self.k = k = height / 1.72  # lengths below are an adult's of 1.72 m
+        self.head_h = height / 7.5
+        self.ankle_h = 0.045 * height
+        self.thigh, self.shin = 0.245 * height, 0.235 * height
+        self.upper, self.fore = 0.185 * height, 0.16 * height
+        self.shoulder_y = 0.2 * k * build
+        self.hip_y = 0.085 * k * build
+        self.foot_len = 0.26 * k
+        # The torso's profile from the crotch (0) to the shoulders (1): half-widths and half-depths. Broad
+        # builds widen the limbs more than the torso, so the arms still hang clear of it inside the box.
+        self.rows = np.array([0.0, 0.2, 0.45, 0.7, 0.86, 0.95, 1.0])
+        self.widths = np.array([0.9, 0.88, 0.76, 0.84, 0.92, 0.8, 0.42]) * 0.19 * k * min(build, 1.1)
+        self.depths = np.array([0.95, 0.92, 0.85, 1.0, 0.95, 0.8, 0.5]) * min(0.115 * k * build,
+                                                                             self.length / 2.0 - 0.01)
+        self.crotch_z, self.top_z = z0 + 0.46 * height, z0 + 0.815 * height + 0.02 * k
+        self.r_elbow = 0.04 * k * build
+        elbow_z = z0 + 0.815 * height - 0.035 * k - self.upper
+        torso_y = np.interp((elbow_z - self.crotch_z) / (self.top_z - self.crotch_z), self.rows, self.widths)
+        self.elbow_y = torso_y + self.r_elbow + 0.03 * k  # a 3 cm gap between arm and waist
+        self.hand_y = min(self.elbow_y + 0.025 * k, self.width / 2.0 - 0.045 * k)
+        # The stride's amplitude: as wide as the box lets the feet reach (at most 24 degrees at the hip).
+        reach = self.length / 2.0 - self.foot_len * 0.62
+        self.amp = min(math.radians(24.0), math.asin(max(0.0, min(1.0, reach / (self.thigh + self.shin)))))
+
+    def joints(self, phase: float | None) -> dict:
+        """Each limb's segment (start, end) by bone name, and ``lift``: how far the hips are above standing.
+        Segment lengths are the same in every pose, so a pose is the rest pose's limbs turned rigidly."""
+        k, z0, height = self.k, self.z0, self.height
+        out = {}
+        hips, legs = [], []
+        for side, shift in ((1.0, 0.0), (-1.0, 0.5)):  # the left leg (y > 0) is forward at phase 0.25
+            if phase is None:
+                a, bend = 0.0, 0.0
+            else:
+                w = 2.0 * math.pi * ((phase + shift) % 1.0)
+                a = self.amp * math.sin(w)
+                bend = 0.12 + 0.75 * max(0.0, math.sin(w + 2.2)) ** 2  # most as the leg swings through
+            knee = np.array([self.thigh * math.sin(a), side * 0.012 * k, -self.thigh * math.cos(a)])
+            ankle = knee + np.array([self.shin * math.sin(a - bend), side * 0.013 * k, -self.shin * math.cos(a - bend)])
+            legs.append((side, a, knee, ankle))
+            hips.append(-ankle[2])
+        rest_hip = z0 + 0.52 * height
+        hip_z = rest_hip if self.riding else z0 + self.ankle_h + max(hips)  # the lower foot is on the ground
+        lift = hip_z - rest_hip
+        out["lift"] = lift
+        shoulder_z = z0 + 0.815 * height + lift
+        for side, a, knee, ankle in legs:
+            hip = np.array([0.0, side * self.hip_y, hip_z])
+            if self.riding:  # seated: thighs forward, shins down to the pegs
+                knee_p = np.array([self.length / 2.0 - 0.07 * k, side * (self.hip_y + 0.03 * k), hip_z + 0.02])
+                ankle_p = np.array([self.length / 2.0 - self.foot_len * 0.6, side * (self.hip_y + 0.025 * k),
+                                    z0 + self.ankle_h])
+            else:
+                knee_p, ankle_p = hip + knee, hip + ankle
+            out[f"thigh{side:+.0f}"] = (hip, knee_p)
+            out[f"shin{side:+.0f}"] = (knee_p, ankle_p)
+            # Arms hang clear of the torso and swing against the legs; forearms bend forward a little.
+            sh = np.array([0.0, side * (self.shoulder_y - 0.035 * k), shoulder_z - 0.035 * k])
+            if self.riding:
+                elbow = np.array([self.length * 0.2, side * (self.shoulder_y - 0.01 * k), shoulder_z - 0.25 * k])
+                hand = np.array([self.length / 2.0 - 0.04 * k, side * (self.shoulder_y - 0.03 * k),
+                                 shoulder_z - 0.3 * k])
+            else:
+                swing = -1.3 * a  # the arms swing further than the legs, as people's do
+                elbow = np.array([self.upper * math.sin(swing), side * self.elbow_y,
+                                  sh[2] - self.upper * math.cos(swing)])
+                fore = swing + 0.2 + (0.25 if swing > 0 else 0.0)
+                hand = np.array([elbow[0] + self.fore * math.sin(fore), side * self.hand_y,
+                                 elbow[2] - self.fore * math.cos(fore)])
+            out[f"upper{side:+.0f}"] = (sh, elbow)
+            out[f"fore{side:+.0f}"] = (elbow, hand)
+        return out
+
+
+def _rotation_between(u, v) -> np.ndarray:
+    """The smallest rotation taking direction ``u`` to direction ``v`` (Rodrigues)."""
+    u = u / np.linalg.norm(u)
+    v = v / np.linalg.norm(v)
+    axis = np.cross(u, v)
+    s, c = np.linalg.norm(axis), float(np.dot(u, v))
+    if s < 1e-9:
+        return np.eye(3)
+    x = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + x + x @ x * ((1.0 - c) / (s * s))
+
+
+class PersonRig:
+    """One person's look, built once in the standing pose with each part bound to a bone; ``pose(phase)``
+    turns the limbs rigidly to a walking pose (a few matrix products instead of rebuilding the mesh).
+
+    Proportions are an adult's (head 1/7.5 of the height; shoulders 0.4 m wide at 1.72 m and ``build`` 1,
+    wider than the hips); the arms hang clear of the torso and the legs apart, so the silhouette has the gaps
+    a person's has. Appearance comes from ``rng`` alone."""
+
+    def __init__(self, size, rng: np.random.Generator, base_z: float | None = None, riding: bool = False,
+                 object_id: int = 0):
+        length, width, height = (float(v) for v in size)
+        z0 = -height / 2.0 if base_z is None else base_z
+        skin = _pick(rng, SKIN)
+        bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
+        top = _jitter(rng, _pick_apart(rng, TOPS, bottom))
+        shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
+        hair = _jitter(rng, _pick(rng, HAIR), 0.02)
+        lower = float(rng.random())  # < 0.12: shorts, < 0.24: a skirt, else trousers
+        sleeves = rng.random() < 0.65
+        long_hair = rng.random() < 0.3
+        bag = float(rng.random())  # < 0.15: a backpack, < 0.3: a bag at the hip, < 0.45: a bag in the hand
+        bag_color = _jitter(rng, _pick(rng, BOTTOMS + TOPS[:4]))
+        # Slimmer or broader, mostly in clothes that add bulk: the COCO detector finds broad figures at smaller
+        # sizes than thin ones (people 42 px tall: 3 of 12 found at 0.92..1.1, 6 of 12 at 1.25).
+        build = float(rng.uniform(0.98, 1.26))
+        f = self.figure = _Figure((length, width, height), z0, build, riding)
+        k = f.k
+        self.rest = f.joints(None)
+        mesh = Mesh(object_id)
+        bones: list[tuple[str, int, int]] = []  # (bone, first part, end part): what each bone moves
+
+        @contextlib.contextmanager
+        def bone(name):
+            first = len(mesh._parts)
+            yield
+            bones.append((name, first, len(mesh._parts)))
+
+        shin_color, shin_mat = (skin, MATERIAL_SKIN) if lower < 0.12 else (bottom, MATERIAL_CLOTH)
+        for side in (1.0, -1.0):
+            hip, knee = self.rest[f"thigh{side:+.0f}"]
+            ankle = self.rest[f"shin{side:+.0f}"][1]
+            with bone(f"thigh{side:+.0f}"):
+                tube(mesh, hip, knee, 0.075 * k * build, 0.056 * k * build, bottom, MATERIAL_CLOTH, segments=10)
+            with bone(f"shin{side:+.0f}"):
+                tube(mesh, knee, ankle, 0.054 * k * build, 0.043 * k, shin_color, shin_mat, segments=10)
+                # The shoe, heel under the ankle and toes forward: it turns with the shin (toes up as the heel
+                # strikes, down as the foot pushes off).
+                toe = ankle + np.array([f.foot_len * 0.62, 0.0, -f.ankle_h * 0.55])
+                heel = ankle + np.array([-f.foot_len * 0.3, 0.0, -f.ankle_h * 0.55])
+                ball(mesh, (heel + toe) / 2.0, (f.foot_len / 2.0, 0.048 * k, 0.042 * k), shoes, rings=4, segments=10)
+            sh, elbow = self.rest[f"upper{side:+.0f}"]
+            hand = self.rest[f"fore{side:+.0f}"][1]
+            with bone(f"upper{side:+.0f}"):
+                tube(mesh, sh, elbow, 0.047 * k * build, f.r_elbow, top, MATERIAL_CLOTH, segments=10)
+            with bone(f"fore{side:+.0f}"):
+                tube(mesh, elbow, hand, 0.038 * k, 0.03 * k, top if sleeves else skin,
+                     MATERIAL_CLOTH if sleeves else MATERIAL_SKIN, segments=10)
+                ball(mesh, hand + np.array([0.0, 0.0, -0.035 * k]), (0.03 * k, 0.022 * k, 0.045 * k), skin,
+                     MATERIAL_SKIN, rings=3, segments=8)
+                if side > 0 and 0.3 <= bag < 0.45:  # a bag carried in the hand swings with the arm
+                    ball(mesh, hand + np.array([0.0, 0.0, -0.2 * k]), (0.13 * k, 0.035 * k, 0.15 * k), bag_color,
+                         MATERIAL_CLOTH, rings=4, segments=10)
+        body_first = len(mesh._parts)  # the torso, head and bags: they only bob
+        # Torso: lofted from the crotch to the shoulders; shoulders wider than the waist and hips.
+        hip_z = z0 + 0.52 * height
+        shoulder_z = z0 + 0.815 * height
+        crotch, top_z, rows, widths, depths = f.crotch_z, f.top_z, f.rows, f.widths, f.depths
+        ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
+        ca, sa = np.cos(ang), np.sin(ang)
+        band = 0.3  # two surfaces meet at the waistband: trousers and shirt part along a line, not a gradient
+        for part, color in ((np.array([0.0, 0.12, band]), bottom), (np.array([band, 0.45, 0.7, 0.86, 0.95, 1.0]), top)):
+            z = crotch + part * (top_z - crotch)
+            wy, dx = np.interp(part, rows, widths), np.interp(part, rows, depths)
+            ring = np.stack([dx[:, None] * ca[None] + 0.012 * k, wy[:, None] * sa[None],
+                             np.broadcast_to(z[:, None], (len(part), 16))], axis=-1)
+            centre = np.stack([np.zeros(len(part)), np.zeros(len(part)), z], axis=1)
+            _grid_surface(mesh, ring, _grid_normals(ring, centre), color, MATERIAL_CLOTH)
+        ball(mesh, (0.012 * k, 0.0, top_z), (depths[-1], widths[-1], 0.025 * k), top, MATERIAL_CLOTH, rings=3,
+             segments=12)
+        ball(mesh, (0.012 * k, 0.0, crotch + 0.01 * k), (depths[0] * 0.9, widths[0] * 0.95, 0.06 * k), bottom,
+             MATERIAL_CLOTH, rings=4, segments=12)
+        if 0.12 <= lower < 0.24 and not riding:  # a skirt: a cone from the hips to above the knees
+            tube(mesh, (0.0, 0.0, crotch + 0.05 * k), (0.0, 0.0, hip_z - 0.55 * f.thigh), widths[0] * 1.02,
+                 widths[0] * 1.25, bottom, MATERIAL_CLOTH, segments=14, caps=False)
+        # Neck, head and hair: the head 1/7.5 of the height, a little deeper than wide.
+        chin = z0 + height - f.head_h
+        head_r = f.head_h / 2.0
+        head_c = chin + head_r
+        tube(mesh, (0.005 * k, 0.0, shoulder_z - 0.01 * k), (0.01 * k, 0.0, chin + 0.02 * k), 0.052 * k,
+             0.047 * k, skin, MATERIAL_SKIN, segments=10, caps=False)
+        ball(mesh, (0.015 * k, 0.0, head_c), (head_r * 0.86, head_r * 0.7, head_r), skin, MATERIAL_SKIN, rings=7,
+             segments=14)
+        ball(mesh, (-0.005 * k, 0.0, head_c + head_r * 0.2), (head_r * 0.88, head_r * 0.74, head_r * 0.8), hair,
+             MATERIAL_CLOTH, rings=5, segments=14)
+        if long_hair:  # down the back of the head to the shoulders
+            ball(mesh, (-0.05 * k, 0.0, chin), (head_r * 0.55, head_r * 0.72, head_r * 1.1), hair, MATERIAL_CLOTH,
+                 rings=4, segments=10)
+        if bag < 0.15:  # a backpack
+            ball(mesh, (-depths[3] - 0.05 * k, 0.0, shoulder_z - 0.17 * k), (0.07 * k, 0.14 * k, 0.19 * k),
+                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
+        elif bag < 0.3:  # a bag at the back of one hip
+            ball(mesh, (-depths[1] - 0.02 * k, 0.12 * k, hip_z + 0.02 * k), (0.05 * k, 0.09 * k, 0.1 * k),
+                 bag_color, MATERIAL_CLOTH, rings=4, segments=10)
+        bones.append(("body", body_first, len(mesh._parts)))
+        self._rest_vertices = mesh.array()
+        offsets = np.cumsum([0] + [len(p) for p in mesh._parts])
+        self._ranges = [(name, int(offsets[a]), int(offsets[b])) for name, a, b in bones]
+
+    def pose(self, phase: float | None) -> np.ndarray:
+        """The vertex array at gait ``phase`` in [0, 1) (left leg forward at 0.25; None: standing)."""
+        v = self._rest_vertices.copy()
+        if phase is None or self.figure.riding:
+            return v
+        joints = self.figure.joints(phase)
+        for name, lo, hi in self._ranges:
+            block = v[lo:hi]
+            if name == "body":
+                block[:, 2] += joints["lift"] - self.rest["lift"]
+                continue
+            (a0, b0), (a1, b1) = self.rest[name], joints[name]
+            rot = _rotation_between(b0 - a0, b1 - a1).astype(np.float32)
+            block[:, 0:3] = (block[:, 0:3] - a0.astype(np.float32)) @ rot.T + a1.astype(np.float32)
+            block[:, 3:6] = block[:, 3:6] @ rot.T
+        return v
+
+
 def street_person_mesh(mesh: Mesh, size, rng: np.random.Generator, base_z: float | None = None,
-                       riding: bool = False) -> None:
-    """A person in a walking pose (or seated, ``riding``) inside a (length, width, height) box."""
-    length, width, height = size
-    z0 = -height / 2.0 if base_z is None else base_z
-    k = height / 1.72  # proportions below are an adult's of 1.72 m
-    skin = _pick(rng, SKIN)
-    top = _jitter(rng, _pick(rng, TOPS))
-    bottom = _jitter(rng, _pick(rng, BOTTOMS), 0.03)
-    shoes = _jitter(rng, _pick(rng, SHOES), 0.03)
-    head_top = z0 + height
-    head_r = 0.11 * k
-    head_c = head_top - head_r * 1.05
-    neck = head_c - head_r * 1.1
-    shoulder_z = neck - 0.05 * k
-    hip_z = z0 + 0.52 * height
-    shoulder_y = min(0.2 * k, width / 2.0 - 0.06 * k)
-    hip_y = 0.085 * k
-    foot_len = min(0.12 * k, length / 2.0 - 0.01)
-    reach = length / 2.0 - foot_len  # how far a foot's middle may swing and keep the shoe in the box
-    phase = float(rng.uniform(0.4, 1.0)) * (1.0 if rng.random() < 0.5 else -1.0)  # where in the stride
-    knee_z = z0 + 0.28 * height
-    # Legs: thigh and shin; the feet a little apart, so there is a gap between the legs.
-    for side, sign in ((-1.0, 1.0), (1.0, -1.0)):
-        swing = sign * phase * reach
-        hip = (0.0, side * hip_y, hip_z)
-        if riding:
-            knee = (length / 2.0 - 0.06 * k, side * (hip_y + 0.03 * k), hip_z + 0.02)
-            foot = (length / 2.0 - foot_len, side * (hip_y + 0.03 * k), z0 + 0.07 * k)
-        else:
-            knee = (swing * 0.6, side * hip_y * 1.05, knee_z)
-            foot = (swing, side * hip_y * 1.15, z0 + 0.07 * k)
-        tube(mesh, hip, knee, 0.08 * k, 0.055 * k, bottom, MATERIAL_CLOTH)
-        tube(mesh, knee, foot, 0.055 * k, 0.04 * k, bottom, MATERIAL_CLOTH)
-        ball(mesh, (foot[0] + 0.03 * k, foot[1], z0 + 0.04 * k), (foot_len, 0.045 * k, 0.04 * k), shoes,
-             rings=4, segments=8)
-    # Torso: lofted from the hips to the shoulders, wider at the chest and shoulders than at the waist.
-    rows = np.array([0.0, 0.35, 0.7, 0.9, 1.0])
-    zs = hip_z - 0.03 * k + rows * (shoulder_z + 0.04 * k - (hip_z - 0.03 * k))
-    half_w = np.array([0.72, 0.66, 0.8, 0.86, 0.45]) * shoulder_y
-    half_d = np.array([0.95, 0.85, 1.0, 0.9, 0.6]) * min(0.11 * k, length / 2.0 - 0.02)
-    ang = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
-    ca, sa = np.cos(ang), np.sin(ang)
-    p = np.stack([half_d[:, None] * ca[None], half_w[:, None] * sa[None], np.broadcast_to(zs[:, None], (5, 16))],
-                 axis=-1)
-    centre = np.stack([np.zeros(5), np.zeros(5), zs], axis=1)
-    _grid_surface(mesh, p, _grid_normals(p, centre), top, MATERIAL_CLOTH)
-    ball(mesh, (0.0, 0.0, zs[-1]), (half_d[-1], half_w[-1], 0.02 * k), top, MATERIAL_CLOTH, rings=3, segments=12)
-    ball(mesh, (0.0, 0.0, hip_z), (half_d[0], half_w[0], 0.07 * k), bottom, MATERIAL_CLOTH, rings=4, segments=12)
-    # Arms hang a little away from the body and swing against the legs; forearms bend forward.
-    sleeves = rng.random() < 0.6
-    for side, sign in ((-1.0, -1.0), (1.0, 1.0)):
-        swing = sign * phase * (length / 2.0 - 0.04 * k)
-        sh = (0.0, side * (shoulder_y - 0.045 * k), shoulder_z - 0.03 * k)
-        elbow = (swing * 0.45, side * (shoulder_y - 0.02 * k), shoulder_z - 0.28 * k)
-        if riding:
-            hand = (length / 2.0 - 0.04 * k, side * (shoulder_y - 0.04 * k), shoulder_z - 0.3 * k)
-        else:
-            hand = (swing, side * (shoulder_y - 0.03 * k), shoulder_z - 0.55 * k)
-        tube(mesh, sh, elbow, 0.048 * k, 0.038 * k, top, MATERIAL_CLOTH)
-        tube(mesh, elbow, hand, 0.036 * k, 0.03 * k, top if sleeves else skin, MATERIAL_CLOTH)
-        ball(mesh, hand, (0.035 * k, 0.028 * k, 0.045 * k), skin, MATERIAL_SKIN, rings=3, segments=8)
-    tube(mesh, (0.0, 0.0, shoulder_z), (0.0, 0.0, head_c - head_r * 0.5), 0.05 * k, 0.045 * k, skin, MATERIAL_SKIN,
-         segments=8)
-    ball(mesh, (0.005, 0.0, head_c), (head_r * 0.95, head_r * 0.8, head_r * 1.05), skin, MATERIAL_SKIN,
-         rings=7, segments=14)
-    hair = _pick(rng, HAIR)
-    ball(mesh, (-0.012 * k, 0.0, head_c + head_r * 0.22), (head_r * 0.99, head_r * 0.84, head_r * 0.9), hair,
-         MATERIAL_CLOTH, rings=5, segments=14)
-    if rng.random() < 0.3:  # a bag on one shoulder
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        bag = _jitter(rng, _pick(rng, TOPS))
-        ball(mesh, (-0.03 * k, side * (shoulder_y - 0.02 * k), hip_z + 0.02), (0.09 * k, 0.04 * k, 0.12 * k), bag,
-             MATERIAL_CLOTH, rings=4, segments=10)
+                       riding: bool = False, phase: float | None = None) -> None:
+    """A person (``PersonRig``) inside a (length, width, height) box: standing (``phase`` None), walking at
+    gait ``phase`` or seated (``riding``)."""
+    part = PersonRig(size, rng, base_z, riding).pose(phase)
+    part[:, 9] = mesh.object_id
+    mesh._parts.append(part)
 
 
 def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: bool) -> None:
@@ -406,8 +592,10 @@ def street_two_wheeler_mesh(mesh: Mesh, size, rng: np.random.Generator, motor: b
     mesh.add_mesh(rider)
 
 
-def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.random.Generator) -> np.ndarray:
-    """Like ``meshes.object_mesh``, for the street style (furniture keeps its flat-style mesh)."""
+def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.random.Generator,
+                       phase: float | None = None) -> np.ndarray:
+    """Like ``meshes.object_mesh``, for the street style (furniture keeps its flat-style mesh); a person
+    walks at gait ``phase`` (None: stands)."""
     mesh = Mesh(object_id)
     if cls == "car":
         street_car_mesh(mesh, size, rng, tall_cabin=type_id == "car_suv")
@@ -420,11 +608,21 @@ def street_object_mesh(cls: str, type_id: str, size, object_id: int, rng: np.ran
     elif cls == "bicycle":
         street_two_wheeler_mesh(mesh, size, rng, motor=False)
     elif cls == "person":
-        street_person_mesh(mesh, size, rng)
+        street_person_mesh(mesh, size, rng, phase=phase)
     else:
         return meshes.object_mesh(cls, type_id, size, object_id, rng)
-    vertices = mesh.array()
-    # Rounded parts may poke a few millimetres out: the box must stay exactly what a camera can see.
+    return _clipped(mesh.array(), size)
+
+
+def _clipped(vertices: np.ndarray, size) -> np.ndarray:
+    """Rounded parts may poke a few millimetres out: the box must stay exactly what a camera can see."""
     half = np.asarray(size, np.float32) / 2.0
     vertices[:, :3] = np.clip(vertices[:, :3], -half, half)
     return vertices
+
+
+def street_person_poses(size, object_id: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One person's vertex arrays, standing and then at each of ``GAIT_POSES`` gait phases (what
+    ``gait_pose`` indexes); the same as ``street_object_mesh`` would build pose by pose, built once."""
+    rig = PersonRig(size, rng, object_id=object_id)
+    return [_clipped(rig.pose(None if k == 0 else (k - 1) / GAIT_POSES), size) for k in range(GAIT_POSES + 1)]
