@@ -41,6 +41,10 @@ CLASS_FOOTPRINT_M: dict[str, tuple[float, float]] = {
     "stop sign": (0.08, 0.76),
 }
 
+# Classes whose centre is fitted from the outline of their visible faces in the depth (upright boxes on the road:
+# livemap.geometry.footprint_centre_m); the others' centres come from the offset model alone.
+FOOTPRINT_FIT_CLASSES: frozenset[str] = frozenset({"car", "bus", "truck"})
+
 # Classes a detector confuses with one another on one physical object (a bus read as a truck in one frame and
 # a car in the next; a bicycle as a motorcycle). Within a group, NMS suppresses across classes and matching
 # lets detections join one map object, whose class is the one its detections' confidence most supports.

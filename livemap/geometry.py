@@ -332,3 +332,176 @@ def camera_ground_pose(cam_to_world) -> tuple[tuple[float, float], float]:
     its forward (optical) axis, in radians from world +x towards +y (the control plane's vehicle position)."""
     m = np.asarray(cam_to_world, dtype=np.float64)
     return (float(m[0, 3]), float(m[1, 3])), math.atan2(float(m[1, 2]), float(m[0, 2]))
+
+
+# ------------------------------------------------------------------------------ the footprint fit (vehicles)
+
+# The depth grid a footprint fit reads per box: this many columns across it and rows down it at most (on tuning
+# traces 32 x 8 placed vehicles as well as every pixel did; the grid keeps what y = 1 ships small).
+FOOTPRINT_SAMPLE_COLS = 48
+FOOTPRINT_SAMPLE_ROWS = 12
+# Points lower than this above the world's ground plane (z = 0) are the road, a kerb or a marking: a car's body
+# starts about 0.18 m up.
+_GROUND_CLEARANCE_M = 0.25
+# Consecutive outline points further apart than this belong to different objects (a car behind another in a
+# queue, 2 m or more apart), or a gap shows between them (1.0 and 1.5 m measured on tuning traces; 1.5 kept).
+_OUTLINE_GAP_M = 1.5
+# The closeness criterion's floor on a point's distance to the rectangle's nearest edge (Zhang et al., "Efficient
+# L-shape fitting for vehicle detection using laser scanners", 2017): points nearer than this count the same.
+_CLOSENESS_FLOOR_M = 0.05
+_FIT_ANGLES_RAD = np.radians(np.arange(0.0, 90.0, 1.0))
+# A face seen: outline points within this of the rectangle's near edge, at least this share of the outline.
+_FACE_TOLERANCE_M = 0.15
+_FACE_MIN_SHARE = 0.15
+# A span over its dimension is penalised this many times harder than one under it (hidden parts are common, a
+# face longer than its object is not).
+_OVERSIZE_PENALTY = 4.0
+# The fit is trusted when a face's span fits its dimension: an end within these fractions of the width, a side
+# of the length (or a side cut by the image border and longer than any end); otherwise the offset model is used.
+_END_SPAN_FRACTIONS = (0.6, 1.3)
+_SIDE_SPAN_FRACTIONS = (0.5, 1.3)
+
+
+def footprint_samples_px(box, image_size: tuple[int, int], n_cols: int = FOOTPRINT_SAMPLE_COLS,
+                         n_rows: int = FOOTPRINT_SAMPLE_ROWS) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel columns and rows (int64, ascending, no repeats) of the depth grid ``footprint_centre_m`` reads for
+    a box: up to ``n_cols`` x ``n_rows`` spread evenly from edge to edge, clipped to the image; empty for an
+    invalid box. A vehicle that ships this grid's depth lets the edge fit the same footprint."""
+    if not _valid_box(box):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    width, height = image_size
+    u0, v0, u1, v1 = (float(x) for x in box)
+    cols = np.unique(np.clip(np.round(np.linspace(u0, u1, n_cols)), 0, width - 1).astype(np.int64))
+    rows = np.unique(np.clip(np.round(np.linspace(v0, v1, n_rows)), 0, height - 1).astype(np.int64))
+    return cols, rows
+
+
+def visible_outline_m(depth_grid_m: np.ndarray, cols, rows, intrinsics: Intrinsics, cam_to_world,
+                      seed_range_m: float, seed_col_px: float,
+                      max_range_gap_m: float) -> tuple[np.ndarray, bool, bool]:
+    """The ground-plane outline of the one surface a box shows, as a horizontal laser scan would see it.
+
+    ``depth_grid_m[i, j]`` is the depth at pixel (``cols[j]``, ``rows[i]``). In each column the nearest point above
+    the road is kept (an upright camera's column is a vertical plane, so a vertical face gives one ground point
+    and what lies behind it, a roof or a bonnet, is dropped) if its horizontal range is within
+    ``max_range_gap_m`` of ``seed_range_m`` (the robust depth's). From the column nearest ``seed_col_px`` the
+    outline grows to both sides while consecutive points are within ``_OUTLINE_GAP_M`` of each other.
+    Returns the outline's points (K, 2) in column order and whether it reaches the first and the last column
+    with a usable point (where the box touches the image border, the object may go on past it); (0, 2) points
+    when there are none."""
+    grid = np.asarray(depth_grid_m, dtype=np.float64)
+    cols = np.asarray(cols, dtype=np.float64)
+    rows = np.asarray(rows, dtype=np.float64)
+    empty = np.zeros((0, 2)), False, False
+    if grid.shape != (len(rows), len(cols)) or not grid.size:
+        return empty
+    uu, vv = np.meshgrid(cols, rows)
+    points = camera_to_world(pixel_to_camera(uu, vv, grid, intrinsics), cam_to_world)  # (R, C, 3)
+    camera_xy = np.asarray(cam_to_world, dtype=np.float64)[:2, 3]
+    ranges = np.linalg.norm(points[..., :2] - camera_xy, axis=-1)
+    usable = (np.isfinite(grid) & (grid > 0) & (points[..., 2] > _GROUND_CLEARANCE_M)
+              & (np.abs(ranges - seed_range_m) < max_range_gap_m))
+    ranges = np.where(usable, ranges, np.inf)
+    nearest_row = np.argmin(ranges, axis=0)
+    column_ranges = ranges[nearest_row, np.arange(len(cols))]
+    columns = np.flatnonzero(np.isfinite(column_ranges))
+    if not columns.size:
+        return empty
+    outline = points[nearest_row[columns], columns, :2]
+    # The seed: the column nearest the box centre whose point is near the robust depth (else the nearest column).
+    far = np.abs(column_ranges[columns] - seed_range_m) > _OUTLINE_GAP_M
+    seed = int(np.argmin(np.abs(cols[columns] - seed_col_px) + np.where(far, 1e6, 0.0)))
+    breaks = np.flatnonzero(np.linalg.norm(np.diff(outline, axis=0), axis=1) > _OUTLINE_GAP_M)
+    first = int(breaks[breaks < seed].max() + 1) if np.any(breaks < seed) else 0
+    last = int(breaks[breaks >= seed].min()) if np.any(breaks >= seed) else len(columns) - 1
+    return outline[first:last + 1], first == 0, last == len(columns) - 1
+
+
+def l_shape_yaw_rad(points_xy) -> float:
+    """The orientation (0 .. pi/2, from world +x) of the rectangle whose edges the points hug best, by the
+    closeness criterion of L-shape fitting (Zhang et al. 2017): a 1-degree search of the angle maximising the sum
+    of 1 / (distance to the nearest edge of the points' bounding rectangle at that angle). A minimum-area rectangle
+    (OpenCV's ``minAreaRect``) tilts when one face is seen only in part: on a tuning trace a bus's long side with a
+    2 m piece of its end came out 10 degrees off."""
+    xy = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    c, s = np.cos(_FIT_ANGLES_RAD), np.sin(_FIT_ANGLES_RAD)
+    along = xy[:, :1] * c + xy[:, 1:] * s  # (N, angles)
+    across = -xy[:, :1] * s + xy[:, 1:] * c
+    to_along = np.minimum(along - along.min(axis=0), along.max(axis=0) - along)
+    to_across = np.minimum(across - across.min(axis=0), across.max(axis=0) - across)
+    closeness = np.sum(1.0 / np.maximum(np.minimum(to_along, to_across), _CLOSENESS_FLOOR_M), axis=0)
+    return float(_FIT_ANGLES_RAD[int(np.argmax(closeness))])
+
+
+def _span_cost(span_m: float, dimension_m: float) -> float:
+    ratio = max(span_m, 0.05) / dimension_m
+    return math.log(ratio) ** 2 * (_OVERSIZE_PENALTY if ratio > 1.15 else 1.0)
+
+
+def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, open_first: bool = False,
+                       open_last: bool = False) -> np.ndarray | None:
+    """An upright vehicle's ground-plane centre (x, y) from the outline of its visible faces
+    (``visible_outline_m``), or None when the outline does not show its footprint.
+
+    The outline's orientation comes from an L-shape fit (``l_shape_yaw_rad``). A face is seen along an axis
+    where the camera lies beyond the outline's extent; each seen face's span says whether it is an end (about
+    ``width_m``) or a side (about ``length_m``): the axis assignment with the smaller log-ratio cost wins. Along
+    each axis the centre lies half the dimension (or half the outline's extent, where that is longer: an 8.5 m
+    truck of a 7.5 m class) beyond the near face, or midway between the extremes where the camera faces the
+    side square on. ``open_first`` / ``open_last``: the outline's first / last point is cut by the image border,
+    so the object goes on past it and the centre lies half the dimension from the other end. None (use the
+    offset model) unless an end's span is 0.6..1.3 of the width, a side's 0.5..1.3 of the length, or a side cut
+    by the border is longer than any end."""
+    xy = np.asarray(outline_xy, dtype=np.float64).reshape(-1, 2)
+    if len(xy) < 3:
+        return None
+    camera = np.asarray(camera_xy, dtype=np.float64)
+    yaw = l_shape_yaw_rad(xy)
+    axes = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]])
+    q = xy @ axes.T  # (N, 2) coordinates along the two axes
+    lo, hi, cam = q.min(axis=0), q.max(axis=0), axes @ camera
+    spans: list[float | None] = [None, None]  # the span of the face square to each axis, where one is seen
+    for k in (0, 1):
+        if lo[k] < cam[k] < hi[k]:
+            continue
+        near = lo[k] if cam[k] <= lo[k] else hi[k]
+        members = np.abs(q[:, k] - near) < _FACE_TOLERANCE_M
+        if members.sum() >= max(3, _FACE_MIN_SHARE * len(xy)):
+            spans[k] = float(np.ptp(q[members, 1 - k]))
+    if spans[0] is None and spans[1] is None:
+        return None
+    # length along axis j: the face square to j is an end, the one square to the other axis a side
+    costs = [sum(_span_cost(s, d) for s, d in ((spans[j], width_m), (spans[1 - j], length_m)) if s is not None)
+             for j in (0, 1)]
+    length_axis = 0 if costs[0] <= costs[1] else 1
+    end_span, side_span = spans[length_axis], spans[1 - length_axis]
+    end_ok = end_span is not None and \
+        _END_SPAN_FRACTIONS[0] * width_m <= end_span <= _END_SPAN_FRACTIONS[1] * width_m
+    side_ok = side_span is not None and \
+        _SIDE_SPAN_FRACTIONS[0] * length_m <= side_span <= _SIDE_SPAN_FRACTIONS[1] * length_m
+    cut_side = (open_first or open_last) and side_span is not None and side_span > _END_SPAN_FRACTIONS[1] * width_m
+    if not (end_ok or side_ok or cut_side):
+        return None
+    dims = (length_m, width_m) if length_axis == 0 else (width_m, length_m)
+    centre = np.zeros(2)
+    for k in (0, 1):
+        a, b = float(lo[k]), float(hi[k])
+        size = max(dims[k], b - a)
+        open_lo = open_hi = False
+        if b - a > 0.3:  # which end of this axis a cut outline end is at
+            for is_open, point in ((open_first, q[0, k]), (open_last, q[-1, k])):
+                if is_open:
+                    t = (point - a) / (b - a)
+                    open_lo |= t < 0.2
+                    open_hi |= t > 0.8
+        if open_lo and not open_hi:
+            centre[k] = b - size / 2.0
+        elif open_hi and not open_lo:
+            centre[k] = a + size / 2.0
+        elif not (open_lo or open_hi) and cam[k] <= a:
+            centre[k] = a + size / 2.0
+        elif not (open_lo or open_hi) and cam[k] >= b:
+            centre[k] = b - size / 2.0
+        else:
+            centre[k] = (a + b) / 2.0
+    return centre @ axes

@@ -20,7 +20,7 @@ PLANE_STAGES = STAGES[:3]
 ARRAY_DTYPES = {
     "color": "uint8", "depth_mm": "uint16", "cam_to_world": "float64", "intrinsics": "float64",
     "boxes": "float32", "class_ids": "int32", "confidences": "float32",
-    "depth_patches": "uint16", "patch_rects": "int32", "positions": "float32",
+    "depth_patches": "uint16", "patch_rects": "int32", "footprint_depth": "uint16", "positions": "float32",
     "crops": "uint8", "crop_shapes": "int32", "features": "float32", "orb": "uint8", "orb_counts": "int32",
     "proposals": "int64",
 }
@@ -67,7 +67,8 @@ class Partition:
 _DETECTED = ("boxes", "class_ids", "confidences")
 PARTITION_TABLE: dict[int, Partition] = {p.y: p for p in (
     Partition(0, ("color", "depth_mm", "cam_to_world", "intrinsics"), None),
-    Partition(1, _DETECTED + ("depth_patches", "patch_rects", "cam_to_world", "intrinsics"), "crops"),
+    Partition(1, _DETECTED + ("depth_patches", "patch_rects", "footprint_depth", "cam_to_world", "intrinsics"),
+              "crops"),
     Partition(2, _DETECTED + ("positions",), "crops", header=("invalid_depth",)),
     Partition(3, _DETECTED + ("positions",), "features", header=("invalid_depth",)),
     Partition(4, _DETECTED + ("positions", "proposals"), "features", header=("invalid_depth", "proposals_version")),

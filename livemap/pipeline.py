@@ -27,13 +27,15 @@ from typing import Callable
 
 import numpy as np
 
-from livemap.classes import CLASS_FOOTPRINT_M, CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, class_group_ids
+from livemap.classes import (CLASS_FOOTPRINT_M, CLASS_NAMES, CONFUSABLE_CLASS_GROUPS, FOOTPRINT_FIT_CLASSES,
+                             class_group_ids)
 from livemap.codec import pack_ragged, unpack_ragged
 from livemap.detection import Detections
 from livemap.features import crop_boxes
 from livemap.limits import MAX_DETECTIONS, MAX_FRAME_ID_CHARS, MAX_IMAGE_SIDE_PX, MAX_VEHICLE_ID_CHARS
-from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, pixel_to_camera, robust_depth,
-                              robust_depth_window, surface_angle_rad)
+from livemap.geometry import (Intrinsics, camera_to_world, centre_offset_m, footprint_centre_m, footprint_samples_px,
+                              pixel_to_camera, robust_depth, robust_depth_window, surface_angle_rad,
+                              visible_outline_m)
 from livemap.map import (FEATURE_LATENT, FEATURE_NONE, FEATURE_ORB, FrameObservations, LocalMapReplica,
                          unique_by_footprint)
 from livemap.partition import ARRAY_DTYPES, PARTITIONS, Partition, partition
@@ -89,13 +91,37 @@ def depth_windows(flat: np.ndarray, rects: np.ndarray) -> list[np.ndarray]:
     return unpack_ragged(flat, np.stack([rects[:, 3] - rects[:, 1], rects[:, 2] - rects[:, 0]], axis=1))
 
 
+def footprint_grid_shapes(boxes_px: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) rows and columns of each box's footprint depth grid (``livemap.geometry.footprint_samples_px``)."""
+    shapes = [tuple(len(x) for x in reversed(footprint_samples_px(b, image_size))) for b in boxes_px]
+    return np.array(shapes, np.int64).reshape(-1, 2)
+
+
+def footprint_depth(depth_mm: np.ndarray, boxes_px: np.ndarray) -> np.ndarray:
+    """The depth each detection's footprint fit reads (its grid of ``footprint_samples_px``), flat uint16."""
+    height, width = depth_mm.shape
+    grids = []
+    for b in boxes_px:
+        cols, rows = footprint_samples_px(b, (width, height))
+        grids.append(depth_mm[np.ix_(rows, cols)])
+    return pack_ragged(grids, 2, np.uint16)[0]
+
+
+def footprint_grids(flat: np.ndarray, boxes_px: np.ndarray, image_size: tuple[int, int]) -> list[np.ndarray]:
+    """``footprint_depth``'s flat depth back as one (rows, cols) uint16 grid per box."""
+    return unpack_ragged(flat, footprint_grid_shapes(boxes_px, image_size))
+
+
 def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], rects: np.ndarray,
-            intrinsics: Intrinsics, cam_to_world: np.ndarray,
-            class_ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            intrinsics: Intrinsics, cam_to_world: np.ndarray, class_ids: np.ndarray | None = None,
+            footprints_mm: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World positions (float32) of the box centres at their robust depth (paper eqs. 3-4); ``valid`` False
     where the depth was invalid (such a detection makes no object). ``windows_mm[i]`` is detection ``i``'s depth
     window (``rects[i]``, 16-bit millimetres). With ``class_ids`` each point is moved from the surface seen to
-    the object's estimated centre (``centre_offset_m``), so that views of one object from different sides agree."""
+    the object's estimated centre, so that views of one object from different sides agree: for a vehicle
+    (``FOOTPRINT_FIT_CLASSES``) with ``footprints_mm[i]`` (its ``footprint_depth`` grid) the centre of the
+    footprint fitted to the outline of its visible faces (``footprint_centre_m``), where the fit is trusted; else
+    along the viewing ray by ``centre_offset_m``."""
     n = len(boxes_px)
     positions = np.zeros((n, 3), np.float32)
     valid = np.zeros(n, bool)
@@ -109,17 +135,37 @@ def project(frame_id: str, boxes_px: np.ndarray, windows_mm: list[np.ndarray], r
         u, v = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
         surface = camera_to_world(pixel_to_camera(u, v, d, intrinsics), cam_to_world)
         if class_ids is not None:
-            # From the surface the camera sees to the object's centre, along the horizontal viewing ray.
-            length_m, width_m = CLASS_FOOTPRINT_M[CLASS_NAMES[int(class_ids[i])]]
+            name = CLASS_NAMES[int(class_ids[i])]
+            length_m, width_m = CLASS_FOOTPRINT_M[name]
             ray = surface[:2] - cam_to_world[:2, 3]
             norm = float(np.linalg.norm(ray))
-            if norm > 1e-6:
+            centre = None
+            if footprints_mm is not None and name in FOOTPRINT_FIT_CLASSES and norm > 1e-6:
+                centre = _fitted_centre(box, depth_mm_to_m(footprints_mm[i]), intrinsics, cam_to_world, norm,
+                                        length_m, width_m)
+            if centre is not None:
+                surface[:2] = centre
+            elif norm > 1e-6:
+                # From the surface the camera sees to the object's centre, along the horizontal viewing ray.
                 apparent_m = (box[2] - box[0] + 1.0) * d / intrinsics.fx
                 angle = surface_angle_rad(window, (int(c0), int(r0)), intrinsics, cam_to_world)
                 surface[:2] += ray / norm * centre_offset_m(length_m, width_m, apparent_m, angle)
         positions[i] = surface.astype(np.float32)
         valid[i] = np.all(np.isfinite(positions[i]))
     return positions, valid
+
+
+def _fitted_centre(box, grid_m: np.ndarray, intrinsics: Intrinsics, cam_to_world: np.ndarray, seed_range_m: float,
+                   length_m: float, width_m: float) -> np.ndarray | None:
+    """``footprint_centre_m`` of one box's footprint grid; None where the fit is not trusted."""
+    size = (intrinsics.width, intrinsics.height)
+    cols, rows = footprint_samples_px(box, size)
+    outline, first, last = visible_outline_m(grid_m, cols, rows, intrinsics, cam_to_world, seed_range_m,
+                                             (box[0] + box[2]) / 2.0, float(np.hypot(length_m, width_m)))
+    # A box at the image border may cut its object: the outline's end there is open.
+    open_first = first and float(box[0]) < 0.5
+    open_last = last and float(box[2]) > intrinsics.width - 1.5
+    return footprint_centre_m(outline, cam_to_world[:2, 3], length_m, width_m, open_first, open_last)
 
 
 class onnx_detect:  # noqa: N801 -- used like the function it replaced: a detect stage from a detector
@@ -196,6 +242,7 @@ class Detected:
     confidences: np.ndarray  # (N,) float32
     patches: np.ndarray  # flat uint16 depth windows (depth_patches)
     rects: np.ndarray  # (N, 4) int32 c0, r0, c1, r1
+    footprints: np.ndarray  # flat uint16 footprint depth grids (footprint_depth)
     intrinsics: Intrinsics
     cam_to_world: np.ndarray  # 4 x 4 float64
     crops: list[np.ndarray] | None  # RGB crops, or None without an extractor
@@ -335,6 +382,11 @@ def validate_intermediate(inter: Intermediate) -> None:
         if a["depth_patches"].ndim != 1 or sum(int(c1 - c0) * int(r1 - r0) for c0, r0, c1, r1 in rects.tolist()) \
                 != a["depth_patches"].size:
             _fail("bad_shape", "depth patches do not add up to their rects")
+    if "footprint_depth" in row.ships:
+        intr = a["intrinsics"]
+        grids = footprint_grid_shapes(a["boxes"], (int(intr[4]), int(intr[5])))
+        if a["footprint_depth"].ndim != 1 or int(np.prod(grids, axis=1).sum()) != a["footprint_depth"].size:
+            _fail("bad_shape", "footprint depth does not add up to the boxes' grids")
     if "crops" in a or "crop_shapes" in a:
         shapes = a.get("crop_shapes")
         if shapes is None or "crops" not in a or shapes.shape != (n, 2) or (n and shapes.min() < 1) \
@@ -379,12 +431,14 @@ class DataPlane:
         patches, rects = depth_patches(acq.depth_mm, boxes)
         crops = crop_boxes(acq.color, boxes) if self.extraction.kind != FEATURE_NONE else None
         return Detected(acq.frame_id, acq.vehicle_id, acq.t_s, boxes, np.asarray(det.class_ids, np.int32),
-                        np.asarray(det.confidences, np.float32), patches, rects, acq.intrinsics, acq.cam_to_world,
-                        crops)
+                        np.asarray(det.confidences, np.float32), patches, rects,
+                        footprint_depth(acq.depth_mm, boxes), acq.intrinsics, acq.cam_to_world, crops)
 
     def stage_project(self, det: Detected) -> Located:
+        size = (det.intrinsics.width, det.intrinsics.height)
         positions, valid = project(det.frame_id, det.boxes, depth_windows(det.patches, det.rects), det.rects,
-                                   det.intrinsics, det.cam_to_world, det.class_ids if self.centre_from_class else None)
+                                   det.intrinsics, det.cam_to_world, det.class_ids if self.centre_from_class else None,
+                                   footprint_grids(det.footprints, det.boxes, size))
         invalid = int((~valid).sum())
         self.counters["invalid_depth"] += invalid
         keep = valid.copy()
@@ -450,7 +504,7 @@ class DataPlane:
             available.update(cam_to_world=value.cam_to_world, intrinsics=np.array(
                 [intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height], np.float64))
         if isinstance(value, Detected):
-            available.update(depth_patches=value.patches, patch_rects=value.rects)
+            available.update(depth_patches=value.patches, patch_rects=value.rects, footprint_depth=value.footprints)
         if isinstance(value, _Placed):
             available["positions"] = value.positions
         if isinstance(value, Proposed):
@@ -481,7 +535,8 @@ class DataPlane:
             crops = unpack_ragged(a["crops"], a["crop_shapes"], (3,))
         detected = (a["boxes"], a["class_ids"], a["confidences"])
         if row.y == 1:
-            return Detected(*ids, *detected, a["depth_patches"], a["patch_rects"], _intrinsics(a["intrinsics"]),
+            return Detected(*ids, *detected, a["depth_patches"], a["patch_rects"], a["footprint_depth"],
+                            _intrinsics(a["intrinsics"]),
                             a["cam_to_world"], crops)
         invalid = int(h.get("invalid_depth", 0))
         if row.y == 2:

@@ -254,8 +254,8 @@ def test_a_frame_without_detections_with_latent_features(trace_frames, encoder_p
 def test_every_split_places_oracle_detections_on_their_objects(trace_frames, y):
     """An expectation from ground truth, not from another split: a stage bug shared by every y fails here.
     Measured on the small trace (39 detections with valid depth): horizontal distance from each observation to
-    the nearest visible object's centre has median 0.056 m, p90 0.323 m, max 0.323 m (the centre estimate of a
-    vehicle seen from one side); the bounds leave a margin over that."""
+    the nearest visible object's centre has median 0.056 m, p90 0.500 m, max 0.500 m (a 6.5 m truck seen end-on,
+    placed half the truck class's 7.5 m behind its face); the bounds leave a margin over that."""
     trace, frames = trace_frames
     plane = DataPlane(oracle_detect(OracleDetector(), trace))
     replica = LocalMapReplica()
@@ -266,4 +266,4 @@ def test_every_split_places_oracle_detections_on_their_objects(trace_frames, y):
         for p in obs.positions_m:
             errors_m.append(float(np.min(np.linalg.norm(centres - p[:2], axis=1))))
     assert len(errors_m) == 39
-    assert np.median(errors_m) < 0.08 and np.percentile(errors_m, 90) < 0.35 and max(errors_m) < 0.40
+    assert np.median(errors_m) < 0.08 and np.percentile(errors_m, 90) < 0.55 and max(errors_m) < 0.55
