@@ -354,12 +354,13 @@ _FIT_ANGLES_RAD = np.radians(np.arange(0.0, 90.0, 1.0))
 _FACE_TOLERANCE_M = 0.15
 _FACE_MIN_SHARE = 0.15
 # A span over its dimension is penalised this many times harder than one under it (hidden parts are common, a
-# face longer than its object is not).
+# face longer than its object is not), and one over _MAX_SPAN_FRACTION of it rules the dimension out.
 _OVERSIZE_PENALTY = 4.0
+_MAX_SPAN_FRACTION = 1.3
 # The fit is trusted when a face's span fits its dimension: an end within these fractions of the width, a side
 # of the length (or a side cut by the image border and longer than any end); otherwise the offset model is used.
-_END_SPAN_FRACTIONS = (0.6, 1.3)
-_SIDE_SPAN_FRACTIONS = (0.5, 1.3)
+_END_SPAN_FRACTIONS = (0.6, _MAX_SPAN_FRACTION)
+_SIDE_SPAN_FRACTIONS = (0.5, _MAX_SPAN_FRACTION)
 
 
 def footprint_samples_px(box, image_size: tuple[int, int], n_cols: int = FOOTPRINT_SAMPLE_COLS,
@@ -434,7 +435,10 @@ def l_shape_yaw_rad(points_xy) -> float:
 
 
 def _span_cost(span_m: float, dimension_m: float) -> float:
+    """How badly a face's span fits a dimension: the squared log-ratio, harder above it, infinite far above."""
     ratio = max(span_m, 0.05) / dimension_m
+    if ratio > _MAX_SPAN_FRACTION:
+        return math.inf
     return math.log(ratio) ** 2 * (_OVERSIZE_PENALTY if ratio > 1.15 else 1.0)
 
 
