@@ -353,6 +353,8 @@ _FIT_ANGLES_RAD = np.radians(np.arange(0.0, 90.0, 1.0))
 # A face seen: outline points within this of the rectangle's near edge, at least this share of the outline.
 _FACE_TOLERANCE_M = 0.15
 _FACE_MIN_SHARE = 0.15
+# An outline with fewer of its points on the faces seen is not a box's (depth noise, a mixed surface): not trusted.
+_MIN_ON_FACES = 0.85
 # A span over its dimension is penalised this many times harder than one under it (hidden parts are common, a
 # face longer than its object is not), and one over _MAX_SPAN_FRACTION of it rules the dimension out.
 _OVERSIZE_PENALTY = 4.0
@@ -465,6 +467,7 @@ def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, o
     q = xy @ axes.T  # (N, 2) coordinates along the two axes
     lo, hi, cam = q.min(axis=0), q.max(axis=0), axes @ camera
     spans: list[float | None] = [None, None]  # the span of the face square to each axis, where one is seen
+    on_faces = np.zeros(len(xy), bool)
     for k in (0, 1):
         if lo[k] < cam[k] < hi[k]:
             continue
@@ -472,7 +475,8 @@ def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, o
         members = np.abs(q[:, k] - near) < _FACE_TOLERANCE_M
         if members.sum() >= max(3, _FACE_MIN_SHARE * len(xy)):
             spans[k] = float(np.ptp(q[members, 1 - k]))
-    if spans[0] is None and spans[1] is None:
+            on_faces |= members
+    if (spans[0] is None and spans[1] is None) or on_faces.mean() < _MIN_ON_FACES:
         return None
     # length along axis j: the face square to j is an end, the one square to the other axis a side
     costs = [sum(_span_cost(s, d) for s, d in ((spans[j], width_m), (spans[1 - j], length_m)) if s is not None)
