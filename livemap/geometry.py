@@ -467,7 +467,7 @@ def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, o
     q = xy @ axes.T  # (N, 2) coordinates along the two axes
     lo, hi, cam = q.min(axis=0), q.max(axis=0), axes @ camera
     spans: list[float | None] = [None, None]  # the span of the face square to each axis, where one is seen
-    on_faces = np.zeros(len(xy), bool)
+    on_face = np.zeros((2, len(xy)), bool)  # on_face[k]: on the face seen square to axis k
     for k in (0, 1):
         if lo[k] < cam[k] < hi[k]:
             continue
@@ -475,8 +475,8 @@ def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, o
         members = np.abs(q[:, k] - near) < _FACE_TOLERANCE_M
         if members.sum() >= max(3, _FACE_MIN_SHARE * len(xy)):
             spans[k] = float(np.ptp(q[members, 1 - k]))
-            on_faces |= members
-    if (spans[0] is None and spans[1] is None) or on_faces.mean() < _MIN_ON_FACES:
+            on_face[k] = members
+    if (spans[0] is None and spans[1] is None) or on_face.any(axis=0).mean() < _MIN_ON_FACES:
         return None
     # length along axis j: the face square to j is an end, the one square to the other axis a side
     costs = [sum(_span_cost(s, d) for s, d in ((spans[j], width_m), (spans[1 - j], length_m)) if s is not None)
@@ -496,12 +496,13 @@ def footprint_centre_m(outline_xy, camera_xy, length_m: float, width_m: float, o
         a, b = float(lo[k]), float(hi[k])
         size = max(dims[k], b - a)
         open_lo = open_hi = False
-        if b - a > 0.3:  # which end of this axis a cut outline end is at
-            for is_open, point in ((open_first, q[0, k]), (open_last, q[-1, k])):
-                if is_open:
-                    t = (point - a) / (b - a)
-                    open_lo |= t < 0.2
-                    open_hi |= t > 0.8
+        # A cut outline end opens this axis when it lies on a face running along it (square to the other axis)
+        # and not on the corner: at its low or its high end.
+        for is_open, i in ((open_first, 0), (open_last, -1)):
+            if is_open and b - a > 0.3 and on_face[1 - k, i] and not on_face[k, i]:
+                t = (q[i, k] - a) / (b - a)
+                open_lo |= t < 0.2
+                open_hi |= t > 0.8
         if open_lo and not open_hi:
             centre[k] = b - size / 2.0
         elif open_hi and not open_lo:
