@@ -28,14 +28,15 @@ def test_oracle_map_scores(small_trace, tmp_path):
     assert result["map_objects_created"] == expected["objects"]
     assert {c: (r["ground_truth"], r["misses"], r["detected_ratio"]) for c, r in result["per_class"].items()} == \
         {c: (n, expected["misses"][c], 1.0) for c, n in expected["truth"].items()}
-    # Position errors, measured (this trace, this machine: RMSE to the box 0.0024 m, MOTP 0.126 m to the centre
-    # (the headline, the paper's criterion) and 0.0005 m to the box, RMSE to the centre 0.1607 m), with a margin
-    # for another renderer's depth. Without robust_depth's trim the RMSE to the box was 0.159 m.
+    # Position errors, measured (this trace, this machine: RMSE to the box 0.0024 m, MOTP 0.158 m to the centre
+    # (the headline, the paper's criterion) and 0.0005 m to the box, RMSE to the centre 0.234 m: a 6.5 m truck
+    # seen end-on is placed half the truck class's 7.5 m behind its face, 0.5 m off), with a margin for another
+    # renderer's depth. Without robust_depth's trim the RMSE to the box was 0.159 m.
     assert result["criterion"] == "centre"
     assert result["rmse_m"] == pytest.approx(0.0024, abs=0.005)
-    assert result["motp_m"] == pytest.approx(0.126, abs=0.03)
+    assert result["motp_m"] == pytest.approx(0.158, abs=0.03)
     assert result["box"]["motp_m"] == pytest.approx(0.0005, abs=0.005)
-    assert result["rmse_centre_m"] == pytest.approx(0.16, abs=0.03)
+    assert result["rmse_centre_m"] == pytest.approx(0.234, abs=0.03)
     # every oracle object is within 1 m of its centre as well as of its box: both criteria count all of them
     assert (result["box"]["detected"], result["box"]["mota"]) == (truth, result["mota"])
     text = (tmp_path / "tracks.csv").read_text()
