@@ -336,8 +336,9 @@ def camera_ground_pose(cam_to_world) -> tuple[tuple[float, float], float]:
 
 # ------------------------------------------------------------------------------ the footprint fit (vehicles)
 
-# The depth grid a footprint fit reads per box: this many columns across it and rows down it at most (on tuning
-# traces 32 x 8 placed vehicles as well as every pixel did; the grid keeps what y = 1 ships small).
+# The depth grid a footprint fit reads per box: this many columns across it and rows down it at most, so what
+# y = 1 ships stays small (at most 1152 raw bytes a box). On tuning traces this grid placed vehicles as well as every
+# pixel of the box did, and a 32 x 8 one placed buses worse (on one trace 36% beyond 1 m against 18%).
 FOOTPRINT_SAMPLE_COLS = 48
 FOOTPRINT_SAMPLE_ROWS = 12
 # Points lower than this above the world's ground plane (z = 0) are the road, a kerb or a marking: a car's body
