@@ -2,7 +2,7 @@
 
     .venv/bin/python -m pytest -m slow tests/test_acceptance_dataplane.py
 
-Measured values below: on 2026-12-16 (and by the centre criterion 2026-12-17) with ``evaluate(trace, detector, features, partition)`` on this trace
+Measured values below: on 2026-12-16 (and by the centre criterion, with the footprint fit, 2026-12-17) with ``evaluate(trace, detector, features, partition)`` on this trace
 (the shipped models on the CPU); margins allow another machine's renderer or ONNX runtime, not a different
 answer.
 """
@@ -31,7 +31,7 @@ def test_oracle_map_accuracy(intersection):
     assert result["ground_truth"] == sum(ideal["truth"].values()) == 1336
     # Matching splits a few objects (53 created against the ideal 43), each split costing misses until the
     # new object is confirmed. By the distance to the box: measured 95 misses, 4 false positives, 6 identity
-    # switches, MOTA 0.9214, detected 1332 (0.997).
+    # switches, MOTA 0.9214, detected 1332 (0.997) (with the footprint fit: 91, 3, 5, 0.9259, 1332).
     box = result["box"]
     assert box["misses"] >= sum(ideal["misses"].values())
     assert result["map_objects_created"] == pytest.approx(53, abs=6), result
@@ -40,21 +40,23 @@ def test_oracle_map_accuracy(intersection):
     assert box["mota"] == pytest.approx(0.9214, abs=0.015), result
     assert box["detected"] == pytest.approx(1332, abs=6), result
     assert box["idf1"] == pytest.approx(0.9198, abs=0.02) and result["rmse_m"] == pytest.approx(0.0265, abs=0.01)
-    # By the paper's criterion (ground-plane distance to the centre, the headline), measured 2026-12-17: the
-    # oracle's boxes are exact, so what is more than 1 m from its centre is the centre estimate's error on the
-    # longest objects (12 m buses: 0.875 detected): 107 misses, 20 false positives, 5 switches, MOTA 0.9012
-    # (the paper's bar: 0.8), detected 1319 (0.9873), RMSE to the centre 0.373 m.
+    # By the paper's criterion (ground-plane distance to the centre, the headline), measured 2026-12-17 with
+    # vehicles' centres from the footprint fit (livemap.geometry.footprint_centre_m): the oracle's boxes are
+    # exact, so what is more than 1 m from its centre is the centre estimate's error: 96 misses, 7 false
+    # positives, 4 switches, MOTA 0.9199 (the paper's bar: 0.8), detected 1324 (0.991), RMSE to the centre
+    # 0.216 m (before the fit: 107, 20, 5, 0.9012, 1319, 0.373 m; 12 m buses 0.875 detected, now 1.0).
     assert result["criterion"] == "centre"
-    assert result["misses"] == pytest.approx(107, abs=10) and result["false_positives"] == pytest.approx(20, abs=8)
-    assert result["mota"] == pytest.approx(0.9012, abs=0.015), result
-    assert result["detected"] == pytest.approx(1319, abs=8), result
-    assert result["rmse_centre_m"] == pytest.approx(0.373, abs=0.05)
+    assert result["misses"] == pytest.approx(96, abs=10) and result["false_positives"] == pytest.approx(7, abs=8)
+    assert result["mota"] == pytest.approx(0.9199, abs=0.015), result
+    assert result["detected"] == pytest.approx(1324, abs=8), result
+    assert result["rmse_centre_m"] == pytest.approx(0.216, abs=0.05)
 
 
-# (detector, features) -> measured at every y by the paper's criterion (2026-12-17): MOTA, detected ratio, map
-# objects created. (By the distance to the box: 0.9177, 0.997 and 0.7478, 0.884: the shipped detector's car
-# centres land more than 1 m off for a fifth of the cars, 0.786 detected against 0.998 to the box.)
-MEASURED = {("oracle", "orb"): (0.8975, 0.9873, 55), (None, None): (0.5756, 0.7972, 84)}
+# (detector, features) -> measured at y = 3 by the paper's criterion (2026-12-17, with the footprint fit): MOTA,
+# detected ratio, map objects created. (By the distance to the box: 0.9192, 0.997 and 0.746, 0.884: the shipped
+# detector's car centres land more than 1 m off for a fifth of the cars, 0.774 detected against 0.992 to the box,
+# most of them one car cut by the frame's bottom edge that the detector boxes on its right 60%.)
+MEASURED = {("oracle", "orb"): (0.9132, 0.991, 53), (None, None): (0.5756, 0.7942, 82)}
 
 
 @pytest.mark.slow
