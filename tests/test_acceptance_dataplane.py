@@ -52,10 +52,11 @@ def test_oracle_map_accuracy(intersection):
     assert result["rmse_centre_m"] == pytest.approx(0.216, abs=0.05)
 
 
-# (detector, features) -> measured at y = 3 by the paper's criterion (2026-12-17, with the footprint fit): MOTA,
-# detected ratio, map objects created. (By the distance to the box: 0.9192, 0.997 and 0.746, 0.884: the shipped
-# detector's car centres land more than 1 m off for a fifth of the cars, 0.774 detected against 0.992 to the box,
-# most of them one car cut by the frame's bottom edge that the detector boxes on its right 60%.)
+# (detector, features) -> measured at y = 3 (every y gives the same map) by the paper's criterion (2026-12-17,
+# with the footprint fit): MOTA, detected ratio, map objects created. (By the distance to the box: 0.9192, 0.997
+# and 0.746, 0.884: the shipped detector's car centres land more than 1 m off for a fifth of the cars, 0.774
+# detected against 0.992 to the box, most of them one car cut by the frame's bottom edge that the detector boxes
+# on its right 60%.)
 MEASURED = {("oracle", "orb"): (0.9132, 0.991, 53), (None, None): (0.5756, 0.7942, 82)}
 
 
