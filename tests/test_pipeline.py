@@ -161,6 +161,8 @@ def _mutate(inter, header=None, drop=None, arrays=None):
     (3, {"arrays": {"boxes": np.full((3, 4), np.nan, np.float32)}}, "bad_shape"),
     (3, {"arrays": {"secret": np.zeros(1, np.uint8)}}, "unexpected_array"),
     (1, {"arrays": {"depth_patches": np.zeros(3, np.uint16)}}, "bad_shape"),
+    (1, {"arrays": {"footprint_depth": np.zeros(3, np.uint16)}}, "bad_shape"),
+    (1, {"drop": "footprint_depth"}, "missing_array"),
     (1, {"arrays": {"cam_to_world": np.full((4, 4), np.inf)}}, "bad_value"),
     (0, {"arrays": {"depth_mm": np.zeros((10, 10), np.uint16)}}, "bad_shape"),
     (0, {"arrays": {"intrinsics": np.array([0, 1, 1, 1, 741, 540], np.float64)}}, "bad_value"),
