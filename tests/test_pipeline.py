@@ -161,6 +161,8 @@ def _mutate(inter, header=None, drop=None, arrays=None):
     (3, {"arrays": {"boxes": np.full((3, 4), np.nan, np.float32)}}, "bad_shape"),
     (3, {"arrays": {"secret": np.zeros(1, np.uint8)}}, "unexpected_array"),
     (1, {"arrays": {"depth_patches": np.zeros(3, np.uint16)}}, "bad_shape"),
+    (1, {"arrays": {"footprint_depth": np.zeros(3, np.uint16)}}, "bad_shape"),
+    (1, {"drop": "footprint_depth"}, "missing_array"),
     (1, {"arrays": {"cam_to_world": np.full((4, 4), np.inf)}}, "bad_value"),
     (0, {"arrays": {"depth_mm": np.zeros((10, 10), np.uint16)}}, "bad_shape"),
     (0, {"arrays": {"intrinsics": np.array([0, 1, 1, 1, 741, 540], np.float64)}}, "bad_value"),
@@ -254,8 +256,8 @@ def test_a_frame_without_detections_with_latent_features(trace_frames, encoder_p
 def test_every_split_places_oracle_detections_on_their_objects(trace_frames, y):
     """An expectation from ground truth, not from another split: a stage bug shared by every y fails here.
     Measured on the small trace (39 detections with valid depth): horizontal distance from each observation to
-    the nearest visible object's centre has median 0.056 m, p90 0.323 m, max 0.323 m (the centre estimate of a
-    vehicle seen from one side); the bounds leave a margin over that."""
+    the nearest visible object's centre has median 0.056 m, p90 0.500 m, max 0.500 m (a 6.5 m truck seen end-on,
+    placed half the truck class's 7.5 m behind its face); the bounds leave a margin over that."""
     trace, frames = trace_frames
     plane = DataPlane(oracle_detect(OracleDetector(), trace))
     replica = LocalMapReplica()
@@ -266,4 +268,4 @@ def test_every_split_places_oracle_detections_on_their_objects(trace_frames, y):
         for p in obs.positions_m:
             errors_m.append(float(np.min(np.linalg.norm(centres - p[:2], axis=1))))
     assert len(errors_m) == 39
-    assert np.median(errors_m) < 0.08 and np.percentile(errors_m, 90) < 0.35 and max(errors_m) < 0.40
+    assert np.median(errors_m) < 0.08 and np.percentile(errors_m, 90) < 0.55 and max(errors_m) < 0.55
