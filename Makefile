@@ -8,7 +8,7 @@ EXTRAS ?= vehicle,edge,sim,train,dev
 # and iw for a real radio's transmit power; systemd-analyze verifies the unit files (tests/test_systemd.py).
 DEBIAN_PACKAGES := libusb-1.0-0 libegl1 libgl1 libgl1-mesa-dri chromium chromium-driver iproute2 iw systemd
 
-.PHONY: setup system-packages demo test bench experiments models mutation clean
+.PHONY: setup system-packages demo test bench experiments models detector-real mutation clean
 
 setup: $(VENV)/.installed
 
@@ -85,6 +85,12 @@ models: setup
 	$(PY) -m models.real_eval fetch --out .cache/real-eval
 	$(PY) -m models.evaluate_detector --model .cache/coco/yolov3-tiny-coco10.onnx --data .cache/real-eval/data.yaml \
 	  --recall-at 0.45 > .cache/coco/real-eval.json
+	$(MAKE) detector-real
+
+# The real-camera detector (models/detector-real.onnx; about 1.5 h on two cores, resumable): pruned from the
+# COCO-trained yolov3-tiny by models/coco_chain.sh (its comments say why each step is as it is)
+detector-real: setup
+	PY=$(PY) bash models/coco_chain.sh
 
 # Mutation testing (docs/mutation-testing.md): hours on two cores, so not part of `make test`. It resumes: run it
 # again and it tries only the mutants it has no result for (and those whose code or tests changed).

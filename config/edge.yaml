@@ -21,7 +21,8 @@ control:
                               # or {type: static, x: 1, y: 3}: every vehicle the same answer
   interval_s: 2.0             # the fleet's decisions are remade this often (and at once for a new vehicle)
 data_plane:
-  detector: shipped:detector.onnx   # the package's own models (a checkout's or the installed package's models/);
+  detector: shipped:detector-real.onnx  # the package's own models (a checkout's or the installed package's
+                                    # models/): for real cameras; shipped:detector.onnx for the synthetic city;
   vae: shipped:vae_encoder.onnx     # or a path; 'oracle' with oracle_trace reads ground truth (testing only)
   features: vae
   detection:

@@ -1,5 +1,6 @@
 # livemap-vehicle --config config/vehicle.yaml   (installed as /etc/livemap/vehicle.yaml)
 # A replay instead of the camera: --set source=DIR (a trace folder) or --set source=drive.db3 (a recording)
+# (a trace of the synthetic city wants its own detector too: --set data_plane.detector=shipped:detector.onnx)
 vehicle_id: cav_0
 source:                      # where frames come from (livemap.config.SourceConfig), one of:
   type: realsense            #   {type: realsense, serial: S}: a connected camera (default: the only one)
@@ -38,7 +39,8 @@ endpoints:
   snapshots: tcp://edge.local:5557
   metrics_http: 127.0.0.1:9101  # Prometheus GET /metrics (docs/operations.md); '' off
 data_plane:
-  detector: shipped:detector.onnx    # the package's own models; or a path
+  detector: shipped:detector-real.onnx  # for real cameras (models/MODEL_CARD.md); a replay of the synthetic
+                                        # city: shipped:detector.onnx; or a path (as the edge's)
   vae: shipped:vae_encoder.onnx
   features: vae              # must match the edge
   detection:

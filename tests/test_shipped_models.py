@@ -16,6 +16,8 @@ from tools.evaluate import default_detector, default_features
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 DETECTOR, VAE = MODELS / "detector.onnx", MODELS / "vae_encoder.onnx"
+REAL_DETECTOR = MODELS / "detector-real.onnx"  # for real cameras, from the COCO weights (models/coco_chain.sh)
+REAL_TARGET_FRACTION = 0.15  # the chain's slimming budget (models.slim --target-fraction)
 MAX_FILE_BYTES = 10 * 1024 * 1024
 MAX_PARAMETER_FRACTION = 0.063  # the paper's 0.54M of 8.69M
 MAX_FEATURE_BYTES = 128
@@ -48,6 +50,27 @@ def test_the_shipped_detector_reads_back_as_a_trainable_model_computing_the_same
     width, height = meta.input_size_wh
     x = torch.rand(1, 3, height, width, generator=torch.Generator().manual_seed(0))
     session = ort.InferenceSession(str(DETECTOR), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        for got, want in zip(model(x), session.run(None, {session.get_inputs()[0].name: x.numpy()})):
+            np.testing.assert_allclose(got.numpy(), want, atol=1e-3, rtol=1e-4)
+
+
+def test_the_real_camera_detector_is_shipped_within_its_budget_and_reads_back_computing_the_same():
+    pytest.importorskip("onnx")
+    import onnxruntime as ort
+    import torch
+
+    from models.onnx_import import load_exported_detector
+
+    assert REAL_DETECTOR.stat().st_size < MAX_FILE_BYTES
+    info = model_info(REAL_DETECTOR)
+    assert info["metadata"]["version"] == "2.0" and len(info["metadata"]["training_data"]) == 64
+    unpruned = count_parameters(YoloV3Tiny(len(CLASS_NAMES)))
+    model, meta = load_exported_detector(REAL_DETECTOR)  # the export's zero padding comes off
+    assert count_parameters(model) <= REAL_TARGET_FRACTION * unpruned
+    assert list(meta.classes) == list(CLASS_NAMES) and meta.input_size_wh == (640, 480)
+    x = torch.rand(1, 3, 480, 640, generator=torch.Generator().manual_seed(1))
+    session = ort.InferenceSession(str(REAL_DETECTOR), providers=["CPUExecutionProvider"])
     with torch.no_grad():
         for got, want in zip(model(x), session.run(None, {session.get_inputs()[0].name: x.numpy()})):
             np.testing.assert_allclose(got.numpy(), want, atol=1e-3, rtol=1e-4)

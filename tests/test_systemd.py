@@ -168,7 +168,7 @@ def test_example_configs_validate():
     edge = load_config(ROOT / "config" / "edge.yaml", EdgeConfig)
     vehicle = load_config(ROOT / "config" / "vehicle.yaml", VehicleConfig)
     for plane in (edge.data_plane, vehicle.data_plane):  # the package's own models, found from this checkout
-        assert Path(plane.detector) == ROOT / "models" / "detector.onnx"
+        assert Path(plane.detector) == ROOT / "models" / "detector-real.onnx"  # real cameras
         assert plane.vae == ROOT / "models" / "vae_encoder.onnx"
     o = vehicle.origin  # one map frame: the edge's and the vehicle's
     assert edge.web.origin_wgs84 == (o.latitude_deg, o.longitude_deg, o.height_m)
