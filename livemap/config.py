@@ -290,6 +290,13 @@ class MatchingConfig(StrictModel):
     feature_decides_weight: float = Field(
         10.0, ge=0.0, le=1e3, description="weight of the feature cost (above the row's least) between contested "
                                          "candidates inside the gate; 0: off")
+    # livemap.map.match_frame, docs/design.md "Matching": a detection may join an object up to this many times
+    # its class's gate away when it looks like it (the re-identification limits, map.reid_max_*): two
+    # vehicles' estimates of one object differ by more than the gate when one is mislocalised, and only the
+    # look can say it is one object. 2: chosen on the staged disagreement scene (seeds 1, 2).
+    beyond_gate_factor: float = Field(
+        2.0, ge=1.0, le=10.0, description="how far (x the class's gate) a look-alike may be matched; 1: never "
+                                         "beyond the gate")
     # Centre estimates of long vehicles scatter more (their orientation is read off the box): the geo term
     # is measured in units of this scale (1 m where not listed).
     class_scale_m: dict[str, float] = Field(default_factory=lambda: {"truck": 1.5, "bus": 2.0, "train": 2.0})
@@ -368,6 +375,16 @@ class MapConfig(StrictModel):
                                                                      "each other agree")
     trust_rate: float = Field(0.05, ge=0.0, le=1.0, description="how fast trust follows (an exponential average)")
     trust_min: float = Field(0.05, ge=0.0, le=1.0, description="the least weight a vehicle's views keep")
+    # Consensus and localisation offsets (livemap.map.LiveMap, docs/design.md "Matching"): two or more other
+    # vehicles whose views of an object agree say where it is; a view far from them is not combined, and a
+    # vehicle whose views lie off such consensuses by more than the gate is mislocalised: the edge learns the
+    # shift and moves that vehicle's detections by it before matching.
+    consensus_m: float = Field(1.0, gt=0.0, le=100.0, description="other vehicles' views this close (x class "
+                                                                  "scale) to each other are a consensus; a view "
+                                                                  "further from their mean is not combined")
+    offset_rate: float = Field(0.1, ge=0.0, le=1.0, description="how fast a vehicle's learnt offset follows "
+                                                                "the consensus (an exponential average); 0: off")
+    offset_max_m: float = Field(10.0, ge=0.0, le=1000.0, description="the largest offset a vehicle is given")
 
     @field_validator("max_speed_mps")
     @classmethod

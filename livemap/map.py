@@ -89,6 +89,7 @@ class Snapshot:
 class MatchResult:
     object_ids: list[int | None]  # per detection: the matched object, or None for a new one
     candidates: int = 0
+    beyond_gate: int = 0  # matches beyond the gate, on looks (``beyond_gate_factor``)
 
 
 class _ObjectStore:
@@ -322,15 +323,22 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     assignment also weighs how much worse each pair looks than the detection's best-looking candidate
     (``feature_decides_weight`` x the feature cost above that row's least): location alone cannot tell
     those apart. The threshold against ``new_object_cost`` is on the location-aware cost without that
-    term, so it never turns a match into a new object."""
+    term, so it never turns a match into a new object.
+
+    Beyond the gate, up to ``beyond_gate_factor`` times it, a detection may still join an object that looks
+    like it (feature distance within the re-identification limits, ``map.reid_max_*``): two vehicles'
+    estimates of one object differ by more than the gate when one of them is mislocalised. Such a pair costs
+    ``new_object_cost`` (no more than the worst pair inside the gate); between contested candidates the
+    look decides as inside the gate. ``LiveMap`` names the object with such a view without moving it."""
     n = len(obs)
     if n == 0:
         return MatchResult([])
     class_ids = np.asarray(obs.class_ids)
     scales = store.class_scales_m[class_ids]
+    beyond = config.beyond_gate_factor if store.feature_kind != FEATURE_NONE and obs.features is not None else 1.0
     gate = effective_gate_m(config, float(scales.max()))
     points = np.asarray(obs.positions_m, np.float64)
-    slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate, use_index=use_index)
+    slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate * beyond, use_index=use_index)
     if not len(slots):
         return MatchResult([None] * n, 0)
     geo = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2)
@@ -339,6 +347,12 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     cost = geo + fcost
     groups = store.class_group
     invalid = (geo_sq > config.gate_m ** 2) | (groups[class_ids][:, None] != groups[store.cls[slots]][None, :])
+    if beyond > 1.0:
+        limit = store.config.reid_max_latent_sq if store.feature_kind == FEATURE_LATENT else store.config.reid_max_orb
+        class_gate = np.array([effective_gate_m(config, float(sc)) for sc in scales])
+        far = (geo > config.new_object_cost) & (geo_sq <= (beyond * class_gate[:, None]) ** 2) \
+            & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & ~invalid
+        cost = np.where(far, config.new_object_cost, cost)
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     assign_cost = cost
     if config.feature_decides_weight > 0 and store.feature_kind != FEATURE_NONE:
@@ -353,7 +367,7 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     for r, c in zip(rows, cols):
         if cost[r, c] <= config.new_object_cost:
             result[r] = int(store.ids[slots[c]])
-    return MatchResult(result, int(len(slots)))
+    return MatchResult(result, int(len(slots)), int(far[rows, cols].sum()) if beyond > 1.0 else 0)
 
 
 @dataclass
@@ -406,10 +420,12 @@ class LiveMap:
         self._cells: dict[tuple[int, int], set[int]] = {}
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
         self._expired: dict[int, _Expired] = {}  # id -> what re-identification keeps, oldest first
+        self.offsets_m: dict[str, tuple[float, float]] = {}  # vehicle -> learnt localisation offset (x, y)
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
                          "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
-                         "views_disputed": 0, "objects_reidentified": 0}
+                         "views_disputed": 0, "objects_reidentified": 0, "matches_beyond_gate": 0,
+                         "offset_updates": 0, "views_not_combined": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -558,6 +574,10 @@ class LiveMap:
         now_s = t_s if clock_s is None else min(t_s, float(clock_s))
         self.time_s = max(self.time_s, now_s)
         removed = self._expire(now_s)
+        shift = self.offsets_m.get(obs.vehicle_id)
+        if shift is not None and len(obs):  # a mislocalised vehicle: its detections where the others put them
+            obs = replace(obs, positions_m=(np.asarray(obs.positions_m, np.float64)
+                                            + (shift[0], shift[1], 0.0)).astype(np.float32))
         # Matching ignores expired objects whether or not they have been removed yet, so proposals made at
         # this version are exactly what matching here would give.
         if proposals is not None and proposals_version == self.version \
@@ -567,7 +587,9 @@ class LiveMap:
         else:
             if proposals is not None:
                 self.counters["proposals_rematched"] += 1
-            assigned = self.match(obs, use_index).object_ids
+            result = self.match(obs, use_index)
+            assigned = result.object_ids
+            self.counters["matches_beyond_gate"] += result.beyond_gate
         revived = self._reidentify(obs, assigned)
         for i in revived:
             if assigned[i] is not None:  # a young object that turns out to be an expired one: it goes
@@ -599,6 +621,8 @@ class LiveMap:
                 continue
             slot = store.slot_of[p]
             gate = effective_gate_m(self.config.matching, float(store.class_scales_m[int(obs.class_ids[i])]))
+            if store.feature_kind != FEATURE_NONE:
+                gate *= self.config.matching.beyond_gate_factor  # a look-alike beyond the gate (match_frame)
             pred = store.pos[slot] + store.vel[slot] * max(t_s - float(store.t_pos[slot]), 0.0)
             if float(np.sum((pred - np.asarray(obs.positions_m[i], np.float64)) ** 2)) > gate * gate * (1 + 1e-9):
                 self.counters["proposals_outside_gate"] += 1
@@ -645,7 +669,21 @@ class LiveMap:
                 self.counters[VERDICT_COUNTERS[verdict]] += 1
                 if verdict != DISPUTED:
                     self.observe_trust(vehicle, verdict == AGREED)
-            prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            scale = float(self.store.class_scales_m[cls])
+            gate = effective_gate_m(cfg.matching, scale)
+            centre = _consensus(others, cfg.consensus_m * scale)
+            age = t_s - prov.last_seen_s
+            px, py = prov.position_m[0] + vx * age, prov.position_m[1] + vy * age
+            if others and (px - gx) ** 2 + (py - gy) ** 2 > gate * gate or centre is not None \
+                    and (centre[0] - gx) ** 2 + (centre[1] - gy) ** 2 > (cfg.consensus_m * scale) ** 2:
+                # Joined on its look from beyond the gate, or the others agree and not with it: the view names
+                # the object but does not move it (until its vehicle's offset brings it close).
+                prov.views.pop(vehicle, None)
+                self.counters["views_not_combined"] += 1
+            else:
+                prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            if centre is not None and cfg.offset_rate > 0:
+                self._learn_offset(vehicle, gx, gy, centre, gate)
             position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history
         history.append((t_s, position))
@@ -674,6 +712,26 @@ class LiveMap:
         stored = self.store.add_feature(slot, feature)
         return self._state(obj_id, new_feature=stored)
 
+    def _learn_offset(self, vehicle: str, gx: float, gy: float, centre: tuple[float, float], gate_m: float) -> None:
+        """Where two or more other vehicles agree an object is (``centre``, ``_consensus``): a vehicle whose
+        view lies further than the matching gate from it is off (only its look can have joined it to the
+        object), and its offset moves ``offset_rate`` of the way from this view (already moved by the offset)
+        to the centre; once it has an offset, every view with a consensus refines it. A vehicle's localisation
+        error shifts all its views alike, so the offset converges to it (its heading error, which turns them
+        about the vehicle, stays: a few tenths of a metre at 20-30 m per degree). One that has never been that
+        far off learns nothing: with no fixed reference, views that roughly agree teaching each other would
+        drift the whole map towards the one that is off."""
+        cfg = self.config
+        if vehicle not in self.offsets_m and (centre[0] - gx) ** 2 + (centre[1] - gy) ** 2 <= gate_m * gate_m:
+            return
+        ox, oy = self.offsets_m.get(vehicle, (0.0, 0.0))
+        ox, oy = ox + cfg.offset_rate * (centre[0] - gx), oy + cfg.offset_rate * (centre[1] - gy)
+        norm = math.hypot(ox, oy)
+        if norm > cfg.offset_max_m:
+            ox, oy = ox * cfg.offset_max_m / norm, oy * cfg.offset_max_m / norm
+        self.offsets_m[vehicle] = (ox, oy)
+        self.counters["offset_updates"] += 1
+
     def _weighted(self, views, t_s: float, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
         """Eq. 6 over ``(vehicle, (t, g, P))`` views, each moved to ``t_s`` and weighted P x the vehicle's trust."""
         floor = self.config.trust_min
@@ -701,6 +759,17 @@ class LiveMap:
 
     def objects(self) -> list[ObjectState]:
         return [self._state(i) for i in sorted(self._prov)]
+
+
+def _consensus(views: list, agree_m: float) -> tuple[float, float] | None:
+    """The mean (x, y) of two or more views (other vehicles', moved to one time) each two of which lie within
+    ``agree_m`` of each other; None otherwise (fewer, or they disagree: nobody can tell who is right)."""
+    if len(views) < 2:
+        return None
+    r2 = agree_m * agree_m
+    if any((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 > r2 for a, b in itertools.combinations(views, 2)):
+        return None
+    return (sum(p[0] for p in views) / len(views), sum(p[1] for p in views) / len(views))
 
 
 _CLASS_WIDTH_M = np.array([CLASS_FOOTPRINT_M[name][1] for name in CLASS_NAMES])

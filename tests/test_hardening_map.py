@@ -193,10 +193,23 @@ def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its
     assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
         == (1, 20, 41)
     assert len(live) == 1
-    # eq. 6 with b's weight 0.9 x trust: the object sits near a's and c's 0 m, not at their 0.5 m mean with b
+    # a and c agree (within map.consensus_m, 1 m) and b's views lie 1.5 m from them: b's are not combined, the
+    # object sits at a's and c's 0 m (20 views of b's named it without moving it)
+    (state,) = live.objects()
+    assert state.position_m[0] == pytest.approx(0.0, abs=1e-6) and live.counters["views_not_combined"] == 20
+    # With a looser consensus (2 m) b's views are combined, weighed 0.9 x trust (eq. 6): near 0 m, not at their
+    # 0.5 m mean
+    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0, consensus_m=2.0))
+    live.apply(car_view("a", 0, 0.0))
+    for k in range(0, 21):
+        live.apply(car_view("b", 3 * k + 1, 1.5), [1], live.version)
+        live.apply(car_view("c", 3 * k + 2, 0.0), [1], live.version)
+        if k:
+            live.apply(car_view("a", 3 * k + 3, 0.0), [1], live.version)
     (state,) = live.objects()
     tb = 0.95 ** 20
     assert state.position_m[0] == pytest.approx(1.5 * tb / (2.0 + tb), abs=0.02)
+    assert live.counters["views_not_combined"] == 0
 
 
 def test_two_vehicles_that_disagree_with_no_third_leave_both_trusts_as_they_were():

@@ -182,3 +182,96 @@ def test_a_young_object_that_turns_out_to_be_an_expired_one_takes_its_identity()
     y = live.apply(obs(2.0, [[3.0, 0, 1]], [[5, 0]])).changed[0].id
     assert live.apply(obs(2.6, [[3.0, 0, 1]], [[5, 0]])).changed[0].id == y
     assert live.apply(obs(3.1, [[3.1, 0, 1]], [[0.5, 0]])).changed[0].id == y
+
+
+TRUCK = CLASS_INDEX["truck"]  # geo scale 1.5 m: gate 1.5 x sqrt(4 / 1) = 3 m, beyond it up to 2 x 3 = 6 m
+
+
+def truck(t, xs, latents, vehicle):
+    return obs(t, [[x, 0, 1] for x in xs], latents, [TRUCK] * len(xs), vehicle)
+
+
+def test_beyond_the_gate_a_look_alike_joins_what_location_alone_would_split():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    a = live.apply(truck(0.0, [0.0], [[0, 0]], "v0")).changed[0].id
+    # v1 sees it 4 m away (geo 16 / 1.5^2 = 7.1 > 4: outside the gate): its look (latent distance^2 0 <= 12)
+    # joins it; one that looks unlike it (16 > 12), or lies beyond 6 m, or without features, is a new object.
+    assert live.match(truck(0.1, [4.0], [[0, 0]], "v1")).object_ids == [a]
+    assert live.match(truck(0.1, [4.0], [[4, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.1, [6.1], [[0, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.1, [4.0], None, "v1")).object_ids == [None]
+    off = LiveMap(MapConfig(matching=MatchingConfig(beyond_gate_factor=1.0)), FEATURE_LATENT, latent_dim=2)
+    off.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
+    assert off.match(truck(0.1, [4.0], [[0, 0]], "v1")).object_ids == [None]
+    none = LiveMap(MapConfig(), FEATURE_NONE)
+    none.apply(truck(0.0, [0.0], None, "v0"))
+    assert none.match(truck(0.1, [4.0], None, "v1")).object_ids == [None]
+    d = live.apply(truck(0.1, [4.0], [[0, 0]], "v1"))
+    assert [s.id for s in d.changed] == [a] and live.counters["matches_beyond_gate"] == 1
+
+
+def test_the_look_overrides_a_closer_candidate_inside_the_gate():
+    # A at 0 (latent (0, 0)) and B at 6 (latent (5, 0)); v1's detection at 3.5 looks like A. B is inside the
+    # gate: 2.5^2 / 2.25 + 0.01 x 25 = 3.03, plus the contested term 10 x 0.25 = 5.53; A beyond it costs the
+    # new-object cost, 4: A. Without matching beyond the gate, B (the only candidate).
+    for factor, expected in ((2.0, 0), (1.0, 1)):
+        live = LiveMap(MapConfig(matching=MatchingConfig(beyond_gate_factor=factor)), FEATURE_LATENT, latent_dim=2)
+        ids = [s.id for s in live.apply(truck(0.0, [0.0, 6.0], [[0, 0], [5, 0]], "v0")).changed]
+        assert live.match(truck(0.1, [3.5], [[0, 0]], "v1")).object_ids == [ids[expected]]
+
+
+def test_a_replica_matches_beyond_the_gate_exactly_as_the_edge():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    replica = LocalMapReplica(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    for f in (truck(0.0, [0.0, 6.0], [[0, 0], [5, 0]], "v0"), truck(0.1, [3.5], [[0, 0]], "v1"),
+              truck(0.2, [9.5], [[5, 0]], "v2")):
+        assert replica.match(f).object_ids == live.match(f).object_ids
+        assert replica.apply(live.apply(f))
+    assert live.counters["matches_beyond_gate"] == 2
+
+
+def three_views(live: LiveMap, t: float, x1: float) -> None:
+    """v0 and v2 see a truck at 0 and 0.2 (their consensus: 0.1), v1 at ``x1``; all alike to look at."""
+    for vehicle, x in (("v0", 0.0), ("v2", 0.2), ("v1", x1)):
+        live.apply(truck(t, [x], [[0, 0]], vehicle))
+
+
+def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    # v1's view, 3.5 m from the others' consensus (beyond the 3 m gate, joined by its look), is not combined;
+    # its offset moves 0.1 of the way: -0.35 m. The object stays where v0 and v2 put it.
+    assert live.offsets_m == {"v1": pytest.approx((-0.35, 0.0), abs=1e-6)}
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v1", "v2")
+    assert live.counters["views_not_combined"] == 1 and live.counters["matches_beyond_gate"] == 1
+    # Its next detection is moved by -0.35 before matching (3.25): -0.35 + 0.1 x (0.1 - 3.25) = -0.665;
+    # after n views -3.5 x (1 - 0.9^n), and the views within 1.5 m (consensus_m x scale) of 0.1 are combined.
+    three_views(live, 0.1, 3.6)
+    assert live.offsets_m["v1"] == pytest.approx((-0.665, 0.0), abs=1e-6)
+    for k in range(2, 40):
+        three_views(live, 0.1 * k, 3.6)
+    assert live.offsets_m["v1"] == pytest.approx((-3.5 * (1 - 0.9 ** 40), 0.0), abs=1e-5)
+    assert set(live.offsets_m) == {"v1"} and len(live) == 1  # v0 and v2 never were off
+    (state,) = live.objects()
+    # the three views' mean, v1's moved by its offset before this last update (the views move along the
+    # object's fitted velocity, a few mm/s here: 1e-3)
+    assert state.position_m[0] == pytest.approx((0.0 + 0.2 + 3.6 - 3.5 * (1 - 0.9 ** 39)) / 3, abs=1e-3)
+
+
+def test_two_vehicles_that_disagree_learn_nothing():
+    # With one other vehicle nobody can tell which is off: no offset. The view its look joined from beyond the
+    # gate names the object without moving it; one inside the gate is combined (the mean).
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    live.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
+    live.apply(truck(0.0, [3.6], [[0, 0]], "v1"))
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((0.0, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v1")
+    assert live.offsets_m == {} and live.counters["views_not_combined"] == 1
+    live.apply(truck(0.1, [2.0], [[0, 0]], "v1"))
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((1.0, 0.0, 1.0), abs=1e-6) and live.offsets_m == {}
+    # Off: the same three views teach nothing.
+    live = LiveMap(MapConfig(offset_rate=0.0), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    assert live.offsets_m == {} and live.counters["offset_updates"] == 0

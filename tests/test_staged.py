@@ -8,7 +8,8 @@ import pytest
 
 from livemap.config import STAGED_SCENARIOS as CONFIG_STAGED, ConfigError, GeneratorConfig, load_config
 from livemap.trace import observable, open_trace
-from tools.citygen.staged import STAGED_SCENARIOS, StagedMobility, staged_actors
+from livemap.geometry import camera_pose
+from tools.citygen.staged import POSE_ERRORS, STAGED_SCENARIOS, PoseError, StagedMobility, staged_actors
 
 STEP_S = 0.1
 
@@ -72,11 +73,62 @@ def test_reentry_pedestrians_pass_each_other_in_the_truck_shadow(seed):
     assert 0.2 - 0.3 + 4.5 / 1.2 - 0.06 <= t <= 0.2 + 0.3 + 4.5 / 1.2 + 0.06
 
 
-def test_disagreement_has_a_bus_before_each_camera():
+def test_a_pose_error_moves_and_turns_the_recorded_pose_by_exactly_its_amounts():
+    # A camera at (60, 1.6, 1.5) heading west (yaw pi): 3 m ahead of it is 3 m further west, 1 m to its left is
+    # 1 m further south; the heading turns 1.5 degrees counter-clockwise about the vertical.
+    true = camera_pose((60.0, 1.6, 1.5), math.pi)
+    believed = PoseError(3.0, 1.0, 1.5).believed(true, math.pi)
+    assert believed[:3, 3] == pytest.approx([57.0, 0.6, 1.5], abs=1e-12)
+    assert math.atan2(believed[1, 2], believed[0, 2]) == pytest.approx(-math.pi + math.radians(1.5), abs=1e-12)
+    np.testing.assert_allclose(believed[:3, :3], camera_pose((0, 0, 0), math.pi + math.radians(1.5))[:3, :3],
+                               atol=1e-12)
+    assert PoseError(0.0, 0.0, 0.0).believed(true, math.pi) == pytest.approx(true)
+
+
+def test_disagreement_the_mislocalised_camera_puts_each_truck_beyond_the_gate():
+    """cav_1 reports the pose POSE_ERRORS says (3 m along, 1 m across, 1.5 degrees); a point it sees where it
+    really is lands where its reported pose puts it: at 2 s the parked trucks 3.48 and 3.37 m from where they
+    are, the one driving away 3.36 m (3.27 m at 10 m ahead, 3.61 m at 40 m: the heading error grows with range),
+    beyond a truck's gate (3 m: scale 1.5 x sqrt(new-object cost 4 / geo weight 1))."""
+    from livemap.config import MatchingConfig
+    from livemap.map import effective_gate_m
+
+    assert POSE_ERRORS == {"disagreement": {"cav_1": PoseError(3.0, 1.0, 1.5)}}
+    assert StagedMobility("disagreement", STEP_S, 0, 5.0).pose_errors == {"cav_1": PoseError(3.0, 1.0, 1.5)}
+    assert StagedMobility("crossing", STEP_S, 0, 5.0).pose_errors == {}
     actors = {a.sumo_id: a for a in staged_actors("disagreement", 0, 5.0)}
-    assert actors["bg_bus"].cls == "bus" and actors["bg_bus"].size_m == (12.0, 2.55, 3.2)
-    cam0, cam1, bus = (actors[k].position(2.0) for k in ("cav_0", "cav_1", "bg_bus"))
-    assert cam0[0] - bus[0] == pytest.approx(20.0) and bus[0] - cam1[0] == pytest.approx(28.0)
+    assert [k for k in actors if k.startswith("cav_")] == ["cav_0", "cav_1", "cav_2"]
+    assert {actors[k].cls for k in actors if k.startswith("bg_")} == {"truck"}  # only trucks are seen twice
+    gate = effective_gate_m(MatchingConfig(), 1.5)
+    assert gate == pytest.approx(3.0)
+    cam = actors["cav_1"]
+    x, y = cam.position(2.0)
+    true = camera_pose((x, y, 1.5), cam.yaw_rad)
+    reported = POSE_ERRORS["disagreement"]["cav_1"].believed(true, cam.yaw_rad)
+    misplaced = []
+    for k in ("bg_truck", "bg_truck2", "bg_truck3"):
+        p = np.array([*actors[k].position(2.0), 1.5, 1.0])
+        seen = reported @ np.linalg.inv(true) @ p
+        misplaced.append(float(np.hypot(*(seen[:2] - p[:2]))))
+    assert misplaced == pytest.approx([3.480, 3.370, 3.358], abs=0.005)
+    assert min(misplaced) > gate
+
+
+@pytest.mark.slow
+def test_a_generated_disagreement_trace_records_the_believed_pose(tmp_path):
+    """The trace holds cav_1's reported pose (the images are from where it is) and says so in its meta."""
+    from tools.citygen.generate import generate_trace
+
+    generate_trace(GeneratorConfig(scenario="disagreement", seconds=0.2, seed=1), tmp_path / "t", progress=False)
+    trace = open_trace(tmp_path / "t")
+    assert trace.meta["pose_errors"] == {"cav_1": {"along_m": 3.0, "across_m": 1.0, "yaw_deg": 1.5}}
+    actors = {a.sumo_id: a for a in staged_actors("disagreement", 1, 0.2)}
+    for vid, shift in (("cav_0", (0.0, 0.0)), ("cav_1", (-3.0, -1.0)), ("cav_2", (0.0, 0.0))):
+        frame = next(iter(trace.frames(vid, load_images=False)))
+        x, y = actors[vid].position(0.0)
+        length = actors[vid].size_m[0]
+        # the camera sits 0.2 m behind the vehicle's front; heading west, ahead is -x
+        assert frame.cam_to_world[:2, 3] == pytest.approx([x - (length / 2 - 0.2) + shift[0], y + shift[1]], abs=1e-6)
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ import math
 import sys
 import tempfile
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from livemap.trace import ObjectTruth, TraceWriter
 from tools.citygen.meshes import object_mesh
 from tools.citygen.mobility import Mobility
 from tools.citygen.network import build_network, check_user_network
-from tools.citygen.staged import NETWORK_OF, STAGED_SCENARIOS, StagedMobility
+from tools.citygen.staged import NETWORK_OF, POSE_ERRORS, STAGED_SCENARIOS, StagedMobility
 from tools.citygen.render import Lighting, Renderer, RenderItem
 from tools.citygen.street_meshes import street_object_mesh
 
@@ -107,6 +108,9 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
             "perception_range_m": cam.range_m, "generator": config.model_dump(mode="json"),
             "lighting": lighting.__dict__,
         }
+        pose_errors = POSE_ERRORS.get(config.scenario, {}) if staged else {}
+        if pose_errors:
+            meta["pose_errors"] = {vid: dataclasses.asdict(e) for vid, e in pose_errors.items()}
         writer = TraceWriter(out_dir, meta, overwrite=overwrite)
         render_s = render_cpu_s = 0.0
         frames = 0
@@ -169,7 +173,9 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
                         if config.depth_noise.enabled:
                             depth = apply_depth_noise(depth, config.depth_noise,
                                                       np.random.default_rng([config.seed, 5, ids[vid], step]))
-                        writer.add_frame(vid, step, t_s, result.color, depth, cam_to_world, result.visible)
+                        error = pose_errors.get(vid)  # a mislocalised vehicle records where it believes it is
+                        recorded = cam_to_world if error is None else error.believed(cam_to_world, ego.yaw_rad)
+                        writer.add_frame(vid, step, t_s, result.color, depth, recorded, result.visible)
                         frames += 1
         except BaseException:
             writer.abort()

@@ -11,8 +11,11 @@ same map. These scenes are built so that location alone cannot tell:
 * ``reentry``: two pedestrians cross the road in opposite directions behind a parked box truck and pass
   each other while hidden from both cameras, each for about 2.5 s: longer than the map keeps an unseen
   object (``map.ttl_s``, 1 s), so when they come out only their looks can tell which is which.
-* ``disagreement``: a parked bus and a bus driving past, seen by two connected vehicles from opposite
-  ends, whose centre estimates of a 12 m object can differ by more than the bus's gate (4 m).
+* ``disagreement``: three connected vehicles parked side by side see two parked box trucks and one driving
+  away; one of them (``cav_1``) is mislocalised (``POSE_ERRORS``): it believes it is 3 m further along and
+  1 m to the side of where it is, its heading 1.5 degrees off, errors of GNSS without RTK corrections in a
+  street, so its estimates of what it sees lie 3.3-3.6 m from where the others put them: beyond a truck's
+  matching gate (3 m). The two others, well localised, are the majority that can tell which vehicle is wrong.
 
 The connected vehicles are parked (the cameras see the scene for the whole trace); no SUMO is run, so a
 scene is exact and fast. The seed shifts every actor's timing by up to ``_JITTER_S`` and, through the
@@ -77,6 +80,35 @@ class Actor:
         return self.yaw_rad, 0.0
 
 
+@dataclass(frozen=True)
+class PoseError:
+    """A connected vehicle's localisation error: where it believes it is against where it is, in its own frame
+    (``along_m`` ahead of it, ``across_m`` to its left) and how far its believed heading is turned
+    (``yaw_deg``, counter-clockwise). The trace records the believed pose, as a real vehicle's would."""
+
+    along_m: float
+    across_m: float
+    yaw_deg: float
+
+    def believed(self, cam_to_world: np.ndarray, yaw_rad: float) -> np.ndarray:
+        """The camera pose the vehicle reports for its true ``cam_to_world`` when it heads ``yaw_rad``: turned
+        by ``yaw_deg`` about the vertical through the camera, moved by the offset."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        e = math.radians(self.yaw_deg)
+        turn = np.array([[math.cos(e), -math.sin(e), 0.0], [math.sin(e), math.cos(e), 0.0], [0.0, 0.0, 1.0]])
+        out = np.array(cam_to_world, np.float64, copy=True)
+        out[:3, :3] = turn @ out[:3, :3]
+        out[0, 3] += c * self.along_m - s * self.across_m
+        out[1, 3] += s * self.along_m + c * self.across_m
+        return out
+
+
+# 3 m along, 1 m across (3.2 m), 1.5 degrees: what GNSS without RTK corrections gives in a street canyon
+# (metre-level errors, larger along the street than across it; a heading from a standing vehicle's filter
+# off by a degree or two); at the objects 10-40 m ahead 3.3-3.6 m in all.
+POSE_ERRORS: dict[str, dict[str, PoseError]] = {"disagreement": {"cav_1": PoseError(3.0, 1.0, 1.5)}}
+
+
 def _walk(sumo_id: str, type_id: str, start_s: float, points: list[tuple[float, float]], speed_mps: float,
           pause_s: dict[int, float] | None = None) -> Actor:
     """A pedestrian walking through ``points`` at ``speed_mps``, pausing ``pause_s[k]`` at point k."""
@@ -124,14 +156,18 @@ def staged_actors(scenario: str, seed: int, seconds: float) -> list[Actor]:
             _walk("ped_s", "ped_tall", t0, [(40.6, 3.5), (40.6, -5.5)], 1.2),
         ]
     if scenario == "disagreement":
-        # A parked bus seen from behind (cav_0) and from ahead across the road (cav_1); a second bus drives
-        # west past both.
+        # Three cameras parked side by side east of the objects, looking west: a box truck 20 m before cav_0,
+        # another 23 m before cav_2, a third driving west away from cav_1. cav_1's recorded pose is
+        # off (POSE_ERRORS), its images are from where it really is. Only trucks (gate 3 m) are seen by more
+        # than one camera: no view of cav_1's lies inside the gate of the others' estimates.
         t0 = 0.0 + jitter()
         return [
-            _parked("cav_0", "cav", 58.0, 4.8, math.pi, seconds),
-            _parked("cav_1", "cav", 10.0, -1.6, 0.0, seconds),
-            _parked("bg_bus", "bus", 38.0, 4.8, math.pi, seconds),
-            Actor("bg_bus2", "bus", ((t0, 75.0, 1.6), (t0 + 55.0 / 5.0, 20.0, 1.6))),
+            _parked("cav_0", "cav", 56.0, 4.8, math.pi, seconds),
+            _parked("cav_1", "cav", 60.0, 1.6, math.pi, seconds),
+            _parked("cav_2", "cav", 56.0, -1.6, math.pi, seconds),
+            _parked("bg_truck", "truck_box", 36.0, 4.8, math.pi, seconds),
+            _parked("bg_truck2", "truck_box", 33.0, -1.6, math.pi, seconds),
+            Actor("bg_truck3", "truck_box", ((t0, 50.0, 1.6), (t0 + 45.0 / 5.0, 5.0, 1.6))),
         ]
     raise ValueError(f"unknown staged scenario {scenario!r}; expected one of {', '.join(STAGED_SCENARIOS)}")
 
@@ -142,6 +178,7 @@ class StagedMobility:
     def __init__(self, scenario: str, step_s: float, seed: int, seconds: float):
         self.actors = staged_actors(scenario, seed, seconds)
         self.connected_ids = [a.sumo_id for a in self.actors if a.sumo_id.startswith("cav_")]
+        self.pose_errors = POSE_ERRORS.get(scenario, {})  # vehicle -> its localisation error
         self.step_s = step_s
         self._step = 0
 
