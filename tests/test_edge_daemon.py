@@ -92,7 +92,8 @@ def test_stage_detector_and_map_counters_of_the_owner_and_each_worker_reach_stat
         assert stats["map"]["counters"] == {"frames_applied": 9, "objects_created": 1, "objects_expired": 0, "objects_reidentified": 0,
                                             "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
                                             "proposals_outside_gate": 0, "velocities_clamped": 0,
-                                            "views_agreeing": 0, "views_disagreeing": 0, "views_disputed": 0}
+                                            "views_agreeing": 0, "views_disagreeing": 0, "views_disputed": 0, "matches_beyond_gate": 0,
+                                            "offset_updates": 0, "views_not_combined": 0}
         snap_sock = c.socket(zmq.DEALER, edge.snapshots, b"snap-v0")
         snap_sock.send_multipart(wire.encode(wire.SnapshotRequest(VEHICLE, 1)))
         snapshot = recv_msg(snap_sock, wire.SnapshotMessage).snapshot

@@ -134,7 +134,8 @@ def test_replay_gives_the_expected_results_and_deltas_in_arrival_order():
     assert s["map"]["counters"] == {"frames_applied": 7, "objects_created": 1, "objects_expired": 0, "objects_reidentified": 0,
                                     "objects_shed": 0, "proposals_accepted": 0, "proposals_rematched": 0,
                                     "proposals_outside_gate": 0, "velocities_clamped": 0, "views_agreeing": 4,
-                                    "views_disagreeing": 0, "views_disputed": 0}
+                                    "views_disagreeing": 0, "views_disputed": 0, "matches_beyond_gate": 0,
+                                    "offset_updates": 0, "views_not_combined": 0}
     assert {v: (x["frames"], x["applied"], x["dropped"]) for v, x in s["vehicles"].items()} == \
         {"v0": (6, 3, 3), "v1": (6, 4, 2)}
     assert len(owner.queue) == 0 and owner.queue.stray_outcomes == 0

@@ -93,7 +93,8 @@ def test_a_y4_frame_on_the_owners_stages_applies_its_proposals_and_the_stats_fol
                         "counters": {"frames_applied": 2, "objects_created": 1, "objects_expired": 0,
                                      "objects_shed": 0, "proposals_accepted": 1, "proposals_rematched": 0,
                                      "proposals_outside_gate": 0, "velocities_clamped": 0, "views_agreeing": 1,
-                                     "views_disagreeing": 0, "views_disputed": 0, "objects_reidentified": 0}}
+                                     "views_disagreeing": 0, "views_disputed": 0, "matches_beyond_gate": 0,
+                                     "offset_updates": 0, "views_not_combined": 0, "objects_reidentified": 0}}
     assert (s["counters"], s["queue_length"]) == ({"deltas_published": 2}, 0)
 
 
