@@ -115,6 +115,7 @@ class _ObjectStore:
         self.bank_count = np.zeros(0, np.int32)
         self.bank_next = np.zeros(0, np.int32)
         self.orb: list[list[np.ndarray]] = []
+        self.seen_by: list[tuple[str, ...]] = []  # the vehicles that have seen each object (ObjectState.vehicles)
         self.slot_of: dict[int, int] = {}
         self._free: list[int] = []
         self._tree: cKDTree | None = None
@@ -143,6 +144,7 @@ class _ObjectStore:
         self.bank_next = np.concatenate([self.bank_next, np.zeros(extra, np.int32)])
         self._indexed_pos = np.concatenate([self._indexed_pos, np.zeros((extra, 3))])
         self.orb.extend([] for _ in range(extra))
+        self.seen_by.extend(() for _ in range(extra))
         self._free.extend(range(new - 1, self.capacity - 1, -1))
         self.capacity = new
 
@@ -157,6 +159,7 @@ class _ObjectStore:
         self.alive[slot] = True
         self.bank_count[slot] = self.bank_next[slot] = 0
         self.orb[slot] = []
+        self.seen_by[slot] = ()
         self.slot_of[obj_id] = slot
         self._unindexed.add(slot)
         return slot
@@ -326,10 +329,12 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     term, so it never turns a match into a new object.
 
     Beyond the gate, up to ``beyond_gate_factor`` times it, a detection may still join an object that looks
-    like it (feature distance within the re-identification limits, ``map.reid_max_*``): two vehicles'
-    estimates of one object differ by more than the gate when one of them is mislocalised. Such a pair costs
-    ``new_object_cost`` (no more than the worst pair inside the gate); between contested candidates the
-    look decides as inside the gate. ``LiveMap`` names the object with such a view without moving it."""
+    like it (feature distance within the re-identification limits, ``map.reid_max_*``) and that its vehicle
+    has not seen yet: two vehicles' estimates of one object differ by more than the gate when one of them is
+    mislocalised, while a vehicle's own views of an object move alike (its own track jumping that far is
+    most often another object). Such a pair costs ``new_object_cost`` (no more than the worst pair inside
+    the gate); between contested candidates the look decides as inside the gate. ``LiveMap`` names the
+    object with such a view without moving it, and learns the vehicle's offset where others agree."""
     n = len(obs)
     if n == 0:
         return MatchResult([])
@@ -350,8 +355,9 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     if beyond > 1.0:
         limit = store.config.reid_max_latent_sq if store.feature_kind == FEATURE_LATENT else store.config.reid_max_orb
         class_gate = np.array([effective_gate_m(config, float(sc)) for sc in scales])
+        unseen = np.array([obs.vehicle_id not in store.seen_by[s] for s in slots], bool)
         far = (geo > config.new_object_cost) & (geo_sq <= (beyond * class_gate[:, None]) ** 2) \
-            & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & ~invalid
+            & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & unseen[None, :] & ~invalid
         cost = np.where(far, config.new_object_cost, cost)
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     assign_cost = cost
@@ -621,7 +627,7 @@ class LiveMap:
                 continue
             slot = store.slot_of[p]
             gate = effective_gate_m(self.config.matching, float(store.class_scales_m[int(obs.class_ids[i])]))
-            if store.feature_kind != FEATURE_NONE:
+            if store.feature_kind != FEATURE_NONE and obs.vehicle_id not in store.seen_by[slot]:
                 gate *= self.config.matching.beyond_gate_factor  # a look-alike beyond the gate (match_frame)
             pred = store.pos[slot] + store.vel[slot] * max(t_s - float(store.t_pos[slot]), 0.0)
             if float(np.sum((pred - np.asarray(obs.positions_m[i], np.float64)) ** 2)) > gate * gate * (1 + 1e-9):
@@ -707,6 +713,7 @@ class LiveMap:
             self.store.cls[slot] = cls
         if vehicle not in prov.vehicles:
             prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
+            self.store.seen_by[slot] = prov.vehicles_sorted
         prov.vehicles[vehicle] = t_s
         heapq.heappush(self._expiry, (t_s, obj_id))
         stored = self.store.add_feature(slot, feature)
@@ -715,8 +722,9 @@ class LiveMap:
     def _learn_offset(self, vehicle: str, gx: float, gy: float, centre: tuple[float, float], gate_m: float) -> None:
         """Where two or more other vehicles agree an object is (``centre``, ``_consensus``): a vehicle whose
         view lies further than the matching gate from it is off (only its look can have joined it to the
-        object), and its offset moves ``offset_rate`` of the way from this view (already moved by the offset)
-        to the centre; once it has an offset, every view with a consensus refines it. A vehicle's localisation
+        object), and its offset becomes the whole shift from this view to the centre (its next views land
+        inside the gate); after that every view with a consensus moves it ``offset_rate`` of the way from the
+        view (already moved by the offset) to the centre, averaging over objects. A vehicle's localisation
         error shifts all its views alike, so the offset converges to it (its heading error, which turns them
         about the vehicle, stays: a few tenths of a metre at 20-30 m per degree). One that has never been that
         far off learns nothing: with no fixed reference, views that roughly agree teaching each other would
@@ -725,7 +733,8 @@ class LiveMap:
         if vehicle not in self.offsets_m and (centre[0] - gx) ** 2 + (centre[1] - gy) ** 2 <= gate_m * gate_m:
             return
         ox, oy = self.offsets_m.get(vehicle, (0.0, 0.0))
-        ox, oy = ox + cfg.offset_rate * (centre[0] - gx), oy + cfg.offset_rate * (centre[1] - gy)
+        rate = cfg.offset_rate if vehicle in self.offsets_m else 1.0  # the first: the whole shift seen
+        ox, oy = ox + rate * (centre[0] - gx), oy + rate * (centre[1] - gy)
         norm = math.hypot(ox, oy)
         if norm > cfg.offset_max_m:
             ox, oy = ox * cfg.offset_max_m / norm, oy * cfg.offset_max_m / norm
@@ -911,6 +920,7 @@ class LocalMapReplica:
         else:
             self.store.move(slot, state.position_m, state.velocity_mps, state.last_seen_s)
             self.store.cls[slot] = state.cls  # the edge's class vote (within the object's class group)
+        self.store.seen_by[self.store.slot_of[state.id]] = state.vehicles
         self.states[state.id] = state
 
     def match(self, obs: FrameObservations) -> MatchResult:

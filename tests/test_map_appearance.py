@@ -240,28 +240,27 @@ def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
     live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
     three_views(live, 0.0, 3.6)
     # v1's view, 3.5 m from the others' consensus (beyond the 3 m gate, joined by its look), is not combined;
-    # its offset moves 0.1 of the way: -0.35 m. The object stays where v0 and v2 put it.
-    assert live.offsets_m == {"v1": pytest.approx((-0.35, 0.0), abs=1e-6)}
+    # its offset is the whole shift: -3.5 m. The object stays where v0 and v2 put it.
+    assert live.offsets_m == {"v1": pytest.approx((-3.5, 0.0), abs=1e-6)}
     (state,) = live.objects()
     assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v1", "v2")
     assert live.counters["views_not_combined"] == 1 and live.counters["matches_beyond_gate"] == 1
-    # Its next detection is moved by -0.35 before matching (3.25): -0.35 + 0.1 x (0.1 - 3.25) = -0.665;
-    # after n views -3.5 x (1 - 0.9^n), and the views within 1.5 m (consensus_m x scale) of 0.1 are combined.
-    three_views(live, 0.1, 3.6)
-    assert live.offsets_m["v1"] == pytest.approx((-0.665, 0.0), abs=1e-6)
+    # Its next detection is moved to 0.1 before matching: inside the gate (no look needed), combined, and it
+    # moves the offset 0.1 of the way from 0.1 + 0.3 to the centre: -3.5 - 0.03.
+    three_views(live, 0.1, 3.9)
+    assert live.offsets_m["v1"] == pytest.approx((-3.53, 0.0), abs=1e-6)
+    assert live.counters["matches_beyond_gate"] == 1 and live.counters["views_not_combined"] == 1
     for k in range(2, 40):
-        three_views(live, 0.1 * k, 3.6)
-    assert live.offsets_m["v1"] == pytest.approx((-3.5 * (1 - 0.9 ** 40), 0.0), abs=1e-5)
+        three_views(live, 0.1 * k, 3.9)
+    # after n more views at 3.9 it is -3.5 - 0.3 x (1 - 0.9^n): the others' consensus, averaged
+    assert live.offsets_m["v1"] == pytest.approx((-3.5 - 0.3 * (1 - 0.9 ** 39), 0.0), abs=1e-5)
     assert set(live.offsets_m) == {"v1"} and len(live) == 1  # v0 and v2 never were off
-    (state,) = live.objects()
-    # the three views' mean, v1's moved by its offset before this last update (the views move along the
-    # object's fitted velocity, a few mm/s here: 1e-3)
-    assert state.position_m[0] == pytest.approx((0.0 + 0.2 + 3.6 - 3.5 * (1 - 0.9 ** 39)) / 3, abs=1e-3)
 
 
 def test_two_vehicles_that_disagree_learn_nothing():
     # With one other vehicle nobody can tell which is off: no offset. The view its look joined from beyond the
-    # gate names the object without moving it; one inside the gate is combined (the mean).
+    # gate names the object without moving it; one inside the gate is combined (the mean); v1's next view from
+    # beyond the gate is not joined (v1 has seen the object: its own views move alike): a new object.
     live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
     live.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
     live.apply(truck(0.0, [3.6], [[0, 0]], "v1"))
@@ -271,6 +270,8 @@ def test_two_vehicles_that_disagree_learn_nothing():
     live.apply(truck(0.1, [2.0], [[0, 0]], "v1"))
     (state,) = live.objects()
     assert state.position_m == pytest.approx((1.0, 0.0, 1.0), abs=1e-6) and live.offsets_m == {}
+    assert live.match(truck(0.2, [4.5], [[0, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.2, [4.5], [[0, 0]], "v2")).object_ids == [state.id]
     # Off: the same three views teach nothing.
     live = LiveMap(MapConfig(offset_rate=0.0), FEATURE_LATENT, latent_dim=2)
     three_views(live, 0.0, 3.6)
