@@ -9,7 +9,10 @@ gate is the smaller of the paper's 100 m and the distance beyond which the geo t
 new-object cost: a candidate further away could never be assigned, so leaving it out changes no result.
 
 Matching is a pure function of the store and the frame, so a vehicle's replica (built from the deltas)
-gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact.
+gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact. The
+one exception is a vehicle the edge has learnt a localisation offset for (``LiveMap.offsets_m``): the edge
+moves its detections before matching, the vehicle does not know the offset, and its proposals are taken
+only where they still lie within the gate of the objects they name (else the frame is re-matched).
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ class ObjectState:
     confidence: float
     first_seen_s: float
     last_seen_s: float
-    vehicles: tuple[str, ...]
+    vehicles: tuple[str, ...]  # whose views were combined into it (a view that only named it is not counted)
     observations: int = 1  # detections combined into the object so far (what confirms it: ``reported_view``)
     new_feature: np.ndarray | None = None  # the feature this update stored: a latent (D,) or ORB set (K, 32)
 
@@ -115,7 +118,7 @@ class _ObjectStore:
         self.bank_count = np.zeros(0, np.int32)
         self.bank_next = np.zeros(0, np.int32)
         self.orb: list[list[np.ndarray]] = []
-        self.seen_by: list[tuple[str, ...]] = []  # the vehicles that have seen each object (ObjectState.vehicles)
+        self.seen_by: list[tuple[str, ...]] = []  # the vehicles whose views make each object (ObjectState.vehicles)
         self.slot_of: dict[int, int] = {}
         self._free: list[int] = []
         self._tree: cKDTree | None = None
@@ -329,10 +332,10 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     term, so it never turns a match into a new object.
 
     Beyond the gate, up to ``beyond_gate_factor`` times it, a detection may still join an object that looks
-    like it (feature distance within the re-identification limits, ``map.reid_max_*``) and that its vehicle
-    has not seen yet: two vehicles' estimates of one object differ by more than the gate when one of them is
-    mislocalised, while a vehicle's own views of an object move alike (its own track jumping that far is
-    most often another object). Such a pair costs ``new_object_cost`` (no more than the worst pair inside
+    like it (feature distance within the re-identification limits, ``map.reid_max_*``) and that no view of
+    its vehicle's makes (``ObjectState.vehicles``): two vehicles' estimates of one object differ by more than
+    the gate when one of them is mislocalised, while a vehicle's own views of an object move alike (its own
+    track jumping that far is most often another object). Such a pair costs ``new_object_cost`` (no more than the worst pair inside
     the gate); between contested candidates the look decides as inside the gate. ``LiveMap`` names the
     object with such a view without moving it, and learns the vehicle's offset where others agree."""
     n = len(obs)
@@ -359,6 +362,8 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
         far = (geo > config.new_object_cost) & (geo_sq <= (beyond * class_gate[:, None]) ** 2) \
             & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & unseen[None, :] & ~invalid
         cost = np.where(far, config.new_object_cost, cost)
+        # the wider search brings in pairs the gate's own search would not: they take no part but as ``far``
+        invalid |= (geo_sq > gate * gate) & ~far
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     assign_cost = cost
     if config.feature_decides_weight > 0 and store.feature_kind != FEATURE_NONE:
@@ -711,10 +716,11 @@ class LiveMap:
         if support[cls] > support.get(prov.cls, 0.0):
             prov.cls = cls
             self.store.cls[slot] = cls
-        if vehicle not in prov.vehicles:
-            prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
-            self.store.seen_by[slot] = prov.vehicles_sorted
-        prov.vehicles[vehicle] = t_s
+        if vehicle in prov.views:  # its view is combined (not one that only names the object)
+            if vehicle not in prov.vehicles:
+                prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
+                self.store.seen_by[slot] = prov.vehicles_sorted
+            prov.vehicles[vehicle] = t_s
         heapq.heappush(self._expiry, (t_s, obj_id))
         stored = self.store.add_feature(slot, feature)
         return self._state(obj_id, new_feature=stored)

@@ -243,13 +243,14 @@ def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
     # its offset is the whole shift: -3.5 m. The object stays where v0 and v2 put it.
     assert live.offsets_m == {"v1": pytest.approx((-3.5, 0.0), abs=1e-6)}
     (state,) = live.objects()
-    assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v1", "v2")
+    assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v2")
     assert live.counters["views_not_combined"] == 1 and live.counters["matches_beyond_gate"] == 1
     # Its next detection is moved to 0.1 before matching: inside the gate (no look needed), combined, and it
     # moves the offset 0.1 of the way from 0.1 + 0.3 to the centre: -3.5 - 0.03.
     three_views(live, 0.1, 3.9)
     assert live.offsets_m["v1"] == pytest.approx((-3.53, 0.0), abs=1e-6)
     assert live.counters["matches_beyond_gate"] == 1 and live.counters["views_not_combined"] == 1
+    assert live.objects()[0].vehicles == ("v0", "v1", "v2")
     for k in range(2, 40):
         three_views(live, 0.1 * k, 3.9)
     # after n more views at 3.9 it is -3.5 - 0.3 x (1 - 0.9^n): the others' consensus, averaged
@@ -259,14 +260,16 @@ def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
 
 def test_two_vehicles_that_disagree_learn_nothing():
     # With one other vehicle nobody can tell which is off: no offset. The view its look joined from beyond the
-    # gate names the object without moving it; one inside the gate is combined (the mean); v1's next view from
-    # beyond the gate is not joined (v1 has seen the object: its own views move alike): a new object.
+    # gate names the object without moving it (nor counts v1 among its vehicles), so v1's next such view is
+    # joined again; one inside the gate is combined (the mean), and after it v1's views from beyond the gate are
+    # not joined (a view of v1's makes the object: its own views move alike): a new object.
     live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
     live.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
     live.apply(truck(0.0, [3.6], [[0, 0]], "v1"))
     (state,) = live.objects()
-    assert state.position_m == pytest.approx((0.0, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v1")
+    assert state.position_m == pytest.approx((0.0, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0",)
     assert live.offsets_m == {} and live.counters["views_not_combined"] == 1
+    assert live.match(truck(0.05, [3.6], [[0, 0]], "v1")).object_ids == [state.id]
     live.apply(truck(0.1, [2.0], [[0, 0]], "v1"))
     (state,) = live.objects()
     assert state.position_m == pytest.approx((1.0, 0.0, 1.0), abs=1e-6) and live.offsets_m == {}
