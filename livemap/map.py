@@ -362,8 +362,8 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
         far = (geo > config.new_object_cost) & (geo_sq <= (beyond * class_gate[:, None]) ** 2) \
             & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & unseen[None, :] & ~invalid
         cost = np.where(far, config.new_object_cost, cost)
-        # the wider search brings in pairs the gate's own search would not: they take no part but as ``far``
-        invalid |= (geo_sq > gate * gate) & ~far
+        # the wider search brings in objects the gate's own search would not: they take no part but as ``far``
+        invalid |= ~(geo_sq <= gate * gate).any(axis=0)[None, :] & ~far
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     assign_cost = cost
     if config.feature_decides_weight > 0 and store.feature_kind != FEATURE_NONE:
