@@ -432,6 +432,7 @@ class LiveMap:
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
         self._expired: dict[int, _Expired] = {}  # id -> what re-identification keeps, oldest first
         self.offsets_m: dict[str, tuple[float, float]] = {}  # vehicle -> learnt localisation offset (x, y)
+        self._offset_seen: dict[str, tuple[float, float, float]] = {}  # vehicle -> (t, shift) not yet confirmed
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
                          "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
@@ -571,6 +572,8 @@ class LiveMap:
 
     def forget_vehicle(self, vehicle_id: str) -> None:
         self.trust.pop(vehicle_id, None)
+        self.offsets_m.pop(vehicle_id, None)
+        self._offset_seen.pop(vehicle_id, None)
 
     def match(self, obs: FrameObservations, use_index: bool = True) -> MatchResult:
         return match_frame(self.store, obs, self.config.matching, use_index)
@@ -694,7 +697,7 @@ class LiveMap:
             else:
                 prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
             if centre is not None and cfg.offset_rate > 0:
-                self._learn_offset(vehicle, gx, gy, centre, gate)
+                self._learn_offset(vehicle, gx, gy, centre, gate, t_s, cfg.consensus_m * scale)
             position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history
         history.append((t_s, position))
@@ -725,22 +728,37 @@ class LiveMap:
         stored = self.store.add_feature(slot, feature)
         return self._state(obj_id, new_feature=stored)
 
-    def _learn_offset(self, vehicle: str, gx: float, gy: float, centre: tuple[float, float], gate_m: float) -> None:
+    def _learn_offset(self, vehicle: str, gx: float, gy: float, centre: tuple[float, float], gate_m: float,
+                      t_s: float, agree_m: float) -> None:
         """Where two or more other vehicles agree an object is (``centre``, ``_consensus``): a vehicle whose
         view lies further than the matching gate from it is off (only its look can have joined it to the
-        object), and its offset becomes the whole shift from this view to the centre (its next views land
-        inside the gate); after that every view with a consensus moves it ``offset_rate`` of the way from the
-        view (already moved by the offset) to the centre, averaging over objects. A vehicle's localisation
+        object). The shift from the view to the centre becomes its offset when a view of another frame shows
+        the same shift (within ``agree_m``; one odd view, a box cut by an occluder, must not move all that a
+        vehicle sees), so its next views land inside the gate. After that every view within the gate of a
+        consensus moves the offset ``offset_rate`` of the way from the view (already moved by the offset) to
+        the centre, averaging over objects; one further off is taken for a wrong association and teaches
+        nothing (else a wrong offset would feed on the wrong matches it makes). A vehicle's localisation
         error shifts all its views alike, so the offset converges to it (its heading error, which turns them
         about the vehicle, stays: a few tenths of a metre at 20-30 m per degree). One that has never been that
         far off learns nothing: with no fixed reference, views that roughly agree teaching each other would
         drift the whole map towards the one that is off."""
         cfg = self.config
-        if vehicle not in self.offsets_m and (centre[0] - gx) ** 2 + (centre[1] - gy) ** 2 <= gate_m * gate_m:
+        dx, dy = centre[0] - gx, centre[1] - gy
+        far = dx * dx + dy * dy > gate_m * gate_m
+        if vehicle not in self.offsets_m:
+            if not far:
+                return
+            seen = self._offset_seen.get(vehicle)
+            self._offset_seen[vehicle] = (t_s, dx, dy)
+            if seen is None or seen[0] == t_s or (seen[1] - dx) ** 2 + (seen[2] - dy) ** 2 > agree_m * agree_m:
+                return
+            ox, oy = (seen[1] + dx) / 2.0, (seen[2] + dy) / 2.0
+            del self._offset_seen[vehicle]
+        elif far:
             return
-        ox, oy = self.offsets_m.get(vehicle, (0.0, 0.0))
-        rate = cfg.offset_rate if vehicle in self.offsets_m else 1.0  # the first: the whole shift seen
-        ox, oy = ox + rate * (centre[0] - gx), oy + rate * (centre[1] - gy)
+        else:
+            ox, oy = self.offsets_m[vehicle]
+            ox, oy = ox + cfg.offset_rate * dx, oy + cfg.offset_rate * dy
         norm = math.hypot(ox, oy)
         if norm > cfg.offset_max_m:
             ox, oy = ox * cfg.offset_max_m / norm, oy * cfg.offset_max_m / norm

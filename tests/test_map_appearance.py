@@ -240,22 +240,43 @@ def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
     live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
     three_views(live, 0.0, 3.6)
     # v1's view, 3.5 m from the others' consensus (beyond the 3 m gate, joined by its look), is not combined;
-    # its offset is the whole shift: -3.5 m. The object stays where v0 and v2 put it.
-    assert live.offsets_m == {"v1": pytest.approx((-3.5, 0.0), abs=1e-6)}
+    # the object stays where v0 and v2 put it. One such view sets no offset ...
     (state,) = live.objects()
     assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v2")
     assert live.counters["views_not_combined"] == 1 and live.counters["matches_beyond_gate"] == 1
-    # Its next detection is moved to 0.1 before matching: inside the gate (no look needed), combined, and it
-    # moves the offset 0.1 of the way from 0.1 + 0.3 to the centre: -3.5 - 0.03.
-    three_views(live, 0.1, 3.9)
+    assert live.offsets_m == {}
+    # ... the next frame's, the same shift, does: the mean of the two, -3.5 m.
+    three_views(live, 0.1, 3.6)
+    assert live.offsets_m == {"v1": pytest.approx((-3.5, 0.0), abs=1e-6)}
+    assert live.counters["matches_beyond_gate"] == 2 and live.objects()[0].vehicles == ("v0", "v2")
+    # Its next detection is moved to 0.4 before matching: inside the gate (no look needed), combined, and it
+    # moves the offset 0.1 of the way from 0.4 to the centre: -3.5 - 0.03.
+    three_views(live, 0.2, 3.9)
     assert live.offsets_m["v1"] == pytest.approx((-3.53, 0.0), abs=1e-6)
-    assert live.counters["matches_beyond_gate"] == 1 and live.counters["views_not_combined"] == 1
+    assert live.counters["matches_beyond_gate"] == 2 and live.counters["views_not_combined"] == 2
     assert live.objects()[0].vehicles == ("v0", "v1", "v2")
-    for k in range(2, 40):
+    for k in range(3, 40):
         three_views(live, 0.1 * k, 3.9)
-    # after n more views at 3.9 it is -3.5 - 0.3 x (1 - 0.9^n): the others' consensus, averaged
-    assert live.offsets_m["v1"] == pytest.approx((-3.5 - 0.3 * (1 - 0.9 ** 39), 0.0), abs=1e-5)
+    # after n views at 3.9 it is -3.5 - 0.3 x (1 - 0.9^n): the others' consensus, averaged
+    assert live.offsets_m["v1"] == pytest.approx((-3.5 - 0.3 * (1 - 0.9 ** 38), 0.0), abs=1e-5)
     assert set(live.offsets_m) == {"v1"} and len(live) == 1  # v0 and v2 never were off
+    # Once it has an offset, a view further than the gate (3 m) from a consensus (a wrong association) teaches
+    # nothing; one inside it does.
+    live.offsets_m["v1"] = (-3.5, 0.0)
+    live._learn_offset("v1", 3.2, 0.0, (0.1, 0.0), 3.0, 5.0, 1.5)
+    assert live.offsets_m["v1"] == (-3.5, 0.0)
+    live._learn_offset("v1", 3.0, 0.0, (0.1, 0.0), 3.0, 5.0, 1.5)
+    assert live.offsets_m["v1"] == pytest.approx((-3.79, 0.0))
+    live.forget_vehicle("v1")
+    assert live.offsets_m == {}
+
+
+def test_one_odd_view_sets_no_offset():
+    # Two frames 3.5 m and then 5.5 m off (shifts 2 m apart, more than 1.5 m: consensus_m x truck scale): no offset.
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    three_views(live, 0.1, 5.6)
+    assert live.offsets_m == {} and live.counters["offset_updates"] == 0
 
 
 def test_two_vehicles_that_disagree_learn_nothing():
