@@ -383,8 +383,8 @@ class MapConfig(StrictModel):
                                                                   "scale) to each other are a consensus; a view "
                                                                   "further from their mean is not combined")
     offset_rate: float = Field(0.1, ge=0.0, le=1.0, description="how fast a vehicle's learnt offset follows "
-                                                                "the consensus after the first view that set "
-                                                                "it (an exponential average); 0: off")
+                                                                "the consensus once two frames have set it "
+                                                                "(an exponential average); 0: off")
     offset_max_m: float = Field(10.0, ge=0.0, le=1000.0, description="the largest offset a vehicle is given")
 
     @field_validator("max_speed_mps")
