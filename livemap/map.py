@@ -9,7 +9,10 @@ gate is the smaller of the paper's 100 m and the distance beyond which the geo t
 new-object cost: a candidate further away could never be assigned, so leaving it out changes no result.
 
 Matching is a pure function of the store and the frame, so a vehicle's replica (built from the deltas)
-gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact.
+gives exactly the edge's answer at the same map version; that is what makes partition point 4 exact. The
+one exception is a vehicle the edge has learnt a localisation offset for (``LiveMap.offsets_m``): the edge
+moves its detections before matching, the vehicle does not know the offset, and its proposals are taken
+only where they still lie within the gate of the objects they name (else the frame is re-matched).
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ class ObjectState:
     confidence: float
     first_seen_s: float
     last_seen_s: float
-    vehicles: tuple[str, ...]
+    vehicles: tuple[str, ...]  # whose views were combined into it (a view that only named it is not counted)
     observations: int = 1  # detections combined into the object so far (what confirms it: ``reported_view``)
     new_feature: np.ndarray | None = None  # the feature this update stored: a latent (D,) or ORB set (K, 32)
 
@@ -89,6 +92,7 @@ class Snapshot:
 class MatchResult:
     object_ids: list[int | None]  # per detection: the matched object, or None for a new one
     candidates: int = 0
+    beyond_gate: int = 0  # matches beyond the gate, on looks (``beyond_gate_factor``)
 
 
 class _ObjectStore:
@@ -114,6 +118,7 @@ class _ObjectStore:
         self.bank_count = np.zeros(0, np.int32)
         self.bank_next = np.zeros(0, np.int32)
         self.orb: list[list[np.ndarray]] = []
+        self.seen_by: list[tuple[str, ...]] = []  # the vehicles whose views make each object (ObjectState.vehicles)
         self.slot_of: dict[int, int] = {}
         self._free: list[int] = []
         self._tree: cKDTree | None = None
@@ -142,6 +147,7 @@ class _ObjectStore:
         self.bank_next = np.concatenate([self.bank_next, np.zeros(extra, np.int32)])
         self._indexed_pos = np.concatenate([self._indexed_pos, np.zeros((extra, 3))])
         self.orb.extend([] for _ in range(extra))
+        self.seen_by.extend(() for _ in range(extra))
         self._free.extend(range(new - 1, self.capacity - 1, -1))
         self.capacity = new
 
@@ -156,6 +162,7 @@ class _ObjectStore:
         self.alive[slot] = True
         self.bank_count[slot] = self.bank_next[slot] = 0
         self.orb[slot] = []
+        self.seen_by[slot] = ()
         self.slot_of[obj_id] = slot
         self._unindexed.add(slot)
         return slot
@@ -322,15 +329,24 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     assignment also weighs how much worse each pair looks than the detection's best-looking candidate
     (``feature_decides_weight`` x the feature cost above that row's least): location alone cannot tell
     those apart. The threshold against ``new_object_cost`` is on the location-aware cost without that
-    term, so it never turns a match into a new object."""
+    term, so it never turns a match into a new object.
+
+    Beyond the gate, up to ``beyond_gate_factor`` times it, a detection may still join an object that looks
+    like it (feature distance within the re-identification limits, ``map.reid_max_*``) and that no view of
+    its vehicle's makes (``ObjectState.vehicles``): two vehicles' estimates of one object differ by more than
+    the gate when one of them is mislocalised, while a vehicle's own views of an object move alike (its own
+    track jumping that far is most often another object). Such a pair costs ``new_object_cost`` (no more than the worst pair inside
+    the gate); between contested candidates the look decides as inside the gate. ``LiveMap`` names the
+    object with such a view without moving it, and learns the vehicle's offset where others agree."""
     n = len(obs)
     if n == 0:
         return MatchResult([])
     class_ids = np.asarray(obs.class_ids)
     scales = store.class_scales_m[class_ids]
+    beyond = config.beyond_gate_factor if store.feature_kind != FEATURE_NONE and obs.features is not None else 1.0
     gate = effective_gate_m(config, float(scales.max()))
     points = np.asarray(obs.positions_m, np.float64)
-    slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate, use_index=use_index)
+    slots, _pred, geo_sq = store.candidates(points, obs.t_s, gate * beyond, use_index=use_index)
     if not len(slots):
         return MatchResult([None] * n, 0)
     geo = config.geo_weight_per_m2 * geo_sq / (scales[:, None] ** 2)
@@ -339,6 +355,15 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     cost = geo + fcost
     groups = store.class_group
     invalid = (geo_sq > config.gate_m ** 2) | (groups[class_ids][:, None] != groups[store.cls[slots]][None, :])
+    if beyond > 1.0:
+        limit = store.config.reid_max_latent_sq if store.feature_kind == FEATURE_LATENT else store.config.reid_max_orb
+        class_gate = np.array([effective_gate_m(config, float(sc)) for sc in scales])
+        unseen = np.array([obs.vehicle_id not in store.seen_by[s] for s in slots], bool)
+        far = (geo > config.new_object_cost) & (geo_sq <= (beyond * class_gate[:, None]) ** 2) \
+            & np.isfinite(fdist) & (np.nan_to_num(fdist, nan=np.inf) <= limit) & unseen[None, :] & ~invalid
+        cost = np.where(far, config.new_object_cost, cost)
+        # the wider search brings in objects the gate's own search would not: they take no part but as ``far``
+        invalid |= ~(geo_sq <= gate * gate).any(axis=0)[None, :] & ~far
     cost = np.where(invalid | ~np.isfinite(cost), _UNASSIGNABLE, cost)
     assign_cost = cost
     if config.feature_decides_weight > 0 and store.feature_kind != FEATURE_NONE:
@@ -353,7 +378,7 @@ def match_frame(store: _ObjectStore, obs: FrameObservations, config: MatchingCon
     for r, c in zip(rows, cols):
         if cost[r, c] <= config.new_object_cost:
             result[r] = int(store.ids[slots[c]])
-    return MatchResult(result, int(len(slots)))
+    return MatchResult(result, int(len(slots)), int(far[rows, cols].sum()) if beyond > 1.0 else 0)
 
 
 @dataclass
@@ -406,10 +431,13 @@ class LiveMap:
         self._cells: dict[tuple[int, int], set[int]] = {}
         self.trust: dict[str, float] = {}  # vehicle -> trust in [0, 1]; a vehicle not in it: 1
         self._expired: dict[int, _Expired] = {}  # id -> what re-identification keeps, oldest first
+        self.offsets_m: dict[str, tuple[float, float]] = {}  # vehicle -> learnt localisation offset (x, y)
+        self._offset_seen: dict[str, tuple[float, float, float]] = {}  # vehicle -> (t, shift) not yet confirmed
         self.counters = {"frames_applied": 0, "objects_created": 0, "objects_expired": 0, "objects_shed": 0,
                          "proposals_accepted": 0, "proposals_rematched": 0, "proposals_outside_gate": 0,
                          "velocities_clamped": 0, "views_agreeing": 0, "views_disagreeing": 0,
-                         "views_disputed": 0, "objects_reidentified": 0}
+                         "views_disputed": 0, "objects_reidentified": 0, "matches_beyond_gate": 0,
+                         "offset_updates": 0, "views_not_combined": 0}
 
     def __len__(self) -> int:
         return len(self._prov)
@@ -544,6 +572,8 @@ class LiveMap:
 
     def forget_vehicle(self, vehicle_id: str) -> None:
         self.trust.pop(vehicle_id, None)
+        self.offsets_m.pop(vehicle_id, None)
+        self._offset_seen.pop(vehicle_id, None)
 
     def match(self, obs: FrameObservations, use_index: bool = True) -> MatchResult:
         return match_frame(self.store, obs, self.config.matching, use_index)
@@ -558,6 +588,10 @@ class LiveMap:
         now_s = t_s if clock_s is None else min(t_s, float(clock_s))
         self.time_s = max(self.time_s, now_s)
         removed = self._expire(now_s)
+        shift = self.offsets_m.get(obs.vehicle_id)
+        if shift is not None and len(obs):  # a mislocalised vehicle: its detections where the others put them
+            obs = replace(obs, positions_m=(np.asarray(obs.positions_m, np.float64)
+                                            + (shift[0], shift[1], 0.0)).astype(np.float32))
         # Matching ignores expired objects whether or not they have been removed yet, so proposals made at
         # this version are exactly what matching here would give.
         if proposals is not None and proposals_version == self.version \
@@ -567,7 +601,9 @@ class LiveMap:
         else:
             if proposals is not None:
                 self.counters["proposals_rematched"] += 1
-            assigned = self.match(obs, use_index).object_ids
+            result = self.match(obs, use_index)
+            assigned = result.object_ids
+            self.counters["matches_beyond_gate"] += result.beyond_gate
         revived = self._reidentify(obs, assigned)
         for i in revived:
             if assigned[i] is not None:  # a young object that turns out to be an expired one: it goes
@@ -599,6 +635,8 @@ class LiveMap:
                 continue
             slot = store.slot_of[p]
             gate = effective_gate_m(self.config.matching, float(store.class_scales_m[int(obs.class_ids[i])]))
+            if store.feature_kind != FEATURE_NONE and obs.vehicle_id not in store.seen_by[slot]:
+                gate *= self.config.matching.beyond_gate_factor  # a look-alike beyond the gate (match_frame)
             pred = store.pos[slot] + store.vel[slot] * max(t_s - float(store.t_pos[slot]), 0.0)
             if float(np.sum((pred - np.asarray(obs.positions_m[i], np.float64)) ** 2)) > gate * gate * (1 + 1e-9):
                 self.counters["proposals_outside_gate"] += 1
@@ -645,7 +683,21 @@ class LiveMap:
                 self.counters[VERDICT_COUNTERS[verdict]] += 1
                 if verdict != DISPUTED:
                     self.observe_trust(vehicle, verdict == AGREED)
-            prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            scale = float(self.store.class_scales_m[cls])
+            gate = effective_gate_m(cfg.matching, scale)
+            centre = _consensus(others, cfg.consensus_m * scale)
+            age = t_s - prov.last_seen_s
+            px, py = prov.position_m[0] + vx * age, prov.position_m[1] + vy * age
+            if others and (px - gx) ** 2 + (py - gy) ** 2 > gate * gate or centre is not None \
+                    and (centre[0] - gx) ** 2 + (centre[1] - gy) ** 2 > (cfg.consensus_m * scale) ** 2:
+                # Joined on its look from beyond the gate, or the others agree and not with it: the view names
+                # the object but does not move it (until its vehicle's offset brings it close).
+                prov.views.pop(vehicle, None)
+                self.counters["views_not_combined"] += 1
+            else:
+                prov.views[vehicle] = (t_s, (gx, gy, gz), conf)
+            if centre is not None and cfg.offset_rate > 0:
+                self._learn_offset(vehicle, gx, gy, centre, gate, t_s, cfg.consensus_m * scale)
             position = self._weighted(prov.views.items(), t_s, vx, vy, vz)
         history = prov.history
         history.append((t_s, position))
@@ -667,12 +719,51 @@ class LiveMap:
         if support[cls] > support.get(prov.cls, 0.0):
             prov.cls = cls
             self.store.cls[slot] = cls
-        if vehicle not in prov.vehicles:
-            prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
-        prov.vehicles[vehicle] = t_s
+        if vehicle in prov.views:  # its view is combined (not one that only names the object)
+            if vehicle not in prov.vehicles:
+                prov.vehicles_sorted = tuple(sorted((*prov.vehicles, vehicle)))
+                self.store.seen_by[slot] = prov.vehicles_sorted
+            prov.vehicles[vehicle] = t_s
         heapq.heappush(self._expiry, (t_s, obj_id))
         stored = self.store.add_feature(slot, feature)
         return self._state(obj_id, new_feature=stored)
+
+    def _learn_offset(self, vehicle: str, gx: float, gy: float, centre: tuple[float, float], gate_m: float,
+                      t_s: float, agree_m: float) -> None:
+        """Where two or more other vehicles agree an object is (``centre``, ``_consensus``): a vehicle whose
+        view lies further than the matching gate from it is off (only its look can have joined it to the
+        object). The shift from the view to the centre becomes its offset when a view of another frame shows
+        the same shift (within ``agree_m``; one odd view, a box cut by an occluder, must not move all that a
+        vehicle sees), so its next views land inside the gate. After that every view within the gate of a
+        consensus moves the offset ``offset_rate`` of the way from the view (already moved by the offset) to
+        the centre, averaging over objects; one further off is taken for a wrong association and teaches
+        nothing (else a wrong offset would feed on the wrong matches it makes). A vehicle's localisation
+        error shifts all its views alike, so the offset converges to it (its heading error, which turns them
+        about the vehicle, stays: a few tenths of a metre at 20-30 m per degree). One that has never been that
+        far off learns nothing: with no fixed reference, views that roughly agree teaching each other would
+        drift the whole map towards the one that is off."""
+        cfg = self.config
+        dx, dy = centre[0] - gx, centre[1] - gy
+        far = dx * dx + dy * dy > gate_m * gate_m
+        if vehicle not in self.offsets_m:
+            if not far:
+                return
+            seen = self._offset_seen.get(vehicle)
+            self._offset_seen[vehicle] = (t_s, dx, dy)
+            if seen is None or seen[0] == t_s or (seen[1] - dx) ** 2 + (seen[2] - dy) ** 2 > agree_m * agree_m:
+                return
+            ox, oy = (seen[1] + dx) / 2.0, (seen[2] + dy) / 2.0
+            del self._offset_seen[vehicle]
+        elif far:
+            return
+        else:
+            ox, oy = self.offsets_m[vehicle]
+            ox, oy = ox + cfg.offset_rate * dx, oy + cfg.offset_rate * dy
+        norm = math.hypot(ox, oy)
+        if norm > cfg.offset_max_m:
+            ox, oy = ox * cfg.offset_max_m / norm, oy * cfg.offset_max_m / norm
+        self.offsets_m[vehicle] = (ox, oy)
+        self.counters["offset_updates"] += 1
 
     def _weighted(self, views, t_s: float, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
         """Eq. 6 over ``(vehicle, (t, g, P))`` views, each moved to ``t_s`` and weighted P x the vehicle's trust."""
@@ -701,6 +792,17 @@ class LiveMap:
 
     def objects(self) -> list[ObjectState]:
         return [self._state(i) for i in sorted(self._prov)]
+
+
+def _consensus(views: list, agree_m: float) -> tuple[float, float] | None:
+    """The mean (x, y) of two or more views (other vehicles', moved to one time) each two of which lie within
+    ``agree_m`` of each other; None otherwise (fewer, or they disagree: nobody can tell who is right)."""
+    if len(views) < 2:
+        return None
+    r2 = agree_m * agree_m
+    if any((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 > r2 for a, b in itertools.combinations(views, 2)):
+        return None
+    return (sum(p[0] for p in views) / len(views), sum(p[1] for p in views) / len(views))
 
 
 _CLASS_WIDTH_M = np.array([CLASS_FOOTPRINT_M[name][1] for name in CLASS_NAMES])
@@ -842,6 +944,7 @@ class LocalMapReplica:
         else:
             self.store.move(slot, state.position_m, state.velocity_mps, state.last_seen_s)
             self.store.cls[slot] = state.cls  # the edge's class vote (within the object's class group)
+        self.store.seen_by[self.store.slot_of[state.id]] = state.vehicles
         self.states[state.id] = state
 
     def match(self, obs: FrameObservations) -> MatchResult:

@@ -182,3 +182,121 @@ def test_a_young_object_that_turns_out_to_be_an_expired_one_takes_its_identity()
     y = live.apply(obs(2.0, [[3.0, 0, 1]], [[5, 0]])).changed[0].id
     assert live.apply(obs(2.6, [[3.0, 0, 1]], [[5, 0]])).changed[0].id == y
     assert live.apply(obs(3.1, [[3.1, 0, 1]], [[0.5, 0]])).changed[0].id == y
+
+
+TRUCK = CLASS_INDEX["truck"]  # geo scale 1.5 m: gate 1.5 x sqrt(4 / 1) = 3 m, beyond it up to 2 x 3 = 6 m
+
+
+def truck(t, xs, latents, vehicle):
+    return obs(t, [[x, 0, 1] for x in xs], latents, [TRUCK] * len(xs), vehicle)
+
+
+def test_beyond_the_gate_a_look_alike_joins_what_location_alone_would_split():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    a = live.apply(truck(0.0, [0.0], [[0, 0]], "v0")).changed[0].id
+    # v1 sees it 4 m away (geo 16 / 1.5^2 = 7.1 > 4: outside the gate): its look (latent distance^2 0 <= 12)
+    # joins it; one that looks unlike it (16 > 12), or lies beyond 6 m, or without features, is a new object.
+    assert live.match(truck(0.1, [4.0], [[0, 0]], "v1")).object_ids == [a]
+    assert live.match(truck(0.1, [4.0], [[4, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.1, [6.1], [[0, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.1, [4.0], None, "v1")).object_ids == [None]
+    off = LiveMap(MapConfig(matching=MatchingConfig(beyond_gate_factor=1.0)), FEATURE_LATENT, latent_dim=2)
+    off.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
+    assert off.match(truck(0.1, [4.0], [[0, 0]], "v1")).object_ids == [None]
+    none = LiveMap(MapConfig(), FEATURE_NONE)
+    none.apply(truck(0.0, [0.0], None, "v0"))
+    assert none.match(truck(0.1, [4.0], None, "v1")).object_ids == [None]
+    d = live.apply(truck(0.1, [4.0], [[0, 0]], "v1"))
+    assert [s.id for s in d.changed] == [a] and live.counters["matches_beyond_gate"] == 1
+
+
+def test_the_look_overrides_a_closer_candidate_inside_the_gate():
+    # A at 0 (latent (0, 0)) and B at 6 (latent (5, 0)); v1's detection at 3.5 looks like A. B is inside the
+    # gate: 2.5^2 / 2.25 + 0.01 x 25 = 3.03, plus the contested term 10 x 0.25 = 5.53; A beyond it costs the
+    # new-object cost, 4: A. Without matching beyond the gate, B (the only candidate).
+    for factor, expected in ((2.0, 0), (1.0, 1)):
+        live = LiveMap(MapConfig(matching=MatchingConfig(beyond_gate_factor=factor)), FEATURE_LATENT, latent_dim=2)
+        ids = [s.id for s in live.apply(truck(0.0, [0.0, 6.0], [[0, 0], [5, 0]], "v0")).changed]
+        assert live.match(truck(0.1, [3.5], [[0, 0]], "v1")).object_ids == [ids[expected]]
+
+
+def test_a_replica_matches_beyond_the_gate_exactly_as_the_edge():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    replica = LocalMapReplica(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    for f in (truck(0.0, [0.0, 6.0], [[0, 0], [5, 0]], "v0"), truck(0.1, [3.5], [[0, 0]], "v1"),
+              truck(0.2, [9.5], [[5, 0]], "v2")):
+        assert replica.match(f).object_ids == live.match(f).object_ids
+        assert replica.apply(live.apply(f))
+    assert live.counters["matches_beyond_gate"] == 2
+
+
+def three_views(live: LiveMap, t: float, x1: float) -> None:
+    """v0 and v2 see a truck at 0 and 0.2 (their consensus: 0.1), v1 at ``x1``; all alike to look at."""
+    for vehicle, x in (("v0", 0.0), ("v2", 0.2), ("v1", x1)):
+        live.apply(truck(t, [x], [[0, 0]], vehicle))
+
+
+def test_a_vehicle_off_the_consensus_of_two_others_learns_its_offset():
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    # v1's view, 3.5 m from the others' consensus (beyond the 3 m gate, joined by its look), is not combined;
+    # the object stays where v0 and v2 put it. One such view sets no offset ...
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((0.1, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0", "v2")
+    assert live.counters["views_not_combined"] == 1 and live.counters["matches_beyond_gate"] == 1
+    assert live.offsets_m == {}
+    # ... the next frame's, the same shift, does: the mean of the two, -3.5 m.
+    three_views(live, 0.1, 3.6)
+    assert live.offsets_m == {"v1": pytest.approx((-3.5, 0.0), abs=1e-6)}
+    assert live.counters["matches_beyond_gate"] == 2 and live.objects()[0].vehicles == ("v0", "v2")
+    # Its next detection is moved to 0.4 before matching: inside the gate (no look needed), combined, and it
+    # moves the offset 0.1 of the way from 0.4 to the centre: -3.5 - 0.03.
+    three_views(live, 0.2, 3.9)
+    assert live.offsets_m["v1"] == pytest.approx((-3.53, 0.0), abs=1e-6)
+    assert live.counters["matches_beyond_gate"] == 2 and live.counters["views_not_combined"] == 2
+    assert live.objects()[0].vehicles == ("v0", "v1", "v2")
+    for k in range(3, 40):
+        three_views(live, 0.1 * k, 3.9)
+    # after n views at 3.9 it is -3.5 - 0.3 x (1 - 0.9^n): the others' consensus, averaged
+    assert live.offsets_m["v1"] == pytest.approx((-3.5 - 0.3 * (1 - 0.9 ** 38), 0.0), abs=1e-5)
+    assert set(live.offsets_m) == {"v1"} and len(live) == 1  # v0 and v2 never were off
+    # Once it has an offset, a view further than the gate (3 m) from a consensus (a wrong association) teaches
+    # nothing; one inside it does.
+    live.offsets_m["v1"] = (-3.5, 0.0)
+    live._learn_offset("v1", 3.2, 0.0, (0.1, 0.0), 3.0, 5.0, 1.5)
+    assert live.offsets_m["v1"] == (-3.5, 0.0)
+    live._learn_offset("v1", 3.0, 0.0, (0.1, 0.0), 3.0, 5.0, 1.5)
+    assert live.offsets_m["v1"] == pytest.approx((-3.79, 0.0))
+    live.forget_vehicle("v1")
+    assert live.offsets_m == {}
+
+
+def test_one_odd_view_sets_no_offset():
+    # Two frames 3.5 m and then 5.5 m off (shifts 2 m apart, more than 1.5 m: consensus_m x truck scale): no offset.
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    three_views(live, 0.1, 5.6)
+    assert live.offsets_m == {} and live.counters["offset_updates"] == 0
+
+
+def test_two_vehicles_that_disagree_learn_nothing():
+    # With one other vehicle nobody can tell which is off: no offset. The view its look joined from beyond the
+    # gate names the object without moving it (nor counts v1 among its vehicles), so v1's next such view is
+    # joined again; one inside the gate is combined (the mean), and after it v1's views from beyond the gate are
+    # not joined (a view of v1's makes the object: its own views move alike): a new object.
+    live = LiveMap(MapConfig(), FEATURE_LATENT, latent_dim=2)
+    live.apply(truck(0.0, [0.0], [[0, 0]], "v0"))
+    live.apply(truck(0.0, [3.6], [[0, 0]], "v1"))
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((0.0, 0.0, 1.0), abs=1e-6) and state.vehicles == ("v0",)
+    assert live.offsets_m == {} and live.counters["views_not_combined"] == 1
+    assert live.match(truck(0.05, [3.6], [[0, 0]], "v1")).object_ids == [state.id]
+    live.apply(truck(0.1, [2.0], [[0, 0]], "v1"))
+    (state,) = live.objects()
+    assert state.position_m == pytest.approx((1.0, 0.0, 1.0), abs=1e-6) and live.offsets_m == {}
+    assert live.match(truck(0.2, [4.5], [[0, 0]], "v1")).object_ids == [None]
+    assert live.match(truck(0.2, [4.5], [[0, 0]], "v2")).object_ids == [state.id]
+    # Off: the same three views teach nothing.
+    live = LiveMap(MapConfig(offset_rate=0.0), FEATURE_LATENT, latent_dim=2)
+    three_views(live, 0.0, 3.6)
+    assert live.offsets_m == {} and live.counters["offset_updates"] == 0
