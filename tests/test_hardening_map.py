@@ -178,16 +178,22 @@ def car_view(vehicle: str, k: int, x: float) -> FrameObservations:
                              np.array([0.9], np.float32))
 
 
-def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its_weight():
-    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0))
+def _b_off_by_1_5_m_among_a_and_c(**config) -> LiveMap:
+    """a at 0 m, then 21 rounds of b at 1.5 m, c at 0 m and (after the first) a at 0 m, one car."""
+    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0, **config))
     live.apply(car_view("a", 0, 0.0))
-    # b 1.5 m off (within the gate; agreeing: within 1 m): alone with a, a 1-1 dispute; once c sides with a, b is
-    # outvoted at each of its views and a and c agree at each of theirs
     for k in range(0, 21):
         live.apply(car_view("b", 3 * k + 1, 1.5), [1], live.version)
         live.apply(car_view("c", 3 * k + 2, 0.0), [1], live.version)
         if k:
             live.apply(car_view("a", 3 * k + 3, 0.0), [1], live.version)
+    return live
+
+
+def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its_weight():
+    # b 1.5 m off (within the gate; agreeing: within 1 m): alone with a, a 1-1 dispute; once c sides with a, b is
+    # outvoted at each of its views and a and c agree at each of theirs
+    live = _b_off_by_1_5_m_among_a_and_c()
     assert live.trust["b"] == pytest.approx(0.95 ** 20)
     assert live.trust_of("a") == 1.0 and live.trust_of("c") == 1.0
     assert (live.counters["views_disputed"], live.counters["views_disagreeing"], live.counters["views_agreeing"]) \
@@ -199,13 +205,7 @@ def test_trust_falls_for_a_vehicle_two_agreeing_others_contradict_and_lowers_its
     assert state.position_m[0] == pytest.approx(0.0, abs=1e-6) and live.counters["views_not_combined"] == 20
     # With a looser consensus (2 m) b's views are combined, weighed 0.9 x trust (eq. 6): near 0 m, not at their
     # 0.5 m mean
-    live = LiveMap(MapConfig(combine_window_s=1.0, trust_agree_m=1.0, consensus_m=2.0))
-    live.apply(car_view("a", 0, 0.0))
-    for k in range(0, 21):
-        live.apply(car_view("b", 3 * k + 1, 1.5), [1], live.version)
-        live.apply(car_view("c", 3 * k + 2, 0.0), [1], live.version)
-        if k:
-            live.apply(car_view("a", 3 * k + 3, 0.0), [1], live.version)
+    live = _b_off_by_1_5_m_among_a_and_c(consensus_m=2.0)
     (state,) = live.objects()
     tb = 0.95 ** 20
     assert state.position_m[0] == pytest.approx(1.5 * tb / (2.0 + tb), abs=0.02)
