@@ -8,7 +8,7 @@ format: livemap-profile/1
 command: python -m tools.cli profile --trace .cache/traces/sim-profile-s7 --out .cache/sim-default-profile.yaml --max-frames 40 --no-progress
 measured_utc: '2026-12-16T22:22:25Z'
 trace: .cache/traces/sim-profile-s7
-detector: /work/wt-sim/models/detector.onnx
+detector: models/detector.onnx  # version 1.7, measured from a worktree of this repository
 features: vae
 vehicle_hardware:
   cpu_model: AMD EPYC
