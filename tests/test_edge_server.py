@@ -447,7 +447,11 @@ def test_queue_full_and_deadline_drops_are_reported(tmp_path):
         heavy = fixed_plane(n_boxes=50)  # each frame keeps the single worker busy for ~20 ms
         inters = [heavy.vehicle_stages(make_frame(k), 1) for k in range(60)]
         for k, inter in enumerate(inters):
-            dealer.send_multipart(wire.encode(wire.Upload(k, inter)))
+            # the first half stamped by a clock an hour ahead (the edge counts them as just sent), so that they
+            # reach the queue and fill it however long a loaded machine keeps them in socket buffers; the rest
+            # stamped now, dropped at the queue's head or, when they arrive late, as stale
+            ahead_s = 3600.0 if k < len(inters) // 2 else 0.0
+            dealer.send_multipart(wire.encode(wire.Upload(k, inter, sent_unix_s=time.time() + ahead_s)))
         results = recv_results(dealer, len(inters))
         reasons = {r["reason"] for r in results.values() if r["status"] == "dropped"}
         # deadline: at the queue's head; stale: already older than the deadline when it arrived
