@@ -244,14 +244,16 @@ def set_train_mode(model: YoloV3Tiny, frozen_layers: int) -> None:
 
 def step_loss(model: YoloV3Tiny, criterion: YoloLoss, images: torch.Tensor, targets: torch.Tensor, *,
               teacher: YoloV3Tiny | None = None, distill_weight: float = 1.0,
-              unlabelled: torch.Tensor | None = None, penalty=None,
-              sparsity_l1: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """One step's loss and its logged terms: the label loss on the labelled ``images``; with a ``teacher``,
+              unlabelled: torch.Tensor | None = None, penalty=None, sparsity_l1: float = 0.0,
+              label_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One step's loss and its logged terms: ``label_weight`` times the label loss on the labelled ``images``
+    (0: they are learnt from the teacher only; the label loss is still logged); with a ``teacher``,
     ``distill_weight`` times the distillation loss on them and, on the ``unlabelled`` images (which have no
     labels and add no label loss), ``distill_weight`` times their own distillation loss (``kd_unlabelled``,
     per image as the other terms are); the L1 penalty times ``sparsity_l1``."""
     heads = model(images)
-    loss, parts = criterion(heads, targets)
+    label_loss, parts = criterion(heads, targets)
+    loss = label_weight * label_loss
     if teacher is not None:
         from models.distill import distillation_loss
 
@@ -268,6 +270,8 @@ def step_loss(model: YoloV3Tiny, criterion: YoloLoss, images: torch.Tensor, targ
             parts["kd_unlabelled"] = kd_u.detach()
     elif unlabelled is not None:
         raise ValueError("unlabelled images are for distillation: they need a teacher")
+    elif label_weight != 1.0:
+        raise ValueError("label_weight is for distillation: without a teacher the label loss is the loss")
     if penalty is not None:
         l1 = penalty(model)
         loss = loss + sparsity_l1 * l1
@@ -289,7 +293,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
           distill_from: Path | str | None = None, distill_weight: float = 1.0,
           checkpoint_steps: int = 0, also_eval: Path | str | None = None,
           distill_images: Path | str | None = None, distill_batch: int = 8, freeze: int = 0,
-          sparsity_gamma_lr: float | None = None, stop_after: int | None = None) -> dict[str, Any]:
+          sparsity_gamma_lr: float | None = None, stop_after: int | None = None,
+          label_weight: float = 1.0) -> dict[str, Any]:
     """Train (or, with ``resume``, continue ``out_dir/last.pt`` up to ``epochs`` in all); returns a summary.
 
     ``stop_after``: stop after this epoch of the ``epochs``-epoch schedule (its learning rates unchanged); a
@@ -344,6 +349,8 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
     if epochs < 1 or batch_size < 1 or not lr > 0 or sparsity_l1 < 0 or not distill_weight > 0:
         raise ValueError(f"need epochs >= 1, batch_size >= 1, lr > 0, sparsity_l1 >= 0, distill_weight > 0; got "
                          f"{epochs}, {batch_size}, {lr}, {sparsity_l1}, {distill_weight}")
+    if not label_weight >= 0 or (label_weight != 1.0 and distill_from is None):
+        raise ValueError(f"label_weight must be >= 0 and, other than 1, needs distill_from; got {label_weight}")
     if distill_images is not None and distill_from is None:
         raise ValueError("distill_images needs distill_from: unlabelled images are learnt from the teacher only")
     if distill_batch < 1:
@@ -449,7 +456,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 "distill_weight": distill_weight if distill_from is not None else None,
                 "distill_images": None if distill_images is None else str(distill_images),
                 "distill_batch": distill_batch if distill_images is not None else None, "freeze": freeze,
-                "sparsity_gamma_lr": sparsity_gamma_lr,
+                "sparsity_gamma_lr": sparsity_gamma_lr, "label_weight": label_weight,
                 "data": str(config.yaml_path)}
     log.info("training %d-class YOLOv3-tiny on %s (%d train images, %s), epochs %d..%d%s", model.num_classes,
              config.yaml_path, len(train_set), dev, start_epoch + 1, epochs,
@@ -501,7 +508,7 @@ def train(data_yaml: Path | str, out_dir: Path | str, epochs: int = 100, batch_s
                 unlabelled = unlabelled.to(dev, non_blocking=True, memory_format=memory_format)
             loss, parts = step_loss(model, criterion, images, targets.to(dev), teacher=teacher,
                                     distill_weight=distill_weight, unlabelled=unlabelled, penalty=penalty,
-                                    sparsity_l1=sparsity_l1)
+                                    sparsity_l1=sparsity_l1, label_weight=label_weight)
             opt.zero_grad(set_to_none=True)
             if gamma_opt is not None:
                 gamma_opt.zero_grad(set_to_none=True)
@@ -648,6 +655,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "fetch-distill) mixed into every step with the distillation loss only (needs --distill)")
     parser.add_argument("--distill-batch", type=int, default=8, metavar="N",
                         help="unlabelled images per step with --distill-images (default 8)")
+    parser.add_argument("--label-weight", type=float, default=1.0, metavar="W",
+                        help="weight of the label loss (default 1; 0 with --distill: the labelled images too are "
+                             "learnt from the teacher only)")
     parser.add_argument("--freeze", type=int, default=0, metavar="N",
                         help="do not train darknet layers 0..N-1 (weights, biases and batch-norm statistics)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -669,6 +679,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--distill-images {args.distill_images}: file does not exist")
     if args.distill_batch < 1:
         parser.error(f"--distill-batch {args.distill_batch} must be at least 1")
+    if not args.label_weight >= 0 or (args.label_weight != 1.0 and args.distill is None):
+        parser.error(f"--label-weight {args.label_weight} must be >= 0 and, other than 1, needs --distill")
     if args.freeze < 0:
         parser.error(f"--freeze {args.freeze} must be >= 0")
     set_threads(parser, args.threads)
@@ -689,7 +701,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     progress=not args.no_progress, distill_from=args.distill, distill_weight=args.distill_weight,
                     checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
                     distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
-                    sparsity_gamma_lr=args.sparsity_gamma_lr, stop_after=args.stop_after)
+                    sparsity_gamma_lr=args.sparsity_gamma_lr, stop_after=args.stop_after,
+                    label_weight=args.label_weight)
     print(json.dumps(summary, indent=2))
     return 0
 

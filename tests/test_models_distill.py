@@ -128,6 +128,32 @@ def test_unlabelled_images_add_their_distillation_loss_and_no_label_loss():
         step_loss(student, criterion, images, targets, unlabelled=unlabelled)
 
 
+def test_label_weight_scales_the_label_loss_and_zero_leaves_the_teacher_only(tmp_path, capsys):
+    from models.loss import YoloLoss
+    from models.train_detector import step_loss
+
+    torch.manual_seed(2)
+    teacher, student = YoloV3Tiny(2, SMALL_WIDTHS).eval(), YoloV3Tiny(2, SMALL_WIDTHS).eval()
+    criterion = YoloLoss(student.anchors, student.strides, 2)
+    images = torch.rand(2, 3, IMGSZ, IMGSZ)
+    targets = torch.tensor([[0, 1, 20.0, 30.0, 16.0, 24.0], [1, 0, 40.0, 40.0, 20.0, 20.0]])
+    with torch.no_grad():
+        label, _ = criterion(student(images), targets)
+        kd, _ = distillation_loss(student(images), teacher(images), student.anchors, 2)
+        only_teacher, parts = step_loss(student, criterion, images, targets, teacher=teacher, distill_weight=2.0,
+                                        label_weight=0.0)
+        quarter, _ = step_loss(student, criterion, images, targets, teacher=teacher, distill_weight=2.0,
+                               label_weight=0.25)
+    assert float(label) > 0 and float(parts["obj"]) > 0  # the label terms are still logged
+    assert float(only_teacher) == pytest.approx(2.0 * float(kd), rel=1e-5)
+    assert float(quarter) == pytest.approx(0.25 * float(label) + 2.0 * float(kd), rel=1e-5)
+    with pytest.raises(ValueError, match="label_weight is for distillation"):
+        step_loss(student, criterion, images, targets, label_weight=0.0)
+    with pytest.raises(SystemExit):
+        train_main(["--data", "d.yaml", "--out", str(tmp_path), "--label-weight", "0"])
+    assert "--label-weight 0.0 must be >= 0 and, other than 1, needs --distill" in capsys.readouterr().err
+
+
 def test_a_student_equal_to_its_teacher_learns_nothing_from_unlabelled_images():
     from models.loss import YoloLoss
     from models.train_detector import step_loss
