@@ -102,7 +102,8 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          cache_images: bool = False, repeat_threshold: float | None = None,
          distill_from: Path | None = None, distill_weight: float = 1.0,
          checkpoint_steps: int = 0, also_eval: Path | None = None, distill_images: Path | None = None,
-         distill_batch: int = 8, freeze: int = 0, sparsity_gamma_lr: float | None = None) -> dict[str, Any]:
+         distill_batch: int = 8, freeze: int = 0, sparsity_gamma_lr: float | None = None,
+         label_weight: float = 1.0) -> dict[str, Any]:
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
@@ -111,7 +112,7 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
                            cache_images=cache_images, repeat_threshold=repeat_threshold,
                            distill_from=distill_from, distill_weight=distill_weight,
                            checkpoint_steps=checkpoint_steps, also_eval=also_eval, distill_images=distill_images,
-                           distill_batch=distill_batch, freeze=freeze)  # every fine-tune alike
+                           distill_batch=distill_batch, freeze=freeze, label_weight=label_weight)  # every fine-tune alike
     base_model, base_ckpt = load_checkpoint(base)
     names = list(base_ckpt["names"])
     infer_wh = tuple(base_ckpt["input_size"])
@@ -240,6 +241,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="unlabelled images mixed into every fine-tuning step, distillation loss only "
                              "(train_detector --distill-images; needs --distill)")
     parser.add_argument("--distill-batch", type=int, default=8, metavar="N", help="unlabelled images per step")
+    parser.add_argument("--label-weight", type=float, default=1.0, metavar="W",
+                        help="weight of the label loss in every fine-tune (0 with --distill: the teacher only)")
     parser.add_argument("--freeze", type=int, default=0, metavar="N",
                         help="fine-tunes do not train darknet layers 0..N-1 (train_detector --freeze)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -259,6 +262,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     if args.distill_images is not None and args.distill is None:
         parser.error("--distill-images needs --distill (unlabelled images are learnt from the teacher only)")
+    if not args.label_weight >= 0 or (args.label_weight != 1.0 and args.distill is None):
+        parser.error(f"--label-weight {args.label_weight} must be >= 0 and, other than 1, needs --distill")
     if args.sparsity_gamma_lr is not None and not (args.sparsity_gamma_lr > 0 and args.sparsity_l1 > 0):
         parser.error(f"--sparsity-gamma-lr {args.sparsity_gamma_lr} must be positive and needs --sparsity-l1 > 0 "
                      f"(got {args.sparsity_l1})")
@@ -276,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   distill_from=args.distill, distill_weight=args.distill_weight,
                   checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
                   distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
-                  sparsity_gamma_lr=args.sparsity_gamma_lr)
+                  sparsity_gamma_lr=args.sparsity_gamma_lr, label_weight=args.label_weight)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -116,7 +116,7 @@ def test_cli_refuses_bad_values(tmp_path, capsys, flags, named):
     assert exc.value.code == 2 and named in capsys.readouterr().err
 
 
-def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(tmp_path):
+def test_the_command_slims_with_distillation_and_the_label_weight_in_every_fine_tune(tmp_path):
     from models.slim import main
 
     data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
@@ -127,12 +127,13 @@ def test_the_command_slims_with_distillation_from_a_teacher_in_every_fine_tune(t
                  "0.25", "--rounds", "2", "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--distill",
                  str(teacher), "--distill-weight", "0.5", "--threads", "1", "--checkpoint-steps", "1",
                  "--also-eval", str(data), "--distill-images", str(data), "--distill-batch", "2", "--freeze", "3",
-                 "--sparsity-l1", "0.5", "--sparsity-gamma-lr", "0.01", "--no-progress"]) == 0
+                 "--sparsity-l1", "0.5", "--sparsity-gamma-lr", "0.01", "--label-weight", "0.5", "--no-progress"]) == 0
     rows = json.loads((tmp_path / "slim" / "slimming.json").read_text())["rows"]
     assert [r["also_map50"] for r in rows] == [r["val_map50"] for r in rows]  # the same split, measured twice
     for r in (1, 2):
         _, ckpt = load_checkpoint(tmp_path / "slim" / f"round{r}" / "last.pt")
         assert ckpt["settings"]["distill_from"] == str(teacher) and ckpt["settings"]["distill_weight"] == 0.5
+        assert ckpt["settings"]["label_weight"] == 0.5
         assert ckpt["settings"]["distill_images"] == str(data) and ckpt["settings"]["freeze"] == 3
         assert ckpt["settings"]["sparsity_gamma_lr"] == (0.01 if r == 1 else None)  # proximal in round 1 only
         pruned = load_checkpoint(tmp_path / "slim" / f"round{r}" / "pruned.pt")[1]["model"]
