@@ -236,6 +236,21 @@ def precision_recall_by_class(truth: Sequence[ImageBoxes], detections: Sequence[
     return out
 
 
+SWEEP_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))  # 0.05 .. 0.95
+
+
+def operating_point(truth: Sequence[ImageBoxes], detections: Sequence[ImageBoxes], num_classes: int,
+                    min_precision: float, thresholds: Sequence[float] = SWEEP_THRESHOLDS,
+                    iou_threshold: float = 0.5) -> tuple[dict | None, list[dict]]:
+    """Where a detector's confidence threshold might sit: all classes together at each of ``thresholds``
+    (``precision_recall_by_class``'s ``-1`` row, with its ``conf``), and of those the lowest threshold whose
+    precision is at least ``min_precision`` (the most recall at that precision; None if none reaches it)."""
+    sweep = [{"conf": float(t), **precision_recall_by_class(truth, detections, num_classes, t, iou_threshold)[-1]}
+             for t in thresholds]
+    ok = [row for row in sweep if row["precision"] is not None and row["precision"] >= min_precision]
+    return (min(ok, key=lambda row: row["conf"]) if ok else None), sweep
+
+
 def truth_boxes(labels: np.ndarray, width_px: int, height_px: int) -> ImageBoxes:
     """Ground truth of one image from its normalised ``class, cx, cy, w, h`` labels."""
     scale = np.array([width_px, height_px] * 2, np.float64)
@@ -286,11 +301,12 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
              input_size: int | Sequence[int] | None = None, conf_threshold: float = DEFAULT_CONF_THRESHOLD,
              iou_threshold: float = DEFAULT_IOU_THRESHOLD, max_detections: int = DEFAULT_MAX_DETECTIONS,
              device: torch.device | str | None = None, progress: bool = False,
-             recall_conf_threshold: float | None = None) -> dict[str, Any]:
+             recall_conf_threshold: float | None = None, min_precision: float | None = None) -> dict[str, Any]:
     """mAP@0.5, mAP@0.5:0.95 and the median per-image latency (``detect``: letterbox to boxes) of a model
     on a split; with ``recall_conf_threshold``, also ``recall_by_height`` at it (of the boxes the mAP run
     keeps: its NMS, not the data plane's class groups) and recall and precision by class at it (``at_conf``,
-    ``precision_recall_by_class``). ``model``: a torch ``YoloV3Tiny`` (needs
+    ``precision_recall_by_class``); with ``min_precision``, the threshold sweep and the operating point at that
+    precision (``operating_point``: ``sweep``, ``operating_point``). ``model``: a torch ``YoloV3Tiny`` (needs
     ``input_size``; 416 if not given), a ``.pt`` checkpoint or ``.onnx`` path (their own input size), or an
     ``OnnxDetector``. Latency is measured where
     the model runs (``providers`` in the result says where)."""
@@ -332,6 +348,9 @@ def evaluate(model: Any, data_yaml: Path | str | DataConfig, split: str = "val",
         recall = {"recall_by_height": recall_by_height(truth, found, recall_conf_threshold),
                   "recall_conf_threshold": recall_conf_threshold,
                   "at_conf": {("all" if k < 0 else config.names[k]): v for k, v in by_class.items()}}
+    if min_precision is not None:
+        point, sweep = operating_point(truth, found, config.num_classes, min_precision)
+        recall.update(min_precision=min_precision, operating_point=point, sweep=sweep)
     return {"split": split, "images": len(truth), "objects": int(sum(len(t.classes) for t in truth)),
             "detections": int(sum(len(d.classes) for d in found)), "map50": map50, "map50_95": map50_95,
             "per_class": {config.names[k]: {"ap50": ap, "objects": int(objects_per_class[k])}
@@ -354,12 +373,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--recall-at", type=float, default=None, metavar="CONF",
                         help="also report recall by box height, and recall and precision by class, at this "
                              "confidence (the data plane's: 0.45)")
+    parser.add_argument("--min-precision", type=float, default=None, metavar="P",
+                        help="also report recall and precision at confidence 0.05, 0.10, .., 0.95 and the lowest "
+                             "of those whose precision is at least P (all classes together)")
     args = parser.parse_args(argv)
     if args.recall_at is not None and not 0.0 <= args.recall_at <= 1.0:
         parser.error(f"--recall-at must be in [0, 1], got {args.recall_at}")
+    if args.min_precision is not None and not 0.0 <= args.min_precision <= 1.0:
+        parser.error(f"--min-precision must be in [0, 1], got {args.min_precision}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     report = evaluate(args.model, args.data, args.split, args.imgsz, args.conf, args.iou, device=args.device,
-                      progress=True, recall_conf_threshold=args.recall_at)
+                      progress=True, recall_conf_threshold=args.recall_at, min_precision=args.min_precision)
     json.dump(report, sys.stdout, indent=2)
     print()
     return 0

@@ -39,7 +39,7 @@ from models.dataset import load_data_yaml
 from models.evaluate_detector import evaluate
 from models.export import export_checkpoint, export_detector
 from models.profile import profile
-from models.slimming import abs_gammas, prune
+from models.slimming import abs_gammas, prune, prune_to_widths
 from models.train_detector import (BEST, LAST, load_checkpoint, model_checkpoint, parse_size, repeat_threshold_arg,
                                    save_checkpoint, set_threads, train)
 from models.yolo import YoloV3Tiny, count_parameters
@@ -103,10 +103,14 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
          distill_from: Path | None = None, distill_weight: float = 1.0,
          checkpoint_steps: int = 0, also_eval: Path | None = None, distill_images: Path | None = None,
          distill_batch: int = 8, freeze: int = 0, sparsity_gamma_lr: float | None = None,
-         label_weight: float = 1.0) -> dict[str, Any]:
+         label_weight: float = 1.0, widths: Sequence[int] | None = None) -> dict[str, Any]:
+    """``widths``: one round that cuts to these widths (``prune_to_widths``: each layer's largest |gamma|) in
+    place of the budget's global threshold; ``target_fraction`` is then only reported."""
     if not 0.0 < target_fraction < 1.0 or rounds < 1 or epochs < 1:
         raise ValueError(f"need 0 < target_fraction < 1, rounds >= 1, epochs >= 1; got {target_fraction}, "
                          f"{rounds}, {epochs}")
+    if widths is not None and rounds != 1:
+        raise ValueError(f"widths are one round's cut; got rounds {rounds}")
     out.mkdir(parents=True, exist_ok=True)
     trainer_options = dict(canvas_size=canvas, progress=progress, channels_last=channels_last,
                            cache_images=cache_images, repeat_threshold=repeat_threshold,
@@ -150,11 +154,16 @@ def slim(data: Path, base: Path, out: Path, *, test: Path | None = None, target_
             # width rules shape the shipped widths, the last round's; the earlier, larger budgets leave every
             # path wide, and rounding their widths would only spend budget on channels pruned later
             multiple, floor = (channel_multiple, min_fraction) if last_round else (1, 0.0)
-            threshold = threshold_for_budget(model, budget, min_channels, multiple, floor)
-            pruned, _ = prune(model, threshold, min_channels, multiple, floor)
+            if widths is not None:
+                threshold = None
+                pruned, _ = prune_to_widths(model, widths)
+            else:
+                threshold = threshold_for_budget(model, budget, min_channels, multiple, floor)
+                pruned, _ = prune(model, threshold, min_channels, multiple, floor)
             round_dir.mkdir(parents=True, exist_ok=True)
             save_checkpoint(pruned_path, model_checkpoint(pruned, names, infer_wh, digest, threshold=threshold))
-            log.info("round %d: threshold %.4g keeps %d of %d parameters (budget %d)", r, threshold,
+            log.info("round %d: %s keeps %d of %d parameters (budget %d)", r,
+                     f"widths {list(widths)}" if widths is not None else f"threshold {threshold:.4g}",
                      count_parameters(pruned), base_parameters, budget)
         pruned, pruned_ckpt = load_checkpoint(pruned_path)
         if f"round {r} pruned" not in done:
@@ -206,6 +215,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--test", type=Path, default=None, help="a data.yaml whose val split is only reported")
     parser.add_argument("--target-fraction", type=float, default=0.05, help="parameters kept at the end")
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--widths", default=None, metavar="W,W,..",
+                        help="one round to these widths of the 11 batch-norm convs (each layer's largest |gamma|) "
+                             "instead of --target-fraction's global threshold")
     parser.add_argument("--epochs", type=int, default=4, help="fine-tuning epochs per round")
     parser.add_argument("--final-epochs", type=int, default=None,
                         help="then continue the last round's fine-tune to this many epochs in all")
@@ -258,6 +270,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--channel-multiple {args.channel_multiple} and --min-channels {args.min_channels} must be "
                      "at least 1")
     set_threads(parser, args.threads)
+    widths = None
+    if args.widths is not None:
+        try:
+            widths = [int(w) for w in args.widths.split(",")]
+        except ValueError:
+            parser.error(f"--widths {args.widths!r}: not comma-separated integers")
+        if args.rounds != 1:
+            parser.error(f"--widths cuts in one round; got --rounds {args.rounds}")
     if not args.distill_weight > 0:
         parser.error(f"--distill-weight {args.distill_weight} must be positive")
     if args.distill_images is not None and args.distill is None:
@@ -281,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   distill_from=args.distill, distill_weight=args.distill_weight,
                   checkpoint_steps=args.checkpoint_steps, also_eval=args.also_eval,
                   distill_images=args.distill_images, distill_batch=args.distill_batch, freeze=args.freeze,
-                  sparsity_gamma_lr=args.sparsity_gamma_lr, label_weight=args.label_weight)
+                  sparsity_gamma_lr=args.sparsity_gamma_lr, label_weight=args.label_weight, widths=widths)
     print(format_table(report))
     if args.export is not None:
         export_checkpoint(report["final"], args.export, version=args.version, pad_channels=args.pad_channels)

@@ -21,6 +21,7 @@ layer 21 holds the upsampled layer 18 then layer 8, so layer 21 keeps the input 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 
@@ -108,7 +109,27 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4, channel_mu
         count = min(-(-count // channel_multiple) * channel_multiple, gamma.numel())
         # the ``count`` largest scales: exactly the channels at or above the threshold when nothing is added
         kept[i] = torch.sort(torch.topk(gamma, count).indices).values
+    return keep_channels(model, kept), kept
 
+
+def prune_to_widths(model: YoloV3Tiny, widths: Sequence[int]) -> tuple[YoloV3Tiny, dict[int, torch.Tensor]]:
+    """A new model of these widths (one per prunable layer, at most its channels): each layer keeps its
+    ``widths[k]`` largest ``|gamma|``. For a width allocation chosen by hand (latency, a path kept wide),
+    where one global threshold would spend the budget elsewhere (``models/CHANGELOG.md``)."""
+    scales = abs_gammas(model)
+    if len(widths) != len(scales):
+        raise ValueError(f"need {len(scales)} widths, one per prunable layer; got {len(widths)}")
+    kept: dict[int, torch.Tensor] = {}
+    for (i, gamma), width in zip(scales.items(), widths):
+        if not 1 <= width <= gamma.numel():
+            raise ValueError(f"width {width} of layer {i}: must be within 1..{gamma.numel()}")
+        kept[i] = torch.sort(torch.topk(gamma, int(width)).indices).values
+    return keep_channels(model, kept), kept
+
+
+def keep_channels(model: YoloV3Tiny, kept: dict[int, torch.Tensor]) -> YoloV3Tiny:
+    """Channel surgery: a new model keeping, per prunable layer index, the ``kept`` output channels (in channel
+    order) and the matching input channels of every layer that reads them."""
     new = YoloV3Tiny(model.num_classes, {i: int(k.numel()) for i, k in kept.items()}, model.anchors)
     sources = input_sources(model)
 
@@ -127,7 +148,7 @@ def prune(model: YoloV3Tiny, threshold: float, min_channels: int = 4, channel_mu
                 for name in ("weight", "bias", "running_mean", "running_var"):
                     getattr(dst.bn, name).copy_(getattr(old.bn, name)[out_idx])
                 dst.bn.num_batches_tracked.copy_(old.bn.num_batches_tracked)
-    return new.train(model.training), kept
+    return new.train(model.training)
 
 
 def pad_channels(model: YoloV3Tiny, multiple: int) -> YoloV3Tiny:

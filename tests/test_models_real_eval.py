@@ -16,7 +16,7 @@ import pytest
 
 from models import real_eval
 from models.dataset import load_data_yaml, load_samples
-from models.evaluate_detector import ImageBoxes, precision_recall_by_class
+from models.evaluate_detector import ImageBoxes, operating_point, precision_recall_by_class
 from models.real_eval import RealEvalError, fetch, load_manifest
 
 
@@ -153,3 +153,20 @@ def test_precision_and_recall_by_class_count_one_to_one_matches_above_the_confid
     assert result[2] == {"objects": 1, "detections": 1, "true_positives": 0, "recall": 0.0, "precision": 0.0}
     assert 1 not in result
     assert result[-1] == {"objects": 3, "detections": 4, "true_positives": 1, "recall": 1 / 3, "precision": 0.25}
+
+
+def test_the_operating_point_is_the_lowest_threshold_that_keeps_the_precision():
+    truth = [ImageBoxes(640, 480, np.array([[0.0, 0.0, 10.0, 10.0], [100.0, 100.0, 20.0, 20.0],
+                                            [300.0, 300.0, 50.0, 50.0]]), np.array([0, 0, 0]), np.ones(3))]
+    dets = [ImageBoxes(640, 480, np.array([[0.0, 0.0, 10.0, 10.0],  # found at 0.9
+                                           [400.0, 10.0, 10.0, 10.0],  # nothing there, 0.7
+                                           [100.0, 100.0, 20.0, 20.0],  # found at 0.5
+                                           [200.0, 10.0, 10.0, 10.0],  # nothing there, 0.35
+                                           [300.0, 300.0, 50.0, 50.0]]),  # found at 0.2
+                       np.array([0, 0, 0, 0, 0]), np.array([0.9, 0.7, 0.5, 0.35, 0.2]))]
+    point, sweep = operating_point(truth, dets, 1, min_precision=0.65, thresholds=(0.1, 0.3, 0.4, 0.6, 0.8))
+    assert [(row["conf"], row["true_positives"], row["detections"]) for row in sweep] == [
+        (0.1, 3, 5), (0.3, 2, 4), (0.4, 2, 3), (0.6, 1, 2), (0.8, 1, 1)]
+    assert point == sweep[2] and point["recall"] == 2 / 3 and point["precision"] == 2 / 3
+    assert operating_point(truth, dets, 1, min_precision=1.0, thresholds=(0.1, 0.8))[0]["conf"] == 0.8
+    assert operating_point(truth, dets, 1, min_precision=0.7, thresholds=(0.1, 0.3))[0] is None

@@ -9,7 +9,7 @@ import torch
 
 from models.profile import count_flops
 from models.slim import format_table, slim, threshold_for_budget
-from models.slimming import abs_gammas, prune
+from models.slimming import abs_gammas, prune, prune_to_widths
 from models.train_detector import data_hash, load_checkpoint, train
 from models.yolo import YoloV3Tiny, count_parameters
 from test_models_train import IMGSZ, NAMES, SMALL_WIDTHS, one_thread, write_dataset  # noqa: F401 (autouse fixture)
@@ -41,6 +41,43 @@ def test_threshold_for_budget_is_the_least_pruning_within_the_budget():
     rounded = prune(model, threshold_for_budget(model, budget, channel_multiple=8), channel_multiple=8)[0]
     assert count_parameters(rounded) <= budget
     assert all(w % 8 == 0 or w == SMALL_WIDTHS[i] for i, w in enumerate(rounded.widths.values()))
+
+
+def test_pruning_to_widths_keeps_each_layers_largest_scales_and_computes_what_they_computed():
+    model = spread_gammas(YoloV3Tiny(2, SMALL_WIDTHS)).eval()
+    widths = [max(1, w // 2) for w in SMALL_WIDTHS]
+    pruned, kept = prune_to_widths(model, widths)
+    assert list(pruned.widths.values()) == widths
+    for (i, gamma), width in zip(abs_gammas(model).items(), widths):
+        assert kept[i].tolist() == sorted(torch.topk(gamma, width).indices.tolist())
+    full, _ = prune_to_widths(model, SMALL_WIDTHS)
+    x = torch.rand(1, 3, IMGSZ, IMGSZ)
+    with torch.no_grad():
+        for a, b in zip(full.eval()(x), model(x)):
+            assert torch.allclose(a, b)  # keeping every channel changes nothing
+    with pytest.raises(ValueError, match="need 11 widths"):
+        prune_to_widths(model, widths[:-1])
+    with pytest.raises(ValueError, match=f"width {SMALL_WIDTHS[0] + 1} of layer 0: must be within"):
+        prune_to_widths(model, [SMALL_WIDTHS[0] + 1] + widths[1:])
+
+
+def test_the_command_cuts_one_round_to_the_widths_given(tmp_path, capsys):
+    from models.slim import main
+
+    data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
+    train(data, tmp_path / "base", epochs=1, batch_size=4, input_size=IMGSZ, seed=0, device="cpu",
+          widths=SMALL_WIDTHS, progress=False)
+    widths = [max(1, w // 2) for w in SMALL_WIDTHS]
+    args = ["--data", str(data), "--base", str(tmp_path / "base" / "last.pt"), "--out", str(tmp_path / "slim"),
+            "--epochs", "1", "--batch", "4", "--imgsz", str(IMGSZ), "--threads", "1", "--no-progress"]
+    assert main(args + ["--rounds", "1", "--widths", ",".join(map(str, widths))]) == 0
+    model, _ = load_checkpoint(tmp_path / "slim" / "round1" / "last.pt")
+    assert list(model.widths.values()) == widths
+    for bad, message in ((["--rounds", "2", "--widths", "8,8"], "--widths cuts in one round; got --rounds 2"),
+                         (["--rounds", "1", "--widths", "8,x"], "--widths '8,x': not comma-separated integers")):
+        with pytest.raises(SystemExit):
+            main(args + bad)
+        assert message in capsys.readouterr().err
 
 
 def test_flops_follow_the_widths_and_the_input_size():
