@@ -26,7 +26,8 @@ data_plane:
   vae: shipped:vae_encoder.onnx     # or a path; 'oracle' with oracle_trace reads ground truth (testing only)
   features: vae
   detection:
-    conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
+    conf_threshold: 0.2        # detector-real 2.1's operating point: precision >= 0.7 against the COCO model on
+                               # its distillation photos (models/MODEL_CARD.md); detector.onnx: 0.45
     iou_threshold: 0.45
   execution:
     providers: [cpu]           # [tensorrt, cuda, cpu] on a GPU server: install.sh then lets the unit reach the GPU

@@ -44,7 +44,8 @@ data_plane:
   vae: shipped:vae_encoder.onnx
   features: vae              # must match the edge
   detection:
-    conf_threshold: 0.45       # boxes kept from the detector (see models/MODEL_CARD.md)
+    conf_threshold: 0.2        # detector-real 2.1's operating point: precision >= 0.7 against the COCO model on
+                               # its distillation photos (models/MODEL_CARD.md); detector.onnx: 0.45
     iou_threshold: 0.45
   execution:
     providers: [tensorrt, cuda, cpu]   # a Jetson's onnxruntime-gpu; on a CPU-only onnxruntime the CPU is used

@@ -29,6 +29,8 @@ COCO=${COCO:-.cache/coco}
 RUNS=${RUNS:-.cache/runs}
 REAL=${REAL:-.cache/real-eval}
 DISTILL=${DISTILL:-.cache/real-distill}
+STREET=${STREET:-.cache/street-distill}
+PL=${PL:-.cache/real-distill-pl}
 OUT=${OUT:-models/detector-real.onnx}
 TEACHER=$COCO/yolov3-tiny-coco10.pt
 # distillation (weight 10) on the labelled renders and on 8 unlabelled real photos per step
@@ -67,6 +69,46 @@ $PY -m models.slim --data "$DATA/data-mix2-tenth.yaml" --test "$DATA/test.yaml" 
   --base "$RUNS/coco-sparse-prox/best.pt" --out "$RUNS/fast-slim15" --target-fraction 0.15 --rounds 1 --epochs 8 \
   --imgsz 320 --canvas 640x480 --lr 1e-3 --channel-multiple 8 --min-fraction 0.15 --channels-last \
   "${DISTILLATION[@]}" --threads "$THREADS" --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress
-$PY -m models.export --checkpoint "$RUNS/fast-slim15/round1/last.pt" --out "$OUT" --pad-channels 16 --version 2.0
-$PY -m models.evaluate_detector --model "$OUT" --data "$REAL/data.yaml" --recall-at 0.45 > "$RUNS/fast-slim15/real-eval.json"
+# street renders to distil on: the look a COCO model recognises (--render-style street), six fresh traces (seeds
+# 300-305, 4 vehicles x 8 s at 10 fps: 1,920 frames, about 6 min); their labels are not used
+for spec in intersection:300 grid:301 highway:302 intersection:303 grid:304 highway:305; do
+  name=${spec%%:*}-s${spec##*:}
+  if [ ! -e "$STREET/yolo/$name/data.yaml" ]; then
+    $PY -m tools.cli trace generate --scenario "${spec%%:*}" --seed "${spec##*:}" --vehicles 4 --seconds 8 --fps 10 \
+      --render-style street --depth-noise --out "$STREET/traces/$name" --force --no-progress
+    $PY -m tools.cli trace export-yolo "$STREET/traces/$name" "$STREET/yolo/$name" --val-fraction 0 --force --no-progress
+  fi
+done
+cat > "$STREET/data.yaml" <<YAML
+path: $(realpath -m "$STREET")/yolo
+train: [intersection-s300/images/train, grid-s301/images/train, highway-s302/images/train, grid-s304/images/train, highway-s305/images/train]
+val: [intersection-s303/images/train]
+nc: 10
+names: [person, bicycle, car, motorcycle, bus, train, truck, traffic light, fire hydrant, stop sign]
+YAML
+# the teacher alone (--label-weight 0): 5 epochs of distillation on the street renders and the real photos from
+# the 15% model; the renders' labels were what pulled it away from the teacher (real mAP@0.5 0.373 -> 0.631)
+TEACHER_ONLY=(--label-weight 0 "${DISTILLATION[@]}" --imgsz 320 --canvas 640x480 --lr 1e-3 --channels-last \
+  --threads "$THREADS" --checkpoint-steps 25 --also-eval "$REAL/data.yaml" --no-progress)
+$PY -m models.train_detector --data "$STREET/data.yaml" --out "$RUNS/kd-street15" \
+  --weights "$RUNS/fast-slim15/round1/last.pt" --epochs 5 --batch 16 --seed 0 "${TEACHER_ONLY[@]}" \
+  $(resume_if "$RUNS/kd-street15")
+$PY -m models.export --checkpoint "$RUNS/kd-street15/last.pt" --out "$OUT" --pad-channels 16 --version 2.1
+# its operating point (config/vehicle.yaml's conf_threshold, 0.2): the lowest confidence at which 70% of its
+# boxes on the distillation photos are boxes the COCO model finds there (at conf 0.25: 74 boxes); operating_point
+# in kd-street15/operating-point.json. Then the real-image set at it.
+mkdir -p "$PL/images"
+cp -r "$DISTILL/images/train" "$PL/images/"
+$PY -m models.real_eval pseudo-label --data "$DISTILL/data.yaml" --model "$COCO/yolov3-tiny-coco10.onnx" --conf 0.25 \
+  --out "$PL/labels/train"
+cat > "$PL/data.yaml" <<YAML
+path: $(realpath -m "$PL")
+train: images/train
+val: images/train
+nc: 10
+names: [person, bicycle, car, motorcycle, bus, train, truck, traffic light, fire hydrant, stop sign]
+YAML
+$PY -m models.evaluate_detector --model "$OUT" --data "$PL/data.yaml" --min-precision 0.7 > "$RUNS/kd-street15/operating-point.json"
+$PY -m models.evaluate_detector --model "$OUT" --data "$REAL/data.yaml" --recall-at 0.2 --min-precision 0.7 \
+  > "$RUNS/kd-street15/real-eval.json"
 echo "== $(date -u +%FT%TZ) coco chain done: $OUT"

@@ -64,7 +64,7 @@ def test_the_real_camera_detector_is_shipped_within_its_budget_and_reads_back_co
 
     assert REAL_DETECTOR.stat().st_size < MAX_FILE_BYTES
     info = model_info(REAL_DETECTOR)
-    assert info["metadata"]["version"] == "2.0" and len(info["metadata"]["training_data"]) == 64
+    assert info["metadata"]["version"] == "2.1" and len(info["metadata"]["training_data"]) == 64
     unpruned = count_parameters(YoloV3Tiny(len(CLASS_NAMES)))
     model, meta = load_exported_detector(REAL_DETECTOR)  # the export's zero padding comes off
     assert count_parameters(model) <= REAL_TARGET_FRACTION * unpruned
