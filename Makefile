@@ -87,7 +87,7 @@ models: setup
 	  --recall-at 0.45 > .cache/coco/real-eval.json
 	$(MAKE) detector-real
 
-# The real-camera detector (models/detector-real.onnx; about 1.5 h on two cores, resumable): pruned from the
+# The real-camera detector (models/detector-real.onnx; about 2 h on two cores, resumable): pruned from the
 # COCO-trained yolov3-tiny by models/coco_chain.sh (its comments say why each step is as it is)
 detector-real: setup
 	PY=$(PY) bash models/coco_chain.sh

@@ -1,12 +1,13 @@
 #!/bin/bash
 # The real-camera detector, models/detector-real.onnx, from the COCO-trained YOLOv3-tiny (issue 20;
 # models/MODEL_CARD.md): data, the checked COCO weights cut to ten classes, one epoch of proximal sparsity
-# training, one slimming round to 15% of the parameters fine-tuned for 8 epochs, export. Every training step
-# also distils the COCO model (models.distill, weight 10) on its renders and on 8 unlabelled real photos a step
-# (models/real_distill/manifest.json, none of them in the real-image evaluation set): the renders teach the
-# synthetic city, the teacher keeps what COCO taught the model about real images.
+# training, one slimming round to 15% of the parameters fine-tuned for 8 epochs, 5 epochs learnt from the COCO
+# model alone on street renders, export, its operating threshold. Every training step distils the COCO model
+# (models.distill, weight 10) on its renders and on 8 unlabelled real photos a step
+# (models/real_distill/manifest.json, none of them in the real-image evaluation set), which keeps what COCO
+# taught the model about real images.
 # Seeded and resumable: run it again and every step continues where it stopped (last.pt every 25 steps).
-# About 1.5 h on two quiet CPU cores (the measured times: models/CHANGELOG.md).
+# About 2 h on two quiet CPU cores (the measured times: models/CHANGELOG.md).
 #
 #   make detector-real      (or: nohup setsid bash models/coco_chain.sh >> .cache/runs/coco-chain.log 2>&1 < /dev/null &)
 #
