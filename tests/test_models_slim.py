@@ -123,6 +123,7 @@ def test_rounds_prune_to_the_target_report_every_stage_and_resume(tmp_path):
     assert load_checkpoint(tmp_path / "slim" / "round2" / "last.pt")[1]["data_hash"] == data_hash(more)
 
 
+@pytest.mark.slow  # two rounds of training (18 s); the width rules' arithmetic is tested above in the default suite
 def test_width_rules_shape_only_the_last_round(tmp_path):
     data = write_dataset(tmp_path / "ds", n_train=8, n_val=4, seed=3)
     train(data, tmp_path / "base", epochs=1, batch_size=4, input_size=IMGSZ, seed=0, device="cpu",

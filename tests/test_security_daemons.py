@@ -230,6 +230,7 @@ def test_heartbeats_under_a_vehicles_id_do_not_cut_it_off_with_curve(small_trace
     _hijack(tmp_path, small_trace, curve=True)
 
 
+@pytest.mark.slow  # the same hijack as with CURVE (27 s); the default suite keeps that one
 def test_heartbeats_under_a_vehicles_id_do_not_cut_it_off_without_curve(small_trace, tmp_path):
     _hijack(tmp_path, small_trace, curve=False)
 
