@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from livemap.config import GeneratorConfig
-from livemap.geometry import Intrinsics, camera_pose
+from livemap.geometry import Intrinsics, camera_pose, gl_view_matrix
 from tools.citygen.generate import _model_matrix
 from tools.citygen.meshes import object_mesh
 from tools.citygen.network import build_network
@@ -259,3 +259,35 @@ def test_street_person_walks():
     for p in poses:
         assert (p[:, 9] == 9).all() and (np.abs(p[:, :3]) <= half + 1e-6).all()
         assert len(_slice(p, rig.rest["thigh+1"][1][2] + 0.1)) == 2  # through both thighs, apart
+
+
+@pytest.mark.parametrize("style", ["flat", "street"])
+def test_scissored_occlusion_queries_count_what_the_whole_frame_counts(network, style):
+    """Each object's unoccluded pixels are counted in a scissor box round its projected bound: the counts
+    must be those of the whole query frame, also for an object cut by the image border and one whose bound
+    reaches behind the camera's near plane."""
+    intrinsics = Intrinsics.from_horizontal_fov(320, 240, 54.04)
+    renderer = Renderer(intrinsics, style=style)
+    cam = camera_pose(np.array([0.0, 0.0, 1.5]), 0.0, 0.0)
+    placed = [("person", "", (0.32, 0.55, 1.72), 1.2, 0.3, 0.0),  # its cube reaches behind the near plane
+              ("car", "car_sedan", (4.6, 1.8, 1.45), 12.0, 6.0, 0.4),  # cut by the left border
+              ("bus", "bus", (12.0, 2.55, 3.2), 40.0, -2.0, 3.1),
+              ("car", "car_sedan", (4.6, 1.8, 1.45), 25.0, -1.0, 1.2)]
+    make = object_mesh if style == "flat" else street_object_mesh
+    items = [RenderItem(k + 1, renderer.upload(make(cls, type_id, size, k + 1, np.random.default_rng([7, 4, k]))),
+                        _model_matrix((x, y, size[2] / 2.0), yaw), max(size))
+             for k, (cls, type_id, size, x, y, yaw) in enumerate(placed)]
+    city = build_city(network, np.random.default_rng([7, 1]), style=style)
+    visible = {v["id"]: v for v in renderer.render(cam, renderer.upload(city.scenery), items,
+                                                   Lighting.random(np.random.default_rng(1))).visible}
+    assert visible.keys() == {1, 2, 3, 4}
+    assert visible[2]["bbox"][0] == 0 and visible[2]["visible_fraction"] < 0.95  # the border cuts the car
+    view = gl_view_matrix(cam)
+    frame = renderer.query_intrinsics.width * renderer.query_intrinsics.height
+    boxes = [renderer._query_window_box(item, renderer.query_proj @ view) for item in items]
+    assert boxes[0][2] * boxes[0][3] == frame and all(0 < b[2] * b[3] < frame / 4 for b in boxes[2:])
+    scissored = renderer._unoccluded_pixels({1, 2, 3, 4}, items, view)
+    renderer._query_window_box = lambda item, to_window: (0, 0, renderer.query_intrinsics.width,
+                                                           renderer.query_intrinsics.height)
+    whole = renderer._unoccluded_pixels({1, 2, 3, 4}, items, view)
+    assert scissored == whole and all(count > 0 for count in whole.values())

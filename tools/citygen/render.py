@@ -292,6 +292,8 @@ SHADOW_PLANE_Z_M = 0.03  # just above the kerbs and markings
 
 
 NOISE_SIZE_PX = 256
+# The corners of the unit cube: an object's bound for the occlusion queries' scissor box.
+_CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
 
 
 def noise_texture(seed: int = 20261217) -> np.ndarray:
@@ -437,7 +439,7 @@ class Renderer:
         self.query_intrinsics = Intrinsics(intrinsics.fx, intrinsics.fy, intrinsics.cx + w / 2.0,
                                            intrinsics.cy + h / 2.0, 2 * w, 2 * h)
         self.query_fbo = self.ctx.framebuffer(depth_attachment=self.ctx.depth_renderbuffer((2 * w, 2 * h)))
-        self.query = self.ctx.query(samples=True)
+        self._queries: list = []  # one occlusion query per object of a frame, reused
         self.proj = gl_projection_matrix(intrinsics, near_m, far_m)
         self.query_proj = gl_projection_matrix(self.query_intrinsics, near_m, far_m)
         self.near_m, self.far_m = near_m, far_m
@@ -620,24 +622,51 @@ class Renderer:
         return out
 
     def _unoccluded_pixels(self, wanted: set[int], drawn: list[RenderItem], view: np.ndarray) -> dict[int, int]:
-        """Pixels each object covers with nothing in front, in the enlarged query frame."""
+        """Pixels each object covers with nothing in front, in the enlarged query frame.
+
+        Each object's clear and draws are cut (scissored) to where its bounding cube projects, and every
+        query is read only after all are issued: one flush of the pipeline per frame instead of one per object
+        (llvmpipe runs the whole deferred scene, every tile of the frame, at each read). The counts are exact
+        either way: nothing of an object falls outside its bound.
+        """
         mgl = self.moderngl
         ctx = self.ctx
         prog = self.prog
         prog["u_proj"].write(_gl_mat(self.query_proj))
         self.query_fbo.use()
-        result = {}
-        for item in drawn:
-            if item.object_id not in wanted:
-                continue
-            self.query_fbo.clear(depth=1.0)
+        items = [item for item in drawn if item.object_id in wanted]
+        while len(self._queries) < len(items):
+            self._queries.append(ctx.query(samples=True))
+        to_window = self.query_proj @ view
+        for item, query in zip(items, self._queries):
+            box = self._query_window_box(item, to_window)
+            self.query_fbo.scissor = box
+            self.query_fbo.clear(depth=1.0, viewport=box)
             prog["u_model"].write(_gl_mat(item.model))
             ctx.depth_func = "<="
             item.vao.render(mgl.TRIANGLES)  # lay down the object's own nearest surface
             ctx.depth_func = "=="
-            with self.query:
+            with query:
                 item.vao.render(mgl.TRIANGLES)  # each covered pixel passes exactly once
-            result[item.object_id] = int(self.query.samples)
+        self.query_fbo.scissor = None
         ctx.depth_func = "<"
         prog["u_proj"].write(_gl_mat(self.proj))
-        return result
+        return {item.object_id: int(query.samples) for item, query in zip(items, self._queries)}
+
+    def _query_window_box(self, item: RenderItem, to_window: np.ndarray) -> tuple[int, int, int, int]:
+        """(x, y, width, height) in the query frame's window pixels that hold all of ``item``: the projection
+        of the cube of half-side ``radius_m`` round its centre (the bound ``_in_view`` assumes too), a pixel
+        of margin; the whole frame when the cube reaches behind the near plane."""
+        w, h = self.query_intrinsics.width, self.query_intrinsics.height
+        corners = np.ones((8, 4))
+        corners[:, :3] = item.model[:3, 3] + item.radius_m * _CUBE_CORNERS
+        clip = corners @ to_window.T
+        if np.any(clip[:, 3] <= self.near_m):
+            return 0, 0, w, h
+        x = (clip[:, 0] / clip[:, 3] + 1.0) * (w / 2.0)
+        y = (clip[:, 1] / clip[:, 3] + 1.0) * (h / 2.0)
+        x0, y0 = max(int(math.floor(x.min())) - 1, 0), max(int(math.floor(y.min())) - 1, 0)
+        x1, y1 = min(int(math.ceil(x.max())) + 1, w), min(int(math.ceil(y.max())) + 1, h)
+        if x1 <= x0 or y1 <= y0:
+            return 0, 0, 0, 0
+        return x0, y0, x1 - x0, y1 - y0
