@@ -4,7 +4,8 @@ Generates a real trace (SUMO + moderngl on EGL/llvmpipe + PNG writing) into a te
 style and prints rendered frames per second (the render call alone: draw, read back, boxes and visible
 fractions) against the 20 fps aim, the render call's CPU time per frame (all threads, llvmpipe's included:
 what the wall-clock figure would be on an idle machine times the cores it keeps busy, so it stays
-comparable on a shared machine) and overall frames per second (everything, including SUMO and writing).
+comparable on a shared machine) and overall frames per second (everything, including SUMO and writing). The
+street style runs with each of its anti-aliasing modes (msaa4, the default, and none).
 
     .venv/bin/python bench/bench_trace_generation.py [--scenario intersection] [--vehicles 4] [--seconds 5]
         [--render-style flat|street|both]
@@ -32,14 +33,17 @@ def main() -> None:
     parser.add_argument("--render-style", default="both", choices=("flat", "street", "both"))
     parser.add_argument("--json", help="write the numbers as JSON")
     args = parser.parse_args()
-    styles = ("flat", "street") if args.render_style == "both" else (args.render_style,)
+    runs = {"flat": ("flat", "msaa4"), "street": ("street", "msaa4"), "street-no-aa": ("street", "none")}
+    if args.render_style != "both":
+        runs = {name: run for name, run in runs.items() if run[0] == args.render_style}
+    styles = tuple(runs)
     results = {}
-    for style in styles:
+    for name, (style, antialiasing) in runs.items():
         config = GeneratorConfig(scenario=args.scenario, vehicles=args.vehicles, seconds=args.seconds, seed=1234,
-                                 render_style=style)
+                                 render_style=style, antialiasing=antialiasing)
         with tempfile.TemporaryDirectory() as tmp:
             stats = generate_trace(config, Path(tmp) / "bench", progress=False)
-        results[style] = {
+        results[name] = {
             "scenario": args.scenario, "resolution": f"{config.camera.width_px}x{config.camera.height_px}",
             "frames": stats.frames, "cpu_count": os.cpu_count(),
             "rendered_fps": round(stats.rendered_fps, 1), "overall_fps": round(stats.overall_fps, 1),
@@ -50,10 +54,10 @@ def main() -> None:
     first = results[styles[0]]
     print(f"trace generation, {args.scenario}, {args.vehicles} vehicles, {first['frames']} frames at "
           f"{first['resolution']} on {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f})")
-    print(f"  {'style':8s} {'rendered frames/s':>18s} {'x aim':>6s} {'render CPU ms/frame':>20s} "
+    print(f"  {'style':12s} {'rendered frames/s':>18s} {'x aim':>6s} {'render CPU ms/frame':>20s} "
           f"{'overall frames/s':>17s}")
     for style, r in results.items():
-        print(f"  {style:8s} {r['rendered_fps']:18.1f} {r['rendered_vs_target']:6.2f} "
+        print(f"  {style:12s} {r['rendered_fps']:18.1f} {r['rendered_vs_target']:6.2f} "
               f"{r['render_cpu_ms_per_frame']:20.1f} {r['overall_fps']:17.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results if len(results) > 1 else first, indent=2) + "\n")

@@ -81,6 +81,9 @@ class GeneratorConfig(StrictModel):
     render_style: Literal["flat", "street"] = Field(
         "flat", description="flat: the low-poly look the shipped detector was trained on; street: smooth "
         "shading, rounded vehicles, human figures, textures, anti-aliasing, shadows, sensor noise and blur")
+    antialiasing: Literal["msaa4", "none"] = Field(
+        "msaa4", description="the street style's anti-aliasing: msaa4 (4x multisampling, the default) or none "
+        "(about 1.3x the rendered frames/s on a CPU's llvmpipe, jagged edges; for bulk generation)")
 
     @model_validator(mode="after")
     def _routes_need_net(self) -> "GeneratorConfig":

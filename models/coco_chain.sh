@@ -76,7 +76,7 @@ for spec in intersection:300 grid:301 highway:302 intersection:303 grid:304 high
   name=${spec%%:*}-s${spec##*:}
   if [ ! -e "$STREET/yolo/$name/data.yaml" ]; then
     $PY -m tools.cli trace generate --scenario "${spec%%:*}" --seed "${spec##*:}" --vehicles 4 --seconds 8 --fps 10 \
-      --render-style street --depth-noise --out "$STREET/traces/$name" --force --no-progress
+      --render-style street --antialiasing msaa4 --depth-noise --out "$STREET/traces/$name" --force --no-progress
     $PY -m tools.cli trace export-yolo "$STREET/traces/$name" "$STREET/yolo/$name" --val-fraction 0 --force --no-progress
   fi
 done

@@ -21,3 +21,9 @@ def test_every_configuration_error_is_on_one_line(capsys):
     assert main(["trace", "generate", "--set", "camera.zoom=2", "--set", "fps=0", "--print-config"]) == 2
     assert capsys.readouterr().err == ("livemap: error: --set fps: Input should be greater than 0 (got 0); "
                                        "--set camera.zoom: unknown key 'camera.zoom'\n")
+
+
+def test_trace_generate_flags_reach_the_configuration(capsys):
+    assert main(["trace", "generate", "--render-style", "street", "--antialiasing", "none", "--print-config"]) == 0
+    printed = capsys.readouterr().out
+    assert "render_style: street" in printed and "antialiasing: none" in printed

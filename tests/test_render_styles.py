@@ -4,6 +4,7 @@ import hashlib
 import tempfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -117,6 +118,30 @@ def test_render_style_option():
         GeneratorConfig(render_style="cartoon")
     with pytest.raises(ValueError, match="render style must be one of"):
         Renderer(Intrinsics.from_horizontal_fov(64, 48, 54.04), style="cartoon")
+
+
+def test_antialiasing_option_changes_edges_only(network):
+    """``antialiasing: none`` renders the street style at one sample a pixel: the same depth, boxes and
+    visible fractions, colours that differ at edges (a few per cent of the pixels), not elsewhere."""
+    assert GeneratorConfig().antialiasing == "msaa4"
+    with pytest.raises(ValueError, match="antialiasing"):
+        GeneratorConfig(antialiasing="fxaa")
+    with pytest.raises(ValueError, match="antialiasing must be one of"):
+        Renderer(Intrinsics.from_horizontal_fov(64, 48, 54.04), style="street", antialiasing="ssaa")
+    msaa = _scene(network, "street", "street")
+    jagged = _scene(network, "street", "street",
+                    renderer=Renderer(Intrinsics.from_horizontal_fov(320, 240, 54.04), style="street",
+                                      antialiasing="none"))
+    np.testing.assert_array_equal(jagged.depth_m, msaa.depth_m)
+    assert jagged.visible == msaa.visible
+    changed = np.abs(jagged.color.astype(int) - msaa.color.astype(int)).max(axis=2) > 12
+    assert 0.002 < changed.mean() < 0.08
+    depth_edges = np.abs(np.diff(np.log(np.maximum(msaa.depth_m, 0.1)), axis=1)) > 0.05
+    near_edge = np.zeros_like(changed)
+    near_edge[:, :-1] |= depth_edges
+    near_edge[:, 1:] |= depth_edges
+    near_edge = cv2.dilate(near_edge.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert changed[near_edge].mean() > 4 * changed[~near_edge].mean()  # 0.135 against 0.021 here
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,8 @@ def cmd_trace_generate(args: argparse.Namespace) -> int:
 
     flags = {"scenario": args.scenario, "vehicles": args.vehicles, "background_vehicles": args.background_vehicles,
              "pedestrians": args.pedestrians, "seconds": args.seconds, "fps": args.fps, "seed": args.seed,
-             "sumo_net": args.sumo_net, "sumo_routes": args.sumo_routes, "render_style": args.render_style}
+             "sumo_net": args.sumo_net, "sumo_routes": args.sumo_routes, "render_style": args.render_style,
+             "antialiasing": args.antialiasing}
     values = {k: v for k, v in flags.items() if v is not None}
     if args.depth_noise:
         values["depth_noise.enabled"] = True
@@ -397,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--render-style", choices=("flat", "street"),
                      help="flat (default: what the shipped detector was trained on) or street (a look that "
                      "COCO-trained detectors recognise)")
+    gen.add_argument("--antialiasing", choices=("msaa4", "none"),
+                     help="the street style's: msaa4 (default) or none (faster on a CPU, jagged edges)")
     gen.add_argument("--out", help="trace folder to write")
     gen.add_argument("--force", action="store_true", help="replace an existing trace folder")
     gen.add_argument("--no-progress", action="store_true")

@@ -91,7 +91,7 @@ def generate_trace(config: GeneratorConfig, out_dir: Path, overwrite: bool = Fal
         city = build_city(net_path, np.random.default_rng([config.seed, 1]),
                           urban=config.sumo_net is not None or config.scenario != "highway",
                           style=config.render_style)
-        renderer = Renderer(intrinsics, style=config.render_style)
+        renderer = Renderer(intrinsics, style=config.render_style, antialiasing=config.antialiasing)
         street = config.render_style == "street"
         make_mesh = street_object_mesh if street else object_mesh
         # The street style's people walk: each is built once per gait pose (standing first), and each step

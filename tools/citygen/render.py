@@ -286,6 +286,10 @@ void main() {
 """
 
 RENDER_STYLES = ("flat", "street")
+# The street style's anti-aliasing. msaa4 (the default) runs llvmpipe's colour shader once per sample, about a
+# quarter of a street frame's render time; none is for bulk generation (the COCO model finds as many road users in it:
+# docs/design.md). An FXAA post pass was tried and dropped: no faster than none, and it blurred small people.
+ANTIALIASING = ("msaa4", "none")
 STREET_SAMPLES = 4
 STREET_BLUR_SIGMA_PX = 0.55  # lens and demosaicing softness
 SHADOW_PLANE_Z_M = 0.03  # just above the kerbs and markings
@@ -410,12 +414,15 @@ def _gl_mat(m: np.ndarray) -> bytes:
 class Renderer:
     """Renders a scene from one camera model; create one per intrinsics."""
 
-    def __init__(self, intrinsics: Intrinsics, near_m: float = 0.1, far_m: float = 1500.0, style: str = "flat"):
+    def __init__(self, intrinsics: Intrinsics, near_m: float = 0.1, far_m: float = 1500.0, style: str = "flat",
+                 antialiasing: str = "msaa4"):
         import moderngl
 
         if style not in RENDER_STYLES:
             raise ValueError(f"render style must be one of {RENDER_STYLES}, got {style!r}")
-        self.style = style
+        if antialiasing not in ANTIALIASING:
+            raise ValueError(f"antialiasing must be one of {ANTIALIASING}, got {antialiasing!r}")
+        self.style, self.antialiasing = style, antialiasing
 
         os.environ.setdefault("LP_NUM_THREADS", str(os.cpu_count() or 2))
         try:
@@ -453,10 +460,10 @@ class Renderer:
         self.street_prog = ctx.program(vertex_shader=STREET_VERTEX_SHADER, fragment_shader=STREET_FRAGMENT_SHADER)
         self.shadow_prog = ctx.program(vertex_shader=STREET_VERTEX_SHADER, fragment_shader=SHADOW_FRAGMENT_SHADER)
         self.sky_prog = ctx.program(vertex_shader=SKY_VERTEX_SHADER, fragment_shader=SKY_FRAGMENT_SHADER)
-        samples = min(STREET_SAMPLES, ctx.max_samples)
-        self.msaa_fbo = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=samples)],
-                                        ctx.depth_renderbuffer((w, h), samples=samples))
-        self.resolved_fbo = ctx.framebuffer([ctx.renderbuffer((w, h), 4)])
+        samples = min(STREET_SAMPLES, ctx.max_samples) if self.antialiasing == "msaa4" else 0
+        self.scene_fbo = ctx.framebuffer([ctx.renderbuffer((w, h), 4, samples=samples)],
+                                         ctx.depth_renderbuffer((w, h), samples=samples))
+        self.resolved_fbo = ctx.framebuffer([ctx.renderbuffer((w, h), 4)]) if samples else self.scene_fbo
         tri = np.array([-1.0, -1.0, 3.0, -1.0, -1.0, 3.0], np.float32)
         self._sky_vao = ctx.vertex_array(self.sky_prog, [(ctx.buffer(tri.tobytes()), "2f", "in_xy")])
         self._noise = ctx.texture((NOISE_SIZE_PX, NOISE_SIZE_PX), 4, noise_texture().tobytes())
@@ -552,8 +559,8 @@ class Renderer:
         # Where in the noise texture this frame's sensor noise starts: a different place for each seed.
         offset = (float(int(noise_seed * 37.0) % NOISE_SIZE_PX), float(int(noise_seed * 101.0 + 17.0) % NOISE_SIZE_PX))
         self._noise.use(location=0)
-        self.msaa_fbo.use()
-        self.msaa_fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        self.scene_fbo.use()
+        self.scene_fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
         ctx.enable(mgl.DEPTH_TEST | mgl.CULL_FACE)
         prog = self.street_prog
         prog["u_view"].write(_gl_mat(view))
@@ -596,7 +603,8 @@ class Renderer:
         self._sky_vao.render(mgl.TRIANGLES)
         ctx.depth_func = "<"
         ctx.enable(mgl.CULL_FACE)
-        ctx.copy_framebuffer(self.resolved_fbo, self.msaa_fbo)
+        if self.resolved_fbo is not self.scene_fbo:
+            ctx.copy_framebuffer(self.resolved_fbo, self.scene_fbo)
         color = np.frombuffer(self.resolved_fbo.read(components=3), np.uint8).reshape(h, w, 3)[::-1]
         return cv2.GaussianBlur(color, (0, 0), STREET_BLUR_SIGMA_PX)
 
