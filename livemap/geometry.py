@@ -341,6 +341,13 @@ def camera_ground_pose(cam_to_world) -> tuple[tuple[float, float], float]:
 # pixel of the box did, and a 32 x 8 one placed buses worse (on one trace 36% beyond 1 m against 18%).
 FOOTPRINT_SAMPLE_COLS = 48
 FOOTPRINT_SAMPLE_ROWS = 12
+# The grid reaches this fraction of the box's width past each side (clipped to the image): a detector's box on a
+# near vehicle often covers only part of it (1.7 boxed 60% of a close car's rear), and the outline then grows over
+# the rest at the same depth (stopping at a gap, _OUTLINE_GAP_M). On tuning traces 21 and 300 (1.7) MOTA by the
+# centre was 0.609 / 0.639 at 0, 0.650 / 0.684 at 0.25, 0.671 / 0.662 at 0.5; 0.5 is kept because it covers a car
+# boxed on 60% of its width (0.25 reaches 75% of it, where a slanted car's fit can go 1.9 m wrong:
+# tests/test_footprint_centre.py).
+FOOTPRINT_MARGIN_FRACTION = 0.5
 # Points lower than this above the world's ground plane (z = 0) are the road, a kerb or a marking: a car's body
 # starts about 0.18 m up.
 _GROUND_CLEARANCE_M = 0.25
@@ -369,12 +376,15 @@ _SIDE_SPAN_FRACTIONS = (0.5, _MAX_SPAN_FRACTION)
 def footprint_samples_px(box, image_size: tuple[int, int], n_cols: int = FOOTPRINT_SAMPLE_COLS,
                          n_rows: int = FOOTPRINT_SAMPLE_ROWS) -> tuple[np.ndarray, np.ndarray]:
     """The pixel columns and rows (int64, ascending, no repeats) of the depth grid ``footprint_centre_m`` reads for
-    a box: up to ``n_cols`` x ``n_rows`` spread evenly from edge to edge, clipped to the image; empty for an
-    invalid box. A vehicle that ships this grid's depth lets the edge fit the same footprint."""
+    a box: up to ``n_cols`` x ``n_rows`` spread evenly from edge to edge of the box widened by
+    ``FOOTPRINT_MARGIN_FRACTION`` of its width on each side, clipped to the image; empty for an invalid box. A
+    vehicle that ships this grid's depth lets the edge fit the same footprint."""
     if not _valid_box(box):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     width, height = image_size
     u0, v0, u1, v1 = (float(x) for x in box)
+    margin = FOOTPRINT_MARGIN_FRACTION * (u1 - u0)
+    u0, u1 = max(u0 - margin, 0.0), min(u1 + margin, width - 1.0)
     cols = np.unique(np.clip(np.round(np.linspace(u0, u1, n_cols)), 0, width - 1).astype(np.int64))
     rows = np.unique(np.clip(np.round(np.linspace(v0, v1, n_rows)), 0, height - 1).astype(np.int64))
     return cols, rows

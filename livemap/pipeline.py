@@ -162,9 +162,9 @@ def _fitted_centre(box, grid_m: np.ndarray, intrinsics: Intrinsics, cam_to_world
     cols, rows = footprint_samples_px(box, size)
     outline, first, last = visible_outline_m(grid_m, cols, rows, intrinsics, cam_to_world, seed_range_m,
                                              (box[0] + box[2]) / 2.0, float(np.hypot(length_m, width_m)))
-    # A box at the image border may cut its object: the outline's end there is open.
-    open_first = first and float(box[0]) < 0.5
-    open_last = last and float(box[2]) > intrinsics.width - 1.5
+    # A grid at the image border may cut its object: the outline's end there is open.
+    open_first = first and len(cols) > 0 and cols[0] == 0
+    open_last = last and len(cols) > 0 and cols[-1] == intrinsics.width - 1
     return footprint_centre_m(outline, cam_to_world[:2, 3], length_m, width_m, open_first, open_last)
 
 

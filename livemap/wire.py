@@ -40,11 +40,12 @@ from livemap.pipeline import Intermediate, PipelineError, validate_intermediate
 # send time and the vehicle's pose; object states name their vehicles in arrays (no header cap on a map's size);
 # snapshots come in chunks. 5: a result carries the edge's time per stage and in its queue; a control response
 # carries the connected vehicles' records (D-HEAD's fleet). 6: a y = 1 upload carries the vehicle boxes' footprint
-# depth grids (``footprint_depth``: the centre's L-shape fit, livemap.geometry).
-PROTOCOL = b"LMAP/6"
+# depth grids (``footprint_depth``: the centre's L-shape fit, livemap.geometry). 7: that grid reaches half the box's
+# width past each side (``FOOTPRINT_MARGIN_FRACTION``): an LMAP/6 vehicle's grid would be read at the wrong columns.
+PROTOCOL = b"LMAP/7"
 # The edge's internal owner <-> worker messages. 2: a job carries the upload as it arrived (compressed); 3: a result
-# carries its time per stage; 4: the jobs' uploads are LMAP/6's.
-WORKER_PROTOCOL = b"LMAPW/4"
+# carries its time per stage; 4: the jobs' uploads are LMAP/6's; 5: LMAP/7's.
+WORKER_PROTOCOL = b"LMAPW/5"
 
 UPLOAD, RESULT, CONTROL_REQUEST, CONTROL_RESPONSE, HEARTBEAT, DELTA, SNAPSHOT_REQUEST, SNAPSHOT = range(1, 9)
 WORKER_JOB, WORKER_READY, WORKER_RESULT = range(1, 4)

@@ -129,12 +129,34 @@ def test_a_bus_side_cut_by_the_border_is_trusted_only_as_cut():
         pytest.approx((11.275, 4.0), abs=1e-9)
 
 
-def test_footprint_samples_spread_over_the_box_and_stay_in_the_image():
+def test_footprint_samples_spread_over_the_widened_box_and_stay_in_the_image():
+    # half the box's 2.6 px width past each side: 8.9 .. 14.1
     cols, rows = footprint_samples_px((10.2, 20.0, 12.8, 100.0), (100, 200))
-    assert cols.tolist() == [10, 11, 12, 13]
+    assert cols.tolist() == [9, 10, 11, 12, 13, 14]
     # 12 rows 80 / 11 px apart from 20 to 100, rounded half to even
     assert rows.tolist() == [20, 27, 35, 42, 49, 56, 64, 71, 78, 85, 93, 100]
-    cols, rows = footprint_samples_px((-5.0, 0.0, 3.0, 5.0), (100, 200))
-    assert cols.tolist() == [0, 1, 2, 3] and rows.tolist() == [0, 1, 2, 3, 4, 5]
+    cols, rows = footprint_samples_px((-5.0, 0.0, 3.0, 5.0), (100, 200))  # -9 .. 7, clipped at 0
+    assert cols.tolist() == [0, 1, 2, 3, 4, 5, 6, 7] and rows.tolist() == [0, 1, 2, 3, 4, 5]
+    cols, _ = footprint_samples_px((90.0, 0.0, 98.0, 5.0), (100, 200))  # 86 .. 102, clipped at 99
+    assert cols.tolist() == list(range(86, 100))
     empty = footprint_samples_px((5.0, 5.0, 4.0, 6.0), (100, 200))
     assert empty[0].size == 0 and empty[1].size == 0
+
+
+@pytest.mark.parametrize("centre_xy, yaw_deg", [((12.0, 0.0), 0.0), ((6.0, 0.0), 0.0), ((15.0, 2.0), 30.0)])
+def test_a_box_on_part_of_a_car_still_finds_its_centre(centre_xy, yaw_deg, monkeypatch):
+    """A detector's box on 60% of a car's width (the right part; 1.7 boxes close cars so): the footprint grid
+    reaches half the box's width past each side, and the outline grows over the rest of the car at the same depth,
+    so the centre is found within 0.1 m. Without the margin the same box puts the centre 0.46, 0.58 and 0.88 m off
+    (measured), and a box on 75% of the slanted car 1.9 m off."""
+    import livemap.geometry
+
+    pose = camera_pose((0.0, 0.0, 1.5), 0.0)
+    yaw = math.radians(yaw_deg)
+    depth = _render_depth_mm(pose, centre_xy, yaw)
+    box = _box_px(pose, centre_xy, yaw)
+    part = box.copy()
+    part[0] = box[0] + 0.4 * (box[2] - box[0])
+    assert np.linalg.norm(_projected_centre(pose, depth, part) - centre_xy) < 0.1
+    monkeypatch.setattr(livemap.geometry, "FOOTPRINT_MARGIN_FRACTION", 0.0)
+    assert np.linalg.norm(_projected_centre(pose, depth, part) - centre_xy) > 0.4
